@@ -1,0 +1,1 @@
+"""Prefect flows: the KEPT pipeline DAG, one flow per stage, ablations, and the `kept` CLI."""

@@ -1,0 +1,258 @@
+"""The ``kept`` command line.
+
+    kept run [--config FILE ...] [key=value ...]      run the pipeline (reusing every cached stage)
+    kept run --stage NAME [--force NAME]              rerun one stage on its cached parents
+    kept run --until NAME                             run the stages NAME needs, then stop
+    kept plan [--config FILE] [key=value ...]         the keys every stage would have, and which are stored
+    kept lineage STAGE_OR_ARTIFACT                    parent tree (stage, key, config digest, created, status)
+    kept artifacts [--stage NAME]                     list the store
+    kept show STAGE/KEY                               manifest and summary of one artifact
+    kept verify [STAGE/KEY]                           re-hash artifact files against their manifests
+    kept config [--config FILE] [key=value ...]       print the resolved config
+    kept render-scene SCENE [--out FILE]              front-camera frames beside a bird's-eye view
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+import time
+from pathlib import Path
+
+from flows.prefect_env import configure_prefect_env
+
+KEPT_DEFINITION = "kept_lib.graph:KEPT"
+
+
+def _add_config_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", "-c", action="append", default=[], metavar="FILE", help="YAML config (repeatable; later wins)")
+    p.add_argument("--pipeline", default=KEPT_DEFINITION, metavar="MODULE:ATTR", help=argparse.SUPPRESS)
+    p.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides, e.g. encoder.epochs=3")
+
+
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="kept", description="KEPT trajectory-prediction pipeline")
+    ap.add_argument("--store", metavar="DIR", help="artifact store root (default $KEPT_ARTIFACTS or ./artifacts)")
+    ap.add_argument("-v", "--verbose", action="store_true")
+    sub = ap.add_subparsers(dest="command", required=True)
+
+    run = sub.add_parser("run", help="run the pipeline or one stage")
+    _add_config_args(run)
+    run.add_argument("--stage", metavar="NAME", help="rerun this stage (ancestors reused, or computed if missing)")
+    run.add_argument("--until", metavar="NAME", help="run only the stages NAME needs, NAME included")
+    run.add_argument("--force", action="append", default=[], metavar="STAGE", help="recompute STAGE even if cached (repeatable)")
+    run.add_argument("--upstream", choices=["reuse", "compute"], default="compute",
+                     help="with --stage: 'reuse' fails if an ancestor is not in the store")
+
+    pl = sub.add_parser("plan", help="show every stage's key and whether the store has it")
+    _add_config_args(pl)
+
+    cf = sub.add_parser("config", help="print the resolved config as YAML")
+    _add_config_args(cf)
+
+    li = sub.add_parser("lineage", help="print the parent tree of an artifact or of a stage's latest artifact")
+    li.add_argument("target", metavar="STAGE_OR_ARTIFACT")
+
+    ar = sub.add_parser("artifacts", help="list the artifacts in the store")
+    ar.add_argument("--stage")
+
+    sh = sub.add_parser("show", help="print an artifact's manifest and summary")
+    sh.add_argument("artifact", metavar="STAGE/KEY")
+
+    ve = sub.add_parser("verify", help="re-hash artifact files against their manifests")
+    ve.add_argument("artifact", nargs="?", metavar="STAGE/KEY")
+
+    rs = sub.add_parser("render-scene", help="render a scene: CAM_FRONT frames beside a bird's-eye view")
+    rs.add_argument("scene", help="scene name, e.g. scene-0003")
+    rs.add_argument("--out", default=None, help="output .png (sheet) or .gif (animation)")
+    rs.add_argument("--dataroot", help="nuScenes dataroot (default: the dataset artifact of the latest run)")
+    rs.add_argument("--version", help="nuScenes version (with --dataroot)")
+    rs.add_argument("--every", type=int, default=1, help="use every n-th keyframe")
+    return ap
+
+
+def _store(args):
+    from kept_lib.store import ArtifactStore
+
+    return ArtifactStore(args.store) if args.store else ArtifactStore()
+
+
+def _load(args):
+    """Definition, validated config and plan — before any Prefect start-up, so bad input fails fast."""
+    from kept_lib.configuration import load_config
+    from kept_lib.pipeline import load_definition, plan
+
+    definition = load_definition(args.pipeline)
+    files = args.config or ([definition.default_config] if definition.default_config else [])
+    overrides = list(args.overrides)
+    if args.store:
+        overrides.append(f"store.root={args.store}")
+    cfg = load_config(definition.config_model, files, overrides)
+    return definition, files, overrides, cfg
+
+
+def cmd_run(args) -> int:
+    from kept_lib.pipeline import plan
+
+    definition, files, overrides, cfg = _load(args)
+    target = args.stage or args.until
+    if target and target not in definition.graph.names:
+        raise SystemExit(f"kept: unknown stage {target!r}; stages: {', '.join(definition.graph.names)}")
+    the_plan = plan(definition.graph, cfg, until=target)  # validates the DAG for this config
+    for f in args.force:
+        if f not in definition.graph.names:
+            raise SystemExit(f"kept: --force names unknown stage {f!r}; stages: {', '.join(definition.graph.names)}")
+    if store_root := getattr(getattr(cfg, "store", None), "root", None):
+        os.environ["KEPT_ARTIFACTS"] = str(Path(store_root).expanduser().resolve())
+    started = time.perf_counter()
+    print(f"kept: {len(the_plan.stages)} stages planned ({', '.join(the_plan.names)})", file=sys.stderr)
+
+    if args.stage:
+        from flows.stages import run_single_stage
+        from prefect import flow
+
+        single = flow(run_single_stage, name=f"kept-{args.stage.replace('_', '-')}", log_prints=True)
+        result = single(args.pipeline, args.stage, files, overrides, force=args.stage in args.force, upstream=args.upstream)
+    elif args.pipeline == KEPT_DEFINITION:
+        from flows.pipeline import kept_pipeline
+
+        result = kept_pipeline(files, overrides, args.force, args.until)
+    else:
+        from flows.graph_flow import graph_pipeline
+
+        result = graph_pipeline(args.pipeline, files, overrides, args.force, args.until)
+    elapsed = time.perf_counter() - started
+    stages = result["stages"]
+    width = max((len(n) for n in stages), default=5)
+    print(f"\nrun {result['run_id']} finished in {elapsed:.1f} s", file=sys.stderr)
+    for name, ref in stages.items():
+        print(f"  {name:<{width}}  {ref['key'][:12]}  {ref['status']}", file=sys.stderr)
+    return 0
+
+
+def cmd_plan(args) -> int:
+    from kept_lib.pipeline import plan
+    from kept_lib.store import ArtifactStore
+
+    definition, _, _, cfg = _load(args)
+    store = ArtifactStore(getattr(getattr(cfg, "store", None), "root", None) or None)
+    the_plan = plan(definition.graph, cfg)
+    width = max(len(s.name) for s in the_plan.stages)
+    for s in the_plan.stages:
+        damage = store.check(s.name, s.key)
+        state = "stored" if damage is None else ("to compute" if damage.reason == "missing" else f"damaged: {damage.reason}")
+        parents = ", ".join(s.parents) or "-"
+        print(f"{s.name:<{width}}  {s.key[:12]}  code {s.code_version[:8]}  {state:<10}  <- {parents}")
+    skipped = [n for n in definition.graph.names if n not in the_plan]
+    if skipped:
+        print(f"(switched off: {', '.join(skipped)})")
+    return 0
+
+
+def cmd_config(args) -> int:
+    from kept_lib.configuration import dump_yaml
+
+    _, _, _, cfg = _load(args)
+    print(dump_yaml(cfg), end="")
+    return 0
+
+
+def cmd_lineage(args) -> int:
+    from kept_lib.lineage import lineage_tree, resolve_target
+
+    store = _store(args)
+    stage, key = resolve_target(store, args.target)
+    print(lineage_tree(store, stage, key))
+    return 0
+
+
+def cmd_artifacts(args) -> int:
+    from kept_lib.lineage import latest_run, run_statuses
+
+    store = _store(args)
+    statuses = run_statuses(latest_run(store))
+    rows = [m for m in store.iter_manifests() if not args.stage or m["stage"] == args.stage]
+    if not rows:
+        print(f"(no artifacts in {store.root})")
+        return 0
+    for m in sorted(rows, key=lambda m: (m["stage"], m.get("created", ""))):
+        size = sum(f["size"] for f in m.get("files", {}).values()) / 1e6
+        st = statuses.get((m["stage"], m["key"]), "-")
+        print(f"{m['stage']:<10} {m['key'][:12]}  {m.get('created', '')[:19]}  {size:9.2f} MB  {m.get('seconds', 0):8.1f} s  {st}")
+    return 0
+
+
+def cmd_show(args) -> int:
+    from kept_lib.lineage import describe_artifact
+
+    store = _store(args)
+    view = store.resolve(args.artifact)
+    print(describe_artifact(store, view.stage, view.key))
+    return 0
+
+
+def cmd_verify(args) -> int:
+    store = _store(args)
+    targets = [store.resolve(args.artifact).manifest] if args.artifact else list(store.iter_manifests())
+    bad = 0
+    for m in targets:
+        damage = store.check(m["stage"], m["key"], deep=True)
+        print(f"{m['stage']}/{m['key'][:12]}  {'ok' if damage is None else 'DAMAGED: ' + damage.reason}")
+        bad += damage is not None
+    return 1 if bad else 0
+
+
+def cmd_render_scene(args) -> int:
+    from kept_lib.synthetic.view import render_scene_preview
+
+    if args.dataroot:
+        dataroot, version = Path(args.dataroot), args.version or "v1.0-mini"
+    else:
+        from kept_lib.dataset import get_dataroot
+        from kept_lib.lineage import resolve_target
+
+        store = _store(args)
+        stage, key = resolve_target(store, "dataset")
+        dataroot, version = get_dataroot(store.view(stage, key))
+    out = Path(args.out or f"{args.scene}.png")
+    render_scene_preview(dataroot, version, args.scene, out, every=args.every)
+    print(out)
+    return 0
+
+
+COMMANDS = {
+    "run": cmd_run,
+    "plan": cmd_plan,
+    "config": cmd_config,
+    "lineage": cmd_lineage,
+    "artifacts": cmd_artifacts,
+    "show": cmd_show,
+    "verify": cmd_verify,
+    "render-scene": cmd_render_scene,
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    for noisy in ("httpx", "httpcore", "urllib3"):
+        logging.getLogger(noisy).setLevel(logging.WARNING)
+    if args.store:
+        os.environ["KEPT_ARTIFACTS"] = str(Path(args.store).expanduser().resolve())
+    configure_prefect_env()
+    from kept_lib.configuration import ConfigError
+    from kept_lib.stage_api import StageInputError
+    from kept_lib.store import StoreError
+
+    try:
+        return COMMANDS[args.command](args)
+    except (ConfigError, StoreError, StageInputError) as e:
+        print(f"kept: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

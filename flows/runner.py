@@ -1,0 +1,170 @@
+"""Flow-side machinery shared by every flow: plan once, run stage tasks, record and publish.
+
+``PipelineRun.stage(task, *parents)`` is the one call a flow makes per stage. It skips stages that the
+plan does not contain (disabled by an ablation switch, or beyond ``until``), forces the stages named in
+``force``, distrusts a Prefect cache hit whose artifact folder is gone or damaged (recomputing it), and
+appends the outcome to the run record and to Prefect artifacts (summary markdown per stage, a lineage
+table per run).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from prefect import Task, get_run_logger
+from prefect.artifacts import create_link_artifact, create_markdown_artifact, create_table_artifact
+from prefect.context import get_run_context
+
+from kept_lib.configuration import load_config
+from kept_lib.lineage import RunRecord
+from kept_lib.pipeline import Plan, PipelineDefinition, load_definition, plan
+from kept_lib.store import ArtifactRef, ArtifactStore, digest
+
+log = logging.getLogger("kept.flows")
+
+
+def _artifact_key(text: str) -> str:
+    """Prefect artifact keys allow lowercase letters, digits and dashes only."""
+    return "".join(c if c.isalnum() else "-" for c in text.lower()).strip("-")
+
+
+@dataclass
+class PipelineRun:
+    """State of one flow run over a pipeline definition."""
+
+    definition_ref: str
+    definition: PipelineDefinition
+    config: Any
+    plan: Plan
+    store: ArtifactStore
+    force: set[str]
+    record: RunRecord
+    show_progress: bool = True
+    publish: bool = True
+    refs: dict[str, ArtifactRef] = field(default_factory=dict)
+
+    @classmethod
+    def start(
+        cls,
+        definition_ref: str,
+        config_files: Sequence[str] = (),
+        overrides: Sequence[str] = (),
+        force: Sequence[str] = (),
+        until: str | Sequence[str] | None = None,
+        command: str = "",
+    ) -> "PipelineRun":
+        definition = load_definition(definition_ref)
+        files = list(config_files) or ([definition.default_config] if definition.default_config else [])
+        cfg = load_config(definition.config_model, files, overrides)
+        the_plan = plan(definition.graph, cfg, until=until or None)
+        unknown = set(force) - set(definition.graph.names)
+        if unknown:
+            raise ValueError(f"--force names unknown stage(s) {sorted(unknown)}; stages: {definition.graph.names}")
+        store = ArtifactStore(getattr(getattr(cfg, "store", None), "root", None) or None)
+        record = RunRecord(store=store, command=command, config_digest=digest(cfg.model_dump(mode="json"), 12))
+        try:
+            record.flow_run_id = str(get_run_context().flow_run.id)  # type: ignore[union-attr]
+        except Exception:
+            pass
+        record.save()
+        run_cfg = getattr(cfg, "run", None)
+        return cls(
+            definition_ref=definition_ref,
+            definition=definition,
+            config=cfg,
+            plan=the_plan,
+            store=store,
+            force=set(force),
+            record=record,
+            show_progress=getattr(run_cfg, "show_progress", True),
+            publish=getattr(run_cfg, "publish_prefect_artifacts", True),
+        )
+
+    def task_context(self) -> dict[str, Any]:
+        """What every stage task receives (JSON-native, so Prefect can hash and log it)."""
+        return {
+            "definition": self.definition_ref,
+            "config": self.config.model_dump(mode="json"),
+            "store_root": str(self.store.root),
+            "force": sorted(self.force),
+            "show_progress": self.show_progress,
+        }
+
+    @property
+    def result_storage(self) -> Path:
+        return self.store.root / "_prefect" / "results-v1"
+
+    def stage(self, task: Task, *parents: ArtifactRef | None) -> ArtifactRef | None:
+        """Run one stage (or skip it if the plan leaves it out); returns its artifact reference."""
+        planned = self.plan.get(task.name)
+        if planned is None:
+            return None
+        parent_refs = [p for p in parents if p is not None]
+        missing = set(planned.parents) - {p.stage for p in parent_refs}
+        if missing:
+            raise RuntimeError(f"flow bug: stage {task.name} was not given its parents {sorted(missing)}")
+        forced = task.name in self.force
+        configured = task.with_options(result_storage=self.result_storage, refresh_cache=True if forced else None)
+        started = time.perf_counter()
+        state = configured(planned, self.task_context(), parent_refs, return_state=True)
+        ref = ArtifactRef.model_validate(state.result())
+        status = "reused" if state.name == "Cached" else ref.status
+        if status == "reused":
+            damage = self.store.check(planned.name, planned.key)
+            if damage is not None:
+                get_run_logger().warning(
+                    "Prefect cached %s but its artifact is not whole (%s); recomputing", ref.short, damage.reason
+                )
+                if damage.reason != "missing":
+                    self.store.get(planned.name, planned.key)  # moves the damaged folder aside
+                state = task.with_options(result_storage=self.result_storage, refresh_cache=True)(
+                    planned, self.task_context(), parent_refs, return_state=True
+                )
+                ref = ArtifactRef.model_validate(state.result())
+                status = "repaired"
+        seconds = time.perf_counter() - started
+        ref = ArtifactRef(stage=ref.stage, key=ref.key, status=status)
+        self.refs[task.name] = ref
+        self.record.add(planned.name, planned.key, status, seconds)
+        get_run_logger().info("%-9s %s  %s in %.2f s", planned.name, planned.key[:12], status, seconds)
+        if self.publish:
+            self._publish_stage(planned.name, planned.key, status)
+        return ref
+
+    def _publish_stage(self, stage: str, key: str, status: str) -> None:
+        view = self.store.view(stage, key)
+        summary = view.summary
+        rows = "\n".join(f"| {k} | {_fmt(v)} |" for k, v in summary.items() if not isinstance(v, (dict, list)))
+        md = f"### {stage} `{key[:12]}` ({status})\n\n| metric | value |\n| --- | --- |\n{rows}\n"
+        for name in view.manifest.get("files", {}):
+            if name.endswith(".md") and "/" not in name:
+                md += "\n" + (view.path / name).read_text(encoding="utf-8")
+        create_markdown_artifact(key=_artifact_key(f"kept-{stage}"), markdown=md, description=f"{stage} summary")
+        for name in view.manifest.get("files", {}):
+            if name.endswith(".html") and "/" not in name:
+                create_link_artifact(
+                    key=_artifact_key(f"kept-{stage}-report"),
+                    link=(view.path / name).as_uri(),
+                    link_text=f"{stage} report ({key[:12]})",
+                )
+
+    def finish(self, status: str = "completed") -> dict[str, Any]:
+        self.record.finish(status)
+        if self.publish and self.record.stages:
+            create_table_artifact(
+                key="kept-lineage",
+                table=[{**s, "key": s["key"][:16]} for s in self.record.stages],
+                description=f"run {self.record.run_id}: what each stage computed or reused",
+            )
+        return {"run_id": self.record.run_id, "stages": {n: r.model_dump() for n, r in self.refs.items()}}
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)

@@ -1,0 +1,86 @@
+"""One flow per stage: rerun a single stage on its cached parents.
+
+    kept run --stage clips                 # = clips_flow(): reuse or compute clips' ancestors, then clips
+    kept run --stage clips --force clips   # recompute clips even if its artifact exists
+    prefect deployment run kept-clips/clips --param upstream=reuse
+
+``upstream="reuse"`` refuses to compute anything but the stage itself (an ancestor missing from the
+store is an error naming it); ``"compute"`` (the default) computes missing ancestors first.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from prefect import Flow, flow
+
+from flows.pipeline import KEPT
+from flows.runner import PipelineRun
+from tasks.stages import task_for
+
+
+class MissingUpstreamError(RuntimeError):
+    """A single-stage run was asked to reuse ancestors that are not in the store."""
+
+
+def run_single_stage(
+    definition: str,
+    stage: str,
+    config_files: list[str] | None = None,
+    overrides: list[str] | None = None,
+    force: bool = False,
+    upstream: Literal["reuse", "compute"] = "compute",
+) -> dict:
+    run = PipelineRun.start(definition, config_files or [], overrides or [], [stage] if force else [], stage, command=f"stage {stage}")
+    try:
+        if stage not in run.plan:
+            raise ValueError(f"stage {stage!r} is disabled in this configuration")
+        if upstream == "reuse":
+            missing = [s for s in run.plan.stages if s.name != stage and run.store.check(s.name, s.key) is not None]
+            if missing:
+                names = ", ".join(f"{s.name}/{s.key[:12]}" for s in missing)
+                raise MissingUpstreamError(f"stage {stage} needs {names}, not in {run.store.root}; run with upstream=compute")
+        for planned in run.plan.stages:
+            run.stage(task_for(planned.name), *(run.refs[p] for p in planned.parents))
+    except BaseException:
+        run.finish("failed")
+        raise
+    return run.finish()
+
+
+def _stage_flow(stage: str) -> Flow:
+    def rerun_stage(
+        config_files: list[str] | None = None,
+        overrides: list[str] | None = None,
+        force: bool = False,
+        upstream: Literal["reuse", "compute"] = "compute",
+    ) -> dict:
+        return run_single_stage(KEPT, stage, config_files, overrides, force, upstream)
+
+    rerun_stage.__doc__ = f"Rerun the {stage} stage on its cached parents (computing missing ones unless upstream='reuse')."
+    rerun_stage.__name__ = f"{stage}_flow"
+    rerun_stage.__qualname__ = f"{stage}_flow"
+    return flow(rerun_stage, name=f"kept-{stage.replace('_', '-')}", log_prints=True)
+
+
+dataset_flow = _stage_flow("dataset")
+split_flow = _stage_flow("split")
+clips_flow = _stage_flow("clips")
+encoder_flow = _stage_flow("encoder")
+kb_flow = _stage_flow("kb")
+retrieve_flow = _stage_flow("retrieve")
+backbone_flow = _stage_flow("backbone")
+stage_a_flow = _stage_flow("stage_a")
+stage_b_flow = _stage_flow("stage_b")
+stage_c_flow = _stage_flow("stage_c")
+predict_flow = _stage_flow("predict")
+baselines_flow = _stage_flow("baselines")
+evaluate_flow = _stage_flow("evaluate")
+
+STAGE_FLOWS: dict[str, Flow] = {
+    f.fn.__name__.removesuffix("_flow"): f
+    for f in (
+        dataset_flow, split_flow, clips_flow, encoder_flow, kb_flow, retrieve_flow, backbone_flow,
+        stage_a_flow, stage_b_flow, stage_c_flow, predict_flow, baselines_flow, evaluate_flow,
+    )
+}

@@ -1,0 +1,129 @@
+"""Loading a typed pipeline config: class defaults ← YAML files ← ``key=value`` overrides.
+
+Every value is validated by the pydantic model before any stage runs; an error names the dotted field
+and the reason (``ConfigError: encoder.epochs: Input should be greater than 0 (got -1)``).
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Any, Literal, TypeVar
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+M = TypeVar("M", bound=BaseModel)
+
+
+class StoreConfig(BaseModel):
+    """Where artifacts live. Not part of any artifact key (moving the store changes nothing)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    root: str | None = None  # artifact store root; None = $KEPT_ARTIFACTS or ./artifacts
+
+
+class RunConfig(BaseModel):
+    """How the pipeline is executed. Not part of any artifact key (it cannot change results)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    show_progress: bool = True  # progress bars / periodic progress log lines in long stages
+    publish_prefect_artifacts: bool = True  # per-stage summary markdown + lineage table in Prefect
+    task_runner: Literal["sequential", "dask"] = "sequential"  # dask: fan clips/embedding/predict work out
+    dask_address: str | None = None  # tcp://scheduler:8786 of an existing cluster; None = local cluster
+    dask_workers: int = Field(2, ge=1)  # workers of the local Dask cluster when dask_address is None
+
+
+class ConfigError(ValueError):
+    """A config file or override is invalid; the message names the field and the reason."""
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """``"encoder.epochs=3"`` → (["encoder", "epochs"], 3). Values are YAML (``true``, ``[1, 2]``, ``null``)."""
+    if "=" not in text:
+        raise ConfigError(f"override {text!r} is not of the form key=value (e.g. encoder.epochs=3)")
+    key, _, raw = text.partition("=")
+    path = [p for p in key.strip().split(".") if p]
+    if not path:
+        raise ConfigError(f"override {text!r} has an empty key")
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else ""
+    except yaml.YAMLError as e:
+        raise ConfigError(f"override {text!r}: the value is not valid YAML ({e})") from None
+    return path, value
+
+
+def _set_path(tree: dict[str, Any], path: Sequence[str], value: Any) -> None:
+    node = tree
+    for part in path[:-1]:
+        nxt = node.get(part)
+        if not isinstance(nxt, dict):
+            nxt = {}
+            node[part] = nxt
+        node = nxt
+    node[path[-1]] = value
+
+
+def deep_merge(base: dict[str, Any], update: dict[str, Any]) -> dict[str, Any]:
+    out = copy.deepcopy(base)
+    for k, v in update.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = deep_merge(out[k], v)
+        else:
+            out[k] = copy.deepcopy(v)
+    return out
+
+
+def read_yaml(path: Path | str) -> dict[str, Any]:
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"config file {path} does not exist")
+    try:
+        data = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
+    except yaml.YAMLError as e:
+        raise ConfigError(f"config file {path} is not valid YAML: {e}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"config file {path} must hold a mapping of sections, got {type(data).__name__}")
+    return data
+
+
+def format_validation_error(err: ValidationError, source: str = "") -> str:
+    lines = []
+    for e in err.errors():
+        loc = ".".join(str(p) for p in e["loc"]) or "<root>"
+        got = f" (got {e['input']!r})" if "input" in e and not isinstance(e["input"], dict) else ""
+        lines.append(f"{loc}: {e['msg']}{got}")
+    where = f" in {source}" if source else ""
+    return f"invalid config{where}:\n  " + "\n  ".join(lines)
+
+
+def load_config(
+    model: type[M],
+    files: Iterable[Path | str] = (),
+    overrides: Iterable[str] = (),
+) -> M:
+    """Build and validate ``model`` from its defaults, then each YAML file, then the overrides.
+
+    Raises:
+        ConfigError: unknown field, bad value, unreadable file; the message names the field.
+    """
+    tree: dict[str, Any] = {}
+    sources = []
+    for f in files:
+        tree = deep_merge(tree, read_yaml(f))
+        sources.append(str(f))
+    for o in overrides:
+        path, value = parse_override(o)
+        _set_path(tree, path, value)
+        sources.append("overrides")
+    try:
+        return model.model_validate(tree)
+    except ValidationError as e:
+        raise ConfigError(format_validation_error(e, ", ".join(dict.fromkeys(sources)))) from None
+
+
+def dump_yaml(cfg: BaseModel) -> str:
+    return yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False)

@@ -1,0 +1,113 @@
+"""The contract between a stage's library code and the artifact store.
+
+Every stage is one plain function ``run_<stage>_stage(ctx: StageContext) -> dict`` living in the
+kept_lib module that does the work. It reads its parents through ``ctx.parents``, writes every file
+it produces under ``ctx.out_dir`` (a private temporary folder that the store renames into place
+atomically once the function returns), and returns a small JSON-serialisable dict of summary
+metrics that goes into the artifact's manifest. It never writes anywhere else, never imports
+prefect, and never fakes a result: if an input is missing it raises a ``StageInputError`` naming
+the file or field.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TypeVar
+
+from pydantic import BaseModel
+
+T = TypeVar("T")
+
+
+class StageInputError(ValueError):
+    """A stage's input (a file, a table, a field of a parent artifact) is missing or invalid."""
+
+
+@dataclass(frozen=True)
+class ArtifactView:
+    """Read-only view of a finished artifact folder ``<root>/<stage>/<key>/``.
+
+    Attributes:
+        stage: the stage that produced it.
+        key: its content-addressed key.
+        path: absolute path of the artifact folder.
+        manifest: the parsed manifest.json (stage, key, parents, config, code_version, files, summary, ...).
+    """
+
+    stage: str
+    key: str
+    path: Path
+    manifest: dict[str, Any] = field(default_factory=dict, compare=False, hash=False)
+
+    @property
+    def summary(self) -> dict[str, Any]:
+        return self.manifest.get("summary", {})
+
+    @property
+    def config(self) -> dict[str, Any]:
+        return self.manifest.get("config", {})
+
+    def file(self, relative: str) -> Path:
+        """Absolute path of a file inside the artifact; raises StageInputError if it is absent."""
+        p = (self.path / relative).resolve()
+        if self.path.resolve() not in p.parents and p != self.path.resolve():
+            raise StageInputError(f"{relative!r} points outside artifact {self.stage}/{self.key}")
+        if not p.exists():
+            raise StageInputError(f"artifact {self.stage}/{self.key} has no file {relative!r} ({p})")
+        return p
+
+    def read_json(self, relative: str) -> Any:
+        with open(self.file(relative), encoding="utf-8") as f:
+            return json.load(f)
+
+
+@dataclass
+class StageContext:
+    """What a stage function receives.
+
+    Attributes:
+        stage: stage name (``"clips"``, ``"encoder"``, ...).
+        config: the stage's own resolved, typed config section (a pydantic model).
+        sections: every config section in this stage's key by name, e.g. ``{"vlm": VLMConfig, "stage_a":
+            LoRAStageConfig}`` for stage_a (``sections[stage] is config``).
+        parents: parent artifacts by stage name (``ctx.parents["clips"].file("val.parquet")``).
+        out_dir: the temporary folder to write this artifact's files into.
+        checkpoint_dir: a stable folder for resumable state (training checkpoints) keyed like the artifact,
+            outside ``out_dir`` so it survives a crash; the store deletes it once the artifact is committed.
+        log: a logger; under Prefect it is forwarded to the run's log.
+        show_progress: whether ``progress`` draws a bar (off in tests and CI).
+    """
+
+    stage: str
+    config: BaseModel
+    parents: dict[str, ArtifactView]
+    out_dir: Path
+    sections: dict[str, BaseModel] = field(default_factory=dict)
+    checkpoint_dir: Path | None = None
+    log: logging.Logger = field(default_factory=lambda: logging.getLogger("kept"))
+    show_progress: bool = True
+
+    def parent(self, name: str) -> ArtifactView:
+        try:
+            return self.parents[name]
+        except KeyError:
+            raise StageInputError(
+                f"stage {self.stage!r} needs parent artifact {name!r}; has {sorted(self.parents)}"
+            ) from None
+
+    def progress(self, iterable: Iterable[T], total: int | None = None, desc: str | None = None) -> Iterator[T]:
+        """Wrap a long loop so the user sees progress (tqdm on a terminal, periodic log lines otherwise)."""
+        from kept_lib.progress import track
+
+        return track(iterable, total=total, desc=desc or self.stage, enabled=self.show_progress, log=self.log)
+
+    def write_json(self, relative: str, obj: Any) -> Path:
+        p = self.out_dir / relative
+        p.parent.mkdir(parents=True, exist_ok=True)
+        with open(p, "w", encoding="utf-8") as f:
+            json.dump(obj, f, indent=2, sort_keys=True, default=str)
+        return p

@@ -1,0 +1,81 @@
+"""One Prefect task per stage. Each is thin: look up or compute the planned artifact, return a reference.
+
+The cache key of every task is the artifact key (``kept_lib.pipeline.plan``), not Prefect's default
+policy (which contains RUN_ID and never hits across runs), and results are persisted as small JSON
+``ArtifactRef``s. A Prefect cache hit is only trusted after the flow checks that the artifact folder is
+still whole (``flows.runner.PipelineRun.stage``), since Prefect itself never looks at the files.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from prefect import Task, get_run_logger, task
+
+from kept_lib.pipeline import PlannedStage, load_definition, run_planned_stage
+from kept_lib.store import ArtifactRef, ArtifactStore
+
+CACHE_LAYOUT = "v1"  # bump if the result-record format changes (prefect-notes §1.3.10)
+
+
+def artifact_cache_key(context: Any, parameters: dict[str, Any]) -> str:
+    stage = PlannedStage.model_validate(parameters["stage"])
+    return f"kept-{CACHE_LAYOUT}-{stage.name}-{stage.key}"
+
+
+def _run_stage(stage: PlannedStage, run: dict[str, Any], parents: list[ArtifactRef] | None = None) -> ArtifactRef:
+    """Reuse or compute ``stage`` in the store named by ``run`` (a ``PipelineRun.task_context()``)."""
+    stage = PlannedStage.model_validate(stage)
+    cfg = load_definition(run["definition"]).config_model.model_validate(run["config"])
+    store = ArtifactStore(run["store_root"])
+    expected = {p.stage: p.key for p in (ArtifactRef.model_validate(r) for r in parents or [])}
+    mismatched = {n for n, k in expected.items() if stage.parents.get(n) != k}
+    if mismatched:
+        raise RuntimeError(f"stage {stage.name}: parent refs {sorted(mismatched)} do not match the plan")
+    view, status = run_planned_stage(
+        store,
+        stage,
+        cfg,
+        force=stage.name in run.get("force", []),
+        show_progress=run.get("show_progress", True),
+        log=get_run_logger(),
+    )
+    return ArtifactRef(stage=view.stage, key=view.key, status=status)
+
+
+def stage_task(name: str) -> Task:
+    """The Prefect task for one stage (same body for every stage; the plan says what it computes)."""
+    return task(
+        _run_stage,
+        name=name,
+        task_run_name=f"{name}",
+        cache_key_fn=artifact_cache_key,
+        persist_result=True,
+        result_serializer="json",
+        cache_result_in_memory=False,
+    )
+
+
+dataset = stage_task("dataset")
+split = stage_task("split")
+clips = stage_task("clips")
+encoder = stage_task("encoder")
+kb = stage_task("kb")
+retrieve = stage_task("retrieve")
+backbone = stage_task("backbone")
+stage_a = stage_task("stage_a")
+stage_b = stage_task("stage_b")
+stage_c = stage_task("stage_c")
+predict = stage_task("predict")
+baselines = stage_task("baselines")
+evaluate = stage_task("evaluate")
+
+TASKS: dict[str, Task] = {
+    t.name: t
+    for t in (dataset, split, clips, encoder, kb, retrieve, backbone, stage_a, stage_b, stage_c, predict, baselines, evaluate)
+}
+
+
+def task_for(name: str) -> Task:
+    """The task of a KEPT stage, or a fresh one for a stage of a custom graph."""
+    return TASKS.get(name) or stage_task(name)

@@ -1,0 +1,5 @@
+def run_flaky(ctx):
+    (ctx.out_dir / "part.bin").write_bytes(b"x" * 1000)
+    if ctx.config.fail_midway:
+        raise RuntimeError("flaky stage failed half-way through writing its artifact")
+    return {"ok": True}

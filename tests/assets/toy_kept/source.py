@@ -1,0 +1,8 @@
+import time
+
+
+def run_source(ctx):
+    time.sleep(ctx.config.delay_s)
+    values = list(range(ctx.config.n))
+    ctx.write_json("values.json", values)
+    return {"n": len(values)}

@@ -1,0 +1,8 @@
+import time
+
+
+def run_total(ctx):
+    time.sleep(ctx.config.delay_s)
+    values = ctx.parent("double").read_json("values.json")
+    ctx.write_json("total.json", {"total": sum(values)})
+    return {"total": sum(values)}
