@@ -1,0 +1,144 @@
+"""A tiny, seeded set of parent artifacts for the evaluate stage (tests and the report screenshot).
+
+Writes clips (finetune + test + eval_agents), retrieve, predict and a dataset artifact whose dataroot
+holds one rendered CAM_FRONT image per test clip and the two nuScenes tables the report reads
+(``sample_data.json``, ``calibrated_sensor.json``). Not a substitute for the synthetic world: it only
+exercises this package's code end to end.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from kept_lib.evaluation.baselines import constant_velocity_yaw_rate
+from kept_lib.stage_api import ArtifactView
+
+# nuScenes CAM_FRONT calibration (scene-0061), intrinsics halved for an 800 x 450 image.
+CAM_FRONT_CALIB = {
+    "token": "calib-cam-front",
+    "sensor_token": "sensor-cam-front",
+    "translation": [1.70079118954, 0.0159456324149, 1.51095763913],
+    "rotation": [0.4998015430569128, -0.5030316162024876, 0.4997798114386805, -0.49737083824542755],
+    "camera_intrinsic": [[633.2086, 0.0, 408.1335], [0.0, 633.2086, 245.7535], [0.0, 0.0, 1.0]],
+}
+
+
+def _view(root: Path, stage: str, config: dict | None = None) -> ArtifactView:
+    path = root / stage / f"demo-{stage}"
+    path.mkdir(parents=True, exist_ok=True)
+    return ArtifactView(stage, f"demo-{stage}", path, {"stage": stage, "config": config or {}})
+
+
+def _clip_rows(rng: np.random.RandomState, subset: str, n: int, scene_prefix: str) -> list[dict]:
+    rows = []
+    for i in range(n):
+        v = float(rng.uniform(0.0, 12.0))
+        w = float(rng.choice([0.0, rng.uniform(-0.25, 0.25)]))
+        a = float(rng.normal(0, 0.8))
+        t_fut = 0.5 * np.arange(1, 7)
+        fut = constant_velocity_yaw_rate(np.array([v]), np.array([w]))[0]
+        fut[:, 0] += 0.5 * a * t_fut**2  # accelerate along x
+        fut += rng.normal(0, 0.05, fut.shape)
+        t_hist = -0.5 * np.arange(6, -1, -1)  # -3.0 … 0
+        hist_x = v * t_hist  # constant speed in the past, straight along x
+        hist_y = np.zeros(7)
+        scene = f"{scene_prefix}-{i // 3:04d}"
+        cid = f"{scene}/{subset}{i:03d}"
+        rows.append({
+            "clip_id": cid, "subset": subset, "scene_name": scene, "scene_token": f"tok-{scene}",
+            "sample_token": f"{subset}{i:03d}", "t0_timestamp": 1_000_000 * i,
+            "front_paths": [f"samples/CAM_FRONT/{subset}{i:03d}.png"] * 7,
+            "hist_x": list(hist_x), "hist_y": list(hist_y), "hist_speed": [v] * 7,
+            "fut_x": list(fut[:, 0]), "fut_y": list(fut[:, 1]),
+            "fut_speed": [v + a * t for t in t_fut], "fut_valid": [True] * 6,
+            "speed_mps": v, "speed_kmh": 3.6 * v, "accel_forward": a, "accel_left": v * w, "yaw_rate": w,
+            "nav_command": "forward", "nav_x": None, "nav_y": None,
+        })
+    return rows
+
+
+def _render_front(path: Path, seed: int) -> None:
+    from PIL import Image, ImageDraw
+
+    w, h = 800, 450
+    img = Image.new("RGB", (w, h), (150, 185, 220))
+    d = ImageDraw.Draw(img)
+    d.rectangle([0, h // 2 + 20, w, h], fill=(95, 110, 90))
+    d.polygon([(w // 2 - 30, h // 2 + 20), (w // 2 + 30, h // 2 + 20), (w - 40, h), (40, h)], fill=(70, 70, 75))
+    d.line([(w // 2, h // 2 + 22), (w // 2, h)], fill=(235, 235, 235), width=3)
+    rng = np.random.RandomState(seed)
+    x = int(rng.uniform(300, 480))
+    d.rectangle([x, h // 2 + 5, x + 60, h // 2 + 45], fill=(160, 30, 30))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    img.save(path)
+
+
+def build_demo_artifacts(root: Path, n_test: int = 8, n_finetune: int = 60, k: int = 3, seed: int = 0,
+                         kept_ego_status: bool = False) -> dict[str, ArtifactView]:
+    """Write the demo parents under ``root`` and return their views by stage name.
+
+    The test clips get: a lead vehicle ahead in lane, a vehicle in the adjacent lane, a pedestrian on the
+    kerb; KEPT predictions are the GT plus noise with one parse failure (clip 1).
+    """
+    root = Path(root)
+    rng = np.random.RandomState(seed)
+    clips = _view(root, "clips")
+    test = pd.DataFrame(_clip_rows(rng, "test", n_test, "scene-t"))
+    fine = pd.DataFrame(_clip_rows(rng, "finetune", n_finetune, "scene-f"))
+    test.to_parquet(clips.path / "test.parquet", index=False)
+    fine.to_parquet(clips.path / "finetune.parquet", index=False)
+
+    agents = []
+    for _, r in test.iterrows():
+        for step in range(1, 7):
+            t = 0.5 * step
+            lead_x = 12.0 + r.speed_mps * 0.6 * t  # a slower lead car
+            agents.append({"clip_id": r.clip_id, "step": step, "instance_token": "lead", "category": "vehicle.car",
+                           "x": lead_x, "y": 0.0, "width": 1.9, "length": 4.6, "yaw": 0.0})
+            agents.append({"clip_id": r.clip_id, "step": step, "instance_token": "adjacent", "category": "vehicle.truck",
+                           "x": 4.0 + 8.0 * t, "y": 3.5, "width": 2.5, "length": 8.0, "yaw": 0.0})
+            agents.append({"clip_id": r.clip_id, "step": step, "instance_token": "ped", "category": "human.pedestrian.adult",
+                           "x": 15.0, "y": -5.0 + 0.6 * t, "width": 0.6, "length": 0.6, "yaw": 1.57})
+    pd.DataFrame(agents).to_parquet(clips.path / "eval_agents.parquet", index=False)
+
+    retrieve = _view(root, "retrieve")
+    rrows = []
+    for _, r in test.iterrows():
+        fx = np.asarray(r.fut_x)[None] * rng.uniform(0.7, 1.3, (k, 1))
+        fy = np.asarray(r.fut_y)[None] + rng.normal(0, 0.4, (k, 6))
+        rrows.append({"clip_id": r.clip_id, "neighbor_ids": [f"kb/{j}" for j in range(k)],
+                      "neighbor_scores": list(np.linspace(0.9, 0.7, k)),
+                      "neighbor_fut_x": fx.tolist(), "neighbor_fut_y": fy.tolist(),
+                      "neighbor_fut_speed": np.zeros((k, 6)).tolist(), "latency_us": 14.0})
+    pd.DataFrame(rrows).to_parquet(retrieve.path / "test.parquet", index=False)
+
+    predict = _view(root, "predict", {"predict": {"use_ego_status": kept_ego_status, "top_k": 2}})
+    prows = []
+    for i, r in test.iterrows():
+        failed = i == 1
+        px = None if failed else list(np.asarray(r.fut_x) + rng.normal(0, 0.3, 6) * np.arange(1, 7) / 3)
+        py = None if failed else list(np.asarray(r.fut_y) + rng.normal(0, 0.2, 6))
+        prows.append({"clip_id": r.clip_id, "raw_text": "{}" if failed else "{...}", "parsed": not failed,
+                      "failure_reason": "json_decode" if failed else None, "pred_x": px, "pred_y": py,
+                      "pred_speed": None if failed else [float(r.speed_mps)] * 6, "fallback_used": False,
+                      "prompt_tokens": 900, "generated_tokens": 120, "latency_s": float(rng.uniform(0.5, 1.5))})
+    pd.DataFrame(prows).to_parquet(predict.path / "predictions.parquet", index=False)
+
+    dataset = _view(root, "dataset")
+    version = "v1.0-demo"
+    (dataset.path / "dataroot.json").write_text(json.dumps(
+        {"dataroot": "nuscenes", "relative": True, "version": version, "source": "synthetic"}))
+    dr = dataset.path / "nuscenes"
+    (dr / version).mkdir(parents=True, exist_ok=True)
+    sd = []
+    for i, r in test.iterrows():
+        _render_front(dr / r.front_paths[-1], seed + i)
+        sd.append({"token": f"sd-{i}", "sample_token": r.sample_token, "calibrated_sensor_token": CAM_FRONT_CALIB["token"],
+                   "filename": r.front_paths[-1], "is_key_frame": True})
+    (dr / version / "sample_data.json").write_text(json.dumps(sd))
+    (dr / version / "calibrated_sensor.json").write_text(json.dumps([CAM_FRONT_CALIB]))
+    return {"clips": clips, "retrieve": retrieve, "predict": predict, "dataset": dataset}

@@ -1,0 +1,297 @@
+"""The evaluation report: one self-contained HTML page (images as base64 PNG) and a Markdown twin.
+
+For each chosen clip: the CAM_FRONT frame at t0 with the GT (green) and the prediction (red) projected
+through the camera calibration, and a bird's-eye view with the future agent boxes and both trajectories.
+Plus per-horizon charts of L2 and collision for every method. Matplotlib with the Agg backend only.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import io
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+import matplotlib.ticker
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+from matplotlib.patches import Polygon  # noqa: E402
+
+from kept_lib.evaluation.collision import ClipAgents, box_corners  # noqa: E402
+
+GT_COLOR, PRED_COLOR = "#1a9641", "#d7191c"
+OVERLAY_COLORS = ["#2c7bb6", "#fdae61", "#984ea3", "#636363"]
+
+
+# --------------------------------------------------------------------------------------------- geometry
+
+
+def project_to_image(points_ego: np.ndarray, calib: dict, min_depth: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """Project ego-frame points into the camera image.
+
+    Args:
+        points_ego: [P, 3] points in the ego frame (x forward, y left, z up; z = 0 is the ground).
+        calib: nuScenes calibrated_sensor record: ``translation`` [3], ``rotation`` [4] (w, x, y, z,
+            sensor → ego), ``camera_intrinsic`` [3, 3].
+        min_depth: points closer than this (m, along the optical axis) are dropped.
+
+    Returns:
+        ([P, 2] pixel coordinates, [P] bool in front of the camera).
+    """
+    from nuscenes.utils.geometry_utils import view_points
+    from pyquaternion import Quaternion
+
+    R = Quaternion(calib["rotation"]).rotation_matrix  # sensor -> ego
+    t = np.asarray(calib["translation"], np.float64)
+    cam = R.T @ (np.asarray(points_ego, np.float64) - t).T  # (3, P) camera frame
+    front = cam[2] > min_depth
+    uv = view_points(cam, np.asarray(calib["camera_intrinsic"], np.float64), normalize=True)[:2].T
+    return uv, front
+
+
+def _with_origin(traj: np.ndarray) -> np.ndarray:
+    return np.concatenate([np.zeros((1, 2)), np.asarray(traj, np.float64)], 0)
+
+
+# ---------------------------------------------------------------------------------------------- figures
+
+
+def _png(fig) -> bytes:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100, bbox_inches="tight")
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def render_camera(image_path: Path, calib: dict, gt: np.ndarray, pred: np.ndarray, label: str = "KEPT") -> bytes:
+    """CAM_FRONT at t0 with the GT (green) and prediction (red) waypoints on the ground plane. Returns PNG bytes."""
+    from PIL import Image
+
+    img = np.asarray(Image.open(image_path).convert("RGB"))
+    h, w = img.shape[:2]
+    fig, ax = plt.subplots(figsize=(6.4, 6.4 * h / w))
+    ax.imshow(img)
+    for traj, color, name in ((gt, GT_COLOR, "GT"), (pred, PRED_COLOR, label)):
+        pts = _with_origin(traj)
+        uv, front = project_to_image(np.c_[pts, np.zeros(len(pts))], calib)
+        uv = uv[front]
+        if len(uv):
+            ax.plot(uv[:, 0], uv[:, 1], "-o", color=color, lw=2.5, ms=4, label=name)
+    ax.set_xlim(0, w)
+    ax.set_ylim(h, 0)
+    ax.axis("off")
+    ax.legend(loc="upper right", fontsize=8)
+    return _png(fig)
+
+
+def render_bev(agents: ClipAgents, gt: np.ndarray, preds: dict[str, np.ndarray], kept_label: str,
+               ego_length: float = 4.084, ego_width: float = 1.85, ego_center_ahead: float = 1.485793) -> bytes:
+    """Bird's-eye view (x forward is up, y left is left): agents at +0.5 s (solid) and +3.0 s (faint), trajectories."""
+    fig, ax = plt.subplots(figsize=(4.2, 5.2))
+    for t, alpha in ((0, 0.55), (len(agents.boxes) - 1, 0.18)):
+        b, cats = agents.boxes[t], agents.categories[t]
+        for box, cat in zip(b, cats):
+            corners = box_corners(box[None])[0]
+            color = "#4d4d4d" if str(cat).startswith("vehicle") else "#e08214"
+            ax.add_patch(Polygon(np.c_[-corners[:, 1], corners[:, 0]], closed=True, fc=color, ec="k", alpha=alpha, lw=0.5))
+    ego = box_corners(np.array([[ego_center_ahead, 0.0, 0.0, ego_length, ego_width]]))[0]
+    ax.add_patch(Polygon(np.c_[-ego[:, 1], ego[:, 0]], closed=True, fc="#9ecae1", ec="#08519c", lw=1))
+    lines = [(gt, GT_COLOR, "GT", 2.5)]
+    lines.append((preds[kept_label], PRED_COLOR, kept_label, 2.0))
+    for (m, p), c in zip(((m, p) for m, p in preds.items() if m != kept_label), OVERLAY_COLORS):
+        lines.append((p, c, m, 1.2))
+    pts_all = [np.zeros((1, 2))]
+    for traj, color, name, lw in lines:
+        pts = _with_origin(traj)
+        pts_all.append(pts)
+        ax.plot(-pts[:, 1], pts[:, 0], "-o", color=color, lw=lw, ms=3, label=name)
+    pts_all = np.concatenate(pts_all)
+    span = max(20.0, float(np.nanmax(np.abs(pts_all))) + 8.0)
+    ax.set_xlim(-span / 2, span / 2)
+    ax.set_ylim(-8, span)
+    ax.set_aspect("equal")
+    ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda v, _: f"{-v + 0.0:g}"))  # show y (left +)
+    ax.set_xlabel("y left (m)")
+    ax.set_ylabel("x forward (m)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="lower right")
+    return _png(fig)
+
+
+def render_horizon_charts(per_step: pd.DataFrame, protocol: str) -> bytes:
+    """Per-step L2 (m) and collision (%) of every method under one protocol's masking. Returns PNG bytes."""
+    d = per_step[per_step["protocol"] == protocol]
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    first = d["method"].iloc[0] if len(d) else None  # KEPT comes first: drawn bold
+    for m, g in d.groupby("method", sort=False):
+        lw = 2.8 if m == first else 1.2
+        axes[0].plot(g["time_s"], g["L2"], "-o", ms=3, lw=lw, label=m, zorder=3 if m == first else 2)
+        axes[1].plot(g["time_s"], g["Col"], "-o", ms=3, lw=lw, label=m, zorder=3 if m == first else 2)
+    axes[0].set_title("L2 per step (m)")
+    axes[1].set_title(f"collision per step (%), {protocol} grid")
+    for ax in axes:
+        ax.set_xlabel("horizon (s)")
+        ax.grid(alpha=0.3)
+    axes[1].legend(fontsize=7, bbox_to_anchor=(1.02, 1), loc="upper left")
+    return _png(fig)
+
+
+# ----------------------------------------------------------------------------------------------- pages
+
+_CSS = """
+body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;margin:24px;color:#222;max-width:1200px}
+h1{font-size:22px}h2{font-size:18px;margin-top:28px;border-bottom:1px solid #ddd}
+table{border-collapse:collapse;font-size:12px;margin:8px 0}
+th,td{border:1px solid #ccc;padding:3px 7px;text-align:right}th{background:#f3f3f3}
+td:first-child,td:nth-child(2){text-align:left}
+.clip{display:flex;gap:12px;align-items:flex-start;flex-wrap:wrap;margin-bottom:16px}
+.clip img{border:1px solid #ddd}.note{color:#666;font-size:12px}
+"""
+
+
+def _img_tag(png: bytes, alt: str, width: int | None = None) -> str:
+    w = f' width="{width}"' if width else ""
+    return f'<img alt="{html.escape(alt)}"{w} src="data:image/png;base64,{base64.b64encode(png).decode()}">'
+
+
+def _html_table(df: pd.DataFrame) -> str:
+    return df.to_html(index=False, float_format=lambda v: f"{v:.2f}", na_rep="–", border=0, escape=True)
+
+
+def render_report(
+    out_dir: Path,
+    *,
+    table: pd.DataFrame,
+    per_step: pd.DataFrame,
+    object_level: pd.DataFrame | None,
+    sample_set: dict,
+    clips: pd.DataFrame,
+    preds: dict[str, np.ndarray],
+    agents: list[ClipAgents],
+    report_clip_ids: list[str],
+    overlay_methods: list[str],
+    kept_label: str,
+    dataset_view=None,
+    kept_info: dict | None = None,
+) -> dict[str, Path]:
+    """Write ``report.html``, ``report.md`` and ``figures/*.png`` under ``out_dir``.
+
+    Args:
+        table: the evaluate table (``table.parquet``). per_step: ``per_step.parquet``.
+        object_level: ``object_level.parquet`` or None. sample_set: ``sample_set.json``.
+        clips: the scored clips (rows aligned with ``preds`` and ``agents``).
+        preds: method -> [N, 6, 2]. agents: N ``ClipAgents``.
+        report_clip_ids: clips to draw. overlay_methods: baselines drawn beside KEPT in the BEV.
+        dataset_view: the dataset artifact (for images and camera calibration); None skips camera frames.
+
+    Returns:
+        ``{"html": path, "md": path}``.
+    """
+    from kept_lib.evaluation.stage import METRIC_COLUMNS, table_markdown
+
+    out_dir = Path(out_dir)
+    fig_dir = out_dir / "figures"
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    kept_info = kept_info or {}
+    title = f"KEPT evaluation — subset {sample_set['subset']}"
+    h = [f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title><style>{_CSS}</style></head><body>",
+         f"<h1>{html.escape(title)}</h1>"]
+    md = [f"# {title}", ""]
+
+    counts = (f"Scored <b>{sample_set['n_evaluated']}</b> of {sample_set['n_subset_clips']} clips "
+              f"({sample_set['n_predicted']} predicted, {sample_set['n_complete_future']} with a complete 3 s future). "
+              f"{kept_label} failures: <b>{sample_set['n_failed']}</b>, scored as <code>{sample_set['failure_policy']}</code>. "
+              "Clips whose GT itself collides on the grid (excluded steps): "
+              + ", ".join(f"{k} {v}" for k, v in sample_set["n_clips_with_gt_collision"].items()) + ".")
+    h.append(f"<p>{counts}</p>")
+    md += [counts.replace("<b>", "**").replace("</b>", "**").replace("<code>", "`").replace("</code>", "`"), ""]
+    if kept_info.get("latency_s_mean") is not None:
+        h.append(f"<p>{kept_label} mean generation latency: {kept_info['latency_s_mean']:.3f} s per clip; "
+                 f"ego status in the prompt: {kept_info.get('ego_status')}.</p>")
+
+    h.append("<h2>Metrics (L2 in m, collision in %)</h2>")
+    show = table[["protocol", "method", "ego_status", *METRIC_COLUMNS,
+                  *[c for c in ("ColExact_avg", "n_samples", "n_failed") if c in table.columns]]]
+    h.append(_html_table(show))
+    h.append("<p class='note'>NoAvg (UniAD): value at the horizon. TemAvg (ST-P3/VAD): mean of the 0.5 s steps up "
+             "to the horizon. Collision: per sample and step on a 200×200 BEV grid at 0.5 m, steps where the GT "
+             "itself collides excluded. ColExact: oriented ego box, polygon overlap (diagnostic).</p>")
+    md.append(table_markdown(table, "Metrics"))
+    if object_level is not None:
+        ol = object_level.drop(columns=["per_step"])
+        h += ["<h2>KEPT reference code's object-level cumulative ratio (comparison only)</h2>", _html_table(ol),
+              "<p class='note'>Colliding boxes / annotated boxes accumulated over steps; not comparable with the "
+              "per-sample rate above.</p>"]
+        md += ["### Object-level cumulative ratio (comparison only, %)", "", ol.to_markdown(index=False, floatfmt=".3f")
+               if _has_tabulate() else ol.to_string(index=False), ""]
+
+    h.append("<h2>Per-horizon charts</h2>")
+    md += ["## Per-horizon charts", ""]
+    for proto in table["protocol"].unique():
+        png = render_horizon_charts(per_step, proto)
+        (fig_dir / f"horizons_{proto}.png").write_bytes(png)
+        h.append(_img_tag(png, f"per-horizon {proto}", 900))
+        md += [f"![per-horizon {proto}](figures/horizons_{proto}.png)", ""]
+
+    h.append("<h2>Clips</h2>")
+    md += ["## Clips", ""]
+    ids = clips["clip_id"].tolist()
+    calibs: dict[str, dict] = {}
+    dataroot = None
+    if dataset_view is not None and report_clip_ids:
+        from kept_lib.evaluation import data as D
+
+        dataroot, version = D.get_dataroot(dataset_view)
+        files = [clips.loc[ids.index(c), "front_paths"][-1] for c in report_clip_ids if "front_paths" in clips.columns]
+        calibs = D.front_calibrations(dataroot, version, files) if files else {}
+    for cid in report_clip_ids:
+        i = ids.index(cid)
+        gt = np.stack([np.asarray(clips.loc[i, "fut_x"], float), np.asarray(clips.loc[i, "fut_y"], float)], -1)
+        ade = float(np.linalg.norm(preds[kept_label][i] - gt, axis=-1).mean())
+        failure = next((f["reason"] for f in sample_set["failures"] if f["clip_id"] == cid), None)
+        head = f"{cid} — {kept_label} ADE {ade:.2f} m, speed {float(clips.loc[i, 'speed_mps']):.1f} m/s" + (
+            f", FAILED ({failure}; scored as {sample_set['failure_policy']})" if failure else "")
+        h.append(f"<h3>{html.escape(head)}</h3><div class='clip'>")
+        md += [f"### {head}", ""]
+        slug = cid.replace("/", "_")
+        if dataroot is not None and "front_paths" in clips.columns:
+            fname = clips.loc[i, "front_paths"][-1]
+            img = Path(dataroot) / fname
+            if fname in calibs and img.is_file():
+                png = render_camera(img, calibs[fname], gt, preds[kept_label][i], kept_label)
+                (fig_dir / f"cam_{slug}.png").write_bytes(png)
+                h.append(_img_tag(png, f"CAM_FRONT {cid}", 560))
+                md += [f"![CAM_FRONT](figures/cam_{slug}.png)", ""]
+            else:
+                h.append(f"<p class='note'>no CAM_FRONT image or calibration for {html.escape(str(fname))}</p>")
+        sub = {kept_label: preds[kept_label][i], **{m: preds[m][i] for m in overlay_methods}}
+        png = render_bev(agents[i], gt, sub, kept_label)
+        (fig_dir / f"bev_{slug}.png").write_bytes(png)
+        h.append(_img_tag(png, f"BEV {cid}", 340))
+        md += [f"![BEV](figures/bev_{slug}.png)", ""]
+        h.append("</div>")
+    h.append("<p class='note'>Green: ground truth; red: prediction; both from the t0 ego pose, projected on the "
+             "ground plane (z = 0) through the CAM_FRONT calibration. BEV: grey vehicles, orange humans, solid at "
+             "+0.5 s and faint at +3.0 s; blue box: the ego footprint at t0.</p></body></html>")
+    paths = {"html": out_dir / "report.html", "md": out_dir / "report.md"}
+    paths["html"].write_text("\n".join(h), encoding="utf-8")
+    paths["md"].write_text("\n".join(md), encoding="utf-8")
+    return paths
+
+
+def _has_tabulate() -> bool:
+    try:
+        import tabulate  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def report_summary(paths: dict[str, Path]) -> dict[str, Any]:
+    """Sizes of the written report files (for a summary or a Prefect artifact link)."""
+    return {k: {"path": str(p), "bytes": p.stat().st_size} for k, p in paths.items()}

@@ -1,0 +1,46 @@
+# Prefect deployments for KEPT: the whole pipeline, every stage on its own, and the ablations.
+#
+# Offline, `kept run` calls these flows directly and needs none of this. For a team server:
+#   prefect server start                                   # binds 127.0.0.1 by default
+#   export PREFECT_API_URL=http://127.0.0.1:4200/api
+#   prefect work-pool create kept-process --type process
+#   prefect work-pool create kept-gpu --type process       # started on the GPU machines
+#   prefect --no-prompt deploy --all
+#   prefect worker start --pool kept-process               # and `--pool kept-gpu` on a GPU host
+#   prefect deployment run kept-pipeline/pipeline --param 'overrides=["encoder.epochs=50"]'
+# The artifact store must be on a filesystem every worker sees (KEPT_ARTIFACTS); see docs/scale-out.md.
+name: kept
+prefect-version: 3.9.4
+build: null
+push: null
+pull:
+  - prefect.deployments.steps.set_working_directory:
+      directory: "{{ $KEPT_REPO }}"
+
+definitions:
+  work_pools:
+    cpu: &cpu_pool {name: kept-process, work_queue_name: default, job_variables: {}}
+    gpu: &gpu_pool {name: kept-gpu, work_queue_name: default, job_variables: {}}
+  parameters:
+    default: &default_params {config_files: [], overrides: []}
+    stage: &stage_params {config_files: [], overrides: [], force: false, upstream: compute}
+
+deployments:
+  - name: pipeline
+    description: The whole KEPT DAG (reuses every cached stage).
+    entrypoint: flows/pipeline.py:kept_pipeline
+    parameters: {config_files: [], overrides: [], force: [], until: null}
+    work_pool: *gpu_pool
+  - {name: dataset, entrypoint: flows/stages.py:dataset_flow, parameters: *stage_params, work_pool: *cpu_pool}
+  - {name: split, entrypoint: flows/stages.py:split_flow, parameters: *stage_params, work_pool: *cpu_pool}
+  - {name: clips, entrypoint: flows/stages.py:clips_flow, parameters: *stage_params, work_pool: *cpu_pool}
+  - {name: encoder, entrypoint: flows/stages.py:encoder_flow, parameters: *stage_params, work_pool: *gpu_pool}
+  - {name: kb, entrypoint: flows/stages.py:kb_flow, parameters: *stage_params, work_pool: *gpu_pool}
+  - {name: retrieve, entrypoint: flows/stages.py:retrieve_flow, parameters: *stage_params, work_pool: *cpu_pool}
+  - {name: backbone, entrypoint: flows/stages.py:backbone_flow, parameters: *stage_params, work_pool: *cpu_pool}
+  - {name: stage-a, entrypoint: flows/stages.py:stage_a_flow, parameters: *stage_params, work_pool: *gpu_pool}
+  - {name: stage-b, entrypoint: flows/stages.py:stage_b_flow, parameters: *stage_params, work_pool: *gpu_pool}
+  - {name: stage-c, entrypoint: flows/stages.py:stage_c_flow, parameters: *stage_params, work_pool: *gpu_pool}
+  - {name: predict, entrypoint: flows/stages.py:predict_flow, parameters: *stage_params, work_pool: *gpu_pool}
+  - {name: baselines, entrypoint: flows/stages.py:baselines_flow, parameters: *stage_params, work_pool: *cpu_pool}
+  - {name: evaluate, entrypoint: flows/stages.py:evaluate_flow, parameters: *stage_params, work_pool: *cpu_pool}

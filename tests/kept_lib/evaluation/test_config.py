@@ -1,0 +1,27 @@
+import pytest
+from pydantic import ValidationError
+
+from kept_lib.evaluation.config import BaselinesConfig, EvaluateConfig, get_protocol, list_protocols
+
+
+def test_frozen_protocols():
+    assert {"uniad_noavg", "stp3_temavg", "vad_temavg"} <= set(list_protocols())
+    p = get_protocol("uniad_noavg")
+    assert p.horizon_mode == "noavg" and p.n_cells == 200 and not p.include_pedestrians
+    assert p.ego_box_center_ahead_m == pytest.approx(0.5 + 0.985793)
+    with pytest.raises(ValidationError):
+        p.horizon_mode = "temavg"  # frozen
+    with pytest.raises(ValueError, match="unknown eval protocol"):
+        get_protocol("nope")
+
+
+def test_config_validation_names_the_field():
+    assert EvaluateConfig().failure_policy == "stay_still"
+    with pytest.raises(ValidationError, match="protocols"):
+        EvaluateConfig(protocols=["uniad_noavg", "made_up"])
+    with pytest.raises(ValidationError, match="extra"):
+        EvaluateConfig(typo=1)
+    with pytest.raises(ValidationError, match="mlp.train_subset"):
+        BaselinesConfig(subsets=["finetune"])
+    with pytest.raises(ValidationError, match="methods"):
+        BaselinesConfig(methods=[])
