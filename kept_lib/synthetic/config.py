@@ -1,0 +1,128 @@
+"""Configuration of the embedded synthetic driving world (pydantic + stdlib only)."""
+
+from __future__ import annotations
+
+import re
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+# Smallest scene that still makes a KEPT clip (6 past + t0 + 6 future keyframes) is 13 keyframes;
+# the generator itself only needs two keyframes (a prev/next chain), tests use 8.
+_MIN_KEYFRAMES = 2
+
+
+class SyntheticWorldConfig(BaseModel):
+    """Size, look and randomness of the synthetic nuScenes-format world.
+
+    The defaults are the embedded demo world (``SyntheticWorldConfig.demo()``): 40 scenes of 40 keyframes
+    (20 s at 2 Hz), six 192x108 cameras. Real nuScenes: 850 trainval scenes of ~40 keyframes, 1600x900.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    seed: int = 0  # master seed; every scene draws its own generator from (seed, scene index)
+    n_scenes: int = 40  # scenes in the world (nuScenes trainval: 850)
+    n_val_scenes: int = 8  # of those, scenes in the official 'val' split (the last ones; trainval: 150)
+    scene_keyframes: int = 40  # keyframes per scene at 2 Hz (40 = 19.5 s, like nuScenes' ~20 s scenes)
+    image_width: int = 192  # camera image width in pixels (nuScenes: 1600)
+    image_height: int = 108  # camera image height in pixels (nuScenes: 900)
+    jpeg_quality: int = 85  # JPEG quality of the camera images (PIL scale 1..95)
+    render_images: bool = True  # False: metadata-only world (tables, map masks; no camera/lidar files)
+    version: str = "v1.0-synth"  # name of the table folder, i.e. the devkit's `version` argument
+    agent_density: float = 1.0  # multiplier on background traffic, parked cars and pedestrians per 100 m
+    night_fraction: float = Field(0.15, ge=0.0, le=1.0)  # share of scenes driven at night
+    dusk_glare_fraction: float = Field(0.1, ge=0.0, le=1.0)  # share of scenes with a low sun (glare), day only
+    rain_fraction: float = Field(0.15, ge=0.0, le=1.0)  # share of scenes in rain (darker, fog, streaks)
+    lidar_rings: int = 8  # LIDAR_TOP elevation rings (nuScenes: 32); sets num_lidar_pts resolution
+    lidar_azimuth_steps: int = 180  # LIDAR_TOP rays per ring (nuScenes: ~1000)
+    annotation_radius_m: float = 60.0  # agents within this distance of the ego are annotated
+
+    @field_validator("n_scenes")
+    @classmethod
+    def _scenes_positive(cls, v: int) -> int:
+        if v < 1:
+            raise ValueError(f"n_scenes must be >= 1, got {v}")
+        if v > 9999:
+            raise ValueError(f"n_scenes must be <= 9999 (scene names are scene-NNNN), got {v}")
+        return v
+
+    @field_validator("scene_keyframes")
+    @classmethod
+    def _keyframes_min(cls, v: int) -> int:
+        if v < _MIN_KEYFRAMES:
+            raise ValueError(f"scene_keyframes must be >= {_MIN_KEYFRAMES} (a prev/next chain), got {v}")
+        return v
+
+    @field_validator("image_width", "image_height")
+    @classmethod
+    def _image_size(cls, v: int, info) -> int:
+        if not 16 <= v <= 4096:
+            raise ValueError(f"{info.field_name} must be in [16, 4096] pixels, got {v}")
+        return v
+
+    @field_validator("jpeg_quality")
+    @classmethod
+    def _quality(cls, v: int) -> int:
+        if not 1 <= v <= 95:
+            raise ValueError(f"jpeg_quality must be in [1, 95] (PIL's useful range), got {v}")
+        return v
+
+    @field_validator("agent_density")
+    @classmethod
+    def _density(cls, v: float) -> float:
+        if not 0.0 <= v <= 5.0:
+            raise ValueError(f"agent_density must be in [0, 5] (a multiplier on the default traffic), got {v}")
+        return v
+
+    @field_validator("lidar_rings", "lidar_azimuth_steps")
+    @classmethod
+    def _lidar(cls, v: int, info) -> int:
+        if v < 1:
+            raise ValueError(f"{info.field_name} must be >= 1, got {v}")
+        return v
+
+    @field_validator("annotation_radius_m")
+    @classmethod
+    def _radius(cls, v: float) -> float:
+        if v <= 0:
+            raise ValueError(f"annotation_radius_m must be > 0, got {v}")
+        return v
+
+    @field_validator("version")
+    @classmethod
+    def _version(cls, v: str) -> str:
+        if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*", v):
+            raise ValueError(f"version must be a plain folder name like 'v1.0-synth', got {v!r}")
+        return v
+
+    @model_validator(mode="after")
+    def _val_split(self) -> SyntheticWorldConfig:
+        if not 0 <= self.n_val_scenes < self.n_scenes:
+            raise ValueError(
+                f"n_val_scenes must be in [0, n_scenes) so that the train split is not empty; "
+                f"got n_val_scenes={self.n_val_scenes}, n_scenes={self.n_scenes}"
+            )
+        return self
+
+    @classmethod
+    def demo(cls) -> SyntheticWorldConfig:
+        """The embedded default world: 40 scenes x 40 keyframes (32 train / 8 val), 192x108 images."""
+        return cls()
+
+    @classmethod
+    def trainval_metadata(cls) -> SyntheticWorldConfig:
+        """A trainval-sized world for scale benchmarks: 850 scenes x 40 keyframes (700/150), no images."""
+        return cls(n_scenes=850, n_val_scenes=150, scene_keyframes=40, render_images=False)
+
+    @classmethod
+    def tiny(cls) -> SyntheticWorldConfig:
+        """A world for unit tests: 2 scenes x 8 keyframes, 64x36 images, few lidar rays."""
+        return cls(
+            n_scenes=2,
+            n_val_scenes=1,
+            scene_keyframes=8,
+            image_width=64,
+            image_height=36,
+            lidar_rings=4,
+            lidar_azimuth_steps=90,
+        )
