@@ -1,0 +1,105 @@
+"""Does the TFSF embedding retrieve clips whose future resembles the query's? (issue 5, quality measure)
+
+For every query clip (val and test subsets) the future ADE (mean over the 6 steps of the L2 distance between
+its future and a kb clip's future, metres) of: the nearest kb clip by the trained encoder's embedding, the
+nearest by an untrained encoder of the same config (random init), a random kb clip (exact expectation over
+the kb), and the oracle kb clip nearest by future. Lower is better; the trained encoder must beat random and
+untrained clearly.
+
+Run on a pipeline artifact store (the newest encoder artifact, or one named by --encoder):
+    .venv/bin/python bench/encoder_quality.py --store artifacts
+    .venv/bin/python bench/encoder_quality.py --store artifacts --encoder encoder/3fa2
+Or standalone on files:
+    .venv/bin/python bench/encoder_quality.py --encoder-dir ENC --clips-dir CLIPS --dataroot ROOT
+(CLIPS holds kb.parquet and val.parquet / test.parquet with clip_id, front_paths, fut_x, fut_y.)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from kept_lib.video_encoder.embed import embed_clips_with, load_encoder  # noqa: E402
+from kept_lib.video_encoder.model import _create_tfsf  # noqa: E402
+from kept_lib.video_encoder.quality import futures, retrieval_quality  # noqa: E402
+from kept_lib.video_encoder.train import read_model_config  # noqa: E402
+
+
+def _from_store(store_root: Path, address: str | None) -> tuple[Path, Path, Path]:
+    from kept_lib.dataset import get_dataroot
+    from kept_lib.store import ArtifactStore
+
+    store = ArtifactStore(store_root)
+    if address:
+        enc = store.resolve(address if "/" in address else f"encoder/{address}")
+    else:
+        manifests = [m for m in store.iter_manifests() if m["stage"] == "encoder"]
+        if not manifests:
+            raise SystemExit(f"no encoder artifact in {store_root}")
+        newest = max(manifests, key=lambda m: str(m.get("created", "")))
+        enc = store.view("encoder", newest["key"])
+    parents = enc.manifest.get("parents", {})
+    clips = store.view("clips", parents["clips"])
+    dataroot, _ = get_dataroot(store.view("dataset", parents["dataset"]))
+    return enc.path, clips.path, dataroot
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--store", type=Path, help="artifact store root")
+    ap.add_argument("--encoder", help="encoder artifact address in the store (stage/key prefix); default newest")
+    ap.add_argument("--encoder-dir", type=Path)
+    ap.add_argument("--clips-dir", type=Path)
+    ap.add_argument("--dataroot", type=Path)
+    ap.add_argument("--subsets", default="val,test", help="query subsets (comma-separated)")
+    ap.add_argument("--untrained-seed", type=int, default=0, help="init seed of the untrained encoder")
+    ap.add_argument("--batch-size", type=int, default=16)
+    ap.add_argument("--json", type=Path, help="also write the results here")
+    args = ap.parse_args()
+    if args.store:
+        enc_dir, clips_dir, dataroot = _from_store(args.store, args.encoder)
+    elif args.encoder_dir and args.clips_dir and args.dataroot:
+        enc_dir, clips_dir, dataroot = args.encoder_dir, args.clips_dir, args.dataroot
+    else:
+        raise SystemExit("give --store, or --encoder-dir, --clips-dir and --dataroot")
+
+    t0 = time.monotonic()
+    trained = load_encoder(enc_dir)
+    untrained = _create_tfsf(read_model_config(enc_dir), seed=args.untrained_seed).eval()
+    kb = pd.read_parquet(clips_dir / "kb.parquet")
+    kb_fut = futures(kb["fut_x"], kb["fut_y"])
+    kb_emb = {name: embed_clips_with(m, kb, dataroot, args.batch_size) for name, m in
+              (("trained", trained), ("untrained", untrained))}
+    rows = []
+    for subset in args.subsets.split(","):
+        path = clips_dir / f"{subset}.parquet"
+        if not path.is_file():
+            print(f"(no {path.name}; skipped)")
+            continue
+        q = pd.read_parquet(path)
+        if len(q) == 0:
+            continue
+        q_fut = futures(q["fut_x"], q["fut_y"])
+        res = {name: retrieval_quality(embed_clips_with(m, q, dataroot, args.batch_size), q_fut, kb_emb[name], kb_fut)
+               for name, m in (("trained", trained), ("untrained", untrained))}
+        rows.append({"subset": subset, "queries": len(q), "kb": len(kb),
+                     "trained_nn": res["trained"]["nearest"], "untrained_nn": res["untrained"]["nearest"],
+                     "random_kb": res["trained"]["random"], "oracle": res["trained"]["oracle"]})
+    table = pd.DataFrame(rows)
+    print(f"encoder {enc_dir}\nclips {clips_dir}\nmean future ADE (m) of the retrieved kb clip, lower is better "
+          f"({time.monotonic() - t0:.0f} s)")
+    print(table.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,275 @@
+"""Self-supervised training of the TFSF encoder (paper §3.2, Algorithm 1) and the ``encoder`` stage.
+
+Per mini-batch: two clip-consistent augmented views per clip -> z^(1), z^(2) -> InfoNCE over the K hardest
+of the in-batch negatives and the FIFO queue -> AdamW step (encoder lr, head lr) -> enqueue z^(2).
+
+Validation: the contrastive loss on clips/val.parquet (scene-disjoint from the encoder scenes; the
+internal validation subset of docs/contracts.md), or a scene-wise holdout of encoder.parquet when
+``val_source="holdout"``. It uses fixed view parameters (the same every epoch), the model in eval mode and
+in-batch negatives only (no queue), so the numbers are comparable across epochs. The checkpoint with the
+lowest validation loss is the one saved.
+
+Stage outputs (docs/contracts.md, "encoder"): ``model.safetensors``, ``encoder_config.json``,
+``curves.parquet`` (epoch, step, train_loss, val_loss, plus the mean positive and hard-negative cosine
+similarities pos_sim, hard_neg_sim: equal values flag a collapsed embedding; epoch 0 = the untrained
+encoder), ``curves.png``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import torch
+
+from kept_lib.stage_api import ArtifactView, StageContext, StageInputError
+from kept_lib.video_encoder.config import EncoderTrainConfig, TFSFModelConfig
+from kept_lib.video_encoder.data import ClipViews, check_clips
+from kept_lib.video_encoder.losses import HardNegativeInfoNCE
+from kept_lib.video_encoder.model import TFSFEncoder, _create_tfsf
+
+log = logging.getLogger(__name__)
+
+CONFIG_FILE = "encoder_config.json"
+WEIGHTS_FILE = "model.safetensors"
+CONFIG_FORMAT = 1
+
+
+@dataclass
+class TrainResult:
+    """What :func:`train_encoder` returns: the best-validation model and the curves."""
+
+    model: TFSFEncoder  # with the best-validation weights loaded, in eval mode
+    curves: pd.DataFrame  # epoch, step, train_loss, val_loss, pos_sim, hard_neg_sim
+    best_val_loss: float
+    best_epoch: int
+    seconds: float
+    train_clips: int
+    val_clips: int
+
+
+def build_optimizer(model: TFSFEncoder, cfg: EncoderTrainConfig) -> torch.optim.AdamW:
+    """AdamW with two parameter groups: encoder theta at ``lr_encoder``, head phi at ``lr_head`` (eq. 21)."""
+    enc, head = model.param_groups()
+    return torch.optim.AdamW([{"params": enc, "lr": cfg.lr_encoder, "name": "encoder"},
+                              {"params": head, "lr": cfg.lr_head, "name": "head"}],
+                             weight_decay=cfg.weight_decay)
+
+
+@torch.no_grad()
+def validation_loss(model: TFSFEncoder, data: ClipViews, loss_fn: HardNegativeInfoNCE, batch_size: int) -> float:
+    """Mean contrastive loss over ``data`` with fixed views (epoch 0 parameters), eval mode, no queue."""
+    was_training = model.training
+    model.eval()
+    total, n = 0.0, 0
+    for v1, v2 in data.batches(batch_size, epoch=0, shuffle=False, drop_last=False):
+        out = loss_fn(model(v1), model(v2), use_queue=False)
+        total += float(out["loss"]) * v1.shape[0]
+        n += v1.shape[0]
+    model.train(was_training)
+    return total / max(n, 1)
+
+
+def train_encoder(cfg: EncoderTrainConfig, train_clips: pd.DataFrame, val_clips: pd.DataFrame, dataroot: Path, *,
+                  progress: Callable | None = None) -> TrainResult:
+    """Train a TFSF encoder from scratch (or from local Swin weights) on ``train_clips``.
+
+    Args:
+        cfg: the training config.
+        train_clips: clips table (clip_id, scene_name, front_paths) to train on.
+        val_clips: clips table for the validation loss (model selection).
+        dataroot: root the ``front_paths`` are relative to.
+        progress: ``progress(iterable, total=, desc=)`` wrapper for the batch loop (e.g. ctx.progress).
+
+    Returns:
+        The best-validation model and the curves.
+    """
+    check_clips(train_clips, cfg.model.frames, "train clips")
+    check_clips(val_clips, cfg.model.frames, "validation clips")
+    if len(train_clips) < cfg.batch_size:
+        raise StageInputError(f"encoder clips: {len(train_clips)} clips, fewer than batch_size={cfg.batch_size}")
+    if len(val_clips) < 1:
+        raise StageInputError("validation clips: empty")
+    progress = progress or (lambda it, total=None, desc=None: it)
+    start = time.monotonic()
+    torch.manual_seed(cfg.seed)
+    model = _create_tfsf(cfg.model, seed=cfg.seed)
+    loss_fn = HardNegativeInfoNCE(cfg.model.embed_dim, cfg.temperature, cfg.hard_negatives, cfg.queue_size,
+                                  cfg.negatives_include_positive)
+    optimizer = build_optimizer(model, cfg)
+    train_data = ClipViews(train_clips, dataroot, cfg.model.image_size, cfg.augment, seed=cfg.seed)
+    val_data = ClipViews(val_clips, dataroot, cfg.model.image_size, cfg.augment, seed=cfg.seed + 1)
+
+    val0 = validation_loss(model, val_data, loss_fn, cfg.batch_size)
+    rows = [{"epoch": 0, "step": 0, "train_loss": math.nan, "val_loss": val0, "pos_sim": math.nan,
+             "hard_neg_sim": math.nan}]
+    best_val, best_epoch = val0, 0
+    best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+    log.info("encoder: %d train / %d val clips, untrained val loss %.4f", len(train_data), len(val_data), val0)
+    step = 0
+    n_batches = train_data.num_batches(cfg.batch_size, drop_last=True)
+    for epoch in range(1, cfg.epochs + 1):
+        model.train()
+        loss_fn.train()
+        losses, pos_sims, neg_sims = [], [], []
+        batches = train_data.batches(cfg.batch_size, epoch, shuffle=True, drop_last=True)
+        for v1, v2 in progress(batches, total=n_batches, desc=f"encoder epoch {epoch}/{cfg.epochs}"):
+            out = loss_fn(model(v1), model(v2))  # z1, z2: (B, m)
+            optimizer.zero_grad(set_to_none=True)
+            out["loss"].backward()
+            optimizer.step()
+            losses.append(out["loss"].item())
+            pos_sims.append(out["pos_sim"].item())
+            neg_sims.append(out["hard_neg_sim"].item())
+            step += 1
+        val = validation_loss(model, val_data, loss_fn, cfg.batch_size)
+        rows.append({"epoch": epoch, "step": step, "train_loss": float(np.mean(losses)), "val_loss": val,
+                     "pos_sim": float(np.mean(pos_sims)), "hard_neg_sim": float(np.mean(neg_sims))})
+        if val < best_val:
+            best_val, best_epoch = val, epoch
+            best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+        log.info("encoder epoch %d/%d: train %.4f val %.4f (best %.4f @ %d), pos sim %.3f, hard-neg sim %.3f, "
+                 "queue %d, %.0fs", epoch, cfg.epochs, rows[-1]["train_loss"], val, best_val, best_epoch,
+                 rows[-1]["pos_sim"], rows[-1]["hard_neg_sim"], len(loss_fn.queue), time.monotonic() - start)
+    model.load_state_dict(best_state)
+    model.eval()
+    return TrainResult(model=model, curves=pd.DataFrame(rows), best_val_loss=float(best_val), best_epoch=best_epoch,
+                       seconds=time.monotonic() - start, train_clips=len(train_data), val_clips=len(val_data))
+
+
+# ------------------------------------------------------------------------------------ save / render
+
+
+def save_encoder(model: TFSFEncoder, out_dir: Path) -> None:
+    """Write ``model.safetensors`` and ``encoder_config.json`` (everything :func:`embed.load_encoder` needs)."""
+    from safetensors.torch import save_file
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    save_file(state, str(out_dir / WEIGHTS_FILE), metadata={"format": "kept-tfsf", "version": str(CONFIG_FORMAT)})
+    # pretrained Swin weights are already inside model.safetensors; rebuilding must not need the file
+    cfg = model.cfg.model_copy(update={"pretrained_swin_path": None})
+    with open(out_dir / CONFIG_FILE, "w", encoding="utf-8") as f:
+        json.dump({"format": CONFIG_FORMAT, "model": cfg.model_dump(mode="json"),
+                   "pretrained_swin_path": model.cfg.pretrained_swin_path}, f, indent=2, sort_keys=True)
+
+
+def read_model_config(encoder_dir: Path) -> TFSFModelConfig:
+    """The TFSFModelConfig stored next to an encoder's weights."""
+    path = Path(encoder_dir) / CONFIG_FILE
+    if not path.is_file():
+        raise StageInputError(f"encoder folder {encoder_dir} has no {CONFIG_FILE}")
+    with open(path, encoding="utf-8") as f:
+        data = json.load(f)
+    if data.get("format") != CONFIG_FORMAT:
+        raise StageInputError(f"{path}: field 'format' is {data.get('format')!r}, expected {CONFIG_FORMAT}")
+    return TFSFModelConfig(**data["model"])
+
+
+def render_curves(curves: pd.DataFrame, path: Path) -> None:
+    """Plot train and validation loss against epoch to ``path`` (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.2), dpi=100)
+    ax.plot(curves["epoch"], curves["train_loss"], "o-", label="train")
+    ax.plot(curves["epoch"], curves["val_loss"], "s-", label="validation")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("hard-negative InfoNCE")
+    ax.set_title("TFSF encoder")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+# ----------------------------------------------------------------------------------------------- stage
+
+
+def resolve_dataroot(view: ArtifactView) -> Path:
+    """The dataset artifact's dataroot (``kept_lib.dataset.get_dataroot``)."""
+    from kept_lib.dataset import get_dataroot
+
+    root, _version = get_dataroot(view)
+    return Path(root)
+
+
+def _read_clips(view: ArtifactView, name: str) -> pd.DataFrame:
+    path = view.file(name)
+    try:
+        return pd.read_parquet(path)
+    except Exception as e:  # pyarrow raises several types for a corrupt file
+        raise StageInputError(f"clips artifact file {name} ({path}) cannot be read: {e}") from e
+
+
+def _subsample(df: pd.DataFrame, cap: int | None, seed: int) -> pd.DataFrame:
+    if cap is None or len(df) <= cap:
+        return df.reset_index(drop=True)
+    idx = np.sort(np.random.default_rng(seed).choice(len(df), size=cap, replace=False))
+    return df.iloc[idx].reset_index(drop=True)
+
+
+def split_train_val(encoder_clips: pd.DataFrame, val_clips: pd.DataFrame | None, cfg: EncoderTrainConfig
+                    ) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """Apply ``cfg.val_source`` and the clip caps -> (train clips, validation clips)."""
+    if cfg.val_source == "val_subset":
+        if val_clips is None or len(val_clips) == 0:
+            raise StageInputError("clips artifact: val.parquet is empty; set encoder.val_source='holdout'")
+        train, val = encoder_clips, val_clips
+    else:
+        scenes = np.array(sorted(encoder_clips["scene_name"].unique()))
+        if len(scenes) < 2:
+            raise StageInputError("encoder.parquet: val_source='holdout' needs >= 2 scenes")
+        n_val = max(1, int(round(cfg.val_fraction * len(scenes))))
+        held = set(np.random.default_rng(cfg.seed).choice(scenes, size=n_val, replace=False))
+        mask = encoder_clips["scene_name"].isin(held)
+        train, val = encoder_clips[~mask], encoder_clips[mask]
+    return _subsample(train, cfg.max_train_clips, cfg.seed), _subsample(val, cfg.max_val_clips, cfg.seed + 1)
+
+
+def run_encoder_stage(ctx: StageContext) -> dict:
+    """Stage ``encoder``: train the TFSF encoder on clips/encoder.parquet; save the best-validation checkpoint.
+
+    Parents: ``dataset`` (the dataroot), ``clips`` (encoder.parquet, val.parquet).
+
+    Returns:
+        Summary: best_val_loss, best_epoch, untrained_val_loss, final_train_loss, epochs, steps,
+        train_clips, val_clips, parameters, seconds.
+    """
+    cfg = ctx.config
+    if not isinstance(cfg, EncoderTrainConfig):
+        raise StageInputError(f"encoder stage needs an EncoderTrainConfig, got {type(cfg).__name__}")
+    dataroot = resolve_dataroot(ctx.parent("dataset"))
+    clips_view = ctx.parent("clips")
+    encoder_clips = _read_clips(clips_view, "encoder.parquet")
+    val_clips = _read_clips(clips_view, "val.parquet") if cfg.val_source == "val_subset" else None
+    train, val = split_train_val(encoder_clips, val_clips, cfg)
+    result = train_encoder(cfg, train, val, dataroot, progress=ctx.progress)
+
+    save_encoder(result.model, ctx.out_dir)
+    result.curves.to_parquet(ctx.out_dir / "curves.parquet", index=False)
+    render_curves(result.curves, ctx.out_dir / "curves.png")
+    trained = result.curves[result.curves["epoch"] > 0]
+    return {
+        "best_val_loss": round(result.best_val_loss, 6),
+        "best_epoch": result.best_epoch,
+        "untrained_val_loss": round(float(result.curves["val_loss"].iloc[0]), 6),
+        "final_train_loss": round(float(trained["train_loss"].iloc[-1]), 6),
+        "epochs": cfg.epochs,
+        "steps": int(trained["step"].iloc[-1]),
+        "train_clips": result.train_clips,
+        "val_clips": result.val_clips,
+        "val_source": cfg.val_source,
+        "parameters": int(sum(p.numel() for p in result.model.parameters())),
+        "seconds": round(result.seconds, 1),
+    }

@@ -1,0 +1,105 @@
+"""Clip-consistent augmentation and deterministic preprocessing."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from _encoder_helpers import single_torch_thread, write_world
+
+from kept_lib.stage_api import StageInputError
+from kept_lib.video_encoder.config import AugmentConfig
+from kept_lib.video_encoder.data import (
+    ClipViews,
+    ViewParams,
+    apply_view,
+    check_clips,
+    normalize,
+    preprocess_frame,
+    sample_view_params,
+)
+
+ALWAYS = AugmentConfig(hflip_p=1.0, jitter_p=1.0, blur_p=1.0)
+
+__all__ = ["single_torch_thread"]  # autouse fixture: one torch thread per test
+
+
+def test_view_params_shared_by_all_frames():
+    gen = torch.Generator().manual_seed(0)
+    frames = torch.randint(0, 256, (7, 3, 40, 48), dtype=torch.uint8, generator=gen)
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        params = sample_view_params(rng, (40, 48), ALWAYS)
+        clip = apply_view(frames, params, (32, 32))
+        assert clip.shape == (7, 3, 32, 32)
+        for t in range(7):  # the clip view equals each frame augmented alone with the same parameters
+            torch.testing.assert_close(clip[t], apply_view(frames[t:t + 1], params, (32, 32))[0])
+
+
+def test_identical_frames_stay_identical():
+    frame = torch.randint(0, 256, (1, 3, 40, 48), dtype=torch.uint8, generator=torch.Generator().manual_seed(1))
+    clip = apply_view(frame.expand(7, -1, -1, -1), sample_view_params(np.random.default_rng(1), (40, 48), ALWAYS),
+                      (32, 32))
+    assert all(torch.equal(clip[0], clip[t]) for t in range(1, 7))
+
+
+def test_sampled_params_are_in_range():
+    cfg = AugmentConfig(crop_scale=(0.5, 1.0))
+    rng = np.random.default_rng(2)
+    flips = 0
+    for _ in range(200):
+        p = sample_view_params(rng, (60, 80), cfg)
+        top, left, h, w = p.crop
+        assert 0 <= top and 0 <= left and top + h <= 60 and left + w <= 80 and h > 0 and w > 0
+        assert 0.5 * 4800 * 0.9 <= h * w <= 4800
+        if p.jitter_order is not None:
+            assert sorted(p.jitter_order) == [0, 1, 2, 3]
+            b, c, s, hue = p.jitter
+            assert 0.6 <= b <= 1.4 and 0.6 <= c <= 1.4 and 0.6 <= s <= 1.4 and -0.1 <= hue <= 0.1
+        if p.blur_sigma is not None:
+            assert cfg.blur_sigma[0] <= p.blur_sigma <= cfg.blur_sigma[1]
+        flips += p.flip
+    assert 60 < flips < 140
+
+
+def test_identity_view_is_plain_resize():
+    frames = torch.randint(0, 256, (2, 3, 32, 32), dtype=torch.uint8, generator=torch.Generator().manual_seed(3))
+    ident = ViewParams(crop=(0, 0, 32, 32), flip=False, jitter_order=None, jitter=(1, 1, 1, 0), blur_sigma=None)
+    torch.testing.assert_close(apply_view(frames, ident, (32, 32)), normalize(frames))
+    flipped = ViewParams(crop=(0, 0, 32, 32), flip=True, jitter_order=None, jitter=(1, 1, 1, 0), blur_sigma=None)
+    torch.testing.assert_close(apply_view(frames, flipped, (32, 32)), normalize(frames).flip(-1))
+
+
+def test_clip_views_are_deterministic_and_two_views_differ(tmp_path):
+    root, clips = write_world(tmp_path)
+    data = ClipViews(clips, root, (32, 32), AugmentConfig(), seed=4)
+    a1, a2 = data.views(0, epoch=1)
+    b1, b2 = data.views(0, epoch=1)
+    assert torch.equal(a1, b1) and torch.equal(a2, b2)
+    assert a1.shape == (3, 3, 32, 32)
+    assert not torch.equal(a1, a2)
+    assert data.view_params(0, 1) != data.view_params(0, 2)
+    v1, v2 = next(data.batches(4, epoch=1, shuffle=True, drop_last=True))
+    assert v1.shape == v2.shape == (4, 3, 3, 32, 32)
+    assert sum(1 for _ in data.batches(4, 1, shuffle=True, drop_last=True)) == len(clips) // 4 == \
+        data.num_batches(4, drop_last=True)
+
+
+def test_preprocess_is_deterministic_and_normalised(tmp_path):
+    root, clips = write_world(tmp_path)
+    path = root / clips["front_paths"][0][0]
+    a, b = preprocess_frame(path, (32, 64)), preprocess_frame(path, (32, 64))
+    assert a.shape == (3, 32, 64) and a.dtype == torch.float32
+    assert torch.equal(a, b)
+    assert -2.2 < a.min() and a.max() < 2.7  # ImageNet-normalised [0, 1] pixels
+    with pytest.raises(StageInputError, match="does not exist"):
+        preprocess_frame(root / "missing.jpg", (32, 32))
+
+
+def test_check_clips_names_the_problem(tmp_path):
+    _, clips = write_world(tmp_path)
+    check_clips(clips, 3)
+    with pytest.raises(StageInputError, match="front_paths"):
+        check_clips(clips.drop(columns=["front_paths"]), 3)
+    with pytest.raises(StageInputError, match="7 frames"):
+        check_clips(clips, 7)

@@ -1,0 +1,161 @@
+"""Training loop, the ``encoder`` stage, and embeddings of the saved checkpoint."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+from _encoder_helpers import single_torch_thread, tiny_train_config, write_world
+from pydantic import ValidationError
+
+from kept_lib.stage_api import ArtifactView, StageContext, StageInputError
+from kept_lib.video_encoder import train as train_mod
+from kept_lib.video_encoder.config import EncoderTrainConfig, encoder_train_config_paper
+from kept_lib.video_encoder.data import ClipViews, preprocess_frame
+from kept_lib.video_encoder.embed import embed_clips, embed_clips_with, load_encoder
+from kept_lib.video_encoder.losses import HardNegativeInfoNCE
+from kept_lib.video_encoder.model import _create_tfsf
+from kept_lib.video_encoder.train import build_optimizer, save_encoder, split_train_val, train_encoder
+
+__all__ = ["single_torch_thread"]  # autouse fixture: one torch thread per test
+
+
+def test_loss_falls_over_a_few_steps(tmp_path):
+    root, clips = write_world(tmp_path, scenes=4)
+    cfg = tiny_train_config(lr_encoder=2e-3, lr_head=2e-3)
+    torch.manual_seed(0)
+    model = _create_tfsf(cfg.model, seed=0).train()
+    loss_fn = HardNegativeInfoNCE(cfg.model.embed_dim, cfg.temperature, cfg.hard_negatives, queue_size=0)
+    opt = build_optimizer(model, cfg)
+    v1, v2 = next(ClipViews(clips, root, cfg.model.image_size, cfg.augment, seed=0).batches(8, 1, True, True))
+    losses = []
+    for _ in range(8):
+        loss = loss_fn(model(v1), model(v2))["loss"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert np.isfinite(losses).all()
+    assert losses[-1] < 0.8 * losses[0], losses
+
+
+def test_optimizer_groups_use_the_two_learning_rates():
+    cfg = tiny_train_config(lr_encoder=1e-5, lr_head=1e-4, weight_decay=1e-4)
+    model = _create_tfsf(cfg.model, seed=0)
+    groups = {g["name"]: g for g in build_optimizer(model, cfg).param_groups}
+    assert groups["encoder"]["lr"] == 1e-5 and groups["head"]["lr"] == 1e-4
+    assert groups["encoder"]["weight_decay"] == groups["head"]["weight_decay"] == 1e-4
+    assert sum(p.numel() for g in groups.values() for p in g["params"]) == sum(p.numel() for p in model.parameters())
+
+
+def test_train_encoder_returns_best_validation_model(tmp_path):
+    root, clips = write_world(tmp_path, scenes=4)
+    train, val = clips[clips.scene_name != "scene-3"], clips[clips.scene_name == "scene-3"]
+    result = train_encoder(tiny_train_config(epochs=2), train, val, root)
+    c = result.curves
+    assert list(c.columns) == ["epoch", "step", "train_loss", "val_loss", "pos_sim", "hard_neg_sim"]
+    assert c["epoch"].tolist() == [0, 1, 2] and np.isnan(c["train_loss"].iloc[0])
+    assert result.best_val_loss == pytest.approx(c["val_loss"].min())
+    assert c["val_loss"].iloc[result.best_epoch] == pytest.approx(result.best_val_loss)
+    assert not result.model.training
+
+
+def test_holdout_split_is_scene_wise():
+    clips = pd.DataFrame({"clip_id": [f"c{i}" for i in range(40)], "scene_name": [f"s{i // 4}" for i in range(40)],
+                          "front_paths": [["a"] * 3] * 40})
+    train, val = split_train_val(clips, None, tiny_train_config(val_source="holdout", val_fraction=0.2))
+    assert len(train) + len(val) == 40 and val["scene_name"].nunique() == 2
+    assert not set(train["scene_name"]) & set(val["scene_name"])
+    with pytest.raises(StageInputError, match="val.parquet"):
+        split_train_val(clips, clips.iloc[:0], tiny_train_config())
+    capped, _ = split_train_val(clips, clips, tiny_train_config(max_train_clips=10))
+    assert len(capped) == 10
+
+
+def _stage_context(tmp_path, root, clips, cfg, monkeypatch) -> StageContext:
+    ds = tmp_path / "artifacts" / "dataset" / "k1"
+    ds.mkdir(parents=True)
+    (ds / "dataroot.json").write_text(json.dumps({"dataroot": str(root), "relative": False, "version": "v1.0-mini",
+                                                  "source": "nuscenes"}))
+    cl = tmp_path / "artifacts" / "clips" / "k2"
+    cl.mkdir(parents=True)
+    clips[clips.scene_name != "scene-3"].to_parquet(cl / "encoder.parquet")
+    clips[clips.scene_name == "scene-3"].to_parquet(cl / "val.parquet")
+    try:
+        from kept_lib.dataset import get_dataroot  # noqa: F401
+    except ImportError:  # the dataset package is written separately; read the contract's file directly
+        monkeypatch.setattr(train_mod, "resolve_dataroot", lambda view: root)
+    out = tmp_path / "out"
+    out.mkdir()
+    return StageContext(stage="encoder", config=cfg, out_dir=out, show_progress=False,
+                        parents={"dataset": ArtifactView("dataset", "k1", ds, {}),
+                                 "clips": ArtifactView("clips", "k2", cl, {})})
+
+
+def test_encoder_stage_writes_contract_files_and_checkpoint_embeds(tmp_path, monkeypatch):
+    root, clips = write_world(tmp_path / "world", scenes=4)
+    cfg = tiny_train_config(epochs=2)
+    ctx = _stage_context(tmp_path, root, clips, cfg, monkeypatch)
+    summary = train_mod.run_encoder_stage(ctx)
+    json.dumps(summary)
+    for name in ("model.safetensors", "encoder_config.json", "curves.parquet", "curves.png"):
+        assert (ctx.out_dir / name).is_file(), name
+    assert summary["epochs"] == 2 and summary["train_clips"] == 12 and summary["val_clips"] == 4
+    curves = pd.read_parquet(ctx.out_dir / "curves.parquet")
+    assert summary["best_val_loss"] == pytest.approx(curves["val_loss"].min(), abs=1e-6)
+    assert {p.name for p in ctx.out_dir.iterdir()} == {"model.safetensors", "encoder_config.json",
+                                                       "curves.parquet", "curves.png"}
+
+    emb = embed_clips(ctx.out_dir, clips, root, batch_size=3)
+    assert emb.shape == (len(clips), 32) and emb.dtype == np.float32
+    np.testing.assert_allclose(np.linalg.norm(emb, axis=1), 1.0, atol=1e-5)
+    np.testing.assert_array_equal(emb, embed_clips(ctx.out_dir, clips, root, batch_size=5))
+
+
+def test_encoder_stage_rejects_missing_inputs(tmp_path, monkeypatch):
+    root, clips = write_world(tmp_path / "world", scenes=4)
+    ctx = _stage_context(tmp_path, root, clips, tiny_train_config(), monkeypatch)
+    (ctx.parents["clips"].path / "encoder.parquet").unlink()
+    with pytest.raises(StageInputError, match="encoder.parquet"):
+        train_mod.run_encoder_stage(ctx)
+
+
+def test_embed_equals_full_forward_and_keeps_row_order(tmp_path):
+    root, clips = write_world(tmp_path, scenes=2)
+    cfg = tiny_train_config()
+    model = _create_tfsf(cfg.model, seed=1).eval()
+    save_encoder(model, tmp_path / "enc")
+    loaded = load_encoder(tmp_path / "enc")
+    shuffled = clips.sample(frac=1.0, random_state=0).reset_index(drop=True)
+    emb = embed_clips_with(loaded, shuffled, root, batch_size=2)
+    with torch.no_grad():
+        x = torch.stack([torch.stack([preprocess_frame(root / p, (32, 32)) for p in paths])
+                         for paths in shuffled["front_paths"]])  # (N, T, 3, H, W)
+        ref = model(x).numpy()
+    np.testing.assert_allclose(emb, ref, atol=1e-5)
+
+
+def test_load_encoder_errors(tmp_path):
+    with pytest.raises(StageInputError, match="encoder_config.json"):
+        load_encoder(tmp_path)
+    save_encoder(_create_tfsf(tiny_train_config().model, seed=0), tmp_path)
+    (tmp_path / "model.safetensors").unlink()
+    with pytest.raises(StageInputError, match="model.safetensors"):
+        load_encoder(tmp_path)
+
+
+def test_train_config_presets_and_validation():
+    paper = encoder_train_config_paper()
+    assert (paper.epochs, paper.batch_size, paper.lr_encoder, paper.lr_head) == (50, 8, 1e-5, 1e-4)
+    assert (paper.temperature, paper.queue_size, paper.hard_negatives) == (0.07, 1024, 10)
+    assert paper.model.swin == "tiny"
+    with pytest.raises(ValidationError, match="batch_size"):
+        EncoderTrainConfig(batch_size=1)
+    with pytest.raises(ValidationError, match="temperature"):
+        EncoderTrainConfig(temperature=0)
+    with pytest.raises(ValidationError, match="extra"):
+        EncoderTrainConfig(unknown=1)
+    assert EncoderTrainConfig.model_validate_json(paper.model_dump_json()) == paper
