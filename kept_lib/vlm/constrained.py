@@ -1,0 +1,271 @@
+"""Constrained decoding: every generation is a valid instance of the output contract.
+
+The contract's canonical spelling (``kept_lib.vlm.contract.format_trajectory``) is a regular language::
+
+    {"0.5 seconds": {"x": N, "y": N, "velocity": U}, "1.0 seconds": {...}, ..., "3.0 seconds": {...}}
+
+with N = ``-?(0|[1-9][0-9]{0,2})\\.[0-9]`` and U the same without the sign. ``TrajectoryGrammar`` compiles
+it into a character automaton whose states are numbered in reading order (every transition goes forward,
+so the automaton is a DAG). ``ConstraintTables`` runs every token string of a vocabulary through the
+automaton once per state and keeps, per state, the allowed token ids, the state each leads to, and the
+fewest tokens still needed to finish (a shortest path over the DAG). The logits processor then only
+looks up tables: it masks disallowed tokens, and once the remaining budget gets tight it also masks tokens
+after which the contract could not be finished within ``max_new_tokens``; in the final state only the
+end token (``<|im_end|>``) is allowed. The tables depend only on the tokenizer and are cached per
+tokenizer; building them for Qwen2's 151k-token vocabulary takes about a second.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from transformers import LogitsProcessor
+
+from kept_lib.vlm.contract import HORIZON_KEYS
+
+_DIGITS = "0123456789"
+
+
+@dataclass
+class TrajectoryGrammar:
+    """Character automaton of the contract.
+
+    Attributes:
+        transitions: per state, {char: next state}.
+        start: the initial state (0).
+        final: the state after the closing brace (only the end token may follow).
+    """
+
+    max_int_digits: int = 3
+    transitions: list[dict[str, int]] = field(default_factory=list)
+    start: int = 0
+    final: int = -1
+
+    def __post_init__(self) -> None:
+        if self.max_int_digits < 1:
+            raise ValueError(f"max_int_digits must be >= 1, got {self.max_int_digits}")
+        pieces: list[tuple[str, object]] = []
+        for i, key in enumerate(HORIZON_KEYS):
+            pieces.append(("lit", ("{" if i == 0 else ", ") + f'"{key}": {{"x": '))
+            pieces.append(("num", True))
+            pieces.append(("lit", ', "y": '))
+            pieces.append(("num", True))
+            pieces.append(("lit", ', "velocity": '))
+            pieces.append(("num", False))
+            pieces.append(("lit", "}"))
+        pieces.append(("lit", "}"))
+        self.transitions = []
+        for kind, arg in pieces:
+            if kind == "lit":
+                for ch in str(arg):
+                    s = self._new()
+                    self.transitions[s][ch] = s + 1
+            else:
+                self._add_number(signed=bool(arg))
+        self.final = self._new()
+
+    def _new(self) -> int:
+        self.transitions.append({})
+        return len(self.transitions) - 1
+
+    def _add_number(self, signed: bool) -> None:
+        # Sub-states in forward order: START, [NEG], ZERO, INT_1..INT_D, DOT; DOT + digit -> exit state.
+        d = self.max_int_digits
+        base = len(self.transitions)
+        start = base
+        neg = base + 1 if signed else None
+        zero = base + (2 if signed else 1)
+        ints = [zero + 1 + k for k in range(d)]
+        dot = ints[-1] + 1
+        exit_state = dot + 1
+        for _ in range(exit_state - base):
+            self._new()
+        t = self.transitions
+        for s in [start] + ([neg] if neg is not None else []):
+            t[s]["0"] = zero
+            for c in _DIGITS[1:]:
+                t[s][c] = ints[0]
+        if neg is not None:
+            t[start]["-"] = neg
+        t[zero]["."] = dot
+        for k, s in enumerate(ints):
+            t[s]["."] = dot
+            if k + 1 < d:
+                for c in _DIGITS:
+                    t[s][c] = ints[k + 1]
+        for c in _DIGITS:
+            t[dot][c] = exit_state
+
+    @property
+    def n_states(self) -> int:
+        return len(self.transitions)
+
+    def run(self, state: int, text: str) -> int | None:
+        """State after reading ``text`` from ``state``, or None if the text leaves the language."""
+        for ch in text:
+            if state < 0 or state >= len(self.transitions):
+                return None
+            nxt = self.transitions[state].get(ch)
+            if nxt is None:
+                return None
+            state = nxt
+        return state
+
+    def accepts(self, text: str) -> bool:
+        return self.run(self.start, text) == self.final
+
+    def alphabet(self) -> set[str]:
+        return {c for t in self.transitions for c in t}
+
+
+class ConstraintTables:
+    """Per-state allowed tokens of a vocabulary under a ``TrajectoryGrammar``.
+
+    Attributes:
+        allowed: per state, LongTensor of allowed token ids (the final state: the end token).
+        next_state: per state, {token id: next state}.
+        next_dist: per state, LongTensor aligned with ``allowed``: tokens still needed after taking it.
+        dist: per state, fewest tokens (end token included) to finish; ``math.inf`` when impossible.
+    """
+
+    def __init__(self, tokenizer, grammar: TrajectoryGrammar, end_token_id: int) -> None:
+        import torch
+
+        from kept_lib.vlm.tokenizer import token_strings
+
+        self.grammar = grammar
+        self.end_token_id = int(end_token_id)
+        strings = token_strings(tokenizer)
+        alpha = grammar.alphabet()
+        by_first: dict[str, list[tuple[int, str]]] = {}
+        for i, s in enumerate(strings):
+            if s and all(c in alpha for c in s):
+                by_first.setdefault(s[0], []).append((i, s))
+        n = grammar.n_states
+        self.next_state: list[dict[int, int]] = [dict() for _ in range(n)]
+        for state in range(n):
+            if state == grammar.final:
+                continue
+            for ch in grammar.transitions[state]:
+                for tid, s in by_first.get(ch, ()):
+                    nxt = grammar.run(state, s)
+                    if nxt is not None:
+                        self.next_state[state][tid] = nxt
+        dist = [math.inf] * n
+        dist[grammar.final] = 1
+        for state in range(n - 1, -1, -1):  # transitions go forward: reverse order is topological
+            if state == grammar.final:
+                continue
+            best = min((dist[s] for s in self.next_state[state].values()), default=math.inf)
+            dist[state] = 1 + best
+        self.dist = dist
+        self.allowed = []
+        self.next_dist = []
+        big = 1 << 30
+        for state in range(n):
+            if state == grammar.final:
+                ids = [self.end_token_id]
+                nd = [0]
+            else:
+                items = sorted(self.next_state[state].items())
+                ids = [t for t, _ in items]
+                nd = [dist[s] if dist[s] != math.inf else big for _, s in items]
+            self.allowed.append(torch.tensor(ids, dtype=torch.long))
+            self.next_dist.append(torch.tensor(nd, dtype=torch.long))
+        if dist[grammar.start] == math.inf:
+            raise ValueError("this tokenizer cannot spell the trajectory contract (a required character has no token)")
+
+    @property
+    def min_tokens(self) -> int:
+        """Fewest generated tokens (end token included) of any contract instance with this vocabulary."""
+        return int(self.dist[self.grammar.start])
+
+
+_TABLE_CACHE: dict[tuple[int, int, int, int], tuple[object, ConstraintTables]] = {}
+
+
+def get_constraint_tables(tokenizer, end_token_id: int, max_int_digits: int = 3) -> ConstraintTables:
+    """Cached ``ConstraintTables`` for (tokenizer, end token, digit bound)."""
+    key = (id(tokenizer), len(tokenizer), int(end_token_id), int(max_int_digits))
+    hit = _TABLE_CACHE.get(key)
+    if hit is not None and hit[0] is tokenizer:
+        return hit[1]
+    tables = ConstraintTables(tokenizer, TrajectoryGrammar(max_int_digits=max_int_digits), end_token_id)
+    _TABLE_CACHE[key] = (tokenizer, tables)  # holds the tokenizer so its id is not reused
+    return tables
+
+
+def end_token_id_of(tokenizer) -> int:
+    """The token that closes an assistant turn: ``<|im_end|>`` for Qwen chat models, else eos."""
+    tid = tokenizer.convert_tokens_to_ids("<|im_end|>")
+    if tid is None or tid == getattr(tokenizer, "unk_token_id", None):
+        tid = tokenizer.eos_token_id
+    if tid is None:
+        raise ValueError("tokenizer has neither <|im_end|> nor an eos token")
+    return int(tid)
+
+
+class TrajectoryJSONLogitsProcessor(LogitsProcessor):
+    """A transformers ``LogitsProcessor`` that makes each row's continuation a contract instance.
+
+    One instance serves one ``generate()`` call (it remembers the prompt length and each row's automaton
+    state); make a new one per call, or call ``reset()``. Construction is cheap once the tables are cached.
+
+    Args:
+        tokenizer: the model's tokenizer (tiny or a real Qwen one).
+        end_token_id: the token forced after the closing brace (default ``<|im_end|>``); pass the same id
+            as ``eos_token_id`` to ``generate`` so the row stops there.
+        max_new_tokens: the generation budget; when given, the processor steers so the contract always
+            finishes within it. Raises ValueError if the budget is below the shortest instance.
+        max_int_digits: bound on integer digits of every number (3: |value| <= 999.9).
+    """
+
+    def __init__(self, tokenizer, end_token_id: int | None = None, max_new_tokens: int | None = None, max_int_digits: int = 3) -> None:
+        self.end_token_id = end_token_id_of(tokenizer) if end_token_id is None else int(end_token_id)
+        self.tables = get_constraint_tables(tokenizer, self.end_token_id, max_int_digits)
+        if max_new_tokens is not None and max_new_tokens < self.tables.min_tokens:
+            raise ValueError(
+                f"max_new_tokens={max_new_tokens} is too small: the shortest contract instance needs "
+                f"{self.tables.min_tokens} tokens with this tokenizer"
+            )
+        self.max_new_tokens = max_new_tokens
+        self.reset()
+
+    def reset(self) -> None:
+        self._prompt_len: int | None = None
+        self._states: list[int] = []
+
+    def __call__(self, input_ids, scores):
+        """input_ids (B, T) prompt + generated so far; scores (B, V) next-token logits -> masked scores."""
+        import torch
+
+        g = self.tables.grammar
+        bsz, seq_len = input_ids.shape
+        if self._prompt_len is None or len(self._states) != bsz or seq_len <= self._prompt_len:
+            self._prompt_len = seq_len
+            self._states = [g.start] * bsz
+        else:
+            last = input_ids[:, -1].tolist()
+            for b in range(bsz):
+                s = self._states[b]
+                if s == g.final or s < 0:
+                    self._states[b] = g.final  # finished (the row now repeats pad / end tokens)
+                    continue
+                self._states[b] = self.tables.next_state[s].get(int(last[b]), -1)
+        generated = seq_len - self._prompt_len
+        out = torch.full_like(scores, -math.inf)
+        for b in range(bsz):
+            s = self._states[b]
+            if s < 0:  # a token outside the grammar was forced from outside: let the row end
+                ids = torch.tensor([self.end_token_id])
+            else:
+                ids = self.tables.allowed[s]
+                if self.max_new_tokens is not None:
+                    remaining = self.max_new_tokens - generated  # tokens still allowed, this one included
+                    keep = self.tables.next_dist[s] <= remaining - 1
+                    if not bool(keep.all()):
+                        ids = ids[keep]
+            ids = ids[ids < scores.shape[1]]
+            out[b, ids] = scores[b, ids]
+        return out

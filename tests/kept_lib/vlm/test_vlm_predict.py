@@ -1,0 +1,98 @@
+import json
+import logging
+import shutil
+
+import numpy as np
+import pandas as pd
+import pyarrow.parquet as pq
+import pytest
+
+from _vlm_helpers import make_clip_rows, make_dataset_view, make_retrieve, view
+from kept_lib.stage_api import StageContext, StageInputError
+from kept_lib.vlm.config import PredictConfig, VLMConfig
+from kept_lib.vlm.contract import HORIZONS
+from kept_lib.vlm.predict import constant_velocity_trajectory, predictions_schema, run_predict_stage
+
+
+@pytest.fixture(scope="module")
+def parents(tmp_path_factory, tiny_model_dir):
+    root = tmp_path_factory.mktemp("artifacts")
+    ds, dataroot = make_dataset_view(root)
+    clips = view(root, "clips")
+    test = make_clip_rows(dataroot, 6, "test", seed=1)
+    kb = make_clip_rows(dataroot, 4, "kb", seed=2)
+    test.to_parquet(clips.path / "test.parquet")
+    kb.to_parquet(clips.path / "kb.parquet")
+    ret = view(root, "retrieve")
+    make_retrieve(test, kb, k=3, seed=0).to_parquet(ret.path / "test.parquet")
+    stage_c = view(root, "stage_c")  # until fine-tuning exists: the backbone's model/ stands in
+    shutil.copytree(tiny_model_dir, stage_c.path / "model")
+    return {"dataset": ds, "clips": clips, "retrieve": ret, "stage_c": stage_c}
+
+
+def _run(tmp_path, parents, **kw):
+    cfg, vlm = PredictConfig(**kw), VLMConfig()
+    out = tmp_path / "out"
+    out.mkdir(parents=True)
+    ctx = StageContext(stage="predict", config=cfg, parents=parents, out_dir=out, sections={"vlm": vlm, "predict": cfg},
+                       log=logging.getLogger("test"), show_progress=False)
+    summary = run_predict_stage(ctx)
+    json.dumps(summary)
+    table = pq.read_table(out / "predictions.parquet")
+    assert table.schema.equals(predictions_schema())
+    return summary, table.to_pandas()
+
+
+def test_predict_constrained_every_clip_parses(tmp_path, parents):
+    summary, df = _run(tmp_path, parents, top_k=2, batch_size=4)
+    assert len(df) == 6 and df["clip_id"].tolist() == pd.read_parquet(parents["clips"].file("test.parquet"))["clip_id"].tolist()
+    assert df["parsed"].all() and df["failure_reason"].isna().all() and not df["fallback_used"].any()
+    assert summary["parse_rate"] == 1.0 and summary["failures_by_reason"] == {} and summary["fallbacks"] == 0
+    assert all(len(v) == 6 for v in df["pred_x"]) and all(len(e) == 2 for e in df["exemplar_ids"])
+    assert (df["prompt_tokens"] > 21 * 4).all() and (df["generated_tokens"] > 10).all() and (df["latency_s"] > 0).all()
+    assert summary["samples_per_s"] > 0 and summary["generated_tokens_per_s"] > 0
+    assert summary["pixel_cache"]["hits"] > 0  # exemplar frames were reused across queries
+
+
+def test_predict_unconstrained_counts_failures_and_falls_back(tmp_path, parents):
+    summary, df = _run(tmp_path, parents, top_k=1, batch_size=3, constrained=False, max_new_tokens=16,
+                       on_failure="constant_velocity")
+    assert summary["n_clips"] == 6 and summary["failures"] == (~df["parsed"]).sum()
+    assert summary["fallbacks"] == summary["failures"] == sum(summary["failures_by_reason"].values())
+    assert summary["failures"] > 0  # random weights without constraints: no valid JSON
+    failed = df[~df["parsed"]]
+    assert failed["fallback_used"].all() and failed["pred_x"].map(len).eq(6).all()
+    assert failed["failure_reason"].notna().all()
+
+
+def test_predict_failures_left_as_failures(tmp_path, parents):
+    summary, df = _run(tmp_path, parents, top_k=0, constrained=False, max_new_tokens=16, on_failure="fail", limit=3)
+    assert len(df) == 3 and summary["left_as_failure"] == summary["failures"] > 0
+    assert df.loc[~df["parsed"], "pred_x"].isna().all() and not df["fallback_used"].any()
+    assert all(len(e) == 0 for e in df["exemplar_ids"])
+
+
+def test_predict_bad_inputs_name_the_problem(tmp_path, parents):
+    with pytest.raises(StageInputError, match="top_k = 4"):  # retrieve holds 3 neighbours per query
+        _run(tmp_path / "a", parents, top_k=4)
+    missing = dict(parents)
+    del missing["retrieve"]
+    with pytest.raises(StageInputError, match="retrieve"):
+        _run(tmp_path / "b", missing, top_k=1)
+
+
+def test_constant_velocity_fallback():
+    t = np.arange(-6, 1) * 0.5
+    x, y, s = constant_velocity_trajectory(5.0 * t, 1.0 * t, 5.1)
+    np.testing.assert_allclose(x, 5.0 * np.asarray(HORIZONS))
+    np.testing.assert_allclose(y, 1.0 * np.asarray(HORIZONS))
+    np.testing.assert_allclose(s, np.hypot(5, 1))
+    x, y, s = constant_velocity_trajectory(np.zeros(7), np.zeros(7), 3.0)  # standing history: use speed
+    np.testing.assert_allclose(x, 3.0 * np.asarray(HORIZONS))
+
+
+def test_caches_do_not_change_predictions(tmp_path, parents):
+    s_fast, fast = _run(tmp_path / "fast", parents, top_k=2, batch_size=6, limit=4)
+    s_naive, naive = _run(tmp_path / "naive", parents, top_k=2, batch_size=1, limit=4, cache_exemplar_pixels=False, kv_cache="dynamic")
+    assert fast["raw_text"].tolist() == naive["raw_text"].tolist()
+    assert s_fast["vision_feature_cache"]["hits"] > 0 and s_naive["vision_feature_cache"] is None
