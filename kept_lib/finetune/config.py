@@ -1,0 +1,224 @@
+"""Typed configs of the three LoRA fine-tuning stages (paper §3.4, Table 3; reference notes §7).
+
+One class per stage, sharing one field set (``LoRAStageConfig``). The stages differ only by data, epochs,
+caps and the ``trainable`` map -- the freeze policy is data, applied by one function
+(``kept_lib.finetune.lora.apply_trainable``). Defaults follow the paper / the reference LLaMA-Factory
+yamls (rank 8, alpha 16, dropout 0, lr 1e-4, cosine, 10 % warmup, per-device batch 1 x grad-accum 8,
+epochs 5 / 10 / 10, max_samples 100k / 20k / 10k). ``demo_stage_configs()`` gives the sizes that fit the
+embedded synthetic demo on a laptop CPU.
+
+This module imports only pydantic and the standard library.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+#: Components of a Qwen2-VL / Qwen2.5-VL model that a ``trainable`` map can name.
+COMPONENTS = ("vision_tower", "merger", "language_model", "embed_tokens", "lm_head")
+#: What a component can be: untouched, LoRA adapters on its linear layers, or fully trained.
+TrainMode = Literal["frozen", "lora", "full"]
+#: The linear layers of a Qwen2 decoder layer (attention + MLP): LLaMA-Factory's ``lora_target: all``.
+LLM_LINEAR_LAYERS = ("q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj")
+
+
+def _default_trainable() -> dict[str, str]:
+    return {
+        "vision_tower": "frozen",
+        "merger": "frozen",
+        "language_model": "lora",
+        "embed_tokens": "frozen",
+        "lm_head": "frozen",
+    }
+
+
+class LoRAStageConfig(BaseModel):
+    """Fields shared by Stage A, B and C (each stage class only changes defaults)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    enabled: bool = True  # ablation switch (Table 3): off -> the next stage starts from this stage's parent
+    epochs: float = 5.0  # passes over the training set (paper: A 5, B 10, C 10); fractions allowed
+    max_steps: int = 0  # hard cap on optimizer steps (0 = no cap, epochs decide)
+    lr: float = 1e-4  # peak AdamW learning rate (reference yamls: 1e-4)
+    weight_decay: float = 0.0  # AdamW weight decay (LLaMA-Factory / HF default 0)
+    adam_betas: tuple[float, float] = (0.9, 0.999)  # AdamW betas
+    warmup_ratio: float = 0.1  # fraction of optimizer steps with linear warm-up
+    scheduler: Literal["cosine", "linear", "constant"] = "cosine"  # LR decay after warm-up
+    max_grad_norm: float = 1.0  # gradient clipping (HF Trainer default); 0 disables
+    per_device_batch_size: int = 1  # micro-batch per device (reference: 1)
+    grad_accum: int = 8  # gradient accumulation steps (effective batch = batch x accum x world = 8)
+    lora_rank: int = 8  # LoRA rank r (LLaMA-Factory default 8)
+    lora_alpha: float = 16.0  # LoRA alpha (LLaMA-Factory default 2 * rank)
+    lora_dropout: float = 0.0  # LoRA dropout (LLaMA-Factory default 0)
+    target_modules: list[str] = Field(default_factory=lambda: list(LLM_LINEAR_LAYERS))  # leaf names of the linear layers that get LoRA, inside components marked "lora" (["all"] = every nn.Linear there)
+    trainable: dict[str, TrainMode] = Field(default_factory=_default_trainable)  # freeze policy per component (COMPONENTS); unnamed components are frozen
+    gradient_checkpointing: bool = False  # recompute activations in backward (saves memory on real backbones)
+    checkpoint_every_steps: int = 50  # save a resumable checkpoint every N optimizer steps (0 = only at the end)
+    keep_checkpoints: int = 2  # how many step checkpoints to keep on disk
+    merge_previous: bool = True  # True: merge the parent's adapter and add a new one (paper's tooling); False: keep training the parent's adapter
+    max_samples: int = 100_000  # cap on training samples (reference max_samples), 0 = no cap
+    val_limit: int = 64  # cap on validation samples taken from the val subset (0 = no validation)
+    eval_every_steps: int = 0  # validation loss every N optimizer steps (0 = once per epoch and at the end)
+    seed: int = 0  # seeds sample selection, templates, LoRA init and shuffling
+    save_merged: bool = True  # also write model/ (the merged model, same layout as backbone/model)
+
+    @field_validator("epochs")
+    @classmethod
+    def _epochs_positive(cls, v: float) -> float:
+        if v <= 0:
+            raise ValueError(f"epochs must be > 0, got {v}")
+        return v
+
+    @field_validator("lr")
+    @classmethod
+    def _lr_positive(cls, v: float) -> float:
+        if not v > 0:
+            raise ValueError(f"lr must be > 0, got {v}")
+        return v
+
+    @field_validator("warmup_ratio")
+    @classmethod
+    def _warmup_in_range(cls, v: float) -> float:
+        if not 0.0 <= v < 1.0:
+            raise ValueError(f"warmup_ratio must be in [0, 1), got {v}")
+        return v
+
+    @field_validator("per_device_batch_size", "grad_accum", "lora_rank")
+    @classmethod
+    def _at_least_one(cls, v: int, info) -> int:
+        if v < 1:
+            raise ValueError(f"{info.field_name} must be >= 1, got {v}")
+        return v
+
+    @field_validator("max_steps", "checkpoint_every_steps", "max_samples", "val_limit", "eval_every_steps")
+    @classmethod
+    def _non_negative(cls, v: int, info) -> int:
+        if v < 0:
+            raise ValueError(f"{info.field_name} must be >= 0 (0 = off / no cap), got {v}")
+        return v
+
+    @field_validator("keep_checkpoints")
+    @classmethod
+    def _keep_at_least_one(cls, v: int) -> int:
+        if v < 1:
+            raise ValueError(f"keep_checkpoints must be >= 1 (resume needs the last one), got {v}")
+        return v
+
+    @field_validator("lora_dropout")
+    @classmethod
+    def _dropout_range(cls, v: float) -> float:
+        if not 0.0 <= v < 1.0:
+            raise ValueError(f"lora_dropout must be in [0, 1), got {v}")
+        return v
+
+    @field_validator("target_modules")
+    @classmethod
+    def _targets_named(cls, v: list[str]) -> list[str]:
+        if not v or any(not t or not t.replace("_", "").replace(".", "").isalnum() for t in v):
+            raise ValueError(f"target_modules must be non-empty leaf module names (e.g. 'q_proj') or ['all'], got {v}")
+        return v
+
+    @field_validator("trainable")
+    @classmethod
+    def _trainable_components(cls, v: dict[str, str]) -> dict[str, str]:
+        unknown = sorted(set(v) - set(COMPONENTS))
+        if unknown:
+            raise ValueError(f"trainable names unknown components {unknown}; known: {list(COMPONENTS)}")
+        if not any(mode != "frozen" for mode in v.values()):
+            raise ValueError("trainable freezes every component: nothing would train")
+        return v
+
+    @model_validator(mode="after")
+    def _merge_needs_lora(self) -> LoRAStageConfig:
+        if not self.merge_previous and "lora" not in self.trainable.values():
+            raise ValueError("merge_previous=False (keep training one adapter) needs a component in 'lora' mode")
+        if not self.merge_previous and "full" in self.trainable.values():
+            raise ValueError(
+                "merge_previous=False carries only the LoRA adapter to the next stage; a 'full' component in "
+                "trainable would be lost -- use merge_previous=True"
+            )
+        return self
+
+    @property
+    def effective_batch_size(self) -> int:
+        """Samples per optimizer step on one device (times the world size under data parallelism)."""
+        return self.per_device_batch_size * self.grad_accum
+
+
+class StageAConfig(LoRAStageConfig):
+    """Stage A: spatial-perception VQA on the CAM_FRONT t0 image (classification, size, distance)."""
+
+    epochs: float = 5.0  # reference step1.yaml: 5
+    max_samples: int = 100_000  # reference step1.yaml max_samples (the paper: "over 100,000" QA pairs)
+    tasks: list[Literal["classify", "size", "distance"]] = Field(default_factory=lambda: ["classify", "size", "distance"])  # VQA tasks to generate
+    questions_per_object: int = 3  # QA pairs drawn per visible object (one per task, templates drawn by seed)
+    min_visibility: int = 2  # keep objects whose nuScenes visibility level (1..4) is at least this
+    max_distance_m: float = 80.0  # skip objects farther than this (metres)
+
+    @field_validator("tasks")
+    @classmethod
+    def _tasks_non_empty(cls, v: list[str]) -> list[str]:
+        if not v or len(set(v)) != len(v):
+            raise ValueError(f"tasks must be a non-empty list without repeats, got {v}")
+        return v
+
+    @field_validator("questions_per_object")
+    @classmethod
+    def _qpo_positive(cls, v: int) -> int:
+        if v < 1:
+            raise ValueError(f"questions_per_object must be >= 1, got {v}")
+        return v
+
+    @field_validator("min_visibility")
+    @classmethod
+    def _visibility_level(cls, v: int) -> int:
+        if not 0 <= v <= 4:
+            raise ValueError(f"min_visibility must be a nuScenes visibility level 0..4, got {v}")
+        return v
+
+
+class StageBConfig(LoRAStageConfig):
+    """Stage B: surround-view (6 cameras at t0) + ego status + past 3 s + waypoint -> the 6-point future."""
+
+    epochs: float = 10.0  # reference step2.yaml: 10
+    max_samples: int = 20_000  # reference step2.yaml max_samples
+    clips_file: str = "finetune.parquet"  # clips file of the training set (stride-1 finetune clips)
+
+
+class StageCConfig(LoRAStageConfig):
+    """Stage C: 7 front frames + past states + navigation (+ ego status) -> the future, with RAG exemplars."""
+
+    epochs: float = 10.0  # reference step3.yaml: 10
+    max_samples: int = 10_000  # reference step3.yaml max_samples
+    top_k: int = 2  # retrieved exemplar scenes in each training prompt, as at inference (0 = none)
+    clips_file: str = "finetune_sft.parquet"  # clips file of the training set (non-overlapping clips)
+
+    @field_validator("top_k")
+    @classmethod
+    def _top_k_range(cls, v: int) -> int:
+        if not 0 <= v <= 8:
+            raise ValueError(f"top_k must be in 0..8 (0 = no exemplars), got {v}")
+        return v
+
+
+def demo_stage_configs() -> dict[str, LoRAStageConfig]:
+    """Stage configs sized for the embedded synthetic world and the tiny backbone on a 2-core CPU.
+
+    The tiny backbone starts from random weights, so the demo (a) uses a higher learning rate than the
+    paper's 1e-4 (tuned for a pretrained 2B model), (b) also trains the output head (``lm_head: full``; in
+    the tiny model it is tied to the token embeddings): a frozen random head with std-0.02 weights behind
+    a frozen final norm caps every logit near 2.5, so LoRA alone cannot make any token likely (measured:
+    toy answer loss 4.6 -> 4.1 with LoRA only, 4.6 -> 1.5 with the head trained), and (c) caps samples
+    so that all three stages together stay within a few minutes.
+    """
+    trainable = {"vision_tower": "frozen", "merger": "frozen", "language_model": "lora", "lm_head": "full"}
+    common = dict(lr=3e-3, per_device_batch_size=1, grad_accum=2, checkpoint_every_steps=20, val_limit=12,
+                  trainable=trainable)
+    return {
+        "stage_a": StageAConfig(epochs=1.0, max_samples=96, **common),
+        "stage_b": StageBConfig(epochs=2.0, max_samples=64, **common),
+        "stage_c": StageCConfig(epochs=3.0, max_samples=96, **common),
+    }

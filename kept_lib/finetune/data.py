@@ -1,0 +1,513 @@
+"""SFT data of the three stages: builders, JSON-lines storage, LLaMA-Factory export, and tensor encoding.
+
+A *sample* is a plain JSON-serialisable dict::
+
+    {"id": str, "task": str, "clip_id": str, "exemplar_ids": [str], "messages": [...], "answer": str}
+
+``messages`` is the prompt (system + user turns, no assistant turn) in Hugging Face chat format, with each
+image item holding the image's path relative to the dataroot (``{"type": "image", "image": "samples/..."}``)
+instead of pixels; ``answer`` is the assistant text the loss is computed on. ``SFTEncoder`` turns a sample
+into model tensors at training time: it loads and resizes the images to the one ``VLMConfig.image_size``,
+encodes the prompt with ``add_generation_prompt=True`` -- exactly what inference sees -- and appends the
+answer tokens plus ``<|im_end|>``; labels are ``-100`` on every prompt and image token.
+
+- Stage A (spatial VQA, paper §3.4.1): from ``vqa_objects.parquet``, per visible object up to three
+  questions -- classify it (marked by its 2-D box, or described by its distance and side), its size
+  (w / l / h) and its distance -- each from several templates, drawn by seed, on the clip's CAM_FRONT t0 image.
+- Stage B (§3.4.2): the 6 surround cameras at t0, past 3 s, speed, waypoint (+ ego status) -> the future.
+- Stage C (§3.4.3): the 7 front frames, past states, navigation (+ ego status) -> the future, preceded by the
+  clip's top-K retrieved exemplars (from the finetune subset's retrieval, which excludes its own scene), as
+  at inference.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import torch
+
+from kept_lib.finetune.train import IGNORE_INDEX
+from kept_lib.stage_api import StageInputError
+
+# ------------------------------------------------------------------------------------------ Stage A: VQA
+
+STAGE_A_SYSTEM = (
+    "You are the perception module of an autonomous car. You see the image of its front camera. "
+    "Boxes are given as [x0, y0, x1, y1] in image coordinates scaled to 0-1000 (x right, y down). "
+    "Sizes and distances are in metres; the distance is measured from the car on the ground plane. "
+    "Answer with one JSON object and nothing else, every number with one decimal."
+)
+
+#: Questions per task; ``{box}``, ``{category}``, ``{distance}`` and ``{side}`` are filled per object.
+STAGE_A_TEMPLATES: dict[str, tuple[str, ...]] = {
+    "classify": (
+        "What kind of object is inside the box {box}?",
+        "Name the category of the object marked by the box {box}.",
+        "Which object class does the region {box} show?",
+        "There is an object about {distance} m away on the {side} of the image. What is it?",
+        "What is the object roughly {distance} m from the car, {side} in view?",
+    ),
+    "size": (
+        "How big is the object in the box {box}? Give its width, length and height.",
+        "Estimate the width, length and height of the {category} at {box}.",
+        "What are the dimensions of the {category} marked by {box}?",
+    ),
+    "distance": (
+        "How far is the {category} in the box {box} from the car?",
+        "What is the distance from the car to the object at {box}?",
+        "Estimate how many metres away the {category} at {box} is.",
+    ),
+}
+
+
+def category_name(category: str) -> str:
+    """A short readable class name for a nuScenes category ("vehicle.car" -> "car",
+    "human.pedestrian.adult" -> "pedestrian", "movable_object.trafficcone" -> "traffic cone")."""
+    special = {
+        "human.pedestrian": "pedestrian",
+        "movable_object.trafficcone": "traffic cone",
+        "movable_object.barrier": "barrier",
+        "movable_object.pushable_pullable": "pushable object",
+        "movable_object.debris": "debris",
+        "static_object.bicycle_rack": "bicycle rack",
+        "vehicle.emergency": "emergency vehicle",
+        "vehicle.construction": "construction vehicle",
+    }
+    c = str(category)
+    for prefix, name in special.items():
+        if c.startswith(prefix):
+            return name
+    parts = c.split(".")
+    leaf = parts[1] if len(parts) > 1 else parts[0]
+    return leaf.replace("_", " ")
+
+
+def _f1(v: float) -> str:
+    s = f"{float(v):.1f}"
+    return "0.0" if s == "-0.0" else s
+
+
+def _box_1000(row: Mapping[str, Any], width: int, height: int) -> list[int]:
+    x0, y0, x1, y1 = (float(row[k]) for k in ("box2d_x0", "box2d_y0", "box2d_x1", "box2d_y1"))
+    sx, sy = 1000.0 / width, 1000.0 / height
+    return [int(round(min(max(v, 0.0), 1000.0))) for v in (x0 * sx, y0 * sy, x1 * sx, y1 * sy)]
+
+
+def stage_a_answer(task: str, row: Mapping[str, Any]) -> str:
+    """The target JSON of one VQA task for one object row."""
+    if task == "classify":
+        return json.dumps({"category": category_name(row["category"])})
+    if task == "size":
+        return "{" + ", ".join(f'"{k}": {_f1(row[k])}' for k in ("width", "length", "height")) + "}"
+    if task == "distance":
+        return '{"distance": ' + _f1(row["distance"]) + "}"
+    raise ValueError(f"unknown Stage A task {task!r}")
+
+
+def _image_size_of(path: Path, cache: dict[Path, tuple[int, int]]) -> tuple[int, int]:
+    if path not in cache:
+        from PIL import Image
+
+        try:
+            with Image.open(path) as im:  # reads the header only
+                cache[path] = im.size
+        except (FileNotFoundError, OSError) as e:
+            raise StageInputError(f"image file {path} is missing or unreadable: {e}") from None
+    return cache[path]
+
+
+def build_stage_a_samples(
+    vqa: pd.DataFrame,
+    clips: pd.DataFrame,
+    dataroot: Path,
+    *,
+    tasks: Sequence[str] = ("classify", "size", "distance"),
+    questions_per_object: int = 3,
+    min_visibility: int = 2,
+    max_distance_m: float = 80.0,
+    max_samples: int = 0,
+    seed: int = 0,
+) -> list[dict[str, Any]]:
+    """Spatial VQA samples on the CAM_FRONT t0 image of each clip.
+
+    Args:
+        vqa: ``vqa_objects.parquet`` rows (clip_id, category, width, length, height, distance,
+            box2d_x0..y1 in CAM_FRONT pixels, visibility).
+        clips: the clips whose objects to use (their ``front_paths[-1]`` is the t0 image).
+        dataroot: the dataset root the image paths are relative to (for the image's pixel size).
+        tasks: which of "classify", "size", "distance".
+        questions_per_object: questions per object (each a different task; capped at ``len(tasks)``).
+        min_visibility: keep objects with ``visibility >= min_visibility`` (nuScenes levels 1..4).
+        max_distance_m: drop objects farther than this.
+        max_samples: cap on the number of samples (0 = none); a seeded subset keeps task proportions.
+        seed: seeds task choice, templates and the subset.
+
+    Returns:
+        Samples (see the module docstring), in a seeded order.
+
+    Raises:
+        StageInputError: a needed column is missing.
+    """
+    need = ["clip_id", "category", "width", "length", "height", "distance",
+            "box2d_x0", "box2d_y0", "box2d_x1", "box2d_y1"]
+    missing = [c for c in need if c not in vqa.columns]
+    if missing:
+        raise StageInputError(f"vqa_objects.parquet lacks columns {missing}")
+    for c in ("clip_id", "front_paths"):
+        if c not in clips.columns:
+            raise StageInputError(f"clips table lacks column {c!r}")
+    unknown = sorted(set(tasks) - set(STAGE_A_TEMPLATES))
+    if unknown:
+        raise ValueError(f"unknown Stage A tasks {unknown}")
+    rng = np.random.RandomState(seed)
+    t0_image = {str(cid): str(list(fp)[-1]) for cid, fp in zip(clips["clip_id"], clips["front_paths"])}
+    rows = vqa[vqa["clip_id"].astype(str).isin(t0_image)]
+    if "visibility" in rows.columns:
+        vis = pd.to_numeric(rows["visibility"], errors="coerce").fillna(4)
+        rows = rows[vis >= min_visibility]
+    rows = rows[pd.to_numeric(rows["distance"], errors="coerce") <= max_distance_m]
+    rows = rows.sort_values(["clip_id", "distance"], kind="stable").reset_index(drop=True)
+    sizes: dict[Path, tuple[int, int]] = {}
+    samples: list[dict[str, Any]] = []
+    n_q = min(questions_per_object, len(tasks))
+    for i, row in enumerate(rows.to_dict("records")):
+        image = t0_image[str(row["clip_id"])]
+        w, h = _image_size_of(Path(dataroot) / image, sizes)
+        box = _box_1000(row, w, h)
+        cx = (box[0] + box[2]) / 2
+        fields = {
+            "box": "[" + ", ".join(str(v) for v in box) + "]",
+            "category": category_name(row["category"]),
+            "distance": str(int(round(float(row["distance"])))),
+            "side": "left" if cx < 333 else ("right" if cx > 667 else "centre"),
+        }
+        for task in rng.permutation(list(tasks))[:n_q]:
+            templates = STAGE_A_TEMPLATES[str(task)]
+            question = templates[rng.randint(len(templates))].format(**fields)
+            samples.append({
+                "id": f"a/{row['clip_id']}/{row.get('instance_token', i)}/{task}",
+                "task": str(task),
+                "clip_id": str(row["clip_id"]),
+                "exemplar_ids": [],
+                "messages": [
+                    {"role": "system", "content": [{"type": "text", "text": STAGE_A_SYSTEM}]},
+                    {"role": "user", "content": [{"type": "image", "image": image},
+                                                 {"type": "text", "text": question}]},
+                ],
+                "answer": stage_a_answer(str(task), row),
+            })
+    order = rng.permutation(len(samples))
+    if max_samples and len(samples) > max_samples:
+        order = order[:max_samples]
+    return [samples[i] for i in order]
+
+
+# --------------------------------------------------------------------------------- Stage B / C: planning
+
+
+def _path_scene(row: Mapping[str, Any], load_surround: bool, load_front: bool):
+    """SceneInputs of a clip row whose image slots hold relative path strings (no pixels loaded)."""
+    from kept_lib.vlm.prompts import scene_from_clip_row
+
+    scene = scene_from_clip_row(row, Path("."), (0, 0), load_surround=False, load_front=False)
+    if load_front:
+        scene.front_images = [str(p) for p in row["front_paths"]]  # type: ignore[assignment]
+        if len(scene.front_images) != 7:
+            raise StageInputError(f"clip {row.get('clip_id')!r}: front_paths must hold 7 paths")
+    if load_surround:
+        scene.surround_images = [str(p) for p in row["surround_paths"]]  # type: ignore[assignment]
+        if len(scene.surround_images) != 6:
+            raise StageInputError(f"clip {row.get('clip_id')!r}: surround_paths must hold 6 paths")
+    return scene
+
+
+def _valid_future(clips: pd.DataFrame) -> pd.DataFrame:
+    if "fut_valid" not in clips.columns:
+        return clips
+    ok = clips["fut_valid"].map(lambda v: bool(np.all(np.asarray(v, dtype=bool))))
+    return clips[ok.to_numpy()]
+
+
+def _split_messages(messages: list[dict[str, Any]]) -> tuple[list[dict[str, Any]], str]:
+    if not messages or messages[-1]["role"] != "assistant":
+        raise ValueError("a training chat must end with the assistant turn")
+    answer = "".join(item["text"] for item in messages[-1]["content"] if item.get("type") == "text")
+    return messages[:-1], answer
+
+
+def build_stage_b_samples(
+    clips: pd.DataFrame,
+    *,
+    include_ego_status: bool,
+    max_samples: int = 0,
+    seed: int = 0,
+) -> list[dict[str, Any]]:
+    """Surround-view trajectory samples (6 cameras at t0, no exemplars), one per clip with a full future.
+
+    Raises:
+        StageInputError: a clip row lacks a field the prompt needs.
+    """
+    from kept_lib.vlm.prompts import build_messages
+
+    clips = _valid_future(clips)
+    rng = np.random.RandomState(seed)
+    order = rng.permutation(len(clips))
+    if max_samples and len(order) > max_samples:
+        order = order[:max_samples]
+    records = clips.to_dict("records")
+    out = []
+    for i in order:
+        row = records[i]
+        scene = _path_scene(row, load_surround=True, load_front=False)
+        msgs, answer = _split_messages(
+            build_messages(scene, [], include_ego_status, task="surround", with_answer=True)
+        )
+        out.append({"id": f"b/{row['clip_id']}", "task": "surround_trajectory", "clip_id": str(row["clip_id"]),
+                    "exemplar_ids": [], "messages": msgs, "answer": answer})
+    return out
+
+
+def build_stage_c_samples(
+    clips: pd.DataFrame,
+    retrieval: pd.DataFrame | None,
+    exemplar_clips: pd.DataFrame | None,
+    *,
+    top_k: int,
+    include_ego_status: bool,
+    max_samples: int = 0,
+    seed: int = 0,
+) -> list[dict[str, Any]]:
+    """Front-view 7-frame trajectory samples, each with its top-K retrieved exemplars first.
+
+    Args:
+        clips: the training (or validation) clips.
+        retrieval: ``retrieve/<subset>.parquet`` (clip_id, neighbor_ids best first); needed when top_k > 0.
+        exemplar_clips: the kb clips the neighbour ids point to (their frames and futures); needed when top_k > 0.
+        top_k: exemplars per prompt (0 = none).
+        include_ego_status: the ego-status block in every scene.
+        max_samples: cap (0 = none), a seeded subset.
+        seed: seeds the subset.
+
+    Raises:
+        StageInputError: a clip has no retrieval row, fewer than top_k neighbours, or a neighbour id
+            that is not in ``exemplar_clips``.
+    """
+    from kept_lib.vlm.prompts import build_messages
+
+    clips = _valid_future(clips)
+    neighbours: dict[str, list[str]] = {}
+    kb: dict[str, dict[str, Any]] = {}
+    if top_k > 0:
+        if retrieval is None or exemplar_clips is None:
+            raise StageInputError("Stage C with top_k > 0 needs the retrieve artifact and the kb clips")
+        for c in ("clip_id", "neighbor_ids"):
+            if c not in retrieval.columns:
+                raise StageInputError(f"retrieval table lacks column {c!r}")
+        neighbours = {str(c): [str(n) for n in ids] for c, ids in zip(retrieval["clip_id"], retrieval["neighbor_ids"])}
+        kb = {str(r["clip_id"]): r for r in exemplar_clips.to_dict("records")}
+    rng = np.random.RandomState(seed)
+    order = rng.permutation(len(clips))
+    if max_samples and len(order) > max_samples:
+        order = order[:max_samples]
+    records = clips.to_dict("records")
+    out = []
+    for i in order:
+        row = records[i]
+        cid = str(row["clip_id"])
+        ex_ids: list[str] = []
+        if top_k > 0:
+            if cid not in neighbours:
+                raise StageInputError(f"clip {cid!r} has no row in the retrieval table")
+            ex_ids = neighbours[cid][:top_k]
+            if len(ex_ids) < top_k:
+                raise StageInputError(f"clip {cid!r} has {len(ex_ids)} retrieved neighbours, top_k is {top_k}")
+            unknown = [e for e in ex_ids if e not in kb]
+            if unknown:
+                raise StageInputError(f"neighbour ids {unknown} of clip {cid!r} are not in the kb clips")
+            own = str(row.get("scene_name", ""))
+            if own and any(str(kb[e].get("scene_name", "")) == own for e in ex_ids):
+                raise StageInputError(f"clip {cid!r} retrieved an exemplar from its own scene {own!r} (leak)")
+        target = _path_scene(row, load_surround=False, load_front=True)
+        exemplars = [_path_scene(kb[e], load_surround=False, load_front=True) for e in ex_ids]
+        msgs, answer = _split_messages(
+            build_messages(target, exemplars, include_ego_status, task="front", with_answer=True)
+        )
+        out.append({"id": f"c/{cid}", "task": "front_trajectory", "clip_id": cid, "exemplar_ids": ex_ids,
+                    "messages": msgs, "answer": answer})
+    return out
+
+
+# ---------------------------------------------------------------------------------------------- storage
+
+
+def write_jsonl(samples: Iterable[Mapping[str, Any]], path: Path) -> int:
+    """One sample per line (UTF-8); returns the count."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    n = 0
+    with open(path, "w", encoding="utf-8") as f:
+        for s in samples:
+            f.write(json.dumps(s, ensure_ascii=False) + "\n")
+            n += 1
+    return n
+
+
+def read_jsonl(path: Path) -> list[dict[str, Any]]:
+    with open(path, encoding="utf-8") as f:
+        return [json.loads(line) for line in f if line.strip()]
+
+
+def sample_images(sample: Mapping[str, Any]) -> list[str]:
+    """The image paths of a sample, in prompt order."""
+    return [item["image"] for m in sample["messages"] if not isinstance(m["content"], str)
+            for item in m["content"] if item.get("type") == "image"]
+
+
+def to_sharegpt(sample: Mapping[str, Any]) -> dict[str, Any]:
+    """One sample in LLaMA-Factory's sharegpt multimodal format (``<image>`` tags + ``images`` list)."""
+    messages = []
+    for m in sample["messages"]:
+        content = m["content"]
+        if not isinstance(content, str):
+            content = "".join("<image>" if it.get("type") == "image" else it.get("text", "") for it in content)
+        messages.append({"role": m["role"], "content": content})
+    messages.append({"role": "assistant", "content": sample["answer"]})
+    return {"messages": messages, "images": sample_images(sample)}
+
+
+def export_llamafactory(samples: Sequence[Mapping[str, Any]], out_dir: Path, name: str) -> dict[str, Path]:
+    """Write ``<name>.json`` (sharegpt) and ``dataset_info.json`` registering it, under ``out_dir``.
+
+    Image paths stay relative to the nuScenes dataroot: point LLaMA-Factory's ``media_dir`` at it.
+    """
+    out_dir.mkdir(parents=True, exist_ok=True)
+    data = out_dir / f"{name}.json"
+    with open(data, "w", encoding="utf-8") as f:
+        json.dump([to_sharegpt(s) for s in samples], f, ensure_ascii=False)
+    info = {
+        name: {
+            "file_name": data.name,
+            "formatting": "sharegpt",
+            "columns": {"messages": "messages", "images": "images"},
+            "tags": {"role_tag": "role", "content_tag": "content", "user_tag": "user",
+                     "assistant_tag": "assistant", "system_tag": "system"},
+        }
+    }
+    info_path = out_dir / "dataset_info.json"
+    info_path.write_text(json.dumps(info, indent=2), encoding="utf-8")
+    return {"data": data, "dataset_info": info_path}
+
+
+# --------------------------------------------------------------------------------------------- encoding
+
+
+class SFTEncoder:
+    """Turns samples into model tensors with answer-only labels (see the module docstring).
+
+    Args:
+        processor: the VLM's processor (``load_vlm``).
+        dataroot: root the samples' image paths are relative to.
+        image_size: (width, height) every image is resized to (``VLMConfig.image_size``).
+    """
+
+    def __init__(self, processor, dataroot: Path, image_size: tuple[int, int]) -> None:
+        from kept_lib.vlm.prompts import ImageCache, PixelCache
+
+        self.processor = processor
+        self.dataroot = Path(dataroot)
+        self.image_size = tuple(image_size)
+        self.images = ImageCache(max_items=2048)
+        self.pixels = PixelCache(max_items=2048)
+        tok = processor.tokenizer
+        self.eos_id = tok.convert_tokens_to_ids("<|im_end|>")
+        if self.eos_id is None or self.eos_id == tok.unk_token_id:
+            raise StageInputError("the tokenizer has no <|im_end|> token (not a Qwen chat tokenizer)")
+        self.pad_id = tok.pad_token_id if tok.pad_token_id is not None else self.eos_id
+
+    def chat(self, sample: Mapping[str, Any]) -> list[dict[str, Any]]:
+        """The sample's prompt with image paths replaced by loaded, resized PIL images."""
+        out = []
+        for m in sample["messages"]:
+            content = m["content"]
+            if not isinstance(content, str):
+                content = [
+                    {"type": "image", "image": self.images.get(self.dataroot / it["image"], self.image_size)}
+                    if it.get("type") == "image" else dict(it)
+                    for it in content
+                ]
+            out.append({"role": m["role"], "content": content})
+        return out
+
+    def encode(self, sample: Mapping[str, Any]) -> dict[str, torch.Tensor]:
+        """input_ids / labels / mm_token_type_ids (T,), pixel_values and image_grid_thw when images."""
+        from kept_lib.vlm.prompts import encode_batch
+
+        feats = encode_batch(self.processor, [self.chat(sample)], add_generation_prompt=True,
+                             pixel_cache=self.pixels)
+        prompt = feats["input_ids"][0]
+        answer = self.processor.tokenizer(sample["answer"], add_special_tokens=False)["input_ids"]
+        answer_t = torch.tensor(list(answer) + [self.eos_id], dtype=torch.long)
+        item = {
+            "input_ids": torch.cat([prompt, answer_t]),
+            "labels": torch.cat([torch.full_like(prompt, IGNORE_INDEX), answer_t]),
+        }
+        if "mm_token_type_ids" in feats:
+            item["mm_token_type_ids"] = torch.cat([feats["mm_token_type_ids"][0].long(),
+                                                   torch.zeros_like(answer_t)])
+        if "pixel_values" in feats:
+            item["pixel_values"] = feats["pixel_values"]
+            item["image_grid_thw"] = feats["image_grid_thw"]
+        return item
+
+
+class EncodedSFTDataset:
+    """An ``SFTDataset`` (kept_lib.finetune.train) over samples, encoding each item when it is read."""
+
+    def __init__(self, samples: Sequence[Mapping[str, Any]], encoder: SFTEncoder) -> None:
+        self.samples = list(samples)
+        self.encoder = encoder
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        return self.encoder.encode(self.samples[i])
+
+
+def token_stats(dataset: EncodedSFTDataset, limit: int = 16) -> dict[str, float]:
+    """Mean prompt / answer / image-token counts over the first ``limit`` samples (for the summary)."""
+    n = min(limit, len(dataset))
+    if n == 0:
+        return {}
+    tot = ans = img = 0
+    image_id = dataset.encoder.processor.image_token_id
+    for i in range(n):
+        it = dataset[i]
+        tot += int(it["input_ids"].numel())
+        ans += int((it["labels"] != IGNORE_INDEX).sum())
+        img += int((it["input_ids"] == image_id).sum())
+    return {"mean_tokens": tot / n, "mean_answer_tokens": ans / n, "mean_image_tokens": img / n,
+            "measured_on": n}
+
+
+__all__ = [
+    "STAGE_A_TEMPLATES",
+    "EncodedSFTDataset",
+    "SFTEncoder",
+    "build_stage_a_samples",
+    "build_stage_b_samples",
+    "build_stage_c_samples",
+    "category_name",
+    "export_llamafactory",
+    "read_jsonl",
+    "sample_images",
+    "stage_a_answer",
+    "to_sharegpt",
+    "token_stats",
+    "write_jsonl",
+]
+

@@ -1,0 +1,149 @@
+"""Does fine-tuning help? Greedy generation on held-out SFT samples, unconstrained, against the ground truth.
+
+``evaluate_lora_quality`` generates for Stage B / C samples (``data/val.jsonl`` of a stage artifact, or any
+built with ``kept_lib.finetune.data``) with the tokens left free (no constrained decoding), and reports the
+parse rate and the L2 error (NoAvg: at 1, 2 and 3 s, and their mean) over the parsed answers, plus the
+stay-still and constant-velocity baselines on the same samples. ``compare_models`` runs it for several
+model folders (e.g. the untrained backbone and the Stage C model) on the same samples.
+
+Usage (after a pipeline run)::
+
+    python -m kept_lib.finetune.quality --model artifacts/backbone/<key>/model \
+        --model artifacts/stage_c/<key>/model --samples artifacts/stage_c/<key>/data/val.jsonl \
+        --dataroot <dataroot> --image-size 56 56
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+#: Indices of the 1 s, 2 s and 3 s poses among the 6 at 0.5 s steps.
+NOAVG_STEPS = {"1s": 1, "2s": 3, "3s": 5}
+
+
+def _future_of(sample: Mapping[str, Any]) -> np.ndarray:
+    from kept_lib.vlm.contract import parse_trajectory
+
+    gt = parse_trajectory(sample["answer"])
+    if not gt.ok:
+        raise ValueError(f"sample {sample.get('id')!r} has no trajectory answer (Stage B / C samples only)")
+    return np.stack([gt.x, gt.y], axis=1)  # (6, 2)
+
+
+def l2_noavg(pred: np.ndarray, gt: np.ndarray) -> dict[str, float]:
+    """L2 at 1, 2, 3 s (UniAD NoAvg) and their mean.
+
+    Args:
+        pred, gt: (N, 6, 2) positions, metres.
+    """
+    if len(pred) == 0:
+        return {k: float("nan") for k in (*NOAVG_STEPS, "avg")}
+    d = np.linalg.norm(pred - gt, axis=-1)  # (N, 6)
+    out = {k: float(d[:, i].mean()) for k, i in NOAVG_STEPS.items()}
+    out["avg"] = float(np.mean([out[k] for k in NOAVG_STEPS]))
+    return out
+
+
+def _history_speed(sample: Mapping[str, Any]) -> float:
+    """Current speed (m/s) from the target scene's text (``Current speed: v km/h``)."""
+    import re
+
+    text = json.dumps(sample["messages"][-1])
+    m = re.findall(r"Current speed: ([0-9.]+) km/h", text)
+    return float(m[-1]) / 3.6 if m else 0.0
+
+
+def evaluate_lora_quality(
+    model_dir: Path,
+    samples: Sequence[Mapping[str, Any]],
+    dataroot: Path,
+    image_size: tuple[int, int],
+    *,
+    limit: int = 16,
+    batch_size: int = 4,
+    max_new_tokens: int = 200,
+    device: str = "cpu",
+) -> dict[str, Any]:
+    """Unconstrained greedy generation on ``samples``: parse rate, L2 (NoAvg) and baselines.
+
+    Returns:
+        {"n", "parse_rate", "l2" (over parsed), "l2_cv_fallback" (failures replaced by constant velocity),
+        "stay_still", "constant_velocity", "s_per_sample", "example"}.
+    """
+    import torch
+
+    from kept_lib.finetune.data import SFTEncoder
+    from kept_lib.vlm.backbone import load_vlm
+    from kept_lib.vlm.contract import parse_trajectory
+    from kept_lib.vlm.prompts import encode_batch
+
+    samples = list(samples)[:limit]
+    model, processor = load_vlm(Path(model_dir), device=device, dtype=torch.float32, for_training=False)
+    enc = SFTEncoder(processor, dataroot, image_size)
+    gts, preds, ok, texts = [], [], [], []
+    t0 = time.monotonic()
+    for i in range(0, len(samples), batch_size):
+        chunk = samples[i : i + batch_size]
+        feats = encode_batch(processor, [enc.chat(s) for s in chunk], add_generation_prompt=True,
+                             pixel_cache=enc.pixels)
+        feats = {k: v.to(device) for k, v in feats.items()}
+        with torch.no_grad():
+            out = model.generate(**feats, max_new_tokens=max_new_tokens, do_sample=False,
+                                 eos_token_id=enc.eos_id, pad_token_id=enc.pad_id)
+        new = out[:, feats["input_ids"].shape[1] :]
+        for s, ids in zip(chunk, new):
+            text = processor.tokenizer.decode(ids, skip_special_tokens=True)
+            texts.append(text)
+            res = parse_trajectory(text)
+            gts.append(_future_of(s))
+            ok.append(bool(res.ok))
+            preds.append(np.stack([res.x, res.y], axis=1) if res.ok else None)
+    wall = time.monotonic() - t0
+    gt = np.stack(gts) if gts else np.zeros((0, 6, 2))
+    t = np.arange(1, 7) * 0.5
+    cv = np.stack([np.stack([_history_speed(s) * t, np.zeros(6)], axis=1) for s in samples]) if samples else gt
+    parsed = np.array(ok, dtype=bool)
+    pred_parsed = np.stack([p for p in preds if p is not None]) if parsed.any() else np.zeros((0, 6, 2))
+    filled = np.stack([p if p is not None else c for p, c in zip(preds, cv)]) if samples else gt
+    return {
+        "model": str(model_dir),
+        "n": len(samples),
+        "parse_rate": float(parsed.mean()) if samples else float("nan"),
+        "l2": l2_noavg(pred_parsed, gt[parsed]),
+        "l2_cv_fallback": l2_noavg(filled, gt),
+        "stay_still": l2_noavg(np.zeros_like(gt), gt),
+        "constant_velocity": l2_noavg(cv, gt),
+        "s_per_sample": wall / max(len(samples), 1),
+        "example": texts[0] if texts else "",
+    }
+
+
+def compare_models(model_dirs: Sequence[Path], samples, dataroot, image_size, **kw) -> list[dict[str, Any]]:
+    """``evaluate_lora_quality`` for each model on the same samples."""
+    return [evaluate_lora_quality(m, samples, dataroot, image_size, **kw) for m in model_dirs]
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    from kept_lib.finetune.data import read_jsonl
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--model", action="append", required=True, help="model folder (repeatable)")
+    ap.add_argument("--samples", required=True, help="a Stage B/C data/val.jsonl")
+    ap.add_argument("--dataroot", required=True)
+    ap.add_argument("--image-size", type=int, nargs=2, default=(56, 56))
+    ap.add_argument("--limit", type=int, default=16)
+    args = ap.parse_args(argv)
+    rows = compare_models([Path(m) for m in args.model], read_jsonl(Path(args.samples)), Path(args.dataroot),
+                          tuple(args.image_size), limit=args.limit)
+    print(json.dumps(rows, indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,134 @@
+"""The stage functions end to end on a miniature world: A -> B -> C, fallbacks, one-adapter mode, resume."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import pandas as pd
+import pytest
+from _finetune_helpers import make_world, tiny_vlm_dir
+
+import kept_lib.finetune.stages as stages
+from kept_lib.finetune.config import StageAConfig, StageBConfig, StageCConfig
+from kept_lib.finetune.train import StopTraining
+from kept_lib.stage_api import ArtifactView, StageContext, StageInputError
+from kept_lib.vlm.config import VLMConfig
+
+FAST = dict(epochs=1, lr=2e-3, per_device_batch_size=2, grad_accum=2, checkpoint_every_steps=1, val_limit=2,
+            trainable={"language_model": "lora", "lm_head": "full"})
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    root = tmp_path_factory.mktemp("store")
+    data = root / "dataset" / "d0" / "nuscenes"
+    data.mkdir(parents=True)
+    tables = make_world(data, n_scenes=2, clips_per_scene=2, seed=0)
+    clips = root / "clips" / "c0"
+    clips.mkdir(parents=True)
+    for name in ("finetune", "finetune_sft", "kb", "val"):
+        tables[name].to_parquet(clips / f"{name}.parquet")
+    tables["vqa"].to_parquet(clips / "vqa_objects.parquet")
+    ret = root / "retrieve" / "r0"
+    ret.mkdir(parents=True)
+    tables["retrieve_finetune"].to_parquet(ret / "finetune.parquet")
+    tables["retrieve_val"].to_parquet(ret / "val.parquet")
+    bb = root / "backbone" / "b0"
+    bb.mkdir(parents=True)
+    shutil.copytree(tiny_vlm_dir(), bb / "model")
+    (bb / "model_source.json").write_text(json.dumps({"kind": "tiny", "path": "model", "model_type": "qwen2_vl"}))
+    return root
+
+
+@pytest.fixture(autouse=True)
+def _dataroot(monkeypatch, store):
+    monkeypatch.setattr(stages, "get_dataroot_of", lambda view: (view.path / "nuscenes", "v1.0-synthetic"))
+
+
+def view(root, stage, key):
+    return ArtifactView(stage=stage, key=key, path=root / stage / key, manifest={})
+
+
+def run(root, stage, cfg, parents, key, ckpt=None, **kw):
+    out = root / stage / key
+    shutil.rmtree(out, ignore_errors=True)
+    out.mkdir(parents=True)
+    ctx = StageContext(stage=stage, config=cfg, parents={p: view(root, *p_k) for p, p_k in parents.items()},
+                       out_dir=out, sections={"vlm": VLMConfig(), stage: cfg}, show_progress=False)
+    if ckpt is not None:
+        ctx.checkpoint_dir = ckpt  # what the store provides (falls back to out_dir without it)
+    fn = {"stage_a": stages.run_stage_a, "stage_b": stages.run_stage_b, "stage_c": stages.run_stage_c}[stage]
+    return fn(ctx, **kw), out
+
+
+BASE = {"dataset": ("dataset", "d0"), "clips": ("clips", "c0")}
+
+
+def test_three_stages_chain_and_write_their_artifacts(store):
+    from kept_lib.vlm.backbone import load_vlm
+
+    sa, a = run(store, "stage_a", StageAConfig(max_samples=8, **FAST), {**BASE, "backbone": ("backbone", "b0")}, "a0")
+    assert sa["n_train"] == 8 and sa["total_steps"] == 2 and sa["start_from"].startswith("backbone/")
+    assert set(sa["tasks"]) <= {"classify", "size", "distance"}
+    sb, b = run(store, "stage_b", StageBConfig(max_samples=4, **FAST), {**BASE, "stage_a": ("stage_a", "a0")}, "b0")
+    assert sb["start_from"].startswith("stage_a/") and sb["n_train"] == 4
+    sc, c = run(store, "stage_c", StageCConfig(max_samples=4, top_k=2, **FAST),
+                {**BASE, "stage_b": ("stage_b", "b0"), "retrieve": ("retrieve", "r0")}, "c0")
+    assert sc["start_from"].startswith("stage_b/") and sc["tokens_mean_image_tokens"] == 4 * 21
+    for out, summary in ((a, sa), (b, sb), (c, sc)):
+        for f in ("data/train.jsonl", "data/val.jsonl", "data/llamafactory/dataset_info.json",
+                  "adapter/adapter_model.safetensors", "adapter/adapter_config.json",
+                  "model/config.json", "model/model.safetensors", "curves.parquet", "curves.png",
+                  "lineage.json", "trainable.json"):
+            assert (out / f).is_file(), (out, f)
+        assert not (out / "checkpoints").exists()  # the fallback checkpoint folder is cleaned up
+        json.dumps(summary)
+        assert summary["final_train_loss"] > 0 and summary["n_val"] > 0 and summary["final_val_loss"] > 0
+        df = pd.read_parquet(out / "curves.parquet")
+        assert df["train_loss"].notna().sum() == summary["total_steps"]
+        assert not any(p.endswith((".bin", ".pt", ".pkl")) for p in map(str, out.rglob("*")))
+    lineage = json.loads((c / "lineage.json").read_text())
+    assert lineage["parent"] == {"stage": "stage_b", "key": "b0"} and lineage["adapter_base"]["key"] == "b0"
+    trainable = json.loads((c / "trainable.json").read_text())["parameters"]
+    assert all(".lora_" in n or n == "model.language_model.embed_tokens.weight" for n in trainable)
+    model, proc = load_vlm(c / "model", device="cpu")  # the merged model loads like the backbone
+    assert not any("lora" in n for n, _ in model.named_parameters())
+    assert proc.tokenizer.convert_tokens_to_ids("<|im_end|>") is not None
+
+
+def test_stage_c_falls_back_to_the_backbone_and_k0_needs_no_retrieval(store):
+    sc, c = run(store, "stage_c", StageCConfig(max_samples=2, top_k=0, **FAST),
+                {**BASE, "backbone": ("backbone", "b0")}, "c_bb")
+    assert sc["start_from"] == "backbone/b0" and sc["tokens_mean_image_tokens"] == 4 * 7
+
+
+def test_one_adapter_mode_continues_the_parent_adapter_on_its_base(store):
+    lora_only = {**FAST, "trainable": {"language_model": "lora"}}
+    run(store, "stage_b", StageBConfig(max_samples=2, **lora_only), {**BASE, "backbone": ("backbone", "b0")}, "b1")
+    sc, c = run(store, "stage_c", StageCConfig(max_samples=2, top_k=0, merge_previous=False, **lora_only),
+                {**BASE, "stage_b": ("stage_b", "b1")}, "c1")
+    lineage = json.loads((c / "lineage.json").read_text())
+    assert lineage["continued_adapter"] and lineage["adapter_base"] == {"stage": "backbone", "key": "b0"}
+
+
+def test_interrupted_stage_resumes_from_its_checkpoint(store, tmp_path):
+    cfg = StageBConfig(max_samples=8, **{**FAST, "epochs": 2})
+    ref, _ = run(store, "stage_b", cfg, {**BASE, "backbone": ("backbone", "b0")}, "r_ref", ckpt=tmp_path / "ref")
+    with pytest.raises(StopTraining):
+        run(store, "stage_b", cfg, {**BASE, "backbone": ("backbone", "b0")}, "r1", ckpt=tmp_path / "ck",
+            stop_after_step=1)
+    again, _ = run(store, "stage_b", cfg, {**BASE, "backbone": ("backbone", "b0")}, "r1", ckpt=tmp_path / "ck")
+    assert again["resumed_from_step"] == 1 and again["steps_done"] == ref["steps_done"] == 2
+    assert again["final_train_loss"] == pytest.approx(ref["final_train_loss"], rel=1e-5)
+    assert again["final_val_loss"] == pytest.approx(ref["final_val_loss"], rel=1e-5)
+
+
+def test_bad_inputs_raise_stage_input_errors(store):
+    with pytest.raises(StageInputError, match="needs one of the parents"):
+        run(store, "stage_b", StageBConfig(max_samples=2, **FAST), dict(BASE), "bad0")
+    with pytest.raises(StageInputError, match="retrieve"):
+        run(store, "stage_c", StageCConfig(max_samples=2, top_k=1, **FAST), {**BASE, "backbone": ("backbone", "b0")},
+            "bad1")
+    with pytest.raises(StageInputError, match="disabled"):
+        run(store, "stage_a", StageAConfig(enabled=False, **FAST), {**BASE, "backbone": ("backbone", "b0")}, "bad2")

@@ -1,0 +1,150 @@
+"""The LoRA training loop: loss masking, learning, schedule, batching plan, exact resume."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from _finetune_helpers import PAD, ToySFT, tiny_qwen2vl
+
+from kept_lib.finetune.config import StageCConfig
+from kept_lib.finetune.lora import apply_trainable
+from kept_lib.finetune.train import (
+    IGNORE_INDEX,
+    StopTraining,
+    answer_token_loss,
+    build_scheduler,
+    collate,
+    list_checkpoints,
+    micro_batch_plan,
+    save_curves,
+    train_lora,
+)
+
+
+def _cfg(**kw):
+    base = dict(epochs=2, lr=5e-3, per_device_batch_size=2, grad_accum=2, checkpoint_every_steps=2, seed=3)
+    base.update(kw)
+    return StageCConfig(**base)
+
+
+def test_collate_pads_right_and_keeps_masks():
+    ds = ToySFT(3, seed=0)
+    batch = collate([ds[0], ds[1], ds[2]], pad_token_id=PAD)
+    n = [int(ds[i]["input_ids"].shape[0]) for i in range(3)]
+    assert batch["input_ids"].shape == (3, max(n))
+    for i in range(3):
+        assert batch["attention_mask"][i].sum() == n[i]
+        assert (batch["labels"][i, n[i]:] == IGNORE_INDEX).all()
+    assert batch["pixel_values"].shape == (32, 1176)  # items 0 and 2 carry one 16-patch image each
+    assert batch["image_grid_thw"].tolist() == [[1, 4, 4], [1, 4, 4]]
+
+
+def test_answer_token_loss_counts_only_supervised_tokens():
+    logits = torch.zeros(1, 5, 10)
+    labels = torch.tensor([[IGNORE_INDEX, IGNORE_INDEX, 4, 7, IGNORE_INDEX]])
+    loss, n = answer_token_loss(logits, labels)
+    assert n == 2
+    assert math.isclose(float(loss), 2 * math.log(10), rel_tol=1e-6)  # uniform logits
+
+
+def test_plan_covers_each_epoch_once_and_splits_ranks():
+    cfg = _cfg(epochs=2, per_device_batch_size=3)
+    plan = micro_batch_plan(10, cfg)
+    for e in range(2):
+        idx = [i for ep, b in plan if ep == e for i in b]
+        assert sorted(idx) == list(range(10))
+    assert plan == micro_batch_plan(10, cfg)  # deterministic
+    r0 = [i for _, b in micro_batch_plan(10, cfg, 0, 2) if _ == 0 for i in b]
+    r1 = [i for _, b in micro_batch_plan(10, cfg, 1, 2) if _ == 0 for i in b]
+    assert not set(r0) & set(r1) and sorted(r0 + r1) == list(range(10))
+    half = micro_batch_plan(10, _cfg(epochs=0.5, per_device_batch_size=1))
+    assert len(half) == 5
+
+
+def test_schedule_warms_up_then_cosine_decays():
+    p = torch.nn.Parameter(torch.zeros(1))
+    opt = torch.optim.AdamW([p], lr=1e-4)
+    sched = build_scheduler(opt, StageCConfig(), total_steps=20)
+    lrs = []
+    for _ in range(20):
+        lrs.append(opt.param_groups[0]["lr"])
+        opt.step()
+        sched.step()
+    assert lrs[0] == 0.0 and math.isclose(lrs[2], 1e-4)  # ceil(0.1 * 20) = 2 warm-up steps
+    assert all(a >= b for a, b in zip(lrs[2:], lrs[3:])) and lrs[-1] < 1e-5
+
+
+def test_training_reduces_train_and_val_loss(tmp_path):
+    # a random tiny model needs its output head trained too (see demo_stage_configs)
+    cfg = _cfg(epochs=4, lr=1e-2, trainable={"language_model": "lora", "lm_head": "full"})
+    model = apply_trainable(tiny_qwen2vl(), cfg)
+    res = train_lora(model, ToySFT(24, seed=1), ToySFT(8, seed=2), cfg,
+                     pad_token_id=PAD, checkpoint_dir=tmp_path / "ck")
+    assert res.total_steps == res.steps_done == 24  # 4 epochs x 12 micro-batches / 2
+    assert res.val_losses[-1] < res.val_losses[0] - 0.5
+    assert sum(res.train_losses[-4:]) / 4 < sum(res.train_losses[:4]) / 4
+    paths = save_curves(res.curves, tmp_path / "out", title="toy")
+    import pandas as pd
+
+    df = pd.read_parquet(paths["parquet"])
+    assert list(df.columns) == ["step", "epoch", "lr", "train_loss", "val_loss"]
+    assert len(df) == 25 and paths["png"].stat().st_size > 1000
+
+
+def _weights(model):
+    return {n: p.detach().clone() for n, p in model.named_parameters() if p.requires_grad}
+
+
+def test_interrupted_run_resumes_to_identical_weights(tmp_path):
+    cfg = _cfg()
+    train, val = ToySFT(12, seed=1), ToySFT(4, seed=2)
+
+    ref = apply_trainable(tiny_qwen2vl(), cfg)
+    r_ref = train_lora(ref, train, val, cfg, pad_token_id=PAD, checkpoint_dir=tmp_path / "a")
+
+    run = apply_trainable(tiny_qwen2vl(), cfg)
+    with pytest.raises(StopTraining):
+        train_lora(run, train, val, cfg, pad_token_id=PAD, checkpoint_dir=tmp_path / "b", stop_after_step=3)
+    assert [p.name for p in list_checkpoints(tmp_path / "b")] == ["step_0000002"]  # step 3 was not saved
+
+    again = apply_trainable(tiny_qwen2vl(), cfg)  # a fresh process: new model, same config
+    r = train_lora(again, train, val, cfg, pad_token_id=PAD, checkpoint_dir=tmp_path / "b")
+    assert r.resumed_from_step == 2 and r.steps_done == r_ref.steps_done == 6
+    assert r.micro_batches == (6 - 2) * cfg.grad_accum
+    for n, w in _weights(ref).items():
+        torch.testing.assert_close(_weights(again)[n], w, atol=1e-6, rtol=1e-5)
+    assert [row["step"] for row in r.curves] == [row["step"] for row in r_ref.curves]
+    for a, b in zip(r.curves, r_ref.curves):
+        for k in ("train_loss", "val_loss", "lr"):
+            assert (math.isnan(a[k]) and math.isnan(b[k])) or math.isclose(a[k], b[k], rel_tol=1e-5), (k, a, b)
+
+
+def test_finished_run_is_not_retrained(tmp_path):
+    cfg = _cfg(epochs=1)
+    m = apply_trainable(tiny_qwen2vl(), cfg)
+    r1 = train_lora(m, ToySFT(8), None, cfg, pad_token_id=PAD, checkpoint_dir=tmp_path)
+    m2 = apply_trainable(tiny_qwen2vl(), cfg)
+    r2 = train_lora(m2, ToySFT(8), None, cfg, pad_token_id=PAD, checkpoint_dir=tmp_path)
+    assert r2.resumed_from_step == r1.total_steps and r2.micro_batches == 0
+    for n, w in _weights(m).items():
+        torch.testing.assert_close(_weights(m2)[n], w)
+
+
+def test_checkpoint_of_another_run_is_ignored(tmp_path):
+    cfg = _cfg(epochs=1)
+    train_lora(apply_trainable(tiny_qwen2vl(), cfg), ToySFT(8), None, cfg, pad_token_id=PAD, checkpoint_dir=tmp_path)
+    r = train_lora(apply_trainable(tiny_qwen2vl(), cfg), ToySFT(10), None, cfg, pad_token_id=PAD,
+                   checkpoint_dir=tmp_path)
+    assert r.resumed_from_step == 0
+
+
+def test_gradient_checkpointing_gives_same_loss(tmp_path):
+    cfg = _cfg(epochs=1, checkpoint_every_steps=0)
+    a = train_lora(apply_trainable(tiny_qwen2vl(), cfg), ToySFT(8), None, cfg, pad_token_id=PAD,
+                   checkpoint_dir=tmp_path / "a")
+    cfg_gc = _cfg(epochs=1, checkpoint_every_steps=0, gradient_checkpointing=True)
+    b = train_lora(apply_trainable(tiny_qwen2vl(), cfg_gc), ToySFT(8), None, cfg_gc, pad_token_id=PAD,
+                   checkpoint_dir=tmp_path / "b")
+    assert a.train_losses == pytest.approx(b.train_losses, rel=1e-4)
