@@ -44,3 +44,28 @@ deployments:
   - {name: predict, entrypoint: flows/stages.py:predict_flow, parameters: *stage_params, work_pool: *gpu_pool}
   - {name: baselines, entrypoint: flows/stages.py:baselines_flow, parameters: *stage_params, work_pool: *cpu_pool}
   - {name: evaluate, entrypoint: flows/stages.py:evaluate_flow, parameters: *stage_params, work_pool: *cpu_pool}
+  - name: ablation-stages
+    description: Table 3 - Stage A / Stage B on or off.
+    entrypoint: flows/ablations.py:ablation_flow
+    parameters: {ablation: stages, config_files: [], overrides: []}
+    work_pool: *gpu_pool
+  - name: ablation-top-k
+    description: Table 4 - K = 0..4 retrieved exemplars at inference.
+    entrypoint: flows/ablations.py:ablation_flow
+    parameters: {ablation: top_k, config_files: [], overrides: []}
+    work_pool: *gpu_pool
+  - name: ablation-retrieval
+    description: Table 5 - retrieval strategies (exact, k-means, HNSW, k-means + HNSW).
+    entrypoint: flows/ablations.py:ablation_flow
+    parameters: {ablation: retrieval, config_files: [], overrides: []}
+    work_pool: *gpu_pool
+  - name: ablation-encoder
+    description: Table 6 - spatial-only / frequency-only / full TFSF encoder.
+    entrypoint: flows/ablations.py:ablation_flow
+    parameters: {ablation: encoder, config_files: [], overrides: []}
+    work_pool: *gpu_pool
+  - name: ablation-backbones
+    description: Table 7 - local Qwen2-VL / Qwen2.5-VL checkpoints (set backbones).
+    entrypoint: flows/ablations.py:ablation_flow
+    parameters: {ablation: backbones, config_files: [], overrides: [], backbones: [tiny]}
+    work_pool: *gpu_pool

@@ -3,6 +3,7 @@
     kept run [--config FILE ...] [key=value ...]      run the pipeline (reusing every cached stage)
     kept run --stage NAME [--force NAME]              rerun one stage on its cached parents
     kept run --until NAME                             run the stages NAME needs, then stop
+    kept ablate NAME [--config FILE] [key=value ...]  run an ablation (stages, top_k, retrieval, encoder, backbones)
     kept plan [--config FILE] [key=value ...]         the keys every stage would have, and which are stored
     kept lineage STAGE_OR_ARTIFACT                    parent tree (stage, key, config digest, created, status)
     kept artifacts [--stage NAME]                     list the store
@@ -46,6 +47,12 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--force", action="append", default=[], metavar="STAGE", help="recompute STAGE even if cached (repeatable)")
     run.add_argument("--upstream", choices=["reuse", "compute"], default="compute",
                      help="with --stage: 'reuse' fails if an ancestor is not in the store")
+
+    ab = sub.add_parser("ablate", help="run an ablation study (stages, top_k, retrieval, encoder, backbones)")
+    ab.add_argument("ablation", choices=["stages", "top_k", "retrieval", "encoder", "backbones"])
+    ab.add_argument("--backbone", action="append", default=[], metavar="DIR", help="local model dir (backbones ablation)")
+    ab.add_argument("--strategy", action="append", default=[], help="retrieval strategy (retrieval ablation)")
+    _add_config_args(ab)
 
     pl = sub.add_parser("plan", help="show every stage's key and whether the store has it")
     _add_config_args(pl)
@@ -107,29 +114,47 @@ def cmd_run(args) -> int:
             raise SystemExit(f"kept: --force names unknown stage {f!r}; stages: {', '.join(definition.graph.names)}")
     if store_root := getattr(getattr(cfg, "store", None), "root", None):
         os.environ["KEPT_ARTIFACTS"] = str(Path(store_root).expanduser().resolve())
+    from flows.runner import with_task_runner
+
     started = time.perf_counter()
     print(f"kept: {len(the_plan.stages)} stages planned ({', '.join(the_plan.names)})", file=sys.stderr)
 
-    if args.stage:
+    if args.stage and args.pipeline == KEPT_DEFINITION:
+        from flows.stages import STAGE_FLOWS
+
+        result = with_task_runner(STAGE_FLOWS[args.stage], cfg)(files, overrides, force=args.stage in args.force, upstream=args.upstream)
+    elif args.stage:
         from flows.stages import run_single_stage
         from prefect import flow
 
-        single = flow(run_single_stage, name=f"kept-{args.stage.replace('_', '-')}", log_prints=True)
+        single = with_task_runner(flow(run_single_stage, name=f"kept-{args.stage.replace('_', '-')}", log_prints=True), cfg)
         result = single(args.pipeline, args.stage, files, overrides, force=args.stage in args.force, upstream=args.upstream)
     elif args.pipeline == KEPT_DEFINITION:
         from flows.pipeline import kept_pipeline
 
-        result = kept_pipeline(files, overrides, args.force, args.until)
+        result = with_task_runner(kept_pipeline, cfg)(files, overrides, args.force, args.until)
     else:
         from flows.graph_flow import graph_pipeline
 
-        result = graph_pipeline(args.pipeline, files, overrides, args.force, args.until)
+        result = with_task_runner(graph_pipeline, cfg)(args.pipeline, files, overrides, args.force, args.until)
     elapsed = time.perf_counter() - started
     stages = result["stages"]
     width = max((len(n) for n in stages), default=5)
     print(f"\nrun {result['run_id']} finished in {elapsed:.1f} s", file=sys.stderr)
     for name, ref in stages.items():
         print(f"  {name:<{width}}  {ref['key'][:12]}  {ref['status']}", file=sys.stderr)
+    return 0
+
+
+def cmd_ablate(args) -> int:
+    _load(args)  # validate the base config before anything starts
+    from kept_lib.ablations import variants
+
+    variants(args.ablation, args.backbone or None, args.strategy or None)  # validate the variant list
+    from flows.ablations import ablation_flow
+
+    result = ablation_flow(args.ablation, args.config, list(args.overrides), args.backbone or None, args.strategy or None)
+    print((Path(result["artifact"]) / "table.md").read_text())
     return 0
 
 
@@ -225,6 +250,7 @@ def cmd_render_scene(args) -> int:
 
 COMMANDS = {
     "run": cmd_run,
+    "ablate": cmd_ablate,
     "plan": cmd_plan,
     "config": cmd_config,
     "lineage": cmd_lineage,

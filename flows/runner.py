@@ -93,6 +93,7 @@ class PipelineRun:
             "store_root": str(self.store.root),
             "force": sorted(self.force),
             "show_progress": self.show_progress,
+            "task_runner": getattr(getattr(self.config, "run", None), "task_runner", "sequential"),
         }
 
     @property
@@ -111,7 +112,7 @@ class PipelineRun:
         forced = task.name in self.force
         configured = task.with_options(result_storage=self.result_storage, refresh_cache=True if forced else None)
         started = time.perf_counter()
-        state = configured(planned, self.task_context(), parent_refs, return_state=True)
+        state = _submit(configured, planned, self.task_context(), parent_refs)
         ref = ArtifactRef.model_validate(state.result())
         status = "reused" if state.name == "Cached" else ref.status
         if status == "reused":
@@ -122,8 +123,9 @@ class PipelineRun:
                 )
                 if damage.reason != "missing":
                     self.store.get(planned.name, planned.key)  # moves the damaged folder aside
-                state = task.with_options(result_storage=self.result_storage, refresh_cache=True)(
-                    planned, self.task_context(), parent_refs, return_state=True
+                state = _submit(
+                    task.with_options(result_storage=self.result_storage, refresh_cache=True),
+                    planned, self.task_context(), parent_refs,
                 )
                 ref = ArtifactRef.model_validate(state.result())
                 status = "repaired"
@@ -161,7 +163,40 @@ class PipelineRun:
                 table=[{**s, "key": s["key"][:16]} for s in self.record.stages],
                 description=f"run {self.record.run_id}: what each stage computed or reused",
             )
-        return {"run_id": self.record.run_id, "stages": {n: r.model_dump() for n, r in self.refs.items()}}
+        return {
+            "run_id": self.record.run_id,
+            "store_root": str(self.store.root),
+            "stages": {n: r.model_dump() for n, r in self.refs.items()},
+        }
+
+
+def with_task_runner(flow_obj, cfg: Any):
+    """The flow with the task runner the config asks for (``run.task_runner``: sequential or dask)."""
+    run_cfg = getattr(cfg, "run", None)
+    if getattr(run_cfg, "task_runner", "sequential") != "dask":
+        return flow_obj
+    from prefect_dask import DaskTaskRunner
+
+    if run_cfg.dask_address:
+        runner = DaskTaskRunner(address=run_cfg.dask_address)
+    else:
+        runner = DaskTaskRunner(
+            cluster_kwargs={
+                "n_workers": run_cfg.dask_workers,
+                "threads_per_worker": 1,
+                "processes": True,
+                "dashboard_address": None,  # no UI port to bind
+                "host": "127.0.0.1",  # a local cluster listens on loopback only
+            }
+        )
+    return flow_obj.with_options(task_runner=runner)
+
+
+def _submit(task: Task, *args: Any):
+    """Run a task through the flow's task runner (threads by default, Dask when configured); its final state."""
+    future = task.submit(*args)
+    future.wait()
+    return future.state
 
 
 def _fmt(v: Any) -> str:

@@ -120,7 +120,8 @@ def lineage_tree(store: ArtifactStore, stage: str, key: str, statuses: dict[tupl
         parents = list((m.get("parents") or {}).items())
         child_prefix = prefix + ("" if root else ("    " if last else "│   "))
         for i, (pst, pk) in enumerate(parents):
-            walk(pst, pk, child_prefix, i == len(parents) - 1, False, seen)
+            # "evaluate#2": the third evaluate parent of an artifact with several of one stage (ablations)
+            walk(pst.split("#")[0], pk, child_prefix, i == len(parents) - 1, False, seen)
 
     walk(stage, key, "", True, True, set())
     return "\n".join(lines)

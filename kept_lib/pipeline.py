@@ -19,7 +19,7 @@ from typing import Any
 from pydantic import BaseModel
 
 from kept_lib.codeversion import code_version
-from kept_lib.stage_api import ArtifactView, StageContext, StageInputError
+from kept_lib.stage_api import ArtifactView, StageContext, StageInputError, sequential_map
 from kept_lib.store import ArtifactStore, artifact_key
 
 ParentsFn = Callable[[Any], Sequence[str]]
@@ -202,6 +202,7 @@ def run_planned_stage(
     force: bool = False,
     show_progress: bool = True,
     log: logging.Logger | None = None,
+    parallel_map: Callable[[Callable[[Any], Any], Sequence[Any]], list[Any]] | None = None,
 ) -> tuple[ArtifactView, str]:
     """Reuse or compute one planned stage; its parents must already be in the store.
 
@@ -233,6 +234,7 @@ def run_planned_stage(
             checkpoint_dir=checkpoint_dir,
             log=log,
             show_progress=show_progress,
+            map=parallel_map or sequential_map,
         )
         summary = fn(ctx)
         if summary is None:

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import json
 import logging
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
@@ -21,6 +21,12 @@ from typing import Any, TypeVar
 from pydantic import BaseModel
 
 T = TypeVar("T")
+R = TypeVar("R")
+
+
+def sequential_map(fn: Callable[[T], R], items: Sequence[T]) -> list[R]:
+    """The default ``StageContext.map``: one item after the other, in this process."""
+    return [fn(item) for item in items]
 
 
 class StageInputError(ValueError):
@@ -80,6 +86,9 @@ class StageContext:
             outside ``out_dir`` so it survives a crash; the store deletes it once the artifact is committed.
         log: a logger; under Prefect it is forwarded to the run's log.
         show_progress: whether ``progress`` draws a bar (off in tests and CI).
+        map: ``map(fn, items) -> list`` for embarrassingly parallel work (clip shards, embedding batches,
+            prediction shards). Sequential by default; under ``run.task_runner=dask`` it fans the items out
+            over the Dask cluster. ``fn`` must be a module-level function and items/results picklable.
     """
 
     stage: str
@@ -90,6 +99,7 @@ class StageContext:
     checkpoint_dir: Path | None = None
     log: logging.Logger = field(default_factory=lambda: logging.getLogger("kept"))
     show_progress: bool = True
+    map: Callable[[Callable[[Any], Any], Sequence[Any]], list[Any]] = sequential_map
 
     def parent(self, name: str) -> ArtifactView:
         try:

@@ -39,8 +39,17 @@ def _run_stage(stage: PlannedStage, run: dict[str, Any], parents: list[ArtifactR
         force=stage.name in run.get("force", []),
         show_progress=run.get("show_progress", True),
         log=get_run_logger(),
+        parallel_map=dask_map if run.get("task_runner") == "dask" else None,
     )
     return ArtifactRef(stage=view.stage, key=view.key, status=status)
+
+
+def dask_map(fn, items):
+    """Fan ``fn`` over ``items`` on the Dask cluster this task runs on (``run.task_runner=dask``)."""
+    from prefect_dask import get_dask_client
+
+    with get_dask_client() as client:
+        return client.gather(client.map(fn, list(items), pure=False))
 
 
 def stage_task(name: str) -> Task:

@@ -1,0 +1,60 @@
+# KEPT on real nuScenes with local Qwen2-VL weights: the paper's settings.
+#
+#   kept run --config configs/nuscenes.yaml dataset.dataroot=/data/sets/nuscenes vlm.model=/models/Qwen2-VL-2B-Instruct
+#
+# Values not listed keep the defaults of `kept config`. Nothing is downloaded: the dataroot and the model
+# directory must exist locally (a missing path is an error naming it).
+dataset:
+  source: nuscenes
+  dataroot: /data/sets/nuscenes        # holds samples/, maps/ and v1.0-trainval/
+  version: v1.0-trainval               # or v1.0-mini (splits mini_train / mini_val)
+
+split:
+  proportions: {encoder: 10000, finetune: 10000, kb: 10000, val: 4000}   # paper: 10k / 10k / 10k / 4k samples
+  eval_split: val                      # the official val split is the held-out test set
+
+clips:
+  navigation: command                  # UniAD/VAD command from the GT endpoint (leaks the future; `none` does not)
+
+encoder:                               # paper §3.2: Swin-T at 224, P=16, C'=64, 4x8-head temporal, 50 epochs
+  model:
+    variant: full
+    swin: tiny
+    image_size: [224, 224]
+    patch_size: 16
+    fused_channels: 64
+    temporal_layers: 4
+    temporal_heads: 8
+    pretrained_swin_path: null         # optional local timm Swin-T weights (.safetensors); never downloaded
+  epochs: 50
+  batch_size: 8
+  lr_encoder: 1.0e-5
+  lr_head: 1.0e-4
+  weight_decay: 1.0e-4
+  temperature: 0.07
+  queue_size: 1024
+  hard_negatives: 10
+
+kb:
+  strategy: kmeans_hnsw
+  n_clusters: 10
+  ef_construction: 200
+  ef_search: 50
+
+retrieve:
+  top_k: 5
+
+vlm:
+  model: /models/Qwen2-VL-2B-Instruct  # or Qwen2-VL-7B / Qwen2.5-VL-3B / -7B (local directory)
+  image_width: 504                     # multiples of 28; 504x280 = 180 visual tokens per frame
+  image_height: 280
+  include_ego_status: true
+
+stage_a: {epochs: 5, lr: 1.0e-4, per_device_batch_size: 1, grad_accum: 8, max_samples: 100000}
+stage_b: {epochs: 10, lr: 1.0e-4, per_device_batch_size: 1, grad_accum: 8}
+stage_c: {epochs: 10, lr: 1.0e-4, per_device_batch_size: 1, grad_accum: 8, top_k: 2}
+
+predict:
+  subset: test
+  top_k: 2
+  constrained: true

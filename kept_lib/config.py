@@ -1,0 +1,43 @@
+"""The KEPT pipeline config: one typed section per stage, composed.
+
+Each section's class lives next to the code it configures (``kept_lib/<package>/config.py``); this
+module only assembles them. ``kept config`` prints the resolved result; ``configs/default.yaml`` is the
+embedded demo and ``configs/nuscenes.yaml`` an example for real nuScenes and local Qwen2-VL weights.
+"""
+
+from __future__ import annotations
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from kept_lib.clips.config import ClipsConfig, SplitConfig
+from kept_lib.configuration import RunConfig, StoreConfig
+from kept_lib.dataset.config import DatasetConfig
+from kept_lib.evaluation.config import BaselinesConfig, EvaluateConfig
+from kept_lib.finetune.config import StageAConfig, StageBConfig, StageCConfig, demo_stage_configs
+from kept_lib.kb.config import KBConfig, RetrieveConfig
+from kept_lib.video_encoder.config import EncoderTrainConfig
+from kept_lib.vlm.config import PredictConfig, VLMConfig
+
+
+class PipelineConfig(BaseModel):
+    """Every section of the pipeline; a stage's key includes only the sections it declares."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    store: StoreConfig = Field(default_factory=StoreConfig)  # artifact store location
+    run: RunConfig = Field(default_factory=RunConfig)  # execution (progress, task runner)
+    dataset: DatasetConfig = Field(default_factory=DatasetConfig)  # synthetic world or nuScenes dataroot
+    split: SplitConfig = Field(default_factory=SplitConfig)  # scene-level subsets
+    clips: ClipsConfig = Field(default_factory=ClipsConfig)  # 7-frame clips, trajectories, eval GT
+    encoder: EncoderTrainConfig = Field(default_factory=EncoderTrainConfig)  # TFSF model + training
+    kb: KBConfig = Field(default_factory=KBConfig)  # embeddings + k-means/HNSW index
+    retrieve: RetrieveConfig = Field(default_factory=RetrieveConfig)  # top-K neighbours per clip
+    vlm: VLMConfig = Field(default_factory=VLMConfig)  # backbone, image resolution, ego-status block
+    # The LoRA stages default to the demo sizes (tiny random backbone, 2 CPU cores); the paper's values
+    # (5 / 10 / 10 epochs, lr 1e-4, effective batch 8) are the classes' own defaults and configs/nuscenes.yaml.
+    stage_a: StageAConfig = Field(default_factory=lambda: demo_stage_configs()["stage_a"])  # spatial VQA LoRA
+    stage_b: StageBConfig = Field(default_factory=lambda: demo_stage_configs()["stage_b"])  # surround-view LoRA
+    stage_c: StageCConfig = Field(default_factory=lambda: demo_stage_configs()["stage_c"])  # front-view RAG LoRA
+    predict: PredictConfig = Field(default_factory=PredictConfig)  # RAG generation on the eval subset
+    baselines: BaselinesConfig = Field(default_factory=BaselinesConfig)  # non-VLM reference planners
+    evaluate: EvaluateConfig = Field(default_factory=EvaluateConfig)  # metric protocols and report
