@@ -101,6 +101,22 @@ def _load(args):
     return definition, files, overrides, cfg
 
 
+def _preflight(cfg, the_plan) -> None:
+    """Checks of inputs outside the store, so a wrong path fails before an hour of upstream stages."""
+    vlm = getattr(cfg, "vlm", None)
+    if vlm is not None and "backbone" in the_plan and vlm.model != "tiny":
+        from kept_lib.vlm.backbone import read_model_type
+
+        read_model_type(Path(vlm.model).expanduser())  # StageInputError naming the path -> exit 2
+    dataset = getattr(cfg, "dataset", None)
+    if dataset is not None and getattr(dataset, "source", None) == "nuscenes" and "dataset" in the_plan:
+        from kept_lib.stage_api import StageInputError
+
+        root = Path(dataset.dataroot).expanduser()
+        if not (root / dataset.version).is_dir():
+            raise StageInputError(f"dataset.dataroot {root} has no {dataset.version}/ table folder")
+
+
 def cmd_run(args) -> int:
     from kept_lib.pipeline import plan
 
@@ -109,6 +125,7 @@ def cmd_run(args) -> int:
     if target and target not in definition.graph.names:
         raise SystemExit(f"kept: unknown stage {target!r}; stages: {', '.join(definition.graph.names)}")
     the_plan = plan(definition.graph, cfg, until=target)  # validates the DAG for this config
+    _preflight(cfg, the_plan)
     for f in args.force:
         if f not in definition.graph.names:
             raise SystemExit(f"kept: --force names unknown stage {f!r}; stages: {', '.join(definition.graph.names)}")

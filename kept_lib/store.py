@@ -286,6 +286,7 @@ class ArtifactStore:
             if damage is None and not force:
                 return self.view(stage, key), "reused"
             status = "forced" if damage is None else ("computed" if damage.reason == "missing" else "repaired")
+            self._remove_stale_tmp(stage, key)
             if damage is not None and damage.reason != "missing":
                 self._quarantine(stage, key, damage.reason)
             tmp = self.root / stage / ".tmp" / f"{key}-{uuid.uuid4().hex[:8]}"
@@ -319,6 +320,14 @@ class ArtifactStore:
                 raise
             shutil.rmtree(ckpt, ignore_errors=True)  # resumable state is no longer needed
             return self.view(stage, key), status
+
+    def _remove_stale_tmp(self, stage: str, key: str) -> None:
+        """Drop half-written folders of this key left by a killed process (we hold the key's lock)."""
+        tmp_root = self.root / stage / ".tmp"
+        if tmp_root.is_dir():
+            for stale in tmp_root.glob(f"{key}-*"):
+                log.warning("removing %s, left half-written by an interrupted run", stale)
+                shutil.rmtree(stale, ignore_errors=True)
 
     @staticmethod
     def _hash_files(folder: Path) -> dict[str, dict[str, Any]]:

@@ -83,7 +83,9 @@ class ClipsConfig(BaseModel):
     command_threshold_m: float = 2.0  # |y| at the last future step beyond which the command turns (UniAD: 2 m)
     waypoint_steps: int = 6  # navigation="waypoint": GT ego position this many keyframes ahead (capped at scene end)
     require_full_future: bool = True  # False keeps test t0s with < future_frames later keyframes (fut_valid False)
-    on_missing_image: Literal["fail", "skip", "ignore"] = "fail"  # fail: raise with the path; skip: drop the clip
+    on_missing_image: Literal["fail", "skip", "ignore"] = "fail"  # missing or corrupt image: fail raises naming the path; skip drops the clip (counted); ignore checks nothing
+    verify_images: Literal["none", "header", "decode"] = "header"  # header: JPEG/PNG start and end markers (2 small reads per file, fine at trainval scale); decode: full PIL decode (thorough, ~10 ms per nuScenes image)
+    on_unknown_category: Literal["fail", "unknown"] = "fail"  # annotation category outside the nuScenes taxonomy: fail names it; unknown maps it to "unknown" (counted; not in the collision grid)
     eval_agents_subsets: list[str] = Field(default_factory=lambda: ["val", "test"])  # subsets with future agents
     vqa_subsets: list[str] = Field(default_factory=lambda: ["finetune"])  # subsets whose t0 objects feed Stage A
     vqa_max_distance_m: float = 50.0  # objects farther than this from the ego are not VQA rows (nuScenes det range)

@@ -283,6 +283,68 @@ def _missing_paths(dataroot: Path, paths: np.ndarray) -> set[str]:
     return set(unique[~exists].tolist())
 
 
+_JPEG_SOI, _JPEG_EOI = b"\xff\xd8\xff", b"\xff\xd9"
+_PNG_SIG, _PNG_IEND = b"\x89PNG\r\n\x1a\n", b"IEND"
+
+
+def image_problem(path: str, mode: str) -> str | None:
+    """Why the image file at ``path`` is unusable, or None if it passes the check.
+
+    Args:
+        path: an existing file.
+        mode: ``"header"``: the JPEG start (SOI) and end (EOI) markers, or the PNG signature and IEND
+            chunk; two small reads per file, so a truncated or random-bytes file is caught at nuScenes
+            trainval scale. Other formats get PIL's header parse. ``"decode"``: a full PIL decode.
+    """
+    if mode == "decode":
+        from PIL import Image
+
+        try:
+            with Image.open(path) as im:
+                im.load()
+        except Exception as e:  # PIL raises OSError, SyntaxError, ValueError, DecompressionBombError ...
+            return f"does not decode ({type(e).__name__}: {e})"
+        return None
+    try:
+        with open(path, "rb") as f:
+            head = f.read(8)
+            size = f.seek(0, os.SEEK_END)
+            f.seek(max(0, size - 32))
+            tail = f.read(32)
+    except OSError as e:
+        return f"cannot be read ({e.strerror})"
+    if not head:
+        return "is empty (0 bytes)"
+    if head.startswith(_JPEG_SOI[:2]):
+        if not head.startswith(_JPEG_SOI):
+            return "has a damaged JPEG header"
+        if _JPEG_EOI not in tail:
+            return "is a truncated JPEG (no end-of-image marker)"
+        return None
+    if head.startswith(_PNG_SIG):
+        return None if _PNG_IEND in tail else "is a truncated PNG (no IEND chunk)"
+    from PIL import Image
+
+    try:
+        with Image.open(path):  # header only
+            return None
+    except Exception as e:
+        return f"is not an image PIL can read ({type(e).__name__})"
+
+
+def _bad_images(dataroot: Path, paths: np.ndarray, missing: set[str], mode: str) -> dict[str, str]:
+    """Relative path -> problem, for the existing images among ``paths`` that fail ``image_problem``."""
+    root = os.fspath(dataroot)
+    out = {}
+    for p in pd.unique(paths.reshape(-1)):
+        if p in missing:
+            continue
+        problem = image_problem(os.path.join(root, p), mode)
+        if problem:
+            out[p] = problem
+    return out
+
+
 def extract_clips(
     source,
     subsets: dict[str, list[str]],
@@ -304,8 +366,10 @@ def extract_clips(
         The computed tables and their counts.
 
     Raises:
-        StageInputError: a split scene is not in the tables; an image is missing and
-            ``on_missing_image`` is ``"fail"`` (the message names the path).
+        StageInputError: a split scene is not in the tables; an image is missing or fails the
+            ``verify_images`` check and ``on_missing_image`` is ``"fail"`` (the message names the path);
+            an ego pose or box is not finite (names the token and scene); an unknown category under
+            ``on_unknown_category="fail"`` (names it).
         SplitLeakError: a scene is in two subsets, or a clip has a frame from another subset.
     """
     with _gc_paused():
@@ -359,9 +423,11 @@ def _extract_clips(source, subsets, cfg: ClipsConfig, dataroot, progress) -> Cli
         windows[stem] = (g, win)
     t_clips = time.perf_counter()
 
-    # Images: one existence check per unique path; fail names the path, skip drops the clips.
+    # Images: one existence check (and, with verify_images, one cheap validity check) per unique path;
+    # fail names the path, skip drops the clips and counts them.
     skipped = {stem: 0 for stem in clips}
-    n_missing = 0
+    skipped_corrupt = {stem: 0 for stem in clips}
+    n_missing = n_corrupt = 0
     if cfg.on_missing_image != "ignore":
         if dataroot is None:
             raise StageInputError("extract_clips needs the dataroot to check images (or on_missing_image='ignore')")
@@ -376,12 +442,25 @@ def _extract_clips(source, subsets, cfg: ClipsConfig, dataroot, progress) -> Cli
                 f"image {os.path.join(os.fspath(dataroot), first)} is missing ({n_missing} of {len(set(all_paths))} "
                 "clip images missing); set clips.on_missing_image='skip' to drop those clips"
             )
-        if missing:
+        corrupt = {} if cfg.verify_images == "none" else _bad_images(Path(dataroot), all_paths, missing,
+                                                                      cfg.verify_images)
+        n_corrupt = len(corrupt)
+        if corrupt and cfg.on_missing_image == "fail":
+            first = sorted(corrupt)[0]
+            raise StageInputError(
+                f"image {os.path.join(os.fspath(dataroot), first)} {corrupt[first]} ({n_corrupt} corrupt clip images, "
+                f"clips.verify_images={cfg.verify_images!r}); set clips.on_missing_image='skip' to drop those clips"
+            )
+        if missing or corrupt:
             miss = np.array(sorted(missing), dtype=object)
+            bad_files = np.array(sorted(corrupt), dtype=object)
             for stem, c in clips.items():
                 paths = np.concatenate([c["front_paths"], c["surround_paths"]], axis=1)
-                bad = np.isin(paths, miss).any(axis=1)
-                skipped[stem] = int(bad.sum())
+                has_missing = np.isin(paths, miss).any(axis=1) if len(miss) else np.zeros(len(paths), bool)
+                has_corrupt = np.isin(paths, bad_files).any(axis=1) if len(bad_files) else np.zeros(len(paths), bool)
+                bad = has_missing | has_corrupt
+                skipped[stem] = int(has_missing.sum())
+                skipped_corrupt[stem] = int((has_corrupt & ~has_missing).sum())
                 clips[stem] = _take(c, ~bad)
                 g, win = windows[stem]
                 windows[stem] = (g[~bad], win[~bad])
@@ -393,7 +472,7 @@ def _extract_clips(source, subsets, cfg: ClipsConfig, dataroot, progress) -> Cli
         needed[win[:, h + 1:][clips[stem]["fut_valid"]]] = True
     for stem in cfg.vqa_subsets:
         needed[windows[stem][0]] = True
-    ann = index_annotations(source, kf, needed)
+    ann = index_annotations(source, kf, needed, cfg.on_unknown_category)
     agent_parts, vqa_parts = [], []
     for stem in cfg.eval_agents_subsets:  # the stride-1 file of each subset (stem == subset)
         g, win = windows[stem]
@@ -422,6 +501,10 @@ def _extract_clips(source, subsets, cfg: ClipsConfig, dataroot, progress) -> Cli
         "clips_total": total,
         "skipped_missing_image": skipped,
         "missing_images": n_missing,
+        "skipped_corrupt_image": skipped_corrupt,
+        "corrupt_images": n_corrupt,
+        "verify_images": cfg.verify_images if cfg.on_missing_image != "ignore" else "none",
+        "unknown_category_annotations": ann.unknown_category,
         "short_scenes": {k: len(v) for k, v in short_scenes.items()},
         "short_scene_names": {k: v[:20] for k, v in short_scenes.items() if v},
         "partial_future_clips": int((~clips["test"]["fut_valid"].all(axis=1)).sum()),

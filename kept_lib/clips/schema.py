@@ -206,3 +206,46 @@ def stack_column(df: pd.DataFrame, column: str) -> np.ndarray:
         width = CLIPS_SCHEMA.field(column).type.list_size
         return np.zeros((0, width))
     return np.stack(df[column].to_numpy())
+
+
+class EmptySubsetError(StageInputError):
+    """A stage needs clips from a subset that the split / clips stages left empty."""
+
+
+def require_clips(df: pd.DataFrame, view: Any, file: str, consumer: str) -> pd.DataFrame:
+    """Return ``df`` if it has rows, else raise an :class:`EmptySubsetError` naming the subset and why.
+
+    Call it where a stage reads the clips it cannot work without (training sets, the kb, the
+    evaluation subset), so an empty subset stops the run with the subset's name instead of a crash
+    deep inside k-means or training.
+
+    Args:
+        df: the rows read from ``file``.
+        view: the clips artifact (``ArtifactView``) the file comes from.
+        file: its file name, e.g. ``"finetune.parquet"``.
+        consumer: the stage that needs it.
+
+    Raises:
+        EmptySubsetError: ``df`` is empty; the message names the file, the subset, its split scene
+            count where known, and the settings to change.
+    """
+    if len(df):
+        return df
+    stem = file.removesuffix(".parquet")
+    subset = "finetune" if stem == "finetune_sft" else stem
+    summary = getattr(view, "summary", {}) or {}
+    short = (summary.get("short_scenes") or {}).get(subset)
+    skipped = (summary.get("skipped_missing_image") or {}).get(stem, 0) + (
+        summary.get("skipped_corrupt_image") or {}).get(stem, 0)
+    why = []
+    if short:
+        why.append(f"{short} of its scenes are too short for a 13-keyframe clip")
+    if skipped:
+        why.append(f"{skipped} clips were skipped for missing or corrupt images")
+    reason = f" ({'; '.join(why)})" if why else ""
+    raise EmptySubsetError(
+        f"stage {consumer!r} needs the {subset!r} clips, but {getattr(view, 'stage', 'clips')}/"
+        f"{str(getattr(view, 'key', ''))[:12]}/{file} has no rows{reason}: give subset {subset!r} scenes "
+        f"(split.proportions.{subset} > 0 and enough train scenes for every subset with a weight; "
+        "see the split artifact's empty_subsets)"
+    )

@@ -125,6 +125,9 @@ def make_split(
         "achieved_share": {k: counts[k]["samples"] / train_total for k in TRAIN_SUBSETS},
         "target_share": {k: cfg.proportions[k] / total_w for k in TRAIN_SUBSETS},
         "leak_check": leak,
+        # Subsets left without a scene (a 0 weight, or fewer train scenes than subsets with a weight):
+        # the stages that read them refuse with a message naming the subset (kept_lib.clips.schema).
+        "empty_subsets": [k for k in ALL_SUBSETS if not subsets[k]],
     }
 
 
@@ -151,12 +154,17 @@ def _scene_samples(dataroot: Path, version: str) -> dict[str, int]:
     path = Path(dataroot) / version / "scene.json"
     if not path.exists():
         raise StageInputError(f"nuScenes table {path} does not exist")
-    with open(path, encoding="utf-8") as f:
-        scenes = json.load(f)
+    try:
+        with open(path, encoding="utf-8") as f:
+            scenes = json.load(f)
+    except json.JSONDecodeError as e:
+        raise StageInputError(f"nuScenes table {path} is not valid JSON ({e.msg} at line {e.lineno} column {e.colno})") from None
     try:
         return {r["name"]: int(r["nbr_samples"]) for r in scenes}
     except KeyError as e:
         raise StageInputError(f"{path}: a scene record has no field {e.args[0]!r}") from None
+    except (TypeError, ValueError):
+        raise StageInputError(f"{path}: must be a list of scene records with an integer 'nbr_samples'") from None
 
 
 def run_split_stage(ctx: StageContext) -> dict:
@@ -174,6 +182,9 @@ def run_split_stage(ctx: StageContext) -> dict:
     official = get_official_splits(dataroot, version)
     split = make_split(_scene_samples(dataroot, version), official, cfg)
     ctx.write_json("split.json", split)
+    if split["empty_subsets"]:
+        ctx.log.warning("split: subsets %s received no scene; stages that read them will refuse to run "
+                        "(set split.proportions or use more scenes)", split["empty_subsets"])
     ctx.log.info(
         "split: %s",
         ", ".join(f"{k} {v['scenes']} scenes / {v['samples']} samples" for k, v in split["counts"].items()),
@@ -183,4 +194,5 @@ def run_split_stage(ctx: StageContext) -> dict:
         "samples": {k: v["samples"] for k, v in split["counts"].items()},
         "achieved_share": split["achieved_share"],
         "leak_check_passed": split["leak_check"]["passed"],
+        "empty_subsets": split["empty_subsets"],
     }

@@ -8,7 +8,7 @@ over whole columns, never a Python loop per record.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from itertools import chain
 from typing import Any
@@ -19,6 +19,15 @@ import pandas as pd
 from kept_lib.clips.geometry import quaternion_to_matrix, yaw_of
 from kept_lib.clips.schema import SURROUND_CHANNELS
 from kept_lib.stage_api import StageInputError
+from kept_lib.synthetic.tables import CATEGORIES
+
+#: Every category name of the nuScenes taxonomy: the 23 annotated classes of v1.0 plus the 9 that
+#: the lidarseg release added to category.json (never used by a box, but legal in the table).
+NUSCENES_CATEGORIES: frozenset[str] = frozenset(CATEGORIES) | {
+    "noise", "flat.driveable_surface", "flat.other", "flat.sidewalk", "flat.terrain", "static.manmade",
+    "static.other", "static.vegetation", "vehicle.ego",
+}
+UNKNOWN_CATEGORY = "unknown"
 
 
 def get_table(source: Any, name: str) -> list[dict]:
@@ -56,6 +65,27 @@ def _floats(records: list[dict], rows: np.ndarray, field: str, width: int, table
     return flat.reshape(len(rows), width)
 
 
+def _check_finite(values: np.ndarray, tokens: np.ndarray, table: str, where: Callable[[int], str] | None = None,
+                  fields: str = "translation/rotation") -> None:
+    """Raise naming the first record whose values are NaN or infinite (or whose quaternion has norm 0).
+
+    Args:
+        values: ``(M, W)`` converted values of the records ``tokens``.
+        tokens: ``(M,)`` their tokens.
+        table: the table name.
+        where: row -> extra context for the message (e.g. the scene).
+        fields: the field names in the message.
+    """
+    bad = ~np.isfinite(values).all(axis=1)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        extra = f" ({where(i)})" if where else ""
+        raise StageInputError(
+            f"{table} {tokens[i]!r}{extra}: {fields} has a non-finite value {values[i].tolist()} "
+            f"({int(bad.sum())} such {table} record(s))"
+        )
+
+
 def _index(values) -> pd.Index:
     return pd.Index(_obj(values), dtype=object)
 
@@ -67,6 +97,11 @@ def _lookup(index: pd.Index, tokens: np.ndarray, what: str, table: str) -> np.nd
         bad = tokens[np.flatnonzero(pos < 0)[0]]
         raise StageInputError(f"{what} {bad!r} not found in table {table!r}")
     return pos
+
+
+def _nonzero_norm(q: np.ndarray) -> np.ndarray:
+    """Quaternions with a zero norm (no rotation can be derived) replaced by NaN, for :func:`_check_finite`."""
+    return np.where(np.linalg.norm(q, axis=1, keepdims=True) > 0, q, np.nan)
 
 
 def _positions(index: pd.Index, tokens: np.ndarray) -> np.ndarray:
@@ -156,7 +191,8 @@ def index_keyframes(source: Any, pose_channel: str = "LIDAR_TOP") -> Keyframes:
 
     Raises:
         StageInputError: a dangling token, a scene whose prev/next chain disagrees with the time
-            order, or a keyframe without a sample_data for a required channel.
+            order, a keyframe without a sample_data for a required channel, or an ego pose with a NaN /
+            infinite value or a zero quaternion (the message names the ego_pose token, sample and scene).
     """
     scenes = get_table(source, "scene")
     scene_tok = _obj(_col(scenes, "token", "scene"))
@@ -212,7 +248,16 @@ def index_keyframes(source: Any, pose_channel: str = "LIDAR_TOP") -> Keyframes:
     pp = _lookup(ego_index, sd["ego_pose_token"][pose_rows], "ego_pose_token", "ego_pose")
     translation = _floats(ego, pp, "translation", 3, "ego_pose")
     pose_timestamp = np.array([ego[i]["timestamp"] for i in pp], dtype=np.int64)
-    rotation = quaternion_to_matrix(_floats(ego, pp, "rotation", 4, "ego_pose"))
+    quat = _floats(ego, pp, "rotation", 4, "ego_pose")
+    sample_scene = _obj([scene_names[t] for t in scene_tok])[order]
+
+    def _pose_where(rows: np.ndarray, channel: str) -> Callable[[int], str]:
+        return lambda i: f"{channel} keyframe of sample {tokens[rows[i]]!r}, scene {sample_scene[rows[i]]!r}"
+
+    keyframe_rows = np.arange(n)
+    _check_finite(np.concatenate([translation, _nonzero_norm(quat)], axis=1), sd["ego_pose_token"][pose_rows],
+                  "ego_pose", _pose_where(keyframe_rows, pose_channel))
+    rotation = quaternion_to_matrix(quat)
 
     cs = get_table(source, "calibrated_sensor")
     cs_index = _index(_col(cs, "token", "calibrated_sensor"))
@@ -229,9 +274,12 @@ def index_keyframes(source: Any, pose_channel: str = "LIDAR_TOP") -> Keyframes:
     for i, k in intr_rows:
         intr_table[i] = k
     ep = _lookup(ego_index, sd["ego_pose_token"][cam_rows], "ego_pose_token", "ego_pose")
+    cam_t, cam_q = _floats(ego, ep, "translation", 3, "ego_pose"), _floats(ego, ep, "rotation", 4, "ego_pose")
+    _check_finite(np.concatenate([cam_t, _nonzero_norm(cam_q)], axis=1), sd["ego_pose_token"][cam_rows],
+                  "ego_pose", _pose_where(keyframe_rows, "CAM_FRONT"))
     cam_front = {
-        "ego_translation": _floats(ego, ep, "translation", 3, "ego_pose"),
-        "ego_rotation": quaternion_to_matrix(_floats(ego, ep, "rotation", 4, "ego_pose")),
+        "ego_translation": cam_t,
+        "ego_rotation": quaternion_to_matrix(cam_q),
         "sensor_translation": cs_t[cp],
         "sensor_rotation": quaternion_to_matrix(cs_q[cp]),
         "intrinsic": intr_table[cp],
@@ -242,7 +290,7 @@ def index_keyframes(source: Any, pose_channel: str = "LIDAR_TOP") -> Keyframes:
     return Keyframes(
         sample_token=tokens,
         scene_token=scene_tok[order],
-        scene_name=_obj([scene_names[t] for t in scene_tok])[order],
+        scene_name=sample_scene,
         timestamp=timestamp,
         pose_timestamp=pose_timestamp,
         scene_start=scene_start,
@@ -266,6 +314,7 @@ class Annotations:
         instance_token, category: ``(A,)`` object arrays.
         translation: ``(A, 3)``; size: ``(A, 3)`` (width, length, height); rotation: ``(A, 3, 3)``.
         visibility: ``(A,)`` int8 nuScenes visibility level (0 when unknown).
+        unknown_category: annotations whose category was mapped to ``"unknown"`` (policy ``"unknown"``).
     """
 
     keyframe: np.ndarray
@@ -276,9 +325,11 @@ class Annotations:
     size: np.ndarray
     rotation: np.ndarray
     visibility: np.ndarray
+    unknown_category: int = 0
 
 
-def index_annotations(source: Any, keyframes: Keyframes, needed: np.ndarray | None = None) -> Annotations:
+def index_annotations(source: Any, keyframes: Keyframes, needed: np.ndarray | None = None,
+                      on_unknown_category: str = "fail") -> Annotations:
     """Join sample_annotation with instance/category and sort it by keyframe.
 
     Args:
@@ -286,9 +337,11 @@ def index_annotations(source: Any, keyframes: Keyframes, needed: np.ndarray | No
         keyframes: the keyframe index.
         needed: optional ``(N,)`` bool mask of the keyframes whose annotations are wanted; the
             others are dropped before any conversion (eval/VQA rows cover a few subsets only).
+        on_unknown_category: ``"fail"`` or ``"unknown"`` (see :func:`_check_categories`).
 
     Raises:
-        StageInputError: an annotation points to an unknown sample, instance or category.
+        StageInputError: an annotation points to an unknown sample, instance or category token, has a
+            category name outside the nuScenes taxonomy (policy "fail"), or a non-finite box.
     """
     anns = get_table(source, "sample_annotation")
     n_kf = len(keyframes)
@@ -309,20 +362,59 @@ def index_annotations(source: Any, keyframes: Keyframes, needed: np.ndarray | No
                            "category_token", "category")
         ip = _lookup(_index(_col(inst, "token", "instance")), inst_tok, "instance_token", "instance")
         category = cat_name[inst_cat[ip]] if len(ip) else _obj([])
+    category, n_unknown = _check_categories(category, inst_tok, on_unknown_category)
     # Visibility tokens are "1".."4" in nuScenes; anything else (empty, unknown) counts as level 0.
     vis_level = {"1": 1, "2": 2, "3": 3, "4": 4}
     visibility = np.fromiter((vis_level.get(r["visibility_token"], 0) for r in sel), dtype=np.int8, count=len(sel))
     all_rows = np.arange(len(sel))
+    translation = _floats(sel, all_rows, "translation", 3, "sample_annotation")
+    size = _floats(sel, all_rows, "size", 3, "sample_annotation")
+    quat = _floats(sel, all_rows, "rotation", 4, "sample_annotation")
+    ann_tok = _obj([r["token"] for r in sel]) if sel else _obj([])
+    _check_finite(np.concatenate([translation, size, _nonzero_norm(quat)], axis=1), ann_tok, "sample_annotation",
+                  lambda i: f"sample {sel[i]['sample_token']!r}", fields="translation/size/rotation")
     return Annotations(
         keyframe=kf_sorted,
         first=np.searchsorted(kf_sorted, np.arange(n_kf + 1), side="left"),
         instance_token=inst_tok,
         category=category,
-        translation=_floats(sel, all_rows, "translation", 3, "sample_annotation"),
-        size=_floats(sel, all_rows, "size", 3, "sample_annotation"),
-        rotation=quaternion_to_matrix(_floats(sel, all_rows, "rotation", 4, "sample_annotation")),
+        translation=translation,
+        size=size,
+        rotation=quaternion_to_matrix(quat),
         visibility=visibility,
+        unknown_category=n_unknown,
     )
+
+
+def _check_categories(category: np.ndarray, inst_tok: np.ndarray, policy: str) -> tuple[np.ndarray, int]:
+    """Apply the unknown-category policy (``ClipsConfig.on_unknown_category``).
+
+    A name outside :data:`NUSCENES_CATEGORIES` would otherwise drop silently out of the collision
+    grid (selected by the ``vehicle`` / ``human`` prefixes) and become a made-up Stage A label.
+
+    Returns:
+        (categories, how many annotations were mapped to ``"unknown"``).
+
+    Raises:
+        StageInputError: ``policy == "fail"`` and a name is unknown (the message names it and an instance).
+    """
+    if not len(category):
+        return category, 0
+    names = pd.unique(category)
+    unknown = sorted(str(c) for c in names if c not in NUSCENES_CATEGORIES)
+    if not unknown:
+        return category, 0
+    bad = np.isin(category, np.array(unknown, dtype=object))
+    if policy == "fail":
+        i = int(np.flatnonzero(bad)[0])
+        raise StageInputError(
+            f"unknown category {category[i]!r} (instance {inst_tok[i]!r}; {int(bad.sum())} annotations, categories "
+            f"{unknown[:5]}) is not in the nuScenes taxonomy; set clips.on_unknown_category='unknown' to map such "
+            "annotations to 'unknown' (counted, left out of the collision grid)"
+        )
+    out = category.copy()
+    out[bad] = UNKNOWN_CATEGORY
+    return out, int(bad.sum())
 
 
 def gather_annotations(ann: Annotations, keyframe_idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -30,16 +30,82 @@ def get_dataroot(view: ArtifactView) -> tuple[Path, str]:
         is resolved against ``view.path``.
 
     Raises:
-        StageInputError: dataroot.json is missing or lacks a field.
+        StageInputError: dataroot.json is missing, lacks a field, or is inconsistent: a relative
+            dataroot that resolves outside the artifact folder (path traversal, e.g. ``"../../etc"``), or
+            a non-relative dataroot that is not an absolute path.
     """
+    where = view.path / DATAROOT_JSON
     record = view.read_json(DATAROOT_JSON)
+    if not isinstance(record, dict):
+        raise StageInputError(f"{where} must hold a JSON object, got {type(record).__name__}")
     for key in ("dataroot", "version"):
         if key not in record:
-            raise StageInputError(f"{view.path / DATAROOT_JSON} has no field {key!r}")
-    root = Path(record["dataroot"])
+            raise StageInputError(f"{where} has no field {key!r}")
+    raw = str(record["dataroot"])
+    if not raw or "\x00" in raw:
+        raise StageInputError(f"{where}: field 'dataroot' is empty or invalid ({raw!r})")
+    root = Path(raw)
     if record.get("relative", not root.is_absolute()):
-        root = view.path / root
+        if root.is_absolute():
+            raise StageInputError(f"{where}: 'relative' is true but dataroot {raw!r} is an absolute path")
+        base = view.path.resolve()
+        root = (base / root).resolve()
+        if root != base and base not in root.parents:
+            raise StageInputError(
+                f"{where}: relative dataroot {raw!r} resolves to {root}, outside the artifact folder {base} "
+                "(a relative dataroot must stay inside its artifact)"
+            )
+        return root, str(record["version"])
+    if not root.is_absolute():
+        raise StageInputError(f"{where}: 'relative' is false but dataroot {raw!r} is not an absolute path")
     return root.resolve(), str(record["version"])
+
+
+def diagnose_tables(dataroot: Path, version: str) -> StageInputError | None:
+    """Find the first nuScenes table file of ``<dataroot>/<version>/`` that is not a JSON list of records.
+
+    Only called once the devkit has failed to load the folder (it parses every table; doing that here
+    as well on every run would double the load time of trainval), so the error can name the file.
+
+    Returns:
+        A StageInputError naming the table file and what is wrong with it, or None if every table parses.
+    """
+    for path in sorted((Path(dataroot) / version).glob("*.json")):
+        try:
+            with open(path, encoding="utf-8") as f:
+                data = json.load(f)
+        except json.JSONDecodeError as e:
+            return StageInputError(
+                f"nuScenes table {path} is not valid JSON ({e.msg} at line {e.lineno} column {e.colno}; "
+                "a truncated or damaged file?)"
+            )
+        except (OSError, UnicodeDecodeError) as e:
+            return StageInputError(f"nuScenes table {path} cannot be read: {e}")
+        if path.name == WORLD_JSON:
+            continue
+        if not isinstance(data, list):
+            return StageInputError(f"nuScenes table {path} must hold a JSON list of records, got {type(data).__name__}")
+        for i, rec in enumerate(data):
+            if not isinstance(rec, dict) or "token" not in rec:
+                return StageInputError(f"nuScenes table {path}: record {i} is not an object with a 'token' field")
+    return None
+
+
+def load_devkit(dataroot: Path, version: str) -> NuScenes:
+    """``NuScenes(version, dataroot)`` (verbose off); a failure raises StageInputError naming the bad table.
+
+    Raises:
+        StageInputError: a table is not valid JSON (truncated, damaged), not a list of records, or the
+            devkit refuses the folder for another reason (its message is kept).
+    """
+    from nuscenes.nuscenes import NuScenes
+
+    try:
+        return NuScenes(version=version, dataroot=str(dataroot), verbose=False)
+    except (AssertionError, KeyError, ValueError, TypeError, AttributeError, IndexError, OSError) as exc:
+        # The devkit asserts on missing files and raises bare json/KeyError/TypeError on bad tables.
+        raise (diagnose_tables(dataroot, version) or StageInputError(
+            f"nuScenes {version} at {dataroot} does not load with the devkit: {exc!r}")) from exc
 
 
 def load_nuscenes(view: ArtifactView) -> NuScenes:
@@ -48,10 +114,16 @@ def load_nuscenes(view: ArtifactView) -> NuScenes:
     key = (str(root), version)
     with _cache_lock:
         if key not in _cache:
-            from nuscenes.nuscenes import NuScenes
-
-            _cache[key] = NuScenes(version=version, dataroot=str(root), verbose=False)
+            _cache[key] = load_devkit(root, version)
         return _cache[key]
+
+
+def _read_json_table(path: Path):
+    try:
+        with open(path, encoding="utf-8") as f:
+            return json.load(f)
+    except json.JSONDecodeError as e:
+        raise StageInputError(f"{path} is not valid JSON ({e.msg} at line {e.lineno} column {e.colno})") from None
 
 
 def get_official_splits(dataroot: Path, version: str) -> dict[str, list[str]]:
@@ -74,14 +146,18 @@ def get_official_splits(dataroot: Path, version: str) -> dict[str, list[str]]:
     table_dir = Path(dataroot) / version
     world = table_dir / WORLD_JSON
     if world.exists():
-        with open(world, encoding="utf-8") as f:
-            splits = json.load(f)["splits"]
+        splits = _read_json_table(world)
+        if not isinstance(splits, dict) or not isinstance(splits.get("splits"), dict):
+            raise StageInputError(f"{world} has no 'splits' mapping")
+        splits = splits["splits"]
         return {name: list(splits.get(name, [])) for name in ("train", "val", "test")}
     scene_file = table_dir / "scene.json"
     if not scene_file.exists():
         raise StageInputError(f"nuScenes table {scene_file} is missing")
-    with open(scene_file, encoding="utf-8") as f:
-        present = {r["name"] for r in json.load(f)}
+    try:
+        present = {r["name"] for r in _read_json_table(scene_file)}
+    except (TypeError, KeyError):
+        raise StageInputError(f"nuScenes table {scene_file}: every record needs a 'name' field") from None
     from nuscenes.utils.splits import create_splits_scenes
 
     devkit = create_splits_scenes()

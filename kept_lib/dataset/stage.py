@@ -12,20 +12,11 @@ from pathlib import Path
 from typing import Any
 
 from kept_lib.dataset.config import DatasetConfig
-from kept_lib.dataset.dataroot import DATAROOT_JSON, get_official_splits
+from kept_lib.dataset.dataroot import DATAROOT_JSON, get_official_splits, load_devkit
 from kept_lib.stage_api import StageContext, StageInputError
 from kept_lib.synthetic.tables import TABLE_NAMES
 
 SYNTHETIC_SUBDIR = "nuscenes"
-
-
-def _load_devkit(dataroot: Path, version: str):
-    from nuscenes.nuscenes import NuScenes
-
-    try:
-        return NuScenes(version=version, dataroot=str(dataroot), verbose=False)
-    except (AssertionError, KeyError, ValueError, OSError) as exc:  # the devkit asserts on missing files
-        raise StageInputError(f"nuScenes {version} at {dataroot} does not load with the devkit: {exc!r}") from exc
 
 
 def check_dataroot(dataroot: Path, version: str, spot_check_files: int) -> Any:
@@ -40,7 +31,8 @@ def check_dataroot(dataroot: Path, version: str, spot_check_files: int) -> Any:
         The loaded devkit NuScenes object.
 
     Raises:
-        StageInputError: naming the missing folder, table, map mask or sample_data file.
+        StageInputError: naming the missing folder, the missing or damaged (not valid JSON) table file,
+            the map mask or the sample_data file.
     """
     if not dataroot.is_dir():
         raise StageInputError(f"nuScenes dataroot {dataroot} does not exist")
@@ -50,7 +42,7 @@ def check_dataroot(dataroot: Path, version: str, spot_check_files: int) -> Any:
     for name in TABLE_NAMES:
         if not (table_dir / f"{name}.json").is_file():
             raise StageInputError(f"nuScenes table {name}.json is missing from {table_dir}")
-    nusc = _load_devkit(dataroot, version)
+    nusc = load_devkit(dataroot, version)
     records = nusc.sample_data
     if spot_check_files and records:
         step = max(1, len(records) // spot_check_files)

@@ -23,6 +23,7 @@ import pandas as pd  # noqa: E402
 from matplotlib.patches import Polygon  # noqa: E402
 
 from kept_lib.evaluation.collision import ClipAgents, box_corners  # noqa: E402
+from kept_lib.stage_api import StageInputError  # noqa: E402
 
 GT_COLOR, PRED_COLOR = "#1a9641", "#d7191c"
 OVERLAY_COLORS = ["#2c7bb6", "#fdae61", "#984ea3", "#636363"]
@@ -72,7 +73,13 @@ def render_camera(image_path: Path, calib: dict, gt: np.ndarray, pred: np.ndarra
     """CAM_FRONT at t0 with the GT (green) and prediction (red) waypoints on the ground plane. Returns PNG bytes."""
     from PIL import Image
 
-    img = np.asarray(Image.open(image_path).convert("RGB"))
+    try:
+        with Image.open(image_path) as im:
+            img = np.asarray(im.convert("RGB"))
+    except FileNotFoundError:
+        raise StageInputError(f"report image {image_path} does not exist") from None
+    except (OSError, SyntaxError, ValueError, Image.DecompressionBombError) as e:
+        raise StageInputError(f"report image {image_path} is not a readable image (corrupt or truncated?): {e}") from None
     h, w = img.shape[:2]
     fig, ax = plt.subplots(figsize=(6.4, 6.4 * h / w))
     ax.imshow(img)

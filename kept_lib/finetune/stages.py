@@ -247,6 +247,13 @@ def _check_config(ctx: StageContext, cls: type[LoRAStageConfig]) -> LoRAStageCon
     return ctx.config
 
 
+def _train_clips(clips_view: ArtifactView, name: str, stage: str) -> pd.DataFrame:
+    """The training clips file; an empty one raises EmptySubsetError naming the subset."""
+    from kept_lib.clips.schema import require_clips
+
+    return require_clips(read_parquet(clips_view, name), clips_view, name, stage)
+
+
 def _val_clips(clips_view: ArtifactView, limit: int) -> pd.DataFrame | None:
     if limit == 0 or not (clips_view.path / "val.parquet").is_file():
         return None
@@ -265,7 +272,7 @@ def run_stage_a(ctx: StageContext, *, stop_after_step: int | None = None) -> dic
     def build(dataroot: Path):
         kw = dict(tasks=cfg.tasks, questions_per_object=cfg.questions_per_object,
                   min_visibility=cfg.min_visibility, max_distance_m=cfg.max_distance_m, seed=cfg.seed)
-        train = build_stage_a_samples(vqa, read_parquet(clips_view, "finetune.parquet"), dataroot,
+        train = build_stage_a_samples(vqa, _train_clips(clips_view, "finetune.parquet", ctx.stage), dataroot,
                                       max_samples=cfg.max_samples, **kw)
         val_clips = _val_clips(clips_view, cfg.val_limit)
         val = [] if val_clips is None else build_stage_a_samples(vqa, val_clips, dataroot,
@@ -283,7 +290,7 @@ def run_stage_b(ctx: StageContext, *, stop_after_step: int | None = None) -> dic
 
     def build(dataroot: Path):
         kw = dict(include_ego_status=vlm_cfg.include_ego_status, seed=cfg.seed)
-        train = build_stage_b_samples(read_parquet(clips_view, cfg.clips_file), max_samples=cfg.max_samples, **kw)
+        train = build_stage_b_samples(_train_clips(clips_view, cfg.clips_file, ctx.stage), max_samples=cfg.max_samples, **kw)
         val_clips = _val_clips(clips_view, cfg.val_limit)
         val = [] if val_clips is None else build_stage_b_samples(val_clips, max_samples=cfg.val_limit, **kw)
         return train, val
@@ -302,7 +309,7 @@ def run_stage_c(ctx: StageContext, *, stop_after_step: int | None = None) -> dic
         kb = read_parquet(clips_view, "kb.parquet") if cfg.top_k > 0 else None
         kw = dict(top_k=cfg.top_k, include_ego_status=vlm_cfg.include_ego_status, seed=cfg.seed)
         train = build_stage_c_samples(
-            read_parquet(clips_view, cfg.clips_file),
+            _train_clips(clips_view, cfg.clips_file, ctx.stage),
             read_parquet(retrieve, "finetune.parquet") if retrieve else None, kb,
             max_samples=cfg.max_samples, **kw,
         )

@@ -104,7 +104,14 @@ def render_scene_preview(dataroot: Path, version: str, scene_name: str, out_path
     frames = []
     for k in range(0, len(samples), every):
         sample = samples[k]
-        cam = Image.open(nusc.get_sample_data_path(sample["data"]["CAM_FRONT"])).convert("RGB")
+        cam_path = nusc.get_sample_data_path(sample["data"]["CAM_FRONT"])
+        try:
+            with Image.open(cam_path) as im:
+                cam = im.convert("RGB")
+        except (OSError, SyntaxError, ValueError) as e:  # missing, truncated, not an image
+            from kept_lib.stage_api import StageInputError
+
+            raise StageInputError(f"CAM_FRONT image {cam_path} cannot be read: {e}") from None
         cam = cam.resize((int(round(cam.width * PANEL_HEIGHT / cam.height)), PANEL_HEIGHT), Image.BILINEAR)
         bev = _bev_panel(nusc, sample, ego_poses, k, PANEL_HEIGHT)
         frame = Image.new("RGB", (cam.width + bev.width + 4, PANEL_HEIGHT), (0, 0, 0))

@@ -247,7 +247,7 @@ def load_vlm(path: Path, device=None, dtype=None, for_training: bool = False):
         dtype = t if dtype is None else dtype
     try:
         processor = AutoProcessor.from_pretrained(str(path), local_files_only=True)
-        model = _model_class(model_type).from_pretrained(str(path), local_files_only=True, dtype=dtype)
+        model = _model_class(model_type).from_pretrained(str(path), local_files_only=True, dtype=dtype, use_safetensors=True)
     except (OSError, ValueError) as e:
         raise StageInputError(f"cannot load VLM from {path} (model_type {model_type!r}): {e}") from None
     model.to(device)

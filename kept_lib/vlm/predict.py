@@ -415,6 +415,9 @@ def run_predict_stage(ctx: StageContext) -> dict[str, Any]:
     dataroot = get_dataroot(ctx.parent("dataset"))
     clips = ctx.parent("clips")
     queries = _read_parquet(clips, f"{cfg.subset}.parquet", _CLIP_COLUMNS)
+    from kept_lib.clips.schema import require_clips
+
+    require_clips(queries, clips, f"{cfg.subset}.parquet", ctx.stage)
     if cfg.limit is not None:
         queries = queries.iloc[: cfg.limit]
     neighbors = kb = None

@@ -124,8 +124,9 @@ def load_image(path: Path, size: tuple[int, int]) -> Image.Image:
             img = im.convert("RGB")
     except FileNotFoundError:
         raise StageInputError(f"image file {path} does not exist") from None
-    except OSError as e:
-        raise StageInputError(f"image file {path} is not a readable image: {e}") from None
+    except (OSError, SyntaxError, ValueError, Image.DecompressionBombError) as e:
+        # UnidentifiedImageError / "image file is truncated" are OSErrors; some PIL plugins raise the others.
+        raise StageInputError(f"image file {path} is not a readable image (corrupt or truncated?): {e}") from None
     if img.size != tuple(size):
         img = img.resize(tuple(size), Image.BILINEAR)
     img.info[IMAGE_KEY] = f"{path}@{size[0]}x{size[1]}"

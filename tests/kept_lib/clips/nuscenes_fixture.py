@@ -108,6 +108,15 @@ def _camera_quat(yaw: float) -> list[float]:
     return list(Quaternion(matrix=np.stack([right, down, fwd], axis=1)).elements)
 
 
+def tiny_jpeg() -> bytes:
+    """The bytes of a valid 8x8 grey JPEG (every fixture camera file; the clips stage checks the markers)."""
+    import io
+
+    buf = io.BytesIO()
+    Image.new("RGB", (8, 8), (128, 128, 128)).save(buf, format="JPEG")
+    return buf.getvalue()
+
+
 def build_fixture(root: Path, scenes: list[SceneSpec] | None = None, write_images: bool = True,
                   version: str = VERSION, splits: dict[str, list[str]] | None = None) -> Path:
     """Write a nuScenes dataroot under ``root``; returns ``root``.
@@ -115,7 +124,7 @@ def build_fixture(root: Path, scenes: list[SceneSpec] | None = None, write_image
     Args:
         root: the dataroot to create.
         scenes: the scenes (default :func:`default_scenes`).
-        write_images: write an empty file at every camera keyframe path (existence checks only).
+        write_images: write a tiny valid JPEG (not the image size of the tables) at every camera keyframe path.
         version: the table folder name.
         splits: official ``{"train", "val", "test"}`` scene lists, written where
             ``kept_lib.dataset.get_official_splits`` reads a non-devkit world's splits
@@ -183,7 +192,7 @@ def build_fixture(root: Path, scenes: list[SceneSpec] | None = None, write_image
                 if write_images and is_cam:
                     p = root / fname
                     p.parent.mkdir(parents=True, exist_ok=True)
-                    p.touch()
+                    p.write_bytes(tiny_jpeg())
         for agent in spec.agents:
             inst = f"{spec.name}-inst-{agent.name}"
             ann_tokens = [f"{inst}-a{k:03d}" for k in range(n)]

@@ -1,0 +1,177 @@
+"""The real KEPT pipeline, every stage, on the smallest synthetic world (tests/assets/smoke.yaml), on CPU.
+
+One module-scoped run computes everything; the other tests copy that store and change one config value
+so that only the stage under test (and what it needs) recomputes. Fault tests kill `kept run` with
+SIGKILL in the middle of a stage and check that the rerun completes, reuses every finished artifact and
+leaves nothing damaged.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+pytestmark = [pytest.mark.slow, pytest.mark.prefect]
+
+REPO = Path(__file__).parents[2]
+SMOKE = REPO / "tests" / "assets" / "smoke.yaml"
+STAGES = ["dataset", "split", "clips", "encoder", "kb", "retrieve", "backbone", "stage_a", "stage_b", "stage_c",
+          "predict", "baselines", "evaluate"]
+
+
+def _env(store: Path, prefect_home: Path) -> dict[str, str]:
+    env = {**os.environ, "KEPT_ARTIFACTS": str(store), "PREFECT_HOME": str(prefect_home), "PYTHONUNBUFFERED": "1"}
+    env.pop("PREFECT_API_URL", None)
+    return env
+
+
+def kept(store: Path, prefect_home: Path, *args: str, check: bool = True, timeout: int = 600) -> subprocess.CompletedProcess:
+    cmd = [sys.executable, "-m", "flows.cli", *args[:1], *(["--config", str(SMOKE)] if args[0] == "run" else []), *args[1:]]
+    proc = subprocess.run(cmd, env=_env(store, prefect_home), cwd=REPO, capture_output=True, text=True, timeout=timeout)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"kept {' '.join(args)} failed ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}")
+    return proc
+
+
+def last_run(store: Path) -> dict[str, dict]:
+    run = json.loads((store / "_runs" / "latest.json").read_text())
+    return {s["stage"]: s for s in run["stages"]}
+
+
+def statuses(store: Path) -> dict[str, str]:
+    return {s: r["status"] for s, r in last_run(store).items()}
+
+
+def assert_store_whole(store: Path) -> None:
+    from kept_lib.store import ArtifactStore
+
+    st = ArtifactStore(store)
+    manifests = list(st.iter_manifests())
+    assert manifests
+    for m in manifests:
+        assert st.check(m["stage"], m["key"], deep=True) is None, (m["stage"], m["key"])
+
+
+@pytest.fixture(scope="module")
+def prefect_home(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("prefect-home")
+
+
+@pytest.fixture(scope="module")
+def full_store(tmp_path_factory, prefect_home) -> Path:
+    store = tmp_path_factory.mktemp("store")
+    kept(store, prefect_home, "run")
+    return store
+
+
+@pytest.fixture
+def store_copy(full_store, tmp_path) -> Path:
+    dst = tmp_path / "store"
+    shutil.copytree(full_store, dst, ignore=shutil.ignore_patterns("_prefect"))  # Prefect cache records hold abs paths
+    return dst
+
+
+def test_every_stage_runs_and_a_rerun_reuses_everything(full_store, prefect_home):
+    assert statuses(full_store) == {s: "computed" for s in STAGES}
+    first = last_run(full_store)
+    ev = full_store / "evaluate" / first["evaluate"]["key"]
+    table = (ev / "table.md").read_text()
+    assert "KEPT" in table and "constant_velocity" in table
+    assert (ev / "report.html").stat().st_size > 10_000
+    summary = json.loads((ev / "manifest.json").read_text())["summary"]
+    assert summary  # real measured numbers, not an empty dict
+    kept(full_store, prefect_home, "run")
+    assert statuses(full_store) == {s: "reused" for s in STAGES}
+    second = last_run(full_store)
+    assert sum(r["seconds"] for r in second.values()) * 10 <= sum(r["seconds"] for r in first.values())
+    tree = kept(full_store, prefect_home, "lineage", "evaluate").stdout
+    for stage in STAGES:
+        assert stage in tree
+    assert_store_whole(full_store)
+
+
+def test_rerun_one_stage_on_cached_parents(store_copy, prefect_home):
+    kept(store_copy, prefect_home, "run", "--stage", "clips", "--force", "clips")
+    assert statuses(store_copy) == {"dataset": "reused", "split": "reused", "clips": "forced"}
+    kept(store_copy, prefect_home, "run", "--stage", "retrieve", "retrieve.top_k=1", "--upstream", "reuse")
+    assert statuses(store_copy)["retrieve"] == "computed"
+    assert {s for s, v in statuses(store_copy).items() if v == "computed"} == {"retrieve"}
+
+
+def _run_and_kill(store: Path, prefect_home: Path, args: list[str], ready, timeout: float = 300) -> None:
+    """Start `kept run ARGS`, wait until ``ready()`` is true, then SIGKILL its whole process group."""
+    cmd = [sys.executable, "-m", "flows.cli", "run", "--config", str(SMOKE), *args]
+    proc = subprocess.Popen(cmd, env=_env(store, prefect_home), cwd=REPO, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.monotonic() + timeout
+    try:
+        while not ready():
+            if proc.poll() is not None:
+                raise AssertionError(f"kept run {args} ended (rc {proc.returncode}) before the kill point")
+            if time.monotonic() > deadline:
+                raise AssertionError(f"kill point of {args} not reached in {timeout} s")
+            time.sleep(0.05)
+        os.killpg(proc.pid, signal.SIGKILL)
+    finally:
+        proc.wait(timeout=60)
+
+
+def _writing(store: Path, stage: str):
+    return lambda: any((store / stage / ".tmp").glob("*")) if (store / stage / ".tmp").is_dir() else False
+
+
+@pytest.mark.parametrize(
+    ("stage", "override"),
+    [("clips", "clips.finetune_sft_stride=5"), ("encoder", "encoder.seed=1"), ("kb", "kb.seed=7")],
+)
+def test_kill_during_a_stage_then_rerun_completes(store_copy, prefect_home, stage, override):
+    _run_and_kill(store_copy, prefect_home, ["--until", stage, override], _writing(store_copy, stage))
+    kept(store_copy, prefect_home, "run", "--until", stage, override)
+    st = statuses(store_copy)
+    assert st.pop(stage) == "computed"
+    assert set(st.values()) == {"reused"}  # every finished upstream artifact is reused
+    assert_store_whole(store_copy)
+    assert not list((store_copy / stage / ".tmp").glob("*"))  # the killed run's half-written folder is gone
+
+
+def test_kill_during_lora_training_resumes_from_checkpoint(store_copy, prefect_home):
+    override = "stage_a.seed=3"
+    ckpts = store_copy / "_checkpoints" / "stage_a"
+
+    def has_checkpoint() -> bool:
+        return ckpts.is_dir() and any(p.name.startswith("step") or p.suffix == ".json" for p in ckpts.rglob("*") if p.is_file())
+
+    _run_and_kill(store_copy, prefect_home, ["--until", "stage_a", override], has_checkpoint)
+    kept(store_copy, prefect_home, "run", "--until", "stage_a", override)
+    assert statuses(store_copy)["stage_a"] == "computed"
+    key = last_run(store_copy)["stage_a"]["key"]
+    summary = json.loads((store_copy / "stage_a" / key / "manifest.json").read_text())["summary"]
+    assert summary["resumed_from_step"] > 0, summary
+    assert not (ckpts / key).exists()  # resumable state is dropped once the artifact is committed
+    assert_store_whole(store_copy)
+
+
+def test_two_runs_at_once_on_one_store(store_copy, prefect_home, tmp_path):
+    before = {p.name for p in (store_copy / "_runs").glob("2*.json")}
+    args = ["--until", "kb", "kb.seed=11", "encoder.seed=5"]
+    cmd = [sys.executable, "-m", "flows.cli", "run", "--config", str(SMOKE), *args]
+    procs = [
+        subprocess.Popen(cmd, env=_env(store_copy, tmp_path / f"ph{i}"), cwd=REPO, stdout=subprocess.PIPE,
+                         stderr=subprocess.STDOUT, text=True)
+        for i in range(2)
+    ]
+    outs = [p.communicate(timeout=600)[0] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], outs[1][-3000:]
+    runs = [json.loads(p.read_text()) for p in (store_copy / "_runs").glob("2*.json") if p.name not in before]
+    assert [r["status"] for r in runs] == ["completed", "completed"]
+    for stage in ("encoder", "kb"):  # computed once, by whichever run got the key's lock first
+        assert sorted(s["status"] for r in runs for s in r["stages"] if s["stage"] == stage) == ["computed", "reused"]
+    assert_store_whole(store_copy)
