@@ -12,6 +12,9 @@ Run on a pipeline artifact store (the newest encoder artifact, or one named by -
 Or standalone on files:
     .venv/bin/python bench/encoder_quality.py --encoder-dir ENC --clips-dir CLIPS --dataroot ROOT
 (CLIPS holds kb.parquet and val.parquet / test.parquet with clip_id, front_paths, fut_x, fut_y.)
+Train first (the ``encoder`` stage's work with the default EncoderTrainConfig, or --config JSON overrides, on
+CLIPS/encoder.parquet + val.parquet; wall and CPU seconds are printed), then measure:
+    .venv/bin/python bench/encoder_quality.py --train --encoder-dir ENC --clips-dir CLIPS --dataroot ROOT
 """
 
 from __future__ import annotations
@@ -52,6 +55,23 @@ def _from_store(store_root: Path, address: str | None) -> tuple[Path, Path, Path
     return enc.path, clips.path, dataroot
 
 
+def _train(enc_dir: Path, clips_dir: Path, dataroot: Path, overrides: dict) -> None:
+    """Train with EncoderTrainConfig(**overrides) as the encoder stage does and save to ``enc_dir``."""
+    from kept_lib.video_encoder.config import EncoderTrainConfig
+    from kept_lib.video_encoder.train import save_encoder, split_train_val, train_encoder
+
+    cfg = EncoderTrainConfig.model_validate(overrides)
+    train, val = split_train_val(pd.read_parquet(clips_dir / "encoder.parquet"),
+                                 pd.read_parquet(clips_dir / "val.parquet"), cfg)
+    cpu, wall = time.process_time(), time.monotonic()
+    result = train_encoder(cfg, train, val, dataroot)
+    cpu, wall = time.process_time() - cpu, time.monotonic() - wall
+    save_encoder(result.model, enc_dir)
+    curves = result.curves.to_string(index=False, float_format=lambda v: f"{v:.3f}")
+    print(f"trained {result.train_clips} clips ({result.val_clips} val) in {wall:.1f} s wall, {cpu:.1f} s CPU; "
+          f"best epoch {result.best_epoch}\n{curves}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--store", type=Path, help="artifact store root")
@@ -63,7 +83,13 @@ def main() -> None:
     ap.add_argument("--untrained-seed", type=int, default=0, help="init seed of the untrained encoder")
     ap.add_argument("--batch-size", type=int, default=16)
     ap.add_argument("--json", type=Path, help="also write the results here")
+    ap.add_argument("--train", action="store_true", help="train into --encoder-dir first (standalone mode only)")
+    ap.add_argument("--config", default="{}", help="JSON overrides of EncoderTrainConfig for --train")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on a shared 2-core box)")
     args = ap.parse_args()
+    import torch
+
+    torch.set_num_threads(args.threads)
     if args.store:
         enc_dir, clips_dir, dataroot = _from_store(args.store, args.encoder)
     elif args.encoder_dir and args.clips_dir and args.dataroot:
@@ -71,6 +97,10 @@ def main() -> None:
     else:
         raise SystemExit("give --store, or --encoder-dir, --clips-dir and --dataroot")
 
+    if args.train:
+        if args.store:
+            raise SystemExit("--train needs --encoder-dir, --clips-dir and --dataroot")
+        _train(enc_dir, clips_dir, dataroot, json.loads(args.config))
     t0 = time.monotonic()
     trained = load_encoder(enc_dir)
     untrained = _create_tfsf(read_model_config(enc_dir), seed=args.untrained_seed).eval()

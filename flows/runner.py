@@ -9,6 +9,7 @@ table per run).
 
 from __future__ import annotations
 
+import json
 import logging
 import time
 from collections.abc import Sequence
@@ -26,6 +27,9 @@ from kept_lib.pipeline import Plan, PipelineDefinition, load_definition, plan
 from kept_lib.store import ArtifactRef, ArtifactStore, digest
 
 log = logging.getLogger("kept.flows")
+
+# Top-level Parquet files of an artifact that are published as Prefect table artifacts.
+TABLE_FILES = {"latency.parquet", "table.parquet"}
 
 
 def _artifact_key(text: str) -> str:
@@ -148,6 +152,15 @@ class PipelineRun:
                 md += "\n" + (view.path / name).read_text(encoding="utf-8")
         create_markdown_artifact(key=_artifact_key(f"kept-{stage}"), markdown=md, description=f"{stage} summary")
         for name in view.manifest.get("files", {}):
+            if name in TABLE_FILES:
+                import pandas as pd
+
+                rows = pd.read_parquet(view.path / name).head(200)
+                create_table_artifact(
+                    key=_artifact_key(f"kept-{stage}-{name.removesuffix('.parquet')}"),
+                    table=json.loads(rows.to_json(orient="records")),
+                    description=f"{stage} {name} ({key[:12]})",
+                )
             if name.endswith(".html") and "/" not in name:
                 create_link_artifact(
                     key=_artifact_key(f"kept-{stage}-report"),

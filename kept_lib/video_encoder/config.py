@@ -128,15 +128,15 @@ class AugmentConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    crop_scale: tuple[float, float] = (0.6, 1.0)  # RandomResizedCrop area fraction (reference code: 0.8, 1.0)
+    crop_scale: tuple[float, float] = (0.8, 1.0)  # RandomResizedCrop area fraction (paper/reference code: 0.8, 1.0)
     crop_ratio: tuple[float, float] = (0.75, 1.3333333)  # RandomResizedCrop aspect ratio range (torchvision default)
-    hflip_p: float = 0.5  # probability of a horizontal flip of the whole view
+    hflip_p: float = 0.0  # probability of a horizontal flip of the view; mirrors left/right turns (reference: 0.5)
     jitter_p: float = 0.8  # probability that colour jitter is applied to the view
-    brightness: float = 0.4  # ColorJitter brightness (reference code: 0.4)
-    contrast: float = 0.4  # ColorJitter contrast (reference code: 0.4)
-    saturation: float = 0.4  # ColorJitter saturation (reference code: 0.4)
-    hue: float = 0.1  # ColorJitter hue, <= 0.5 (reference code: 0.1)
-    blur_p: float = 0.5  # probability of a Gaussian blur of the view
+    brightness: float = 0.2  # ColorJitter brightness (reference code: 0.4; 0.4 collapses the demo embedding)
+    contrast: float = 0.2  # ColorJitter contrast (reference code: 0.4)
+    saturation: float = 0.2  # ColorJitter saturation (reference code: 0.4)
+    hue: float = 0.05  # ColorJitter hue, <= 0.5 (reference code: 0.1)
+    blur_p: float = 0.2  # probability of a Gaussian blur of the view (reference code: 0.5)
     blur_sigma: tuple[float, float] = (0.1, 1.5)  # Gaussian blur sigma range in output pixels
     load_scale: float = 1.5  # frames are decoded once at load_scale * image_size, then cropped (speed; 1.0 = exact)
 
@@ -185,15 +185,18 @@ class EncoderTrainConfig(BaseModel):
 
     model: TFSFModelConfig = Field(default_factory=TFSFModelConfig)  # the encoder to train
     augment: AugmentConfig = Field(default_factory=AugmentConfig)  # per-view augmentation
-    epochs: int = 3  # E, passes over the encoder clips (paper: 50)
+    epochs: int = 5  # E, passes over the encoder clips (paper: 50)
     batch_size: int = 8  # B, clips per mini-batch (paper: 8)
-    lr_encoder: float = 3e-4  # AdamW lr of the TFSF backbone theta (paper: 1e-5, with pretrained Swin)
-    lr_head: float = 1e-3  # AdamW lr of the projection head phi (paper: 1e-4)
+    lr_encoder: float = 1e-4  # AdamW lr of the TFSF backbone theta, random-init Swin (paper: 1e-5, pretrained Swin)
+    lr_head: float = 3e-4  # AdamW lr of the projection head phi (paper: 1e-4)
     weight_decay: float = 1e-4  # AdamW weight decay of both groups (paper: 1e-4)
     temperature: float = 0.07  # tau of the InfoNCE loss (paper: 0.07)
     queue_size: int = 1024  # M_Q, FIFO memory queue of detached z^(2), starts empty (paper: 1024)
     hard_negatives: int = 10  # K, most similar negatives kept per anchor (paper: 10)
     negatives_include_positive: bool = True  # paper's in-batch set {z_j^k: j != i or k = 2} holds z_i^(2) itself
+    exclude_same_scene_negatives: bool = True  # deviation: same-scene clips are never negatives (paper: False)
+    negative_window: int | None = None  # ...only those within this many keyframes of the anchor; None = whole scene
+    batch_sampler: Literal["random", "scene_diverse"] = "scene_diverse"  # batch order (paper: "random")
     val_source: Literal["val_subset", "holdout"] = "val_subset"  # clips/val.parquet, or scene-wise holdout of encoder
     val_fraction: float = 0.1  # share of encoder scenes held out when val_source == "holdout" (reference: 0.1)
     max_train_clips: int | None = None  # cap on training clips (seeded subsample); None = all
@@ -226,6 +229,13 @@ class EncoderTrainConfig(BaseModel):
     def _non_negative(cls, v, info):
         if v < 0:
             raise ValueError(f"{info.field_name} must be >= 0, got {v}")
+        return v
+
+    @field_validator("negative_window")
+    @classmethod
+    def _window(cls, v: int | None) -> int | None:
+        if v is not None and v < 0:
+            raise ValueError(f"negative_window must be >= 0 keyframes or None (whole scene), got {v}")
         return v
 
     @field_validator("val_fraction")
@@ -266,8 +276,14 @@ def tfsf_model_config_paper(**overrides) -> TFSFModelConfig:
 
 
 def encoder_train_config_paper(**overrides) -> EncoderTrainConfig:
-    """The paper's training recipe (§3.2): 50 epochs, B=8, lr 1e-5 / 1e-4, wd 1e-4, tau 0.07, M=1024, K=10."""
-    base = dict(model=tfsf_model_config_paper(), augment=AugmentConfig(crop_scale=(0.8, 1.0)), epochs=50,
+    """The paper's training recipe (§3.2): 50 epochs, B=8, lr 1e-5 / 1e-4, wd 1e-4, tau 0.07, M=1024, K=10.
+
+    Literal negatives: no false-negative masking, random batches (the demo defaults deviate, see the fields).
+    """
+    augment = AugmentConfig(crop_scale=(0.8, 1.0), hflip_p=0.5, brightness=0.4, contrast=0.4, saturation=0.4,
+                            hue=0.1, blur_p=0.5)  # the reference code's strengths (the paper names no values)
+    base = dict(model=tfsf_model_config_paper(), augment=augment, epochs=50,
                 batch_size=8, lr_encoder=1e-5, lr_head=1e-4, weight_decay=1e-4, temperature=0.07, queue_size=1024,
-                hard_negatives=10, max_val_clips=None)
+                hard_negatives=10, exclude_same_scene_negatives=False, negative_window=None, batch_sampler="random",
+                max_val_clips=None)
     return EncoderTrainConfig(**{**base, **overrides})

@@ -51,6 +51,8 @@ def load_frame(path: Path, size: tuple[int, int]) -> torch.Tensor:
             arr = np.asarray(im, dtype=np.uint8)
     except FileNotFoundError:
         raise StageInputError(f"frame {path} does not exist") from None
+    except (OSError, SyntaxError, ValueError, Image.DecompressionBombError) as e:
+        raise StageInputError(f"frame {path} is not a readable image (corrupt or truncated?): {e}") from None
     return torch.from_numpy(arr.copy()).permute(2, 0, 1)  # (3, H, W)
 
 
@@ -159,6 +161,38 @@ def apply_view(frames: torch.Tensor, params: ViewParams, out_size: tuple[int, in
 # -------------------------------------------------------------------------------------------- dataset
 
 
+def scene_codes_and_times(clips: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
+    """Per clip: an integer scene id (order of first appearance) and the keyframe index of its t0.
+
+    The index is the rank of ``t0_timestamp`` among the scene's clips (order within the scene when the column
+    is absent); stride-1 clips of one scene get 0, 1, 2, ... -- the unit of the false-negative window.
+    """
+    names = clips["scene_name"].astype(str).to_numpy()
+    _, first = np.unique(names, return_index=True)
+    order = {names[i]: c for c, i in enumerate(sorted(first))}
+    codes = np.array([order[n] for n in names], dtype=np.int64)
+    key = clips["t0_timestamp"].to_numpy() if "t0_timestamp" in clips.columns else np.arange(len(clips))
+    times = (pd.DataFrame({"g": codes, "k": key}).groupby("g")["k"].rank(method="first").to_numpy() - 1)
+    return codes, times.astype(np.int64)
+
+
+def scene_diverse_order(codes: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """A permutation in which consecutive clips come from different scenes as far as the counts allow.
+
+    Clips are shuffled within each scene; then rounds take one clip from every scene that has clips left
+    (scene order reshuffled per round), so a batch of B <= n_scenes consecutive clips rarely repeats a scene.
+    """
+    queues = {g: list(rng.permutation(np.flatnonzero(codes == g))) for g in np.unique(codes)}
+    out: list[int] = []
+    while queues:
+        live = list(queues)
+        for g in (live[i] for i in rng.permutation(len(live))):
+            out.append(int(queues[g].pop()))
+            if not queues[g]:
+                del queues[g]
+    return np.asarray(out, dtype=np.int64)
+
+
 class ClipViews:
     """Two clip-consistent augmented views per clip, deterministic in (seed, epoch, index).
 
@@ -174,6 +208,9 @@ class ClipViews:
                  seed: int = 0):
         self.paths = [list(p) for p in clips["front_paths"]]
         self.clip_ids = list(clips["clip_id"])
+        codes, times = scene_codes_and_times(clips)
+        self.scene_codes = torch.from_numpy(codes)  # (N,) scene id per clip (false-negative mask)
+        self.times = torch.from_numpy(times)  # (N,) keyframe index of each clip's t0 within its scene
         self.image_size = tuple(image_size)
         self.augment = augment
         self.seed = seed
@@ -195,17 +232,28 @@ class ClipViews:
         p1, p2 = self.view_params(index, epoch)
         return apply_view(frames, p1, self.image_size), apply_view(frames, p2, self.image_size)
 
-    def batches(self, batch_size: int, epoch: int, shuffle: bool, drop_last: bool
-                ) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
-        """Yield (v1 (B, T, 3, H, W), v2 (B, T, 3, H, W)) mini-batches."""
-        order = np.arange(len(self))
-        if shuffle:
-            order = np.random.default_rng([self.seed, epoch, 10**6]).permutation(len(self))
+    def order(self, epoch: int, shuffle: bool, sampler: str = "random") -> np.ndarray:
+        """Clip order of an epoch: identity, a seeded permutation, or a seeded scene-diverse permutation."""
+        if not shuffle:
+            return np.arange(len(self))
+        rng = np.random.default_rng([self.seed, epoch, 10**6])
+        if sampler == "scene_diverse":
+            return scene_diverse_order(self.scene_codes.numpy(), rng)
+        if sampler != "random":
+            raise ValueError(f"sampler must be 'random' or 'scene_diverse', got {sampler!r}")
+        return rng.permutation(len(self))
+
+    def batches(self, batch_size: int, epoch: int, shuffle: bool, drop_last: bool, sampler: str = "random",
+                with_index: bool = False) -> Iterator[tuple[torch.Tensor, ...]]:
+        """Yield (v1 (B, T, 3, H, W), v2 (B, T, 3, H, W)) mini-batches, plus the clip indices (B,) when
+        ``with_index`` (for the scene ids / times of the false-negative mask)."""
+        order = self.order(epoch, shuffle, sampler)
         stop = len(order) - (len(order) % batch_size if drop_last else 0)
         for start in range(0, stop, batch_size):
             idx = order[start:start + batch_size]
             pairs = [self.views(int(i), epoch) for i in idx]
-            yield torch.stack([p[0] for p in pairs]), torch.stack([p[1] for p in pairs])
+            out = (torch.stack([p[0] for p in pairs]), torch.stack([p[1] for p in pairs]))
+            yield (*out, torch.as_tensor(idx, dtype=torch.long)) if with_index else out
 
     def num_batches(self, batch_size: int, drop_last: bool) -> int:
         return len(self) // batch_size if drop_last else -(-len(self) // batch_size)

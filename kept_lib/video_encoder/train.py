@@ -64,13 +64,23 @@ def build_optimizer(model: TFSFEncoder, cfg: EncoderTrainConfig) -> torch.optim.
 
 
 @torch.no_grad()
-def validation_loss(model: TFSFEncoder, data: ClipViews, loss_fn: HardNegativeInfoNCE, batch_size: int) -> float:
-    """Mean contrastive loss over ``data`` with fixed views (epoch 0 parameters), eval mode, no queue."""
+def validation_loss(model: TFSFEncoder, data: ClipViews, loss_fn: HardNegativeInfoNCE, batch_size: int,
+                    sampler: str = "random") -> float:
+    """Mean contrastive loss over ``data`` with fixed views and a fixed batch order (epoch 0), eval mode, no queue.
+
+    With ``sampler="scene_diverse"`` the batches are the epoch-0 scene-diverse order (the same every call), so
+    the false-negative mask leaves other-scene in-batch negatives; otherwise the clips in file order. A
+    single-scene validation set would leave no negatives at all under the mask, so it is scored unmasked.
+    """
     was_training = model.training
     model.eval()
     total, n = 0.0, 0
-    for v1, v2 in data.batches(batch_size, epoch=0, shuffle=False, drop_last=False):
-        out = loss_fn(model(v1), model(v2), use_queue=False)
+    shuffle = sampler == "scene_diverse"
+    multi_scene = len(torch.unique(data.scene_codes)) > 1
+    for v1, v2, idx in data.batches(batch_size, epoch=0, shuffle=shuffle, drop_last=False, sampler=sampler,
+                                    with_index=True):
+        groups = data.scene_codes[idx] if multi_scene else None
+        out = loss_fn(model(v1), model(v2), use_queue=False, groups=groups, times=data.times[idx])
         total += float(out["loss"]) * v1.shape[0]
         n += v1.shape[0]
     model.train(was_training)
@@ -102,12 +112,13 @@ def train_encoder(cfg: EncoderTrainConfig, train_clips: pd.DataFrame, val_clips:
     torch.manual_seed(cfg.seed)
     model = _create_tfsf(cfg.model, seed=cfg.seed)
     loss_fn = HardNegativeInfoNCE(cfg.model.embed_dim, cfg.temperature, cfg.hard_negatives, cfg.queue_size,
-                                  cfg.negatives_include_positive)
+                                  cfg.negatives_include_positive, exclude_same_scene=cfg.exclude_same_scene_negatives,
+                                  window=cfg.negative_window)
     optimizer = build_optimizer(model, cfg)
     train_data = ClipViews(train_clips, dataroot, cfg.model.image_size, cfg.augment, seed=cfg.seed)
     val_data = ClipViews(val_clips, dataroot, cfg.model.image_size, cfg.augment, seed=cfg.seed + 1)
 
-    val0 = validation_loss(model, val_data, loss_fn, cfg.batch_size)
+    val0 = validation_loss(model, val_data, loss_fn, cfg.batch_size, cfg.batch_sampler)
     rows = [{"epoch": 0, "step": 0, "train_loss": math.nan, "val_loss": val0, "pos_sim": math.nan,
              "hard_neg_sim": math.nan}]
     best_val, best_epoch = val0, 0
@@ -119,9 +130,11 @@ def train_encoder(cfg: EncoderTrainConfig, train_clips: pd.DataFrame, val_clips:
         model.train()
         loss_fn.train()
         losses, pos_sims, neg_sims = [], [], []
-        batches = train_data.batches(cfg.batch_size, epoch, shuffle=True, drop_last=True)
-        for v1, v2 in progress(batches, total=n_batches, desc=f"encoder epoch {epoch}/{cfg.epochs}"):
-            out = loss_fn(model(v1), model(v2))  # z1, z2: (B, m)
+        batches = train_data.batches(cfg.batch_size, epoch, shuffle=True, drop_last=True, sampler=cfg.batch_sampler,
+                                     with_index=True)
+        for v1, v2, idx in progress(batches, total=n_batches, desc=f"encoder epoch {epoch}/{cfg.epochs}"):
+            out = loss_fn(model(v1), model(v2), groups=train_data.scene_codes[idx],
+                          times=train_data.times[idx])  # z1, z2: (B, m)
             optimizer.zero_grad(set_to_none=True)
             out["loss"].backward()
             optimizer.step()
@@ -129,9 +142,10 @@ def train_encoder(cfg: EncoderTrainConfig, train_clips: pd.DataFrame, val_clips:
             pos_sims.append(out["pos_sim"].item())
             neg_sims.append(out["hard_neg_sim"].item())
             step += 1
-        val = validation_loss(model, val_data, loss_fn, cfg.batch_size)
+        val = validation_loss(model, val_data, loss_fn, cfg.batch_size, cfg.batch_sampler)
+        neg = np.asarray(neg_sims)[~np.isnan(neg_sims)]  # NaN: a step whose every candidate was masked
         rows.append({"epoch": epoch, "step": step, "train_loss": float(np.mean(losses)), "val_loss": val,
-                     "pos_sim": float(np.mean(pos_sims)), "hard_neg_sim": float(np.mean(neg_sims))})
+                     "pos_sim": float(np.mean(pos_sims)), "hard_neg_sim": float(neg.mean()) if len(neg) else math.nan})
         if val < best_val:
             best_val, best_epoch = val, epoch
             best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}

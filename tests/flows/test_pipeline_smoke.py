@@ -175,3 +175,19 @@ def test_two_runs_at_once_on_one_store(store_copy, prefect_home, tmp_path):
     for stage in ("encoder", "kb"):  # computed once, by whichever run got the key's lock first
         assert sorted(s["status"] for r in runs for s in r["stages"] if s["stage"] == stage) == ["computed", "reused"]
     assert_store_whole(store_copy)
+
+
+def test_top_k_ablation_reuses_everything_but_predict_and_evaluate(store_copy, prefect_home):
+    proc = kept(store_copy, prefect_home, "ablate", "top_k", "--config", str(SMOKE))
+    assert "Top-K" in proc.stdout
+    runs = [json.loads(p.read_text()) for p in sorted((store_copy / "_runs").glob("2*.json"))]
+    ablation_runs = [r for r in runs if r["command"] == "kept-pipeline"][-5:]
+    for r in ablation_runs:
+        recomputed = {s["stage"] for s in r["stages"] if s["status"] != "reused"}
+        assert recomputed <= {"predict", "evaluate"}, recomputed
+    from kept_lib.store import ArtifactStore
+
+    (ablation,) = [m for m in ArtifactStore(store_copy).iter_manifests() if m["stage"] == "ablation"]
+    assert len(ablation["parents"]) == 5 and ablation["summary"]["variants"] == 5
+    tree = kept(store_copy, prefect_home, "lineage", "ablation").stdout
+    assert tree.count("evaluate ") == 5

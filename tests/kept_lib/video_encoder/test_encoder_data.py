@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pandas as pd
 import pytest
 import torch
 from _encoder_helpers import single_torch_thread, write_world
@@ -44,7 +45,8 @@ def test_identical_frames_stay_identical():
 
 
 def test_sampled_params_are_in_range():
-    cfg = AugmentConfig(crop_scale=(0.5, 1.0))
+    cfg = AugmentConfig(crop_scale=(0.5, 1.0), hflip_p=0.5, brightness=0.4, contrast=0.4, saturation=0.4,
+                        hue=0.1)
     rng = np.random.default_rng(2)
     flips = 0
     for _ in range(200):
@@ -103,3 +105,27 @@ def test_check_clips_names_the_problem(tmp_path):
         check_clips(clips.drop(columns=["front_paths"]), 3)
     with pytest.raises(StageInputError, match="7 frames"):
         check_clips(clips, 7)
+
+
+def test_scene_codes_times_and_scene_diverse_order():
+    from kept_lib.video_encoder.data import scene_codes_and_times, scene_diverse_order
+
+    clips = pd.DataFrame({"scene_name": ["b", "b", "a", "b", "a", "c"],
+                          "t0_timestamp": [30, 10, 5, 20, 1, 7]})
+    codes, times = scene_codes_and_times(clips)
+    assert codes.tolist() == [0, 0, 1, 0, 1, 2] and times.tolist() == [2, 0, 1, 1, 0, 0]
+    codes = np.repeat(np.arange(4), [5, 5, 5, 3])
+    order = scene_diverse_order(codes, np.random.default_rng(0))
+    assert sorted(order.tolist()) == list(range(len(codes)))
+    for start in range(0, 12, 4):  # while every scene has clips left, a batch of 4 holds 4 scenes
+        assert len(set(codes[order[start:start + 4]])) == 4
+
+
+def test_corrupt_frame_is_named(tmp_path):
+    from kept_lib.stage_api import StageInputError
+    from kept_lib.video_encoder.data import load_frame
+
+    bad = tmp_path / "broken.jpg"
+    bad.write_bytes(b"\xff\xd8\xff\xe0 this is not a jpeg body")
+    with pytest.raises(StageInputError, match="broken.jpg.*not a readable image"):
+        load_frame(bad, (16, 16))

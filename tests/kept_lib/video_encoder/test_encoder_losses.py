@@ -122,3 +122,80 @@ def test_loss_is_lower_for_aligned_views():
     aligned = hard_negative_infonce(z, z, k=10, include_positive=False)["loss"]
     random = hard_negative_infonce(z, _unit(8, 16, 10), k=10, include_positive=False)["loss"]
     assert aligned < random
+
+
+def _brute_force_masked(z1, z2, queue, k, tau, include_positive, groups, times, q_groups, q_times, window):
+    """Like _brute_force, but a candidate of the anchor's scene (within ``window`` keyframes) is never a negative."""
+    b = z1.shape[0]
+    cand = [(kk, j, z[j], int(groups[j]), int(times[j])) for kk, z in ((1, z1), (2, z2)) for j in range(b)]
+    cand += [(3, q, queue[q], int(q_groups[q]), int(q_times[q])) for q in range(len(queue))]
+    losses, chosen = [], []
+    for i in range(b):
+        pool = []
+        for col, (kk, j, z, g, t) in enumerate(cand):
+            if kk == 1 and j == i:
+                continue  # the anchor itself
+            if not include_positive and kk == 2 and j == i:
+                continue
+            if g >= 0 and g == int(groups[i]) and (window is None or abs(t - int(times[i])) <= window):
+                continue  # same scene (within the window): a false negative
+            pool.append((col, float(z1[i] @ z)))
+        pool.sort(key=lambda t: -t[1])
+        top = pool[:k]
+        chosen.append({c for c, _ in top})
+        pos = float(z1[i] @ z2[i]) / tau
+        denom = math.exp(pos) + sum(math.exp(s / tau) for _, s in top)
+        losses.append(-math.log(math.exp(pos) / denom))
+    return float(np.mean(losses)), chosen
+
+
+@pytest.mark.parametrize("window", [None, 0, 2])
+@pytest.mark.parametrize("include_positive", [True, False])
+@pytest.mark.parametrize("b, q, k", [(4, 0, 3), (6, 9, 5), (6, 20, 10), (3, 0, 10)])
+def test_masked_hard_negatives_equal_brute_force(b, q, k, include_positive, window):
+    z1, z2, queue = _unit(b, 16, 11), _unit(b, 16, 12), _unit(q, 16, 13)
+    rng = np.random.default_rng(b * 100 + q)
+    groups = torch.as_tensor(rng.integers(0, 3, size=b))  # several rows share a scene
+    times = torch.as_tensor(rng.integers(0, 6, size=b))
+    q_groups = torch.as_tensor(rng.integers(-1, 3, size=q))  # -1: queue rows enqueued without a scene id
+    q_times = torch.as_tensor(rng.integers(0, 6, size=q))
+    kw = dict(groups=groups, times=times, queue_groups=q_groups, queue_times=q_times, window=window)
+    sims, allowed = negative_candidates(z1, z2, queue, include_positive, **kw)
+    idx = hard_negative_indices(sims, allowed, k)
+    valid = allowed.gather(1, idx)
+    expected_loss, expected_sets = _brute_force_masked(z1, z2, queue, k, 0.07, include_positive, groups, times,
+                                                       q_groups, q_times, window)
+    assert [set(r[v].tolist()) for r, v in zip(idx, valid)] == expected_sets
+    out = hard_negative_infonce(z1, z2, queue, temperature=0.07, k=k, include_positive=include_positive, **kw)
+    assert out["loss"].item() == pytest.approx(expected_loss, rel=1e-5)
+    assert out["n_negatives"].item() == pytest.approx(np.mean([len(s) for s in expected_sets]))
+
+
+def test_mask_with_distinct_scenes_is_the_paper_pool():
+    z1, z2, queue = _unit(5, 8, 14), _unit(5, 8, 15), _unit(7, 8, 16)
+    plain = hard_negative_infonce(z1, z2, queue, k=6, include_positive=False)
+    masked = hard_negative_infonce(z1, z2, queue, k=6, include_positive=False, groups=torch.arange(5),
+                                   queue_groups=torch.arange(5, 12))
+    assert masked["loss"].item() == pytest.approx(plain["loss"].item(), rel=1e-6)
+
+
+def test_all_candidates_masked_gives_zero_loss():
+    z1, z2 = _unit(4, 8, 17), _unit(4, 8, 18)
+    out = hard_negative_infonce(z1, z2, None, k=3, groups=torch.zeros(4, dtype=torch.long))
+    assert out["loss"].item() == pytest.approx(0.0, abs=1e-6) and out["n_negatives"].item() == 0
+
+
+def test_queue_keeps_scene_ids_and_module_masks_same_scene():
+    q = FeatureQueue(capacity=3, dim=2)
+    q.enqueue(torch.zeros(2, 2), torch.tensor([4, 5]), torch.tensor([0, 1]))
+    q.enqueue(torch.ones(2, 2))  # no ids: -1 (never masked)
+    assert q.groups().tolist() == [5, -1, -1] and q.times().tolist() == [1, 0, 0]
+    loss_fn = HardNegativeInfoNCE(dim=8, k=20, queue_size=16, include_positive=False,
+                                  exclude_same_scene=True).train()
+    z1, z2 = _unit(4, 8, 19), _unit(4, 8, 20)
+    groups = torch.tensor([0, 0, 1, 1])
+    assert loss_fn(z1, z2, groups=groups)["n_negatives"].item() == 4  # the other scene's two clips x 2 views
+    assert loss_fn.queue.groups().tolist() == [0, 0, 1, 1]
+    assert loss_fn(z1, z2, groups=groups)["n_negatives"].item() == 6  # + the queued other-scene rows
+    literal = HardNegativeInfoNCE(dim=8, k=20, queue_size=0, include_positive=False).train()
+    assert literal(z1, z2, groups=groups)["n_negatives"].item() == 6  # flag off: the paper's pool

@@ -51,10 +51,15 @@ def test_optimizer_groups_use_the_two_learning_rates():
     assert sum(p.numel() for g in groups.values() for p in g["params"]) == sum(p.numel() for p in model.parameters())
 
 
-def test_train_encoder_returns_best_validation_model(tmp_path):
-    root, clips = write_world(tmp_path, scenes=4)
-    train, val = clips[clips.scene_name != "scene-3"], clips[clips.scene_name == "scene-3"]
-    result = train_encoder(tiny_train_config(epochs=2), train, val, root)
+@pytest.mark.parametrize("literal", [False, True])  # demo false-negative mask + scene-diverse batches / paper
+def test_train_encoder_returns_best_validation_model(tmp_path, literal):
+    root, clips = write_world(tmp_path, scenes=5)
+    held = clips.scene_name.isin(["scene-3", "scene-4"])
+    train, val = clips[~held], clips[held]
+    cfg = tiny_train_config(epochs=2)
+    if literal:
+        cfg = cfg.model_copy(update={"exclude_same_scene_negatives": False, "batch_sampler": "random"})
+    result = train_encoder(cfg, train, val, root)
     c = result.curves
     assert list(c.columns) == ["epoch", "step", "train_loss", "val_loss", "pos_sim", "hard_neg_sim"]
     assert c["epoch"].tolist() == [0, 1, 2] and np.isnan(c["train_loss"].iloc[0])
@@ -152,6 +157,9 @@ def test_train_config_presets_and_validation():
     assert (paper.epochs, paper.batch_size, paper.lr_encoder, paper.lr_head) == (50, 8, 1e-5, 1e-4)
     assert (paper.temperature, paper.queue_size, paper.hard_negatives) == (0.07, 1024, 10)
     assert paper.model.swin == "tiny"
+    assert (paper.exclude_same_scene_negatives, paper.batch_sampler) == (False, "random")  # the literal pool
+    with pytest.raises(ValidationError, match="negative_window"):
+        EncoderTrainConfig(negative_window=-1)
     with pytest.raises(ValidationError, match="batch_size"):
         EncoderTrainConfig(batch_size=1)
     with pytest.raises(ValidationError, match="temperature"):
