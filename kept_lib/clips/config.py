@@ -87,7 +87,7 @@ class ClipsConfig(BaseModel):
     verify_images: Literal["none", "header", "decode"] = "header"  # header: JPEG/PNG start and end markers (2 small reads per file, fine at trainval scale); decode: full PIL decode (thorough, ~10 ms per nuScenes image)
     on_unknown_category: Literal["fail", "unknown"] = "fail"  # annotation category outside the nuScenes taxonomy: fail names it; unknown maps it to "unknown" (counted; not in the collision grid)
     eval_agents_subsets: list[str] = Field(default_factory=lambda: ["val", "test"])  # subsets with future agents
-    vqa_subsets: list[str] = Field(default_factory=lambda: ["finetune"])  # subsets whose t0 objects feed Stage A
+    vqa_subsets: list[str] = Field(default_factory=lambda: ["finetune", "val"])  # subsets whose t0 objects feed Stage A (finetune: training, val: its validation loss)
     vqa_max_distance_m: float = 50.0  # objects farther than this from the ego are not VQA rows (nuScenes det range)
     vqa_min_visibility: int = 2  # nuScenes visibility level 1..4 (0-40/40-60/60-80/80-100 %); keep >= this
     vqa_min_box_px: float = 4.0  # drop objects whose clipped 2D box is thinner than this many pixels

@@ -155,7 +155,7 @@ def run_lora_stage(
     Returns:
         The summary: data sizes, token statistics, parameter counts, losses, timings.
     """
-    from kept_lib.vlm.backbone import load_vlm, resolve_dtype, select_device
+    from kept_lib.vlm.backbone import cpu_threads_for, load_vlm, resolve_dtype, select_device, torch_threads
 
     if not cfg.enabled:
         raise StageInputError(f"stage {ctx.stage!r} is disabled (enabled: false); the pipeline should skip it")
@@ -188,11 +188,15 @@ def run_lora_stage(
     ckpt_dir, ckpt_in_out = _checkpoint_dir(ctx)
     ctx.log.info("%s: %d train / %d val samples, %d trainable parameters, from %s",
                  ctx.stage, len(train_set), len(val_set), counts["trainable"], start["base_dir"])
-    result = train_lora(
-        model, train_set, val_set, cfg,
-        pad_token_id=encoder.pad_id, checkpoint_dir=ckpt_dir, device=device, dtype=dtype,
-        progress=ctx.progress, log=ctx.log, stop_after_step=stop_after_step,
-    )
+    # The tiny backbone trains on 1 torch thread on CPU, like predict (vlm.cpu_threads; docs/vlm.md):
+    # its ops are too small to gain from threads, and OpenMP spin-waits cost a lot on a busy machine.
+    threads = cpu_threads_for(vlm_cfg) if device.type == "cpu" else None
+    with torch_threads(threads):
+        result = train_lora(
+            model, train_set, val_set, cfg,
+            pad_token_id=encoder.pad_id, checkpoint_dir=ckpt_dir, device=device, dtype=dtype,
+            progress=ctx.progress, log=ctx.log, stop_after_step=stop_after_step,
+        )
     t_train = time.monotonic() - t0 - t_data
 
     from accelerate import PartialState
@@ -225,6 +229,7 @@ def run_lora_stage(
         "trainable_parameters": counts["trainable"],
         "total_parameters": counts["total"],
         "device": str(device),
+        "cpu_threads": threads,
         "dtype": str(dtype).replace("torch.", ""),
         **result.summary(),
         "data_s": round(t_data, 2),

@@ -194,15 +194,22 @@ def _interp_matrix(src: int, dst: int, like: torch.Tensor) -> torch.Tensor:
     key = (src, dst, like.device, like.dtype)
     a = _INTERP_CACHE.get(key)
     if a is None:
-        pos = ((torch.arange(dst, dtype=torch.float64) + 0.5) * (src / dst) - 0.5).clamp(min=0.0)
-        i0 = pos.floor().long().clamp(max=src - 1)
-        i1 = (i0 + 1).clamp(max=src - 1)
-        lam = pos - i0
-        a = torch.zeros(dst, src, dtype=torch.float64)
-        rows = torch.arange(dst)
-        a.index_put_((rows, i0), 1.0 - lam, accumulate=True)
-        a.index_put_((rows, i1), lam, accumulate=True)
-        a = _INTERP_CACHE[key] = a.to(device=like.device, dtype=like.dtype)
+        # Built outside inference mode so the cached constant can also serve autograd (training) later.
+        with torch.inference_mode(False):
+            a = _build_interp_matrix(src, dst).to(device=like.device, dtype=like.dtype)
+        _INTERP_CACHE[key] = a
+    return a
+
+
+def _build_interp_matrix(src: int, dst: int) -> torch.Tensor:
+    pos = ((torch.arange(dst, dtype=torch.float64) + 0.5) * (src / dst) - 0.5).clamp(min=0.0)
+    i0 = pos.floor().long().clamp(max=src - 1)
+    i1 = (i0 + 1).clamp(max=src - 1)
+    lam = pos - i0
+    a = torch.zeros(dst, src, dtype=torch.float64)
+    rows = torch.arange(dst)
+    a.index_put_((rows, i0), 1.0 - lam, accumulate=True)
+    a.index_put_((rows, i1), lam, accumulate=True)
     return a
 
 

@@ -95,6 +95,26 @@ def test_three_stages_chain_and_write_their_artifacts(store):
     model, proc = load_vlm(c / "model", device="cpu")  # the merged model loads like the backbone
     assert not any("lora" in n for n, _ in model.named_parameters())
     assert proc.tokenizer.convert_tokens_to_ids("<|im_end|>") is not None
+    assert sc["cpu_threads"] == 1  # the tiny backbone trains on one thread, like predict
+
+
+def test_saved_model_reproduces_the_trained_val_loss(store):
+    """model/ (merged LoRA + trained tied head, saved and reloaded) scores data/val.jsonl as in training."""
+    import torch
+
+    from kept_lib.finetune.data import EncodedSFTDataset, SFTEncoder, read_jsonl
+    from kept_lib.finetune.train import evaluate_loss
+    from kept_lib.vlm.backbone import load_vlm
+
+    sc, c = run(store, "stage_c", StageCConfig(max_samples=4, top_k=1, **{**FAST, "epochs": 2, "per_device_batch_size": 1, "grad_accum": 1}),
+                {**BASE, "backbone": ("backbone", "b0"), "retrieve": ("retrieve", "r0")}, "c_reload")
+    model, proc = load_vlm(c / "model", device="cpu", dtype=torch.float32, for_training=True)
+    assert model.lm_head.weight.data_ptr() == model.model.language_model.embed_tokens.weight.data_ptr()
+    enc = SFTEncoder(proc, store / "dataset" / "d0" / "nuscenes", VLMConfig().image_size)
+    val = EncodedSFTDataset(read_jsonl(c / "data" / "val.jsonl"), enc)
+    loss = evaluate_loss(model, val, enc.pad_id, 2, torch.device("cpu"), torch.float32)
+    assert sc["first_val_loss"] - sc["final_val_loss"] > 0.1  # it trained
+    assert loss == pytest.approx(sc["final_val_loss"], rel=1e-4)
 
 
 def test_stage_c_falls_back_to_the_backbone_and_k0_needs_no_retrieval(store):
