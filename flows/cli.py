@@ -67,7 +67,7 @@ def _parser() -> argparse.ArgumentParser:
     ar.add_argument("--stage")
 
     sh = sub.add_parser("show", help="print an artifact's manifest and summary")
-    sh.add_argument("artifact", metavar="STAGE/KEY")
+    sh.add_argument("artifact", metavar="STAGE_OR_ARTIFACT", help="a stage (its latest artifact) or STAGE/KEY-prefix")
 
     ve = sub.add_parser("verify", help="re-hash artifact files against their manifests")
     ve.add_argument("artifact", nargs="?", metavar="STAGE/KEY")
@@ -228,11 +228,11 @@ def cmd_artifacts(args) -> int:
 
 
 def cmd_show(args) -> int:
-    from kept_lib.lineage import describe_artifact
+    from kept_lib.lineage import describe_artifact, resolve_target
 
     store = _store(args)
-    view = store.resolve(args.artifact)
-    print(describe_artifact(store, view.stage, view.key))
+    stage, key = resolve_target(store, args.artifact)
+    print(describe_artifact(store, stage, key))
     return 0
 
 

@@ -39,17 +39,62 @@ def _run_stage(stage: PlannedStage, run: dict[str, Any], parents: list[ArtifactR
         force=stage.name in run.get("force", []),
         show_progress=run.get("show_progress", True),
         log=get_run_logger(),
-        parallel_map=dask_map if run.get("task_runner") == "dask" else None,
+        parallel_map=_parallel_map(run),
     )
     return ArtifactRef(stage=view.stage, key=view.key, status=status)
 
 
-def dask_map(fn, items):
-    """Fan ``fn`` over ``items`` on the Dask cluster this task runs on (``run.task_runner=dask``)."""
-    from prefect_dask import get_dask_client
+def _parallel_map(run: dict[str, Any]):
+    """``DaskMap`` under ``run.task_runner=dask`` when this task runs on a Dask worker, else None (sequential)."""
+    if run.get("task_runner") != "dask":
+        return None
+    try:
+        from distributed import get_worker
 
-    with get_dask_client() as client:
-        return client.gather(client.map(fn, list(items), pure=False))
+        get_worker()
+    except (ImportError, ValueError):
+        get_run_logger().warning(
+            "run.task_runner=dask, but this task is not running on a Dask worker (a flow started without "
+            "flows.runner.with_task_runner, e.g. from a deployment); mapping sequentially"
+        )
+        return None
+    return DaskMap()
+
+
+class DaskMap:
+    """``StageContext.map`` on the Dask cluster this task runs on (``run.task_runner=dask``).
+
+    ``parallelism`` (the cluster's worker threads) tells a stage how many shards to cut. While the shards
+    run, the waiting stage task secedes from its worker's thread pool, so its own worker computes shards
+    too (prefect-dask's client does not do that by itself). Results come back in item order.
+    """
+
+    def __init__(self) -> None:
+        self._parallelism: int | None = None
+
+    @property
+    def parallelism(self) -> int:
+        if self._parallelism is None:
+            from prefect_dask import get_dask_client
+
+            with get_dask_client() as client:
+                self._parallelism = max(1, sum(client.nthreads().values()))
+        return self._parallelism
+
+    def __call__(self, fn, items):
+        from distributed import rejoin, secede
+        from prefect_dask import get_dask_client
+
+        with get_dask_client() as client:
+            futures = client.map(fn, list(items), pure=False)
+            try:
+                secede()
+            except ValueError:  # not on a Dask worker thread (e.g. a local test): nothing to free
+                return client.gather(futures)
+            try:
+                return client.gather(futures)
+            finally:
+                rejoin()
 
 
 def stage_task(name: str) -> Task:

@@ -29,6 +29,7 @@ from kept_lib.kb.config import SUBSETS, KBConfig, RetrieveConfig
 from kept_lib.kb.index import ITEM_COLUMNS, KnowledgeBase, build_knowledge_base, load_index, save_index
 from kept_lib.kb.kmeans import fit_kmeans, normalize_rows
 from kept_lib.kb.strategies import Searcher
+from kept_lib.parallel import map_parallelism, shard_count, shard_slices
 from kept_lib.stage_api import ArtifactView, StageContext, StageInputError
 
 EmbedFn = Callable[[pd.DataFrame], np.ndarray]  # clips table -> (N, D) float32 unit rows
@@ -90,6 +91,66 @@ def _default_embedder(ctx: StageContext, batch_size: int) -> EmbedFn:
     return lambda clips: embed_clips(encoder_dir, clips, dataroot, batch_size=batch_size, progress=ctx.progress)
 
 
+_EMBED_COLUMNS = ("clip_id", "scene_name", "front_paths")  # what embed_clips reads
+
+
+def embed_shard(args: tuple) -> tuple[np.ndarray, float]:
+    """One ``ctx.map`` item of the kb stage: embed a chunk of clips with the encoder artifact.
+
+    Args:
+        args: ``(encoder folder, dataroot, clips DataFrame with ``_EMBED_COLUMNS``, batch size)``; the
+            encoder is loaded from the folder in the worker, with one torch thread (the workers are the
+            parallelism).
+
+    Returns:
+        ((n, D) float32 embeddings in the chunk's row order, seconds spent).
+    """
+    import torch
+
+    from kept_lib.video_encoder.embed import embed_clips
+
+    encoder_dir, dataroot, clips, batch_size = args
+    t0 = time.perf_counter()
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        emb = embed_clips(Path(encoder_dir), clips, Path(dataroot), batch_size=batch_size)
+    finally:
+        torch.set_num_threads(old)
+    return emb, time.perf_counter() - t0
+
+
+def _embed_all_sharded(ctx: StageContext, tables: dict[str, pd.DataFrame], batch_size: int,
+                       parallelism: int) -> tuple[dict[str, np.ndarray], dict[str, float], int]:
+    """Every subset's embeddings through one ``ctx.map`` over contiguous chunks of all subsets' clips.
+
+    Returns:
+        (subset -> raw (N, D) embeddings in table order, subset -> summed shard seconds, shard count).
+    """
+    from kept_lib.dataset import get_dataroot
+
+    encoder_dir = str(ctx.parent("encoder").path)
+    dataroot = str(get_dataroot(ctx.parent("dataset"))[0])
+    total = sum(len(t) for t in tables.values())
+    n_shards = shard_count(total, parallelism, min_size=batch_size)
+    items, owners = [], []
+    for subset, clips in tables.items():
+        if not len(clips):
+            continue
+        share = max(1, round(n_shards * len(clips) / total))  # shards in proportion to the subset's size
+        for sl in shard_slices(len(clips), share):
+            items.append((encoder_dir, dataroot, clips.iloc[sl][list(_EMBED_COLUMNS)].reset_index(drop=True),
+                          batch_size))
+            owners.append(subset)
+    results = ctx.map(embed_shard, items)
+    out: dict[str, list[np.ndarray]] = {s: [] for s in tables}
+    seconds = {s: 0.0 for s in tables}
+    for subset, (emb, sec) in zip(owners, results):
+        out[subset].append(np.asarray(emb))
+        seconds[subset] += sec
+    return {s: np.concatenate(v) if v else None for s, v in out.items()}, seconds, len(items)
+
+
 def _checked_embeddings(emb: Any, n: int, dim: int | None, subset: str) -> np.ndarray:
     emb = np.asarray(emb)
     if emb.ndim != 2 or emb.shape[0] != n or (dim is not None and emb.shape[1] != dim):
@@ -112,7 +173,9 @@ def run_kb_stage(ctx: StageContext, *, embed_fn: EmbedFn | None = None) -> dict[
         embed_fn: clips table -> (N, D) embeddings; defaults to the encoder artifact's ``embed_clips``.
 
     Returns:
-        Summary: clip counts, dimension, strategy, cluster sizes, k-means inertia, embed and build seconds.
+        Summary: clip counts, dimension, strategy, cluster sizes, k-means inertia, embed and build seconds,
+        ``embed_shards`` (chunks embedded through ``ctx.map``; 1 on the sequential map, where every
+        subset is one ``embed_clips`` call) and, when sharded, ``embed_wall_seconds``.
 
     Raises:
         StageInputError: a missing subset file or column, duplicate clip ids, an empty kb, bad embeddings.
@@ -122,19 +185,30 @@ def run_kb_stage(ctx: StageContext, *, embed_fn: EmbedFn | None = None) -> dict[
     kb_clips = _read_clips(clips_view, "kb", ITEM_COLUMNS + ("front_paths",))
     if len(kb_clips) == 0:
         raise StageInputError(f"{clips_view.file('kb.parquet')} has no clips: cannot build a knowledge base")
-    embed = embed_fn or _default_embedder(ctx, cfg.embed_batch_size)
-
-    summary: dict[str, Any] = {"counts": {}, "embed_seconds": {}}
+    tables = {s: kb_clips if s == "kb" else _read_clips(clips_view, s, ("clip_id", "scene_name", "front_paths"))
+              for s in SUBSETS}
+    parallelism = map_parallelism(ctx.map)
+    sharded: dict[str, np.ndarray | None] = {}
+    summary: dict[str, Any] = {"counts": {}, "embed_seconds": {}, "embed_shards": 1}
+    if embed_fn is None and parallelism > 1:  # chunks of every subset fan out over ctx.map
+        t0 = time.perf_counter()
+        sharded, shard_seconds, summary["embed_shards"] = _embed_all_sharded(ctx, tables, cfg.embed_batch_size,
+                                                                             parallelism)
+        summary["embed_wall_seconds"] = round(time.perf_counter() - t0, 3)
+    else:
+        embed = embed_fn or _default_embedder(ctx, cfg.embed_batch_size)
     embeddings: dict[str, np.ndarray] = {}
     dim: int | None = None
     for subset in SUBSETS:
-        clips = kb_clips if subset == "kb" else _read_clips(clips_view, subset, ("clip_id", "scene_name", "front_paths"))
+        clips = tables[subset]
         t0 = time.perf_counter()
         if len(clips):
-            emb = _checked_embeddings(embed(clips), len(clips), dim, subset)
+            raw = sharded[subset] if sharded else embed(clips)
+            emb = _checked_embeddings(raw, len(clips), dim, subset)
         else:
             emb = np.zeros((0, dim or 0), dtype=np.float32)
-        summary["embed_seconds"][subset] = round(time.perf_counter() - t0, 3)
+        seconds = shard_seconds[subset] if sharded else time.perf_counter() - t0
+        summary["embed_seconds"][subset] = round(seconds, 3)
         dim = dim or int(emb.shape[1])
         embeddings[subset] = emb
         write_embeddings(ctx.out_dir / "embeddings" / f"{subset}.parquet", clips["clip_id"].tolist(), emb)

@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from kept_lib.parallel import map_parallelism, shard_count, shard_slices
 from kept_lib.stage_api import ArtifactView, StageContext, StageInputError
 from kept_lib.vlm.config import PredictConfig, VLMConfig
 from kept_lib.vlm.contract import HORIZONS, parse_trajectory
@@ -392,13 +393,48 @@ def summarize(rows: Sequence[PredictionRow], wall_s: float, gen_time_s: float) -
     }
 
 
+def _cache_stats(predictor: Predictor) -> dict[str, dict[str, int] | None]:
+    caches = {"image_cache": predictor.image_cache, "pixel_cache": predictor.pixel_cache,
+              "vision_feature_cache": predictor.feature_cache}
+    return {name: {"hits": c.hits, "misses": c.misses} if c is not None else None for name, c in caches.items()}
+
+
+def predict_shard(args: tuple) -> tuple[list[PredictionRow], float, dict[str, dict[str, int] | None]]:
+    """One ``ctx.map`` item of the predict stage: load the model once, generate for a chunk of queries.
+
+    Args:
+        args: ``(model folder, dataroot, VLMConfig, PredictConfig, query rows, their exemplar rows)``; the
+            chunk starts on a multiple of ``batch_size``, so its batches are the sequential loop's batches.
+
+    Returns:
+        (prediction rows in chunk order, generate() seconds, cache hit/miss counts).
+    """
+    from kept_lib.vlm.backbone import cpu_threads_for, load_vlm, resolve_dtype, select_device, torch_threads
+
+    model_dir, dataroot, vlm, cfg, rows, exemplars = args
+    device, default_dtype = select_device(vlm.device)
+    dtype = resolve_dtype(vlm.dtype, device) if vlm.dtype != "auto" else default_dtype
+    with torch_threads(cpu_threads_for(vlm) if device.type == "cpu" else None):
+        model, processor = load_vlm(Path(model_dir), device=device, dtype=dtype)
+        predictor = Predictor(model, processor, vlm, cfg, Path(dataroot))
+        preds = predictor.predict(rows, exemplars)
+    return preds, predictor.gen_time_s, _cache_stats(predictor)
+
+
+def _sum_cache_stats(parts: Sequence[dict[str, dict[str, int] | None]]) -> dict[str, dict[str, int] | None]:
+    return {name: None if parts[0][name] is None else
+            {k: sum(p[name][k] for p in parts) for k in ("hits", "misses")} for name in parts[0]}
+
+
 def run_predict_stage(ctx: StageContext) -> dict[str, Any]:
     """Stage ``predict``: parents stage_c (its ``model/``), dataset, clips, retrieve.
 
     Writes ``predictions.parquet`` (schema: ``predictions_schema()``).
 
     Returns:
-        summary: parse rate, failures by reason, fallbacks, samples/s, tokens/s, token counts, cache hits.
+        summary: parse rate, failures by reason, fallbacks, samples/s, tokens/s, token counts, cache hits,
+        ``shards`` (chunks of whole batches generated through ``ctx.map``; 1 on the sequential map or when
+        sampling).
 
     Raises:
         StageInputError: a parent file or column is missing, a neighbour is unknown, too few neighbours.
@@ -429,15 +465,31 @@ def run_predict_stage(ctx: StageContext) -> dict[str, Any]:
     device, default_dtype = select_device(vlm.device)
     dtype = resolve_dtype(vlm.dtype, device) if vlm.dtype != "auto" else default_dtype
     threads = cpu_threads_for(vlm) if device.type == "cpu" else None
-    with torch_threads(threads):
-        model, processor = load_vlm(model_dir, device=device, dtype=dtype)
-        predictor = Predictor(model, processor, vlm, cfg, dataroot)
-        rows = queries.to_dict("records")
+    rows = queries.to_dict("records")
+    # Sampling draws from one seeded stream over all batches, so only greedy decoding is sharded.
+    n_batches = -(-len(rows) // cfg.batch_size)
+    n_shards = 1 if cfg.do_sample else shard_count(n_batches, map_parallelism(ctx.map))
+    if n_shards > 1:  # chunks of whole batches, one model load per chunk
+        slices = shard_slices(len(rows), n_shards, unit=cfg.batch_size)
+        items = [(str(model_dir), str(dataroot), vlm, cfg, rows[sl], exemplars[sl]) for sl in slices]
         t0 = time.perf_counter()
-        preds = predictor.predict(rows, exemplars, progress=lambda it, n: ctx.progress(it, total=n, desc="predict"))
+        parts = ctx.map(predict_shard, items)
         wall = time.perf_counter() - t0
+        preds = [r for p in parts for r in p[0]]
+        gen_time_s = sum(p[1] for p in parts)
+        caches = _sum_cache_stats([p[2] for p in parts])
+        n_shards = len(items)
+    else:
+        with torch_threads(threads):
+            model, processor = load_vlm(model_dir, device=device, dtype=dtype)
+            predictor = Predictor(model, processor, vlm, cfg, dataroot)
+            t0 = time.perf_counter()
+            preds = predictor.predict(rows, exemplars, progress=lambda it, n: ctx.progress(it, total=n, desc="predict"))
+            wall = time.perf_counter() - t0
+        gen_time_s = predictor.gen_time_s
+        caches = _cache_stats(predictor)
     write_predictions(preds, ctx.out_dir / PREDICTIONS_FILE)
-    summary = summarize(preds, wall, predictor.gen_time_s)
+    summary = summarize(preds, wall, gen_time_s)
     summary.update(
         subset=cfg.subset,
         top_k=cfg.top_k,
@@ -450,9 +502,8 @@ def run_predict_stage(ctx: StageContext) -> dict[str, Any]:
         cpu_threads=threads,
         dtype=str(dtype).replace("torch.", ""),
         exemplars_skipped_invalid_future=skipped,
-        image_cache={"hits": predictor.image_cache.hits, "misses": predictor.image_cache.misses} if predictor.image_cache else None,
-        pixel_cache={"hits": predictor.pixel_cache.hits, "misses": predictor.pixel_cache.misses} if predictor.pixel_cache else None,
-        vision_feature_cache={"hits": predictor.feature_cache.hits, "misses": predictor.feature_cache.misses} if predictor.feature_cache else None,
+        shards=n_shards,
+        **caches,
     )
     ctx.log.info(
         "predict %s: %d clips, parse rate %.3f, %d fallbacks, %.2f samples/s",

@@ -1,0 +1,42 @@
+"""How a stage cuts its embarrassingly parallel work into shards for ``StageContext.map``.
+
+``ctx.map`` is sequential by default and fans out over Dask under ``run.task_runner=dask``. A map that
+can run several items at once says so with a ``parallelism`` attribute (total worker threads); the
+sequential map has none, so a stage keeps its unsharded code path (one call, no extra model loads).
+With parallelism P > 1 a stage makes about 2P contiguous shards, so that a slow shard does not leave the
+other workers idle, and never more shards than ``n_items // min_size``. Shards are contiguous and
+``ctx.map`` returns results in item order, so concatenating them restores the sequential order.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+SHARDS_PER_WORKER = 2  # shards per unit of parallelism (load balance vs per-shard start-up cost)
+
+
+def map_parallelism(map_fn: Callable[..., Any]) -> int:
+    """Items ``map_fn`` runs at once: its ``parallelism`` attribute, 1 when it has none (sequential)."""
+    return max(1, int(getattr(map_fn, "parallelism", 1) or 1))
+
+
+def shard_count(n_items: int, parallelism: int, min_size: int = 1) -> int:
+    """Number of shards: 1 when parallelism is 1, else ``SHARDS_PER_WORKER * parallelism`` capped by
+    ``n_items // min_size`` (and at least 1)."""
+    if parallelism <= 1 or n_items <= min_size:
+        return 1
+    return max(1, min(SHARDS_PER_WORKER * parallelism, n_items // max(1, min_size)))
+
+
+def shard_slices(n_items: int, n_shards: int, unit: int = 1) -> list[slice]:
+    """``n_shards`` contiguous, near-equal slices covering ``range(n_items)``; boundaries fall on multiples
+    of ``unit`` (e.g. a generation batch size, so that shards batch exactly like the sequential loop).
+
+    Empty slices are dropped, so fewer than ``n_shards`` may come back.
+    """
+    n_units = -(-n_items // max(1, unit))
+    n_shards = max(1, min(n_shards, n_units))
+    bounds = [min(n_items, (i * n_units // n_shards) * unit) for i in range(n_shards + 1)]
+    bounds[-1] = n_items
+    return [slice(a, b) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
