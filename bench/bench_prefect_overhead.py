@@ -35,7 +35,7 @@ def main() -> None:
         f'StageSpec("s{i}", "chain_kept.stage:run", ("noop",), ({f"{chr(34)}s{i-1}{chr(34)}," if i else ""}))'
         for i in range(args.stages)
     )
-    (pkg / "graph.py").write_text(textwrap.dedent(f"""
+    header = textwrap.dedent("""
         from pydantic import BaseModel, ConfigDict, Field
         from kept_lib.configuration import RunConfig, StoreConfig
         from kept_lib.pipeline import PipelineDefinition, StageGraph, StageSpec
@@ -49,9 +49,8 @@ def main() -> None:
             store: StoreConfig = Field(default_factory=StoreConfig)
             run: RunConfig = Field(default_factory=lambda: RunConfig(show_progress=False))
             noop: Noop = Field(default_factory=Noop)
-
-        CHAIN = PipelineDefinition("chain", StageGraph(({specs},)), ChainConfig)
-    """))
+    """)
+    (pkg / "graph.py").write_text(header + f"\nCHAIN = PipelineDefinition('chain', StageGraph(({specs},)), ChainConfig)\n")
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp), str(REPO)]), "KEPT_ARTIFACTS": str(tmp / "store"),
            "PREFECT_HOME": str(tmp / "prefect")}
     cmd = [sys.executable, "-m", "flows.cli", "run", "--pipeline", "chain_kept.graph:CHAIN"]
