@@ -281,6 +281,8 @@ class ArtifactStore:
         Returns:
             (view, status) with status ``"reused"``, ``"computed"``, ``"forced"`` or ``"repaired"``.
         """
+        if not force and self.check(stage, key) is None:
+            return self.view(stage, key), "reused"  # no lock needed to read: a read-only store still serves hits
         with self._lock(stage, key):
             damage = self.check(stage, key)
             if damage is None and not force:

@@ -59,6 +59,23 @@ class FeatureQueue:
         """Keyframe index of each stored row's t0 (|Q|,), aligned with :meth:`tensor`."""
         return self._times
 
+    def state_tensors(self) -> dict[str, torch.Tensor]:
+        """The queue's contents as CPU tensors (for a resumable checkpoint): rows oldest first, so the write
+        position is ``len(self)`` (the next rows are appended there, the oldest dropped beyond ``capacity``)."""
+        return {"embeddings": self._buf.detach().cpu().contiguous(), "scene_ids": self._groups.contiguous(),
+                "t0": self._times.contiguous()}
+
+    def load_state_tensors(self, state: dict[str, torch.Tensor]) -> None:
+        """Restore what :meth:`state_tensors` returned (validated against this queue's capacity and dim)."""
+        buf, groups, times = state["embeddings"], state["scene_ids"], state["t0"]
+        n = buf.shape[0]
+        if buf.ndim != 2 or (n and buf.shape[1] != self.dim) or n > self.capacity or groups.shape != (n,) \
+                or times.shape != (n,):
+            raise ValueError(f"queue state {tuple(buf.shape)} does not fit capacity {self.capacity}, dim {self.dim}")
+        self._buf = buf.clone().reshape(n, self.dim)
+        self._groups = groups.long().clone()
+        self._times = times.long().clone()
+
     def enqueue(self, z: torch.Tensor, groups: torch.Tensor | None = None, times: torch.Tensor | None = None
                 ) -> None:
         """Append (n, m) rows (detached, copied) with their scene ids / times; keep the newest ``capacity``."""

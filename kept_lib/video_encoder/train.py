@@ -13,13 +13,23 @@ Stage outputs (docs/contracts.md, "encoder"): ``model.safetensors``, ``encoder_c
 ``curves.parquet`` (epoch, step, train_loss, val_loss, plus the mean positive and hard-negative cosine
 similarities pos_sim, hard_neg_sim: equal values flag a collapsed embedding; epoch 0 = the untrained
 encoder), ``curves.png``.
+
+Resume (docs/encoder.md, "Resume"): with a ``checkpoint_dir`` (the stage's ``ctx.checkpoint_dir``) every
+epoch end -- and every ``checkpoint_every_steps`` optimizer steps when that keyword is > 0 -- writes an atomic
+checkpoint (model, best-so-far model, AdamW moments, FIFO queue, curves, counters, torch RNG; safetensors +
+JSON, no pickle). A rerun whose config and clips match the checkpoint's digest continues from it and ends
+with the same weights and curves as an uninterrupted run.
 """
 
 from __future__ import annotations
 
+import hashlib
+import itertools
 import json
 import logging
 import math
+import os
+import shutil
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -40,6 +50,13 @@ log = logging.getLogger(__name__)
 CONFIG_FILE = "encoder_config.json"
 WEIGHTS_FILE = "model.safetensors"
 CONFIG_FORMAT = 1
+CHECKPOINT_FORMAT = 1
+_CKPT_PREFIX = "encoder_step_"
+_CKPT_STATE = "state.json"  # written last: a checkpoint folder without it is incomplete
+
+
+class StopTraining(RuntimeError):
+    """Raised by the ``stop_after_epoch`` / ``stop_after_step`` test hooks to simulate an interrupted run."""
 
 
 @dataclass
@@ -53,6 +70,8 @@ class TrainResult:
     seconds: float
     train_clips: int
     val_clips: int
+    resumed_from_epoch: int = 0  # completed epochs restored from a checkpoint (0 = a fresh run)
+    resumed_from_step: int = 0  # optimizer steps restored from a checkpoint (0 = a fresh run)
 
 
 def build_optimizer(model: TFSFEncoder, cfg: EncoderTrainConfig) -> torch.optim.AdamW:
@@ -87,8 +106,130 @@ def validation_loss(model: TFSFEncoder, data: ClipViews, loss_fn: HardNegativeIn
     return total / max(n, 1)
 
 
+# ------------------------------------------------------------------------------------------ checkpoints
+
+
+def train_digest(cfg: EncoderTrainConfig, train_clips: pd.DataFrame, val_clips: pd.DataFrame) -> str:
+    """sha256 of what a checkpoint must match to be resumed: the train config (model config included) and the
+    train / validation clip ids."""
+    payload = {"format": CHECKPOINT_FORMAT, "config": cfg.model_dump(mode="json"),
+               "train_clips": [str(c) for c in train_clips["clip_id"]],
+               "val_clips": [str(c) for c in val_clips["clip_id"]]}
+    return hashlib.sha256(json.dumps(payload, sort_keys=True).encode("utf-8")).hexdigest()
+
+
+def list_encoder_checkpoints(checkpoint_dir: Path) -> list[Path]:
+    """Complete encoder checkpoints under ``checkpoint_dir`` (those with a state.json), oldest first."""
+    checkpoint_dir = Path(checkpoint_dir)
+    if not checkpoint_dir.is_dir():
+        return []
+    done = [p for p in checkpoint_dir.glob(f"{_CKPT_PREFIX}*") if (p / _CKPT_STATE).is_file()]
+    return sorted(done, key=lambda p: int(p.name[len(_CKPT_PREFIX):]) if p.name[len(_CKPT_PREFIX):].isdigit() else -1)
+
+
+def _cpu_state(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    return {k: v.detach().cpu().contiguous() for k, v in state.items()}
+
+
+def save_encoder_checkpoint(checkpoint_dir: Path, step: int, model: TFSFEncoder,
+                            best_state: dict[str, torch.Tensor], optimizer: torch.optim.Optimizer,
+                            loss_fn: HardNegativeInfoNCE, state: dict) -> Path:
+    """Write ``encoder_step_<step>/`` atomically (temp folder, state.json last, rename); keep only it.
+
+    Files: model.safetensors, best.safetensors, optimizer.safetensors (``<param index>.<key>``: step,
+    exp_avg, exp_avg_sq), queue.safetensors (embeddings, scene_ids, t0), rng.safetensors (torch CPU
+    generator state, uint8) and state.json (``state`` plus the optimizer's param groups).
+    """
+    from safetensors.torch import save_file
+
+    checkpoint_dir = Path(checkpoint_dir)
+    checkpoint_dir.mkdir(parents=True, exist_ok=True)
+    final = checkpoint_dir / f"{_CKPT_PREFIX}{step:08d}"
+    tmp = checkpoint_dir / f".tmp_{final.name}_{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    save_file(_cpu_state(model.state_dict()), str(tmp / "model.safetensors"))
+    save_file(_cpu_state(best_state), str(tmp / "best.safetensors"))
+    opt = optimizer.state_dict()
+    opt_tensors = {f"{idx}.{k}": (v if isinstance(v, torch.Tensor) else torch.tensor(v)).detach().cpu().contiguous()
+                   for idx, pstate in opt["state"].items() for k, v in pstate.items()}
+    save_file(opt_tensors, str(tmp / "optimizer.safetensors"))
+    save_file(loss_fn.queue.state_tensors(), str(tmp / "queue.safetensors"))
+    save_file({"cpu": torch.get_rng_state()}, str(tmp / "rng.safetensors"))
+    groups = [{k: (list(v) if isinstance(v, tuple) else v) for k, v in g.items()} for g in opt["param_groups"]]
+    payload = {"format": CHECKPOINT_FORMAT, "step": step, "optimizer_param_groups": groups,
+               "queue_write_pointer": len(loss_fn.queue), **state}
+    with open(tmp / _CKPT_STATE, "w", encoding="utf-8") as f:
+        json.dump(payload, f, indent=1)  # NaN allowed (epoch 0's train loss)
+        f.flush()
+        os.fsync(f.fileno())
+    shutil.rmtree(final, ignore_errors=True)
+    tmp.rename(final)
+    for old in checkpoint_dir.iterdir():
+        if old != final and old.is_dir() and (old.name.startswith(_CKPT_PREFIX) or old.name.startswith(".tmp_")):
+            shutil.rmtree(old, ignore_errors=True)
+    return final
+
+
+def read_encoder_checkpoint(path: Path) -> dict:
+    """Load every file of a checkpoint into memory (raises on a missing or corrupt file)."""
+    from safetensors.torch import load_file
+
+    path = Path(path)
+    with open(path / _CKPT_STATE, encoding="utf-8") as f:
+        state = json.load(f)
+    if state.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"checkpoint format {state.get('format')!r}, expected {CHECKPOINT_FORMAT}")
+    missing = [k for k in ("digest", "step", "epoch", "batch", "curves", "best_val_loss", "best_epoch", "partial",
+                           "seconds", "optimizer_param_groups") if k not in state]
+    if missing:
+        raise ValueError(f"state.json lacks {missing}")
+    opt_state: dict[int, dict[str, torch.Tensor]] = {}
+    for name, t in load_file(str(path / "optimizer.safetensors")).items():
+        idx, k = name.split(".", 1)
+        opt_state.setdefault(int(idx), {})[k] = t
+    groups = [{k: (tuple(v) if k == "betas" else v) for k, v in g.items()} for g in state["optimizer_param_groups"]]
+    return {"state": state,
+            "model": load_file(str(path / "model.safetensors")),
+            "best": load_file(str(path / "best.safetensors")),
+            "optimizer": {"state": opt_state, "param_groups": groups},
+            "queue": load_file(str(path / "queue.safetensors")),
+            "rng": load_file(str(path / "rng.safetensors"))["cpu"]}
+
+
+def _try_resume(checkpoint_dir: Path, digest: str, model: TFSFEncoder, optimizer: torch.optim.Optimizer,
+                loss_fn: HardNegativeInfoNCE) -> dict | None:
+    """Restore the newest complete, compatible checkpoint into model / optimizer / queue / torch RNG.
+
+    Returns the checkpoint (its ``state`` and ``best`` tensors) or None when there is none to use (an
+    incompatible or unreadable one is reported with a warning). Raises only when applying failed halfway
+    (the caller rebuilds a fresh state).
+    """
+    ckpts = list_encoder_checkpoints(checkpoint_dir)
+    if not ckpts:
+        return None
+    path = ckpts[-1]
+    try:
+        ck = read_encoder_checkpoint(path)
+    except Exception as e:  # json / safetensors raise several types for a half-written or corrupt file
+        log.warning("ignoring encoder checkpoint %s: unreadable (%s: %s); training from scratch",
+                    path, type(e).__name__, e)
+        return None
+    if ck["state"].get("digest") != digest:
+        log.warning("ignoring encoder checkpoint %s: made for another config or other clips "
+                    "(digest %s, this run %s); training from scratch", path, ck["state"].get("digest"), digest)
+        return None
+    model.load_state_dict(ck["model"], strict=True)
+    optimizer.load_state_dict(ck["optimizer"])
+    loss_fn.queue.load_state_tensors(ck["queue"])
+    torch.set_rng_state(ck["rng"])
+    return ck
+
+
 def train_encoder(cfg: EncoderTrainConfig, train_clips: pd.DataFrame, val_clips: pd.DataFrame, dataroot: Path, *,
-                  progress: Callable | None = None) -> TrainResult:
+                  progress: Callable | None = None, checkpoint_dir: Path | None = None,
+                  checkpoint_every_steps: int = 0, stop_after_epoch: int | None = None,
+                  stop_after_step: int | None = None) -> TrainResult:
     """Train a TFSF encoder from scratch (or from local Swin weights) on ``train_clips``.
 
     Args:
@@ -97,6 +238,12 @@ def train_encoder(cfg: EncoderTrainConfig, train_clips: pd.DataFrame, val_clips:
         val_clips: clips table for the validation loss (model selection).
         dataroot: root the ``front_paths`` are relative to.
         progress: ``progress(iterable, total=, desc=)`` wrapper for the batch loop (e.g. ctx.progress).
+        checkpoint_dir: where resumable checkpoints are written (every epoch end); a complete, compatible
+            one found there is resumed from. None = no checkpoints.
+        checkpoint_every_steps: also checkpoint every N optimizer steps mid-epoch (0 = epoch ends only; the
+            results do not depend on it).
+        stop_after_epoch, stop_after_step: test hooks -- raise :class:`StopTraining` right after that epoch's
+            (step's) checkpoint to simulate a killed run.
 
     Returns:
         The best-validation model and the curves.
@@ -109,30 +256,73 @@ def train_encoder(cfg: EncoderTrainConfig, train_clips: pd.DataFrame, val_clips:
         raise StageInputError("validation clips: empty")
     progress = progress or (lambda it, total=None, desc=None: it)
     start = time.monotonic()
-    torch.manual_seed(cfg.seed)
-    model = _create_tfsf(cfg.model, seed=cfg.seed)
-    loss_fn = HardNegativeInfoNCE(cfg.model.embed_dim, cfg.temperature, cfg.hard_negatives, cfg.queue_size,
-                                  cfg.negatives_include_positive, exclude_same_scene=cfg.exclude_same_scene_negatives,
-                                  window=cfg.negative_window)
-    optimizer = build_optimizer(model, cfg)
+
+    def fresh() -> tuple[TFSFEncoder, HardNegativeInfoNCE, torch.optim.AdamW]:
+        torch.manual_seed(cfg.seed)
+        model = _create_tfsf(cfg.model, seed=cfg.seed)
+        loss_fn = HardNegativeInfoNCE(cfg.model.embed_dim, cfg.temperature, cfg.hard_negatives, cfg.queue_size,
+                                      cfg.negatives_include_positive,
+                                      exclude_same_scene=cfg.exclude_same_scene_negatives, window=cfg.negative_window)
+        return model, loss_fn, build_optimizer(model, cfg)
+
+    model, loss_fn, optimizer = fresh()
     train_data = ClipViews(train_clips, dataroot, cfg.model.image_size, cfg.augment, seed=cfg.seed)
     val_data = ClipViews(val_clips, dataroot, cfg.model.image_size, cfg.augment, seed=cfg.seed + 1)
+    digest = train_digest(cfg, train_clips, val_clips)
 
-    val0 = validation_loss(model, val_data, loss_fn, cfg.batch_size, cfg.batch_sampler)
-    rows = [{"epoch": 0, "step": 0, "train_loss": math.nan, "val_loss": val0, "pos_sim": math.nan,
-             "hard_neg_sim": math.nan}]
-    best_val, best_epoch = val0, 0
-    best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
-    log.info("encoder: %d train / %d val clips, untrained val loss %.4f", len(train_data), len(val_data), val0)
-    step = 0
+    ck = None
+    if checkpoint_dir is not None:
+        try:
+            ck = _try_resume(Path(checkpoint_dir), digest, model, optimizer, loss_fn)
+        except Exception as e:  # applying failed halfway: start over from a clean state
+            log.warning("ignoring encoder checkpoint in %s: cannot be restored (%s: %s); training from scratch",
+                        checkpoint_dir, type(e).__name__, e)
+            model, loss_fn, optimizer = fresh()
+            ck = None
+    if ck is not None:
+        st = ck["state"]
+        rows = list(st["curves"])
+        best_val, best_epoch = float(st["best_val_loss"]), int(st["best_epoch"])
+        best_state = ck["best"]
+        done_epochs, done_batches, step = int(st["epoch"]), int(st["batch"]), int(st["step"])
+        partial = st["partial"]
+        prior_seconds = float(st["seconds"])
+        log.info("resumed encoder training from epoch %d step %d (%s)", done_epochs, step, checkpoint_dir)
+    else:
+        val0 = validation_loss(model, val_data, loss_fn, cfg.batch_size, cfg.batch_sampler)
+        rows = [{"epoch": 0, "step": 0, "train_loss": math.nan, "val_loss": val0, "pos_sim": math.nan,
+                 "hard_neg_sim": math.nan}]
+        best_val, best_epoch = val0, 0
+        best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+        done_epochs, done_batches, step = 0, 0, 0
+        partial = {"losses": [], "pos_sims": [], "neg_sims": []}
+        prior_seconds = 0.0
+        log.info("encoder: %d train / %d val clips, untrained val loss %.4f", len(train_data), len(val_data), val0)
+    resumed_epoch, resumed_step = done_epochs, step
+
+    def checkpoint(epoch_done: int, batch: int, lists: dict) -> None:
+        if checkpoint_dir is None:
+            return
+        save_encoder_checkpoint(Path(checkpoint_dir), step, model, best_state, optimizer, loss_fn, {
+            "digest": digest, "epoch": epoch_done, "batch": batch, "curves": rows,
+            "best_val_loss": best_val, "best_epoch": best_epoch, "partial": lists,
+            "seconds": prior_seconds + time.monotonic() - start,
+            "data_rng": "numpy default_rng([seed, epoch, index]) per clip view, [seed, epoch, 10**6] per batch "
+                        "order: derived, nothing to store"})
+
     n_batches = train_data.num_batches(cfg.batch_size, drop_last=True)
-    for epoch in range(1, cfg.epochs + 1):
+    for epoch in range(done_epochs + 1, cfg.epochs + 1):
         model.train()
         loss_fn.train()
-        losses, pos_sims, neg_sims = [], [], []
+        skip = done_batches if epoch == done_epochs + 1 else 0
+        losses = list(partial["losses"]) if skip else []
+        pos_sims = list(partial["pos_sims"]) if skip else []
+        neg_sims = list(partial["neg_sims"]) if skip else []
         batches = train_data.batches(cfg.batch_size, epoch, shuffle=True, drop_last=True, sampler=cfg.batch_sampler,
                                      with_index=True)
-        for v1, v2, idx in progress(batches, total=n_batches, desc=f"encoder epoch {epoch}/{cfg.epochs}"):
+        batches = itertools.islice(batches, skip, None)  # a mid-epoch checkpoint: the order is a function of epoch
+        for b, (v1, v2, idx) in enumerate(progress(batches, total=n_batches - skip,
+                                                   desc=f"encoder epoch {epoch}/{cfg.epochs}"), start=skip + 1):
             out = loss_fn(model(v1), model(v2), groups=train_data.scene_codes[idx],
                           times=train_data.times[idx])  # z1, z2: (B, m)
             optimizer.zero_grad(set_to_none=True)
@@ -142,6 +332,10 @@ def train_encoder(cfg: EncoderTrainConfig, train_clips: pd.DataFrame, val_clips:
             pos_sims.append(out["pos_sim"].item())
             neg_sims.append(out["hard_neg_sim"].item())
             step += 1
+            if b < n_batches and checkpoint_every_steps and step % checkpoint_every_steps == 0:
+                checkpoint(epoch - 1, b, {"losses": losses, "pos_sims": pos_sims, "neg_sims": neg_sims})
+            if stop_after_step is not None and step >= stop_after_step and b < n_batches:
+                raise StopTraining(f"stopped after step {step} (test hook)")
         val = validation_loss(model, val_data, loss_fn, cfg.batch_size, cfg.batch_sampler)
         neg = np.asarray(neg_sims)[~np.isnan(neg_sims)]  # NaN: a step whose every candidate was masked
         rows.append({"epoch": epoch, "step": step, "train_loss": float(np.mean(losses)), "val_loss": val,
@@ -152,10 +346,14 @@ def train_encoder(cfg: EncoderTrainConfig, train_clips: pd.DataFrame, val_clips:
         log.info("encoder epoch %d/%d: train %.4f val %.4f (best %.4f @ %d), pos sim %.3f, hard-neg sim %.3f, "
                  "queue %d, %.0fs", epoch, cfg.epochs, rows[-1]["train_loss"], val, best_val, best_epoch,
                  rows[-1]["pos_sim"], rows[-1]["hard_neg_sim"], len(loss_fn.queue), time.monotonic() - start)
+        checkpoint(epoch, 0, {"losses": [], "pos_sims": [], "neg_sims": []})
+        if stop_after_epoch is not None and epoch >= stop_after_epoch and epoch < cfg.epochs:
+            raise StopTraining(f"stopped after epoch {epoch} (test hook)")
     model.load_state_dict(best_state)
     model.eval()
     return TrainResult(model=model, curves=pd.DataFrame(rows), best_val_loss=float(best_val), best_epoch=best_epoch,
-                       seconds=time.monotonic() - start, train_clips=len(train_data), val_clips=len(val_data))
+                       seconds=prior_seconds + time.monotonic() - start, train_clips=len(train_data),
+                       val_clips=len(val_data), resumed_from_epoch=resumed_epoch, resumed_from_step=resumed_step)
 
 
 # ------------------------------------------------------------------------------------ save / render
@@ -251,14 +449,15 @@ def split_train_val(encoder_clips: pd.DataFrame, val_clips: pd.DataFrame | None,
     return _subsample(train, cfg.max_train_clips, cfg.seed), _subsample(val, cfg.max_val_clips, cfg.seed + 1)
 
 
-def run_encoder_stage(ctx: StageContext) -> dict:
+def run_encoder_stage(ctx: StageContext, *, stop_after_epoch: int | None = None) -> dict:
     """Stage ``encoder``: train the TFSF encoder on clips/encoder.parquet; save the best-validation checkpoint.
 
     Parents: ``dataset`` (the dataroot), ``clips`` (encoder.parquet, val.parquet).
 
     Returns:
         Summary: best_val_loss, best_epoch, untrained_val_loss, final_train_loss, epochs, steps,
-        train_clips, val_clips, parameters, seconds.
+        train_clips, val_clips, parameters, seconds, resumed_from_epoch (0 = a fresh run; resumes from the
+        newest compatible checkpoint in ``ctx.checkpoint_dir``). ``stop_after_epoch`` is a test hook.
     """
     cfg = ctx.config
     if not isinstance(cfg, EncoderTrainConfig):
@@ -268,7 +467,8 @@ def run_encoder_stage(ctx: StageContext) -> dict:
     encoder_clips = _read_clips(clips_view, "encoder.parquet")
     val_clips = _read_clips(clips_view, "val.parquet") if cfg.val_source == "val_subset" else None
     train, val = split_train_val(encoder_clips, val_clips, cfg)
-    result = train_encoder(cfg, train, val, dataroot, progress=ctx.progress)
+    result = train_encoder(cfg, train, val, dataroot, progress=ctx.progress, checkpoint_dir=ctx.checkpoint_dir,
+                           stop_after_epoch=stop_after_epoch)
 
     save_encoder(result.model, ctx.out_dir)
     result.curves.to_parquet(ctx.out_dir / "curves.parquet", index=False)
@@ -286,4 +486,5 @@ def run_encoder_stage(ctx: StageContext) -> dict:
         "val_source": cfg.val_source,
         "parameters": int(sum(p.numel() for p in result.model.parameters())),
         "seconds": round(result.seconds, 1),
+        "resumed_from_epoch": result.resumed_from_epoch,
     }

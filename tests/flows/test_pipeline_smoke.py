@@ -130,7 +130,7 @@ def _writing(store: Path, stage: str):
 
 @pytest.mark.parametrize(
     ("stage", "override"),
-    [("clips", "clips.finetune_sft_stride=5"), ("encoder", "encoder.seed=1"), ("kb", "kb.seed=7")],
+    [("clips", "clips.finetune_sft_stride=5"), ("kb", "kb.seed=7")],
 )
 def test_kill_during_a_stage_then_rerun_completes(store_copy, prefect_home, stage, override):
     _run_and_kill(store_copy, prefect_home, ["--until", stage, override], _writing(store_copy, stage))
@@ -142,15 +142,29 @@ def test_kill_during_a_stage_then_rerun_completes(store_copy, prefect_home, stag
     assert not list((store_copy / stage / ".tmp").glob("*"))  # the killed run's half-written folder is gone
 
 
+def _has_checkpoint(root: Path, folder_prefix: str):
+    """A committed checkpoint: ``<prefix><n>/state.json`` (temp folders are renamed into place when whole)."""
+    return lambda: root.is_dir() and any(p.parent.name.startswith(folder_prefix) for p in root.rglob("state.json"))
+
+
+def test_kill_during_encoder_training_resumes_from_its_last_epoch(store_copy, prefect_home):
+    overrides = ["encoder.seed=1", "encoder.epochs=2"]
+    _run_and_kill(store_copy, prefect_home, ["--until", "encoder", *overrides],
+                  _has_checkpoint(store_copy / "_checkpoints" / "encoder", "encoder_step_"))
+    kept(store_copy, prefect_home, "run", "--until", "encoder", *overrides)
+    st = statuses(store_copy)
+    assert st.pop("encoder") == "computed" and set(st.values()) == {"reused"}
+    key = last_run(store_copy)["encoder"]["key"]
+    summary = json.loads((store_copy / "encoder" / key / "manifest.json").read_text())["summary"]
+    assert summary["resumed_from_epoch"] >= 1, summary
+    assert_store_whole(store_copy)
+
+
 def test_kill_during_lora_training_resumes_from_checkpoint(store_copy, prefect_home):
-    override = "stage_a.seed=3"
+    overrides = ["stage_a.seed=3", "stage_a.max_samples=40"]  # ~20 steps: time to kill after a checkpoint
     ckpts = store_copy / "_checkpoints" / "stage_a"
-
-    def has_checkpoint() -> bool:
-        return ckpts.is_dir() and any(p.name.startswith("step") or p.suffix == ".json" for p in ckpts.rglob("*") if p.is_file())
-
-    _run_and_kill(store_copy, prefect_home, ["--until", "stage_a", override], has_checkpoint)
-    kept(store_copy, prefect_home, "run", "--until", "stage_a", override)
+    _run_and_kill(store_copy, prefect_home, ["--until", "stage_a", *overrides], _has_checkpoint(ckpts, "step_"))
+    kept(store_copy, prefect_home, "run", "--until", "stage_a", *overrides)
     assert statuses(store_copy)["stage_a"] == "computed"
     key = last_run(store_copy)["stage_a"]["key"]
     summary = json.loads((store_copy / "stage_a" / key / "manifest.json").read_text())["summary"]

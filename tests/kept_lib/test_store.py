@@ -145,3 +145,48 @@ def test_resolve_by_prefix(tmp_path):
         store.resolve("abc")
     with pytest.raises(StoreError, match="no artifact"):
         store.resolve("zzz")
+
+
+@pytest.mark.parametrize(("err", "words"), [(28, "is full"), (30, "not writable"), (13, "not writable")])
+def test_full_or_read_only_store_gives_a_clear_error_and_keeps_existing_artifacts(tmp_path, monkeypatch, err, words):
+    import errno as errno_mod
+    import os as os_mod
+
+    store = ArtifactStore(tmp_path)
+    kept_view, _ = store.compute("s", "kept", _build_ok, FIELDS)
+
+    def build_fails(out, ckpt):
+        raise OSError(err, os_mod.strerror(err), str(out / "big.bin"))
+
+    with pytest.raises(StoreError, match=words) as info:
+        store.compute("s", "new", build_fails, FIELDS)
+    assert str(tmp_path) in str(info.value)
+    assert store.check("s", "kept", deep=True) is None  # nothing already computed is lost
+    assert store.get("s", "new") is None and not list((tmp_path / "s" / ".tmp").iterdir())
+
+    real_mkdir = Path.mkdir
+
+    def read_only_mkdir(self, *a, **k):
+        if ".tmp" in self.parts or ".locks" in self.parts:
+            raise OSError(errno_mod.EROFS, "Read-only file system", str(self))
+        return real_mkdir(self, *a, **k)
+
+    monkeypatch.setattr(Path, "mkdir", read_only_mkdir)
+    with pytest.raises(StoreError, match="not writable"):
+        store.compute("t", "x", _build_ok, FIELDS)
+    assert store.get("s", "kept") is not None  # reading still works on a read-only store
+
+
+def test_read_only_store_still_serves_hits(tmp_path, monkeypatch):
+    import errno as errno_mod
+
+    store = ArtifactStore(tmp_path)
+    store.compute("s", "k", _build_ok, FIELDS)
+
+    def no_writes(*a, **k):
+        raise OSError(errno_mod.EROFS, "Read-only file system")
+
+    monkeypatch.setattr("os.open", no_writes)
+    monkeypatch.setattr(Path, "mkdir", no_writes)
+    view, status = store.compute("s", "k", lambda o, c: pytest.fail("must not rebuild"), FIELDS)
+    assert status == "reused"

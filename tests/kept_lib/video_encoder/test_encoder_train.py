@@ -120,6 +120,26 @@ def test_encoder_stage_writes_contract_files_and_checkpoint_embeds(tmp_path, mon
     np.testing.assert_array_equal(emb, embed_clips(ctx.out_dir, clips, root, batch_size=5))
 
 
+def test_encoder_stage_resumes_from_its_checkpoint_dir(tmp_path, monkeypatch):
+    root, clips = write_world(tmp_path / "world", scenes=4)
+    cfg = tiny_train_config(epochs=2)
+    ctx = _stage_context(tmp_path, root, clips, cfg, monkeypatch)
+    ctx.checkpoint_dir = tmp_path / "checkpoints" / "encoder" / "k3"  # outside out_dir, survives the crash
+    with pytest.raises(train_mod.StopTraining):
+        train_mod.run_encoder_stage(ctx, stop_after_epoch=1)
+    assert len(train_mod.list_encoder_checkpoints(ctx.checkpoint_dir)) == 1
+    summary = train_mod.run_encoder_stage(ctx)
+    assert summary["resumed_from_epoch"] == 1 and summary["epochs"] == 2 and summary["steps"] == 6
+    fresh = tiny_train_config(epochs=2)
+    ctx2 = _stage_context(tmp_path / "b", root, clips, fresh, monkeypatch)
+    ref = train_mod.run_encoder_stage(ctx2)  # no checkpoint_dir: nothing written, a fresh run
+    assert ref["resumed_from_epoch"] == 0
+    pd.testing.assert_frame_equal(pd.read_parquet(ctx.out_dir / "curves.parquet"),
+                                  pd.read_parquet(ctx2.out_dir / "curves.parquet"))
+    assert {k: v for k, v in summary.items() if k not in ("seconds", "resumed_from_epoch")} == \
+        {k: v for k, v in ref.items() if k not in ("seconds", "resumed_from_epoch")}
+
+
 def test_encoder_stage_rejects_missing_inputs(tmp_path, monkeypatch):
     root, clips = write_world(tmp_path / "world", scenes=4)
     ctx = _stage_context(tmp_path, root, clips, tiny_train_config(), monkeypatch)

@@ -1,0 +1,101 @@
+"""Resumable encoder training (issue 10): checkpoints in checkpoint_dir, exact resume, bad checkpoints ignored."""
+
+from __future__ import annotations
+
+import logging
+
+import pandas as pd
+import pytest
+import torch
+from _encoder_helpers import single_torch_thread, tiny_model_config, tiny_train_config, write_world
+from safetensors.torch import load_file
+
+from kept_lib.video_encoder.train import StopTraining, list_encoder_checkpoints, train_encoder
+
+__all__ = ["single_torch_thread"]  # autouse fixture: one torch thread per test
+
+
+def _cfg(**overrides):
+    # dropout on, so the restored torch RNG state matters
+    return tiny_train_config(**{"model": tiny_model_config(temporal_dropout=0.1), "epochs": 2, **overrides})
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    root, clips = write_world(tmp_path_factory.mktemp("world"), scenes=4)
+    held = clips.scene_name == "scene-3"
+    return root, clips[~held].reset_index(drop=True), clips[held].reset_index(drop=True)  # 12 train: 3 steps/epoch
+
+
+@pytest.fixture(scope="module")
+def reference(world, tmp_path_factory):
+    """The uninterrupted run (checkpointing into its own folder) and its last-epoch weights."""
+    root, train, val = world
+    ck = tmp_path_factory.mktemp("ck_ref")
+    before = torch.get_num_threads()  # module scope runs before the function-scoped single_torch_thread
+    torch.set_num_threads(1)  # the same reduction order as the tests' runs
+    try:
+        result = train_encoder(_cfg(), train, val, root, checkpoint_dir=ck)
+    finally:
+        torch.set_num_threads(before)
+    (last,) = list_encoder_checkpoints(ck)
+    return result, load_file(str(last / "model.safetensors"))
+
+
+def _assert_same_run(result, last_weights, ref) -> None:
+    ref_result, ref_last = ref
+    pd.testing.assert_frame_equal(result.curves, ref_result.curves)
+    assert result.best_epoch == ref_result.best_epoch and result.best_val_loss == ref_result.best_val_loss
+    for name, t in ref_result.model.state_dict().items():  # the returned best-validation weights
+        assert torch.allclose(result.model.state_dict()[name], t, atol=1e-6), name
+    for name, t in ref_last.items():  # the last-epoch training state
+        assert torch.allclose(last_weights[name], t, atol=1e-6), name
+
+
+def test_resume_after_an_epoch_matches_the_uninterrupted_run(world, reference, tmp_path, caplog):
+    root, train, val = world
+    ck = tmp_path / "ck"
+    with pytest.raises(StopTraining):
+        train_encoder(_cfg(), train, val, root, checkpoint_dir=ck, stop_after_epoch=1)
+    (saved,) = list_encoder_checkpoints(ck)
+    assert {p.name for p in saved.iterdir()} == {"model.safetensors", "best.safetensors", "optimizer.safetensors",
+                                                 "queue.safetensors", "rng.safetensors", "state.json"}
+    assert len(load_file(str(saved / "queue.safetensors"))["embeddings"]) == 12  # 3 steps x B=4 rows enqueued
+    with caplog.at_level(logging.INFO, logger="kept_lib.video_encoder.train"):
+        result = train_encoder(_cfg(), train, val, root, checkpoint_dir=ck)
+    assert "resumed encoder training from epoch 1 step 3" in caplog.text
+    assert (result.resumed_from_epoch, result.resumed_from_step) == (1, 3)
+    assert reference[0].resumed_from_epoch == 0
+    (last,) = list_encoder_checkpoints(ck)
+    _assert_same_run(result, load_file(str(last / "model.safetensors")), reference)
+
+
+def test_resume_mid_epoch_with_checkpoint_every_steps(world, reference, tmp_path):
+    root, train, val = world
+    ck = tmp_path / "ck"
+    cfg = _cfg()  # checkpoints at steps 2, 3 (epoch end), 4, 6 (end)
+    with pytest.raises(StopTraining):
+        train_encoder(cfg, train, val, root, checkpoint_dir=ck, checkpoint_every_steps=2, stop_after_step=5)
+    result = train_encoder(cfg, train, val, root, checkpoint_dir=ck, checkpoint_every_steps=2)
+    assert (result.resumed_from_epoch, result.resumed_from_step) == (1, 4)  # epoch 2, one batch in
+    (last,) = list_encoder_checkpoints(ck)
+    _assert_same_run(result, load_file(str(last / "model.safetensors")), reference)
+
+
+def test_incompatible_or_half_written_checkpoint_is_ignored(world, tmp_path, caplog):
+    root, train, val = world
+    ck = tmp_path / "ck"
+    one = _cfg(epochs=1)
+    train_encoder(one, train, val, root, checkpoint_dir=ck)
+    with caplog.at_level(logging.WARNING, logger="kept_lib.video_encoder.train"):
+        other = train_encoder(one.model_copy(update={"lr_head": 5e-4}), train, val, root, checkpoint_dir=ck)
+    assert other.resumed_from_epoch == 0 and "another config" in caplog.text
+    (saved,) = list_encoder_checkpoints(ck)  # now the lr_head=5e-4 run's
+    (saved / "optimizer.safetensors").write_bytes((saved / "optimizer.safetensors").read_bytes()[:100])
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="kept_lib.video_encoder.train"):
+        again = train_encoder(one.model_copy(update={"lr_head": 5e-4}), train, val, root, checkpoint_dir=ck)
+    assert again.resumed_from_epoch == 0 and "unreadable" in caplog.text
+    pd.testing.assert_frame_equal(again.curves, other.curves)  # a clean fresh run, not a half-restored one
+    (ck / list_encoder_checkpoints(ck)[0].name / "state.json").unlink()  # incomplete: no state.json
+    assert list_encoder_checkpoints(ck) == []
