@@ -23,7 +23,7 @@ kb:
   n_init: 1
   ablation_strategies: []
 retrieve:
-  top_k: 2
+  top_k: 5  # predict.top_k up to 4 in the top_k ablation test
   bench: false
 vlm:
   image_width: 56
