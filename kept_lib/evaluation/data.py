@@ -95,20 +95,10 @@ def load_agents(view: ArtifactView, clip_ids: Sequence[str], n_steps: int = N_ST
 
 
 def get_dataroot(view: ArtifactView) -> tuple[Path, str]:
-    """The dataset artifact's dataroot and version (``kept_lib.dataset.get_dataroot`` when available)."""
-    try:
-        from kept_lib.dataset import get_dataroot as _get
-    except ImportError:
-        _get = None
-    if _get is not None:
-        return _get(view)
-    meta = view.read_json("dataroot.json")
-    try:
-        root = Path(meta["dataroot"])
-        version = str(meta["version"])
-    except KeyError as e:
-        raise StageInputError(f"dataset/{view.key}/dataroot.json: missing field {e}") from None
-    return (view.path / root if meta.get("relative") else root), version
+    """The dataset artifact's dataroot and version (checked by ``kept_lib.dataset.get_dataroot``)."""
+    from kept_lib.dataset import get_dataroot as _get
+
+    return _get(view)
 
 
 def front_calibrations(dataroot: Path, version: str, filenames: Sequence[str]) -> dict[str, dict]:

@@ -299,18 +299,10 @@ class Predictor:
 
 
 def get_dataroot(view: ArtifactView) -> Path:
-    """The dataset artifact's dataroot (``kept_lib.dataset.get_dataroot`` when present, else dataroot.json)."""
-    try:
-        from kept_lib.dataset import get_dataroot as _get  # type: ignore[attr-defined]
-    except ImportError:
-        _get = None
-    if _get is not None:
-        return Path(_get(view)[0])
-    meta = view.read_json("dataroot.json")
-    if "dataroot" not in meta:
-        raise StageInputError(f"dataset/{view.key}/dataroot.json has no field 'dataroot'")
-    root = Path(meta["dataroot"])
-    return view.path / root if meta.get("relative") else root
+    """The dataset artifact's dataroot (checked by ``kept_lib.dataset.get_dataroot``)."""
+    from kept_lib.dataset import get_dataroot as _get
+
+    return Path(_get(view)[0])
 
 
 def _read_parquet(view: ArtifactView, name: str, columns: Sequence[str]) -> pd.DataFrame:
