@@ -110,20 +110,23 @@ def lineage_tree(store: ArtifactStore, stage: str, key: str, statuses: dict[tupl
             f"created {m.get('created', '?')[:19]}  {status}"
         )
 
-    def walk(st: str, k: str, prefix: str, last: bool, root: bool, seen: set[tuple[str, str]]) -> None:
+    expanded: set[tuple[str, str]] = set()  # a DAG, printed as a tree: each subtree is drawn once
+
+    def walk(st: str, k: str, prefix: str, last: bool, root: bool) -> None:
         connector = "" if root else ("└── " if last else "├── ")
-        lines.append(prefix + connector + label(st, k))
-        if (st, k) in seen:
+        if (st, k) in expanded:
+            lines.append(prefix + connector + f"{st} {k[:12]}  (shown above)")
             return
-        seen = seen | {(st, k)}
+        lines.append(prefix + connector + label(st, k))
+        expanded.add((st, k))
         m = store.read_manifest(st, k) or {}
         parents = list((m.get("parents") or {}).items())
         child_prefix = prefix + ("" if root else ("    " if last else "│   "))
         for i, (pst, pk) in enumerate(parents):
             # "evaluate#2": the third evaluate parent of an artifact with several of one stage (ablations)
-            walk(pst.split("#")[0], pk, child_prefix, i == len(parents) - 1, False, seen)
+            walk(pst.split("#")[0], pk, child_prefix, i == len(parents) - 1, False)
 
-    walk(stage, key, "", True, True, set())
+    walk(stage, key, "", True, True)
     return "\n".join(lines)
 
 
