@@ -66,6 +66,20 @@ class ArtifactView:
             raise StageInputError(f"artifact {self.stage}/{self.key} has no file {relative!r} ({p})")
         return p
 
+    def read_parquet(self, relative: str, columns: Sequence[str] = ()) -> Any:
+        """A Parquet file of the artifact as a DataFrame; unreadable or lacking ``columns`` -> StageInputError."""
+        import pandas as pd
+
+        path = self.file(relative)
+        try:
+            df = pd.read_parquet(path)
+        except Exception as e:  # noqa: BLE001 - pyarrow raises several types for a corrupt file
+            raise StageInputError(f"{self.stage}/{self.key}/{relative}: unreadable parquet ({e})") from e
+        missing = [c for c in columns if c not in df.columns]
+        if missing:
+            raise StageInputError(f"{self.stage}/{self.key}/{relative}: missing columns {missing}")
+        return df
+
     def read_json(self, relative: str) -> Any:
         with open(self.file(relative), encoding="utf-8") as f:
             return json.load(f)

@@ -12,22 +12,11 @@ from __future__ import annotations
 import json
 from functools import lru_cache
 from pathlib import Path
-from typing import Literal
+from typing import Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 PROTOCOL_DIR = Path(__file__).with_name("protocols")
-
-BASELINE_METHODS = (
-    "stay_still",
-    "constant_velocity",
-    "constant_velocity_yaw_rate",
-    "ego_mlp",
-    "traj_mlp",
-    "retrieval_top1",
-    "retrieval_mean_topk",
-)
-"""Every baseline ``run_baselines_stage`` can produce, in table order."""
 
 BaselineMethod = Literal[
     "stay_still",
@@ -38,6 +27,9 @@ BaselineMethod = Literal[
     "retrieval_top1",
     "retrieval_mean_topk",
 ]
+
+BASELINE_METHODS: tuple[str, ...] = get_args(BaselineMethod)
+"""Every baseline ``run_baselines_stage`` can produce, in table order."""
 
 
 class EvalProtocol(BaseModel):

@@ -25,14 +25,7 @@ RETRIEVE_COLUMNS = ("clip_id", "neighbor_ids", "neighbor_fut_x", "neighbor_fut_y
 
 def read_table(view: ArtifactView, relative: str, columns: Sequence[str]) -> pd.DataFrame:
     """Read ``relative`` from an artifact and check that it has ``columns`` and unique clip ids where relevant."""
-    path = view.file(relative)
-    try:
-        df = pd.read_parquet(path)
-    except Exception as e:  # noqa: BLE001 - any unreadable file is an input error
-        raise StageInputError(f"{view.stage}/{view.key}/{relative}: unreadable parquet ({e})") from e
-    missing = [c for c in columns if c not in df.columns]
-    if missing:
-        raise StageInputError(f"{view.stage}/{view.key}/{relative}: missing columns {missing}")
+    df = view.read_parquet(relative, columns)
     if "clip_id" in columns and "step" not in columns and df["clip_id"].duplicated().any():
         dup = df.loc[df["clip_id"].duplicated(), "clip_id"].iloc[0]
         raise StageInputError(f"{view.stage}/{view.key}/{relative}: duplicate clip_id {dup!r}")
@@ -92,13 +85,6 @@ def load_agents(view: ArtifactView, clip_ids: Sequence[str], n_steps: int = N_ST
             cats.append(s["category"].to_numpy(object))
         by_clip[str(cid)] = ClipAgents(tuple(boxes), tuple(cats))
     return [by_clip.get(c, ClipAgents.empty(n_steps)) for c in clip_ids]
-
-
-def get_dataroot(view: ArtifactView) -> tuple[Path, str]:
-    """The dataset artifact's dataroot and version (checked by ``kept_lib.dataset.get_dataroot``)."""
-    from kept_lib.dataset import get_dataroot as _get
-
-    return _get(view)
 
 
 def front_calibrations(dataroot: Path, version: str, filenames: Sequence[str]) -> dict[str, dict]:

@@ -22,6 +22,7 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 from matplotlib.patches import Polygon  # noqa: E402
 
+from kept_lib.dataset import get_dataroot
 from kept_lib.evaluation.collision import ClipAgents, box_corners  # noqa: E402
 from kept_lib.stage_api import StageInputError  # noqa: E402
 
@@ -253,7 +254,7 @@ def render_report(
     if dataset_view is not None and report_clip_ids:
         from kept_lib.evaluation import data as D
 
-        dataroot, version = D.get_dataroot(dataset_view)
+        dataroot, version = get_dataroot(dataset_view)
         files = [clips.loc[ids.index(c), "front_paths"][-1] for c in report_clip_ids if "front_paths" in clips.columns]
         calibs = D.front_calibrations(dataroot, version, files) if files else {}
     for cid in report_clip_ids:

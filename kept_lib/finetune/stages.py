@@ -29,6 +29,7 @@ from typing import Any
 
 import pandas as pd
 
+from kept_lib.dataset import get_dataroot
 from kept_lib.finetune.config import LoRAStageConfig, StageAConfig, StageBConfig, StageCConfig
 from kept_lib.finetune.data import (
     EncodedSFTDataset,
@@ -50,21 +51,6 @@ LINEAGE_FILE = "lineage.json"
 
 
 # ------------------------------------------------------------------------------------------ parents
-
-
-def get_dataroot_of(view: ArtifactView) -> tuple[Path, str]:
-    """The dataset artifact's dataroot and version (``kept_lib.dataset.get_dataroot``)."""
-    from kept_lib.dataset import get_dataroot
-
-    return get_dataroot(view)
-
-
-def read_parquet(view: ArtifactView, name: str) -> pd.DataFrame:
-    path = view.file(name)
-    try:
-        return pd.read_parquet(path)
-    except Exception as e:  # pyarrow raises several types
-        raise StageInputError(f"{view.stage}/{view.key[:12]}/{name} is not a readable parquet file: {e}") from None
 
 
 def _vlm_config(ctx: StageContext):
@@ -161,7 +147,7 @@ def run_lora_stage(
         raise StageInputError(f"stage {ctx.stage!r} is disabled (enabled: false); the pipeline should skip it")
     t0 = time.monotonic()
     vlm_cfg = _vlm_config(ctx)
-    dataroot, version = get_dataroot_of(ctx.parent("dataset"))
+    dataroot, version = get_dataroot(ctx.parent("dataset"))
     train_samples, val_samples = build_sets(dataroot)
     if not train_samples:
         raise StageInputError(f"stage {ctx.stage!r}: the training set is empty (check the clips / VQA tables)")
@@ -256,13 +242,13 @@ def _train_clips(clips_view: ArtifactView, name: str, stage: str) -> pd.DataFram
     """The training clips file; an empty one raises EmptySubsetError naming the subset."""
     from kept_lib.clips.schema import require_clips
 
-    return require_clips(read_parquet(clips_view, name), clips_view, name, stage)
+    return require_clips(clips_view.read_parquet(name), clips_view, name, stage)
 
 
 def _val_clips(clips_view: ArtifactView, limit: int) -> pd.DataFrame | None:
     if limit == 0 or not (clips_view.path / "val.parquet").is_file():
         return None
-    return read_parquet(clips_view, "val.parquet")
+    return clips_view.read_parquet("val.parquet")
 
 
 # ------------------------------------------------------------------------------------------ the stages
@@ -272,7 +258,7 @@ def run_stage_a(ctx: StageContext, *, stop_after_step: int | None = None) -> dic
     """Stage A: spatial VQA (class, size, distance) on the CAM_FRONT t0 image of the finetune clips."""
     cfg = _check_config(ctx, StageAConfig)
     clips_view = ctx.parent("clips")
-    vqa = read_parquet(clips_view, "vqa_objects.parquet")
+    vqa = clips_view.read_parquet("vqa_objects.parquet")
 
     def build(dataroot: Path):
         kw = dict(tasks=cfg.tasks, questions_per_object=cfg.questions_per_object,
@@ -311,17 +297,17 @@ def run_stage_c(ctx: StageContext, *, stop_after_step: int | None = None) -> dic
     retrieve = ctx.parent("retrieve") if cfg.top_k > 0 else None
 
     def build(dataroot: Path):
-        kb = read_parquet(clips_view, "kb.parquet") if cfg.top_k > 0 else None
+        kb = clips_view.read_parquet("kb.parquet") if cfg.top_k > 0 else None
         kw = dict(top_k=cfg.top_k, include_ego_status=vlm_cfg.include_ego_status, seed=cfg.seed)
         train = build_stage_c_samples(
             _train_clips(clips_view, cfg.clips_file, ctx.stage),
-            read_parquet(retrieve, "finetune.parquet") if retrieve else None, kb,
+            retrieve.read_parquet("finetune.parquet") if retrieve else None, kb,
             max_samples=cfg.max_samples, **kw,
         )
         val_clips = _val_clips(clips_view, cfg.val_limit)
         val = []
         if val_clips is not None:
-            val = build_stage_c_samples(val_clips, read_parquet(retrieve, "val.parquet") if retrieve else None,
+            val = build_stage_c_samples(val_clips, retrieve.read_parquet("val.parquet") if retrieve else None,
                                         kb, max_samples=cfg.val_limit, **kw)
         return train, val
 

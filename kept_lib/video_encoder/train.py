@@ -39,7 +39,8 @@ import numpy as np
 import pandas as pd
 import torch
 
-from kept_lib.stage_api import ArtifactView, StageContext, StageInputError
+from kept_lib.dataset import get_dataroot
+from kept_lib.stage_api import StageContext, StageInputError
 from kept_lib.video_encoder.config import EncoderTrainConfig, TFSFModelConfig
 from kept_lib.video_encoder.data import ClipViews, check_clips
 from kept_lib.video_encoder.losses import HardNegativeInfoNCE
@@ -408,22 +409,6 @@ def render_curves(curves: pd.DataFrame, path: Path) -> None:
 # ----------------------------------------------------------------------------------------------- stage
 
 
-def resolve_dataroot(view: ArtifactView) -> Path:
-    """The dataset artifact's dataroot (``kept_lib.dataset.get_dataroot``)."""
-    from kept_lib.dataset import get_dataroot
-
-    root, _version = get_dataroot(view)
-    return Path(root)
-
-
-def _read_clips(view: ArtifactView, name: str) -> pd.DataFrame:
-    path = view.file(name)
-    try:
-        return pd.read_parquet(path)
-    except Exception as e:  # pyarrow raises several types for a corrupt file
-        raise StageInputError(f"clips artifact file {name} ({path}) cannot be read: {e}") from e
-
-
 def _subsample(df: pd.DataFrame, cap: int | None, seed: int) -> pd.DataFrame:
     if cap is None or len(df) <= cap:
         return df.reset_index(drop=True)
@@ -462,10 +447,10 @@ def run_encoder_stage(ctx: StageContext, *, stop_after_epoch: int | None = None)
     cfg = ctx.config
     if not isinstance(cfg, EncoderTrainConfig):
         raise StageInputError(f"encoder stage needs an EncoderTrainConfig, got {type(cfg).__name__}")
-    dataroot = resolve_dataroot(ctx.parent("dataset"))
+    dataroot, _version = get_dataroot(ctx.parent("dataset"))
     clips_view = ctx.parent("clips")
-    encoder_clips = _read_clips(clips_view, "encoder.parquet")
-    val_clips = _read_clips(clips_view, "val.parquet") if cfg.val_source == "val_subset" else None
+    encoder_clips = clips_view.read_parquet("encoder.parquet")
+    val_clips = clips_view.read_parquet("val.parquet") if cfg.val_source == "val_subset" else None
     train, val = split_train_val(encoder_clips, val_clips, cfg)
     result = train_encoder(cfg, train, val, dataroot, progress=ctx.progress, checkpoint_dir=ctx.checkpoint_dir,
                            stop_after_epoch=stop_after_epoch)

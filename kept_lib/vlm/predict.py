@@ -27,8 +27,9 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from kept_lib.dataset import get_dataroot
 from kept_lib.parallel import map_parallelism, shard_count, shard_slices
-from kept_lib.stage_api import ArtifactView, StageContext, StageInputError
+from kept_lib.stage_api import StageContext, StageInputError
 from kept_lib.vlm.config import PredictConfig, VLMConfig
 from kept_lib.vlm.contract import HORIZONS, parse_trajectory
 from kept_lib.vlm.prompts import (
@@ -298,22 +299,6 @@ class Predictor:
 # ----------------------------------------------------------------------------------------------- stage
 
 
-def get_dataroot(view: ArtifactView) -> Path:
-    """The dataset artifact's dataroot (checked by ``kept_lib.dataset.get_dataroot``)."""
-    from kept_lib.dataset import get_dataroot as _get
-
-    return Path(_get(view)[0])
-
-
-def _read_parquet(view: ArtifactView, name: str, columns: Sequence[str]) -> pd.DataFrame:
-    path = view.file(name)
-    df = pd.read_parquet(path)
-    missing = [c for c in columns if c not in df.columns]
-    if missing:
-        raise StageInputError(f"{view.stage}/{view.key}/{name} lacks columns {missing}")
-    return df
-
-
 _CLIP_COLUMNS = ("clip_id", "front_paths", "hist_x", "hist_y", "hist_speed", "speed_mps", "accel_forward", "accel_left", "yaw_rate")
 
 
@@ -440,9 +425,9 @@ def run_predict_stage(ctx: StageContext) -> dict[str, Any]:
     if not isinstance(vlm, VLMConfig):
         raise StageInputError(f"stage {ctx.stage!r} needs the 'vlm' config section (VLMConfig)")
     model_dir = ctx.parent("stage_c").file("model")
-    dataroot = get_dataroot(ctx.parent("dataset"))
+    dataroot, _version = get_dataroot(ctx.parent("dataset"))
     clips = ctx.parent("clips")
-    queries = _read_parquet(clips, f"{cfg.subset}.parquet", _CLIP_COLUMNS)
+    queries = clips.read_parquet(f"{cfg.subset}.parquet", _CLIP_COLUMNS)
     from kept_lib.clips.schema import require_clips
 
     require_clips(queries, clips, f"{cfg.subset}.parquet", ctx.stage)
@@ -450,8 +435,8 @@ def run_predict_stage(ctx: StageContext) -> dict[str, Any]:
         queries = queries.iloc[: cfg.limit]
     neighbors = kb = None
     if cfg.top_k > 0:
-        neighbors = _read_parquet(ctx.parent("retrieve"), f"{cfg.subset}.parquet", ("clip_id", "neighbor_ids"))
-        kb = _read_parquet(clips, "kb.parquet", (*_CLIP_COLUMNS, "fut_x", "fut_y", "fut_speed"))
+        neighbors = ctx.parent("retrieve").read_parquet(f"{cfg.subset}.parquet", ("clip_id", "neighbor_ids"))
+        kb = clips.read_parquet("kb.parquet", (*_CLIP_COLUMNS, "fut_x", "fut_y", "fut_speed"))
     exemplars, skipped = _exemplars_for(queries, neighbors, kb, cfg.top_k, cfg.subset)
 
     device, default_dtype = select_device(vlm.device)

@@ -43,7 +43,7 @@ def store(tmp_path_factory):
 
 @pytest.fixture(autouse=True)
 def _dataroot(monkeypatch, store):
-    monkeypatch.setattr(stages, "get_dataroot_of", lambda view: (view.path / "nuscenes", "v1.0-synthetic"))
+    monkeypatch.setattr(stages, "get_dataroot", lambda view: (view.path / "nuscenes", "v1.0-synthetic"))
 
 
 def view(root, stage, key):

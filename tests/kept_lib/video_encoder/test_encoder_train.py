@@ -92,7 +92,7 @@ def _stage_context(tmp_path, root, clips, cfg, monkeypatch) -> StageContext:
     try:
         from kept_lib.dataset import get_dataroot  # noqa: F401
     except ImportError:  # the dataset package is written separately; read the contract's file directly
-        monkeypatch.setattr(train_mod, "resolve_dataroot", lambda view: root)
+        monkeypatch.setattr(train_mod, "get_dataroot", lambda view: (root, "v1.0-test"))
     out = tmp_path / "out"
     out.mkdir()
     return StageContext(stage="encoder", config=cfg, out_dir=out, show_progress=False,
