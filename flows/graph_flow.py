@@ -25,10 +25,6 @@ def graph_pipeline(
 ) -> dict:
     """Run every planned stage of ``definition`` (``module:attr`` of a PipelineDefinition)."""
     run = PipelineRun.start(definition, config_files or [], overrides or [], force or [], until, command="kept-graph")
-    try:
-        for planned in run.plan.stages:
-            run.stage(task_for(planned.name), *(run.refs[p] for p in planned.parents))
-    except BaseException:
-        run.finish("failed")
-        raise
+    with run.failing_marks_record():
+        run.run_plan_in_order(task_for)
     return run.finish()

@@ -29,7 +29,7 @@ def kept_pipeline(
 ) -> dict:
     """Run (or reuse) every stage of KEPT, or those needed for ``until``."""
     run = PipelineRun.start(KEPT, config_files or [], overrides or [], force or [], until, command="kept-pipeline")
-    try:
+    with run.failing_marks_record():
         dataset = run.stage(t.dataset)
         split = run.stage(t.split, dataset)
         clips = run.stage(t.clips, dataset, split)
@@ -43,7 +43,4 @@ def kept_pipeline(
         predict = run.stage(t.predict, stage_c, dataset, clips, retrieve)
         baselines = run.stage(t.baselines, clips, retrieve)
         run.stage(t.evaluate, predict, baselines, clips, dataset)
-    except BaseException:
-        run.finish("failed")
-        raise
     return run.finish()

@@ -12,7 +12,8 @@ from __future__ import annotations
 import json
 import logging
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -125,12 +126,8 @@ class PipelineRun:
                 get_run_logger().warning(
                     "Prefect cached %s but its artifact is not whole (%s); recomputing", ref.short, damage.reason
                 )
-                if damage.reason != "missing":
-                    self.store.get(planned.name, planned.key)  # moves the damaged folder aside
-                state = _submit(
-                    task.with_options(result_storage=self.result_storage, refresh_cache=True),
-                    planned, self.task_context(), parent_refs,
-                )
+                # The task body's store.compute() moves a damaged folder aside before rebuilding it.
+                state = _submit(configured.with_options(refresh_cache=True), planned, self.task_context(), parent_refs)
                 ref = ArtifactRef.model_validate(state.result())
                 status = "repaired"
         seconds = time.perf_counter() - started
@@ -167,6 +164,20 @@ class PipelineRun:
                     link=(view.path / name).as_uri(),
                     link_text=f"{stage} report ({key[:12]})",
                 )
+
+    def run_plan_in_order(self, task_for) -> None:
+        """Run every planned stage in graph order (for flows over a graph given by reference)."""
+        for planned in self.plan.stages:
+            self.stage(task_for(planned.name), *(self.refs[p] for p in planned.parents))
+
+    @contextmanager
+    def failing_marks_record(self) -> Iterator["PipelineRun"]:
+        """Mark the run record failed if the flow body raises (the exception propagates)."""
+        try:
+            yield self
+        except BaseException:
+            self.finish("failed")
+            raise
 
     def finish(self, status: str = "completed") -> dict[str, Any]:
         self.record.finish(status)

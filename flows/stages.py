@@ -32,7 +32,7 @@ def run_single_stage(
     upstream: Literal["reuse", "compute"] = "compute",
 ) -> dict:
     run = PipelineRun.start(definition, config_files or [], overrides or [], [stage] if force else [], stage, command=f"stage {stage}")
-    try:
+    with run.failing_marks_record():
         if stage not in run.plan:
             raise ValueError(f"stage {stage!r} is disabled in this configuration")
         if upstream == "reuse":
@@ -40,11 +40,7 @@ def run_single_stage(
             if missing:
                 names = ", ".join(f"{s.name}/{s.key[:12]}" for s in missing)
                 raise MissingUpstreamError(f"stage {stage} needs {names}, not in {run.store.root}; run with upstream=compute")
-        for planned in run.plan.stages:
-            run.stage(task_for(planned.name), *(run.refs[p] for p in planned.parents))
-    except BaseException:
-        run.finish("failed")
-        raise
+        run.run_plan_in_order(task_for)
     return run.finish()
 
 

@@ -196,22 +196,16 @@ def scene_from_clip_row(
         p = dataroot / str(rel)
         return image_cache.get(p, image_size) if image_cache is not None else load_image(p, image_size)
 
-    front = None
-    if load_front:
-        if "front_paths" not in row:
-            raise StageInputError("clip row has no field 'front_paths'")
-        paths = list(row["front_paths"])
-        if len(paths) != len(FRAME_OFFSETS_S):
-            raise StageInputError(f"clip row field 'front_paths' must have 7 paths, got {len(paths)}")
-        front = [_load(p) for p in paths]
-    surround = None
-    if load_surround:
-        if "surround_paths" not in row:
-            raise StageInputError("clip row has no field 'surround_paths'")
-        paths = list(row["surround_paths"])
-        if len(paths) != len(SURROUND_CAMERAS):
-            raise StageInputError(f"clip row field 'surround_paths' must have 6 paths, got {len(paths)}")
-        surround = [_load(p) for p in paths]
+    def _images(field: str, expected: int) -> list[Image.Image]:
+        if field not in row:
+            raise StageInputError(f"clip row has no field '{field}'")
+        paths = list(row[field])
+        if len(paths) != expected:
+            raise StageInputError(f"clip row field '{field}' must have {expected} paths, got {len(paths)}")
+        return [_load(p) for p in paths]
+
+    front = _images("front_paths", len(FRAME_OFFSETS_S)) if load_front else None
+    surround = _images("surround_paths", len(SURROUND_CAMERAS)) if load_surround else None
     future = None
     if with_future and "fut_x" in row:
         future = (_floats(row, "fut_x", 6), _floats(row, "fut_y", 6), _floats(row, "fut_speed", 6))
