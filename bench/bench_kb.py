@@ -39,8 +39,8 @@ from kept_lib.kb.kmeans import fit_kmeans, normalize_rows  # noqa: E402
 from kept_lib.kb.strategies import build_searcher  # noqa: E402
 from kept_lib.kb.synthetic import clustered_unit_vectors  # noqa: E402
 
-SWEEP_EF = (4, 8, 12, 16, 24, 32, 50, 100)
-SWEEP_PROBE = ((1, None), (2, 0.05), (2, 0.1), (2, None), (3, 0.1))  # (n_probe, probe_margin)
+SWEEP_EF = (4, 8, 12, 14, 16, 20, 24, 32, 50, 100)
+SWEEP_PROBE = ((1, None), (2, 0.05), (2, 0.1), (2, 0.15), (2, None), (3, 0.1))  # (n_probe, probe_margin)
 
 
 def build_all(x: np.ndarray, strategies: list[str], cfg: KBConfig, log: logging.Logger) -> tuple[dict, dict]:
@@ -80,8 +80,8 @@ def run_dataset(name: str, db: np.ndarray, queries: np.ndarray, args, cfg: KBCon
     strategies = args.strategies
     searchers, build_s = build_all(db, strategies, cfg, log)
     table = benchmark_searchers(searchers, db, queries, top_ks=args.top_ks, warmup=args.warmup,
-                                max_seconds_per_cell=args.max_seconds, batch_seconds=args.batch_seconds,
-                                dataset=name, log=log)
+                                max_seconds_per_cell=args.max_seconds, rounds=args.rounds,
+                                batch_seconds=args.batch_seconds, dataset=name, log=log)
     table["build_s"] = table["strategy"].map(build_s)
     table["kind"] = "table5"
     frames = [table]
@@ -89,14 +89,14 @@ def run_dataset(name: str, db: np.ndarray, queries: np.ndarray, args, cfg: KBCon
         for s in searchers.values():
             s.configure(ef_search=cfg.ef_search, n_probe=cfg.n_probe, probe_margin=cfg.probe_margin)
         settings = sweep_settings(strategies)
-        curve = benchmark_searchers({k: v for k, v in searchers.items() if k in settings}, db, queries,
+        # exact search is timed inside the curve's own rounds, so each point's speed-up compares
+        # latencies measured side by side (round-robin), not minutes apart
+        curve_searchers = {k: v for k, v in searchers.items() if k in settings or k == "exact"}
+        curve = benchmark_searchers(curve_searchers, db, queries,
                                     top_ks=args.sweep_k, settings=settings, warmup=args.warmup,
-                                    max_seconds_per_cell=args.max_seconds, batch=args.sweep_batch,
-                                    batch_seconds=args.batch_seconds,
+                                    max_seconds_per_cell=args.max_seconds, rounds=args.rounds,
+                                    batch=args.sweep_batch, batch_seconds=args.batch_seconds,
                                     dataset=name, log=log)
-        exact_p50 = table[table.strategy == "exact"].set_index("k")["p50_us"] if "exact" in strategies else None
-        if exact_p50 is not None:  # speed-up against the exact row of the same run, where k matches
-            curve["speedup_p50_vs_exact"] = curve["k"].map(exact_p50) / curve["p50_us"]
         curve["build_s"] = curve["strategy"].map(build_s)
         curve["kind"] = "sweep"
         frames.append(curve)
@@ -119,6 +119,8 @@ def main(argv: list[str] | None = None) -> pd.DataFrame:
     ap.add_argument("--ef-search", type=int, default=KBConfig().ef_search)
     ap.add_argument("--n-probe", type=int, default=KBConfig().n_probe)
     ap.add_argument("--probe-margin", type=float, default=KBConfig().probe_margin, help="< 0 = always n_probe")
+    ap.add_argument("--rounds", type=int, default=3,
+                    help="round-robin timing rounds per cell, latencies pooled (same conditions for every cell)")
     ap.add_argument("--warmup", type=int, default=200)
     ap.add_argument("--max-seconds", type=float, default=5.0, help="timing budget per (strategy, setting, k)")
     ap.add_argument("--batch-seconds", type=float, default=0.3, help="min wall time of each batched q/s measurement")

@@ -201,18 +201,12 @@ def with_task_runner(flow_obj, cfg: Any):
         return flow_obj
     from prefect_dask import DaskTaskRunner
 
+    from kept_lib.parallel import local_cluster_kwargs
+
     if run_cfg.dask_address:
         runner = DaskTaskRunner(address=run_cfg.dask_address)
     else:
-        runner = DaskTaskRunner(
-            cluster_kwargs={
-                "n_workers": run_cfg.dask_workers,
-                "threads_per_worker": 1,
-                "processes": True,
-                "dashboard_address": None,  # no UI port to bind
-                "host": "127.0.0.1",  # a local cluster listens on loopback only
-            }
-        )
+        runner = DaskTaskRunner(cluster_kwargs=local_cluster_kwargs(run_cfg.dask_workers))
     return flow_obj.with_options(task_runner=runner)
 
 

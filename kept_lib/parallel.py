@@ -40,3 +40,15 @@ def shard_slices(n_items: int, n_shards: int, unit: int = 1) -> list[slice]:
     bounds = [min(n_items, (i * n_units // n_shards) * unit) for i in range(n_shards + 1)]
     bounds[-1] = n_items
     return [slice(a, b) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+
+
+def local_cluster_kwargs(n_workers: int) -> dict[str, Any]:
+    """``distributed.LocalCluster`` settings of a temporary local cluster (``run.task_runner=dask`` without
+    ``run.dask_address``): worker processes with one thread each, no dashboard, loopback only."""
+    return {
+        "n_workers": n_workers,
+        "threads_per_worker": 1,
+        "processes": True,
+        "dashboard_address": None,  # no UI port to bind
+        "host": "127.0.0.1",  # a local cluster listens on loopback only
+    }

@@ -8,6 +8,8 @@ still whole (``flows.runner.PipelineRun.stage``), since Prefect itself never loo
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any
 
 from prefect import Task, get_run_logger, task
@@ -32,33 +34,41 @@ def _run_stage(stage: PlannedStage, run: dict[str, Any], parents: list[ArtifactR
     mismatched = {n for n, k in expected.items() if stage.parents.get(n) != k}
     if mismatched:
         raise RuntimeError(f"stage {stage.name}: parent refs {sorted(mismatched)} do not match the plan")
-    view, status = run_planned_stage(
-        store,
-        stage,
-        cfg,
-        force=stage.name in run.get("force", []),
-        show_progress=run.get("show_progress", True),
-        log=get_run_logger(),
-        parallel_map=_parallel_map(run),
-    )
+    with _parallel_map(run) as parallel_map:
+        view, status = run_planned_stage(
+            store,
+            stage,
+            cfg,
+            force=stage.name in run.get("force", []),
+            show_progress=run.get("show_progress", True),
+            log=get_run_logger(),
+            parallel_map=parallel_map,
+        )
     return ArtifactRef(stage=view.stage, key=view.key, status=status)
 
 
-def _parallel_map(run: dict[str, Any]):
-    """``DaskMap`` under ``run.task_runner=dask`` when this task runs on a Dask worker, else None (sequential)."""
-    if run.get("task_runner") != "dask":
-        return None
-    try:
-        from distributed import get_worker
+@contextmanager
+def _parallel_map(run: dict[str, Any]) -> Iterator[Any]:
+    """The shard map of ``StageContext.map``: None (sequential) unless ``run.task_runner=dask``.
 
+    On a Dask worker of the flow's ``DaskTaskRunner`` (``kept run``, ``flows.runner.with_task_runner``)
+    the shards go to that cluster (``DaskMap``). A task that is not on a Dask worker - a flow started by a
+    Prefect worker from a deployment, whose task runner is the flow's default - gets a client of its own
+    (``ClientMap``): to ``run.dask_address``, or to a temporary local cluster for this stage.
+    """
+    if run.get("task_runner") != "dask":
+        yield None
+        return
+    from distributed import get_worker
+
+    try:
         get_worker()
-    except (ImportError, ValueError):
-        get_run_logger().warning(
-            "run.task_runner=dask, but this task is not running on a Dask worker (a flow started without "
-            "flows.runner.with_task_runner, e.g. from a deployment); mapping sequentially"
-        )
-        return None
-    return DaskMap()
+    except ValueError:  # not on a Dask worker
+        run_cfg = run.get("config", {}).get("run", {})
+        with ClientMap(run_cfg.get("dask_address"), int(run_cfg.get("dask_workers") or 2)) as own:
+            yield own
+        return
+    yield DaskMap()
 
 
 class DaskMap:
@@ -95,6 +105,53 @@ class DaskMap:
                 return client.gather(futures)
             finally:
                 rejoin()
+
+
+class ClientMap(DaskMap):
+    """``StageContext.map`` through a Dask client this task opens itself, lazily (a stage that never maps
+    starts no cluster): to ``address``, or to a temporary ``LocalCluster`` of ``n_workers`` processes,
+    closed when the stage ends. The task itself is not a Dask worker, so there is nothing to secede."""
+
+    def __init__(self, address: str | None, n_workers: int) -> None:
+        super().__init__()
+        self.address = address
+        self.n_workers = n_workers
+        self._client: Any = None
+        self._cluster: Any = None
+
+    def __enter__(self) -> ClientMap:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        if self._client is not None:
+            self._client.close()
+        if self._cluster is not None:
+            self._cluster.close()
+
+    @property
+    def client(self) -> Any:
+        if self._client is None:
+            from distributed import Client, LocalCluster
+
+            from kept_lib.parallel import local_cluster_kwargs
+
+            if self.address:
+                get_run_logger().info("stage shards go to the Dask scheduler at %s", self.address)
+                self._client = Client(self.address)
+            else:
+                get_run_logger().info("stage shards go to a temporary local Dask cluster of %d workers", self.n_workers)
+                self._cluster = LocalCluster(**local_cluster_kwargs(self.n_workers))
+                self._client = Client(self._cluster)
+        return self._client
+
+    @property
+    def parallelism(self) -> int:
+        if self._parallelism is None:
+            self._parallelism = max(1, sum(self.client.nthreads().values()))
+        return self._parallelism
+
+    def __call__(self, fn, items):
+        return self.client.gather(self.client.map(fn, list(items), pure=False))
 
 
 def stage_task(name: str) -> Task:

@@ -95,12 +95,18 @@ def benchmark_searchers(
     settings: Mapping[str, Sequence[Mapping[str, Any]]] | None = None,
     warmup: int = 200,
     max_seconds_per_cell: float = 5.0,
+    rounds: int = 1,
     batch: bool = True,
     batch_seconds: float = 0.3,
     dataset: str = "",
     log: logging.Logger | None = None,
 ) -> pd.DataFrame:
     """Benchmark every searcher at every k (and every query-time setting in ``settings``).
+
+    With ``rounds`` > 1 every (strategy, setting, k) cell is timed once per round, round-robin, and its
+    latencies are pooled: a slow spell of a shared machine then hits every cell alike instead of whichever
+    cell happened to run during it, so the speed-up against exact search is measured under the same
+    conditions (the exact cells of the same rounds).
 
     Args:
         searchers: strategy name -> searcher over ``db``.
@@ -109,45 +115,64 @@ def benchmark_searchers(
         top_ks: the k values (Table 5: 1..5).
         settings: strategy -> list of ``configure`` kwargs to sweep (ef_search, n_probe, probe_margin);
             a strategy not listed is measured as configured.
-        warmup, max_seconds_per_cell: see ``time_single_queries``.
-        batch: also measure batched queries/s (repeated for at least ``batch_seconds``).
+        warmup, max_seconds_per_cell: see ``time_single_queries`` (per cell and round).
+        rounds: timing rounds (>= 1).
+        batch: also measure batched queries/s (repeated for at least ``batch_seconds``; best of rounds).
         dataset: a label stored in every row.
 
     Returns:
         One row per (strategy, setting, k): dataset, strategy, label, ef_search, n_probe, probe_margin, k,
-        n_db, n_queries, mean_us, p50_us, p99_us, recall_at_k, batch_qps, speedup_p50_vs_exact.
+        n_db, n_queries, rounds, mean_us, p50_us, p99_us, recall_at_k, batch_qps, speedup_p50_vs_exact.
     """
+    if rounds < 1:
+        raise ValueError(f"rounds must be >= 1, got {rounds}")
     log = log or logging.getLogger("kept")
     queries = np.ascontiguousarray(queries, dtype=np.float32)
     k_max = max(top_ks)
     truth, _ = ExactSearcher(db).search(queries, k_max)  # (Q, k_max) exact ids
-    rows = []
-    for name, searcher in searchers.items():
-        for setting in (settings or {}).get(name) or [{}]:
+    cells = [(name, dict(setting), k) for name in searchers
+             for setting in (settings or {}).get(name) or [{}] for k in top_ks]
+    latencies: list[list[np.ndarray]] = [[] for _ in cells]
+    first_ids: list[np.ndarray | None] = [None] * len(cells)
+    qps = [0.0] * len(cells)
+    params: list[dict[str, Any]] = [{}] * len(cells)
+    for r in range(rounds):
+        for i, (name, setting, k) in enumerate(cells):
+            searcher = searchers[name]
             searcher.configure(**setting)
-            p = searcher.params()
-            for k in top_ks:
-                lat, ids = time_single_queries(searcher, queries, k, warmup=warmup, max_seconds=max_seconds_per_cell)
-                us = lat / 1e3
-                row = {
-                    "dataset": dataset,
-                    "strategy": name,
-                    "label": STRATEGY_LABELS.get(name, name),
-                    "ef_search": p.get("ef_search"),
-                    "n_probe": p.get("n_probe"),
-                    "probe_margin": p.get("probe_margin"),
-                    "k": k,
-                    "n_db": len(db),
-                    "n_queries": len(lat),
-                    "mean_us": float(us.mean()),
-                    "p50_us": float(np.percentile(us, 50)),
-                    "p99_us": float(np.percentile(us, 99)),
-                    "recall_at_k": recall_at_k(ids, truth[: len(ids), :k]),
-                    "batch_qps": measure_batch_qps(searcher, queries, k, min_seconds=batch_seconds) if batch else float("nan"),
-                }
-                rows.append(row)
-                log.info("bench %s %s k=%d %s: p50 %.1f us, recall %.4f, %.0f q/s", dataset, name, k, setting,
-                         row["p50_us"], row["recall_at_k"], row["batch_qps"])
+            params[i] = searcher.params()
+            lat, ids = time_single_queries(searcher, queries, k, warmup=warmup if r == 0 else min(warmup, 20),
+                                           max_seconds=max_seconds_per_cell)
+            latencies[i].append(lat)
+            if first_ids[i] is None:
+                first_ids[i] = ids
+            if batch:
+                qps[i] = max(qps[i], measure_batch_qps(searcher, queries, k, min_seconds=batch_seconds))
+    rows = []
+    for i, (name, setting, k) in enumerate(cells):
+        us = np.concatenate(latencies[i]) / 1e3
+        ids = first_ids[i]
+        p = params[i]
+        row = {
+            "dataset": dataset,
+            "strategy": name,
+            "label": STRATEGY_LABELS.get(name, name),
+            "ef_search": p.get("ef_search"),
+            "n_probe": p.get("n_probe"),
+            "probe_margin": p.get("probe_margin"),
+            "k": k,
+            "n_db": len(db),
+            "n_queries": len(ids),
+            "rounds": rounds,
+            "mean_us": float(us.mean()),
+            "p50_us": float(np.percentile(us, 50)),
+            "p99_us": float(np.percentile(us, 99)),
+            "recall_at_k": recall_at_k(ids, truth[: len(ids), :k]),
+            "batch_qps": qps[i] if batch else float("nan"),
+        }
+        rows.append(row)
+        log.info("bench %s %s k=%d %s: p50 %.1f us, recall %.4f, %.0f q/s", dataset, name, k, setting,
+                 row["p50_us"], row["recall_at_k"], row["batch_qps"])
     df = pd.DataFrame(rows)
     exact = df[df.strategy == "exact"].groupby("k")["p50_us"].first() if (df.strategy == "exact").any() else None
     df["speedup_p50_vs_exact"] = df["k"].map(exact) / df["p50_us"] if exact is not None else float("nan")

@@ -97,6 +97,9 @@ class RetrieveConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     top_k: int = 5  # neighbours stored per clip; consumers slice the first K (paper default K=2, Table 4 sweeps 0-4)
+    strategy: Strategy | None = None  # index that answers: None = the kb artifact's main index/ (kb.strategy);
+    # a name = index/ if it is that strategy, else ablation/<name>/ (built only if listed in kb.ablation_strategies),
+    # so the Table 5 ablation varies this and reuses the kb artifact instead of re-embedding every clip
     ef_search: int | None = None  # query-time override of the kb's ef_search (None = keep); clamped to >= k
     n_probe: int | None = None  # query-time override of the kb's n_probe (None = keep)
     subsets: list[Literal["finetune", "val", "test"]] = Field(

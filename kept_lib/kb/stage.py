@@ -5,7 +5,7 @@ kb artifact:
     index/                                      the configured strategy (``kept_lib.kb.index.load_index``)
     ablation/<strategy>/                        the other strategies, for the Table 5 benchmark
 
-retrieve artifact:
+retrieve artifact (answered by the index ``retrieve.strategy`` selects: index/ or ablation/<strategy>/):
     {finetune,val,test}.parquet   clip_id, scene_name, neighbor_ids, neighbor_scenes, neighbor_scores,
                                   neighbor_fut_x / _y / _speed, latency_us (the single-query call, scene
                                   filter included)
@@ -14,6 +14,7 @@ retrieve artifact:
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -25,7 +26,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from kept_lib.kb.benchmark import benchmark_searchers, render_latency_markdown
-from kept_lib.kb.config import SUBSETS, KBConfig, RetrieveConfig
+from kept_lib.kb.config import STRATEGIES, SUBSETS, KBConfig, RetrieveConfig
 from kept_lib.kb.index import ITEM_COLUMNS, KnowledgeBase, build_knowledge_base, load_index, save_index
 from kept_lib.kb.kmeans import fit_kmeans, normalize_rows
 from kept_lib.kb.strategies import Searcher
@@ -248,16 +249,62 @@ def run_kb_stage(ctx: StageContext, *, embed_fn: EmbedFn | None = None) -> dict[
 # ------------------------------------------------------------------------------------------------ retrieve stage
 
 
-def load_kb_searchers(kb_view: ArtifactView, main: KnowledgeBase) -> dict[str, Searcher]:
-    """The main index plus every ablation index of a kb artifact, by strategy name (Table 5 order)."""
-    found: dict[str, Searcher] = {main.strategy: main.searcher}
+def _saved_strategy(folder: Path) -> str | None:
+    """The strategy an index folder's metadata.json names, unverified (None if unreadable: load_index says why)."""
+    try:
+        return json.loads((folder / "metadata.json").read_text(encoding="utf-8")).get("strategy")
+    except (OSError, ValueError, AttributeError):
+        return None
+
+
+def _index_folders(kb_view: ArtifactView) -> list[Path]:
+    """Every index folder of a kb artifact: index/ first, then ablation/<strategy>/ by name."""
     ablation = kb_view.path / "ablation"
-    if ablation.is_dir():
-        for folder in sorted(ablation.iterdir()):
-            kb = load_index(folder, expected_dim=main.dim)
-            found[kb.strategy] = kb.searcher
-    order = ["exact", "kmeans", "hnsw", "kmeans_hnsw"]
-    return {s: found[s] for s in sorted(found, key=lambda s: order.index(s) if s in order else len(order))}
+    extra = sorted(p for p in ablation.iterdir() if p.is_dir()) if ablation.is_dir() else []
+    return [kb_view.file("index"), *extra]
+
+
+def select_index_folder(kb_view: ArtifactView, strategy: str | None) -> Path:
+    """The folder of the kb artifact whose index answers ``retrieve.strategy``.
+
+    Args:
+        kb_view: the kb artifact.
+        strategy: None (the main ``index/``, i.e. ``kb.strategy``) or a strategy name: ``index/`` if it was
+            built with that strategy, else ``ablation/<strategy>/``.
+
+    Raises:
+        StageInputError: the kb artifact holds no index of ``strategy`` (the message names the strategy,
+            what the artifact holds, and the ``kb.ablation_strategies`` setting that builds it).
+    """
+    main = kb_view.file("index")
+    if strategy is None or _saved_strategy(main) == strategy:
+        return main
+    folder = kb_view.path.resolve() / "ablation" / strategy
+    if folder.is_dir():
+        return folder
+    held = [_saved_strategy(f) or f.name for f in _index_folders(kb_view)]
+    raise StageInputError(
+        f"retrieve.strategy={strategy!r}, but kb artifact {kb_view.key} has no {strategy} index (it holds {held}); "
+        f"add {strategy!r} to kb.ablation_strategies (or make it kb.strategy) so the kb stage builds it"
+    )
+
+
+def load_kb_searchers(kb_view: ArtifactView, loaded: KnowledgeBase, loaded_from: Path | None = None) -> dict[str, Searcher]:
+    """Every index of a kb artifact (index/ and ablation/*) by strategy name, in Table 5 order.
+
+    Args:
+        kb_view: the kb artifact.
+        loaded: an index already loaded from it, used as is rather than read again.
+        loaded_from: the folder ``loaded`` came from (default: index/).
+    """
+    loaded_from = (loaded_from or kb_view.file("index")).resolve()
+    found: dict[str, Searcher] = {loaded.strategy: loaded.searcher}
+    for folder in _index_folders(kb_view):
+        if folder.resolve() != loaded_from:
+            kb = load_index(folder, expected_dim=loaded.dim)
+            found.setdefault(kb.strategy, kb.searcher)
+    rank = {s: i for i, s in enumerate(STRATEGIES)}
+    return {s: found[s] for s in sorted(found, key=lambda s: rank.get(s, len(rank)))}
 
 
 def _neighbours_table(clip_ids: list[str], scenes: list[str], kb: KnowledgeBase, ids: np.ndarray,
@@ -284,22 +331,29 @@ def run_retrieve_stage(ctx: StageContext) -> dict[str, Any]:
         ctx: config ``RetrieveConfig``; parents ``kb`` and ``clips``.
 
     Returns:
-        Summary: per subset the clip count, latency mean/p50/p99 (µs), mean top-1 score, own-scene
-        neighbours (always 0); the index parameters used; headline benchmark figures per strategy.
+        Summary: the strategy that answered and its folder in the kb artifact; per subset the clip count,
+        latency mean/p50/p99 (µs), mean top-1 score, own-scene neighbours (always 0); the index parameters
+        used; headline benchmark figures per strategy.
 
     Raises:
-        StageInputError: missing/corrupt index or embeddings, embedded clips absent from the clips table,
-            or a kb with fewer than K clips outside some query's scene.
+        StageInputError: missing/corrupt index or embeddings, a ``retrieve.strategy`` the kb artifact did
+            not build, embedded clips absent from the clips table, or a kb with fewer than K clips outside
+            some query's scene.
     """
     cfg: RetrieveConfig = ctx.config  # type: ignore[assignment]
     kb_view, clips_view = ctx.parent("kb"), ctx.parent("clips")
-    kb = load_index(kb_view.file("index"))
+    index_dir = select_index_folder(kb_view, cfg.strategy)
+    kb = load_index(index_dir)
+    if cfg.strategy is not None and kb.strategy != cfg.strategy:  # folder name and verified metadata disagree
+        raise StageInputError(f"{index_dir} holds a {kb.strategy} index, not the {cfg.strategy} that retrieve.strategy asks for")
     kb.searcher.configure(ef_search=cfg.ef_search, n_probe=cfg.n_probe)
     k = cfg.top_k
     if k > kb.count:
-        raise StageInputError(f"retrieve.top_k={k} exceeds the {kb.count} clips in kb index {kb_view.file('index')}")
+        raise StageInputError(f"retrieve.top_k={k} exceeds the {kb.count} clips in kb index {index_dir}")
 
-    summary: dict[str, Any] = {"top_k": k, "index": kb.searcher.params(), "subsets": {}}
+    summary: dict[str, Any] = {"top_k": k, "strategy": kb.strategy,
+                               "index_folder": index_dir.relative_to(kb_view.path.resolve()).as_posix(),
+                               "index": kb.searcher.params(), "subsets": {}}
     summary["index"].pop("cluster_sizes", None)
     bench_queries = []
     clock = time.perf_counter_ns
@@ -344,7 +398,7 @@ def run_retrieve_stage(ctx: StageContext) -> dict[str, Any]:
         if len(queries) > cfg.bench_max_queries:
             pick = np.random.default_rng(cfg.bench_seed).choice(len(queries), cfg.bench_max_queries, replace=False)
             queries = queries[np.sort(pick)]
-        searchers = load_kb_searchers(kb_view, kb)
+        searchers = load_kb_searchers(kb_view, kb, index_dir)
         for s in searchers.values():
             s.configure(ef_search=cfg.ef_search, n_probe=cfg.n_probe)
         ks = [kk for kk in cfg.bench_top_ks if kk <= kb.count]

@@ -66,6 +66,16 @@ def effective_ef(ef_search: int, k: int) -> int:
 # --------------------------------------------------------------------------------------------- helpers
 
 _MT_MIN_ROWS = 2048  # batched queries per graph call below which one thread is faster than several
+_INT64 = np.dtype(np.int64)
+_ONES: dict[int, np.ndarray] = {}  # k -> (k,) float32 ones: `ones - dist` is ~2x faster than `1.0 - dist`
+
+
+def _ones(k: int) -> np.ndarray:
+    ones = _ONES.get(k)
+    if ones is None:
+        ones = _ONES[k] = np.ones(k, dtype=np.float32)
+        ones.setflags(write=False)
+    return ones
 
 
 def _topk_1d(sims: np.ndarray, k: int) -> np.ndarray:
@@ -102,10 +112,11 @@ def _check_k(k: int, count: int) -> None:
 class _HNSW:
     """One hnswlib graph plus the ef it is currently set to (set_ef only on change)."""
 
-    __slots__ = ("index", "ef_search", "count", "_ef")
+    __slots__ = ("index", "ef_search", "count", "_ef", "_knn")
 
     def __init__(self, index: Any, ef_search: int):
         self.index = index
+        self._knn = index.knn_query  # bound once: the single-query path calls it per query
         self.ef_search = ef_search
         self.count = index.element_count
         self._ef = -1
@@ -131,10 +142,13 @@ class _HNSW:
         if ef != self._ef:  # inlined check: this is the hot path
             self._set_ef(ef)
         try:
-            labels, dist = self.index.knn_query(q, k, 1)  # positional (k, num_threads=1): skips kwargs parsing
+            labels, dist = self._knn(q, k, 1)  # positional (k, num_threads=1): skips kwargs parsing
         except RuntimeError:  # graph search found < k (can happen on tiny/odd graphs): search it all
             labels, dist = self._exhaustive(q[None, :], k, 1)
-        return labels[0].view(np.int64), 1.0 - dist[0]
+        ones = _ONES.get(k)
+        if ones is None:
+            ones = _ones(k)
+        return labels[0].view(_INT64), ones - dist[0]
 
     def query(self, q: np.ndarray, k: int, num_threads: int) -> tuple[np.ndarray, np.ndarray]:
         self._set_ef(self.ef_search if self.ef_search >= k else k)
@@ -225,6 +239,10 @@ class _ExactCells:
         top = _topk_1d(sims, k)
         return self.ids[c][top], sims[top].astype(np.float32)
 
+    def one_fns(self) -> list[Any]:
+        """Per cell, a ``(q (D,), k) -> (ids, sims)`` callable (one call level less on the hot path)."""
+        return [lambda q, k, c=c: self.search_one(c, q, k) for c in range(len(self.blocks))]
+
     def search(self, c: int, q: np.ndarray, k: int, num_threads: int) -> tuple[np.ndarray, np.ndarray]:
         block = q @ self.blocks[c].T  # (B, n_c)
         top = _topk_2d(block, k)
@@ -255,6 +273,10 @@ class _HNSWCells:
 
     def search_one(self, c: int, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         return self.graphs[c].query_one(q, k)
+
+    def one_fns(self) -> list[Any]:
+        """Per cell, a ``(q (D,), k) -> (ids, sims)`` callable (one call level less on the hot path)."""
+        return [g.query_one for g in self.graphs]
 
     def search(self, c: int, q: np.ndarray, k: int, num_threads: int) -> tuple[np.ndarray, np.ndarray]:
         return self.graphs[c].query(q, k, num_threads)
@@ -302,24 +324,27 @@ class ClusteredSearcher:
         self.ef_search = build_params.get("ef_search")
         self.build_params = build_params
         self.num_threads = num_threads  # threads for batched knn_query
+        self._query_shape = (self.dim,)
+        self._cell_one = cells.one_fns()  # per cell: (q, k) -> (ids, sims)
 
     def search_one(self, query: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-        if query.shape != (self.dim,):
+        if query.shape != self._query_shape:
             raise ValueError(f"query must have shape ({self.dim},), got {query.shape}")
         # C is small (10): python floats beat numpy's per-call overhead for argmax and the margin test
-        cs = (self.centroids @ query).tolist()  # (C,) cosine to each centroid
-        best = max(cs)
-        c = cs.index(best)
-        if 0 < k <= self._sizes_list[c]:
-            if self.n_probe == 1:  # fast path: the nearest cell alone answers
-                return self.cells.search_one(c, query, k)
-            if self.probe_margin is not None and (len(cs) == 1 or sorted(cs)[-2] < best - self.probe_margin):
-                return self.cells.search_one(c, query, k)  # no other cell within the margin
+        cs = np.dot(self.centroids, query).tolist()  # (C,) cosine to each centroid
+        if self.n_probe == 1 or self.probe_margin is not None:  # then one cell usually answers alone
+            ranked = sorted(cs)
+            best = ranked[-1]
+            c = cs.index(best)
+            if 0 < k <= self._sizes_list[c] and (
+                self.n_probe == 1 or len(ranked) == 1 or ranked[-2] < best - self.probe_margin
+            ):
+                return self._cell_one[c](query, k)  # the nearest cell alone answers
         _check_k(k, self.count)
         cells = self._probe_list(cs, k)
         if len(cells) == 1:
-            return self.cells.search_one(cells[0], query, k)
-        parts = [self.cells.search_one(c, query, min(k, self._sizes_list[c])) for c in cells]
+            return self._cell_one[cells[0]](query, k)
+        parts = [self._cell_one[c](query, min(k, self._sizes_list[c])) for c in cells]
         ids = np.concatenate([p[0] for p in parts])
         sims = np.concatenate([p[1] for p in parts])
         top = _topk_1d(sims, k)
@@ -424,9 +449,10 @@ class HNSWSearcher:
         self.dim = int(graph.index.dim)
         self.build_params = build_params
         self.num_threads = num_threads
+        self._query_shape = (self.dim,)
 
     def search_one(self, query: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-        if query.shape != (self.dim,):
+        if query.shape != self._query_shape:
             raise ValueError(f"query must have shape ({self.dim},), got {query.shape}")
         if not 0 < k <= self.count:
             _check_k(k, self.count)

@@ -50,3 +50,79 @@ def test_dask_runner_gives_the_sequential_artifacts(tmp_path):
         ids_b, emb_b = read_embeddings(dsk / "kb" / kb_key / "embeddings" / f.name)
         assert ids_a == ids_b
         np.testing.assert_allclose(emb_a, emb_b, rtol=0, atol=1e-5)
+
+
+@pytest.fixture
+def dask_scheduler(tmp_path):
+    """A separately started Dask cluster (``dask scheduler`` + ``dask worker``, as on other machines),
+    loopback only; yields its address."""
+    import shutil
+    import subprocess
+    import sys
+    import time
+
+    dask_cli = shutil.which("dask", path=str(Path(sys.executable).parent)) or "dask"
+    sched_file = tmp_path / "scheduler.json"
+    procs = [subprocess.Popen([dask_cli, "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
+                               "--scheduler-file", str(sched_file)], stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL)]
+    try:
+        deadline = time.monotonic() + 60
+        while not sched_file.exists() and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert sched_file.exists(), "dask scheduler did not start"
+        procs.append(subprocess.Popen([dask_cli, "worker", "--scheduler-file", str(sched_file), "--nworkers", "2",
+                                       "--nthreads", "1", "--no-dashboard", "--host", "127.0.0.1"],
+                                      cwd=str(Path(__file__).parents[2]), stdout=subprocess.DEVNULL,
+                                      stderr=subprocess.DEVNULL))
+        address = json.loads(sched_file.read_text())["address"]
+        from distributed import Client
+
+        with Client(address, timeout=60) as client:
+            client.wait_for_workers(2, timeout=60)
+        yield address
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+        for p in procs:
+            p.wait(timeout=30)
+
+
+def _scheduler_task_prefixes(address: str) -> set[str]:
+    from distributed import Client
+
+    with Client(address, timeout=30) as client:
+        return set(client.run_on_scheduler(lambda dask_scheduler: list(dask_scheduler.task_prefixes)))
+
+
+def test_remote_cluster_by_address_from_the_cli_and_from_a_deployment_flow(tmp_path, dask_scheduler):
+    """``run.dask_address``: the clips shards run on an existing cluster, both under ``kept run`` (the
+    flow's DaskTaskRunner connects to it) and when the flow is started the way a Prefect worker starts a
+    deployment (the flow's default task runner: the stage task opens its own client)."""
+    import os
+    import subprocess
+    import sys
+
+    from test_pipeline_smoke import REPO, SMOKE, _env
+
+    seq, cli, deploy = tmp_path / "seq", tmp_path / "cli", tmp_path / "deploy"
+    address = f"run.dask_address={dask_scheduler}"
+    kept(seq, tmp_path / "ph_seq", "run", "--until", "clips")
+    kept(cli, tmp_path / "ph_cli", "run", "--until", "clips", "run.task_runner=dask", address)
+    assert "extract_clips_shard" in _scheduler_task_prefixes(dask_scheduler)
+
+    script = ("import sys; from flows.pipeline import kept_pipeline; "
+              "kept_pipeline(config_files=[sys.argv[1]], overrides=sys.argv[2:], until='clips')")
+    env = {**_env(deploy, tmp_path / "ph_deploy"), "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    proc = subprocess.run([sys.executable, "-c", script, str(SMOKE), "run.task_runner=dask", address], cwd=REPO,
+                          env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    assert "stage shards go to the Dask scheduler at" in proc.stdout + proc.stderr
+
+    key = last_run(seq)["clips"]["key"]
+    for store in (cli, deploy):
+        assert last_run(store)["clips"]["key"] == key
+        assert _manifest(store, "clips", key)["summary"]["shards"] > 1
+        for f in sorted((seq / "clips" / key).glob("*.parquet")):
+            pd.testing.assert_frame_equal(pd.read_parquet(f), pd.read_parquet(store / "clips" / key / f.name),
+                                          check_exact=True, obj=f"{store.name}/{f.name}")
