@@ -49,7 +49,7 @@ class LoRAStageConfig(BaseModel):
     scheduler: Literal["cosine", "linear", "constant"] = "cosine"  # LR decay after warm-up
     max_grad_norm: float = 1.0  # gradient clipping (HF Trainer default); 0 disables
     per_device_batch_size: int = 1  # micro-batch per device (reference: 1)
-    grad_accum: int = 8  # gradient accumulation steps (effective batch = batch x accum x world = 8)
+    grad_accum: int = 8  # micro-batches per optimizer step (effective batch = batch x accum = 8 on any number of ranks W: each rank accumulates accum / W, W must divide it)
     lora_rank: int = 8  # LoRA rank r (LLaMA-Factory default 8)
     lora_alpha: float = 16.0  # LoRA alpha (LLaMA-Factory default 2 * rank)
     lora_dropout: float = 0.0  # LoRA dropout (LLaMA-Factory default 0)
@@ -144,7 +144,8 @@ class LoRAStageConfig(BaseModel):
 
     @property
     def effective_batch_size(self) -> int:
-        """Samples per optimizer step on one device (times the world size under data parallelism)."""
+        """Samples per optimizer step: the same in one process and over ``W`` data-parallel ranks (each rank
+        accumulates ``grad_accum / W`` micro-batches; ``kept_lib.finetune.train.grad_accum_per_rank``)."""
         return self.per_device_batch_size * self.grad_accum
 
 

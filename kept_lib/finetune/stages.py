@@ -16,6 +16,10 @@ Each stage:
 Checkpoints for resume go to ``ctx.checkpoint_dir`` when the store provides it (a stable per-key folder
 outside the temporary artifact folder); otherwise to ``ctx.out_dir/checkpoints`` (which survives only a
 successful run, so resume then does not work across failures; the folder is removed at the end).
+
+Data parallel (``kept_lib.finetune.launch`` under ``torchrun`` / ``accelerate launch``): every rank runs the
+same stage function on the same parents; each builds the SFT set itself (checked identical across ranks),
+trains its shard of it (``train_lora``), and only rank 0 writes files (data, adapter, model, curves).
 """
 
 from __future__ import annotations
@@ -141,31 +145,38 @@ def run_lora_stage(
     Returns:
         The summary: data sizes, token statistics, parameter counts, losses, timings.
     """
+    from accelerate import PartialState
+
+    from kept_lib.store import digest
     from kept_lib.vlm.backbone import cpu_threads_for, load_vlm, resolve_dtype, select_device, torch_threads
 
     if not cfg.enabled:
         raise StageInputError(f"stage {ctx.stage!r} is disabled (enabled: false); the pipeline should skip it")
     t0 = time.monotonic()
     vlm_cfg = _vlm_config(ctx)
+    device, dtype = select_device(vlm_cfg.device)
+    dtype = resolve_dtype(vlm_cfg.dtype, device) if vlm_cfg.dtype != "auto" else dtype
+    main = PartialState(cpu=device.type == "cpu").is_main_process  # True without a launcher
     dataroot, version = get_dataroot(ctx.parent("dataset"))
     train_samples, val_samples = build_sets(dataroot)
     if not train_samples:
         raise StageInputError(f"stage {ctx.stage!r}: the training set is empty (check the clips / VQA tables)")
-    data_dir = ctx.out_dir / "data"
-    write_jsonl(train_samples, data_dir / "train.jsonl")
-    write_jsonl(val_samples, data_dir / "val.jsonl")
-    export_llamafactory(train_samples, data_dir / "llamafactory", export_name)
+    if main:
+        data_dir = ctx.out_dir / "data"
+        write_jsonl(train_samples, data_dir / "train.jsonl")
+        write_jsonl(val_samples, data_dir / "val.jsonl")
+        export_llamafactory(train_samples, data_dir / "llamafactory", export_name)
+    data_digest = digest({"train": train_samples, "val": val_samples})
     t_data = time.monotonic() - t0
 
     start = resolve_start(ctx, cfg)
-    device, dtype = select_device(vlm_cfg.device)
-    dtype = resolve_dtype(vlm_cfg.dtype, device) if vlm_cfg.dtype != "auto" else dtype
     model, processor = load_vlm(start["base_dir"], device="cpu", dtype=dtype, for_training=True)
     model = apply_trainable(model, cfg, adapter_dir=start["adapter_dir"])
     trainable = trainable_parameter_names(model)
     counts = count_parameters(model)
-    ctx.write_json("trainable.json", {"trainable": cfg.trainable, "target_modules": cfg.target_modules,
-                                       "parameters": trainable, "counts": counts})
+    if main:
+        ctx.write_json("trainable.json", {"trainable": cfg.trainable, "target_modules": cfg.target_modules,
+                                           "parameters": trainable, "counts": counts})
 
     encoder = SFTEncoder(processor, dataroot, vlm_cfg.image_size)
     train_set = EncodedSFTDataset(train_samples, encoder)
@@ -181,13 +192,10 @@ def run_lora_stage(
         result = train_lora(
             model, train_set, val_set, cfg,
             pad_token_id=encoder.pad_id, checkpoint_dir=ckpt_dir, device=device, dtype=dtype,
-            progress=ctx.progress, log=ctx.log, stop_after_step=stop_after_step,
+            progress=ctx.progress, log=ctx.log, stop_after_step=stop_after_step, data_digest=data_digest,
         )
     t_train = time.monotonic() - t0 - t_data
 
-    from accelerate import PartialState
-
-    main = PartialState().is_main_process
     if main:
         if "lora" in cfg.trainable.values():
             model.save_pretrained(ctx.out_dir / "adapter")
@@ -203,7 +211,7 @@ def run_lora_stage(
             "merge_previous": cfg.merge_previous,
             "continued_adapter": start["adapter_dir"] is not None,
         })
-    if ckpt_in_out:
+    if ckpt_in_out and main:
         shutil.rmtree(ckpt_dir, ignore_errors=True)
     return {
         "start_from": f"{start['parent'].stage}/{start['parent'].key[:12]}",
@@ -220,7 +228,7 @@ def run_lora_stage(
         **result.summary(),
         "data_s": round(t_data, 2),
         "train_s": round(t_train, 2),
-        "samples_per_s": round(result.micro_batches * cfg.per_device_batch_size / max(t_train, 1e-9), 3),
+        "samples_per_s": round(sum(result.rank_samples) / max(t_train, 1e-9), 3),  # all ranks together
         "checkpoint_dir": str(ckpt_dir) if not ckpt_in_out else None,
     }
 

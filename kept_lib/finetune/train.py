@@ -6,14 +6,42 @@ A plain PyTorch loop (no ``transformers.Trainer``) made data-parallel by ``accel
   the number of answer tokens in the whole accumulation window (so micro-batch size does not reweight);
 - AdamW on the trainable parameters, linear warm-up then cosine (``transformers.get_*_schedule_with_warmup``),
   gradient accumulation, gradient clipping;
-- the sample order is a pure function of ``(seed, epoch, rank, world size)``, so a run can be resumed
+- the sample order is a pure function of ``(seed, epoch)`` and the batch settings, so a run can be resumed
   exactly: every ``checkpoint_every_steps`` optimizer steps it writes, under ``checkpoint_dir``, the trainable
   weights and the AdamW moments (safetensors), the scheduler / step counter / loss curves / RNG (JSON +
   safetensors). A rerun with the same ``checkpoint_dir`` continues from the newest complete checkpoint and
   reaches the same weights as an uninterrupted run (tested). No pickle anywhere.
 
-Multi-GPU: launch the pipeline (or a stage flow) under ``accelerate launch`` / ``torchrun``; each rank takes
-every ``world_size``-th micro-batch and DDP averages the gradients. Without a launcher it runs on one device.
+Data parallel (every rank of ``torchrun`` / ``accelerate launch`` calls ``train_lora`` on the same data;
+``kept_lib.finetune.launch`` is the entry point that arranges this for the pipeline's stages). A run on
+``W`` ranks trains what one process trains with the same config -- the same optimizer steps on the same
+samples, the same schedule -- which is why the artifact key holds no world size:
+
+- the effective batch is ``per_device_batch_size x grad_accum`` whatever ``W``: each rank accumulates
+  ``grad_accum / W`` micro-batches per optimizer step (``grad_accum_per_rank``; a ``grad_accum`` that ``W``
+  does not divide is refused before anything trains);
+- the single-process plan (``micro_batch_plan(n, cfg)``) cuts each epoch's permutation into micro-batches of
+  ``per_device_batch_size`` and chains the epochs; step ``s`` is its micro-batches ``s*a .. s*a + a-1``
+  (``a = grad_accum``; a step may span an epoch end). Rank ``r`` of ``W`` takes its micro-batches
+  ``r, r + W, r + 2W, ...``, so its step-``s`` window is ``s*a + r + W*k`` (``k < a/W``): over all ranks,
+  the micro-batches of single-process step ``s``, at epoch ends and in the last, short step too; a rank left
+  without one in the last step gets empty micro-batches (a zero-weight forward/backward, so every rank runs
+  the same number of micro-batches and DDP collectives);
+- DDP (``accelerator.prepare_model``) averages the gradients once per accumulation window (``no_sync`` on
+  the other micro-batches); each rank's loss is divided by the answer tokens of the window summed over all
+  ranks (times ``W``, undone by DDP's mean), so optimizer step ``s`` gets the single-process gradient of
+  step ``s`` up to float summation order (tested: 2 ranks and 1 process of one config give the same
+  weights and loss curves); the total steps, warm-up and LR schedule are the single-process ones;
+- dropout (``lora_dropout``) draws from a generator seeded per micro-batch by ``(seed, index of the
+  micro-batch in the single-process plan)``, so the same micro-batch gets the same mask on any rank;
+- rank 0 chooses the checkpoint to resume from and every rank loads it; only rank 0 writes checkpoints;
+- the ranks check that they agree on data and plan (else ``RuntimeError``), and measure how far their
+  weights are from rank 0's before the first step (DDP then copies rank 0's) and at the end, and how often
+  each sample was trained per epoch over all ranks (summary: ``world_size``, ``grad_accum_per_rank``,
+  ``effective_batch_size``, ``rank_samples``, ``epoch_samples``, ``sample_visits_max``,
+  ``rank_start_weight_max_abs_diff``, ``rank_weight_max_abs_diff``).
+
+Without a launcher it is one process on one device.
 """
 
 from __future__ import annotations
@@ -33,6 +61,7 @@ import torch
 from torch import nn
 
 from kept_lib.finetune.config import LoRAStageConfig
+from kept_lib.finetune.lora import component_of
 
 IGNORE_INDEX = -100
 _CKPT_PREFIX = "step_"
@@ -70,6 +99,14 @@ class TrainResult:
     answer_tokens: int  # supervised tokens seen in this call
     wall_s: float
     curves: list[dict[str, float]] = field(default_factory=list)  # step, epoch, lr, train_loss, val_loss
+    world_size: int = 1  # data-parallel ranks
+    grad_accum_per_rank: int = 0  # micro-batches each rank accumulates per optimizer step (grad_accum / world)
+    effective_batch_size: int = 0  # samples per optimizer step over all ranks: batch x grad_accum, any world
+    rank_samples: list[int] = field(default_factory=list)  # samples each rank trained on in this call
+    sample_visits_max: int = 0  # most trainings of one sample in one epoch, all ranks (1 = disjoint shards)
+    epoch_samples: list[int] = field(default_factory=list)  # distinct samples trained per epoch in this call, all ranks
+    rank_start_weight_max_abs_diff: float = 0.0  # the same before the first step of this call (after any resume)
+    rank_weight_max_abs_diff: float = 0.0  # max |w_rank - w_rank0| over trainable weights at the end (0 = in sync)
 
     @property
     def train_losses(self) -> list[float]:
@@ -89,6 +126,14 @@ class TrainResult:
             "n_val": self.n_val,
             "answer_tokens": self.answer_tokens,
             "wall_s": round(self.wall_s, 3),
+            "world_size": self.world_size,
+            "grad_accum_per_rank": self.grad_accum_per_rank,
+            "effective_batch_size": self.effective_batch_size,
+            "rank_samples": list(self.rank_samples),
+            "sample_visits_max": self.sample_visits_max,
+            "epoch_samples": list(self.epoch_samples),
+            "rank_start_weight_max_abs_diff": self.rank_start_weight_max_abs_diff,
+            "rank_weight_max_abs_diff": self.rank_weight_max_abs_diff,
             "first_train_loss": tl[0] if tl else None,
             "final_train_loss": float(sum(tl[-5:]) / len(tl[-5:])) if tl else None,
             "first_val_loss": vl[0] if vl else None,
@@ -162,27 +207,93 @@ def epoch_order(n: int, seed: int, epoch: int) -> list[int]:
     return torch.randperm(n, generator=g).tolist()
 
 
+def _grad_accum_field(cfg: LoRAStageConfig) -> str:
+    """``stage_b.grad_accum`` for a ``StageBConfig`` (the pipeline's section names), else ``grad_accum``."""
+    name = type(cfg).__name__
+    if len(name) == len("StageXConfig") and name.startswith("Stage") and name.endswith("Config"):
+        return f"stage_{name[5].lower()}.grad_accum"
+    return "grad_accum"
+
+
+def grad_accum_per_rank(cfg: LoRAStageConfig, world: int, field: str | None = None) -> int:
+    """Micro-batches each of ``world`` data-parallel ranks accumulates per optimizer step: ``grad_accum / world``.
+
+    So the effective batch is ``per_device_batch_size x grad_accum`` on any number of ranks, and a
+    ``world``-rank run trains what one process trains with the same config (the artifact key, which holds
+    no world size, names one result).
+
+    Args:
+        cfg: the stage config.
+        world: the number of data-parallel ranks (1 = one process).
+        field: the config field to name in the error (default ``stage_x.grad_accum`` from the config class).
+
+    Raises:
+        ValueError: ``world`` does not divide ``grad_accum``; the message says which ranks counts would.
+    """
+    if world < 1:
+        raise ValueError(f"the world size must be >= 1, got {world}")
+    accum = cfg.grad_accum
+    if accum % world == 0:
+        return accum // world
+    field = field or _grad_accum_field(cfg)
+    fits = [d for d in range(2, accum + 1) if accum % d == 0]
+    ranks = (", ".join(map(str, fits[:-1])) + f" or {fits[-1]}" if len(fits) > 1 else str(fits[0])) if fits else ""
+    use = f"use {ranks} ranks (or one process)" if fits else "run it in one process"
+    raise ValueError(
+        f"{field}={accum} cannot be split over {world} data-parallel ranks: each rank accumulates "
+        f"{field} / ranks micro-batches per optimizer step, so that a step trains the same "
+        f"{cfg.per_device_batch_size} x {accum} samples as one process does (the artifact key holds no world "
+        f"size). Either {use}, or set {field} to a multiple of {world} (this changes the effective batch, "
+        "hence the training and the artifact key)"
+    )
+
+
 def micro_batch_plan(n: int, cfg: LoRAStageConfig, rank: int = 0, world: int = 1) -> list[tuple[int, list[int]]]:
     """Every micro-batch of the run for one rank, as ``(epoch, sample indices)``, in order.
 
-    Each epoch's permutation is split round-robin across ranks, then cut into micro-batches of
-    ``per_device_batch_size``; fractional ``epochs`` keep the leading fraction of the last epoch.
+    The single-process plan (``world == 1``): each epoch's permutation (``epoch_order``; fractional
+    ``epochs`` keep the leading fraction of the last epoch's) cut into micro-batches of
+    ``per_device_batch_size`` (the last of an epoch may be short), epochs chained; optimizer step ``s`` is
+    micro-batches ``s*a .. s*a + a - 1`` (``a = grad_accum``; a step may span an epoch end, the last may be
+    short).
+
+    Rank ``r`` of ``world`` gets the single-process micro-batches ``r, r + world, r + 2*world, ...``: with
+    ``a' = a / world`` (``grad_accum_per_rank``) per step, its window of step ``s`` is ``s*a + r + world*k``
+    (``k < a'``), so the windows of all ranks together are exactly single-process step ``s`` -- the same
+    micro-batches, hence the same samples, in every step (epoch ends and the last step included). Every
+    rank gets ``steps x a'`` micro-batches; a rank left short in the last step gets empty ones (``[]``),
+    which the loop runs with zero weight.
+
+    Raises:
+        ValueError: empty training set, a rank outside the world, or ``world`` not dividing ``grad_accum``.
     """
     if n < 1:
         raise ValueError("the training set is empty")
+    if not 0 <= rank < world:
+        raise ValueError(f"rank {rank} is outside a world of {world}")
+    per_rank = grad_accum_per_rank(cfg, world)
     plan: list[tuple[int, list[int]]] = []
     full = math.ceil(cfg.epochs)
+    bs = cfg.per_device_batch_size
     for e in range(full):
-        order = epoch_order(n, cfg.seed, e)[rank::world]
+        order = epoch_order(n, cfg.seed, e)
         if e == full - 1 and cfg.epochs < full:
             order = order[: max(1, round(len(order) * (cfg.epochs - e)))]
-        bs = cfg.per_device_batch_size
         plan += [(e, order[i : i + bs]) for i in range(0, len(order), bs)]
-    return plan
+    if world == 1:
+        return plan
+    steps = math.ceil(len(plan) / cfg.grad_accum)  # all of them: a max_steps cap stops the loop, not the plan
+    mine = plan[rank::world]
+    return mine + [(plan[-1][0], [])] * (steps * per_rank - len(mine))
 
 
-def total_optimizer_steps(n_micro: int, cfg: LoRAStageConfig) -> int:
-    steps = math.ceil(n_micro / cfg.grad_accum)
+def total_optimizer_steps(n_micro: int, cfg: LoRAStageConfig, world: int = 1) -> int:
+    """Optimizer steps of a plan of ``n_micro`` micro-batches per rank (``micro_batch_plan(n, cfg, r, world)``).
+
+    The same for every world size that divides ``grad_accum``: ``ceil(single-process micro-batches /
+    grad_accum)``, capped by ``max_steps``.
+    """
+    steps = math.ceil(n_micro / grad_accum_per_rank(cfg, world))
     return min(steps, cfg.max_steps) if cfg.max_steps else steps
 
 
@@ -317,6 +428,8 @@ def evaluate_loss(
     if dataset is None or len(dataset) == 0:
         return float("nan")
     rank, world = (accelerator.process_index, accelerator.num_processes) if accelerator else (0, 1)
+    # Under DDP pass the unwrapped model: ranks may run different numbers of batches here, and a DDP
+    # forward can itself be a collective (buffer broadcast).
     was_training = model.training
     model.eval()
     total = torch.zeros(2, dtype=torch.float64, device=device)
@@ -346,6 +459,7 @@ def train_lora(
     log: logging.Logger | None = None,
     stop_after_step: int | None = None,
     accelerator: Any = None,
+    data_digest: str | None = None,
 ) -> TrainResult:
     """Train ``model``'s trainable parameters (already chosen by ``apply_trainable``) in place.
 
@@ -365,19 +479,30 @@ def train_lora(
             checkpoint, if one is due) to simulate an interrupted run.
         accelerator: an ``accelerate.Accelerator``; one is made when None (single process unless launched
             under ``accelerate launch`` / ``torchrun``).
+        data_digest: a digest of the training data; under data parallelism every rank must pass the same
+            one (checked), so ranks that built different data fail instead of training on mixed sets.
 
     Returns:
         The ``TrainResult`` with the loss curves of the whole run (restored ones included on resume).
+
+    Raises:
+        RuntimeError: data-parallel ranks disagree on the data, the plan or the checkpoint to resume from.
     """
     log = log or logging.getLogger("kept.finetune")
     t_start = time.monotonic()
     if accelerator is None:
         from accelerate import Accelerator
+        from accelerate.utils import DistributedDataParallelKwargs
 
         dev = torch.device(device)
-        accelerator = Accelerator(cpu=dev.type == "cpu")
+        # A vision parameter gets no gradient from a text-only batch; DDP must then look for unused ones.
+        vision = any(component_of(n) in ("vision_tower", "merger") for n, p in model.named_parameters()
+                     if p.requires_grad)
+        ddp = DistributedDataParallelKwargs(find_unused_parameters=vision)
+        accelerator = Accelerator(cpu=dev.type == "cpu", kwargs_handlers=[ddp])
     device = accelerator.device
     rank, world = accelerator.process_index, accelerator.num_processes
+    accum = grad_accum_per_rank(cfg, world)  # before anything trains: ValueError unless world divides grad_accum
 
     named = [(n, p) for n, p in model.named_parameters() if p.requires_grad]
     if not named:
@@ -389,30 +514,47 @@ def train_lora(
             model.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
         if hasattr(model, "config"):
             model.config.use_cache = False
+    model.to(device)
+    model.train()
     optimizer = torch.optim.AdamW(
         [p for _, p in named], lr=cfg.lr, betas=tuple(cfg.adam_betas), weight_decay=cfg.weight_decay
     )
-    plan = micro_batch_plan(len(train_set), cfg, rank, world)
-    total_steps = total_optimizer_steps(len(plan), cfg)
+    single = micro_batch_plan(len(train_set), cfg)  # the run's steps as one process takes them
+    plan = micro_batch_plan(len(train_set), cfg, rank, world)  # this rank's share: `accum` per step
+    total_steps = total_optimizer_steps(len(plan), cfg, world)
+    if total_steps != total_optimizer_steps(len(single), cfg):  # by construction; a wrong plan must not train
+        raise RuntimeError(f"rank {rank}: {total_steps} optimizer steps, one process would take "
+                           f"{total_optimizer_steps(len(single), cfg)}")
     scheduler = build_scheduler(optimizer, cfg, total_steps)
-    model.to(device)
-    model.train()
-    ddp_model = accelerator.prepare_model(model) if world > 1 else model
     fingerprint = {"n_train": len(train_set), "total_steps": total_steps, "world": world,
                    "n_trainable": sum(p.numel() for _, p in named)}
+    if world > 1:
+        _ranks_agree(accelerator, "data, plan and trainable parameters",
+                     {**fingerprint, "n_micro": len(plan), "n_val": len(val_set) if val_set is not None else 0,
+                      "names": [n for n, _ in named], "data": data_digest})
 
-    # ---- resume
+    # ---- resume: rank 0 picks the checkpoint, every rank loads that one
     step, curves, resumed_from = 0, [], 0
-    ckpts = list_checkpoints(checkpoint_dir)
-    if ckpts:
-        state = json.loads((ckpts[-1] / "state.json").read_text(encoding="utf-8"))
-        if state.get("fingerprint") == fingerprint:
-            state = load_checkpoint(ckpts[-1], named, optimizer, scheduler)
-            step, curves, resumed_from = int(state["step"]), list(state["curves"]), int(state["step"])
-            log.info("resuming %s from step %d/%d", checkpoint_dir, step, total_steps)
-        else:
-            log.warning("ignoring checkpoint %s: it was made for %s, this run is %s",
-                        ckpts[-1], state.get("fingerprint"), fingerprint)
+    chosen = None
+    if accelerator.is_main_process:
+        ckpts = list_checkpoints(checkpoint_dir)
+        if ckpts:
+            state = json.loads((ckpts[-1] / "state.json").read_text(encoding="utf-8"))
+            if state.get("fingerprint") == fingerprint:
+                chosen = ckpts[-1]
+            else:
+                log.warning("ignoring checkpoint %s: it was made for %s, this run is %s",
+                            ckpts[-1], state.get("fingerprint"), fingerprint)
+    if world > 1:
+        chosen = _broadcast_checkpoint_choice(accelerator, checkpoint_dir, chosen)
+    if chosen is not None:
+        state = load_checkpoint(chosen, named, optimizer, scheduler)
+        step, curves, resumed_from = int(state["step"]), list(state["curves"]), int(state["step"])
+        log.info("resuming %s from step %d/%d", checkpoint_dir, step, total_steps)
+    start_diff = _max_abs_diff_to_rank0(accelerator, named) if world > 1 else 0.0
+    if start_diff > 0:  # DDP overwrites them with rank 0's below; say so, it means unseeded init
+        log.warning("ranks start from different trainable weights (max |diff| %.3g); using rank 0's", start_diff)
+    ddp_model = accelerator.prepare_model(model) if world > 1 else model
 
     def checkpoint(at: int) -> None:
         if accelerator.is_main_process:
@@ -421,33 +563,47 @@ def train_lora(
         accelerator.wait_for_everyone()
 
     def val_loss() -> float:
-        return evaluate_loss(ddp_model, val_set, pad_token_id, cfg.per_device_batch_size, device, dtype,
+        return evaluate_loss(model, val_set, pad_token_id, cfg.per_device_batch_size, device, dtype,
                              accelerator)
 
     if step == 0 and val_set is not None and len(val_set):
         curves.append({"step": 0, "epoch": 0.0, "lr": 0.0, "train_loss": float("nan"), "val_loss": val_loss()})
 
-    n_micro, n_tokens = 0, 0
+    n_micro, n_tokens, n_samples = 0, 0, 0
+    n_epochs = single[-1][0] + 1
+    visits = torch.zeros(n_epochs, len(train_set), dtype=torch.int32)  # this rank's (epoch, sample) visits
     steps_iter: Iterable[int] = range(step, total_steps)
     if progress is not None:
         steps_iter = progress(steps_iter, total=total_steps - step, desc="lora steps")
-    micro_per_epoch = max(1, sum(1 for e, _ in plan if e == 0))
+    micro_per_epoch = max(1, sum(1 for e, _ in single if e == 0))
+    rng_devices = [device] if device.type == "cuda" else []
     for s in steps_iter:
-        window = plan[s * cfg.grad_accum : (s + 1) * cfg.grad_accum]
-        batches = [collate([train_set[i] for i in idx], pad_token_id) for _, idx in window]
-        window_tokens = sum(int((b["labels"][:, 1:] != IGNORE_INDEX).sum()) for b in batches)
+        window = plan[s * accum : (s + 1) * accum]
+        # an empty micro-batch (rank padding) runs sample 0 with weight 0: the rank still joins the collectives
+        batches = [collate([train_set[i] for i in (idx or [0])], pad_token_id) for _, idx in window]
+        weights = [1.0 if idx else 0.0 for _, idx in window]
+        window_tokens = sum(int((b["labels"][:, 1:] != IGNORE_INDEX).sum()) for b, w in zip(batches, weights) if w)
+        all_tokens = _sum_over_ranks(accelerator, window_tokens) if world > 1 else window_tokens
+        denom = max(all_tokens, 1) / world  # DDP averages over ranks: this makes it a sum over the window
         loss_sum = 0.0
-        for j, batch in enumerate(batches):
+        for j, (batch, w) in enumerate(zip(batches, weights)):
             batch = _to_device(batch, device, dtype)
             sync = j == len(batches) - 1
             ctx = accelerator.no_sync(ddp_model) if (world > 1 and not sync) else _null()
-            with ctx:
+            # dropout masks from the micro-batch's place in the single-process plan, not from this rank's stream
+            with ctx, torch.random.fork_rng(devices=rng_devices):
+                torch.manual_seed(_micro_batch_seed(cfg.seed, s * cfg.grad_accum + rank + world * j))
                 logits = ddp_model(**_model_inputs(batch)).logits
                 loss, _ = answer_token_loss(logits, batch["labels"])
-                accelerator.backward(loss / max(window_tokens, 1))
-            loss_sum += float(loss.detach())
+                accelerator.backward((loss if w else loss * 0.0) / denom)
+            loss_sum += float(loss.detach()) * w
             n_micro += 1
+        for e, idx in window:
+            visits[e, idx] += 1
+            n_samples += len(idx)
         n_tokens += window_tokens
+        if world > 1:
+            loss_sum = _sum_over_ranks(accelerator, loss_sum)
         if cfg.max_grad_norm > 0:
             accelerator.clip_grad_norm_([p for _, p in named], cfg.max_grad_norm)
         optimizer.step()
@@ -456,9 +612,10 @@ def train_lora(
         done = s + 1
         epoch_f = (done * cfg.grad_accum) / micro_per_epoch
         row = {"step": done, "epoch": round(epoch_f, 4), "lr": float(scheduler.get_last_lr()[0]),
-               "train_loss": loss_sum / max(window_tokens, 1), "val_loss": float("nan")}
-        next_micro = (s + 1) * cfg.grad_accum
-        epoch_end = done == total_steps or next_micro >= len(plan) or plan[next_micro][0] != window[-1][0]
+               "train_loss": loss_sum / max(all_tokens, 1), "val_loss": float("nan")}
+        next_micro = done * cfg.grad_accum  # in the single-process plan: the same decision on every rank
+        epoch_end = (done == total_steps or next_micro >= len(single)
+                     or single[next_micro][0] != single[next_micro - 1][0])
         if val_set is not None and len(val_set) and (
             (cfg.eval_every_steps and done % cfg.eval_every_steps == 0) or (not cfg.eval_every_steps and epoch_end)
             or done == total_steps
@@ -469,6 +626,12 @@ def train_lora(
             checkpoint(done)
         if stop_after_step is not None and done >= stop_after_step and done < total_steps:
             raise StopTraining(f"stopped after step {done} (test hook)")
+    rank_samples, weight_diff = [n_samples], 0.0
+    if world > 1:
+        rank_samples = [int(v) for v in accelerator.gather(torch.tensor([n_samples], device=device)).cpu()]
+        visits = accelerator.reduce(visits.to(device), reduction="sum").cpu()
+        n_tokens = int(_sum_over_ranks(accelerator, n_tokens))
+        weight_diff = _max_abs_diff_to_rank0(accelerator, named)
     step_done = total_steps
     return TrainResult(
         total_steps=total_steps,
@@ -480,7 +643,69 @@ def train_lora(
         answer_tokens=n_tokens,
         wall_s=time.monotonic() - t_start,
         curves=curves,
+        world_size=world,
+        grad_accum_per_rank=accum,
+        effective_batch_size=cfg.effective_batch_size,
+        rank_samples=rank_samples,
+        sample_visits_max=int(visits.max()) if visits.numel() else 0,
+        epoch_samples=[int(v) for v in (visits > 0).sum(dim=1)],
+        rank_start_weight_max_abs_diff=start_diff,
+        rank_weight_max_abs_diff=weight_diff,
     )
+
+
+def _micro_batch_seed(seed: int, index: int) -> int:
+    """The torch seed of micro-batch ``index`` of the single-process plan (any rank that trains it)."""
+    return (int(seed) % 2**31) * 2**32 + int(index) % 2**32
+
+
+# ------------------------------------------------------------------------------------ rank agreement
+
+
+def _sum_over_ranks(accelerator: Any, value: float | int) -> float | int:
+    """``value`` summed over all ranks (float64 on the wire, the input's type back)."""
+    t = torch.tensor([float(value)], dtype=torch.float64, device=accelerator.device)
+    total = float(accelerator.reduce(t, reduction="sum")[0])
+    return int(round(total)) if isinstance(value, int) else total
+
+
+def _ranks_agree(accelerator: Any, what: str, value: Any) -> None:
+    """Raise on every rank unless all ranks hold the same JSON-able ``value``."""
+    import hashlib
+
+    h = hashlib.sha256(json.dumps(value, sort_keys=True, default=str).encode()).digest()
+    mine = torch.tensor([int.from_bytes(h[:7], "big")], dtype=torch.int64, device=accelerator.device)
+    every = [int(v) for v in accelerator.gather(mine).cpu()]
+    if len(set(every)) > 1:
+        raise RuntimeError(f"data-parallel ranks disagree on the {what} (digests {every}); every rank must "
+                           "run the same stage with the same config and data")
+
+
+def _broadcast_checkpoint_choice(accelerator: Any, checkpoint_dir: Path, chosen: Path | None) -> Path | None:
+    """Rank 0's resume decision (a step number, -1 = fresh) on every rank; the folder must be visible to all."""
+    from accelerate.utils import broadcast
+
+    step = int(chosen.name[len(_CKPT_PREFIX) :]) if chosen is not None else -1
+    step = int(broadcast(torch.tensor([step], dtype=torch.int64, device=accelerator.device), from_process=0)[0])
+    if step < 0:
+        return None
+    path = checkpoint_dir / f"{_CKPT_PREFIX}{step:07d}"
+    if not (path / "state.json").is_file():
+        raise RuntimeError(f"rank {accelerator.process_index}: rank 0 resumes from {path}, which this rank cannot "
+                           "read; checkpoint_dir (the artifact store) must be on a filesystem shared by all ranks")
+    return path
+
+
+@torch.no_grad()
+def _max_abs_diff_to_rank0(accelerator: Any, named: Sequence[tuple[str, nn.Parameter]]) -> float:
+    """max |w - w_rank0| over the trainable tensors, the same on every rank (0.0 = all ranks identical)."""
+    from accelerate.utils import broadcast
+
+    worst = torch.zeros(1, dtype=torch.float64, device=accelerator.device)
+    for _, p in named:
+        ref = broadcast(p.detach().clone(), from_process=0)
+        worst = torch.maximum(worst, (p.detach() - ref).abs().max().to(torch.float64).reshape(1))
+    return float(accelerator.reduce(worst, reduction="max")[0])
 
 
 class _null:
@@ -533,6 +758,7 @@ __all__ = [
     "collate",
     "epoch_order",
     "evaluate_loss",
+    "grad_accum_per_rank",
     "list_checkpoints",
     "load_checkpoint",
     "micro_batch_plan",
