@@ -50,22 +50,24 @@ deployments:
     parameters: {ablation: stages, config_files: [], overrides: []}
     work_pool: *gpu_pool
   - name: ablation-top-k
-    description: Table 4 - K = 0..4 retrieved exemplars at inference.
+    description: Table 4 - K retrieved exemplars at inference, K in ablations.top_ks (default 0..4).
     entrypoint: flows/ablations.py:ablation_flow
     parameters: {ablation: top_k, config_files: [], overrides: []}
     work_pool: *gpu_pool
   - name: ablation-retrieval
-    description: Table 5 - retrieval strategies (exact, k-means, HNSW, k-means + HNSW).
+    description: Table 5 - retrieve.strategy = exact, k-means, HNSW, k-means + HNSW (ablations.retrieval_strategies) on one kb artifact.
     entrypoint: flows/ablations.py:ablation_flow
     parameters: {ablation: retrieval, config_files: [], overrides: []}
     work_pool: *gpu_pool
   - name: ablation-encoder
-    description: Table 6 - spatial-only / frequency-only / full TFSF encoder.
+    description: Table 6 - spatial-only / frequency-only / full TFSF encoder (ablations.encoder_variants).
     entrypoint: flows/ablations.py:ablation_flow
     parameters: {ablation: encoder, config_files: [], overrides: []}
     work_pool: *gpu_pool
   - name: ablation-backbones
-    description: Table 7 - local Qwen2-VL / Qwen2.5-VL checkpoints (set backbones).
+    description: >-
+      Table 7 - local Qwen2-VL / Qwen2.5-VL checkpoints: name them in ablations.backbones of a config file, or
+      --param 'overrides=["ablations.backbones=[/models/Qwen2-VL-2B-Instruct,/models/Qwen2.5-VL-3B-Instruct]"]'.
     entrypoint: flows/ablations.py:ablation_flow
-    parameters: {ablation: backbones, config_files: [], overrides: [], backbones: [tiny]}
+    parameters: {ablation: backbones, config_files: [], overrides: []}
     work_pool: *gpu_pool

@@ -58,3 +58,13 @@ predict:
   subset: test
   top_k: 2
   constrained: true
+
+# What `kept ablate NAME` sweeps (in no artifact key). Table 7 needs the local checkpoints named:
+# ablations:
+#   backbones:                         # vlm.model per variant; `--backbone DIR` flags replace this list
+#     - /models/Qwen2-VL-2B-Instruct
+#     - /models/Qwen2-VL-7B-Instruct
+#     - /models/Qwen2.5-VL-3B-Instruct
+#     - /models/Qwen2.5-VL-7B-Instruct
+#   top_ks: [0, 1, 2, 3, 4]            # Table 4 (each <= retrieve.top_k)
+#   retrieval_strategies: [exact, kmeans, hnsw, kmeans_hnsw]   # Table 5 (each built by kb; see kb.ablation_strategies)

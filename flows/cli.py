@@ -50,8 +50,10 @@ def _parser() -> argparse.ArgumentParser:
 
     ab = sub.add_parser("ablate", help="run an ablation study (stages, top_k, retrieval, encoder, backbones)")
     ab.add_argument("ablation", choices=["stages", "top_k", "retrieval", "encoder", "backbones"])
-    ab.add_argument("--backbone", action="append", default=[], metavar="DIR", help="local model dir (backbones ablation)")
-    ab.add_argument("--strategy", action="append", default=[], help="retrieval strategy (retrieval ablation)")
+    ab.add_argument("--backbone", action="append", default=[], metavar="DIR",
+                    help="local model dir or 'tiny' (repeatable); replaces ablations.backbones")
+    ab.add_argument("--strategy", action="append", default=[], metavar="NAME",
+                    help="retrieval strategy (repeatable); replaces ablations.retrieval_strategies")
     _add_config_args(ab)
 
     pl = sub.add_parser("plan", help="show every stage's key and whether the store has it")
@@ -164,13 +166,24 @@ def cmd_run(args) -> int:
 
 
 def cmd_ablate(args) -> int:
-    _load(args)  # validate the base config before anything starts
-    from kept_lib.ablations import variants
+    from kept_lib.ablations import ablation_variants
+    from kept_lib.configuration import load_config
 
-    variants(args.ablation, args.backbone or None, args.strategy or None)  # validate the variant list
+    # The flags are overrides of the config's lists (JSON is YAML, so any path stays one string).
+    if args.backbone:
+        args.overrides.append(f"ablations.backbones={json.dumps(args.backbone)}")
+    if args.strategy:
+        args.overrides.append(f"ablations.retrieval_strategies={json.dumps(args.strategy)}")
+    definition, files, overrides, cfg = _load(args)
+    for variant in ablation_variants(args.ablation, cfg):  # every variant validates, and its inputs exist, up front
+        variant_cfg = load_config(definition.config_model, files, [*overrides, *variant.overrides])
+        # the stages it runs (each variant's flow plans its keys; hashing the code here would cost ~1 s each)
+        _preflight(variant_cfg, [s.name for s in definition.graph.stages if s.enabled(variant_cfg)])
+    if store_root := getattr(getattr(cfg, "store", None), "root", None):
+        os.environ["KEPT_ARTIFACTS"] = str(Path(store_root).expanduser().resolve())
     from flows.ablations import ablation_flow
 
-    result = ablation_flow(args.ablation, args.config, list(args.overrides), args.backbone or None, args.strategy or None)
+    result = ablation_flow(args.ablation, args.config, overrides)
     print((Path(result["artifact"]) / "table.md").read_text())
     return 0
 
@@ -280,6 +293,12 @@ COMMANDS = {
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    if args.command in ("run", "ablate") and int(os.environ.get("WORLD_SIZE", "1")) > 1:
+        # Every rank would start its own Prefect run and block on the store's lock for the same key.
+        print(f"kept: {args.command} under torchrun / accelerate launch (WORLD_SIZE={os.environ['WORLD_SIZE']}) "
+              "would run one pipeline per rank; train data-parallel with `torchrun --nproc_per_node N -m "
+              "kept_lib.finetune.launch --stage NAME ...` (docs/finetune.md, Multi-GPU)", file=sys.stderr)
+        return 2
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     for noisy in ("httpx", "httpcore", "urllib3"):
         logging.getLogger(noisy).setLevel(logging.WARNING)

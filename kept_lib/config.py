@@ -1,14 +1,16 @@
 """The KEPT pipeline config: one typed section per stage, composed.
 
-Each section's class lives next to the code it configures (``kept_lib/<package>/config.py``); this
-module only assembles them. ``kept config`` prints the resolved result; ``configs/default.yaml`` is the
-embedded demo and ``configs/nuscenes.yaml`` an example for real nuScenes and local Qwen2-VL weights.
+Each section's class lives next to the code it configures (``kept_lib/<package>/config.py``, and
+``kept_lib/ablations.py`` for ``ablations``); this module only assembles them. ``kept config`` prints the
+resolved result; ``configs/default.yaml`` is the embedded demo and ``configs/nuscenes.yaml`` an example for
+real nuScenes and local Qwen2-VL weights.
 """
 
 from __future__ import annotations
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from kept_lib.ablations import AblationsConfig
 from kept_lib.clips.config import ClipsConfig, SplitConfig
 from kept_lib.configuration import RunConfig, StoreConfig
 from kept_lib.dataset.config import DatasetConfig
@@ -41,3 +43,5 @@ class PipelineConfig(BaseModel):
     predict: PredictConfig = Field(default_factory=PredictConfig)  # RAG generation on the eval subset
     baselines: BaselinesConfig = Field(default_factory=BaselinesConfig)  # non-VLM reference planners
     evaluate: EvaluateConfig = Field(default_factory=EvaluateConfig)  # metric protocols and report
+    # What `kept ablate NAME` sweeps. No stage declares it, so it is in no artifact key: editing a list reruns nothing.
+    ablations: AblationsConfig = Field(default_factory=AblationsConfig)  # variant lists of the Table 3-7 ablations

@@ -1,16 +1,15 @@
 """The real KEPT pipeline, every stage, on the smallest synthetic world (tests/assets/smoke.yaml), on CPU.
 
-One module-scoped run computes everything; the other tests copy that store and change one config value
-so that only the stage under test (and what it needs) recomputes. Fault tests kill `kept run` with
-SIGKILL in the middle of a stage and check that the rerun completes, reuses every finished artifact and
-leaves nothing damaged.
+One run per test session (``full_store`` in tests/flows/conftest.py) computes everything; the other tests
+copy that store and change one config value so that only the stage under test (and what it needs)
+recomputes. Fault tests kill `kept run` with SIGKILL in the middle of a stage and check that the rerun
+completes, reuses every finished artifact and leaves nothing damaged.
 """
 
 from __future__ import annotations
 
 import json
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -18,65 +17,9 @@ import time
 from pathlib import Path
 
 import pytest
+from _smoke import REPO, SMOKE, STAGES, _env, assert_store_whole, kept, last_run, statuses  # noqa: F401 (test_dask imports some)
 
 pytestmark = [pytest.mark.slow, pytest.mark.prefect]
-
-REPO = Path(__file__).parents[2]
-SMOKE = REPO / "tests" / "assets" / "smoke.yaml"
-STAGES = ["dataset", "split", "clips", "encoder", "kb", "retrieve", "backbone", "stage_a", "stage_b", "stage_c",
-          "predict", "baselines", "evaluate"]
-
-
-def _env(store: Path, prefect_home: Path) -> dict[str, str]:
-    env = {**os.environ, "KEPT_ARTIFACTS": str(store), "PREFECT_HOME": str(prefect_home), "PYTHONUNBUFFERED": "1"}
-    env.pop("PREFECT_API_URL", None)
-    return env
-
-
-def kept(store: Path, prefect_home: Path, *args: str, check: bool = True, timeout: int = 600) -> subprocess.CompletedProcess:
-    cmd = [sys.executable, "-m", "flows.cli", *args[:1], *(["--config", str(SMOKE)] if args[0] == "run" else []), *args[1:]]
-    proc = subprocess.run(cmd, env=_env(store, prefect_home), cwd=REPO, capture_output=True, text=True, timeout=timeout)
-    if check and proc.returncode != 0:
-        raise AssertionError(f"kept {' '.join(args)} failed ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}")
-    return proc
-
-
-def last_run(store: Path) -> dict[str, dict]:
-    run = json.loads((store / "_runs" / "latest.json").read_text())
-    return {s["stage"]: s for s in run["stages"]}
-
-
-def statuses(store: Path) -> dict[str, str]:
-    return {s: r["status"] for s, r in last_run(store).items()}
-
-
-def assert_store_whole(store: Path) -> None:
-    from kept_lib.store import ArtifactStore
-
-    st = ArtifactStore(store)
-    manifests = list(st.iter_manifests())
-    assert manifests
-    for m in manifests:
-        assert st.check(m["stage"], m["key"], deep=True) is None, (m["stage"], m["key"])
-
-
-@pytest.fixture(scope="module")
-def prefect_home(tmp_path_factory) -> Path:
-    return tmp_path_factory.mktemp("prefect-home")
-
-
-@pytest.fixture(scope="module")
-def full_store(tmp_path_factory, prefect_home) -> Path:
-    store = tmp_path_factory.mktemp("store")
-    kept(store, prefect_home, "run")
-    return store
-
-
-@pytest.fixture
-def store_copy(full_store, tmp_path) -> Path:
-    dst = tmp_path / "store"
-    shutil.copytree(full_store, dst, ignore=shutil.ignore_patterns("_prefect"))  # Prefect cache records hold abs paths
-    return dst
 
 
 def test_every_stage_runs_and_a_rerun_reuses_everything(full_store, prefect_home):
