@@ -2,9 +2,9 @@
 
 For every query clip (val and test subsets) the future ADE (mean over the 6 steps of the L2 distance between
 its future and a kb clip's future, metres) of: the nearest kb clip by the trained encoder's embedding, the
-nearest by an untrained encoder of the same config (random init), a random kb clip (exact expectation over
-the kb), and the oracle kb clip nearest by future. Lower is better; the trained encoder must beat random and
-untrained clearly.
+nearest by the untrained encoder (the same config at its initialisation: the training seed's when training
+here, else --untrained-seed), a random kb clip (exact expectation over the kb), and the oracle kb clip
+nearest by future. Lower is better; the trained encoder must beat random and untrained clearly.
 
 Run on a pipeline artifact store (the newest encoder artifact, or one named by --encoder):
     .venv/bin/python bench/encoder_quality.py --store artifacts
@@ -13,24 +13,27 @@ Or standalone on files:
     .venv/bin/python bench/encoder_quality.py --encoder-dir ENC --clips-dir CLIPS --dataroot ROOT
 (CLIPS holds kb.parquet and val.parquet / test.parquet with clip_id, front_paths, fut_x, fut_y.)
 Train first (the ``encoder`` stage's work with the default EncoderTrainConfig, or --config JSON overrides, on
-CLIPS/encoder.parquet + val.parquet; wall and CPU seconds are printed), then measure:
-    .venv/bin/python bench/encoder_quality.py --train --encoder-dir ENC --clips-dir CLIPS --dataroot ROOT
+CLIPS/encoder.parquet + val.parquet; wall and CPU seconds and the load average are printed), one encoder per
+seed (ENC/seed_<s>), then measure each and the mean over seeds; --per-epoch also scores every epoch's model
+on the kb (val and test queries; printed next to the training curves, never used for selection):
+    .venv/bin/python bench/encoder_quality.py --train --seeds 0,1,2 --encoder-dir ENC --clips-dir CLIPS \\
+        --dataroot ROOT --per-epoch
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import pandas as pd
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from kept_lib.video_encoder.embed import embed_clips_with, load_encoder  # noqa: E402
+from kept_lib.video_encoder.embed import RetrievalProbe, embed_clips_with, load_encoder  # noqa: E402
 from kept_lib.video_encoder.model import _create_tfsf  # noqa: E402
 from kept_lib.video_encoder.quality import futures, retrieval_quality  # noqa: E402
 from kept_lib.video_encoder.train import read_model_config  # noqa: E402
@@ -55,7 +58,12 @@ def _from_store(store_root: Path, address: str | None) -> tuple[Path, Path, Path
     return enc.path, clips.path, dataroot
 
 
-def _train(enc_dir: Path, clips_dir: Path, dataroot: Path, overrides: dict) -> None:
+def _load() -> str:
+    return "load average %.2f %.2f %.2f" % os.getloadavg()
+
+
+def _train(enc_dir: Path, clips_dir: Path, dataroot: Path, overrides: dict, subsets: list[str],
+           per_epoch: bool) -> dict:
     """Train with EncoderTrainConfig(**overrides) as the encoder stage does and save to ``enc_dir``."""
     from kept_lib.video_encoder.config import EncoderTrainConfig
     from kept_lib.video_encoder.train import save_encoder, split_train_val, train_encoder
@@ -63,13 +71,64 @@ def _train(enc_dir: Path, clips_dir: Path, dataroot: Path, overrides: dict) -> N
     cfg = EncoderTrainConfig.model_validate(overrides)
     train, val = split_train_val(pd.read_parquet(clips_dir / "encoder.parquet"),
                                  pd.read_parquet(clips_dir / "val.parquet"), cfg)
+    kb_epoch: dict[int, dict[str, float]] = {}
+    hook = None
+    if per_epoch:  # nearest-kb future ADE of each epoch's model (k = 1, as in the final table)
+        kb = pd.read_parquet(clips_dir / "kb.parquet")
+        probes = {s: RetrievalProbe(pd.read_parquet(clips_dir / f"{s}.parquet"), kb, dataroot, cfg.model.image_size)
+                  for s in subsets if (clips_dir / f"{s}.parquet").is_file()}
+
+        def hook(epoch, model):
+            kb_epoch[epoch] = {f"{s}_kb_nn": p(model)["val_retrieval_ade"] for s, p in probes.items()}
+
+    retrieval_db = pd.read_parquet(clips_dir / "kb.parquet") if cfg.retrieval_database == "kb" else None
+    load0 = _load()
     cpu, wall = time.process_time(), time.monotonic()
-    result = train_encoder(cfg, train, val, dataroot)
+    result = train_encoder(cfg, train, val, dataroot, retrieval_db=retrieval_db, on_epoch_end=hook)
     cpu, wall = time.process_time() - cpu, time.monotonic() - wall
     save_encoder(result.model, enc_dir)
-    curves = result.curves.to_string(index=False, float_format=lambda v: f"{v:.3f}")
-    print(f"trained {result.train_clips} clips ({result.val_clips} val) in {wall:.1f} s wall, {cpu:.1f} s CPU; "
-          f"best epoch {result.best_epoch}\n{curves}")
+    curves = result.curves.drop(columns=["lr_encoder"])
+    if kb_epoch:
+        curves = curves.join(pd.DataFrame.from_dict(kb_epoch, orient="index"), on="epoch")
+    text = curves.to_string(index=False, float_format=lambda v: f"{v:.3f}")
+    print(f"seed {cfg.seed}: trained {result.train_clips} clips ({result.val_clips} val) in {wall:.1f} s wall, "
+          f"{cpu:.1f} s CPU (probe time included; {load0} before, {_load()} after); best epoch "
+          f"{result.best_epoch} by {cfg.select_by}\n{text}", flush=True)
+    return {"seed": cfg.seed, "wall_s": round(wall, 1), "cpu_s": round(cpu, 1), "best_epoch": result.best_epoch,
+            "curves": json.loads(curves.to_json(orient="records"))}
+
+
+def _measure(enc_dir: Path, clips_dir: Path, dataroot: Path, subsets: list[str], untrained_seed: int,
+             batch_size: int) -> list[dict]:
+    trained = load_encoder(enc_dir)
+    untrained = _create_tfsf(read_model_config(enc_dir), seed=untrained_seed).eval()
+    kb = pd.read_parquet(clips_dir / "kb.parquet")
+    kb_fut = futures(kb["fut_x"], kb["fut_y"])
+    kb_emb = {name: embed_clips_with(m, kb, dataroot, batch_size) for name, m in
+              (("trained", trained), ("untrained", untrained))}
+    rows = []
+    for subset in subsets:
+        path = clips_dir / f"{subset}.parquet"
+        if not path.is_file():
+            print(f"(no {path.name}; skipped)")
+            continue
+        q = pd.read_parquet(path)
+        if len(q) == 0:
+            continue
+        q_fut = futures(q["fut_x"], q["fut_y"])
+        res = {name: retrieval_quality(embed_clips_with(m, q, dataroot, batch_size), q_fut, kb_emb[name], kb_fut)
+               for name, m in (("trained", trained), ("untrained", untrained))}
+        rows.append({"subset": subset, "queries": len(q), "kb": len(kb),
+                     "trained_nn": res["trained"]["nearest"], "untrained_nn": res["untrained"]["nearest"],
+                     "random_kb": res["trained"]["random"], "oracle": res["trained"]["oracle"]})
+    return rows
+
+
+def _with_gains(table: pd.DataFrame) -> pd.DataFrame:
+    table = table.copy()
+    table["vs_untrained_%"] = 100.0 * (table["trained_nn"] / table["untrained_nn"] - 1.0)
+    table["vs_random_%"] = 100.0 * (table["trained_nn"] / table["random_kb"] - 1.0)
+    return table
 
 
 def main() -> None:
@@ -80,11 +139,15 @@ def main() -> None:
     ap.add_argument("--clips-dir", type=Path)
     ap.add_argument("--dataroot", type=Path)
     ap.add_argument("--subsets", default="val,test", help="query subsets (comma-separated)")
-    ap.add_argument("--untrained-seed", type=int, default=0, help="init seed of the untrained encoder")
+    ap.add_argument("--untrained-seed", type=int, default=0,
+                    help="init seed of the untrained encoder when not training here (with --train: each seed's)")
     ap.add_argument("--batch-size", type=int, default=16)
     ap.add_argument("--json", type=Path, help="also write the results here")
     ap.add_argument("--train", action="store_true", help="train into --encoder-dir first (standalone mode only)")
     ap.add_argument("--config", default="{}", help="JSON overrides of EncoderTrainConfig for --train")
+    ap.add_argument("--seeds", help="with --train: comma-separated seeds, one encoder each in ENC/seed_<s> "
+                                    "(default: the config's seed, into ENC itself)")
+    ap.add_argument("--per-epoch", action="store_true", help="with --train: score every epoch on the kb too")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on a shared 2-core box)")
     args = ap.parse_args()
     import torch
@@ -96,39 +159,38 @@ def main() -> None:
         enc_dir, clips_dir, dataroot = args.encoder_dir, args.clips_dir, args.dataroot
     else:
         raise SystemExit("give --store, or --encoder-dir, --clips-dir and --dataroot")
+    subsets = args.subsets.split(",")
+    overrides = json.loads(args.config)
+    if args.seeds and not args.train:
+        raise SystemExit("--seeds needs --train")
+    runs = ([(int(s), enc_dir / f"seed_{int(s)}") for s in args.seeds.split(",")] if args.seeds else
+            [(int(overrides.get("seed", 0)) if args.train else args.untrained_seed, enc_dir)])
 
-    if args.train:
-        if args.store:
-            raise SystemExit("--train needs --encoder-dir, --clips-dir and --dataroot")
-        _train(enc_dir, clips_dir, dataroot, json.loads(args.config))
-    t0 = time.monotonic()
-    trained = load_encoder(enc_dir)
-    untrained = _create_tfsf(read_model_config(enc_dir), seed=args.untrained_seed).eval()
-    kb = pd.read_parquet(clips_dir / "kb.parquet")
-    kb_fut = futures(kb["fut_x"], kb["fut_y"])
-    kb_emb = {name: embed_clips_with(m, kb, dataroot, args.batch_size) for name, m in
-              (("trained", trained), ("untrained", untrained))}
-    rows = []
-    for subset in args.subsets.split(","):
-        path = clips_dir / f"{subset}.parquet"
-        if not path.is_file():
-            print(f"(no {path.name}; skipped)")
-            continue
-        q = pd.read_parquet(path)
-        if len(q) == 0:
-            continue
-        q_fut = futures(q["fut_x"], q["fut_y"])
-        res = {name: retrieval_quality(embed_clips_with(m, q, dataroot, args.batch_size), q_fut, kb_emb[name], kb_fut)
-               for name, m in (("trained", trained), ("untrained", untrained))}
-        rows.append({"subset": subset, "queries": len(q), "kb": len(kb),
-                     "trained_nn": res["trained"]["nearest"], "untrained_nn": res["untrained"]["nearest"],
-                     "random_kb": res["trained"]["random"], "oracle": res["trained"]["oracle"]})
-    table = pd.DataFrame(rows)
-    print(f"encoder {enc_dir}\nclips {clips_dir}\nmean future ADE (m) of the retrieved kb clip, lower is better "
-          f"({time.monotonic() - t0:.0f} s)")
+    rows, trainings = [], []
+    for seed, run_dir in runs:
+        if args.train:
+            if args.store:
+                raise SystemExit("--train needs --encoder-dir, --clips-dir and --dataroot")
+            trainings.append(_train(run_dir, clips_dir, dataroot, {**overrides, "seed": seed}, subsets,
+                                    args.per_epoch))
+        t0 = time.monotonic()
+        for row in _measure(run_dir, clips_dir, dataroot, subsets, seed, args.batch_size):
+            rows.append({"seed": seed, **row})
+        print(f"measured {run_dir} in {time.monotonic() - t0:.0f} s", flush=True)
+    table = _with_gains(pd.DataFrame(rows))
+    if len(runs) > 1:
+        mean = table.groupby("subset", sort=False)[["queries", "kb", "trained_nn", "untrained_nn", "random_kb",
+                                                      "oracle"]].mean().reset_index()
+        table = pd.concat([table, _with_gains(mean.assign(seed="mean"))], ignore_index=True)
+    print(f"clips {clips_dir}\nconfig overrides {json.dumps(overrides)}\nmean future ADE (m) of the retrieved kb "
+          f"clip, lower is better; {_load()}")
     print(table.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
+    if trainings:
+        print("training wall s: " + ", ".join(f"seed {t['seed']} {t['wall_s']} ({t['cpu_s']} CPU)"
+                                              for t in trainings))
     if args.json:
-        args.json.write_text(json.dumps(rows, indent=2))
+        args.json.write_text(json.dumps({"overrides": overrides, "table": json.loads(table.to_json(orient="records")),
+                                         "trainings": trainings}, indent=2))
 
 
 if __name__ == "__main__":

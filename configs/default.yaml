@@ -102,10 +102,12 @@ encoder:
     - 0.1
     - 1.5
     load_scale: 1.5
-  epochs: 5
+  epochs: 10
   batch_size: 8
   lr_encoder: 0.0001
   lr_head: 0.0003
+  lr_schedule: cosine
+  warmup_epochs: 0.5
   weight_decay: 0.0001
   temperature: 0.07
   queue_size: 1024
@@ -118,6 +120,10 @@ encoder:
   val_fraction: 0.1
   max_train_clips: null
   max_val_clips: 64
+  select_by: val_loss
+  retrieval_database: kb
+  retrieval_k: 1
+  retrieval_max_clips: 1024
   seed: 0
 kb:
   strategy: kmeans_hnsw
@@ -140,6 +146,7 @@ kb:
   embed_batch_size: 16
 retrieve:
   top_k: 5
+  strategy: null
   ef_search: null
   n_probe: null
   subsets:
@@ -362,3 +369,20 @@ evaluate:
   report_clip_ids: []
   report_overlay_methods:
   - constant_velocity
+ablations:
+  top_ks:
+  - 0
+  - 1
+  - 2
+  - 3
+  - 4
+  encoder_variants:
+  - spatial_only
+  - frequency_only
+  - full
+  retrieval_strategies:
+  - exact
+  - kmeans
+  - hnsw
+  - kmeans_hnsw
+  backbones: []

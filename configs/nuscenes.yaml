@@ -30,6 +30,8 @@ encoder:                               # paper §3.2: Swin-T at 224, P=16, C'=64
   batch_size: 8
   lr_encoder: 1.0e-5
   lr_head: 1.0e-4
+  lr_schedule: constant                # paper: no schedule stated (the demo default is a cosine with warm-up)
+  warmup_epochs: 0
   weight_decay: 1.0e-4
   temperature: 0.07
   queue_size: 1024

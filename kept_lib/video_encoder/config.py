@@ -1,6 +1,6 @@
 """Typed configs of the TFSF video encoder, its self-supervised training and clip embedding.
 
-Defaults are the embedded demo (small images, a small Swin, a few epochs: the ``encoder`` stage runs in
+Defaults are the embedded demo (small images, a small Swin, ten epochs: the ``encoder`` stage runs in
 about two minutes on two CPU cores). The paper's values are in the comments and in the named presets
 :func:`tfsf_model_config_paper` / :func:`encoder_train_config_paper` (paper §3.1-3.2).
 
@@ -185,10 +185,12 @@ class EncoderTrainConfig(BaseModel):
 
     model: TFSFModelConfig = Field(default_factory=TFSFModelConfig)  # the encoder to train
     augment: AugmentConfig = Field(default_factory=AugmentConfig)  # per-view augmentation
-    epochs: int = 5  # E, passes over the encoder clips (paper: 50)
+    epochs: int = 10  # E, passes over the encoder clips (paper: 50)
     batch_size: int = 8  # B, clips per mini-batch (paper: 8)
     lr_encoder: float = 1e-4  # AdamW lr of the TFSF backbone theta, random-init Swin (paper: 1e-5, pretrained Swin)
     lr_head: float = 3e-4  # AdamW lr of the projection head phi (paper: 1e-4)
+    lr_schedule: Literal["constant", "cosine"] = "cosine"  # lr after warm-up: flat or cosine to 0 (paper: none stated)
+    warmup_epochs: float = 0.5  # linear lr warm-up over this many epochs (paper: none stated, i.e. 0)
     weight_decay: float = 1e-4  # AdamW weight decay of both groups (paper: 1e-4)
     temperature: float = 0.07  # tau of the InfoNCE loss (paper: 0.07)
     queue_size: int = 1024  # M_Q, FIFO memory queue of detached z^(2), starts empty (paper: 1024)
@@ -201,9 +203,13 @@ class EncoderTrainConfig(BaseModel):
     val_fraction: float = 0.1  # share of encoder scenes held out when val_source == "holdout" (reference: 0.1)
     max_train_clips: int | None = None  # cap on training clips (seeded subsample); None = all
     max_val_clips: int | None = 64  # cap on validation clips (seeded subsample); None = all
+    select_by: Literal["val_loss", "val_retrieval"] = "val_loss"  # lowest validation loss or val_retrieval_ade
+    retrieval_database: Literal["kb", "train"] = "kb"  # clips val_retrieval searches: clips/kb.parquet or train
+    retrieval_k: int = 1  # val_retrieval: future L2 (ADE) of each val clip's k nearest database clips by embedding
+    retrieval_max_clips: int | None = 1024  # cap on the database clips val_retrieval searches (seeded); None = all
     seed: int = 0  # seeds init, batch order, augmentation and subsampling
 
-    @field_validator("epochs", "batch_size", "hard_negatives")
+    @field_validator("epochs", "batch_size", "hard_negatives", "retrieval_k")
     @classmethod
     def _positive(cls, v: int, info) -> int:
         if v < 1:
@@ -224,7 +230,7 @@ class EncoderTrainConfig(BaseModel):
             raise ValueError(f"{info.field_name} must be > 0, got {v}")
         return v
 
-    @field_validator("weight_decay", "queue_size")
+    @field_validator("weight_decay", "queue_size", "warmup_epochs")
     @classmethod
     def _non_negative(cls, v, info):
         if v < 0:
@@ -245,7 +251,7 @@ class EncoderTrainConfig(BaseModel):
             raise ValueError(f"val_fraction must be in (0, 1), got {v}")
         return v
 
-    @field_validator("max_train_clips", "max_val_clips")
+    @field_validator("max_train_clips", "max_val_clips", "retrieval_max_clips")
     @classmethod
     def _cap(cls, v: int | None, info) -> int | None:
         if v is not None and v < 2:
@@ -278,12 +284,13 @@ def tfsf_model_config_paper(**overrides) -> TFSFModelConfig:
 def encoder_train_config_paper(**overrides) -> EncoderTrainConfig:
     """The paper's training recipe (§3.2): 50 epochs, B=8, lr 1e-5 / 1e-4, wd 1e-4, tau 0.07, M=1024, K=10.
 
-    Literal negatives: no false-negative masking, random batches (the demo defaults deviate, see the fields).
+    Literal negatives: no false-negative masking, random batches; constant learning rates (no schedule is
+    stated); the lowest-validation-loss checkpoint (the demo defaults deviate, see the fields).
     """
     augment = AugmentConfig(crop_scale=(0.8, 1.0), hflip_p=0.5, brightness=0.4, contrast=0.4, saturation=0.4,
                             hue=0.1, blur_p=0.5)  # the reference code's strengths (the paper names no values)
     base = dict(model=tfsf_model_config_paper(), augment=augment, epochs=50,
                 batch_size=8, lr_encoder=1e-5, lr_head=1e-4, weight_decay=1e-4, temperature=0.07, queue_size=1024,
                 hard_negatives=10, exclude_same_scene_negatives=False, negative_window=None, batch_sampler="random",
-                max_val_clips=None)
+                lr_schedule="constant", warmup_epochs=0.0, select_by="val_loss", max_val_clips=None)
     return EncoderTrainConfig(**{**base, **overrides})

@@ -5,6 +5,9 @@ clips' futures ``F_k``, the error of a kb clip is the average displacement ``ADE
 ||F_q[t] - F_k[t]||_2``. We report its mean over queries for: the nearest kb clip by embedding (cosine,
 i.e. inner product of unit rows), the mean of a random kb clip (the exact expectation over the kb), and
 the oracle (the kb clip with the smallest ADE).
+
+The same measure drives checkpoint selection during training (:func:`knn_future_ade`: validation clips as
+queries, the training clips as the database), and :func:`effective_rank` flags a collapsing embedding.
 """
 
 from __future__ import annotations
@@ -48,3 +51,53 @@ def retrieval_quality(query_emb: np.ndarray, query_fut: np.ndarray, kb_emb: np.n
         "random": float(ade.mean()),
         "oracle": float(ade.min(axis=1).mean()),
     }
+
+
+def knn_future_ade(query_emb: np.ndarray, query_fut: np.ndarray, db_emb: np.ndarray, db_fut: np.ndarray,
+                   k: int = 1) -> float:
+    """Mean future ADE (m) between each query and its ``k`` nearest database rows by embedding.
+
+    The validation retrieval metric of the encoder's checkpoint selection: for every query, the ADE to each
+    of its k most similar database clips (inner product of unit rows; ties broken by the lower index),
+    averaged over those k and then over the queries. With k = 1 it is ``retrieval_quality(...)["nearest"]``.
+
+    Args:
+        query_emb: (Nq, m) L2-normalised query embeddings.
+        query_fut: (Nq, 6, 2) query futures.
+        db_emb: (Nd, m) L2-normalised database embeddings.
+        db_fut: (Nd, 6, 2) database futures.
+        k: neighbours per query, 1 <= k <= Nd.
+
+    Returns:
+        The mean in metres.
+
+    Raises:
+        ValueError: empty inputs, mismatched rows, or k outside [1, Nd].
+    """
+    nq, nd = len(query_emb), len(db_emb)
+    if nq == 0 or nd == 0 or len(query_fut) != nq or len(db_fut) != nd:
+        raise ValueError(f"need matching, non-empty rows: query {nq} emb / {len(query_fut)} fut, "
+                         f"db {nd} emb / {len(db_fut)} fut")
+    if not 1 <= k <= nd:
+        raise ValueError(f"k must be in [1, {nd}] (database rows), got {k}")
+    sims = query_emb @ db_emb.T  # (Nq, Nd)
+    nn_idx = np.argsort(-sims, axis=1, kind="stable")[:, :k]  # (Nq, k), most similar first
+    ade = pairwise_ade(query_fut, db_fut)  # (Nq, Nd)
+    return float(np.take_along_axis(ade, nn_idx, axis=1).mean())
+
+
+def effective_rank(emb: np.ndarray) -> float:
+    """Effective rank (Roy & Vetterli 2007) of the centred rows: exp of the entropy of the normalised singular
+    values. (N, m) -> a value in [1, min(N - 1, m)]; 1 = every row on one line (collapse), ~m = isotropic.
+
+    Raises:
+        ValueError: fewer than two rows.
+    """
+    if emb.ndim != 2 or len(emb) < 2:
+        raise ValueError(f"effective_rank needs (N >= 2, m) rows, got shape {emb.shape}")
+    s = np.linalg.svd(emb - emb.mean(axis=0, keepdims=True), compute_uv=False)
+    if s.sum() <= 0:
+        return 1.0  # all rows identical
+    p = s / s.sum()
+    p = p[p > 0]
+    return float(np.exp(-(p * np.log(p)).sum()))

@@ -3,16 +3,24 @@
 Per mini-batch: two clip-consistent augmented views per clip -> z^(1), z^(2) -> InfoNCE over the K hardest
 of the in-batch negatives and the FIFO queue -> AdamW step (encoder lr, head lr) -> enqueue z^(2).
 
-Validation: the contrastive loss on clips/val.parquet (scene-disjoint from the encoder scenes; the
-internal validation subset of docs/contracts.md), or a scene-wise holdout of encoder.parquet when
-``val_source="holdout"``. It uses fixed view parameters (the same every epoch), the model in eval mode and
-in-batch negatives only (no queue), so the numbers are comparable across epochs. The checkpoint with the
-lowest validation loss is the one saved.
+Validation, every epoch (epoch 0 = the untrained encoder), on clips/val.parquet (scene-disjoint from the
+encoder scenes; the internal validation subset of docs/contracts.md) or a scene-wise holdout of
+encoder.parquet when ``val_source="holdout"``:
+
+- the contrastive loss, with fixed view parameters (the same every epoch), the model in eval mode and
+  in-batch negatives only (no queue), so the numbers are comparable across epochs;
+- the retrieval metric the kb is built for (``val_retrieval_ade``): each validation clip, embedded as the kb
+  stage embeds, retrieves its ``retrieval_k`` nearest clips of the database (clips/kb.parquet, or the
+  training clips with ``retrieval_database="train"``); the mean L2 between its future and theirs (metres,
+  lower is better), plus the effective rank of the validation embeddings (collapse flag).
+
+The checkpoint with the best ``select_by`` score (default: the lowest validation loss) is the one saved.
+Learning rates follow a linear warm-up and then a cosine or flat schedule (:func:`lr_factor`).
 
 Stage outputs (docs/contracts.md, "encoder"): ``model.safetensors``, ``encoder_config.json``,
-``curves.parquet`` (epoch, step, train_loss, val_loss, plus the mean positive and hard-negative cosine
-similarities pos_sim, hard_neg_sim: equal values flag a collapsed embedding; epoch 0 = the untrained
-encoder), ``curves.png``.
+``curves.parquet`` (epoch, step, train_loss, val_loss, the mean positive and hard-negative cosine
+similarities pos_sim, hard_neg_sim -- equal values flag a collapsed embedding --, val_retrieval_ade,
+val_eff_rank, lr_encoder; epoch 0 = the untrained encoder), ``curves.png``.
 
 Resume (docs/encoder.md, "Resume"): with a ``checkpoint_dir`` (the stage's ``ctx.checkpoint_dir``) every
 epoch end -- and every ``checkpoint_every_steps`` optimizer steps when that keyword is > 0 -- writes an atomic
@@ -51,7 +59,7 @@ log = logging.getLogger(__name__)
 CONFIG_FILE = "encoder_config.json"
 WEIGHTS_FILE = "model.safetensors"
 CONFIG_FORMAT = 1
-CHECKPOINT_FORMAT = 1
+CHECKPOINT_FORMAT = 2  # 2: best_score, retrieval curves
 _CKPT_PREFIX = "encoder_step_"
 _CKPT_STATE = "state.json"  # written last: a checkpoint folder without it is incomplete
 
@@ -65,14 +73,32 @@ class TrainResult:
     """What :func:`train_encoder` returns: the best-validation model and the curves."""
 
     model: TFSFEncoder  # with the best-validation weights loaded, in eval mode
-    curves: pd.DataFrame  # epoch, step, train_loss, val_loss, pos_sim, hard_neg_sim
-    best_val_loss: float
-    best_epoch: int
+    curves: pd.DataFrame  # epoch, step, train_loss, val_loss, pos_sim, hard_neg_sim, val_retrieval_ade, ...
+    best_val_loss: float  # validation loss of the saved (best_epoch) checkpoint
+    best_epoch: int  # epoch of the best ``select_by`` score (0 = the untrained encoder)
     seconds: float
     train_clips: int
     val_clips: int
     resumed_from_epoch: int = 0  # completed epochs restored from a checkpoint (0 = a fresh run)
     resumed_from_step: int = 0  # optimizer steps restored from a checkpoint (0 = a fresh run)
+    best_val_retrieval_ade: float = math.nan  # val_retrieval_ade of the saved checkpoint, metres
+
+
+def lr_factor(step: int, total_steps: int, warmup_steps: int, schedule: str) -> float:
+    """Multiplier of the base learning rates for optimizer step ``step`` (0-based) of ``total_steps``.
+
+    Linear warm-up ``(step + 1) / warmup_steps`` over the first ``warmup_steps`` steps, then 1 (``constant``)
+    or a half cosine from 1 down to 0 at ``total_steps`` (``cosine``). A pure function of the step, so a
+    resumed run needs no scheduler state.
+    """
+    if warmup_steps > 0 and step < warmup_steps:
+        return (step + 1) / warmup_steps
+    if schedule == "constant":
+        return 1.0
+    if schedule != "cosine":
+        raise ValueError(f"schedule must be 'constant' or 'cosine', got {schedule!r}")
+    span = max(total_steps - warmup_steps, 1)
+    return 0.5 * (1.0 + math.cos(math.pi * min(step - warmup_steps, span) / span))
 
 
 def build_optimizer(model: TFSFEncoder, cfg: EncoderTrainConfig) -> torch.optim.AdamW:
@@ -181,8 +207,8 @@ def read_encoder_checkpoint(path: Path) -> dict:
         state = json.load(f)
     if state.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"checkpoint format {state.get('format')!r}, expected {CHECKPOINT_FORMAT}")
-    missing = [k for k in ("digest", "step", "epoch", "batch", "curves", "best_val_loss", "best_epoch", "partial",
-                           "seconds", "optimizer_param_groups") if k not in state]
+    missing = [k for k in ("digest", "step", "epoch", "batch", "curves", "best_val_loss", "best_score", "best_epoch",
+                           "partial", "seconds", "optimizer_param_groups") if k not in state]
     if missing:
         raise ValueError(f"state.json lacks {missing}")
     opt_state: dict[int, dict[str, torch.Tensor]] = {}
@@ -230,13 +256,15 @@ def _try_resume(checkpoint_dir: Path, digest: str, model: TFSFEncoder, optimizer
 def train_encoder(cfg: EncoderTrainConfig, train_clips: pd.DataFrame, val_clips: pd.DataFrame, dataroot: Path, *,
                   progress: Callable | None = None, checkpoint_dir: Path | None = None,
                   checkpoint_every_steps: int = 0, stop_after_epoch: int | None = None,
-                  stop_after_step: int | None = None) -> TrainResult:
+                  stop_after_step: int | None = None, retrieval_db: pd.DataFrame | None = None,
+                  on_epoch_end: Callable[[int, TFSFEncoder], None] | None = None) -> TrainResult:
     """Train a TFSF encoder from scratch (or from local Swin weights) on ``train_clips``.
 
     Args:
         cfg: the training config.
         train_clips: clips table (clip_id, scene_name, front_paths) to train on.
-        val_clips: clips table for the validation loss (model selection).
+        val_clips: clips table for the validation loss and retrieval metric (model selection); with
+            ``fut_x``, ``fut_y`` like ``train_clips`` (the retrieval metric compares futures).
         dataroot: root the ``front_paths`` are relative to.
         progress: ``progress(iterable, total=, desc=)`` wrapper for the batch loop (e.g. ctx.progress).
         checkpoint_dir: where resumable checkpoints are written (every epoch end); a complete, compatible
@@ -245,6 +273,11 @@ def train_encoder(cfg: EncoderTrainConfig, train_clips: pd.DataFrame, val_clips:
             results do not depend on it).
         stop_after_epoch, stop_after_step: test hooks -- raise :class:`StopTraining` right after that epoch's
             (step's) checkpoint to simulate a killed run.
+        retrieval_db: the clips the validation retrieval metric searches (the stage passes clips/kb.parquet when
+            ``cfg.retrieval_database == "kb"``); None = ``train_clips``. Capped at ``cfg.retrieval_max_clips``.
+        on_epoch_end: ``on_epoch_end(epoch, model)`` after each epoch's validation (epoch 0 = untrained), for
+            benchmarks that score the model on other data; it must not change the model or draw from torch's
+            RNG (e.g. it runs eval-mode inference). Not called for epochs restored from a checkpoint.
 
     Returns:
         The best-validation model and the curves.
@@ -266,10 +299,22 @@ def train_encoder(cfg: EncoderTrainConfig, train_clips: pd.DataFrame, val_clips:
                                       exclude_same_scene=cfg.exclude_same_scene_negatives, window=cfg.negative_window)
         return model, loss_fn, build_optimizer(model, cfg)
 
+    from kept_lib.video_encoder.embed import RetrievalProbe  # embed imports this module (save/load helpers)
+
     model, loss_fn, optimizer = fresh()
     train_data = ClipViews(train_clips, dataroot, cfg.model.image_size, cfg.augment, seed=cfg.seed)
     val_data = ClipViews(val_clips, dataroot, cfg.model.image_size, cfg.augment, seed=cfg.seed + 1)
+    database = train_clips if retrieval_db is None else retrieval_db
+    check_clips(database, cfg.model.frames, "retrieval database clips")
+    probe = RetrievalProbe(val_clips, _subsample(database, cfg.retrieval_max_clips, cfg.seed + 2), dataroot,
+                           cfg.model.image_size, k=cfg.retrieval_k)
     digest = train_digest(cfg, train_clips, val_clips)
+
+    def validate() -> dict[str, float]:
+        """The epoch's validation row entries and its selection score (lower is better)."""
+        out = {"val_loss": validation_loss(model, val_data, loss_fn, cfg.batch_size, cfg.batch_sampler),
+               **probe(model)}
+        return {**out, "score": out["val_retrieval_ade"] if cfg.select_by == "val_retrieval" else out["val_loss"]}
 
     ck = None
     if checkpoint_dir is not None:
@@ -283,22 +328,26 @@ def train_encoder(cfg: EncoderTrainConfig, train_clips: pd.DataFrame, val_clips:
     if ck is not None:
         st = ck["state"]
         rows = list(st["curves"])
-        best_val, best_epoch = float(st["best_val_loss"]), int(st["best_epoch"])
+        best_val, best_score, best_epoch = float(st["best_val_loss"]), float(st["best_score"]), int(st["best_epoch"])
         best_state = ck["best"]
         done_epochs, done_batches, step = int(st["epoch"]), int(st["batch"]), int(st["step"])
         partial = st["partial"]
         prior_seconds = float(st["seconds"])
         log.info("resumed encoder training from epoch %d step %d (%s)", done_epochs, step, checkpoint_dir)
     else:
-        val0 = validation_loss(model, val_data, loss_fn, cfg.batch_size, cfg.batch_sampler)
-        rows = [{"epoch": 0, "step": 0, "train_loss": math.nan, "val_loss": val0, "pos_sim": math.nan,
-                 "hard_neg_sim": math.nan}]
-        best_val, best_epoch = val0, 0
+        v0 = validate()
+        rows = [{"epoch": 0, "step": 0, "train_loss": math.nan, "val_loss": v0["val_loss"], "pos_sim": math.nan,
+                 "hard_neg_sim": math.nan, "val_retrieval_ade": v0["val_retrieval_ade"],
+                 "val_eff_rank": v0["val_eff_rank"], "lr_encoder": math.nan}]
+        best_val, best_score, best_epoch = v0["val_loss"], v0["score"], 0
         best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
         done_epochs, done_batches, step = 0, 0, 0
         partial = {"losses": [], "pos_sims": [], "neg_sims": []}
         prior_seconds = 0.0
-        log.info("encoder: %d train / %d val clips, untrained val loss %.4f", len(train_data), len(val_data), val0)
+        log.info("encoder: %d train / %d val clips, untrained val loss %.4f, val retrieval %.3f m",
+                 len(train_data), len(val_data), v0["val_loss"], v0["val_retrieval_ade"])
+        if on_epoch_end is not None:
+            on_epoch_end(0, model)
     resumed_epoch, resumed_step = done_epochs, step
 
     def checkpoint(epoch_done: int, batch: int, lists: dict) -> None:
@@ -306,12 +355,14 @@ def train_encoder(cfg: EncoderTrainConfig, train_clips: pd.DataFrame, val_clips:
             return
         save_encoder_checkpoint(Path(checkpoint_dir), step, model, best_state, optimizer, loss_fn, {
             "digest": digest, "epoch": epoch_done, "batch": batch, "curves": rows,
-            "best_val_loss": best_val, "best_epoch": best_epoch, "partial": lists,
+            "best_val_loss": best_val, "best_score": best_score, "best_epoch": best_epoch, "partial": lists,
             "seconds": prior_seconds + time.monotonic() - start,
             "data_rng": "numpy default_rng([seed, epoch, index]) per clip view, [seed, epoch, 10**6] per batch "
                         "order: derived, nothing to store"})
 
     n_batches = train_data.num_batches(cfg.batch_size, drop_last=True)
+    total_steps, warmup_steps = cfg.epochs * n_batches, int(round(cfg.warmup_epochs * n_batches))
+    base_lr = {"encoder": cfg.lr_encoder, "head": cfg.lr_head}  # by param-group name (build_optimizer)
     for epoch in range(done_epochs + 1, cfg.epochs + 1):
         model.train()
         loss_fn.train()
@@ -328,6 +379,9 @@ def train_encoder(cfg: EncoderTrainConfig, train_clips: pd.DataFrame, val_clips:
                           times=train_data.times[idx])  # z1, z2: (B, m)
             optimizer.zero_grad(set_to_none=True)
             out["loss"].backward()
+            factor = lr_factor(step, total_steps, warmup_steps, cfg.lr_schedule)
+            for group in optimizer.param_groups:
+                group["lr"] = base_lr[group["name"]] * factor
             optimizer.step()
             losses.append(out["loss"].item())
             pos_sims.append(out["pos_sim"].item())
@@ -337,24 +391,31 @@ def train_encoder(cfg: EncoderTrainConfig, train_clips: pd.DataFrame, val_clips:
                 checkpoint(epoch - 1, b, {"losses": losses, "pos_sims": pos_sims, "neg_sims": neg_sims})
             if stop_after_step is not None and step >= stop_after_step and b < n_batches:
                 raise StopTraining(f"stopped after step {step} (test hook)")
-        val = validation_loss(model, val_data, loss_fn, cfg.batch_size, cfg.batch_sampler)
+        v = validate()
         neg = np.asarray(neg_sims)[~np.isnan(neg_sims)]  # NaN: a step whose every candidate was masked
-        rows.append({"epoch": epoch, "step": step, "train_loss": float(np.mean(losses)), "val_loss": val,
-                     "pos_sim": float(np.mean(pos_sims)), "hard_neg_sim": float(neg.mean()) if len(neg) else math.nan})
-        if val < best_val:
-            best_val, best_epoch = val, epoch
-            best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
-        log.info("encoder epoch %d/%d: train %.4f val %.4f (best %.4f @ %d), pos sim %.3f, hard-neg sim %.3f, "
-                 "queue %d, %.0fs", epoch, cfg.epochs, rows[-1]["train_loss"], val, best_val, best_epoch,
+        rows.append({"epoch": epoch, "step": step, "train_loss": float(np.mean(losses)), "val_loss": v["val_loss"],
+                     "pos_sim": float(np.mean(pos_sims)), "hard_neg_sim": float(neg.mean()) if len(neg) else math.nan,
+                     "val_retrieval_ade": v["val_retrieval_ade"], "val_eff_rank": v["val_eff_rank"],
+                     "lr_encoder": float(optimizer.param_groups[0]["lr"])})
+        if v["score"] < best_score:
+            best_val, best_score, best_epoch = v["val_loss"], v["score"], epoch
+            best_state = {k: t.detach().clone() for k, t in model.state_dict().items()}
+        if on_epoch_end is not None:
+            on_epoch_end(epoch, model)
+        log.info("encoder epoch %d/%d: train %.4f val %.4f, val retrieval %.3f m, eff. rank %.1f (best %s %.4f "
+                 "@ %d), pos sim %.3f, hard-neg sim %.3f, queue %d, %.0fs", epoch, cfg.epochs, rows[-1]["train_loss"],
+                 v["val_loss"], v["val_retrieval_ade"], v["val_eff_rank"], cfg.select_by, best_score, best_epoch,
                  rows[-1]["pos_sim"], rows[-1]["hard_neg_sim"], len(loss_fn.queue), time.monotonic() - start)
         checkpoint(epoch, 0, {"losses": [], "pos_sims": [], "neg_sims": []})
         if stop_after_epoch is not None and epoch >= stop_after_epoch and epoch < cfg.epochs:
             raise StopTraining(f"stopped after epoch {epoch} (test hook)")
     model.load_state_dict(best_state)
     model.eval()
-    return TrainResult(model=model, curves=pd.DataFrame(rows), best_val_loss=float(best_val), best_epoch=best_epoch,
+    curves = pd.DataFrame(rows)
+    return TrainResult(model=model, curves=curves, best_val_loss=float(best_val), best_epoch=best_epoch,
                        seconds=prior_seconds + time.monotonic() - start, train_clips=len(train_data),
-                       val_clips=len(val_data), resumed_from_epoch=resumed_epoch, resumed_from_step=resumed_step)
+                       val_clips=len(val_data), resumed_from_epoch=resumed_epoch, resumed_from_step=resumed_step,
+                       best_val_retrieval_ade=float(curves["val_retrieval_ade"].iloc[best_epoch]))
 
 
 # ------------------------------------------------------------------------------------ save / render
@@ -387,13 +448,13 @@ def read_model_config(encoder_dir: Path) -> TFSFModelConfig:
 
 
 def render_curves(curves: pd.DataFrame, path: Path) -> None:
-    """Plot train and validation loss against epoch to ``path`` (PNG)."""
+    """Plot train and validation loss, and the validation retrieval metric, against epoch to ``path`` (PNG)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(5, 3.2), dpi=100)
+    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(9, 3.2), dpi=100)
     ax.plot(curves["epoch"], curves["train_loss"], "o-", label="train")
     ax.plot(curves["epoch"], curves["val_loss"], "s-", label="validation")
     ax.set_xlabel("epoch")
@@ -401,6 +462,12 @@ def render_curves(curves: pd.DataFrame, path: Path) -> None:
     ax.set_title("TFSF encoder")
     ax.grid(alpha=0.3)
     ax.legend()
+    if "val_retrieval_ade" in curves:
+        ax2.plot(curves["epoch"], curves["val_retrieval_ade"], "d-", color="C2")
+    ax2.set_xlabel("epoch")
+    ax2.set_ylabel("future L2 of nearest train clip (m)")
+    ax2.set_title("validation retrieval (lower is better)")
+    ax2.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
@@ -437,10 +504,12 @@ def split_train_val(encoder_clips: pd.DataFrame, val_clips: pd.DataFrame | None,
 def run_encoder_stage(ctx: StageContext, *, stop_after_epoch: int | None = None) -> dict:
     """Stage ``encoder``: train the TFSF encoder on clips/encoder.parquet; save the best-validation checkpoint.
 
-    Parents: ``dataset`` (the dataroot), ``clips`` (encoder.parquet, val.parquet).
+    Parents: ``dataset`` (the dataroot), ``clips`` (encoder.parquet, val.parquet; kb.parquet as the database of
+    the validation retrieval metric when ``retrieval_database="kb"``).
 
     Returns:
-        Summary: best_val_loss, best_epoch, untrained_val_loss, final_train_loss, epochs, steps,
+        Summary: best_val_loss, best_epoch, untrained_val_loss, select_by, best_val_retrieval_ade,
+        untrained_val_retrieval_ade (metres), final_train_loss, epochs, steps,
         train_clips, val_clips, parameters, seconds, resumed_from_epoch (0 = a fresh run; resumes from the
         newest compatible checkpoint in ``ctx.checkpoint_dir``). ``stop_after_epoch`` is a test hook.
     """
@@ -452,8 +521,9 @@ def run_encoder_stage(ctx: StageContext, *, stop_after_epoch: int | None = None)
     encoder_clips = clips_view.read_parquet("encoder.parquet")
     val_clips = clips_view.read_parquet("val.parquet") if cfg.val_source == "val_subset" else None
     train, val = split_train_val(encoder_clips, val_clips, cfg)
+    retrieval_db = clips_view.read_parquet("kb.parquet") if cfg.retrieval_database == "kb" else None
     result = train_encoder(cfg, train, val, dataroot, progress=ctx.progress, checkpoint_dir=ctx.checkpoint_dir,
-                           stop_after_epoch=stop_after_epoch)
+                           stop_after_epoch=stop_after_epoch, retrieval_db=retrieval_db)
 
     save_encoder(result.model, ctx.out_dir)
     result.curves.to_parquet(ctx.out_dir / "curves.parquet", index=False)
@@ -463,6 +533,9 @@ def run_encoder_stage(ctx: StageContext, *, stop_after_epoch: int | None = None)
         "best_val_loss": round(result.best_val_loss, 6),
         "best_epoch": result.best_epoch,
         "untrained_val_loss": round(float(result.curves["val_loss"].iloc[0]), 6),
+        "select_by": cfg.select_by,
+        "best_val_retrieval_ade": round(result.best_val_retrieval_ade, 4),
+        "untrained_val_retrieval_ade": round(float(result.curves["val_retrieval_ade"].iloc[0]), 4),
         "final_train_loss": round(float(trained["train_loss"].iloc[-1]), 6),
         "epochs": cfg.epochs,
         "steps": int(trained["step"].iloc[-1]),

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from _encoder_helpers import single_torch_thread
 
-from kept_lib.video_encoder.quality import futures, pairwise_ade, retrieval_quality
+from kept_lib.video_encoder.quality import effective_rank, futures, knn_future_ade, pairwise_ade, retrieval_quality
 
 __all__ = ["single_torch_thread"]  # autouse fixture: one torch thread per test
 
@@ -32,3 +32,35 @@ def test_retrieval_quality_orders_nearest_random_oracle():
 def test_futures_stacks_lists():
     f = futures([[1, 2, 3, 4, 5, 6]], [[0, 0, 0, 0, 0, 1]])
     assert f.shape == (1, 6, 2) and f[0, 5].tolist() == [6, 1]
+
+
+def test_knn_future_ade_hand_computed():
+    # database futures: constant offsets of 0, 1, 2 and 10 m along x; query future at 0
+    db_fut = np.stack([np.tile([d, 0.0], (6, 1)) for d in (0.0, 1.0, 2.0, 10.0)])
+    q_fut = np.zeros((2, 6, 2))
+    db_emb = np.eye(4)
+    # query 0 is most similar to db 3 (10 m), then db 1 (1 m); query 1 to db 0 (0 m), then db 2 (2 m)
+    q_emb = np.array([[0.0, 0.6, 0.0, 0.8], [0.8, 0.0, 0.6, 0.0]])
+    assert knn_future_ade(q_emb, q_fut, db_emb, db_fut, k=1) == pytest.approx((10.0 + 0.0) / 2)
+    assert knn_future_ade(q_emb, q_fut, db_emb, db_fut, k=2) == pytest.approx(((10.0 + 1.0) / 2 + (0.0 + 2.0) / 2) / 2)
+    assert knn_future_ade(q_emb, q_fut, db_emb, db_fut, k=4) == pytest.approx(13.0 / 4)  # every row: the kb mean
+    k1 = retrieval_quality(q_emb, q_fut, db_emb, db_fut)["nearest"]
+    assert knn_future_ade(q_emb, q_fut, db_emb, db_fut, k=1) == pytest.approx(k1)
+    with pytest.raises(ValueError, match="k must be"):
+        knn_future_ade(q_emb, q_fut, db_emb, db_fut, k=5)
+    with pytest.raises(ValueError, match="matching"):
+        knn_future_ade(q_emb, q_fut[:1], db_emb, db_fut)
+
+
+def test_effective_rank_hand_computed():
+    # centred rows +-e1, +-e2 with equal spread: two equal singular values -> exp(log 2) = 2
+    two = np.array([[1.0, 0, 0], [-1.0, 0, 0], [0, 1.0, 0], [0, -1.0, 0]])
+    assert effective_rank(two) == pytest.approx(2.0)
+    line = np.outer(np.arange(5.0), [0.6, 0.8])  # every row on one line: collapse
+    assert effective_rank(line) == pytest.approx(1.0)
+    # singular values 3 and 1 (rows +-3 e1, +-1 e2, scaled by 1/sqrt 2): p = (3/4, 1/4)
+    uneven = np.array([[3.0, 0], [-3.0, 0], [0, 1.0], [0, -1.0]])
+    assert effective_rank(uneven) == pytest.approx(np.exp(-(0.75 * np.log(0.75) + 0.25 * np.log(0.25))))
+    assert effective_rank(np.ones((3, 4))) == 1.0
+    with pytest.raises(ValueError, match="N >= 2"):
+        effective_rank(np.ones((1, 4)))

@@ -15,10 +15,11 @@ from kept_lib.stage_api import ArtifactView, StageContext, StageInputError
 from kept_lib.video_encoder import train as train_mod
 from kept_lib.video_encoder.config import EncoderTrainConfig, encoder_train_config_paper
 from kept_lib.video_encoder.data import ClipViews, preprocess_frame
-from kept_lib.video_encoder.embed import embed_clips, embed_clips_with, load_encoder
+from kept_lib.video_encoder.embed import RetrievalProbe, embed_clips, embed_clips_with, load_encoder
 from kept_lib.video_encoder.losses import HardNegativeInfoNCE
 from kept_lib.video_encoder.model import _create_tfsf
-from kept_lib.video_encoder.train import build_optimizer, save_encoder, split_train_val, train_encoder
+from kept_lib.video_encoder.quality import effective_rank, futures, knn_future_ade
+from kept_lib.video_encoder.train import build_optimizer, lr_factor, save_encoder, split_train_val, train_encoder
 
 __all__ = ["single_torch_thread"]  # autouse fixture: one torch thread per test
 
@@ -51,21 +52,67 @@ def test_optimizer_groups_use_the_two_learning_rates():
     assert sum(p.numel() for g in groups.values() for p in g["params"]) == sum(p.numel() for p in model.parameters())
 
 
+CURVE_COLUMNS = ["epoch", "step", "train_loss", "val_loss", "pos_sim", "hard_neg_sim", "val_retrieval_ade",
+                 "val_eff_rank", "lr_encoder"]
+
+
 @pytest.mark.parametrize("literal", [False, True])  # demo false-negative mask + scene-diverse batches / paper
-def test_train_encoder_returns_best_validation_model(tmp_path, literal):
+@pytest.mark.parametrize("select_by", ["val_loss", "val_retrieval"])
+def test_train_encoder_returns_best_validation_model(tmp_path, literal, select_by):
     root, clips = write_world(tmp_path, scenes=5)
     held = clips.scene_name.isin(["scene-3", "scene-4"])
     train, val = clips[~held], clips[held]
-    cfg = tiny_train_config(epochs=2)
+    cfg = tiny_train_config(epochs=3, select_by=select_by)
     if literal:
         cfg = cfg.model_copy(update={"exclude_same_scene_negatives": False, "batch_sampler": "random"})
     result = train_encoder(cfg, train, val, root)
     c = result.curves
-    assert list(c.columns) == ["epoch", "step", "train_loss", "val_loss", "pos_sim", "hard_neg_sim"]
-    assert c["epoch"].tolist() == [0, 1, 2] and np.isnan(c["train_loss"].iloc[0])
-    assert result.best_val_loss == pytest.approx(c["val_loss"].min())
+    assert list(c.columns) == CURVE_COLUMNS
+    assert c["epoch"].tolist() == [0, 1, 2, 3] and np.isnan(c["train_loss"].iloc[0])
+    score = c["val_loss"] if select_by == "val_loss" else c["val_retrieval_ade"]
+    assert result.best_epoch == int(score.idxmin())  # the first epoch with the lowest score (epoch 0 counts)
     assert c["val_loss"].iloc[result.best_epoch] == pytest.approx(result.best_val_loss)
+    assert c["val_retrieval_ade"].iloc[result.best_epoch] == pytest.approx(result.best_val_retrieval_ade)
     assert not result.model.training
+    # the returned weights are the selected epoch's: the probe reproduces its score
+    probe = RetrievalProbe(val, train, root, cfg.model.image_size, k=cfg.retrieval_k)
+    assert probe(result.model)["val_retrieval_ade"] == pytest.approx(result.best_val_retrieval_ade, abs=1e-6)
+    assert (c["val_eff_rank"] >= 1.0).all() and (c["val_eff_rank"] <= cfg.model.embed_dim).all()
+
+
+def test_retrieval_probe_equals_the_embedding_path(tmp_path):
+    """The per-epoch probe scores exactly what embed_clips (the kb stage's embedding) would give."""
+    root, clips = write_world(tmp_path, scenes=4)
+    queries, db = clips[clips.scene_name == "scene-3"], clips[clips.scene_name != "scene-3"]
+    model = _create_tfsf(tiny_train_config().model, seed=3).eval()
+    for k in (1, 3):
+        got = RetrievalProbe(queries, db, root, (32, 32), k=k)(model)
+        q_emb = embed_clips_with(model, queries, root, batch_size=2)
+        db_emb = embed_clips_with(model, db, root, batch_size=5)
+        ref = knn_future_ade(q_emb, futures(queries.fut_x, queries.fut_y), db_emb, futures(db.fut_x, db.fut_y), k)
+        assert got["val_retrieval_ade"] == pytest.approx(ref, abs=1e-6)
+    assert got["val_eff_rank"] == pytest.approx(effective_rank(q_emb.astype(np.float64)), rel=1e-4)
+    with pytest.raises(StageInputError, match="fut_x"):
+        RetrievalProbe(queries.drop(columns=["fut_x"]), db, root, (32, 32))
+
+
+def test_lr_factor_warmup_then_cosine():
+    assert [lr_factor(s, 10, 2, "constant") for s in (0, 1, 2, 9)] == [0.5, 1.0, 1.0, 1.0]
+    assert lr_factor(0, 10, 0, "cosine") == 1.0
+    assert lr_factor(2, 10, 2, "cosine") == 1.0  # first step after warm-up: full lr
+    assert lr_factor(6, 10, 2, "cosine") == pytest.approx(0.5)  # half way through the 8 cosine steps
+    assert lr_factor(10, 10, 2, "cosine") == pytest.approx(0.0, abs=1e-12)
+    with pytest.raises(ValueError, match="schedule"):
+        lr_factor(5, 10, 0, "step")
+
+
+def test_training_applies_the_schedule_to_both_groups(tmp_path):
+    root, clips = write_world(tmp_path, scenes=4)
+    held = clips.scene_name == "scene-3"
+    cfg = tiny_train_config(epochs=2, lr_schedule="cosine", warmup_epochs=1.0, lr_encoder=1e-3, lr_head=4e-3)
+    c = train_encoder(cfg, clips[~held], clips[held], root).curves  # 12 clips, B=4: 3 steps per epoch
+    # the lr of each epoch's last step: warm-up step 3 of 3 -> 1.0; cosine step 3 of 3 -> cos(pi * 2 / 3)
+    np.testing.assert_allclose(c["lr_encoder"].iloc[1:], [1e-3, 1e-3 * 0.5 * (1 + np.cos(np.pi * 2 / 3))])
 
 
 def test_holdout_split_is_scene_wise():
@@ -89,6 +136,7 @@ def _stage_context(tmp_path, root, clips, cfg, monkeypatch) -> StageContext:
     cl.mkdir(parents=True)
     clips[clips.scene_name != "scene-3"].to_parquet(cl / "encoder.parquet")
     clips[clips.scene_name == "scene-3"].to_parquet(cl / "val.parquet")
+    clips[clips.scene_name.isin(["scene-0", "scene-1"])].to_parquet(cl / "kb.parquet")  # 8 clips
     try:
         from kept_lib.dataset import get_dataroot  # noqa: F401
     except ImportError:  # the dataset package is written separately; read the contract's file directly
@@ -110,7 +158,11 @@ def test_encoder_stage_writes_contract_files_and_checkpoint_embeds(tmp_path, mon
         assert (ctx.out_dir / name).is_file(), name
     assert summary["epochs"] == 2 and summary["train_clips"] == 12 and summary["val_clips"] == 4
     curves = pd.read_parquet(ctx.out_dir / "curves.parquet")
+    assert summary["select_by"] == "val_loss" and list(curves.columns) == CURVE_COLUMNS
     assert summary["best_val_loss"] == pytest.approx(curves["val_loss"].min(), abs=1e-6)
+    best = curves["val_retrieval_ade"].iloc[summary["best_epoch"]]
+    assert summary["best_val_retrieval_ade"] == pytest.approx(best, abs=1e-4)
+    assert summary["untrained_val_retrieval_ade"] == pytest.approx(curves["val_retrieval_ade"].iloc[0], abs=1e-4)
     assert {p.name for p in ctx.out_dir.iterdir()} == {"model.safetensors", "encoder_config.json",
                                                        "curves.parquet", "curves.png"}
 
@@ -143,9 +195,29 @@ def test_encoder_stage_resumes_from_its_checkpoint_dir(tmp_path, monkeypatch):
 def test_encoder_stage_rejects_missing_inputs(tmp_path, monkeypatch):
     root, clips = write_world(tmp_path / "world", scenes=4)
     ctx = _stage_context(tmp_path, root, clips, tiny_train_config(), monkeypatch)
+    (ctx.parents["clips"].path / "kb.parquet").unlink()
+    with pytest.raises(StageInputError, match="kb.parquet"):  # the validation retrieval database
+        train_mod.run_encoder_stage(ctx)
     (ctx.parents["clips"].path / "encoder.parquet").unlink()
     with pytest.raises(StageInputError, match="encoder.parquet"):
         train_mod.run_encoder_stage(ctx)
+
+
+@pytest.mark.parametrize("database", ["kb", "train"])
+def test_validation_retrieval_searches_the_configured_database(tmp_path, monkeypatch, database):
+    root, clips = write_world(tmp_path / "world", scenes=4)
+    cfg = tiny_train_config(epochs=1, retrieval_database=database)
+    ctx = _stage_context(tmp_path, root, clips, cfg, monkeypatch)
+    if database == "train":
+        (ctx.parents["clips"].path / "kb.parquet").unlink()  # not needed
+    summary = train_mod.run_encoder_stage(ctx)
+    model = load_encoder(ctx.out_dir)
+    val = clips[clips.scene_name == "scene-3"]
+    dbs = {"kb": clips[clips.scene_name.isin(["scene-0", "scene-1"])], "train": clips[clips.scene_name != "scene-3"]}
+    ade = {name: RetrievalProbe(val, db, root, cfg.model.image_size)(model)["val_retrieval_ade"]
+           for name, db in dbs.items()}
+    assert summary["best_val_retrieval_ade"] == pytest.approx(ade[database], abs=1e-4)
+    assert ade["kb"] != pytest.approx(ade["train"], abs=1e-3)  # the two databases are told apart
 
 
 def test_embed_equals_full_forward_and_keeps_row_order(tmp_path):
@@ -178,6 +250,13 @@ def test_train_config_presets_and_validation():
     assert (paper.temperature, paper.queue_size, paper.hard_negatives) == (0.07, 1024, 10)
     assert paper.model.swin == "tiny"
     assert (paper.exclude_same_scene_negatives, paper.batch_sampler) == (False, "random")  # the literal pool
+    assert (paper.lr_schedule, paper.warmup_epochs, paper.select_by) == ("constant", 0.0, "val_loss")
+    demo = EncoderTrainConfig()
+    assert (demo.epochs, demo.lr_schedule, demo.warmup_epochs, demo.select_by) == (10, "cosine", 0.5, "val_loss")
+    with pytest.raises(ValidationError, match="warmup_epochs"):
+        EncoderTrainConfig(warmup_epochs=-1)
+    with pytest.raises(ValidationError, match="retrieval_k"):
+        EncoderTrainConfig(retrieval_k=0)
     with pytest.raises(ValidationError, match="negative_window"):
         EncoderTrainConfig(negative_window=-1)
     with pytest.raises(ValidationError, match="batch_size"):
