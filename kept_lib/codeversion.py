@@ -38,9 +38,27 @@ def module_file(name: str) -> Path | None:
     return None
 
 
+_PARSE_ATTEMPTS = 3
+
+
+def _parse(path: Path) -> ast.Module:
+    """``ast.parse`` of a source file, retried on CPython 3.11's spurious ``SystemError: AST constructor
+    recursion depth mismatch`` (python/cpython#106905: the AST builder's depth counter can be left off by
+    an earlier failed construction in a threaded process, e.g. beside a Dask client's threads; fixed in
+    later releases). The source is parsed again from scratch, so a retry cannot give a different tree."""
+    source = path.read_text(encoding="utf-8")
+    for attempt in range(_PARSE_ATTEMPTS):
+        try:
+            return ast.parse(source, filename=str(path))
+        except SystemError as e:
+            if "recursion depth mismatch" not in str(e) or attempt == _PARSE_ATTEMPTS - 1:
+                raise
+    raise AssertionError("unreachable")
+
+
 def _imports(name: str, path: Path) -> set[str]:
     """Module names imported anywhere in ``path`` (absolute, and relative resolved against ``name``)."""
-    tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+    tree = _parse(path)
     is_pkg = path.name == "__init__.py"
     package_parts = name.split(".") if is_pkg else name.split(".")[:-1]
     found: set[str] = set()

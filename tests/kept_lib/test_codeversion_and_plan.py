@@ -86,3 +86,31 @@ def test_kept_lib_never_imports_prefect():
         if any(line.strip().startswith(("import prefect", "from prefect")) for line in p.read_text().splitlines())
     ]
     assert offenders == []
+
+
+def test_source_parse_retries_cpython_spurious_recursion_depth_error(monkeypatch, tmp_path):
+    """CPython 3.11's AST builder can raise a spurious SystemError in a threaded process (python/cpython#106905,
+    seen in CI beside a Dask client); the parse is retried, and any other SystemError still propagates."""
+    import ast
+
+    from kept_lib import codeversion
+
+    src = tmp_path / "m.py"
+    src.write_text("import os\n")
+    real_parse, calls = ast.parse, []
+
+    def flaky(source, filename="<unknown>"):
+        calls.append(filename)
+        if len(calls) == 1:
+            raise SystemError("AST constructor recursion depth mismatch (before=57, after=77)")
+        return real_parse(source, filename=filename)
+
+    monkeypatch.setattr(codeversion.ast, "parse", flaky)
+    assert isinstance(codeversion._parse(src), ast.Module) and len(calls) == 2
+
+    def broken(source, filename="<unknown>"):
+        raise SystemError("something else")
+
+    monkeypatch.setattr(codeversion.ast, "parse", broken)
+    with pytest.raises(SystemError, match="something else"):
+        codeversion._parse(src)
