@@ -1,7 +1,7 @@
 """Typed configs of the TFSF video encoder, its self-supervised training and clip embedding.
 
-Defaults are the embedded demo (small images, a small Swin, ten epochs: the ``encoder`` stage runs in
-about two minutes on two CPU cores). The paper's values are in the comments and in the named presets
+Defaults are the embedded demo (small images, a small Swin, ten epochs: the ``encoder`` stage takes about
+2.8 minutes on two CPU cores, docs/encoder.md). The paper's values are in the comments and in the named presets
 :func:`tfsf_model_config_paper` / :func:`encoder_train_config_paper` (paper §3.1-3.2).
 
 This module imports only pydantic and the standard library.
