@@ -19,7 +19,6 @@ from prefect.artifacts import create_markdown_artifact
 
 from flows.pipeline import KEPT, kept_pipeline
 from kept_lib.ablations import ablation_variants, write_ablation
-from kept_lib.configuration import load_config
 from kept_lib.pipeline import load_definition
 from kept_lib.store import ArtifactStore
 
@@ -27,9 +26,7 @@ from kept_lib.store import ArtifactStore
 @flow(name="kept-ablation", log_prints=True)
 def ablation_flow(ablation: str, config_files: list[str] | None = None, overrides: list[str] | None = None) -> dict:
     """Run every variant of ``ablation`` (lists from the config's ``ablations`` section) and store the table."""
-    definition = load_definition(KEPT)
-    files = list(config_files or []) or ([definition.default_config] if definition.default_config else [])
-    base = load_config(definition.config_model, files, overrides or [])
+    base = load_definition(KEPT).load_config(config_files or [], overrides or [])
     runs, store_root = [], None
     for variant in ablation_variants(ablation, base):
         get_run_logger().info("ablation %s: variant %s", ablation, variant.labels)

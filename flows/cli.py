@@ -91,16 +91,21 @@ def _store(args):
 
 def _load(args):
     """Definition, validated config and plan — before any Prefect start-up, so bad input fails fast."""
-    from kept_lib.configuration import load_config
-    from kept_lib.pipeline import load_definition, plan
+    from kept_lib.pipeline import load_definition
 
     definition = load_definition(args.pipeline)
-    files = args.config or ([definition.default_config] if definition.default_config else [])
+    files = definition.config_files(args.config)
     overrides = list(args.overrides)
     if args.store:
         overrides.append(f"store.root={args.store}")
-    cfg = load_config(definition.config_model, files, overrides)
+    cfg = definition.load_config(files, overrides)
     return definition, files, overrides, cfg
+
+
+def _export_store_root(cfg) -> None:
+    """A ``store.root`` the config names becomes ``KEPT_ARTIFACTS`` for the flows this process starts."""
+    if store_root := getattr(getattr(cfg, "store", None), "root", None):
+        os.environ["KEPT_ARTIFACTS"] = str(Path(store_root).expanduser().resolve())
 
 
 def _preflight(cfg, the_plan) -> None:
@@ -131,8 +136,7 @@ def cmd_run(args) -> int:
     for f in args.force:
         if f not in definition.graph.names:
             raise SystemExit(f"kept: --force names unknown stage {f!r}; stages: {', '.join(definition.graph.names)}")
-    if store_root := getattr(getattr(cfg, "store", None), "root", None):
-        os.environ["KEPT_ARTIFACTS"] = str(Path(store_root).expanduser().resolve())
+    _export_store_root(cfg)
     from flows.runner import with_task_runner
 
     started = time.perf_counter()
@@ -167,7 +171,6 @@ def cmd_run(args) -> int:
 
 def cmd_ablate(args) -> int:
     from kept_lib.ablations import ablation_variants
-    from kept_lib.configuration import load_config
 
     # The flags are overrides of the config's lists (JSON is YAML, so any path stays one string).
     if args.backbone:
@@ -176,11 +179,10 @@ def cmd_ablate(args) -> int:
         args.overrides.append(f"ablations.retrieval_strategies={json.dumps(args.strategy)}")
     definition, files, overrides, cfg = _load(args)
     for variant in ablation_variants(args.ablation, cfg):  # every variant validates, and its inputs exist, up front
-        variant_cfg = load_config(definition.config_model, files, [*overrides, *variant.overrides])
+        variant_cfg = definition.load_config(files, [*overrides, *variant.overrides])
         # the stages it runs (each variant's flow plans its keys; hashing the code here would cost ~1 s each)
         _preflight(variant_cfg, [s.name for s in definition.graph.stages if s.enabled(variant_cfg)])
-    if store_root := getattr(getattr(cfg, "store", None), "root", None):
-        os.environ["KEPT_ARTIFACTS"] = str(Path(store_root).expanduser().resolve())
+    _export_store_root(cfg)
     from flows.ablations import ablation_flow
 
     result = ablation_flow(args.ablation, args.config, overrides)
@@ -193,7 +195,7 @@ def cmd_plan(args) -> int:
     from kept_lib.store import ArtifactStore
 
     definition, _, _, cfg = _load(args)
-    store = ArtifactStore(getattr(getattr(cfg, "store", None), "root", None) or None)
+    store = ArtifactStore.for_config(cfg)
     the_plan = plan(definition.graph, cfg)
     width = max(len(s.name) for s in the_plan.stages)
     for s in the_plan.stages:

@@ -22,7 +22,6 @@ from prefect import Task, get_run_logger
 from prefect.artifacts import create_link_artifact, create_markdown_artifact, create_table_artifact
 from prefect.context import get_run_context
 
-from kept_lib.configuration import load_config
 from kept_lib.lineage import RunRecord
 from kept_lib.pipeline import Plan, PipelineDefinition, load_definition, plan
 from kept_lib.store import ArtifactRef, ArtifactStore, digest
@@ -64,13 +63,12 @@ class PipelineRun:
         command: str = "",
     ) -> "PipelineRun":
         definition = load_definition(definition_ref)
-        files = list(config_files) or ([definition.default_config] if definition.default_config else [])
-        cfg = load_config(definition.config_model, files, overrides)
+        cfg = definition.load_config(config_files, overrides)
         the_plan = plan(definition.graph, cfg, until=until or None)
         unknown = set(force) - set(definition.graph.names)
         if unknown:
             raise ValueError(f"--force names unknown stage(s) {sorted(unknown)}; stages: {definition.graph.names}")
-        store = ArtifactStore(getattr(getattr(cfg, "store", None), "root", None) or None)
+        store = ArtifactStore.for_config(cfg)
         record = RunRecord(store=store, command=command, config_digest=digest(cfg.model_dump(mode="json"), 12))
         try:
             record.flow_run_id = str(get_run_context().flow_run.id)  # type: ignore[union-attr]

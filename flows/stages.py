@@ -35,11 +35,8 @@ def run_single_stage(
     with run.failing_marks_record():
         if stage not in run.plan:
             raise ValueError(f"stage {stage!r} is disabled in this configuration")
-        if upstream == "reuse":
-            missing = [s for s in run.plan.stages if s.name != stage and run.store.check(s.name, s.key) is not None]
-            if missing:
-                names = ", ".join(f"{s.name}/{s.key[:12]}" for s in missing)
-                raise MissingUpstreamError(f"stage {stage} needs {names}, not in {run.store.root}; run with upstream=compute")
+        if upstream == "reuse" and (missing := run.plan.missing_ancestors(run.store, stage)):
+            raise MissingUpstreamError(f"stage {stage} needs {missing}, not in {run.store.root}; run with upstream=compute")
         run.run_plan_in_order(task_for)
     return run.finish()
 

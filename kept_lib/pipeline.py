@@ -19,6 +19,7 @@ from typing import Any
 from pydantic import BaseModel
 
 from kept_lib.codeversion import code_version
+from kept_lib.configuration import load_config
 from kept_lib.stage_api import ArtifactView, StageContext, StageInputError, sequential_map
 from kept_lib.store import ArtifactStore, artifact_key
 
@@ -77,6 +78,12 @@ class Plan(BaseModel):
     @property
     def names(self) -> list[str]:
         return [s.name for s in self.stages]
+
+    def missing_ancestors(self, store: ArtifactStore, stage: str) -> str:
+        """``stage/key`` of every planned stage but ``stage`` that ``store`` lacks whole, comma-joined ("" if none):
+        what a run that may only reuse upstream artifacts (``upstream="reuse"``) would have to compute."""
+        return ", ".join(f"{s.name}/{s.key[:12]}" for s in self.stages
+                         if s.name != stage and store.check(s.name, s.key) is not None)
 
 
 @dataclass(frozen=True)
@@ -173,6 +180,14 @@ class PipelineDefinition:
     graph: StageGraph
     config_model: type[BaseModel]
     default_config: str | None = None
+
+    def config_files(self, files: Sequence[str] = ()) -> list[str]:
+        """``files``, or this definition's default config file when none is named."""
+        return list(files) or ([self.default_config] if self.default_config else [])
+
+    def load_config(self, files: Sequence[str] = (), overrides: Sequence[str] = ()) -> BaseModel:
+        """The validated config from ``config_files(files)`` and ``key=value`` overrides (``ConfigError`` if bad)."""
+        return load_config(self.config_model, self.config_files(files), overrides)
 
 
 def import_object(ref: str) -> Any:

@@ -149,6 +149,11 @@ class ArtifactStore:
     def __init__(self, root: Path | str | None = None):
         self.root = Path(root).expanduser().resolve() if root else default_root()
 
+    @classmethod
+    def for_config(cls, cfg: Any) -> ArtifactStore:
+        """The store a pipeline config names (``store.root``), else the default root."""
+        return cls(getattr(getattr(cfg, "store", None), "root", None) or None)
+
     # ------------------------------------------------------------------ paths
     def path_for(self, stage: str, key: str) -> Path:
         if not stage or "/" in stage or stage.startswith(".") or not key or "/" in key or key.startswith("."):

@@ -179,7 +179,6 @@ def run_stages(
         ConfigError: a config file or override is invalid.
         StageInputError: ``upstream="reuse"`` and an ancestor is not in the store.
     """
-    from kept_lib.configuration import load_config
     from kept_lib.lineage import RunRecord
     from kept_lib.stage_api import StageInputError
 
@@ -189,20 +188,16 @@ def run_stages(
     unknown = sorted(set(force) - set(definition.graph.names))
     if unknown:
         raise LaunchError(f"--force names unknown stage(s) {unknown}; stages: {', '.join(definition.graph.names)}")
-    files = list(config_files) or ([definition.default_config] if definition.default_config else [])
-    cfg = load_config(definition.config_model, files, overrides)
+    cfg = definition.load_config(config_files, overrides)
     try:
         the_plan = plan(definition.graph, cfg, until=target)
     except ValueError as e:  # an enabled stage needs a disabled one
         raise LaunchError(str(e)) from None
     if target not in the_plan:
         raise LaunchError(f"stage {target!r} is disabled in this configuration")
-    store = ArtifactStore(getattr(getattr(cfg, "store", None), "root", None) or None)
-    if upstream == "reuse":
-        missing = [s for s in the_plan.stages if s.name != target and store.check(s.name, s.key) is not None]
-        if missing:
-            names = ", ".join(f"{s.name}/{s.key[:12]}" for s in missing)
-            raise StageInputError(f"stage {target} needs {names}, not in {store.root}; run with --upstream compute")
+    store = ArtifactStore.for_config(cfg)
+    if upstream == "reuse" and (missing := the_plan.missing_ancestors(store, target)):
+        raise StageInputError(f"stage {target} needs {missing}, not in {store.root}; run with --upstream compute")
 
     ranks = _Ranks(_training_device_is_cpu(cfg), timeout_min, wait_timeout_min)
     rank, world = ranks.rank, ranks.world

@@ -14,7 +14,6 @@ retrieve artifact (answered by the index ``retrieve.strategy`` selects: index/ o
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -228,7 +227,7 @@ def run_kb_stage(ctx: StageContext, *, embed_fn: EmbedFn | None = None) -> dict[
         kb = build_knowledge_base(x, items, cfg, strategy=strategy, partition=partition)
         seconds = time.perf_counter() - t0 + (kmeans_s if strategy in ("kmeans", "kmeans_hnsw") else 0.0)
         build_s[strategy] = round(seconds, 4)
-        folder = "index" if strategy == cfg.strategy else f"ablation/{strategy}"
+        folder = index_folder_name(strategy, cfg.strategy)
         save_index(kb, ctx.out_dir / folder)
         ctx.log.info("kb: built %s over %d clips in %.2f s -> %s/", strategy, kb.count, seconds, folder)
 
@@ -249,12 +248,9 @@ def run_kb_stage(ctx: StageContext, *, embed_fn: EmbedFn | None = None) -> dict[
 # ------------------------------------------------------------------------------------------------ retrieve stage
 
 
-def _saved_strategy(folder: Path) -> str | None:
-    """The strategy an index folder's metadata.json names, unverified (None if unreadable: load_index says why)."""
-    try:
-        return json.loads((folder / "metadata.json").read_text(encoding="utf-8")).get("strategy")
-    except (OSError, ValueError, AttributeError):
-        return None
+def index_folder_name(strategy: str, main_strategy: str) -> str:
+    """Where a kb artifact keeps a strategy's index: ``index/`` for ``kb.strategy``, ``ablation/<strategy>/`` else."""
+    return "index" if strategy == main_strategy else f"ablation/{strategy}"
 
 
 def _index_folders(kb_view: ArtifactView) -> list[Path]:
@@ -276,13 +272,13 @@ def select_index_folder(kb_view: ArtifactView, strategy: str | None) -> Path:
         StageInputError: the kb artifact holds no index of ``strategy`` (the message names the strategy,
             what the artifact holds, and the ``kb.ablation_strategies`` setting that builds it).
     """
-    main = kb_view.file("index")
-    if strategy is None or _saved_strategy(main) == strategy:
-        return main
-    folder = kb_view.path.resolve() / "ablation" / strategy
+    main_strategy = kb_view.summary.get("strategy")  # the kb stage's kb.strategy: what index/ holds
+    if strategy is None or strategy == main_strategy:
+        return kb_view.file("index")
+    folder = kb_view.path.resolve() / index_folder_name(strategy, main_strategy)
     if folder.is_dir():
         return folder
-    held = [_saved_strategy(f) or f.name for f in _index_folders(kb_view)]
+    held = kb_view.summary.get("strategies_built") or [f.name for f in _index_folders(kb_view)]
     raise StageInputError(
         f"retrieve.strategy={strategy!r}, but kb artifact {kb_view.key} has no {strategy} index (it holds {held}); "
         f"add {strategy!r} to kb.ablation_strategies (or make it kb.strategy) so the kb stage builds it"
