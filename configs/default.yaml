@@ -125,6 +125,7 @@ encoder:
   retrieval_k: 1
   retrieval_max_clips: 1024
   seed: 0
+  torch_threads: null
 kb:
   strategy: kmeans_hnsw
   ablation_strategies:

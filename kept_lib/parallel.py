@@ -10,7 +10,8 @@ other workers idle, and never more shards than ``n_items // min_size``. Shards a
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from typing import Any
 
 SHARDS_PER_WORKER = 2  # shards per unit of parallelism (load balance vs per-shard start-up cost)
@@ -52,3 +53,23 @@ def local_cluster_kwargs(n_workers: int) -> dict[str, Any]:
         "dashboard_address": None,  # no UI port to bind
         "host": "127.0.0.1",  # a local cluster listens on loopback only
     }
+
+
+@contextmanager
+def torch_threads(n: int | None) -> Iterator[None]:
+    """Run the block with ``n`` torch intra-op threads (None: leave torch's setting), then restore it.
+
+    Why: torch sizes its pool to the cores it sees; on a machine shared with another CPU-heavy process
+    those threads contend and a 2-core box ran the encoder 9x slower on 2 threads than on 1.
+    """
+    import torch
+
+    if n is None:
+        yield
+        return
+    old = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)

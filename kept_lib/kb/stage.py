@@ -29,7 +29,7 @@ from kept_lib.kb.config import STRATEGIES, SUBSETS, KBConfig, RetrieveConfig
 from kept_lib.kb.index import ITEM_COLUMNS, KnowledgeBase, build_knowledge_base, load_index, save_index
 from kept_lib.kb.kmeans import fit_kmeans, normalize_rows
 from kept_lib.kb.strategies import Searcher
-from kept_lib.parallel import map_parallelism, shard_count, shard_slices
+from kept_lib.parallel import map_parallelism, shard_count, shard_slices, torch_threads
 from kept_lib.stage_api import ArtifactView, StageContext, StageInputError
 
 EmbedFn = Callable[[pd.DataFrame], np.ndarray]  # clips table -> (N, D) float32 unit rows
@@ -105,18 +105,12 @@ def embed_shard(args: tuple) -> tuple[np.ndarray, float]:
     Returns:
         ((n, D) float32 embeddings in the chunk's row order, seconds spent).
     """
-    import torch
-
     from kept_lib.video_encoder.embed import embed_clips
 
     encoder_dir, dataroot, clips, batch_size = args
     t0 = time.perf_counter()
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
+    with torch_threads(1):
         emb = embed_clips(Path(encoder_dir), clips, Path(dataroot), batch_size=batch_size)
-    finally:
-        torch.set_num_threads(old)
     return emb, time.perf_counter() - t0
 
 

@@ -48,6 +48,7 @@ import pandas as pd
 import torch
 
 from kept_lib.dataset import get_dataroot
+from kept_lib.parallel import torch_threads
 from kept_lib.stage_api import StageContext, StageInputError
 from kept_lib.video_encoder.config import EncoderTrainConfig, TFSFModelConfig
 from kept_lib.video_encoder.data import ClipViews, check_clips
@@ -138,8 +139,8 @@ def validation_loss(model: TFSFEncoder, data: ClipViews, loss_fn: HardNegativeIn
 
 def train_digest(cfg: EncoderTrainConfig, train_clips: pd.DataFrame, val_clips: pd.DataFrame) -> str:
     """sha256 of what a checkpoint must match to be resumed: the train config (model config included) and the
-    train / validation clip ids."""
-    payload = {"format": CHECKPOINT_FORMAT, "config": cfg.model_dump(mode="json"),
+    train / validation clip ids. Not the thread count: a run resumed on another machine's cores goes on."""
+    payload = {"format": CHECKPOINT_FORMAT, "config": cfg.model_dump(mode="json", exclude={"torch_threads"}),
                "train_clips": [str(c) for c in train_clips["clip_id"]],
                "val_clips": [str(c) for c in val_clips["clip_id"]]}
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode("utf-8")).hexdigest()
@@ -522,8 +523,9 @@ def run_encoder_stage(ctx: StageContext, *, stop_after_epoch: int | None = None)
     val_clips = clips_view.read_parquet("val.parquet") if cfg.val_source == "val_subset" else None
     train, val = split_train_val(encoder_clips, val_clips, cfg)
     retrieval_db = clips_view.read_parquet("kb.parquet") if cfg.retrieval_database == "kb" else None
-    result = train_encoder(cfg, train, val, dataroot, progress=ctx.progress, checkpoint_dir=ctx.checkpoint_dir,
-                           stop_after_epoch=stop_after_epoch, retrieval_db=retrieval_db)
+    with torch_threads(cfg.torch_threads):
+        result = train_encoder(cfg, train, val, dataroot, progress=ctx.progress, checkpoint_dir=ctx.checkpoint_dir,
+                               stop_after_epoch=stop_after_epoch, retrieval_db=retrieval_db)
 
     save_encoder(result.model, ctx.out_dir)
     result.curves.to_parquet(ctx.out_dir / "curves.parquet", index=False)

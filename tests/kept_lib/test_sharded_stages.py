@@ -15,7 +15,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from kept_lib.parallel import shard_count, shard_slices
+from kept_lib.parallel import shard_count, shard_slices, torch_threads
 from kept_lib.stage_api import ArtifactView, StageContext
 
 
@@ -74,6 +74,19 @@ def test_shard_rule():
         sl = shard_slices(n, k, unit)
         assert [i for s in sl for i in range(n)[s]] == list(range(n))
         assert all(s.start % unit == 0 for s in sl)
+
+
+def test_torch_threads_sets_and_restores_even_on_error():
+    import torch
+
+    before = torch.get_num_threads()
+    with torch_threads(None):
+        assert torch.get_num_threads() == before
+    with pytest.raises(RuntimeError):
+        with torch_threads(1):
+            assert torch.get_num_threads() == 1
+            raise RuntimeError("stage failed")
+    assert torch.get_num_threads() == before
 
 
 def test_clips_sharded_equals_sequential(world):

@@ -192,6 +192,27 @@ def test_encoder_stage_resumes_from_its_checkpoint_dir(tmp_path, monkeypatch):
         {k: v for k, v in ref.items() if k not in ("seconds", "resumed_from_epoch")}
 
 
+def test_encoder_stage_trains_on_the_configured_torch_threads(tmp_path, monkeypatch):
+    root, clips = write_world(tmp_path / "world", scenes=4)
+    before = torch.get_num_threads()
+    threads = 2 if before == 1 else 1  # differs from the process's setting, so the assertion can fail
+    ctx = _stage_context(tmp_path, root, clips, tiny_train_config(epochs=1, torch_threads=threads), monkeypatch)
+    seen = []
+
+    def record_threads(*args, **kwargs):
+        seen.append(torch.get_num_threads())
+        raise train_mod.StopTraining("enough")
+
+    monkeypatch.setattr(train_mod, "train_encoder", record_threads)
+    with pytest.raises(train_mod.StopTraining):
+        train_mod.run_encoder_stage(ctx)
+    assert seen == [threads] and torch.get_num_threads() == before
+    # the thread count is not part of what a checkpoint must match: a resumed run may use other cores
+    cfg = tiny_train_config(epochs=1)
+    assert train_mod.train_digest(cfg, clips, clips) == \
+        train_mod.train_digest(cfg.model_copy(update={"torch_threads": 1}), clips, clips)
+
+
 def test_encoder_stage_rejects_missing_inputs(tmp_path, monkeypatch):
     root, clips = write_world(tmp_path / "world", scenes=4)
     ctx = _stage_context(tmp_path, root, clips, tiny_train_config(), monkeypatch)
@@ -263,6 +284,8 @@ def test_train_config_presets_and_validation():
         EncoderTrainConfig(batch_size=1)
     with pytest.raises(ValidationError, match="temperature"):
         EncoderTrainConfig(temperature=0)
+    with pytest.raises(ValidationError, match="torch_threads"):
+        EncoderTrainConfig(torch_threads=0)
     with pytest.raises(ValidationError, match="extra"):
         EncoderTrainConfig(unknown=1)
     assert EncoderTrainConfig.model_validate_json(paper.model_dump_json()) == paper
