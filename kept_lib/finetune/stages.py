@@ -147,8 +147,9 @@ def run_lora_stage(
     """
     from accelerate import PartialState
 
+    from kept_lib.parallel import torch_threads
     from kept_lib.store import digest
-    from kept_lib.vlm.backbone import cpu_threads_for, load_vlm, resolve_dtype, select_device, torch_threads
+    from kept_lib.vlm.backbone import cpu_threads_for, load_vlm, resolve_dtype, select_device
 
     if not cfg.enabled:
         raise StageInputError(f"stage {ctx.stage!r} is disabled (enabled: false); the pipeline should skip it")

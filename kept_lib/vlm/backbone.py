@@ -11,10 +11,8 @@ Nothing is ever fetched from a hub (``local_files_only=True``).
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -66,22 +64,6 @@ def cpu_threads_for(cfg: VLMConfig) -> int | None:
     if cfg.cpu_threads is not None:
         return cfg.cpu_threads
     return 1 if cfg.model == "tiny" else None
-
-
-@contextlib.contextmanager
-def torch_threads(n: int | None) -> Iterator[None]:
-    """Temporarily set torch's intra-op thread count (None: leave it)."""
-    import torch
-
-    if n is None:
-        yield
-        return
-    old = torch.get_num_threads()
-    torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(old)
 
 
 # ----------------------------------------------------------------------------------------------- tiny model

@@ -386,7 +386,8 @@ def predict_shard(args: tuple) -> tuple[list[PredictionRow], float, dict[str, di
     Returns:
         (prediction rows in chunk order, generate() seconds, cache hit/miss counts).
     """
-    from kept_lib.vlm.backbone import cpu_threads_for, load_vlm, resolve_dtype, select_device, torch_threads
+    from kept_lib.parallel import torch_threads
+    from kept_lib.vlm.backbone import cpu_threads_for, load_vlm, resolve_dtype, select_device
 
     model_dir, dataroot, vlm, cfg, rows, exemplars = args
     device, default_dtype = select_device(vlm.device)
@@ -416,7 +417,8 @@ def run_predict_stage(ctx: StageContext) -> dict[str, Any]:
     Raises:
         StageInputError: a parent file or column is missing, a neighbour is unknown, too few neighbours.
     """
-    from kept_lib.vlm.backbone import cpu_threads_for, load_vlm, resolve_dtype, select_device, torch_threads
+    from kept_lib.parallel import torch_threads
+    from kept_lib.vlm.backbone import cpu_threads_for, load_vlm, resolve_dtype, select_device
 
     cfg = ctx.config
     if not isinstance(cfg, PredictConfig):

@@ -15,15 +15,36 @@ STAGES = ["dataset", "split", "clips", "encoder", "kb", "retrieve", "backbone", 
           "predict", "baselines", "evaluate"]
 
 
-def _env(store: Path, prefect_home: Path) -> dict[str, str]:
-    env = {**os.environ, "KEPT_ARTIFACTS": str(store), "PREFECT_HOME": str(prefect_home), "PYTHONUNBUFFERED": "1"}
-    env.pop("PREFECT_API_URL", None)
+#: Set by the session fixture in conftest.py to the API of one `prefect server start` for the whole session.
+SHARED_API_ENV = "KEPT_TEST_PREFECT_API_URL"
+
+
+def with_prefect_api(env: dict[str, str], ephemeral: bool = False) -> dict[str, str]:
+    """``env`` pointed at the session's shared Prefect server, or (``ephemeral``, or no shared server) with no
+    ``PREFECT_API_URL``, so the process starts its own temporary server as a user's ``kept run`` does.
+
+    Why: a temporary server costs every ``kept`` process ~6 s of start-up (11.0 s against 4.8 s for a cached
+    default run); the smoke run that builds the session's store stays ephemeral, so that path is still tested.
+    """
+    env = dict(env)
+    shared = os.environ.get(SHARED_API_ENV)
+    if shared and not ephemeral:
+        env["PREFECT_API_URL"] = shared
+    else:
+        env.pop("PREFECT_API_URL", None)
     return env
 
 
-def kept(store: Path, prefect_home: Path, *args: str, check: bool = True, timeout: int = 600) -> subprocess.CompletedProcess:
+def _env(store: Path, prefect_home: Path, ephemeral: bool = False) -> dict[str, str]:
+    env = {**os.environ, "KEPT_ARTIFACTS": str(store), "PREFECT_HOME": str(prefect_home), "PYTHONUNBUFFERED": "1"}
+    return with_prefect_api(env, ephemeral)
+
+
+def kept(store: Path, prefect_home: Path, *args: str, check: bool = True, timeout: int = 600,
+         ephemeral: bool = False) -> subprocess.CompletedProcess:
     cmd = [sys.executable, "-m", "flows.cli", *args[:1], *(["--config", str(SMOKE)] if args[0] == "run" else []), *args[1:]]
-    proc = subprocess.run(cmd, env=_env(store, prefect_home), cwd=REPO, capture_output=True, text=True, timeout=timeout)
+    proc = subprocess.run(cmd, env=_env(store, prefect_home, ephemeral), cwd=REPO, capture_output=True, text=True,
+                          timeout=timeout)
     if check and proc.returncode != 0:
         raise AssertionError(f"kept {' '.join(args)} failed ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}")
     return proc

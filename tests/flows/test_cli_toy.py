@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from _smoke import with_prefect_api
 
 pytestmark = [pytest.mark.prefect, pytest.mark.slow]
 
@@ -29,7 +30,7 @@ def toy(tmp_path, prefect_home):
         "KEPT_ARTIFACTS": str(tmp_path / "store"),
         "PREFECT_HOME": str(prefect_home),
     }
-    env.pop("PREFECT_API_URL", None)
+    env = with_prefect_api(env)
 
     def kept(*args, check=True):
         cmd = [sys.executable, "-m", "flows.cli", *args[:1], *(["--pipeline", "toy_kept.graph:TOY"] if args[0] in ("run", "plan") else []), *args[1:]]

@@ -1,7 +1,7 @@
 """``run.task_runner=dask``: the same artifacts (keys and content) as the sequential runner.
 
-``kept run --until kb`` on the smoke world, once sequentially and once on a local 2-worker Dask cluster
-(DaskTaskRunner), in separate stores. The task runner is not in any key, so every key must agree; the
+``kept run --until kb`` on the smoke world on a local 2-worker Dask cluster (DaskTaskRunner), against the
+session's sequential smoke run (tests/flows/conftest.py), in separate stores. The task runner is not in any key, so every key must agree; the
 clip tables must be equal and the embeddings allclose, and the Dask run must really have sharded.
 (predict's sharded path is checked without Dask in tests/kept_lib/vlm/test_vlm_predict_sharded.py: the
 smoke run up to predict trains three LoRA stages, too long for this test.)
@@ -10,6 +10,7 @@ smoke run up to predict trains three LoRA stages, too long for this test.)
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -27,13 +28,13 @@ def _manifest(store: Path, stage: str, key: str) -> dict:
     return json.loads((store / stage / key / "manifest.json").read_text())
 
 
-def test_dask_runner_gives_the_sequential_artifacts(tmp_path):
+def test_dask_runner_gives_the_sequential_artifacts(tmp_path, full_store):
     from kept_lib.kb.stage import read_embeddings
 
-    seq, dsk = tmp_path / "seq", tmp_path / "dask"
-    kept(seq, tmp_path / "prefect_seq", "run", "--until", "kb")
+    seq, dsk = full_store, tmp_path / "dask"  # the session's sequential smoke run is the reference
     kept(dsk, tmp_path / "prefect_dask", "run", "--until", "kb", "run.task_runner=dask", "run.dask_workers=2")
-    a, b = last_run(seq), last_run(dsk)
+    a = {s: r for s, r in last_run(seq).items() if s in UNTIL_KB}
+    b = last_run(dsk)
     assert list(a) == list(b) == UNTIL_KB
     assert {s: r["key"] for s, r in a.items()} == {s: r["key"] for s, r in b.items()}
     assert all(r["status"] == "computed" for r in b.values())
@@ -56,7 +57,6 @@ def test_dask_runner_gives_the_sequential_artifacts(tmp_path):
 def dask_scheduler(tmp_path):
     """A separately started Dask cluster (``dask scheduler`` + ``dask worker``, as on other machines),
     loopback only; yields its address."""
-    import shutil
     import subprocess
     import sys
     import time
@@ -95,7 +95,7 @@ def _scheduler_task_prefixes(address: str) -> set[str]:
         return set(client.run_on_scheduler(lambda dask_scheduler: list(dask_scheduler.task_prefixes)))
 
 
-def test_remote_cluster_by_address_from_the_cli_and_from_a_deployment_flow(tmp_path, dask_scheduler):
+def test_remote_cluster_by_address_from_the_cli_and_from_a_deployment_flow(tmp_path, dask_scheduler, full_store):
     """``run.dask_address``: the clips shards run on an existing cluster, both under ``kept run`` (the
     flow's DaskTaskRunner connects to it) and when the flow is started the way a Prefect worker starts a
     deployment (the flow's default task runner: the stage task opens its own client)."""
@@ -105,9 +105,11 @@ def test_remote_cluster_by_address_from_the_cli_and_from_a_deployment_flow(tmp_p
 
     from test_pipeline_smoke import REPO, SMOKE, _env
 
-    seq, cli, deploy = tmp_path / "seq", tmp_path / "cli", tmp_path / "deploy"
+    seq, cli, deploy = full_store, tmp_path / "cli", tmp_path / "deploy"  # the session's sequential smoke run
+    for store in (cli, deploy):  # the world and split are reused, so the runs compute clips, the sharded stage
+        for stage in ("dataset", "split"):
+            shutil.copytree(seq / stage, store / stage)
     address = f"run.dask_address={dask_scheduler}"
-    kept(seq, tmp_path / "ph_seq", "run", "--until", "clips")
     kept(cli, tmp_path / "ph_cli", "run", "--until", "clips", "run.task_runner=dask", address)
     assert "extract_clips_shard" in _scheduler_task_prefixes(dask_scheduler)
 
@@ -121,7 +123,7 @@ def test_remote_cluster_by_address_from_the_cli_and_from_a_deployment_flow(tmp_p
 
     key = last_run(seq)["clips"]["key"]
     for store in (cli, deploy):
-        assert last_run(store)["clips"]["key"] == key
+        assert last_run(store)["clips"]["key"] == key and last_run(store)["clips"]["status"] == "computed"
         assert _manifest(store, "clips", key)["summary"]["shards"] > 1
         for f in sorted((seq / "clips" / key).glob("*.parquet")):
             pd.testing.assert_frame_equal(pd.read_parquet(f), pd.read_parquet(store / "clips" / key / f.name),
