@@ -19,6 +19,7 @@ import argparse
 import json
 import logging
 import os
+import re
 import sys
 import time
 from pathlib import Path
@@ -293,8 +294,28 @@ COMMANDS = {
 }
 
 
+_OVERRIDE = re.compile(r"[A-Za-z_][\w-]*(\.[\w-]+)*=")
+
+
+def parse_cli(argv: list[str] | None = None) -> argparse.Namespace:
+    """The command line, with ``key=value`` overrides taken wherever they stand.
+
+    argparse fills a subcommand's trailing positional list once, right after the positionals before it, so
+    in ``kept ablate top_k --config F predict.subset=val`` the override after the option would be an
+    "unrecognized argument"; such tokens are added to the overrides instead. Anything else unknown is an error.
+    """
+    parser = _parser()
+    args, extra = parser.parse_known_args(argv)
+    if extra:
+        unknown = [t for t in extra if not (hasattr(args, "overrides") and _OVERRIDE.match(t))]
+        if unknown:
+            parser.error(f"unrecognized arguments: {' '.join(unknown)}")
+        args.overrides = [*args.overrides, *extra]
+    return args
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
+    args = parse_cli(argv)
     if args.command in ("run", "ablate") and int(os.environ.get("WORLD_SIZE", "1")) > 1:
         # Every rank would start its own Prefect run and block on the store's lock for the same key.
         print(f"kept: {args.command} under torchrun / accelerate launch (WORLD_SIZE={os.environ['WORLD_SIZE']}) "

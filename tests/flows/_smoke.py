@@ -5,8 +5,14 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
+import socket
 import subprocess
 import sys
+import tempfile
+import time
+import urllib.request
+import warnings
 from pathlib import Path
 
 REPO = Path(__file__).parents[2]
@@ -15,8 +21,66 @@ STAGES = ["dataset", "split", "clips", "encoder", "kb", "retrieve", "backbone", 
           "predict", "baselines", "evaluate"]
 
 
-#: Set by the session fixture in conftest.py to the API of one `prefect server start` for the whole session.
-SHARED_API_ENV = "KEPT_TEST_PREFECT_API_URL"
+class SharedPrefectServer:
+    """One ``prefect server start`` on loopback for a test session's ``kept`` processes, started on first use
+    (so tests that start no ``kept`` process pay nothing) and stopped by the session fixture in conftest.py.
+    If it does not come up, ``url()`` is None and the processes start their own temporary servers."""
+
+    def __init__(self) -> None:
+        self.proc: subprocess.Popen | None = None
+        self.address: str | None = None
+        self.home: Path | None = None
+        self.tried = False
+
+    def url(self) -> str | None:
+        if not self.tried:
+            self.tried = True
+            self._start()
+        return self.address
+
+    def _start(self) -> None:
+        home = self.home = Path(tempfile.mkdtemp(prefix="kept-test-prefect-server-"))
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        url = f"http://127.0.0.1:{port}/api"
+        env = {**os.environ, "PREFECT_HOME": str(home), "PREFECT_SERVER_ANALYTICS_ENABLED": "false",
+               "PREFECT_UI_ENABLED": "false"}
+        env.pop("PREFECT_API_URL", None)
+        prefect_cli = Path(sys.executable).with_name("prefect")
+        cmd = [str(prefect_cli) if prefect_cli.exists() else "prefect", "server", "start", "--host", "127.0.0.1",
+               "--port", str(port), "--no-services"]
+        with open(home / "server.log", "w") as log:
+            self.proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT)
+        deadline = time.monotonic() + 120  # a fresh database migrates first (15-22 s on 2 cores)
+        while time.monotonic() < deadline and self.proc.poll() is None:
+            try:
+                with urllib.request.urlopen(f"{url}/health", timeout=2) as r:
+                    if r.status == 200:
+                        self.address = url
+                        return
+            except OSError:
+                pass
+            time.sleep(0.5)
+        log_tail = (home / "server.log").read_text(errors="replace")[-2000:]
+        warnings.warn(f"shared Prefect server did not start; kept processes run ephemeral. Its log:\n{log_tail}")
+        self.stop()
+
+    def stop(self) -> None:
+        if self.proc is not None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+            self.proc = None
+        self.address = None
+        if self.home is not None:
+            shutil.rmtree(self.home, ignore_errors=True)
+            self.home = None
+
+
+SHARED_SERVER = SharedPrefectServer()
 
 
 def with_prefect_api(env: dict[str, str], ephemeral: bool = False) -> dict[str, str]:
@@ -27,8 +91,8 @@ def with_prefect_api(env: dict[str, str], ephemeral: bool = False) -> dict[str, 
     default run); the smoke run that builds the session's store stays ephemeral, so that path is still tested.
     """
     env = dict(env)
-    shared = os.environ.get(SHARED_API_ENV)
-    if shared and not ephemeral:
+    shared = None if ephemeral else SHARED_SERVER.url()
+    if shared:
         env["PREFECT_API_URL"] = shared
     else:
         env.pop("PREFECT_API_URL", None)
