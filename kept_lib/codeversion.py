@@ -47,13 +47,13 @@ def _parse(path: Path) -> ast.Module:
     an earlier failed construction in a threaded process, e.g. beside a Dask client's threads; fixed in
     later releases). The source is parsed again from scratch, so a retry cannot give a different tree."""
     source = path.read_text(encoding="utf-8")
-    for attempt in range(_PARSE_ATTEMPTS):
+    for _ in range(_PARSE_ATTEMPTS - 1):
         try:
             return ast.parse(source, filename=str(path))
         except SystemError as e:
-            if "recursion depth mismatch" not in str(e) or attempt == _PARSE_ATTEMPTS - 1:
+            if "recursion depth mismatch" not in str(e):
                 raise
-    raise AssertionError("unreachable")
+    return ast.parse(source, filename=str(path))  # the last attempt raises whatever it raises
 
 
 def _imports(name: str, path: Path) -> set[str]:

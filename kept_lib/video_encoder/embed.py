@@ -7,7 +7,7 @@ once even when clips overlap (stride-1 clips share 6 of 7 frames), and the tempo
 per clip. The result equals ``model(clip)`` exactly (tests check it).
 
 :class:`RetrievalProbe` runs the same computation on frames decoded once, for the per-epoch validation
-retrieval metric of training (checkpoint selection).
+retrieval metric of training (a monitor, and the checkpoint selection with ``select_by="val_retrieval"``).
 """
 
 from __future__ import annotations
@@ -98,10 +98,10 @@ def embed_clips_with(model: TFSFEncoder, clips: pd.DataFrame, dataroot: Path, ba
 class RetrievalProbe:
     """The validation retrieval metric of a model under training, on frames decoded once.
 
-    Queries (the validation clips) and a database (the training clips) are preprocessed exactly as
-    :func:`embed_clips` does (the uint8 resized frames are cached; ImageNet normalisation at use); each call
-    embeds both with the model in eval mode and scores :func:`quality.knn_future_ade` (the futures of each
-    query's k nearest training clips) and the effective rank of the query embeddings.
+    Queries (the validation clips) and a database (clips/kb.parquet, or the training clips) are preprocessed
+    exactly as :func:`embed_clips` does (the uint8 resized frames are cached; ImageNet normalisation at use);
+    each call embeds both with the model in eval mode and scores :func:`quality.knn_future_ade` (the futures of
+    each query's k nearest database clips) and the effective rank of the query embeddings.
 
     Args:
         queries, database: clips tables with ``front_paths``, ``fut_x``, ``fut_y``.

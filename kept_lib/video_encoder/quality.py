@@ -26,9 +26,10 @@ def pairwise_ade(query_fut: np.ndarray, kb_fut: np.ndarray) -> np.ndarray:
     return np.sqrt((diff**2).sum(-1)).mean(-1)
 
 
-def nearest_by_embedding(query_emb: np.ndarray, kb_emb: np.ndarray) -> np.ndarray:
-    """(Nq, m), (Nk, m) unit rows -> (Nq,) index of the most similar kb row (inner product)."""
-    return np.argmax(query_emb @ kb_emb.T, axis=1)
+def nearest_by_embedding(query_emb: np.ndarray, kb_emb: np.ndarray, k: int = 1) -> np.ndarray:
+    """(Nq, m), (Nk, m) unit rows -> (Nq, k) indices of the k most similar kb rows (inner product), most
+    similar first; ties go to the lower index."""
+    return np.argsort(-(query_emb @ kb_emb.T), axis=1, kind="stable")[:, :k]
 
 
 def retrieval_quality(query_emb: np.ndarray, query_fut: np.ndarray, kb_emb: np.ndarray, kb_fut: np.ndarray
@@ -45,9 +46,9 @@ def retrieval_quality(query_emb: np.ndarray, query_fut: np.ndarray, kb_emb: np.n
         {"nearest": ..., "random": ..., "oracle": ...} in metres.
     """
     ade = pairwise_ade(query_fut, kb_fut)  # (Nq, Nk)
-    nn_idx = nearest_by_embedding(query_emb, kb_emb)
+    nn_idx = nearest_by_embedding(query_emb, kb_emb)  # (Nq, 1)
     return {
-        "nearest": float(ade[np.arange(len(ade)), nn_idx].mean()),
+        "nearest": float(np.take_along_axis(ade, nn_idx, axis=1).mean()),
         "random": float(ade.mean()),
         "oracle": float(ade.min(axis=1).mean()),
     }
@@ -80,8 +81,7 @@ def knn_future_ade(query_emb: np.ndarray, query_fut: np.ndarray, db_emb: np.ndar
                          f"db {nd} emb / {len(db_fut)} fut")
     if not 1 <= k <= nd:
         raise ValueError(f"k must be in [1, {nd}] (database rows), got {k}")
-    sims = query_emb @ db_emb.T  # (Nq, Nd)
-    nn_idx = np.argsort(-sims, axis=1, kind="stable")[:, :k]  # (Nq, k), most similar first
+    nn_idx = nearest_by_embedding(query_emb, db_emb, k)  # (Nq, k)
     ade = pairwise_ade(query_fut, db_fut)  # (Nq, Nd)
     return float(np.take_along_axis(ade, nn_idx, axis=1).mean())
 

@@ -254,6 +254,20 @@ def _try_resume(checkpoint_dir: Path, digest: str, model: TFSFEncoder, optimizer
     return ck
 
 
+def _curve_row(epoch: int, step: int, val: dict[str, float], *, train_loss: float = math.nan,
+               pos_sim: float = math.nan, hard_neg_sim: float = math.nan, lr_encoder: float = math.nan) -> dict:
+    """One row of curves.parquet, columns in the contract's order; ``val``: the epoch's validation metrics
+    (NaN training entries: epoch 0, the untrained encoder)."""
+    return {"epoch": epoch, "step": step, "train_loss": train_loss, "val_loss": val["val_loss"], "pos_sim": pos_sim,
+            "hard_neg_sim": hard_neg_sim, "val_retrieval_ade": val["val_retrieval_ade"],
+            "val_eff_rank": val["val_eff_rank"], "lr_encoder": lr_encoder}
+
+
+def _state_copy(model: TFSFEncoder) -> dict[str, torch.Tensor]:
+    """A detached copy of the model's weights and BN statistics (the best-so-far checkpoint)."""
+    return {k: t.detach().clone() for k, t in model.state_dict().items()}
+
+
 def train_encoder(cfg: EncoderTrainConfig, train_clips: pd.DataFrame, val_clips: pd.DataFrame, dataroot: Path, *,
                   progress: Callable | None = None, checkpoint_dir: Path | None = None,
                   checkpoint_every_steps: int = 0, stop_after_epoch: int | None = None,
@@ -337,11 +351,9 @@ def train_encoder(cfg: EncoderTrainConfig, train_clips: pd.DataFrame, val_clips:
         log.info("resumed encoder training from epoch %d step %d (%s)", done_epochs, step, checkpoint_dir)
     else:
         v0 = validate()
-        rows = [{"epoch": 0, "step": 0, "train_loss": math.nan, "val_loss": v0["val_loss"], "pos_sim": math.nan,
-                 "hard_neg_sim": math.nan, "val_retrieval_ade": v0["val_retrieval_ade"],
-                 "val_eff_rank": v0["val_eff_rank"], "lr_encoder": math.nan}]
+        rows = [_curve_row(0, 0, v0)]
         best_val, best_score, best_epoch = v0["val_loss"], v0["score"], 0
-        best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+        best_state = _state_copy(model)
         done_epochs, done_batches, step = 0, 0, 0
         partial = {"losses": [], "pos_sims": [], "neg_sims": []}
         prior_seconds = 0.0
@@ -394,13 +406,12 @@ def train_encoder(cfg: EncoderTrainConfig, train_clips: pd.DataFrame, val_clips:
                 raise StopTraining(f"stopped after step {step} (test hook)")
         v = validate()
         neg = np.asarray(neg_sims)[~np.isnan(neg_sims)]  # NaN: a step whose every candidate was masked
-        rows.append({"epoch": epoch, "step": step, "train_loss": float(np.mean(losses)), "val_loss": v["val_loss"],
-                     "pos_sim": float(np.mean(pos_sims)), "hard_neg_sim": float(neg.mean()) if len(neg) else math.nan,
-                     "val_retrieval_ade": v["val_retrieval_ade"], "val_eff_rank": v["val_eff_rank"],
-                     "lr_encoder": float(optimizer.param_groups[0]["lr"])})
+        lr_encoder = next(g["lr"] for g in optimizer.param_groups if g["name"] == "encoder")
+        rows.append(_curve_row(epoch, step, v, train_loss=float(np.mean(losses)), pos_sim=float(np.mean(pos_sims)),
+                               hard_neg_sim=float(neg.mean()) if len(neg) else math.nan, lr_encoder=float(lr_encoder)))
         if v["score"] < best_score:
             best_val, best_score, best_epoch = v["val_loss"], v["score"], epoch
-            best_state = {k: t.detach().clone() for k, t in model.state_dict().items()}
+            best_state = _state_copy(model)
         if on_epoch_end is not None:
             on_epoch_end(epoch, model)
         log.info("encoder epoch %d/%d: train %.4f val %.4f, val retrieval %.3f m, eff. rank %.1f (best %s %.4f "
@@ -466,7 +477,7 @@ def render_curves(curves: pd.DataFrame, path: Path) -> None:
     if "val_retrieval_ade" in curves:
         ax2.plot(curves["epoch"], curves["val_retrieval_ade"], "d-", color="C2")
     ax2.set_xlabel("epoch")
-    ax2.set_ylabel("future L2 of nearest train clip (m)")
+    ax2.set_ylabel("future L2 of nearest database clip (m)")
     ax2.set_title("validation retrieval (lower is better)")
     ax2.grid(alpha=0.3)
     fig.tight_layout()

@@ -10,8 +10,6 @@ import socket
 import subprocess
 import sys
 import tempfile
-import time
-import urllib.request
 import warnings
 from pathlib import Path
 
@@ -22,13 +20,13 @@ STAGES = ["dataset", "split", "clips", "encoder", "kb", "retrieve", "backbone", 
 
 
 class SharedPrefectServer:
-    """One ``prefect server start`` on loopback for a test session's ``kept`` processes, started on first use
-    (so tests that start no ``kept`` process pay nothing) and stopped by the session fixture in conftest.py.
-    If it does not come up, ``url()`` is None and the processes start their own temporary servers."""
+    """One Prefect API server for a test session's ``kept`` processes: Prefect's own ``SubprocessASGIServer``
+    (what each process would otherwise start as its temporary server), on a home of its own, started on first
+    use (so tests that start no ``kept`` process pay nothing) and stopped by the session fixture in
+    conftest.py. If it does not come up, ``url()`` is None and the processes start their own servers."""
 
     def __init__(self) -> None:
-        self.proc: subprocess.Popen | None = None
-        self.address: str | None = None
+        self.server = None
         self.home: Path | None = None
         self.tried = False
 
@@ -36,45 +34,32 @@ class SharedPrefectServer:
         if not self.tried:
             self.tried = True
             self._start()
-        return self.address
+        return self.server.api_url if self.server is not None else None
 
     def _start(self) -> None:
-        home = self.home = Path(tempfile.mkdtemp(prefix="kept-test-prefect-server-"))
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            port = s.getsockname()[1]
-        url = f"http://127.0.0.1:{port}/api"
-        env = {**os.environ, "PREFECT_HOME": str(home), "PREFECT_SERVER_ANALYTICS_ENABLED": "false",
-               "PREFECT_UI_ENABLED": "false"}
-        env.pop("PREFECT_API_URL", None)
-        prefect_cli = Path(sys.executable).with_name("prefect")
-        cmd = [str(prefect_cli) if prefect_cli.exists() else "prefect", "server", "start", "--host", "127.0.0.1",
-               "--port", str(port), "--no-services"]
-        with open(home / "server.log", "w") as log:
-            self.proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT)
-        deadline = time.monotonic() + 120  # a fresh database migrates first (15-22 s on 2 cores)
-        while time.monotonic() < deadline and self.proc.poll() is None:
-            try:
-                with urllib.request.urlopen(f"{url}/health", timeout=2) as r:
-                    if r.status == 200:
-                        self.address = url
-                        return
-            except OSError:
-                pass
-            time.sleep(0.5)
-        log_tail = (home / "server.log").read_text(errors="replace")[-2000:]
-        warnings.warn(f"shared Prefect server did not start; kept processes run ephemeral. Its log:\n{log_tail}")
-        self.stop()
+        from prefect.server.api.server import SubprocessASGIServer
+        from prefect.settings import PREFECT_HOME, temporary_settings
+
+        self.home = Path(tempfile.mkdtemp(prefix="kept-test-prefect-server-"))
+        # An explicit port: the class keeps one instance per port, and prefect_test_harness (in-process
+        # tests) uses the port-less one, which must not be this server.
+        with socket.socket() as sock:
+            sock.bind(("127.0.0.1", 0))
+            port = sock.getsockname()[1]
+        server = SubprocessASGIServer(port=port)
+        try:
+            with temporary_settings({PREFECT_HOME: str(self.home)}):  # its database lives in that home
+                server.start(timeout=120)  # a fresh database migrates first (15-22 s on 2 cores)
+        except Exception as e:  # noqa: BLE001 - any failure: the processes run their own servers
+            warnings.warn(f"shared Prefect server did not start ({e}); kept processes run ephemeral")
+            server.stop()
+            return
+        self.server = server
 
     def stop(self) -> None:
-        if self.proc is not None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-            self.proc = None
-        self.address = None
+        if self.server is not None:
+            self.server.stop()
+            self.server = None
         if self.home is not None:
             shutil.rmtree(self.home, ignore_errors=True)
             self.home = None
