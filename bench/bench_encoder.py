@@ -7,7 +7,7 @@ at the smallest size (weights, allocator pools and libraries are in both).
 
 Run:
     .venv/bin/python bench/bench_encoder.py                  # inference (embedding), batch 1 clip, 3 timed iters
-    .venv/bin/python bench/bench_encoder.py --mode train     # forward + backward
+    .venv/bin/python bench/bench_encoder.py --mode train --batch 2   # forward + backward (BatchNorm needs >= 2 clips)
     .venv/bin/python bench/bench_encoder.py --iters 5 --batch 2 --threads 2
 """
 
@@ -69,10 +69,13 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--mode", choices=["infer", "train"], default="infer")
     ap.add_argument("--iters", type=int, default=3)
-    ap.add_argument("--batch", type=int, default=1)
+    ap.add_argument("--batch", type=int, default=1, help="clips per forward (>= 2 with --mode train)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--worker", choices=["fast", "literal"], help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.mode == "train" and args.batch < 2:
+        # the projection head's BatchNorm cannot normalise a single clip in training mode
+        raise SystemExit("--mode train needs --batch 2 or more")
     if args.worker:
         print(json.dumps(worker(args.worker, args.mode, args.iters, args.batch, args.threads)))
         return
@@ -80,8 +83,10 @@ def main() -> None:
     for path in ("fast", "literal"):
         cmd = [sys.executable, __file__, "--worker", path, "--mode", args.mode, "--iters", str(args.iters),
                "--batch", str(args.batch), "--threads", str(args.threads)]
-        out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout.strip().splitlines()[-1]
-        results[path] = json.loads(out)
+        proc = subprocess.run(cmd, capture_output=True, text=True)
+        if proc.returncode != 0:
+            raise SystemExit(f"the {path} worker failed (exit {proc.returncode}):\n{proc.stderr[-4000:]}")
+        results[path] = json.loads(proc.stdout.strip().splitlines()[-1])
     print(f"TFSF Swin-T 224x224x7, mode={args.mode}, batch={args.batch}, threads={args.threads}, "
           f"best of {args.iters} (after 1 warm-up)")
     print(f"{'path':8s} {'clips/s':>9s} {'s/clip':>8s} {'peak RSS MiB':>13s} {'activation MiB':>15s}")

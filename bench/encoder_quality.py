@@ -18,6 +18,10 @@ seed (ENC/seed_<s>), then measure each and the mean over seeds; --per-epoch also
 on the kb (val and test queries; printed next to the training curves, never used for selection):
     .venv/bin/python bench/encoder_quality.py --train --seeds 0,1,2 --encoder-dir ENC --clips-dir CLIPS \\
         --dataroot ROOT --per-epoch
+With several seeds the summary also gives, per subset, the paired change of the trained encoder's error
+against its own initialisation and against a random kb clip (mean over seeds, 95 % t interval, least
+favourable seed, wins); --per-scene adds each query scene's errors (a few scenes decide a split's mean).
+Measure encoders trained earlier, without training: --seeds 0,1,2 --encoder-dir ENC (ENC/seed_<s> each).
 """
 
 from __future__ import annotations
@@ -35,7 +39,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from kept_lib.video_encoder.embed import RetrievalProbe, embed_clips_with, load_encoder  # noqa: E402
 from kept_lib.video_encoder.model import _create_tfsf  # noqa: E402
-from kept_lib.video_encoder.quality import futures, retrieval_quality  # noqa: E402
+from kept_lib.video_encoder.quality import futures, paired_gain, retrieval_errors  # noqa: E402
 from kept_lib.video_encoder.train import read_model_config  # noqa: E402
 
 
@@ -99,14 +103,15 @@ def _train(enc_dir: Path, clips_dir: Path, dataroot: Path, overrides: dict, subs
 
 
 def _measure(enc_dir: Path, clips_dir: Path, dataroot: Path, subsets: list[str], untrained_seed: int,
-             batch_size: int) -> list[dict]:
+             batch_size: int) -> tuple[list[dict], list[pd.DataFrame]]:
+    """Mean errors per subset (one row each) and the per-query errors (one frame per subset)."""
     trained = load_encoder(enc_dir)
     untrained = _create_tfsf(read_model_config(enc_dir), seed=untrained_seed).eval()
     kb = pd.read_parquet(clips_dir / "kb.parquet")
     kb_fut = futures(kb["fut_x"], kb["fut_y"])
     kb_emb = {name: embed_clips_with(m, kb, dataroot, batch_size) for name, m in
               (("trained", trained), ("untrained", untrained))}
-    rows = []
+    rows, per_query = [], []
     for subset in subsets:
         path = clips_dir / f"{subset}.parquet"
         if not path.is_file():
@@ -116,12 +121,48 @@ def _measure(enc_dir: Path, clips_dir: Path, dataroot: Path, subsets: list[str],
         if len(q) == 0:
             continue
         q_fut = futures(q["fut_x"], q["fut_y"])
-        res = {name: retrieval_quality(embed_clips_with(m, q, dataroot, batch_size), q_fut, kb_emb[name], kb_fut)
+        err = {name: retrieval_errors(embed_clips_with(m, q, dataroot, batch_size), q_fut, kb_emb[name], kb_fut)
                for name, m in (("trained", trained), ("untrained", untrained))}
         rows.append({"subset": subset, "queries": len(q), "kb": len(kb),
-                     "trained_nn": res["trained"]["nearest"], "untrained_nn": res["untrained"]["nearest"],
-                     "random_kb": res["trained"]["random"], "oracle": res["trained"]["oracle"]})
-    return rows
+                     "trained_nn": float(err["trained"]["nearest"].mean()),
+                     "untrained_nn": float(err["untrained"]["nearest"].mean()),
+                     "random_kb": float(err["trained"]["random"].mean()),
+                     "oracle": float(err["trained"]["oracle"].mean())})
+        kb_scene = kb["scene_name"].to_numpy() if "scene_name" in kb else None
+        frame = pd.DataFrame({
+            "subset": subset, "scene": q["scene_name"].to_numpy() if "scene_name" in q else "?",
+            "speed": q["speed_mps"].to_numpy() if "speed_mps" in q else float("nan"),
+            "trained_nn": err["trained"]["nearest"], "untrained_nn": err["untrained"]["nearest"],
+            "random_kb": err["trained"]["random"], "oracle": err["trained"]["oracle"]})
+        if kb_scene is not None:
+            frame["trained_kb_scene"] = kb_scene[err["trained"]["nearest_index"]]
+            frame["untrained_kb_scene"] = kb_scene[err["untrained"]["nearest_index"]]
+        per_query.append(frame)
+    return rows, per_query
+
+
+def _per_scene(per_query: pd.DataFrame) -> pd.DataFrame:
+    """Per query scene (pooled over the seeds): mean errors, ego speed and the kb scene retrieved most often."""
+    agg = {"clips": ("trained_nn", "size"), "seeds": ("seed", "nunique"), "speed": ("speed", "mean"),
+           "trained_nn": ("trained_nn", "mean"),
+           "untrained_nn": ("untrained_nn", "mean"), "random_kb": ("random_kb", "mean"),
+           "oracle": ("oracle", "mean")}
+    for col in ("trained_kb_scene", "untrained_kb_scene"):
+        if col in per_query:
+            agg[col.replace("_scene", "_top")] = (col, lambda x: x.value_counts().index[0])
+    scenes = per_query.groupby(["subset", "scene"], sort=False).agg(**agg).reset_index()
+    scenes["clips"] //= scenes["seeds"]
+    return scenes
+
+
+def _paired(table: pd.DataFrame) -> pd.DataFrame:
+    """Per subset over the seeds: trained vs its own untrained initialisation and vs a random kb clip."""
+    rows = []
+    for subset, g in table.groupby("subset", sort=False):
+        for against in ("untrained_nn", "random_kb"):
+            rows.append({"subset": subset, "against": against.removesuffix("_nn").removesuffix("_kb"),
+                         **paired_gain(g["trained_nn"].to_numpy(), g[against].to_numpy())})
+    return pd.DataFrame(rows)
 
 
 def _with_gains(table: pd.DataFrame) -> pd.DataFrame:
@@ -145,10 +186,12 @@ def main() -> None:
     ap.add_argument("--json", type=Path, help="also write the results here")
     ap.add_argument("--train", action="store_true", help="train into --encoder-dir first (standalone mode only)")
     ap.add_argument("--config", default="{}", help="JSON overrides of EncoderTrainConfig for --train")
-    ap.add_argument("--seeds", help="with --train: comma-separated seeds, one encoder each in ENC/seed_<s> "
-                                    "(default: the config's seed, into ENC itself)")
+    ap.add_argument("--seeds", help="comma-separated seeds, one encoder each in ENC/seed_<s>, trained here with "
+                                    "--train, else measured as found (default: the config's seed, ENC itself)")
     ap.add_argument("--per-epoch", action="store_true", help="with --train: score every epoch on the kb too")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on a shared 2-core box)")
+    ap.add_argument("--per-scene", action="store_true",
+                    help="also print each query scene's mean errors (a few scenes decide a split's mean)")
     args = ap.parse_args()
     import torch
 
@@ -161,12 +204,16 @@ def main() -> None:
         raise SystemExit("give --store, or --encoder-dir, --clips-dir and --dataroot")
     subsets = args.subsets.split(",")
     overrides = json.loads(args.config)
-    if args.seeds and not args.train:
-        raise SystemExit("--seeds needs --train")
+    if args.seeds and args.store:
+        raise SystemExit("--seeds needs --encoder-dir (ENC/seed_<s> per seed)")
     runs = ([(int(s), enc_dir / f"seed_{int(s)}") for s in args.seeds.split(",")] if args.seeds else
             [(int(overrides.get("seed", 0)) if args.train else args.untrained_seed, enc_dir)])
 
-    rows, trainings = [], []
+    if args.seeds and not args.train:
+        missing = [str(d) for _, d in runs if not (d / "encoder_config.json").is_file()]
+        if missing:
+            raise SystemExit(f"no trained encoder in {', '.join(missing)} (train with --train, or give other seeds)")
+    rows, trainings, per_query = [], [], []
     for seed, run_dir in runs:
         if args.train:
             if args.store:
@@ -174,10 +221,12 @@ def main() -> None:
             trainings.append(_train(run_dir, clips_dir, dataroot, {**overrides, "seed": seed}, subsets,
                                     args.per_epoch))
         t0 = time.monotonic()
-        for row in _measure(run_dir, clips_dir, dataroot, subsets, seed, args.batch_size):
-            rows.append({"seed": seed, **row})
+        seed_rows, seed_queries = _measure(run_dir, clips_dir, dataroot, subsets, seed, args.batch_size)
+        rows += [{"seed": seed, **row} for row in seed_rows]
+        per_query += [frame.assign(seed=seed) for frame in seed_queries]
         print(f"measured {run_dir} in {time.monotonic() - t0:.0f} s", flush=True)
     table = _with_gains(pd.DataFrame(rows))
+    paired = _paired(table) if len(runs) > 1 else None
     if len(runs) > 1:
         mean = table.groupby("subset", sort=False)[["queries", "kb", "trained_nn", "untrained_nn", "random_kb",
                                                       "oracle"]].mean().reset_index()
@@ -185,12 +234,25 @@ def main() -> None:
     print(f"clips {clips_dir}\nconfig overrides {json.dumps(overrides)}\nmean future ADE (m) of the retrieved kb "
           f"clip, lower is better; {_load()}")
     print(table.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
+    if paired is not None:
+        print("paired over seeds, % change of the trained encoder's error (negative = better; 95 % t interval; "
+              "worst = least favourable seed; wins = seeds where it is lower):")
+        print(paired.to_string(index=False, float_format=lambda v: f"{v:.1f}"))
+    scenes = None
+    if args.per_scene and per_query:
+        scenes = _per_scene(pd.concat(per_query, ignore_index=True))
+        print("per query scene (all seeds pooled):")
+        print(scenes.to_string(index=False, float_format=lambda v: f"{v:.2f}"))
     if trainings:
         print("training wall s: " + ", ".join(f"seed {t['seed']} {t['wall_s']} ({t['cpu_s']} CPU)"
                                               for t in trainings))
     if args.json:
-        args.json.write_text(json.dumps({"overrides": overrides, "table": json.loads(table.to_json(orient="records")),
-                                         "trainings": trainings}, indent=2))
+        out = {"overrides": overrides, "table": json.loads(table.to_json(orient="records")), "trainings": trainings}
+        if paired is not None:
+            out["paired"] = json.loads(paired.to_json(orient="records"))
+        if scenes is not None:
+            out["per_scene"] = json.loads(scenes.to_json(orient="records"))
+        args.json.write_text(json.dumps(out, indent=2))
 
 
 if __name__ == "__main__":

@@ -32,9 +32,10 @@ def nearest_by_embedding(query_emb: np.ndarray, kb_emb: np.ndarray, k: int = 1) 
     return np.argsort(-(query_emb @ kb_emb.T), axis=1, kind="stable")[:, :k]
 
 
-def retrieval_quality(query_emb: np.ndarray, query_fut: np.ndarray, kb_emb: np.ndarray, kb_fut: np.ndarray
-                      ) -> dict[str, float]:
-    """Mean future ADE (m) of the embedding's nearest kb clip, a random kb clip and the oracle kb clip.
+def retrieval_errors(query_emb: np.ndarray, query_fut: np.ndarray, kb_emb: np.ndarray, kb_fut: np.ndarray
+                     ) -> dict[str, np.ndarray]:
+    """Per query, the future ADE (m) of the embedding's nearest kb clip, of a random kb clip (expectation
+    over the kb) and of the oracle kb clip.
 
     Args:
         query_emb: (Nq, m) L2-normalised query embeddings.
@@ -43,15 +44,58 @@ def retrieval_quality(query_emb: np.ndarray, query_fut: np.ndarray, kb_emb: np.n
         kb_fut: (Nk, 6, 2) kb futures.
 
     Returns:
-        {"nearest": ..., "random": ..., "oracle": ...} in metres.
+        {"nearest": (Nq,), "random": (Nq,), "oracle": (Nq,)} in metres, plus "nearest_index": (Nq,) the kb
+        row retrieved for each query.
     """
     ade = pairwise_ade(query_fut, kb_fut)  # (Nq, Nk)
     nn_idx = nearest_by_embedding(query_emb, kb_emb)  # (Nq, 1)
     return {
-        "nearest": float(np.take_along_axis(ade, nn_idx, axis=1).mean()),
-        "random": float(ade.mean()),
-        "oracle": float(ade.min(axis=1).mean()),
+        "nearest": np.take_along_axis(ade, nn_idx, axis=1)[:, 0],
+        "random": ade.mean(axis=1),
+        "oracle": ade.min(axis=1),
+        "nearest_index": nn_idx[:, 0],
     }
+
+
+def retrieval_quality(query_emb: np.ndarray, query_fut: np.ndarray, kb_emb: np.ndarray, kb_fut: np.ndarray
+                      ) -> dict[str, float]:
+    """Mean over queries of :func:`retrieval_errors`: {"nearest", "random", "oracle"} in metres."""
+    errors = retrieval_errors(query_emb, query_fut, kb_emb, kb_fut)
+    return {name: float(errors[name].mean()) for name in ("nearest", "random", "oracle")}
+
+
+def paired_gain(errors: np.ndarray, baseline: np.ndarray, confidence: float = 0.95) -> dict[str, float]:
+    """Relative gain of a method over a baseline measured on the same runs (e.g. one trained encoder per
+    seed against that seed's own initialisation), with a Student-t interval over the runs.
+
+    Args:
+        errors: (S,) the method's mean error per run (lower is better).
+        baseline: (S,) the baseline's mean error on the same runs.
+        confidence: two-sided level of the interval.
+
+    Returns:
+        n (S), mean_pct (mean over runs of 100 (errors / baseline - 1); negative = better than the baseline),
+        ci_low_pct / ci_high_pct (the t interval of that mean; NaN for a single run), worst_pct (the
+        largest, i.e. least favourable, per-run value) and wins (runs with errors < baseline).
+
+    Raises:
+        ValueError: empty or mismatched inputs, or a non-positive baseline.
+    """
+    from scipy import stats
+
+    errors, baseline = np.asarray(errors, float), np.asarray(baseline, float)
+    if errors.ndim != 1 or errors.shape != baseline.shape or len(errors) == 0:
+        raise ValueError(f"need two equal-length 1-D arrays, got shapes {errors.shape} and {baseline.shape}")
+    if np.any(baseline <= 0):
+        raise ValueError("baseline errors must be positive")
+    rel = 100.0 * (errors / baseline - 1.0)  # (S,)
+    n, mean = len(rel), float(rel.mean())
+    if n > 1:
+        half = float(stats.t.ppf(0.5 + confidence / 2, n - 1) * rel.std(ddof=1) / np.sqrt(n))
+    else:
+        half = float("nan")
+    return {"n": n, "mean_pct": mean, "ci_low_pct": mean - half, "ci_high_pct": mean + half,
+            "worst_pct": float(rel.max()), "wins": int((errors < baseline).sum())}
 
 
 def knn_future_ade(query_emb: np.ndarray, query_fut: np.ndarray, db_emb: np.ndarray, db_fut: np.ndarray,

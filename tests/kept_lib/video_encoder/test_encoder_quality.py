@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from _encoder_helpers import single_torch_thread
 
-from kept_lib.video_encoder.quality import effective_rank, futures, knn_future_ade, pairwise_ade, retrieval_quality
+from kept_lib.video_encoder.quality import (effective_rank, futures, knn_future_ade, paired_gain, pairwise_ade,
+                                           retrieval_errors, retrieval_quality)
 
 __all__ = ["single_torch_thread"]  # autouse fixture: one torch thread per test
 
@@ -64,3 +65,37 @@ def test_effective_rank_hand_computed():
     assert effective_rank(np.ones((3, 4))) == 1.0
     with pytest.raises(ValueError, match="N >= 2"):
         effective_rank(np.ones((1, 4)))
+
+
+def test_retrieval_errors_per_query_hand_computed():
+    # database futures: constant offsets of 0, 1, 2 and 10 m along x; query futures at 0 and at 2 m
+    db_fut = np.stack([np.tile([d, 0.0], (6, 1)) for d in (0.0, 1.0, 2.0, 10.0)])
+    q_fut = np.stack([np.zeros((6, 2)), np.tile([2.0, 0.0], (6, 1))])
+    db_emb = np.eye(4)
+    q_emb = np.array([[0.0, 0.6, 0.0, 0.8], [0.8, 0.0, 0.6, 0.0]])  # nearest: db 3, then db 0
+    errors = retrieval_errors(q_emb, q_fut, db_emb, db_fut)
+    np.testing.assert_allclose(errors["nearest"], [10.0, 2.0])
+    np.testing.assert_array_equal(errors["nearest_index"], [3, 0])
+    np.testing.assert_allclose(errors["random"], [13.0 / 4, (2 + 1 + 0 + 8) / 4])
+    np.testing.assert_allclose(errors["oracle"], [0.0, 0.0])
+    means = retrieval_quality(q_emb, q_fut, db_emb, db_fut)
+    assert means == pytest.approx({"nearest": 6.0, "random": (13.0 / 4 + 11.0 / 4) / 2, "oracle": 0.0})
+
+
+def test_paired_gain_hand_computed():
+    # per-run relative changes -10 %, -20 %, 0 %: mean -10, sd 10, t(0.975, 2) = 4.302653
+    out = paired_gain([0.9, 0.8, 1.0], [1.0, 1.0, 1.0])
+    half = 4.302653 * 10.0 / np.sqrt(3)
+    assert out["n"] == 3 and out["wins"] == 2  # 1.0 is not below 1.0
+    assert out["mean_pct"] == pytest.approx(-10.0)
+    assert out["ci_low_pct"] == pytest.approx(-10.0 - half, rel=1e-5)
+    assert out["ci_high_pct"] == pytest.approx(-10.0 + half, rel=1e-5)
+    assert out["worst_pct"] == pytest.approx(0.0)
+    # relative, not absolute: halving a 4 m baseline and a 1 m baseline are the same -50 %
+    assert paired_gain([2.0, 0.5], [4.0, 1.0])["mean_pct"] == pytest.approx(-50.0)
+    single = paired_gain([1.5], [1.0])
+    assert single["mean_pct"] == pytest.approx(50.0) and np.isnan(single["ci_low_pct"]) and single["wins"] == 0
+    with pytest.raises(ValueError, match="equal-length"):
+        paired_gain([1.0, 2.0], [1.0])
+    with pytest.raises(ValueError, match="positive"):
+        paired_gain([1.0], [0.0])
