@@ -236,8 +236,9 @@ def main() -> None:
     print(table.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
     if paired is not None:
         print("paired over seeds, % change of the trained encoder's error (negative = better; 95 % t interval; "
-              "worst = least favourable seed; wins = seeds where it is lower):")
-        print(paired.to_string(index=False, float_format=lambda v: f"{v:.1f}"))
+              "p of the t-test against no change; worst = least favourable seed; wins = seeds where it is lower):")
+        print(paired.to_string(index=False, float_format=lambda v: f"{v:.1f}",
+                               formatters={"p_value": lambda v: f"{v:.1e}"}))
     scenes = None
     if args.per_scene and per_query:
         scenes = _per_scene(pd.concat(per_query, ignore_index=True))

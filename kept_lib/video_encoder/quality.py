@@ -75,8 +75,10 @@ def paired_gain(errors: np.ndarray, baseline: np.ndarray, confidence: float = 0.
 
     Returns:
         n (S), mean_pct (mean over runs of 100 (errors / baseline - 1); negative = better than the baseline),
-        ci_low_pct / ci_high_pct (the t interval of that mean; NaN for a single run), worst_pct (the
-        largest, i.e. least favourable, per-run value) and wins (runs with errors < baseline).
+        ci_low_pct / ci_high_pct (the t interval of that mean), p_value (two-sided one-sample t-test of the
+        per-run changes against 0, the test that interval inverts; the interval and p are NaN for a single
+        run or identical changes), worst_pct (the largest, i.e. least favourable, per-run value) and wins
+        (runs with errors < baseline).
 
     Raises:
         ValueError: empty or mismatched inputs, or a non-positive baseline.
@@ -90,11 +92,11 @@ def paired_gain(errors: np.ndarray, baseline: np.ndarray, confidence: float = 0.
         raise ValueError("baseline errors must be positive")
     rel = 100.0 * (errors / baseline - 1.0)  # (S,)
     n, mean = len(rel), float(rel.mean())
-    if n > 1:
+    half = p_value = float("nan")
+    if n > 1 and rel.std() > 0:
         half = float(stats.t.ppf(0.5 + confidence / 2, n - 1) * rel.std(ddof=1) / np.sqrt(n))
-    else:
-        half = float("nan")
-    return {"n": n, "mean_pct": mean, "ci_low_pct": mean - half, "ci_high_pct": mean + half,
+        p_value = float(stats.ttest_1samp(rel, 0.0).pvalue)
+    return {"n": n, "mean_pct": mean, "ci_low_pct": mean - half, "ci_high_pct": mean + half, "p_value": p_value,
             "worst_pct": float(rel.max()), "wins": int((errors < baseline).sum())}
 
 

@@ -91,10 +91,16 @@ def test_paired_gain_hand_computed():
     assert out["ci_low_pct"] == pytest.approx(-10.0 - half, rel=1e-5)
     assert out["ci_high_pct"] == pytest.approx(-10.0 + half, rel=1e-5)
     assert out["worst_pct"] == pytest.approx(0.0)
+    # t = -10 / (10 / sqrt 3) = -sqrt 3 on 2 degrees of freedom: two-sided p = 1 - sqrt(3 / 5) (closed form
+    # for 2 dof: P(|T| > t) = 1 - t / sqrt(t^2 + 2))
+    assert out["p_value"] == pytest.approx(1 - np.sqrt(3) / np.sqrt(5), rel=1e-6)
     # relative, not absolute: halving a 4 m baseline and a 1 m baseline are the same -50 %
     assert paired_gain([2.0, 0.5], [4.0, 1.0])["mean_pct"] == pytest.approx(-50.0)
     single = paired_gain([1.5], [1.0])
     assert single["mean_pct"] == pytest.approx(50.0) and np.isnan(single["ci_low_pct"]) and single["wins"] == 0
+    assert np.isnan(single["p_value"])
+    same = paired_gain([0.5, 1.0], [1.0, 2.0])  # identical changes: no spread, no interval
+    assert same["mean_pct"] == pytest.approx(-50.0) and np.isnan(same["ci_high_pct"]) and same["wins"] == 2
     with pytest.raises(ValueError, match="equal-length"):
         paired_gain([1.0, 2.0], [1.0])
     with pytest.raises(ValueError, match="positive"):
