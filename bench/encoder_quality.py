@@ -102,6 +102,9 @@ def _train(enc_dir: Path, clips_dir: Path, dataroot: Path, overrides: dict, subs
             "curves": json.loads(curves.to_json(orient="records"))}
 
 
+ERROR_COLUMNS = ["trained_nn", "untrained_nn", "random_kb", "oracle"]  # metres, per query and their means
+
+
 def _measure(enc_dir: Path, clips_dir: Path, dataroot: Path, subsets: list[str], untrained_seed: int,
              batch_size: int) -> tuple[list[dict], list[pd.DataFrame]]:
     """Mean errors per subset (one row each) and the per-query errors (one frame per subset)."""
@@ -123,20 +126,17 @@ def _measure(enc_dir: Path, clips_dir: Path, dataroot: Path, subsets: list[str],
         q_fut = futures(q["fut_x"], q["fut_y"])
         err = {name: retrieval_errors(embed_clips_with(m, q, dataroot, batch_size), q_fut, kb_emb[name], kb_fut)
                for name, m in (("trained", trained), ("untrained", untrained))}
-        rows.append({"subset": subset, "queries": len(q), "kb": len(kb),
-                     "trained_nn": float(err["trained"]["nearest"].mean()),
-                     "untrained_nn": float(err["untrained"]["nearest"].mean()),
-                     "random_kb": float(err["trained"]["random"].mean()),
-                     "oracle": float(err["trained"]["oracle"].mean())})
-        kb_scene = kb["scene_name"].to_numpy() if "scene_name" in kb else None
         frame = pd.DataFrame({
             "subset": subset, "scene": q["scene_name"].to_numpy() if "scene_name" in q else "?",
             "speed": q["speed_mps"].to_numpy() if "speed_mps" in q else float("nan"),
             "trained_nn": err["trained"]["nearest"], "untrained_nn": err["untrained"]["nearest"],
             "random_kb": err["trained"]["random"], "oracle": err["trained"]["oracle"]})
-        if kb_scene is not None:
+        if "scene_name" in kb:
+            kb_scene = kb["scene_name"].to_numpy()
             frame["trained_kb_scene"] = kb_scene[err["trained"]["nearest_index"]]
             frame["untrained_kb_scene"] = kb_scene[err["untrained"]["nearest_index"]]
+        rows.append({"subset": subset, "queries": len(q), "kb": len(kb),
+                     **{col: float(frame[col].mean()) for col in ERROR_COLUMNS}})
         per_query.append(frame)
     return rows, per_query
 
@@ -144,9 +144,7 @@ def _measure(enc_dir: Path, clips_dir: Path, dataroot: Path, subsets: list[str],
 def _per_scene(per_query: pd.DataFrame) -> pd.DataFrame:
     """Per query scene (pooled over the seeds): mean errors, ego speed and the kb scene retrieved most often."""
     agg = {"clips": ("trained_nn", "size"), "seeds": ("seed", "nunique"), "speed": ("speed", "mean"),
-           "trained_nn": ("trained_nn", "mean"),
-           "untrained_nn": ("untrained_nn", "mean"), "random_kb": ("random_kb", "mean"),
-           "oracle": ("oracle", "mean")}
+           **{col: (col, "mean") for col in ERROR_COLUMNS}}
     for col in ("trained_kb_scene", "untrained_kb_scene"):
         if col in per_query:
             agg[col.replace("_scene", "_top")] = (col, lambda x: x.value_counts().index[0])
@@ -228,8 +226,7 @@ def main() -> None:
     table = _with_gains(pd.DataFrame(rows))
     paired = _paired(table) if len(runs) > 1 else None
     if len(runs) > 1:
-        mean = table.groupby("subset", sort=False)[["queries", "kb", "trained_nn", "untrained_nn", "random_kb",
-                                                      "oracle"]].mean().reset_index()
+        mean = table.groupby("subset", sort=False)[["queries", "kb", *ERROR_COLUMNS]].mean().reset_index()
         table = pd.concat([table, _with_gains(mean.assign(seed="mean"))], ignore_index=True)
     print(f"clips {clips_dir}\nconfig overrides {json.dumps(overrides)}\nmean future ADE (m) of the retrieved kb "
           f"clip, lower is better; {_load()}")

@@ -105,7 +105,9 @@ def _load(args):
 
 def _export_store_root(cfg) -> None:
     """A ``store.root`` the config names becomes ``KEPT_ARTIFACTS`` for the flows this process starts."""
-    if store_root := getattr(getattr(cfg, "store", None), "root", None):
+    from kept_lib.store import configured_root
+
+    if store_root := configured_root(cfg):
         os.environ["KEPT_ARTIFACTS"] = str(Path(store_root).expanduser().resolve())
 
 

@@ -139,6 +139,11 @@ class Damage:
     reason: str
 
 
+def configured_root(cfg: Any) -> str | None:
+    """The ``store.root`` a pipeline config sets, or None (configs without a store section included)."""
+    return getattr(getattr(cfg, "store", None), "root", None) or None
+
+
 class ArtifactStore:
     """A folder of content-addressed artifacts.
 
@@ -152,7 +157,7 @@ class ArtifactStore:
     @classmethod
     def for_config(cls, cfg: Any) -> ArtifactStore:
         """The store a pipeline config names (``store.root``), else the default root."""
-        return cls(getattr(getattr(cfg, "store", None), "root", None) or None)
+        return cls(configured_root(cfg))
 
     # ------------------------------------------------------------------ paths
     def path_for(self, stage: str, key: str) -> Path:

@@ -208,7 +208,7 @@ class EncoderTrainConfig(BaseModel):
     retrieval_k: int = 1  # val_retrieval: future L2 (ADE) of each val clip's k nearest database clips by embedding
     retrieval_max_clips: int | None = 1024  # cap on the database clips val_retrieval searches (seeded); None = all
     seed: int = 0  # seeds init, batch order, augmentation and subsampling
-    torch_threads: int | None = None  # torch intra-op threads while training; None = torch's default (all cores)
+    torch_threads: int | None = Field(None, ge=1)  # torch intra-op threads while training; None = torch's default (all cores)
 
     @field_validator("epochs", "batch_size", "hard_negatives", "retrieval_k")
     @classmethod
@@ -243,13 +243,6 @@ class EncoderTrainConfig(BaseModel):
     def _window(cls, v: int | None) -> int | None:
         if v is not None and v < 0:
             raise ValueError(f"negative_window must be >= 0 keyframes or None (whole scene), got {v}")
-        return v
-
-    @field_validator("torch_threads")
-    @classmethod
-    def _threads(cls, v: int | None) -> int | None:
-        if v is not None and v < 1:
-            raise ValueError(f"torch_threads must be >= 1 or None (torch's default), got {v}")
         return v
 
     @field_validator("val_fraction")

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 #: Pixel side of one visual token of Qwen2-VL / Qwen2.5-VL: patch 14 x spatial merge 2.
 VISUAL_TOKEN_PX = 28
@@ -33,7 +33,7 @@ class VLMConfig(BaseModel):
     seed: int = 0  # seeds the tiny model's random weights and the tokenizer corpus; generation seed for sampling
     device: Literal["auto", "cpu", "cuda", "mps"] = "auto"  # auto: cuda, else mps, else cpu
     dtype: Literal["auto", "float32", "bfloat16", "float16"] = "auto"  # auto: bfloat16 on cuda, float32 elsewhere
-    cpu_threads: int | None = None  # torch intra-op threads on CPU; None: 1 for the tiny backbone (its ops are too small to gain from threads and OpenMP spin-waits cost ~10x on a busy machine), torch's default for real checkpoints
+    cpu_threads: int | None = Field(None, ge=1)  # torch intra-op threads on CPU; None: 1 for the tiny backbone (its ops are too small to gain from threads and OpenMP spin-waits cost ~10x on a busy machine), torch's default for real checkpoints
     # --- tiny backbone (used only when model == "tiny") ---
     tiny_hidden_size: int = 128  # language model width
     tiny_intermediate_size: int = 256  # language model MLP width
@@ -84,13 +84,6 @@ class VLMConfig(BaseModel):
     def _positive(cls, v: int) -> int:
         if v < 1:
             raise ValueError(f"must be >= 1 (a model dimension), got {v}")
-        return v
-
-    @field_validator("cpu_threads")
-    @classmethod
-    def _threads(cls, v: int | None) -> int | None:
-        if v is not None and v < 1:
-            raise ValueError(f"cpu_threads must be >= 1 or null (automatic), got {v}")
         return v
 
     @field_validator("tiny_vocab_size")
