@@ -8,7 +8,7 @@ real nuScenes and local Qwen2-VL weights.
 
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from kept_lib.ablations import AblationsConfig
 from kept_lib.clips.config import ClipsConfig, SplitConfig
@@ -45,3 +45,14 @@ class PipelineConfig(BaseModel):
     evaluate: EvaluateConfig = Field(default_factory=EvaluateConfig)  # metric protocols and report
     # What `kept ablate NAME` sweeps. No stage declares it, so it is in no artifact key: editing a list reruns nothing.
     ablations: AblationsConfig = Field(default_factory=AblationsConfig)  # variant lists of the Table 3-7 ablations
+
+    @model_validator(mode="after")
+    def _command_needs_navigation(self) -> PipelineConfig:
+        # A protocol that reads the command would otherwise silently prompt "Navigation: none".
+        if self.vlm.include_command and self.clips.navigation == "none":
+            raise ValueError(
+                f"vlm.input_protocol {self.vlm.input_protocol!r} reads the navigation command but "
+                "clips.navigation is 'none'; set clips.navigation: command, or an input_protocol without "
+                "the command (ego_no_command, no_command)"
+            )
+        return self

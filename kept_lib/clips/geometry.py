@@ -69,25 +69,36 @@ def ego_kinematics(
     scene_start: np.ndarray,
     scene_end: np.ndarray,
 ) -> dict[str, np.ndarray]:
-    """Speed, yaw rate and body-frame accelerations at every keyframe, from poses only.
+    """Speed, yaw rate and body-frame accelerations at every keyframe, causally: from poses at or before it.
 
-    Stencil: central differences over the neighbouring keyframes ``k-1, k+1`` of the same scene,
-    one-sided (``k, k+1`` or ``k-1, k``) at a scene's first and last keyframe.
+    Stencil (docs/data.md, *Ego kinematics*): over each interval ``j`` between keyframes ``j-1`` and ``j``
+    of one scene, the interval speed ``u_j`` (the arc-corrected chord, below) and yaw rate ``r_j`` (the
+    wrapped heading change over the time) are exact at the interval's midpoint ``m_j`` for a constant
+    acceleration (constant yaw acceleration). The value at keyframe ``k`` extrapolates the line through
+    the two last intervals, ``(m_{k-1}, u_{k-1})`` and ``(m_k, u_k)``, to ``t_k`` (a second-order backward
+    difference over the poses ``k-2, k-1, k``; on evenly spaced keyframes ``v_k = (3 u_k - u_{k-1}) / 2``):
 
-    - yaw rate = wrapped heading change / time. Exact for a constant yaw rate.
-    - speed = chord length / time x ``(dpsi/2) / sin(dpsi/2)``, where ``dpsi`` is the heading change
-      over the same stencil. The factor turns the chord into the arc of constant curvature joining
-      the two poses (no side slip), so constant speed on a circle gives exactly ``v`` (a plain chord
-      gives ``v sin(w dt)/(w dt)``, 0.4 % low at 0.3 rad/s over 1 s); on a straight line the factor is 1
-      and the central difference is exact for constant acceleration.
-    - forward acceleration = the same stencil applied to the speed.
-    - leftward acceleration = speed x yaw rate, the centripetal term of a vehicle without side slip
-      (``v^2 / r`` on a circle).
+    - speed ``v_k = u_k + (t_k - m_k) (u_k - u_{k-1}) / (m_k - m_{k-1})``, clipped at 0 (near a stop the
+      line can cross zero). Exact for constant acceleration; under a constant jerk ``J`` it is ``J dt^2 / 3``
+      low (0.083 m/s per m/s^3 at 2 Hz), where the plain backward difference ``u_k`` lags ``dt/2``
+      (``a dt / 2`` low: 0.75 m/s when braking at 3 m/s^2).
+    - yaw rate: the same extrapolation of ``r``.
+    - forward acceleration: that line's slope, ``(u_k - u_{k-1}) / (m_k - m_{k-1})``: exact for constant
+      acceleration, otherwise the acceleration at ``t_{k-1}`` (it lags ``dt``, 0.5 s at 2 Hz).
+    - leftward acceleration = speed x yaw rate, the centripetal term of a vehicle without side slip.
+
+    The chord over an interval becomes the arc of constant curvature joining its two poses (no side
+    slip): ``u = chord / dt x (dpsi/2) / sin(dpsi/2)``, so constant speed on a circle gives exactly ``v``.
+
+    Scene starts, where fewer intervals exist: the second keyframe takes the first-order backward values
+    (``u``, ``r``; acceleration 0); the first keyframe takes the second keyframe's, i.e. reads one pose
+    ahead. The first keyframe of a scene is never a clip's t0 (a clip has 6 earlier keyframes), so for
+    every clip each value still reads only poses at or before its t0.
 
     Args:
         xy: ``(N, 2)`` global ego positions, keyframes sorted by scene then time.
         yaw: ``(N,)`` global ego headings (rad).
-        timestamp_us: ``(N,)`` int64 keyframe times in µs.
+        timestamp_us: ``(N,)`` int64 keyframe (pose) times in µs.
         scene_start: ``(N,)`` index of the first keyframe of each row's scene.
         scene_end: ``(N,)`` index of the last keyframe of each row's scene.
 
@@ -100,21 +111,31 @@ def ego_kinematics(
     """
     n = len(yaw)
     idx = np.arange(n)
-    prev = np.maximum(idx - 1, scene_start)
-    nxt = np.minimum(idx + 1, scene_end)
-    dt = (timestamp_us[nxt] - timestamp_us[prev]).astype(np.float64) * 1e-6
-    single = nxt == prev
+    # Interval j ends at keyframe j; at a scene's first keyframe it is the scene's first interval (start, start+1).
+    end = np.where(idx > scene_start, idx, np.minimum(idx + 1, scene_end))
+    beg = np.maximum(end - 1, scene_start)
+    single = end == beg  # a one-keyframe scene: no interval at all
+    t = timestamp_us.astype(np.float64) * 1e-6
+    dt = t[end] - t[beg]
     bad = ~single & (dt <= 0)
     if bad.any():
-        raise ValueError(f"keyframe {int(idx[bad][0])}: non-increasing timestamps within a scene")
+        raise ValueError(f"keyframe {int(beg[bad][0])}: non-increasing timestamps within a scene")
     dt_safe = np.where(single, 1.0, dt)
-    dpsi = wrap_angle(yaw[nxt] - yaw[prev])
-    chord = np.linalg.norm(xy[nxt] - xy[prev], axis=1)
+    dpsi = wrap_angle(yaw[end] - yaw[beg])
+    chord = np.linalg.norm(xy[end] - xy[beg], axis=1)
     half = 0.5 * dpsi
     small = np.abs(half) < 1e-8
     arc_factor = np.where(small, 1.0 + half * half / 6.0, half / np.where(small, 1.0, np.sin(half)))
-    speed = np.where(single, 0.0, chord * arc_factor / dt_safe)
-    yaw_rate = np.where(single, 0.0, dpsi / dt_safe)
-    accel_forward = np.where(single, 0.0, (speed[nxt] - speed[prev]) / dt_safe)
+    u = np.where(single, 0.0, chord * arc_factor / dt_safe)  # interval speed, exact at the midpoint
+    r = np.where(single, 0.0, dpsi / dt_safe)  # interval yaw rate
+    mid = 0.5 * (t[end] + t[beg])
+    # The previous interval exists from the scene's third keyframe on.
+    has_prev = idx >= scene_start + 2
+    prev = np.where(has_prev, idx - 1, idx)
+    gap = np.where(has_prev, mid - mid[prev], 1.0)  # m_k - m_{k-1} > 0
+    lead = np.where(has_prev, t - mid, 0.0)  # t_k - m_k
+    accel_forward = np.where(has_prev, (u - u[prev]) / gap, 0.0)
+    speed = np.maximum(u + lead * accel_forward, 0.0)
+    yaw_rate = r + lead * np.where(has_prev, (r - r[prev]) / gap, 0.0)
     accel_left = speed * yaw_rate
     return {"speed": speed, "yaw_rate": yaw_rate, "accel_forward": accel_forward, "accel_left": accel_left}

@@ -78,7 +78,7 @@ def _render_front(path: Path, seed: int) -> None:
 
 
 def build_demo_artifacts(root: Path, n_test: int = 8, n_finetune: int = 60, k: int = 3, seed: int = 0,
-                         kept_ego_status: bool = False) -> dict[str, ArtifactView]:
+                         kept_input_protocol: str = "paper_no_ego") -> dict[str, ArtifactView]:
     """Write the demo parents under ``root`` and return their views by stage name.
 
     The test clips get: a lead vehicle ahead in lane, a vehicle in the adjacent lane, a pedestrian on the
@@ -116,7 +116,7 @@ def build_demo_artifacts(root: Path, n_test: int = 8, n_finetune: int = 60, k: i
                       "neighbor_fut_speed": np.zeros((k, 6)).tolist(), "latency_us": 14.0})
     pd.DataFrame(rrows).to_parquet(retrieve.path / "test.parquet", index=False)
 
-    predict = _view(root, "predict", {"predict": {"use_ego_status": kept_ego_status, "top_k": 2}})
+    predict = _view(root, "predict", {"vlm": {"input_protocol": kept_input_protocol}, "predict": {"top_k": 2}})
     prows = []
     for i, r in test.iterrows():
         failed = i == 1

@@ -3,7 +3,10 @@
 All baselines predict 6 waypoints (0.5 … 3.0 s) in the t0 ego frame (x forward, y left, m):
 
 - ``stay_still``: every waypoint at the origin.
-- ``constant_velocity``: the current speed along the current heading (+x): x_t = v·t.
+- ``constant_velocity_current_speed``: the t0 speed (ego status) along the t0 heading (+x): x_t = v·t, y_t = 0.
+- ``constant_velocity_last_displacement``: the last history displacement (t0-0.5 s → t0, a 2-D vector in
+  the t0 frame) repeated every 0.5 s: (x, y)_k = k·d. Reads past positions only (no ego status); it is also
+  predict's ``on_failure`` fallback.
 - ``constant_velocity_yaw_rate`` (CTRV): speed and yaw rate held; x = v/ω·sin ωt, y = v/ω·(1 − cos ωt).
 - ``ego_mlp`` (AD-MLP style, uses ego status): MLP on the past trajectory, past speeds and the ego status
   (speed, forward/left acceleration, yaw rate) → the 6 future waypoints; trained with an L1 loss on the
@@ -29,19 +32,23 @@ from torch import nn
 
 from kept_lib.evaluation import data as D
 from kept_lib.evaluation.config import BaselinesConfig, EgoMLPConfig
+from kept_lib.input_protocol import INPUT_PROTOCOLS
 from kept_lib.stage_api import StageContext, StageInputError
 
 TIMES_S = 0.5 * np.arange(1, 7)  # [6] waypoint times
-USES_EGO_STATUS = {
-    "stay_still": False,
-    "constant_velocity": True,  # current speed
-    "constant_velocity_yaw_rate": True,  # current speed and yaw rate
-    "ego_mlp": True,
-    "traj_mlp": False,  # past trajectory only
-    "retrieval_top1": False,
-    "retrieval_mean_topk": False,
+BASELINE_INPUTS = {
+    "stay_still": "no_command",  # reads nothing
+    "constant_velocity_current_speed": "ego_no_command",  # t0 speed
+    "constant_velocity_last_displacement": "no_command",  # past positions t0-0.5, t0
+    "constant_velocity_yaw_rate": "ego_no_command",  # t0 speed and yaw rate
+    "ego_mlp": "ego_no_command",  # past trajectory, past speeds, t0 ego status
+    "traj_mlp": "no_command",  # past trajectory only
+    "retrieval_top1": "no_command",  # the front frames (through the encoder)
+    "retrieval_mean_topk": "no_command",
 }
-"""Whether each baseline reads the current ego status (v, a, yaw rate); the table's ego-status column."""
+"""The input protocol (``kept_lib.input_protocol``) of what each baseline reads; none reads the command."""
+USES_EGO_STATUS = {m: INPUT_PROTOCOLS[p].ego_status for m, p in BASELINE_INPUTS.items()}
+"""Whether each baseline reads the t0 ego status (v, a, yaw rate); the table's ego-status column (``*``)."""
 
 
 # --------------------------------------------------------------------------------- analytic baselines
@@ -52,17 +59,37 @@ def stay_still(n: int) -> np.ndarray:
     return np.zeros((n, 6, 2))
 
 
-def constant_velocity(speed: np.ndarray) -> np.ndarray:
-    """Constant speed along +x.
+def constant_velocity_current_speed(speed: np.ndarray) -> np.ndarray:
+    """The t0 speed held along the t0 heading (+x): x_t = v·t, y_t = 0 (reads the ego status).
 
     Args:
-        speed: [N] m/s at t0.
+        speed: [N] m/s at t0 (``speed_mps``).
 
     Returns:
         [N, 6, 2] waypoints.
     """
     speed = np.asarray(speed, np.float64)
     return np.stack([speed[:, None] * TIMES_S, np.zeros((len(speed), 6))], -1)
+
+
+def constant_velocity_last_displacement(hist_x: np.ndarray, hist_y: np.ndarray) -> np.ndarray:
+    """The last history displacement (t0-0.5 s → t0) repeated at every 0.5 s step (reads past positions only).
+
+    The displacement is the 2-D vector from the t0-0.5 s pose to the origin in the t0 frame, so a car
+    that was drifting sideways keeps drifting; a standing car stays standing.
+
+    Args:
+        hist_x, hist_y: [N, 7] past positions t0-3.0 … t0 in the t0 frame (the last is the origin), or [7].
+
+    Returns:
+        [N, 6, 2] waypoints (``[6, 2]`` for one [7] history).
+    """
+    hx, hy = np.asarray(hist_x, np.float64), np.asarray(hist_y, np.float64)
+    one = hx.ndim == 1
+    hx, hy = np.atleast_2d(hx), np.atleast_2d(hy)
+    d = np.stack([hx[:, -1] - hx[:, -2], hy[:, -1] - hy[:, -2]], -1)  # [N, 2] metres per 0.5 s step
+    out = np.arange(1, 7)[None, :, None] * d[:, None, :]  # [N, 6, 2]
+    return out[0] if one else out
 
 
 def constant_velocity_yaw_rate(speed: np.ndarray, yaw_rate: np.ndarray, eps: float = 1e-3) -> np.ndarray:
@@ -262,7 +289,8 @@ def run_baselines_stage(ctx: StageContext) -> dict:
     clips_view = ctx.parent("clips")
     subsets = {s: D.load_clips(clips_view, s) for s in cfg.subsets}
     summary: dict = {"methods": list(cfg.methods), "n_clips": {s: len(df) for s, df in subsets.items()},
-                     "uses_ego_status": {m: USES_EGO_STATUS[m] for m in cfg.methods}}
+                     "uses_ego_status": {m: USES_EGO_STATUS[m] for m in cfg.methods},
+                     "input_protocol": {m: BASELINE_INPUTS[m] for m in cfg.methods}}
     preds: dict[str, dict[str, np.ndarray]] = {m: {} for m in cfg.methods}
 
     mlp_methods = [m for m in cfg.methods if m in ("ego_mlp", "traj_mlp")]
@@ -289,8 +317,12 @@ def run_baselines_stage(ctx: StageContext) -> dict:
         speed = df["speed_mps"].to_numpy(np.float64)
         if "stay_still" in preds:
             preds["stay_still"][s] = stay_still(n)
-        if "constant_velocity" in preds:
-            preds["constant_velocity"][s] = constant_velocity(speed)
+        if "constant_velocity_current_speed" in preds:
+            preds["constant_velocity_current_speed"][s] = constant_velocity_current_speed(speed)
+        if "constant_velocity_last_displacement" in preds:
+            where = f"clips/{clips_view.key}/{s}.parquet"
+            preds["constant_velocity_last_displacement"][s] = constant_velocity_last_displacement(
+                D.list_column(df, "hist_x", 7, where), D.list_column(df, "hist_y", 7, where))
         if "constant_velocity_yaw_rate" in preds:
             preds["constant_velocity_yaw_rate"][s] = constant_velocity_yaw_rate(
                 speed, df["yaw_rate"].to_numpy(np.float64), cfg.yaw_rate_eps)
@@ -315,5 +347,6 @@ def run_baselines_stage(ctx: StageContext) -> dict:
                 "pred_y": [row.tolist() for row in p[..., 1]],
             }))
         pd.concat(frames, ignore_index=True).to_parquet(ctx.out_dir / "predictions" / f"{method}.parquet", index=False)
-    ctx.write_json("baselines.json", {"methods": list(cfg.methods), "uses_ego_status": summary["uses_ego_status"]})
+    ctx.write_json("baselines.json", {"methods": list(cfg.methods), "uses_ego_status": summary["uses_ego_status"],
+                                      "input_protocol": summary["input_protocol"]})
     return summary

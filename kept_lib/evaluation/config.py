@@ -20,7 +20,8 @@ PROTOCOL_DIR = Path(__file__).with_name("protocols")
 
 BaselineMethod = Literal[
     "stay_still",
-    "constant_velocity",
+    "constant_velocity_current_speed",
+    "constant_velocity_last_displacement",
     "constant_velocity_yaw_rate",
     "ego_mlp",
     "traj_mlp",
@@ -99,6 +100,11 @@ class BaselinesConfig(BaseModel):
 
     subsets: list[str] = Field(default_factory=lambda: ["test"])  # clip subsets to predict for
     methods: list[BaselineMethod] = Field(default_factory=lambda: list(BASELINE_METHODS))  # baselines to run
+
+    @field_validator("methods", mode="before")
+    @classmethod
+    def _unambiguous_cv(cls, v):
+        return refuse_ambiguous_cv(v, "methods")
     retrieval_mean_k: int | None = Field(default=None, ge=1)  # K of "mean of top-K"; None: every neighbour retrieved
     yaw_rate_eps: float = Field(default=1e-3, gt=0)  # |yaw rate| (rad/s) below which CV+yaw rate is straight CV
     mlp: EgoMLPConfig = Field(default_factory=EgoMLPConfig)  # both MLP baselines (ego_mlp, traj_mlp)
@@ -128,7 +134,21 @@ class BaselinesConfig(BaseModel):
         return self
 
 
-FailurePolicy = Literal["stay_still", "constant_velocity", "exclude"]
+FailurePolicy = Literal["stay_still", "constant_velocity_current_speed", "constant_velocity_last_displacement", "exclude"]
+
+#: The name both constant-velocity variants used to share; refused with the two names to choose from.
+_AMBIGUOUS_CV = "constant_velocity"
+
+
+def refuse_ambiguous_cv(v, field: str):
+    """Refuse the old name ``constant_velocity`` (which of the two baselines?) with a message naming both."""
+    if v == _AMBIGUOUS_CV or (isinstance(v, list) and _AMBIGUOUS_CV in v):
+        raise ValueError(
+            f"{field}: 'constant_velocity' is ambiguous; use 'constant_velocity_current_speed' (the t0 speed "
+            "along +x, reads the ego status) or 'constant_velocity_last_displacement' (the last 0.5 s "
+            "displacement repeated, past positions only)"
+        )
+    return v
 
 
 class EvaluateConfig(BaseModel):
@@ -139,7 +159,7 @@ class EvaluateConfig(BaseModel):
     subset: str = "test"  # evaluated clips subset (test = official val split, held out)
     protocols: list[str] = Field(default_factory=lambda: ["uniad_noavg", "stp3_temavg"])  # frozen protocol names
     include_pedestrians: bool | None = None  # override the protocols' occupancy classes; None: each protocol's own
-    failure_policy: FailurePolicy = "stay_still"  # what a failed KEPT parse is scored as; "exclude" drops it from every method's sample set and reports it
+    failure_policy: FailurePolicy = "stay_still"  # what a failed KEPT parse is scored as (a baseline's trajectory, or "exclude": dropped from every method's sample set and reported)
     sample_set: Literal["predicted", "subset"] = "predicted"  # predicted: the subset's clips the predict stage ran on; subset: all (unpredicted = failed)
     methods: list[str] | None = None  # baselines to include (None: every file in the baselines artifact)
     kept_label: str = "KEPT"  # table row name of the predict artifact
@@ -151,7 +171,12 @@ class EvaluateConfig(BaseModel):
     object_level_inflate_m: float = Field(default=0.1, ge=0)  # the reference code's box inflation on ego and agents
     n_report_clips: int = Field(default=4, ge=0, le=50)  # clips drawn in the report (spread over KEPT's error)
     report_clip_ids: list[str] = Field(default_factory=list)  # explicit clips for the report (take precedence)
-    report_overlay_methods: list[str] = Field(default_factory=lambda: ["constant_velocity"])  # baselines drawn beside KEPT in the BEV
+    report_overlay_methods: list[str] = Field(default_factory=lambda: ["constant_velocity_current_speed"])  # baselines drawn beside KEPT in the BEV
+
+    @field_validator("failure_policy", "report_overlay_methods", "methods", mode="before")
+    @classmethod
+    def _unambiguous_cv(cls, v, info):
+        return refuse_ambiguous_cv(v, info.field_name)
 
     @field_validator("protocols")
     @classmethod

@@ -200,7 +200,8 @@ def render_report(
     Returns:
         ``{"html": path, "md": path}``.
     """
-    from kept_lib.evaluation.stage import METRIC_COLUMNS, table_markdown
+    from kept_lib.evaluation.stage import METRIC_COLUMNS, input_protocol_line, marked_name, table_markdown
+    from kept_lib.input_protocol import MARKS_LEGEND
 
     out_dir = Path(out_dir)
     fig_dir = out_dir / "figures"
@@ -218,14 +219,18 @@ def render_report(
               + ", ".join(f"{k} {v}" for k, v in sample_set["n_clips_with_gt_collision"].items()) + ".")
     h.append(f"<p>{counts}</p>")
     md += [counts.replace("<b>", "**").replace("</b>", "**").replace("<code>", "`").replace("</code>", "`"), ""]
+    protocol_line = input_protocol_line(kept_label, kept_info.get("input_protocol"))
+    h.append(f"<p>{html.escape(protocol_line).replace('`', '')}</p>")
+    md += [protocol_line, ""]
     if kept_info.get("latency_s_mean") is not None:
-        h.append(f"<p>{kept_label} mean generation latency: {kept_info['latency_s_mean']:.3f} s per clip; "
-                 f"ego status in the prompt: {kept_info.get('ego_status')}.</p>")
+        h.append(f"<p>{kept_label} mean generation latency: {kept_info['latency_s_mean']:.3f} s per clip.</p>")
 
     h.append("<h2>Metrics (L2 in m, collision in %)</h2>")
-    show = table[["protocol", "method", "ego_status", *METRIC_COLUMNS,
-                  *[c for c in ("ColExact_avg", "n_samples", "n_failed") if c in table.columns]]]
+    show = table[["protocol", "method", *[c for c in ("input_protocol", "ego_status", "gt_command") if c in table.columns],
+                  *METRIC_COLUMNS, *[c for c in ("ColExact_avg", "n_samples", "n_failed") if c in table.columns]]].copy()
+    show["method"] = [marked_name(r) for _, r in table.iterrows()]
     h.append(_html_table(show))
+    h.append(f"<p class='note'>{html.escape(MARKS_LEGEND).replace('`', '')}.</p>")
     h.append("<p class='note'>NoAvg (UniAD): value at the horizon. TemAvg (ST-P3/VAD): mean of the 0.5 s steps up "
              "to the horizon. Collision: per sample and step on a 200×200 BEV grid at 0.5 m, steps where the GT "
              "itself collides excluded. ColExact: oriented ego box, polygon overlap (diagnostic).</p>")

@@ -4,7 +4,8 @@ Entry point: ``run_evaluate_stage(ctx)`` (parents predict, baselines, clips, dat
 ``EvaluateConfig``). Writes under ``ctx.out_dir``:
 
 - ``table.parquet`` / ``table.md``: one row per (protocol, method): L2 (m) and grid collision (%) at
-  1 / 2 / 3 s and Avg, the exact-geometry collision beside it, the ego-status flag, sample counts.
+  1 / 2 / 3 s and Avg, the exact-geometry collision beside it, the row's input protocol with its ego-status
+  (``*``) and GT-command (``†``) flags, sample counts.
 - ``object_level.parquet``: the KEPT reference code's object-level cumulative ratio (comparison only).
 - ``per_step.parquet``: per-step means (the primary vectors both protocols derive from).
 - ``per_sample.parquet``: per clip, method and step: L2, raw prediction collision, GT collision.
@@ -24,7 +25,11 @@ import numpy as np
 import pandas as pd
 
 from kept_lib.evaluation import data as D
-from kept_lib.evaluation.baselines import USES_EGO_STATUS, constant_velocity
+from kept_lib.evaluation.baselines import (
+    BASELINE_INPUTS,
+    constant_velocity_current_speed,
+    constant_velocity_last_displacement,
+)
 from kept_lib.evaluation.collision import (
     counted_hits,
     exact_collisions,
@@ -33,6 +38,7 @@ from kept_lib.evaluation.collision import (
 )
 from kept_lib.evaluation.config import BASELINE_METHODS, EvalProtocol, EvaluateConfig, get_protocol
 from kept_lib.evaluation.metrics import HORIZONS_S, fill_failed, l2_per_step, per_step_mean, score_protocol
+from kept_lib.input_protocol import INPUT_PROTOCOLS, MARKS_LEGEND, protocol_for
 from kept_lib.stage_api import StageContext, StageInputError
 
 METRIC_COLUMNS = [f"L2_{k}" for k in ("1s", "2s", "3s", "avg")] + [f"Col_{k}" for k in ("1s", "2s", "3s", "avg")]
@@ -59,6 +65,39 @@ def kept_uses_ego_status(config: Any) -> bool | None:
             if found is not None:
                 return found
     return None
+
+
+def kept_input_protocol(config: Any) -> str | None:
+    """The predict artifact's input protocol from its resolved config (``vlm.input_protocol``).
+
+    Artifacts from before the protocols existed name only ``include_ego_status`` and read the command
+    whenever ``clips.navigation`` gave one; both are mapped to the protocol they ran. None if unknown.
+    """
+    vlm = config.get("vlm", {}) if isinstance(config, dict) else {}
+    if vlm.get("input_protocol") in INPUT_PROTOCOLS:
+        return vlm["input_protocol"]
+    ego = kept_uses_ego_status(config)
+    return None if ego is None else protocol_for(ego, command=True).name
+
+
+def label_inputs(table: pd.DataFrame, inputs: dict[str, str | None]) -> pd.DataFrame:
+    """Add, after ``method``, each row's input protocol and its two flags (None where unknown).
+
+    Args:
+        table: rows with a ``method`` column.
+        inputs: method -> input protocol name (``kept_lib.input_protocol``), or None.
+
+    Returns:
+        ``table`` with ``input_protocol``, ``ego_status`` (``*``, paper Table 2) and ``gt_command``
+        (``†``: reads the GT-derived navigation command) columns.
+    """
+    at = list(table.columns).index("method") + 1
+    proto = table["method"].map(lambda m: inputs.get(m))
+    flag = lambda attr: proto.map(lambda p: getattr(INPUT_PROTOCOLS[p], attr) if p in INPUT_PROTOCOLS else None)  # noqa: E731
+    for i, (name, col) in enumerate((("input_protocol", proto), ("ego_status", flag("ego_status")),
+                                     ("gt_command", flag("command")))):
+        table.insert(at + i, name, col)
+    return table
 
 
 def _load_kept(ctx: StageContext, cfg: EvaluateConfig, clips: pd.DataFrame):
@@ -101,12 +140,15 @@ def _load_kept(ctx: StageContext, cfg: EvaluateConfig, clips: pd.DataFrame):
         "n_parsed": int(pred["parsed"].astype(bool).sum()) if "parsed" in pred.columns else None,
         "n_fallback_used": int(pred["fallback_used"].astype(bool).sum()) if "fallback_used" in pred.columns else None,
         "latency_s_mean": float(pred["latency_s"].mean()) if "latency_s" in pred.columns and len(pred) else None,
-        "ego_status": kept_uses_ego_status(view.config),
+        "input_protocol": kept_input_protocol(view.config),
     }
+    p = INPUT_PROTOCOLS.get(info["input_protocol"])
+    info["ego_status"] = p.ego_status if p else None
+    info["gt_command"] = p.command if p else None
     return clips, arr, reasons, info
 
 
-def _load_baselines(ctx: StageContext, cfg: EvaluateConfig, ids: list[str]) -> tuple[dict[str, np.ndarray], dict[str, bool | None]]:
+def _load_baselines(ctx: StageContext, cfg: EvaluateConfig, ids: list[str]) -> tuple[dict[str, np.ndarray], dict[str, str | None]]:
     view = ctx.parent("baselines")
     pred_dir = view.path / "predictions"
     files = sorted(pred_dir.glob("*.parquet")) if pred_dir.is_dir() else []
@@ -116,9 +158,9 @@ def _load_baselines(ctx: StageContext, cfg: EvaluateConfig, ids: list[str]) -> t
     unknown = [m for m in names if m not in available]
     if unknown:
         raise StageInputError(f"baselines/{view.key}/predictions: no file for methods {unknown}; has {available}")
-    ego_map = dict(USES_EGO_STATUS)
+    input_map = dict(BASELINE_INPUTS)
     if (view.path / "baselines.json").is_file():
-        ego_map.update(view.read_json("baselines.json").get("uses_ego_status", {}))
+        input_map.update(view.read_json("baselines.json").get("input_protocol", {}))
     out = {}
     for m in names:
         rel = f"predictions/{m}.parquet"
@@ -127,7 +169,7 @@ def _load_baselines(ctx: StageContext, cfg: EvaluateConfig, ids: list[str]) -> t
         if missing:
             raise StageInputError(f"baselines/{view.key}/{rel}: no prediction for {len(missing)} evaluated clips, e.g. {missing[0]!r}")
         out[m] = D.trajectory(df.loc[ids], "pred_x", "pred_y", f"baselines/{view.key}/{rel}")
-    return out, {m: ego_map.get(m) for m in names}
+    return out, {m: input_map.get(m) for m in names}
 
 
 # --------------------------------------------------------------------------------------------- scoring
@@ -196,23 +238,34 @@ def _fmt(v: Any, digits: int = 2) -> str:
     return f"{v:.{digits}f}" if isinstance(v, float) else str(v)
 
 
+def input_protocol_line(kept_label: str, protocol: str | None) -> str:
+    """One sentence naming the input protocol of the KEPT row (for table.md and the report)."""
+    p = INPUT_PROTOCOLS.get(protocol)
+    if p is None:
+        return f"{kept_label} input protocol: unknown (the predict artifact names none)."
+    return f"{kept_label} input protocol: `{p.name}` ({p.description})."
+
+
+def marked_name(row: Any) -> str:
+    """A row's method name with the paper's marks: ``*`` ego status, ``†`` GT-derived command, ``?`` unknown."""
+    p = INPUT_PROTOCOLS.get(row.get("input_protocol"))
+    return f"{row['method']}{p.marks if p else '?'}"
+
+
 def table_markdown(table: pd.DataFrame, title: str = "") -> str:
     """Render the metric table like the paper's Table 2: one block per protocol, ``*`` marks ego status."""
     lines = [f"### {title}", ""] if title else []
     lines += [
-        "| Protocol | Method | L2 1s | L2 2s | L2 3s | L2 Avg | Col 1s | Col 2s | Col 3s | Col Avg | exact Col Avg | n |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| Protocol | Method | Inputs | L2 1s | L2 2s | L2 3s | L2 Avg | Col 1s | Col 2s | Col 3s | Col Avg | exact Col Avg | n |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for _, r in table.iterrows():
-        flag = r.get("ego_status")
-        unknown = flag is None or (isinstance(flag, float) and np.isnan(flag))
-        name = f"{r['method']}{'?' if unknown else ('*' if bool(flag) else '')}"
         vals = [_fmt(r[c]) for c in METRIC_COLUMNS]
-        lines.append(f"| {r['protocol']} | {name} | " + " | ".join(vals)
+        lines.append(f"| {r['protocol']} | {marked_name(r)} | {r.get('input_protocol') or '?'} | " + " | ".join(vals)
                      + f" | {_fmt(r.get('ColExact_avg'))} | {int(r['n_samples'])} |")
     lines += ["", "L2 in m, collision in % (per sample and step, BEV grid, GT-colliding steps excluded). "
-              "`*` = uses ego status (v, a, yaw rate); `?` = unknown. NoAvg: value at the horizon; "
-              "TemAvg: mean of the 0.5 s steps up to the horizon."]
+              f"{MARKS_LEGEND}; `?` = unknown. Inputs: the row's input protocol (kept_lib/input_protocol.py). "
+              "NoAvg: value at the horizon; TemAvg: mean of the 0.5 s steps up to the horizon."]
     return "\n".join(lines) + "\n"
 
 
@@ -306,8 +359,13 @@ def run_evaluate_stage(ctx: StageContext) -> dict:
     if cfg.failure_policy == "stay_still":
         kept = fill_failed(kept_raw, failed, np.zeros_like(kept_raw))
         keep = np.ones(len(clips), bool)
-    elif cfg.failure_policy == "constant_velocity":
-        kept = fill_failed(kept_raw, failed, constant_velocity(clips["speed_mps"].to_numpy(np.float64)))
+    elif cfg.failure_policy == "constant_velocity_current_speed":
+        kept = fill_failed(kept_raw, failed, constant_velocity_current_speed(clips["speed_mps"].to_numpy(np.float64)))
+        keep = np.ones(len(clips), bool)
+    elif cfg.failure_policy == "constant_velocity_last_displacement":
+        where = f"clips/{clips_view.key}/{cfg.subset}.parquet"
+        kept = fill_failed(kept_raw, failed, constant_velocity_last_displacement(
+            D.list_column(clips, "hist_x", 7, where), D.list_column(clips, "hist_y", 7, where)))
         keep = np.ones(len(clips), bool)
     else:  # exclude: dropped from every method's sample set, and reported
         kept, keep = kept_raw, ~failed
@@ -318,15 +376,15 @@ def run_evaluate_stage(ctx: StageContext) -> dict:
     ids = scored["clip_id"].tolist()
     gt, valid, kept = gt[keep], valid[keep], kept[keep]
 
-    baselines, base_ego = _load_baselines(ctx, cfg, ids)
+    baselines, base_inputs = _load_baselines(ctx, cfg, ids)
     preds = {cfg.kept_label: kept, **baselines}
-    ego_status = {cfg.kept_label: kinfo["ego_status"], **base_ego}
+    inputs = {cfg.kept_label: kinfo["input_protocol"], **base_inputs}
     agents = D.load_agents(clips_view, ids)
     scores = score_methods(preds, gt, valid, agents, protocols, cfg.include_pedestrians, cfg.exact_collision,
                            lambda it: ctx.progress(it, desc="evaluate: collisions"))
 
     table = pd.DataFrame(scores["rows"])
-    table.insert(3, "ego_status", table["method"].map(ego_status))
+    table = label_inputs(table, inputs)
     table["n_failed"] = np.where(table["method"] == cfg.kept_label, int(failed.sum()), 0)
     table["failure_policy"] = cfg.failure_policy
     table.to_parquet(ctx.out_dir / "table.parquet", index=False)
@@ -384,6 +442,7 @@ def run_evaluate_stage(ctx: StageContext) -> dict:
     md = [f"# Evaluation on `{cfg.subset}`", "",
           f"Scored {len(ids)} of {len(subset_clips)} clips ({kinfo['n_predicted']} predicted); "
           f"{int(failed.sum())} {cfg.kept_label} failures, scored as `{cfg.failure_policy}`.", "",
+          input_protocol_line(cfg.kept_label, kinfo["input_protocol"]), "",
           table_markdown(table)]
     (ctx.out_dir / "table.md").write_text("\n".join(md), encoding="utf-8")
 
@@ -415,6 +474,9 @@ def run_evaluate_stage(ctx: StageContext) -> dict:
         "failure_policy": cfg.failure_policy,
         "methods": list(preds),
         "kept_ego_status": kinfo["ego_status"],
+        "kept_input_protocol": kinfo["input_protocol"],
+        "kept_gt_command": kinfo["gt_command"],
+        "input_protocols": inputs,
         "kept_latency_s_mean": kinfo["latency_s_mean"],
         "report_clips": report_ids,
         "metrics": metrics,

@@ -244,10 +244,14 @@ def build_stage_b_samples(
     clips: pd.DataFrame,
     *,
     include_ego_status: bool,
+    include_command: bool = True,
     max_samples: int = 0,
     seed: int = 0,
 ) -> list[dict[str, Any]]:
     """Surround-view trajectory samples (6 cameras at t0, no exemplars), one per clip with a full future.
+
+    ``include_ego_status`` / ``include_command``: the input protocol's switches (``VLMConfig``), as in
+    ``kept_lib.vlm.prompts.build_messages``.
 
     Raises:
         StageInputError: a clip row lacks a field the prompt needs.
@@ -265,7 +269,8 @@ def build_stage_b_samples(
         row = records[i]
         scene = _path_scene(row, load_surround=True, load_front=False)
         msgs, answer = _split_messages(
-            build_messages(scene, [], include_ego_status, task="surround", with_answer=True)
+            build_messages(scene, [], include_ego_status, task="surround", with_answer=True,
+                           include_command=include_command)
         )
         out.append({"id": f"b/{row['clip_id']}", "task": "surround_trajectory", "clip_id": str(row["clip_id"]),
                     "exemplar_ids": [], "messages": msgs, "answer": answer})
@@ -279,6 +284,7 @@ def build_stage_c_samples(
     *,
     top_k: int,
     include_ego_status: bool,
+    include_command: bool = True,
     max_samples: int = 0,
     seed: int = 0,
 ) -> list[dict[str, Any]]:
@@ -289,7 +295,8 @@ def build_stage_c_samples(
         retrieval: ``retrieve/<subset>.parquet`` (clip_id, neighbor_ids best first); needed when top_k > 0.
         exemplar_clips: the kb clips the neighbour ids point to (their frames and futures); needed when top_k > 0.
         top_k: exemplars per prompt (0 = none).
-        include_ego_status: the ego-status block in every scene.
+        include_ego_status: the t0 ego status (current speed, accelerations, yaw rate) in every scene.
+        include_command: the navigation line (GT-derived command) in every scene.
         max_samples: cap (0 = none), a seeded subset.
         seed: seeds the subset.
 
@@ -335,7 +342,8 @@ def build_stage_c_samples(
         target = _path_scene(row, load_surround=False, load_front=True)
         exemplars = [_path_scene(kb[e], load_surround=False, load_front=True) for e in ex_ids]
         msgs, answer = _split_messages(
-            build_messages(target, exemplars, include_ego_status, task="front", with_answer=True)
+            build_messages(target, exemplars, include_ego_status, task="front", with_answer=True,
+                           include_command=include_command)
         )
         out.append({"id": f"c/{cid}", "task": "front_trajectory", "clip_id": cid, "exemplar_ids": ex_ids,
                     "messages": msgs, "answer": answer})

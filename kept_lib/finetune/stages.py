@@ -289,7 +289,7 @@ def run_stage_b(ctx: StageContext, *, stop_after_step: int | None = None) -> dic
     clips_view = ctx.parent("clips")
 
     def build(dataroot: Path):
-        kw = dict(include_ego_status=vlm_cfg.include_ego_status, seed=cfg.seed)
+        kw = dict(include_ego_status=vlm_cfg.include_ego_status, include_command=vlm_cfg.include_command, seed=cfg.seed)
         train = build_stage_b_samples(_train_clips(clips_view, cfg.clips_file, ctx.stage), max_samples=cfg.max_samples, **kw)
         val_clips = _val_clips(clips_view, cfg.val_limit)
         val = [] if val_clips is None else build_stage_b_samples(val_clips, max_samples=cfg.val_limit, **kw)
@@ -307,7 +307,8 @@ def run_stage_c(ctx: StageContext, *, stop_after_step: int | None = None) -> dic
 
     def build(dataroot: Path):
         kb = clips_view.read_parquet("kb.parquet") if cfg.top_k > 0 else None
-        kw = dict(top_k=cfg.top_k, include_ego_status=vlm_cfg.include_ego_status, seed=cfg.seed)
+        kw = dict(top_k=cfg.top_k, include_ego_status=vlm_cfg.include_ego_status,
+                  include_command=vlm_cfg.include_command, seed=cfg.seed)
         train = build_stage_c_samples(
             _train_clips(clips_view, cfg.clips_file, ctx.stage),
             retrieve.read_parquet("finetune.parquet") if retrieve else None, kb,

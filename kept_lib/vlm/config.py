@@ -6,7 +6,7 @@ training and inference. Defaults are the embedded demo: a tiny Qwen2-VL built fr
 (4 visual tokens each, so 7 + K*7 frames stay cheap on a laptop CPU). For real weights set
 ``model: /path/to/Qwen2-VL-2B-Instruct`` and e.g. ``image_width: 448, image_height: 252``.
 
-This module imports only pydantic and the standard library.
+This module imports only pydantic, the standard library and ``kept_lib.input_protocol`` (stdlib only).
 """
 
 from __future__ import annotations
@@ -14,6 +14,8 @@ from __future__ import annotations
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from kept_lib.input_protocol import INPUT_PROTOCOLS, InputProtocol, InputProtocolName
 
 #: Pixel side of one visual token of Qwen2-VL / Qwen2.5-VL: patch 14 x spatial merge 2.
 VISUAL_TOKEN_PX = 28
@@ -29,7 +31,7 @@ class VLMConfig(BaseModel):
     model: str = "tiny"  # "tiny" (built from the tiny_* fields below) or a local Qwen2-VL / Qwen2.5-VL checkpoint directory; never downloaded
     image_width: int = 56  # every image (front frames, surround views) is resized to this width before the processor; training and inference share it
     image_height: int = 56  # ... and this height; both multiples of 28 (patch 14 x merge 2): (W/28)*(H/28) visual tokens per image
-    include_ego_status: bool = True  # add the ego-status block (speed, forward/left acceleration, yaw rate) to every scene in the prompt (paper Table 7 "*")
+    input_protocol: InputProtocolName = "paper_ego"  # what the prompt may read at t0 (kept_lib/input_protocol.py): paper_ego = ego status + GT-derived command (Table 2 "*"), paper_no_ego, ego_no_command, no_command
     seed: int = 0  # seeds the tiny model's random weights and the tokenizer corpus; generation seed for sampling
     device: Literal["auto", "cpu", "cuda", "mps"] = "auto"  # auto: cuda, else mps, else cpu
     dtype: Literal["auto", "float32", "bfloat16", "float16"] = "auto"  # auto: bfloat16 on cuda, float32 elsewhere
@@ -48,6 +50,33 @@ class VLMConfig(BaseModel):
     tiny_spatial_merge_size: int = 2  # patches merged per side into one visual token (Qwen2-VL: 2)
     tiny_vocab_size: int = 2048  # target size of the byte-level BPE vocabulary trained on the prompt corpus (the result may be smaller)
     tiny_max_position_embeddings: int = 8192  # longest sequence the tiny model is configured for
+
+    @model_validator(mode="before")
+    @classmethod
+    def _replaced_include_ego_status(cls, data):
+        if isinstance(data, dict) and "include_ego_status" in data:
+            ego = data["include_ego_status"]
+            hint = "paper_ego" if ego is True else "paper_no_ego" if ego is False else "paper_ego or paper_no_ego"
+            raise ValueError(
+                f"include_ego_status is replaced by input_protocol (one of {list(INPUT_PROTOCOLS)}); "
+                f"include_ego_status: {ego} with the navigation command is input_protocol: {hint}"
+            )
+        return data
+
+    @property
+    def protocol(self) -> InputProtocol:
+        """The input protocol's switches."""
+        return INPUT_PROTOCOLS[self.input_protocol]
+
+    @property
+    def include_ego_status(self) -> bool:
+        """The prompt shows the t0 ego status (current speed, accelerations, yaw rate): the protocol's ``*``."""
+        return self.protocol.ego_status
+
+    @property
+    def include_command(self) -> bool:
+        """The prompt shows the navigation command (GT-derived, reads the future): the protocol's ``†``."""
+        return self.protocol.command
 
     @field_validator("model")
     @classmethod
@@ -142,10 +171,20 @@ class PredictConfig(BaseModel):
     do_sample: bool = False  # False = greedy decoding (the default, deterministic)
     temperature: float = 1.0  # sampling temperature (only with do_sample)
     top_p: float = 1.0  # nucleus sampling mass (only with do_sample)
-    on_failure: Literal["fail", "constant_velocity"] = "constant_velocity"  # a failed parse stays a failure (pred null) or gets the constant-velocity fallback; both are counted
+    on_failure: Literal["fail", "constant_velocity_last_displacement"] = "constant_velocity_last_displacement"  # a failed parse stays a failure (pred null) or gets the constant_velocity_last_displacement baseline's trajectory (past positions only, so it adds no input under any protocol); both are counted
     limit: int | None = None  # predict only the first N clips of the subset (None = all)
     kv_cache: Literal["dynamic", "static"] = "static"  # transformers KV cache: static preallocates prompt+max_new_tokens (no per-step concatenation; same tokens, tested)
     cache_exemplar_pixels: bool = True  # cache decoded images, processed pixel_values and vision-tower outputs of every frame across queries (False = the naive path, for benchmarks)
+
+    @field_validator("on_failure", mode="before")
+    @classmethod
+    def _unambiguous_fallback(cls, v):
+        if v == "constant_velocity":
+            raise ValueError(
+                "on_failure: 'constant_velocity' is renamed 'constant_velocity_last_displacement' (the last 0.5 s "
+                "displacement repeated; the baseline of that name), to tell it from constant_velocity_current_speed"
+            )
+        return v
 
     @field_validator("top_k")
     @classmethod

@@ -5,7 +5,7 @@ clips artifact's ``kb.parquet``, found by the ids in ``retrieve/<subset>.parquet
 with its 7 frames and ground-truth future, then the query's 7 frames and state. Queries are generated in
 batches (left padding), greedy by default, with the constrained decoder on by default. Every clip gets a
 row in ``predictions.parquet``: a failed parse is never dropped; it is counted by reason and, by config,
-left as a failure (pred null) or given the constant-velocity fallback (``fallback_used``).
+left as a failure (pred null) or given the ``constant_velocity_last_displacement`` fallback (``fallback_used``).
 
 Speed: exemplar frames recur across queries (a kb clip is the neighbour of many queries) and consecutive
 stride-1 queries share 6 of 7 frames, so decoded images (``ImageCache``), their processed
@@ -71,22 +71,28 @@ def predictions_schema():
     )
 
 
-def constant_velocity_trajectory(hist_x: np.ndarray, hist_y: np.ndarray, speed_mps: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Fallback: keep the velocity of the last 0.5 s of history for 3 s.
+def last_displacement_fallback(hist_x: np.ndarray, hist_y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``on_failure`` fallback: the ``constant_velocity_last_displacement`` baseline (past positions only).
 
     Args:
         hist_x, hist_y: (7,) past poses t0-3.0 ... t0 in the t0 frame (last = 0, 0).
-        speed_mps: current speed, used along +x when the last history step is degenerate.
 
     Returns:
-        (x, y, speed) each (6,) at HORIZONS; m and m/s.
+        (x, y, speed) each (6,) at HORIZONS; m and m/s (the speed of the repeated displacement).
     """
-    hx, hy = np.asarray(hist_x, dtype=np.float64), np.asarray(hist_y, dtype=np.float64)
-    vx, vy = (hx[-1] - hx[-2]) / 0.5, (hy[-1] - hy[-2]) / 0.5
-    if not (math.isfinite(vx) and math.isfinite(vy)) or math.hypot(vx, vy) < 1e-3:
-        vx, vy = (float(speed_mps) if math.isfinite(speed_mps) else 0.0), 0.0
-    t = np.asarray(HORIZONS)
-    return vx * t, vy * t, np.full(len(t), math.hypot(vx, vy))
+    from kept_lib.evaluation.baselines import constant_velocity_last_displacement
+
+    xy = constant_velocity_last_displacement(hist_x, hist_y)  # (6, 2)
+    step = HORIZONS[1] - HORIZONS[0]
+    return xy[:, 0], xy[:, 1], np.full(len(HORIZONS), math.hypot(*xy[0]) / step)
+
+
+def prediction_messages(target: SceneInputs, exemplars: Sequence[SceneInputs], vlm: VLMConfig) -> list[dict[str, Any]]:
+    """The chat predict sends for one query: the input protocol's switches applied to ``build_messages``.
+
+    ``target`` is built without its future; each exemplar (a kb clip) with its GT future.
+    """
+    return build_messages(target, exemplars, vlm.include_ego_status, "front", include_command=vlm.include_command)
 
 
 class VisionFeatureCache:
@@ -200,7 +206,7 @@ class Predictor:
         for row, ex_rows in zip(rows, exemplar_rows):
             target = self._scene(row, with_future=False)
             exemplars = [self._scene(r, with_future=True) for r in ex_rows]
-            chats.append(build_messages(target, exemplars, self.vlm.include_ego_status, "front"))
+            chats.append(prediction_messages(target, exemplars, self.vlm))
         batch = encode_batch(self.processor, chats, add_generation_prompt=True, pixel_cache=self.pixel_cache)
         dev = self.model.device
         batch = {k: v.to(dev) for k, v in batch.items()}
@@ -248,10 +254,8 @@ class Predictor:
             fallback = False
             if res.ok:
                 px, py, ps = res.x.tolist(), res.y.tolist(), res.speed_mps.tolist()
-            elif self.cfg.on_failure == "constant_velocity":
-                cx, cy, cs = constant_velocity_trajectory(
-                    np.asarray(row["hist_x"], float), np.asarray(row["hist_y"], float), float(row["speed_mps"])
-                )
+            elif self.cfg.on_failure == "constant_velocity_last_displacement":
+                cx, cy, cs = last_displacement_fallback(np.asarray(row["hist_x"], float), np.asarray(row["hist_y"], float))
                 px, py, ps, fallback = cx.tolist(), cy.tolist(), cs.tolist(), True
             else:
                 px = py = ps = None

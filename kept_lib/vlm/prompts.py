@@ -241,17 +241,23 @@ _CONTRACT_TEXT = (
 )
 
 _CONSIDERATIONS = (
-    "When planning:\n"
-    "1. Avoid collisions with every vehicle, pedestrian and obstacle in view.\n"
-    "2. Keep speed and heading changing smoothly, as a careful driver would.\n"
-    "3. Stay on the drivable road, off crosswalk islands, kerbs and barriers.\n"
-    "4. Treat the navigation waypoint as a direction to head in, not a point to reach within 3 seconds.\n"
-    "5. Write every number with exactly one decimal."
+    "Avoid collisions with every vehicle, pedestrian and obstacle in view.",
+    "Keep speed and heading changing smoothly, as a careful driver would.",
+    "Stay on the drivable road, off crosswalk islands, kerbs and barriers.",
+    "Treat the navigation waypoint as a direction to head in, not a point to reach within 3 seconds.",
+    "Write every number with exactly one decimal.",
 )
+_NAVIGATION_CONSIDERATION = 3  # index of the one about navigation, left out when the prompt has none
 
 
-def system_prompt(task: Literal["front", "surround"], n_exemplars: int, include_ego_status: bool) -> str:
-    """The system message text."""
+def _considerations(include_command: bool) -> str:
+    items = [c for i, c in enumerate(_CONSIDERATIONS) if include_command or i != _NAVIGATION_CONSIDERATION]
+    return "When planning:\n" + "\n".join(f"{i}. {c}" for i, c in enumerate(items, start=1))
+
+
+def system_prompt(task: Literal["front", "surround"], n_exemplars: int, include_ego_status: bool,
+                  include_command: bool = True) -> str:
+    """The system message text; it names the ego status and the navigation hint only when the scenes show them."""
     if task == "front":
         seen = (
             "7 consecutive front-camera frames taken 3.0, 2.5, 2.0, 1.5, 1.0, 0.5 and 0.0 seconds ago "
@@ -271,12 +277,15 @@ def system_prompt(task: Literal["front", "surround"], n_exemplars: int, include_
             "each with the future the car really drove. Compare each of them with the target scene, note what "
             "they share and where they differ, and use that to plan the target scene, which comes last."
         )
+    nav = (
+        "; and a navigation hint: a high-level command and, when known, a waypoint that only gives "
+        "the intended direction" if include_command else ""
+    )
     return (
         "You are the motion planner of an autonomous car. Predict where the car will be over the next "
         f"3 seconds. For each scene you receive {seen}; the car's past positions and speeds in its current "
         "frame, where the car is at (0.0, 0.0), x points forward and y to the left, in metres, with speeds "
-        "in km/h; and a navigation hint: a high-level command and, when known, a waypoint that only gives "
-        f"the intended direction.{ego}{rag}\n{_CONSIDERATIONS}\n{_CONTRACT_TEXT}"
+        f"in km/h{nav}.{ego}{rag}\n{_considerations(include_command)}\n{_CONTRACT_TEXT}"
     )
 
 
@@ -285,19 +294,22 @@ def _f1(v: float) -> str:
     return "0.0" if s == "-0.0" else s
 
 
-def _state_text(s: SceneInputs, include_ego_status: bool) -> str:
+def _state_text(s: SceneInputs, include_ego_status: bool, include_command: bool = True) -> str:
+    """A scene's state lines. Past states (t0-3.0 ... t0-0.5 s) are always there; every t0 kinematic
+    quantity (current speed, accelerations, yaw rate) only with ``include_ego_status``; the navigation
+    line (GT-derived command, optional waypoint) only with ``include_command``."""
     past = "; ".join(
         f"{-t:.1f} s ago ({_f1(x)}, {_f1(y)}, {_f1(v * KMH_PER_MPS)})"
         for t, x, y, v in zip(FRAME_OFFSETS_S[:-1], s.hist_x[:-1], s.hist_y[:-1], s.hist_speed_mps[:-1])
     )
-    lines = [
-        f"Past states (x m, y m, speed km/h): {past}.",
-        f"Current speed: {_f1(s.speed_mps * KMH_PER_MPS)} km/h.",
-    ]
-    nav = f"Navigation: {s.nav_command.replace('_', ' ')}"
-    if s.nav_x is not None and s.nav_y is not None:
-        nav += f", waypoint ({_f1(s.nav_x)}, {_f1(s.nav_y)})"
-    lines.append(nav + ".")
+    lines = [f"Past states (x m, y m, speed km/h): {past}."]
+    if include_ego_status:
+        lines.append(f"Current speed: {_f1(s.speed_mps * KMH_PER_MPS)} km/h.")
+    if include_command:
+        nav = f"Navigation: {s.nav_command.replace('_', ' ')}"
+        if s.nav_x is not None and s.nav_y is not None:
+            nav += f", waypoint ({_f1(s.nav_x)}, {_f1(s.nav_y)})"
+        lines.append(nav + ".")
     if include_ego_status:
         lines.append(
             f"Ego status: speed {_f1(s.speed_mps * KMH_PER_MPS)} km/h, forward acceleration "
@@ -335,15 +347,19 @@ def build_messages(
     task: Literal["front", "surround"] = "front",
     *,
     with_answer: bool = False,
+    include_command: bool = True,
 ) -> list[dict[str, Any]]:
     """The chat of one sample: system, one user message per exemplar, the target, (the answer).
 
     Args:
         target: the scene to plan.
         exemplars: retrieved reference scenes, most similar first; each must have ``future``.
-        include_ego_status: add the ego-status line to every scene.
+        include_ego_status: show the t0 ego status (current speed, accelerations, yaw rate) in every scene;
+            without it only the past states t0-3.0 ... t0-0.5 s remain (``VLMConfig.include_ego_status``).
         task: "front" (7 front frames; Stage C and inference) or "surround" (6 cameras; Stage B).
         with_answer: append the assistant turn holding ``target.future`` in the contract format (training).
+        include_command: show the navigation line (``VLMConfig.include_command``); the command is derived
+            from the GT endpoint, so False is the protocol where nothing in the prompt reads after t0.
 
     Returns:
         Hugging Face chat messages; content items are {"type": "text", "text"} or {"type": "image", "image"}.
@@ -355,7 +371,7 @@ def build_messages(
         raise ValueError(f"task must be 'front' or 'surround', got {task!r}")
     k = len(exemplars)
     messages: list[dict[str, Any]] = [
-        {"role": "system", "content": [{"type": "text", "text": system_prompt(task, k, include_ego_status)}]}
+        {"role": "system", "content": [{"type": "text", "text": system_prompt(task, k, include_ego_status, include_command)}]}
     ]
     for i, ex in enumerate(exemplars, start=1):
         if ex.future is None:
@@ -364,7 +380,7 @@ def build_messages(
         content.append(
             {
                 "type": "text",
-                "text": "\n" + _state_text(ex, include_ego_status)
+                "text": "\n" + _state_text(ex, include_ego_status, include_command)
                 + "\nWhat the car really did over the next 3 seconds: " + format_trajectory(*ex.future),
             }
         )
@@ -373,7 +389,7 @@ def build_messages(
     content.append(
         {
             "type": "text",
-            "text": "\n" + _state_text(target, include_ego_status)
+            "text": "\n" + _state_text(target, include_ego_status, include_command)
             + "\nPredict the car's trajectory over the next 3 seconds.",
         }
     )
@@ -551,7 +567,8 @@ def prompt_corpus(seed: int = 0, n_scenes: int = 64) -> list[str]:
     for task in ("front", "surround"):
         for k in range(0, 6):
             for ego in (False, True):
-                texts.append(system_prompt(task, k, ego))
+                for command in (False, True):
+                    texts.append(system_prompt(task, k, ego, command))
     for i in range(n_scenes):
         speed = float(rng.uniform(0, 20))
         hist_x = np.cumsum(rng.uniform(0, 6, 7)) - 0.0
@@ -572,6 +589,7 @@ def prompt_corpus(seed: int = 0, n_scenes: int = 64) -> list[str]:
             nav_y=float(rng.normal(0, 10)) if i % 3 else None,
             future=(fut_x, rng.normal(0, 3, 6), rng.uniform(0, 25, 6)),
         )
-        msgs = build_messages(s, [s] * (i % 3), include_ego_status=bool(i % 2), with_answer=True)
+        msgs = build_messages(s, [s] * (i % 3), include_ego_status=bool(i % 2), with_answer=True,
+                              include_command=(i // 2) % 2 == 0)
         texts.append(messages_text(msgs[1:]))
     return texts

@@ -11,7 +11,8 @@ from _vlm_helpers import make_clip_rows, make_dataset_view, make_retrieve, view
 from kept_lib.stage_api import StageContext, StageInputError
 from kept_lib.vlm.config import PredictConfig, VLMConfig
 from kept_lib.vlm.contract import HORIZONS
-from kept_lib.vlm.predict import constant_velocity_trajectory, predictions_schema, run_predict_stage
+from kept_lib.evaluation.baselines import constant_velocity_last_displacement
+from kept_lib.vlm.predict import last_displacement_fallback, predictions_schema, run_predict_stage
 
 
 @pytest.fixture(scope="module")
@@ -56,7 +57,7 @@ def test_predict_constrained_every_clip_parses(tmp_path, parents):
 
 def test_predict_unconstrained_counts_failures_and_falls_back(tmp_path, parents):
     summary, df = _run(tmp_path, parents, top_k=1, batch_size=3, constrained=False, max_new_tokens=16,
-                       on_failure="constant_velocity")
+                       on_failure="constant_velocity_last_displacement")
     assert summary["n_clips"] == 6 and summary["failures"] == (~df["parsed"]).sum()
     assert summary["fallbacks"] == summary["failures"] == sum(summary["failures_by_reason"].values())
     assert summary["failures"] > 0  # random weights without constraints: no valid JSON
@@ -81,14 +82,17 @@ def test_predict_bad_inputs_name_the_problem(tmp_path, parents):
         _run(tmp_path / "b", missing, top_k=1)
 
 
-def test_constant_velocity_fallback():
+def test_fallback_is_the_last_displacement_baseline():
     t = np.arange(-6, 1) * 0.5
-    x, y, s = constant_velocity_trajectory(5.0 * t, 1.0 * t, 5.1)
+    x, y, s = last_displacement_fallback(5.0 * t, 1.0 * t)
     np.testing.assert_allclose(x, 5.0 * np.asarray(HORIZONS))
     np.testing.assert_allclose(y, 1.0 * np.asarray(HORIZONS))
     np.testing.assert_allclose(s, np.hypot(5, 1))
-    x, y, s = constant_velocity_trajectory(np.zeros(7), np.zeros(7), 3.0)  # standing history: use speed
-    np.testing.assert_allclose(x, 3.0 * np.asarray(HORIZONS))
+    hx, hy = np.cumsum(np.linspace(1, 2, 7)) - 10.5, np.linspace(-1, 0, 7) ** 2
+    np.testing.assert_array_equal(np.stack(last_displacement_fallback(hx, hy)[:2], -1),
+                                  constant_velocity_last_displacement(hx, hy))
+    x, y, s = last_displacement_fallback(np.zeros(7), np.zeros(7))  # standing history: stays (reads no speed)
+    np.testing.assert_array_equal(x, 0.0)
 
 
 def test_caches_do_not_change_predictions(tmp_path, parents):
