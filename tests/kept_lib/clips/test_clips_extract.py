@@ -105,10 +105,9 @@ def test_constant_acceleration_line(result):
         np.testing.assert_allclose(c["hist_x"][i], s[:7] - s[6], atol=1e-6)
         np.testing.assert_allclose(c["fut_x"][i], s[7:] - s[6], atol=1e-6)
         speed = v0 + a * t
-        if pos == 6:  # its oldest frame is the scene's first keyframe: one-sided, mid-interval speed
-            speed[0] = v0 + a * DT / 2
-        if pos == N - 7:
-            speed[-1] = v0 + a * (t[-1] - DT / 2)
+        # the scene's first two keyframes (oldest frames of the clips at pos 6, 7) have one interval before
+        # them at most: the first interval's speed (ego_kinematics docstring); from the third on it is exact
+        speed[t < 1.5 * DT] = v0 + a * DT / 2
         np.testing.assert_allclose(np.r_[c["hist_speed"][i], c["fut_speed"][i]], speed, atol=1e-6)
     np.testing.assert_allclose(c["accel_forward"], a, atol=1e-6)
     np.testing.assert_allclose(c["hist_y"], 0.0, atol=1e-6)

@@ -52,18 +52,61 @@ def test_circle_gives_exact_speed_yaw_rate_lateral_accel():
     np.testing.assert_allclose(k["accel_forward"], 0.0, atol=1e-9)
 
 
-def test_constant_acceleration_line_interior_exact_ends_one_sided():
+def test_constant_acceleration_line_exact_from_the_third_keyframe():
     v0, a, dt, n = 2.0, 1.5, 0.5, 10
     t = np.arange(n) * dt
     s = v0 * t + 0.5 * a * t**2
     xy = np.stack([s, np.zeros(n)], 1)
     k = ego_kinematics(xy, np.zeros(n), (t * 1e6).astype(np.int64), *_one_scene(n))
-    np.testing.assert_allclose(k["speed"][1:-1], v0 + a * t[1:-1], atol=1e-9)
-    # one-sided chord speed = speed at the middle of the interval
+    np.testing.assert_allclose(k["speed"][2:], v0 + a * t[2:], atol=1e-9)  # the scene's last keyframe too
+    np.testing.assert_allclose(k["accel_forward"][2:], a, atol=1e-9)
+    # second keyframe: one interval, first-order backward (mid-interval speed, no acceleration yet);
+    # first keyframe: the same interval, the only one it has
+    assert k["speed"][1] == pytest.approx(v0 + a * dt / 2, abs=1e-9)
     assert k["speed"][0] == pytest.approx(v0 + a * dt / 2, abs=1e-9)
-    assert k["speed"][-1] == pytest.approx(v0 + a * (t[-1] - dt / 2), abs=1e-9)
-    np.testing.assert_allclose(k["accel_forward"][2:-2], a, atol=1e-9)
+    assert k["accel_forward"][0] == k["accel_forward"][1] == 0.0
     np.testing.assert_allclose(k["yaw_rate"], 0.0, atol=0)
+
+
+def test_stated_error_under_constant_jerk_and_uneven_keyframes():
+    # docs/data.md: speed J dt^2 / 3 low, acceleration = the value at t_{k-1} (exact for a quadratic speed)
+    v0, a, jerk, dt, n = 3.0, 0.5, 1.0, 0.5, 12
+    t = np.arange(n) * dt
+    s = v0 * t + a * t**2 / 2 + jerk * t**3 / 6
+    k = ego_kinematics(np.stack([s, np.zeros(n)], 1), np.zeros(n), (t * 1e6).astype(np.int64), *_one_scene(n))
+    np.testing.assert_allclose(k["speed"][2:], v0 + a * t[2:] + jerk * t[2:] ** 2 / 2 - jerk * dt**2 / 3, atol=1e-9)
+    np.testing.assert_allclose(k["accel_forward"][2:], a + jerk * (t[2:] - dt), atol=1e-9)
+    # uneven spacing (nuScenes keyframes are ~0.5 s apart, not exactly): still exact for constant acceleration
+    ts = np.cumsum(np.r_[0, np.random.RandomState(0).randint(400_000, 600_000, n - 1)]).astype(np.int64)
+    t = ts * 1e-6
+    s = v0 * t + a * t**2 / 2
+    k = ego_kinematics(np.stack([s, np.zeros(n)], 1), np.zeros(n), ts, *_one_scene(n))
+    np.testing.assert_allclose(k["speed"][2:], v0 + a * t[2:], atol=1e-9)
+    np.testing.assert_allclose(k["accel_forward"][2:], a, atol=1e-9)
+
+
+def test_each_keyframe_reads_no_later_pose():
+    rng = np.random.RandomState(3)
+    n = 15
+    xy = np.cumsum(rng.uniform(0.5, 4, (n, 2)), axis=0)
+    yaw = np.cumsum(rng.normal(0, 0.1, n))
+    ts = (np.arange(n) * 0.5e6).astype(np.int64)
+    base = ego_kinematics(xy, yaw, ts, *_one_scene(n))
+    for k in range(1, n - 1):  # from the second keyframe on (the first reads the second, see the docstring)
+        xy2, yaw2 = xy.copy(), yaw.copy()
+        xy2[k + 1:] += rng.normal(0, 3, (n - k - 1, 2))
+        yaw2[k + 1:] += rng.normal(0, 0.5, n - k - 1)
+        moved = ego_kinematics(xy2, yaw2, ts, *_one_scene(n))
+        for name, v in base.items():
+            assert v[: k + 1].tobytes() == moved[name][: k + 1].tobytes(), (name, k)
+
+
+def test_speed_is_clipped_at_zero_when_stopping():
+    # hard stop: the extrapolated line crosses zero before the third keyframe
+    s = np.array([0.0, 2.0, 2.2, 2.2])
+    k = ego_kinematics(np.stack([s, np.zeros(4)], 1), np.zeros(4), (np.arange(4) * 0.5e6).astype(np.int64),
+                       *_one_scene(4))
+    assert k["speed"][2] == 0.0 and k["speed"][3] == 0.0 and k["accel_forward"][2] < 0
 
 
 def test_scenes_do_not_leak_into_each_other_and_duplicates_raise():
