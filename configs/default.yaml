@@ -168,7 +168,7 @@ vlm:
   model: tiny
   image_width: 56
   image_height: 56
-  include_ego_status: true
+  input_protocol: paper_ego
   seed: 0
   device: auto
   dtype: auto
@@ -322,7 +322,7 @@ predict:
   do_sample: false
   temperature: 1.0
   top_p: 1.0
-  on_failure: constant_velocity
+  on_failure: constant_velocity_last_displacement
   limit: null
   kv_cache: static
   cache_exemplar_pixels: true
@@ -331,7 +331,8 @@ baselines:
   - test
   methods:
   - stay_still
-  - constant_velocity
+  - constant_velocity_current_speed
+  - constant_velocity_last_displacement
   - constant_velocity_yaw_rate
   - ego_mlp
   - traj_mlp
@@ -369,7 +370,7 @@ evaluate:
   n_report_clips: 4
   report_clip_ids: []
   report_overlay_methods:
-  - constant_velocity
+  - constant_velocity_current_speed
 ablations:
   top_ks:
   - 0

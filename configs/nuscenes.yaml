@@ -50,7 +50,7 @@ vlm:
   model: /models/Qwen2-VL-2B-Instruct  # or Qwen2-VL-7B / Qwen2.5-VL-3B / -7B (local directory)
   image_width: 504                     # multiples of 28; 504x280 = 180 visual tokens per frame
   image_height: 280
-  include_ego_status: true
+  input_protocol: paper_ego             # ego status + GT-derived command (Table 2 `*` rows); paper_no_ego, ego_no_command, no_command
 
 stage_a: {epochs: 5, lr: 1.0e-4, per_device_batch_size: 1, grad_accum: 8, max_samples: 100000}
 stage_b: {epochs: 10, lr: 1.0e-4, per_device_batch_size: 1, grad_accum: 8}

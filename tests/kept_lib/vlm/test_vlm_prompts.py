@@ -76,6 +76,21 @@ def test_build_messages_structure(rows, k):
     assert train[-1]["role"] == "assistant" and parse_trajectory(train[-1]["content"][0]["text"]).ok
 
 
+@pytest.mark.parametrize("protocol", ["paper_ego", "paper_no_ego", "ego_no_command", "no_command"])
+def test_protocols_decide_what_the_prompt_shows(rows, protocol):
+    from kept_lib.input_protocol import INPUT_PROTOCOLS
+
+    p = INPUT_PROTOCOLS[protocol]
+    scenes = _scenes(rows)
+    text = messages_text(build_messages(scenes[0], scenes[1:3], p.ego_status, include_command=p.command))
+    # every t0 kinematic quantity appears only with ego status; past states always
+    for marker in ("Current speed", "Ego status", "acceleration", "yaw rate"):
+        assert (marker in text) == p.ego_status, marker
+    assert text.count("Past states") == 3 and "0.5 s ago (" in text
+    assert ("Navigation:" in text) == p.command and ("navigation" in text.lower()) == p.command
+    assert "When planning:\n1." in text and ("\n5. " in text) == p.command  # the waypoint advice goes with it
+
+
 def test_surround_task(rows):
     s = _scenes(rows, load_surround=True)
     msgs = build_messages(s[0], [], include_ego_status=False, task="surround")
