@@ -4,7 +4,10 @@ import pytest
 
 from kept_lib.evaluation._demo import build_demo_artifacts
 from kept_lib.evaluation.baselines import (
-    constant_velocity,
+    BASELINE_INPUTS,
+    USES_EGO_STATUS,
+    constant_velocity_current_speed,
+    constant_velocity_last_displacement,
     constant_velocity_yaw_rate,
     load_mlp,
     mlp_features,
@@ -12,12 +15,12 @@ from kept_lib.evaluation.baselines import (
     retrieval_mean,
     run_baselines_stage,
 )
-from kept_lib.evaluation.config import BaselinesConfig, EgoMLPConfig
+from kept_lib.evaluation.config import BASELINE_METHODS, BaselinesConfig, EgoMLPConfig, EvaluateConfig
 from kept_lib.stage_api import StageContext, StageInputError
 
 
 def test_constant_velocity_and_ctrv():
-    cv = constant_velocity(np.array([2.0]))
+    cv = constant_velocity_current_speed(np.array([2.0]))
     np.testing.assert_allclose(cv[0, :, 0], [1, 2, 3, 4, 5, 6])
     np.testing.assert_allclose(cv[0, :, 1], 0)
     # quarter circle: v = pi/2 m/s, w = pi/6 rad/s -> after 3 s, heading pi/2, radius 3 m -> (3, 3)
@@ -25,6 +28,29 @@ def test_constant_velocity_and_ctrv():
     np.testing.assert_allclose(ctrv[0, -1], [3.0, 3.0], atol=1e-12)
     # below eps: straight
     np.testing.assert_allclose(constant_velocity_yaw_rate(np.array([2.0]), np.array([1e-5])), cv)
+
+
+def test_the_two_constant_velocity_baselines_read_different_inputs():
+    # a car that slid 0.4 m left over the last 0.5 s at 3 m/s forward, and now reports 5 m/s (braking would
+    # make them differ too): the last displacement repeats (1.5, 0.4); the current speed goes straight at 5
+    t = np.arange(-6, 1)[None] * 0.5
+    hx, hy = 3.0 * t, 0.8 * t
+    last = constant_velocity_last_displacement(hx, hy)
+    np.testing.assert_allclose(last[0], np.stack([1.5 * np.arange(1, 7), 0.4 * np.arange(1, 7)], -1))
+    np.testing.assert_allclose(constant_velocity_current_speed(np.array([5.0]))[0, :, 0], 2.5 * np.arange(1, 7))
+    np.testing.assert_array_equal(constant_velocity_last_displacement(np.zeros(7), np.zeros(7)), 0.0)  # standing
+    # which one reads the ego status (the table's *), and every baseline has an input protocol
+    assert USES_EGO_STATUS["constant_velocity_current_speed"] and not USES_EGO_STATUS["constant_velocity_last_displacement"]
+    assert set(BASELINE_INPUTS) == set(BASELINE_METHODS)
+
+
+@pytest.mark.parametrize("field", ["methods", "failure_policy"])
+def test_the_ambiguous_name_is_refused_with_both_names(field):
+    from pydantic import ValidationError
+
+    model = BaselinesConfig if field == "methods" else EvaluateConfig
+    with pytest.raises(ValidationError, match="constant_velocity_current_speed.*constant_velocity_last_displacement"):
+        model(**{field: ["constant_velocity"] if field == "methods" else "constant_velocity"})
 
 
 def test_retrieval_mean():

@@ -9,7 +9,7 @@ import pytest
 from kept_lib.evaluation._demo import build_demo_artifacts
 from kept_lib.evaluation.baselines import run_baselines_stage
 from kept_lib.evaluation.config import BaselinesConfig, EgoMLPConfig, EvaluateConfig
-from kept_lib.evaluation.stage import build_ablation_table, kept_uses_ego_status, run_evaluate_stage
+from kept_lib.evaluation.stage import build_ablation_table, kept_input_protocol, kept_uses_ego_status, run_evaluate_stage
 from kept_lib.stage_api import ArtifactView, StageContext, StageInputError
 
 
@@ -38,10 +38,17 @@ def test_evaluate_stage(tmp_path, parents):
     json.dumps(summary, allow_nan=False)  # strict JSON
     table = pd.read_parquet(out / "table.parquet")
     assert set(table.protocol) == {"uniad_noavg", "stp3_temavg"}
-    assert table.groupby("protocol").size().tolist() == [8, 8]  # KEPT + 7 baselines
+    assert table.groupby("protocol").size().tolist() == [9, 9]  # KEPT + 8 baselines
     kept = table[(table.method == "KEPT") & (table.protocol == "uniad_noavg")].iloc[0]
     assert kept.n_failed == 1 and kept.ego_status == False  # noqa: E712  (from the predict config)
-    assert table.set_index(["protocol", "method"]).loc[("uniad_noavg", "ego_mlp"), "ego_status"] == True  # noqa: E712
+    assert kept.input_protocol == "paper_no_ego" and kept.gt_command == True  # noqa: E712
+    rows = table.set_index(["protocol", "method"])
+    assert rows.loc[("uniad_noavg", "ego_mlp"), "ego_status"] == True  # noqa: E712
+    assert rows.loc[("uniad_noavg", "constant_velocity_last_displacement"), "input_protocol"] == "no_command"
+    assert summary["kept_input_protocol"] == "paper_no_ego" and summary["input_protocols"]["ego_mlp"] == "ego_no_command"
+    md = (out / "table.md").read_text()
+    assert "| KEPT† | paper_no_ego |" in md and "| ego_mlp* | ego_no_command |" in md and "| traj_mlp | no_command |" in md
+    assert "KEPT input protocol: `paper_no_ego`" in md
     # stay-still L2 at 3 s = mean GT distance at step 6 (hand check from the clips file)
     clips = pd.read_parquet(parents["clips"].path / "test.parquet")
     d6 = np.hypot(np.stack(clips.fut_x)[:, 5], np.stack(clips.fut_y)[:, 5]).mean()
@@ -56,6 +63,7 @@ def test_evaluate_stage(tmp_path, parents):
     np.testing.assert_allclose(a, b)
     assert summary["kept_uniad_noavg_L2_avg"] == pytest.approx(kept.L2_avg)
     html = (out / "report.html").read_text()
+    assert "KEPT input protocol: paper_no_ego" in html and "KEPT†" in html and "reads the future" in html
     assert html.count("data:image/png;base64,") == 2 + 2 * 2  # horizon charts + (camera, BEV) per clip
     assert "src=\"http" not in html and (out / "report.md").is_file() and (out / "table.md").is_file()
     assert (out / "object_level.parquet").is_file()
@@ -77,6 +85,21 @@ def test_stray_predictions_raise(tmp_path, parents):
 def test_kept_ego_status_lookup():
     assert kept_uses_ego_status({"vlm": {}, "predict": {"prompt": {"use_ego_status": True}}}) is True
     assert kept_uses_ego_status({"predict": {"top_k": 2}}) is None
+    assert kept_input_protocol({"vlm": {"input_protocol": "no_command"}}) == "no_command"
+    assert kept_input_protocol({"vlm": {"include_ego_status": False}}) == "paper_no_ego"  # before protocols
+    assert kept_input_protocol({"predict": {"top_k": 2}}) is None
+
+
+def test_every_failure_policy_baseline_is_the_baseline(tmp_path, parents):
+    # the failed clip (clip 1) is scored exactly as the baseline the policy names
+    clips = pd.read_parquet(parents["clips"].path / "test.parquet")
+    for policy in ("constant_velocity_current_speed", "constant_velocity_last_displacement"):
+        (tmp_path / policy).mkdir()
+        _, out = _run(tmp_path / policy, parents, failure_policy=policy, n_report_clips=0, exact_collision=False,
+                      object_level_ratio=False, protocols=["uniad_noavg"])
+        ps = pd.read_parquet(out / "per_sample.parquet")
+        one = ps[ps.clip_id == clips.clip_id[1]]
+        np.testing.assert_array_equal(one[one.method == "KEPT"].l2.to_numpy(), one[one.method == policy].l2.to_numpy())
 
 
 def test_build_ablation_table():
