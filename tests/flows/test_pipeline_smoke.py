@@ -31,6 +31,9 @@ def test_every_stage_runs_and_a_rerun_reuses_everything(full_store, prefect_home
     assert (ev / "report.html").stat().st_size > 10_000
     summary = json.loads((ev / "manifest.json").read_text())["summary"]
     assert summary  # real measured numbers, not an empty dict
+    # the input protocol is named from the predict artifact's real config, and the rows carry the marks
+    assert summary["kept_input_protocol"] == "paper_ego" and "KEPT input protocol: `paper_ego`" in table
+    assert "| KEPT*† |" in table and "| constant_velocity_last_displacement | no_command |" in table
     kept(full_store, prefect_home, "run")
     assert statuses(full_store) == {s: "reused" for s in STAGES}
     second = last_run(full_store)
