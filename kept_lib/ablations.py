@@ -224,8 +224,11 @@ def write_ablation(store: ArtifactStore, name: str, runs: list[dict[str, Any]]) 
     key = artifact_key("ablation", version, {"name": name, "labels": labels}, parents)
 
     def build(out_dir: Path, _ckpt: Path) -> dict[str, Any]:
-        rows = [{"labels": r["labels"], "summary": store.view("evaluate", r["stages"]["evaluate"]).summary,
-                 "extra": variant_extras(store, name, r["labels"], r["stages"])} for r in runs]
+        summaries = [store.view("evaluate", r["stages"]["evaluate"]).summary for r in runs]
+        # Every results table names the input protocol (kept_lib/input_protocol.py) of the KEPT row it shows.
+        rows = [{"labels": r["labels"], "summary": s,
+                 "extra": {**variant_extras(store, name, r["labels"], r["stages"]),
+                           "Input protocol": s.get("kept_input_protocol") or "?"}} for r, s in zip(runs, summaries)]
         tables = []
         for protocol in PROTOCOLS:
             try:
@@ -239,7 +242,8 @@ def write_ablation(store: ArtifactStore, name: str, runs: list[dict[str, Any]]) 
         table = pd.concat(tables, ignore_index=True)
         table.to_parquet(out_dir / "table.parquet", index=False)
         (out_dir / "table.md").write_text(f"## Ablation: {name}\n\n" + markdown_table(table) + "\n", encoding="utf-8")
-        return {"name": name, "variants": len(runs), "rows": len(table), "protocols": [t["protocol"].iloc[0] for t in tables]}
+        return {"name": name, "variants": len(runs), "rows": len(table), "protocols": [t["protocol"].iloc[0] for t in tables],
+                "input_protocols": sorted({r["extra"]["Input protocol"] for r in rows})}
 
     fields = {"parents": parents, "config": {"name": name, "labels": labels}, "code_version": version,
               "code_modules": modules, "entry": f"{__name__}:write_ablation"}

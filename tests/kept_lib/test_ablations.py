@@ -146,7 +146,8 @@ def _fake_artifact(store: ArtifactStore, stage: str, key: str, summary: dict) ->
 
 def _evaluate_summary(l2: float) -> dict:
     metrics = {f"L2_{t}": l2 for t in ("1s", "2s", "3s", "avg")} | {f"Col_{t}": 0.5 for t in ("1s", "2s", "3s", "avg")}
-    return {"metrics": {"uniad_noavg": {"KEPT": metrics}, "stp3_temavg": {"KEPT": metrics}}}
+    return {"metrics": {"uniad_noavg": {"KEPT": metrics}, "stp3_temavg": {"KEPT": metrics}},
+            "kept_input_protocol": "paper_ego"}
 
 
 def test_write_ablation_table_rows_and_retrieval_columns(tmp_path):
@@ -166,6 +167,7 @@ def test_write_ablation_table_rows_and_retrieval_columns(tmp_path):
     assert (exact["Retrieval p50 (µs)"], exact["Recall@k"], exact["L2_avg"]) == (100.0, 1.0, 1.0)
     assert (hnsw["Retrieval p50 (µs)"], hnsw["Recall@k"], hnsw["L2_avg"]) == (9.0, 0.95, 2.0)
     assert (table["Avg. Inf. Time (s)"] == 0.25).all()
+    assert (table["Input protocol"] == "paper_ego").all() and "paper_ego" in (path / "table.md").read_text()
     assert write_ablation(store, "retrieval", runs) == (path, "reused")
 
     runs[1]["labels"] = {"Retrieval": "kmeans"}  # the retrieve artifact says hnsw answered: never mislabel a row
