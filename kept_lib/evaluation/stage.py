@@ -70,8 +70,8 @@ def kept_uses_ego_status(config: Any) -> bool | None:
 def kept_input_protocol(config: Any) -> str | None:
     """The predict artifact's input protocol from its resolved config (``vlm.input_protocol``).
 
-    Artifacts from before the protocols existed name only ``include_ego_status`` and read the command
-    whenever ``clips.navigation`` gave one; both are mapped to the protocol they ran. None if unknown.
+    Artifacts from before the protocols existed name only ``include_ego_status``; their prompts always
+    showed the navigation line, so they map to ``paper_ego`` / ``paper_no_ego``. None if unknown.
     """
     vlm = config.get("vlm", {}) if isinstance(config, dict) else {}
     if vlm.get("input_protocol") in INPUT_PROTOCOLS:
