@@ -83,7 +83,3 @@ def get_input_protocol(name: str) -> InputProtocol:
     except KeyError:
         raise ValueError(f"unknown input protocol {name!r}; known: {list(INPUT_PROTOCOLS)}") from None
 
-
-def protocol_for(ego_status: bool, command: bool) -> InputProtocol:
-    """The protocol with these two switches (every combination has one)."""
-    return next(p for p in INPUT_PROTOCOLS.values() if p.ego_status == ego_status and p.command == command)

@@ -38,46 +38,25 @@ from kept_lib.evaluation.collision import (
 )
 from kept_lib.evaluation.config import BASELINE_METHODS, EvalProtocol, EvaluateConfig, get_protocol
 from kept_lib.evaluation.metrics import HORIZONS_S, fill_failed, l2_per_step, per_step_mean, score_protocol
-from kept_lib.input_protocol import INPUT_PROTOCOLS, MARKS_LEGEND, protocol_for
+from kept_lib.input_protocol import INPUT_PROTOCOLS, MARKS_LEGEND
 from kept_lib.stage_api import StageContext, StageInputError
 
 METRIC_COLUMNS = [f"L2_{k}" for k in ("1s", "2s", "3s", "avg")] + [f"Col_{k}" for k in ("1s", "2s", "3s", "avg")]
 EXACT_COLUMNS = [f"ColExact_{k}" for k in ("1s", "2s", "3s", "avg")]
-EGO_STATUS_KEYS = ("use_ego_status", "ego_status", "with_ego_status", "include_ego_status")
 
 
 # ----------------------------------------------------------------------------------------------- inputs
 
 
-def kept_uses_ego_status(config: Any) -> bool | None:
-    """Find the predict artifact's ego-status switch in its resolved config (any nesting); None if absent."""
-    if isinstance(config, dict):
-        for k, v in config.items():
-            if k in EGO_STATUS_KEYS and isinstance(v, bool):
-                return v
-        for v in config.values():
-            found = kept_uses_ego_status(v)
-            if found is not None:
-                return found
-    elif isinstance(config, list):
-        for v in config:
-            found = kept_uses_ego_status(v)
-            if found is not None:
-                return found
-    return None
-
-
 def kept_input_protocol(config: Any) -> str | None:
     """The predict artifact's input protocol from its resolved config (``vlm.input_protocol``).
 
-    Artifacts from before the protocols existed name only ``include_ego_status``; their prompts always
-    showed the navigation line, so they map to ``paper_ego`` / ``paper_no_ego``. None if unknown.
+    None when it names none: artifacts from before the protocols existed named only ``include_ego_status``,
+    but their prompts showed the current speed (then read at t0+0.5 s) whatever it said, so no protocol
+    describes them; their rows are marked ``?``.
     """
     vlm = config.get("vlm", {}) if isinstance(config, dict) else {}
-    if vlm.get("input_protocol") in INPUT_PROTOCOLS:
-        return vlm["input_protocol"]
-    ego = kept_uses_ego_status(config)
-    return None if ego is None else protocol_for(ego, command=True).name
+    return vlm["input_protocol"] if vlm.get("input_protocol") in INPUT_PROTOCOLS else None
 
 
 def label_inputs(table: pd.DataFrame, inputs: dict[str, str | None]) -> pd.DataFrame:

@@ -6,13 +6,13 @@ import pytest
 
 from kept_lib.config import PipelineConfig
 from kept_lib.configuration import ConfigError, load_config
-from kept_lib.input_protocol import INPUT_PROTOCOLS, get_input_protocol, protocol_for
+from kept_lib.input_protocol import INPUT_PROTOCOLS, get_input_protocol
 from kept_lib.vlm.config import VLMConfig
 
 
 def test_four_protocols_cover_every_combination_and_mark_like_table_2():
     assert {(p.ego_status, p.command) for p in INPUT_PROTOCOLS.values()} == {(a, b) for a in (0, 1) for b in (0, 1)}
-    assert protocol_for(True, True).name == "paper_ego" and protocol_for(False, False).name == "no_command"
+    assert INPUT_PROTOCOLS["paper_ego"].ego_status and not INPUT_PROTOCOLS["no_command"].command
     assert get_input_protocol("paper_ego").marks == "*†" and get_input_protocol("no_command").marks == ""
     with pytest.raises(ValueError, match="paper_no_ego"):
         get_input_protocol("paper")

@@ -9,7 +9,7 @@ import pytest
 from kept_lib.evaluation._demo import build_demo_artifacts
 from kept_lib.evaluation.baselines import run_baselines_stage
 from kept_lib.evaluation.config import BaselinesConfig, EgoMLPConfig, EvaluateConfig
-from kept_lib.evaluation.stage import build_ablation_table, kept_input_protocol, kept_uses_ego_status, run_evaluate_stage
+from kept_lib.evaluation.stage import build_ablation_table, kept_input_protocol, run_evaluate_stage
 from kept_lib.stage_api import ArtifactView, StageContext, StageInputError
 
 
@@ -82,11 +82,9 @@ def test_stray_predictions_raise(tmp_path, parents):
         _run(tmp_path, parents, subset="finetune")
 
 
-def test_kept_ego_status_lookup():
-    assert kept_uses_ego_status({"vlm": {}, "predict": {"prompt": {"use_ego_status": True}}}) is True
-    assert kept_uses_ego_status({"predict": {"top_k": 2}}) is None
+def test_kept_input_protocol_lookup():
     assert kept_input_protocol({"vlm": {"input_protocol": "no_command"}}) == "no_command"
-    assert kept_input_protocol({"vlm": {"include_ego_status": False}}) == "paper_no_ego"  # before protocols
+    assert kept_input_protocol({"vlm": {"include_ego_status": False}}) is None  # before protocols: "?"
     assert kept_input_protocol({"predict": {"top_k": 2}}) is None
 
 
