@@ -5,8 +5,8 @@ A conversation is, in Hugging Face chat format:
 1. ``system``: the role, the inputs, the planning considerations and the output contract; with K > 0 it
    also says that K reference scenes come first and are to be compared with the target.
 2. one ``user`` message per reference scene (exemplar): its 7 front frames (each introduced by its time
-   offset, as real image inputs), its past states, speed, navigation (and the ego-status block when
-   enabled) and **its ground-truth future in the contract format, inside the user text**. Choosing the
+   offset, as real image inputs), its past states, the t0 speed and ego-status block and the navigation
+   line when the input protocol has them (``VLMConfig.input_protocol``), and **its ground-truth future in the contract format, inside the user text**. Choosing the
    user text rather than an assistant turn keeps exactly one assistant turn per conversation, so the
    training loss masks everything before the final ``<|im_start|>assistant``.
 3. one ``user`` message for the target scene, ending with the request.
