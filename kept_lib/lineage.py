@@ -2,12 +2,15 @@
 
 Lineage needs no database: every manifest names its parents' keys, so the tree is a walk of manifests.
 Each ``kept run`` also writes ``<root>/_runs/<run_id>.json`` (and ``latest.json``) listing every stage
-with its key and whether it was computed or reused, which the tree printout shows beside each node.
+with its key and whether it was computed or reused, which the tree printout shows beside each node. On a
+read-only store the record cannot be written: the run goes on (a fully cached run needs no write) with one
+warning, and ``lineage`` shows "not in last run".
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import uuid
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
@@ -17,6 +20,8 @@ from typing import Any
 from kept_lib.store import ArtifactStore, StoreError, digest, write_json_atomic
 
 RUNS_DIR = "_runs"
+
+log = logging.getLogger("kept.lineage")
 
 
 @dataclass
@@ -32,6 +37,7 @@ class RunRecord:
     started: str = field(default_factory=lambda: datetime.now(timezone.utc).isoformat())
     finished: str | None = None
     status: str = "running"
+    unwritable: bool = False  # the store refused the record once: warned, not tried again
 
     @property
     def path(self) -> Path:
@@ -50,8 +56,17 @@ class RunRecord:
         }
 
     def save(self) -> None:
-        write_json_atomic(self.path, self.to_json())
-        write_json_atomic(self.store.root / RUNS_DIR / "latest.json", self.to_json())
+        if self.unwritable:
+            return
+        try:
+            write_json_atomic(self.path, self.to_json())
+            write_json_atomic(self.store.root / RUNS_DIR / "latest.json", self.to_json())
+        except OSError as e:
+            # A read-only store (a shared or mounted one) must still serve a fully cached run; a stage that
+            # has to compute fails on its own with the store's "not writable" error.
+            self.unwritable = True
+            log.warning("kept: the run record %s is not written: the store is not writable (%s)", self.path,
+                        e.strerror or e)
 
     def add(self, stage: str, key: str, status: str, seconds: float) -> None:
         self.stages.append({"stage": stage, "key": key, "status": status, "seconds": round(seconds, 3)})
@@ -63,33 +78,50 @@ class RunRecord:
         self.save()
 
 
-def latest_run(store: ArtifactStore) -> dict[str, Any] | None:
-    p = store.root / RUNS_DIR / "latest.json"
-    if not p.is_file():
-        return None
+def read_run(path: Path) -> dict[str, Any] | None:
+    """A run record, or None if it is unreadable or not a record (a damaged record is never fatal)."""
     try:
-        return json.loads(p.read_text(encoding="utf-8"))
-    except json.JSONDecodeError:
+        run = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
         return None
+    return run if isinstance(run, dict) else None
+
+
+def run_stages(run: dict[str, Any] | None) -> list[dict[str, Any]]:
+    """The well-formed ``{"stage", "key", "status"}`` entries of a run record."""
+    stages = (run or {}).get("stages")
+    if not isinstance(stages, list):
+        return []
+    return [s for s in stages if isinstance(s, dict) and isinstance(s.get("stage"), str) and isinstance(s.get("key"), str)]
+
+
+def latest_run(store: ArtifactStore) -> dict[str, Any] | None:
+    return read_run(store.root / RUNS_DIR / "latest.json")
+
+
+def all_runs(store: ArtifactStore) -> list[dict[str, Any]]:
+    """Every readable run record in ``<root>/_runs/``."""
+    folder = store.root / RUNS_DIR
+    if not folder.is_dir():
+        return []
+    return [r for p in sorted(folder.glob("*.json")) if (r := read_run(p)) is not None]
 
 
 def run_statuses(run: dict[str, Any] | None) -> dict[tuple[str, str], str]:
-    if not run:
-        return {}
-    return {(s["stage"], s["key"]): s["status"] for s in run.get("stages", [])}
+    return {(s["stage"], s["key"]): str(s.get("status")) for s in run_stages(run)}
 
 
 def resolve_target(store: ArtifactStore, target: str) -> tuple[str, str]:
     """A stage name (its artifact in the latest run) or an artifact address (``stage/key`` or key prefix)."""
     run = latest_run(store)
     if run and "/" not in target:
-        for s in reversed(run.get("stages", [])):
-            if s["stage"] == target:
+        for s in reversed(run_stages(run)):
+            if s["stage"] == target and store.read_manifest(s["stage"], s["key"]) is not None:
                 return s["stage"], s["key"]
     if "/" not in target:
         candidates = [m for m in store.iter_manifests() if m["stage"] == target]
         if candidates:
-            newest = max(candidates, key=lambda m: m.get("created", ""))
+            newest = max(candidates, key=lambda m: str(m.get("created", "")))
             return newest["stage"], newest["key"]
     view = store.resolve(target)
     return view.stage, view.key
@@ -106,8 +138,8 @@ def lineage_tree(store: ArtifactStore, stage: str, key: str, statuses: dict[tupl
             return f"{st} {k[:12]}  (missing from the store)"
         status = statuses.get((st, k), "not in last run")
         return (
-            f"{st} {k[:12]}  config {digest(m.get('config', {}), 8)}  code {m.get('code_version', '?')[:8]}  "
-            f"created {m.get('created', '?')[:19]}  {status}"
+            f"{st} {k[:12]}  config {digest(m.get('config', {}), 8)}  code {str(m.get('code_version', '?'))[:8]}  "
+            f"created {str(m.get('created', '?'))[:19]}  {status}"
         )
 
     expanded: set[tuple[str, str]] = set()  # a DAG, printed as a tree: each subtree is drawn once
@@ -120,7 +152,8 @@ def lineage_tree(store: ArtifactStore, stage: str, key: str, statuses: dict[tupl
         lines.append(prefix + connector + label(st, k))
         expanded.add((st, k))
         m = store.read_manifest(st, k) or {}
-        parents = list((m.get("parents") or {}).items())
+        parents = [(p, pk) for p, pk in (m.get("parents") if isinstance(m.get("parents"), dict) else {}).items()
+                   if isinstance(pk, str)]
         child_prefix = prefix + ("" if root else ("    " if last else "│   "))
         for i, (pst, pk) in enumerate(parents):
             # "evaluate#2": the third evaluate parent of an artifact with several of one stage (ablations)
@@ -134,14 +167,16 @@ def describe_artifact(store: ArtifactStore, stage: str, key: str) -> str:
     m = store.read_manifest(stage, key)
     if m is None:
         raise StoreError(f"no artifact {stage}/{key}")
-    total = sum(f["size"] for f in m.get("files", {}).values())
+    files = m.get("files") if isinstance(m.get("files"), dict) else {}
+    parents = m.get("parents") if isinstance(m.get("parents"), dict) else {}
+    total = sum(f.get("size", 0) for f in files.values() if isinstance(f, dict) and isinstance(f.get("size"), int))
     head = [
         f"artifact   {stage}/{key}",
         f"path       {store.path_for(stage, key)}",
         f"created    {m.get('created')}  ({m.get('seconds')} s to compute)",
         f"code       {m.get('code_version')}  ({len(m.get('code_modules', []))} modules)  entry {m.get('entry')}",
-        f"parents    " + (", ".join(f"{p}/{k[:12]}" for p, k in m.get("parents", {}).items()) or "-"),
-        f"files      {len(m.get('files', {}))} ({total / 1e6:.2f} MB)",
+        f"parents    " + (", ".join(f"{p}/{str(k)[:12]}" for p, k in parents.items()) or "-"),
+        f"files      {len(files)} ({total / 1e6:.2f} MB)",
         "summary:",
         json.dumps(m.get("summary", {}), indent=2, sort_keys=True, default=str),
         "config:",

@@ -4,7 +4,10 @@ An artifact is written into ``<root>/<stage>/.tmp/<key>-<random>/`` and renamed 
 every file and the manifest are on disk, so a reader never sees half an artifact. A per-key lock file
 serialises two processes that compute the same key: the second one waits and reuses the first one's
 result. A hit is trusted only if the folder is whole (manifest present, every listed file there with its
-recorded size); a damaged folder is moved aside with a warning and recomputed.
+recorded size and sha256, the hash checked through a per-user stat-keyed cache, ``kept_lib.hashcache``);
+a damaged folder is moved aside with a warning and recomputed. A manifest is trusted only if it is a JSON
+object that names its own folder's stage and key; ``verify`` additionally checks that its parents exist and
+that its key is the hash of what it claims (stage, code version, config, parents).
 
 The manifest (``manifest.json``) is the system of record for lineage::
 
@@ -24,6 +27,9 @@ import json
 import logging
 import os
 import shutil
+import signal
+import socket
+import threading
 import time
 import uuid
 from collections.abc import Callable, Iterator
@@ -34,6 +40,7 @@ from typing import Any
 
 from pydantic import BaseModel
 
+from kept_lib.hashcache import sha256_file, shared_cache, stamp_of
 from kept_lib.stage_api import ArtifactView
 
 log = logging.getLogger("kept.store")
@@ -41,7 +48,7 @@ log = logging.getLogger("kept.store")
 MANIFEST = "manifest.json"
 MANIFEST_SCHEMA = 1
 STORE_ENV = "KEPT_ARTIFACTS"
-_HASH_CHUNK = 1 << 20
+LOCK_POLL_S = 0.2  # how often a process waiting for another one's key lock looks again
 
 
 class StoreError(RuntimeError):
@@ -63,14 +70,6 @@ class ArtifactRef(BaseModel):
 def default_root() -> Path:
     """``$KEPT_ARTIFACTS`` if set, else ``./artifacts``."""
     return Path(os.environ.get(STORE_ENV) or "artifacts").expanduser().resolve()
-
-
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(_HASH_CHUNK), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def canonical_json(obj: Any) -> str:
@@ -139,6 +138,42 @@ class Damage:
     reason: str
 
 
+DAMAGED = ".damaged"  # <root>/<stage>/.damaged/<key>-<time>-<rand>/: damaged artifacts moved aside
+
+
+def _load_manifest(path: Path) -> tuple[dict[str, Any] | None, str]:
+    """(manifest, "") or (None, why it is not usable): missing, unreadable, not JSON, not a JSON object."""
+    try:
+        with open(path, encoding="utf-8") as f:
+            m = json.load(f)
+    except FileNotFoundError:
+        return None, f"{path} is missing"
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        return None, f"{path} is unreadable or not valid JSON ({e})"
+    if not isinstance(m, dict):
+        return None, f"{path} is a JSON {type(m).__name__}, not an object"
+    return m, ""
+
+
+def manifest_problem(m: dict[str, Any], stage: str, key: str, where: Path | str = MANIFEST) -> str:
+    """Why manifest ``m`` cannot be the manifest of ``stage/key`` ("" if it can): it must name that stage and
+    key, list its files as ``{relative path: {"size": int, "sha256": str}}`` and its parents as
+    ``{stage: key}``."""
+    if m.get("stage") != stage or m.get("key") != key:
+        return f"{where} names {m.get('stage')!r}/{m.get('key')!r}, not {stage}/{key}"
+    files = m.get("files")
+    if not isinstance(files, dict) or not all(
+        isinstance(rel, str) and isinstance(info, dict) and type(info.get("size")) is int
+        and isinstance(info.get("sha256"), str)
+        for rel, info in files.items()
+    ):
+        return f"{where} has no valid \"files\" table ({{path: {{size, sha256}}}})"
+    parents = m.get("parents", {})
+    if not isinstance(parents, dict) or not all(isinstance(k, str) and isinstance(v, str) for k, v in parents.items()):
+        return f"{where} has no valid \"parents\" table ({{stage: key}})"
+    return ""
+
+
 def configured_root(cfg: Any) -> str | None:
     """The ``store.root`` a pipeline config sets, or None (configs without a store section included)."""
     return getattr(getattr(cfg, "store", None), "root", None) or None
@@ -160,6 +195,17 @@ class ArtifactStore:
         return cls(configured_root(cfg))
 
     # ------------------------------------------------------------------ paths
+    def require_folder(self) -> None:
+        """Raise StoreError if the root (or a folder above it) exists but is not a folder."""
+        for p in (self.root, *self.root.parents):
+            if p.exists():
+                if not p.is_dir():
+                    raise StoreError(
+                        f"the artifact store {self.root} is not a folder ({p} is a file); "
+                        "point KEPT_ARTIFACTS, --store or store.root at a folder"
+                    )
+                return
+
     def path_for(self, stage: str, key: str) -> Path:
         if not stage or "/" in stage or stage.startswith(".") or not key or "/" in key or key.startswith("."):
             raise StoreError(f"invalid artifact address {stage!r}/{key!r}")
@@ -170,36 +216,41 @@ class ArtifactStore:
 
     # ------------------------------------------------------------------ reading
     def read_manifest(self, stage: str, key: str) -> dict[str, Any] | None:
-        p = self.path_for(stage, key) / MANIFEST
-        if not p.is_file():
-            return None
-        try:
-            with open(p, encoding="utf-8") as f:
-                return json.load(f)
-        except (OSError, json.JSONDecodeError):
-            return None
+        """The parsed manifest, or None if it is missing, unreadable, not JSON or not a JSON object."""
+        return _load_manifest(self.path_for(stage, key) / MANIFEST)[0]
 
     def check(self, stage: str, key: str, deep: bool = False) -> Damage | None:
-        """Return why the artifact is not whole, or None if it is (``deep`` also re-hashes every file)."""
+        """Return why the artifact is not whole, or None if it is.
+
+        Whole means: the manifest is a JSON object naming this stage and key, and every file it lists is
+        there with its recorded size and sha256. The hash is checked through the per-user hash cache (a stat
+        per file once a file is verified); ``deep`` re-hashes every file regardless of the cache.
+        """
         folder = self.path_for(stage, key)
         if not folder.is_dir():
             return Damage("missing")
-        m = self.read_manifest(stage, key)
+        m, problem = _load_manifest(folder / MANIFEST)
         if m is None:
-            return Damage(f"{folder / MANIFEST} is missing or not valid JSON")
-        if m.get("stage") != stage or m.get("key") != key:
-            return Damage(f"{folder / MANIFEST} names {m.get('stage')}/{m.get('key')}, not {stage}/{key}")
-        for rel, info in m.get("files", {}).items():
+            return Damage(problem)
+        problem = manifest_problem(m, stage, key, folder / MANIFEST)
+        if problem:
+            return Damage(problem)
+        cache = shared_cache()
+        for rel, info in m["files"].items():
             try:
                 p = _safe_relpath(folder, rel)
             except StoreError as e:
                 return Damage(str(e))
             if not p.is_file():
                 return Damage(f"file {rel} is missing")
-            if p.stat().st_size != info.get("size"):
-                return Damage(f"file {rel} has {p.stat().st_size} bytes, manifest says {info.get('size')}")
-            if deep and sha256_file(p) != info.get("sha256"):
-                return Damage(f"file {rel} does not match its sha256")
+            if p.stat().st_size != info["size"]:
+                return Damage(f"file {rel} has {p.stat().st_size} bytes, manifest says {info['size']}")
+            try:
+                actual = cache.sha256(p, trust_cache=not deep)
+            except OSError as e:
+                return Damage(f"file {rel} is unreadable ({e.strerror})")
+            if actual != info["sha256"]:
+                return Damage(f"file {rel} does not match its sha256 in the manifest")
         return None
 
     def get(self, stage: str, key: str) -> ArtifactView | None:
@@ -219,26 +270,69 @@ class ArtifactStore:
 
     def _quarantine(self, stage: str, key: str, reason: str) -> None:
         folder = self.path_for(stage, key)
-        dest = self.root / stage / ".damaged" / f"{key}-{int(time.time())}-{uuid.uuid4().hex[:6]}"
+        dest = self.root / stage / DAMAGED / f"{key}-{int(time.time())}-{uuid.uuid4().hex[:6]}"
         log.warning("artifact %s/%s is damaged (%s); moving it to %s and recomputing", stage, key, reason, dest)
-        dest.parent.mkdir(parents=True, exist_ok=True)
         try:
+            dest.parent.mkdir(parents=True, exist_ok=True)
             os.rename(folder, dest)
         except FileNotFoundError:
             pass  # another process already moved it
+        except OSError as e:
+            raise _store_write_error(self.root, e) from e
 
-    def iter_manifests(self) -> Iterator[dict[str, Any]]:
+    def artifact_folders(self, stage: str | None = None) -> Iterator[tuple[str, str]]:
+        """(stage, key) of every artifact folder in the store (or of one stage), whatever its manifest says."""
         if not self.root.is_dir():
             return
-        for stage_dir in sorted(self.root.iterdir()):
+        stage_dirs = [self.root / stage] if stage else sorted(self.root.iterdir())
+        for stage_dir in stage_dirs:
             if not stage_dir.is_dir() or stage_dir.name.startswith(("_", ".")):
                 continue
             for art in sorted(stage_dir.iterdir()):
-                if art.name.startswith(".") or not art.is_dir():
-                    continue
-                m = self.read_manifest(stage_dir.name, art.name)
-                if m is not None:
-                    yield m
+                if not art.name.startswith(".") and art.is_dir():
+                    yield stage_dir.name, art.name
+
+    def iter_manifests(self) -> Iterator[dict[str, Any]]:
+        """Manifests of the artifact folders whose manifest is well-formed and names that folder.
+
+        A damaged or foreign manifest (e.g. copied from another artifact) is left out: ``verify`` reports it.
+        """
+        for stage, key in self.artifact_folders():
+            m = self.read_manifest(stage, key)
+            if m is not None and not manifest_problem(m, stage, key):
+                yield m
+
+    def verify(self, stage: str | None = None, key: str | None = None) -> Iterator[tuple[Path, list[str]]]:
+        """Walk the artifact folders (all, one stage's, or one) and yield (folder, problems) for each.
+
+        Every file is re-hashed. Problems: the manifest is missing, not a JSON object, names another
+        stage/key, lists a missing or changed file, names a parent folder that is not in the store, or its
+        key is not the hash of the stage, code version, config and parents it records.
+        """
+        folders = [(stage, key)] if stage and key else list(self.artifact_folders(stage))
+        for st, k in folders:
+            folder = self.path_for(st, k)
+            damage = self.check(st, k, deep=True)
+            problems = [] if damage is None else [damage.reason]
+            m = self.read_manifest(st, k)
+            if m is not None and not manifest_problem(m, st, k):
+                for pst, pk in m.get("parents", {}).items():
+                    pstage = pst.split("#")[0]  # "evaluate#2": the third evaluate parent (ablations)
+                    try:
+                        parent = self.path_for(pstage, pk)
+                    except StoreError as e:
+                        problems.append(f"parent {pst}: {e}")
+                        continue
+                    if not (parent / MANIFEST).is_file():
+                        problems.append(f"parent {pst}/{pk[:12]} is not in the store")
+                if all(f in m for f in ("code_version", "config")):
+                    expected = artifact_key(st, m["code_version"], m["config"], m.get("parents", {}))
+                    if expected != k:
+                        problems.append(
+                            f"key {k[:12]} is not the hash of the recorded stage, code version, config and parents "
+                            f"({expected[:12]}): the manifest was edited"
+                        )
+            yield folder, problems
 
     def resolve(self, address: str) -> ArtifactView:
         """Find an artifact by ``stage/key``, ``stage/key-prefix`` or a bare key prefix."""
@@ -258,17 +352,21 @@ class ArtifactStore:
     # ------------------------------------------------------------------ writing
     @contextlib.contextmanager
     def _lock(self, stage: str, key: str) -> Iterator[None]:
-        lock_dir = self.root / stage / ".locks"
+        """Hold the key's lock; while another process holds it, say so once and wait (interruptibly)."""
+        lock_path = self.root / stage / ".locks" / f"{key}.lock"
         try:
-            lock_dir.mkdir(parents=True, exist_ok=True)
-            fd = os.open(lock_dir / f"{key}.lock", os.O_CREAT | os.O_RDWR, 0o644)
+            lock_path.parent.mkdir(parents=True, exist_ok=True)
+            fd = os.open(lock_path, os.O_CREAT | os.O_RDWR, 0o644)
         except OSError as e:
             raise _store_write_error(self.root, e) from e
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX)  # blocks while another process computes this key
-            yield
+            _wait_for_lock(fd, f"{stage}/{key[:12]}")
+            _write_holder(fd)
+            try:
+                yield
+            finally:
+                fcntl.flock(fd, fcntl.LOCK_UN)
         finally:
-            fcntl.flock(fd, fcntl.LOCK_UN)
             os.close(fd)
 
     def compute(
@@ -311,7 +409,7 @@ class ArtifactStore:
             started = time.perf_counter()
             try:
                 summary = build(tmp, ckpt)
-                files = self._hash_files(tmp)
+                files, stamps = self._hash_files(tmp)
                 manifest = {
                     "schema": MANIFEST_SCHEMA,
                     "stage": stage,
@@ -331,6 +429,7 @@ class ArtifactStore:
                     raise _store_write_error(self.root, exc) from exc
                 raise
             shutil.rmtree(ckpt, ignore_errors=True)  # resumable state is no longer needed
+            self._remember_hashes(self.path_for(stage, key), stamps)
             return self.view(stage, key), status
 
     def _remove_stale_tmp(self, stage: str, key: str) -> None:
@@ -342,13 +441,29 @@ class ArtifactStore:
                 shutil.rmtree(stale, ignore_errors=True)
 
     @staticmethod
-    def _hash_files(folder: Path) -> dict[str, dict[str, Any]]:
-        files = {}
+    def _hash_files(folder: Path) -> tuple[dict[str, dict[str, Any]], dict[str, tuple]]:
+        """The manifest's file table, and each file's stat stamp when it was hashed."""
+        files, stamps = {}, {}
         for p in sorted(folder.rglob("*")):
             if p.is_file() and p.name != MANIFEST:
                 rel = p.relative_to(folder).as_posix()
+                stamps[rel] = stamp_of(p.stat())
                 files[rel] = {"size": p.stat().st_size, "sha256": sha256_file(p)}
-        return files
+        return files, stamps
+
+    @staticmethod
+    def _remember_hashes(folder: Path, stamps: dict[str, tuple]) -> None:
+        """Tell the hash cache what was just hashed, so the next check of this artifact only stats its files
+        (a file whose stamp changed since it was hashed is left out and hashed on its next check)."""
+        m, _ = _load_manifest(folder / MANIFEST)
+        if m is None:
+            return
+        cache = shared_cache()
+        for rel, info in m.get("files", {}).items():
+            path = folder / rel
+            with contextlib.suppress(OSError):
+                if stamp_of(path.stat()) == stamps.get(rel):
+                    cache.remember(os.path.abspath(path), stamps[rel], info["sha256"])
 
     def _commit(self, tmp: Path, final: Path, replace: bool) -> None:
         if replace and final.exists():
@@ -377,9 +492,86 @@ class ArtifactStore:
             shutil.rmtree(trash, ignore_errors=True)
 
 
+class LockWaitInterrupted(StoreError):
+    """The process is shutting down (SIGINT / SIGTERM) while waiting for another process's key lock."""
+
+
+def _write_holder(fd: int) -> None:
+    """Record who holds the lock (read by a process that has to wait for it)."""
+    holder = {"pid": os.getpid(), "host": socket.gethostname(), "since": _utcnow()[:19] + "Z"}
+    with contextlib.suppress(OSError):
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, json.dumps(holder).encode(), 0)
+
+
+def _describe_holder(fd: int) -> str:
+    try:
+        holder = json.loads(os.pread(fd, 4096, 0) or b"{}")
+        return f"held by pid {holder['pid']} on {holder['host']} since {holder['since']}"
+    except (OSError, ValueError, TypeError, KeyError):
+        return "held by another process"
+
+
+_stop_waiting = threading.Event()
+
+
+def stop_lock_waits() -> None:
+    """Make every wait for another process's key lock in this process end (with ``LockWaitInterrupted``)."""
+    _stop_waiting.set()
+
+
+def interrupt_lock_waits_on_signals() -> None:
+    """SIGINT and SIGTERM end lock waits in every thread, then act as before (KeyboardInterrupt; SIGTERM's
+    previous handler, by default: terminate). Call from the main thread (the ``kept`` CLI does)."""
+
+    def handler(signum, frame):
+        stop_lock_waits()
+        previous = previous_handlers[signum]
+        if callable(previous):
+            return previous(signum, frame)
+        signal.signal(signum, previous if previous is not None else signal.SIG_DFL)
+        os.kill(os.getpid(), signum)  # SIG_DFL: terminate as if we had not been here (flocks are released)
+        return None
+
+    previous_handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    for sig in previous_handlers:
+        signal.signal(sig, handler)
+
+
+def _shutting_down() -> bool:
+    """True once SIGINT / SIGTERM reached the process (``interrupt_lock_waits_on_signals``) or the main thread
+    has stopped (the interpreter is joining worker threads): a stage waiting for a lock must then end."""
+    return _stop_waiting.is_set() or not threading.main_thread().is_alive()
+
+
+def _wait_for_lock(fd: int, what: str) -> None:
+    """Take the lock on ``fd``; if another process holds it, log once who and since when, then poll.
+
+    Polling (not a blocking flock) keeps the wait interruptible: in the main thread a signal's exception
+    arrives in ``time.sleep``; in a worker thread the loop sees the main thread stop and raises.
+    """
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        return
+    except BlockingIOError:
+        pass
+    log.warning("waiting for %s, %s", what, _describe_holder(fd))
+    while True:
+        if _shutting_down():
+            raise LockWaitInterrupted(f"stopped waiting for {what}: the process is shutting down")
+        time.sleep(LOCK_POLL_S)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            return
+        except BlockingIOError:
+            continue
+
+
 def _store_write_error(root: Path, e: OSError) -> StoreError:
     if e.errno == errno.ENOSPC or e.errno == errno.EDQUOT:
         return StoreError(f"the artifact store {root} is full ({e.strerror}); free space or set KEPT_ARTIFACTS")
+    if e.errno in (errno.ENOTDIR, errno.EEXIST) and not root.is_dir():
+        return StoreError(f"the artifact store {root} is not a folder; point KEPT_ARTIFACTS or store.root at a folder")
     if e.errno in (errno.EROFS, errno.EACCES, errno.EPERM):
         return StoreError(
             f"the artifact store {root} is not writable ({e.strerror}: {e.filename}); "

@@ -69,11 +69,11 @@ def test_damaged_artifact_is_recomputed(tmp_path, damage, caplog):
     assert list((tmp_path / "s" / ".damaged").iterdir())  # the damaged copy is kept aside, not deleted
 
 
-def test_deep_check_detects_changed_bytes(tmp_path):
+def test_check_detects_changed_bytes(tmp_path):
     store = ArtifactStore(tmp_path)
     view, _ = store.compute("s", "k", _build_ok, FIELDS)
-    (view.path / "data.txt").write_text("HELLO")  # same size, different content
-    assert store.check("s", "k") is None
+    (view.path / "data.txt").write_text("HELLO")  # same size, different content: sizes alone are not trusted
+    assert "sha256" in store.check("s", "k").reason
     assert "sha256" in store.check("s", "k", deep=True).reason
 
 
