@@ -8,7 +8,8 @@
     kept lineage STAGE_OR_ARTIFACT                    parent tree (stage, key, config digest, created, status)
     kept artifacts [--stage NAME]                     list the store
     kept show STAGE/KEY                               manifest and summary of one artifact
-    kept verify [STAGE/KEY]                           re-hash artifact files against their manifests
+    kept verify [STAGE | STAGE/KEY]                   check every artifact folder (manifest, parents, key, file hashes)
+    kept gc [--yes] [--config FILE] [key=value ...]   list (remove) leftovers, damaged copies, unreferenced artifacts
     kept config [--config FILE] [key=value ...]       print the resolved config
     kept render-scene SCENE [--out FILE]              front-camera frames beside a bird's-eye view
 """
@@ -72,8 +73,14 @@ def _parser() -> argparse.ArgumentParser:
     sh = sub.add_parser("show", help="print an artifact's manifest and summary")
     sh.add_argument("artifact", metavar="STAGE_OR_ARTIFACT", help="a stage (its latest artifact) or STAGE/KEY-prefix")
 
-    ve = sub.add_parser("verify", help="re-hash artifact files against their manifests")
-    ve.add_argument("artifact", nargs="?", metavar="STAGE/KEY")
+    ve = sub.add_parser("verify", help="check every artifact folder: manifest, parents, key, file hashes")
+    ve.add_argument("artifact", nargs="?", metavar="STAGE_OR_ARTIFACT", help="a stage (all its folders) or STAGE/KEY-prefix")
+
+    gc = sub.add_parser("gc", help="list (with --yes: remove) build leftovers, damaged copies and unreferenced artifacts")
+    _add_config_args(gc)
+    gc.add_argument("--yes", action="store_true", help="remove what is listed (default: dry run)")
+    gc.add_argument("--only-plan", action="store_true",
+                    help="keep only what the current plan needs: artifacts of earlier runs (_runs/) become unreferenced")
 
     rs = sub.add_parser("render-scene", help="render a scene: CAM_FRONT frames beside a bird's-eye view")
     rs.add_argument("scene", help="scene name, e.g. scene-0003")
@@ -115,9 +122,9 @@ def _preflight(cfg, the_plan) -> None:
     """Checks of inputs outside the store, so a wrong path fails before an hour of upstream stages."""
     vlm = getattr(cfg, "vlm", None)
     if vlm is not None and "backbone" in the_plan and vlm.model != "tiny":
-        from kept_lib.vlm.backbone import read_model_type
+        from kept_lib.vlm.backbone import require_supported_model
 
-        read_model_type(Path(vlm.model).expanduser())  # StageInputError naming the path -> exit 2
+        require_supported_model(Path(vlm.model).expanduser())  # StageInputError naming the path or type -> exit 2
     dataset = getattr(cfg, "dataset", None)
     if dataset is not None and getattr(dataset, "source", None) == "nuscenes" and "dataset" in the_plan:
         from kept_lib.stage_api import StageInputError
@@ -127,18 +134,41 @@ def _preflight(cfg, the_plan) -> None:
             raise StageInputError(f"dataset.dataroot {root} has no {dataset.version}/ table folder")
 
 
-def cmd_run(args) -> int:
-    from kept_lib.pipeline import plan
+class UsageError(Exception):
+    """A request that cannot be run as asked: ``kept: <message>``, exit 2, nothing started."""
 
-    definition, files, overrides, cfg = _load(args)
+
+def _plan_run(args, definition, cfg):
+    """The plan of ``kept run``, after refusing what it cannot honour (UsageError / StoreError, exit 2): an
+    unknown ``--stage`` / ``--until`` / ``--force`` name, a disabled ``--stage`` or ``--until`` target, a
+    stage needing a disabled one, a store path that is a file, ``--upstream reuse`` with ancestors missing."""
+    from kept_lib.pipeline import plan
+    from kept_lib.store import ArtifactStore
+
+    names = definition.graph.names
+    for flag, name in [("--stage", args.stage), ("--until", args.until), *(("--force", f) for f in args.force)]:
+        if name and name not in names:
+            raise UsageError(f"{flag} names unknown stage {name!r}; stages: {', '.join(names)}")
     target = args.stage or args.until
-    if target and target not in definition.graph.names:
-        raise SystemExit(f"kept: unknown stage {target!r}; stages: {', '.join(definition.graph.names)}")
-    the_plan = plan(definition.graph, cfg, until=target)  # validates the DAG for this config
+    if target and not definition.graph.spec(target).enabled(cfg):
+        raise UsageError(f"{'--stage' if args.stage else '--until'} {target}: the stage is switched off in this "
+                         "configuration, so there is nothing to run (switch it on, or name an enabled stage)")
+    try:
+        the_plan = plan(definition.graph, cfg, until=target)  # validates the DAG for this config
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    store = ArtifactStore.for_config(cfg)
+    store.require_folder()
+    if args.stage and args.upstream == "reuse" and (missing := the_plan.missing_ancestors(store, args.stage)):
+        raise UsageError(f"--upstream reuse: stage {args.stage} needs {missing}, not in the store {store.root}; "
+                         "run without --upstream reuse to compute them")
+    return the_plan
+
+
+def cmd_run(args) -> int:
+    definition, files, overrides, cfg = _load(args)
+    the_plan = _plan_run(args, definition, cfg)
     _preflight(cfg, the_plan)
-    for f in args.force:
-        if f not in definition.graph.names:
-            raise SystemExit(f"kept: --force names unknown stage {f!r}; stages: {', '.join(definition.graph.names)}")
     _export_store_root(cfg)
     from flows.runner import with_task_runner
 
@@ -254,15 +284,63 @@ def cmd_show(args) -> int:
     return 0
 
 
+def _verify_folders(store, target: str | None) -> list[tuple[str, str]]:
+    """The artifact folders ``kept verify`` checks: all, a stage's (``clips``), or those matching ``stage/key-prefix``
+    or a bare key prefix. Folders, not manifests: a folder whose manifest is damaged or foreign is still found."""
+    from kept_lib.store import StoreError
+
+    folders = list(store.artifact_folders())
+    if not target:
+        return folders
+    stage, _, prefix = target.strip("/").rpartition("/")
+    if not stage and any(st == prefix for st, _ in folders):
+        return [(st, k) for st, k in folders if st == prefix]
+    matches = [(st, k) for st, k in folders if k.startswith(prefix) and (not stage or st == stage)]
+    if not matches:
+        raise StoreError(f"no artifact folder matches {target!r} in {store.root}")
+    return matches
+
+
 def cmd_verify(args) -> int:
     store = _store(args)
-    targets = [store.resolve(args.artifact).manifest] if args.artifact else list(store.iter_manifests())
+    store.require_folder()
+    folders = _verify_folders(store, args.artifact)
     bad = 0
-    for m in targets:
-        damage = store.check(m["stage"], m["key"], deep=True)
-        print(f"{m['stage']}/{m['key'][:12]}  {'ok' if damage is None else 'DAMAGED: ' + damage.reason}")
-        bad += damage is not None
+    for st, k in folders:
+        for folder, problems in store.verify(st, k):
+            print(f"{folder}  {'ok' if not problems else 'DAMAGED: ' + '; '.join(problems)}")
+            bad += bool(problems)
+    print(f"{len(folders)} artifact folder(s) checked, {bad} damaged" if folders else f"(no artifacts in {store.root})",
+          file=sys.stderr)
     return 1 if bad else 0
+
+
+def cmd_gc(args) -> int:
+    from kept_lib.garbage import find_garbage, remove
+    from kept_lib.pipeline import plan
+    from kept_lib.store import ArtifactStore
+
+    definition, _, _, cfg = _load(args)
+    store = ArtifactStore.for_config(cfg)
+    store.require_folder()
+    planned = [(s.name, s.key) for s in plan(definition.graph, cfg).stages]
+    garbage = find_garbage(store, definition.graph.names, planned, only_plan=args.only_plan)
+    removed = freed = 0
+    for item in garbage:
+        if args.yes:
+            done = remove(store, item)
+            removed += done
+            freed += item.bytes if done else 0
+            verb = "removed" if done else "in use, kept"
+        else:
+            verb = "would remove"
+        print(f"{verb}  {item.path}  ({item.reason}, {item.bytes / 1e6:.2f} MB)")
+    total = sum(g.bytes for g in garbage) / 1e6
+    if args.yes:
+        print(f"removed {removed} of {len(garbage)} ({freed / 1e6:.2f} MB)", file=sys.stderr)
+    else:
+        print(f"{len(garbage)} to remove ({total:.2f} MB); dry run: `kept gc --yes` removes them", file=sys.stderr)
+    return 0
 
 
 def cmd_render_scene(args) -> int:
@@ -292,6 +370,7 @@ COMMANDS = {
     "artifacts": cmd_artifacts,
     "show": cmd_show,
     "verify": cmd_verify,
+    "gc": cmd_gc,
     "render-scene": cmd_render_scene,
 }
 
@@ -332,11 +411,12 @@ def main(argv: list[str] | None = None) -> int:
     configure_prefect_env()
     from kept_lib.configuration import ConfigError
     from kept_lib.stage_api import StageInputError
-    from kept_lib.store import StoreError
+    from kept_lib.store import StoreError, interrupt_lock_waits_on_signals
 
+    interrupt_lock_waits_on_signals()  # SIGINT / SIGTERM end a wait for another process's store lock
     try:
         return COMMANDS[args.command](args)
-    except (ConfigError, StoreError, StageInputError) as e:
+    except (ConfigError, StoreError, StageInputError, UsageError) as e:
         print(f"kept: {e}", file=sys.stderr)
         return 2
 

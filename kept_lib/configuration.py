@@ -1,12 +1,16 @@
 """Loading a typed pipeline config: class defaults ← YAML files ← ``key=value`` overrides.
 
 Every value is validated by the pydantic model before any stage runs; an error names the dotted field
-and the reason (``ConfigError: encoder.epochs: Input should be greater than 0 (got -1)``).
+and the reason (``ConfigError: encoder.epochs: Input should be greater than 0 (got -1)``). Stricter than
+pydantic's defaults: a key given twice in one YAML mapping, a boolean for a number field (``epochs: true``
+would be 1) and an override with an empty key segment (``encoder..epochs=3``) are errors.
 """
 
 from __future__ import annotations
 
 import copy
+import types
+import typing
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any, Literal, TypeVar
@@ -46,9 +50,11 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     if "=" not in text:
         raise ConfigError(f"override {text!r} is not of the form key=value (e.g. encoder.epochs=3)")
     key, _, raw = text.partition("=")
-    path = [p for p in key.strip().split(".") if p]
-    if not path:
+    if not key.strip():
         raise ConfigError(f"override {text!r} has an empty key")
+    path = [p.strip() for p in key.strip().split(".")]
+    if not all(path):
+        raise ConfigError(f"override {text!r}: the key {key.strip()!r} has an empty segment (e.g. encoder.epochs=3)")
     try:
         value = yaml.safe_load(raw) if raw.strip() else ""
     except yaml.YAMLError as e:
@@ -77,12 +83,32 @@ def deep_merge(base: dict[str, Any], update: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+class _DuplicateKey(yaml.YAMLError):
+    pass
+
+
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """SafeLoader that refuses a key given twice in one mapping (plain YAML keeps the last one silently)."""
+
+    def construct_mapping(self, node, deep=False):
+        first_line: dict[Any, int] = {}
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=deep)
+            line = key_node.start_mark.line + 1
+            if key in first_line:
+                raise _DuplicateKey(f"key {key!r} is given twice (lines {first_line[key]} and {line})")
+            first_line[key] = line
+        return super().construct_mapping(node, deep=deep)
+
+
 def read_yaml(path: Path | str) -> dict[str, Any]:
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"config file {path} does not exist")
     try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
+        data = yaml.load(path.read_text(encoding="utf-8"), Loader=_UniqueKeyLoader) or {}
+    except _DuplicateKey as e:
+        raise ConfigError(f"config file {path}: {e}") from None
     except yaml.YAMLError as e:
         raise ConfigError(f"config file {path} is not valid YAML: {e}") from None
     if not isinstance(data, dict):
@@ -98,6 +124,38 @@ def format_validation_error(err: ValidationError, source: str = "") -> str:
         lines.append(f"{loc}: {e['msg']}{got}")
     where = f" in {source}" if source else ""
     return f"invalid config{where}:\n  " + "\n  ".join(lines)
+
+
+def _accepts(annotation: Any, kinds: tuple[type, ...]) -> bool:
+    """Whether a field annotation (through Optional / Union / Annotated / Literal) admits one of ``kinds``."""
+    origin = typing.get_origin(annotation)
+    if origin is typing.Annotated:
+        return _accepts(typing.get_args(annotation)[0], kinds)
+    if origin in (typing.Union, types.UnionType):
+        return any(_accepts(a, kinds) for a in typing.get_args(annotation))
+    if origin is Literal:
+        return any(isinstance(v, kinds) for v in typing.get_args(annotation))
+    return isinstance(annotation, type) and issubclass(annotation, kinds)
+
+
+def _booleans_for_numbers(model: type[BaseModel], tree: Any, prefix: str = "") -> list[str]:
+    """Dotted fields that got ``true``/``false`` where the model wants a number (pydantic would take 1 / 0)."""
+    if not isinstance(tree, dict):
+        return []
+    bad = []
+    for name, field in model.model_fields.items():
+        if name not in tree:
+            continue
+        value, where, annotation = tree[name], f"{prefix}{name}", field.annotation
+        if isinstance(value, bool):
+            if _accepts(annotation, (int, float)) and not _accepts(annotation, (bool,)):
+                bad.append(f"{where}: expected a number, got {str(value).lower()}")
+        elif isinstance(value, dict):
+            nested = [a for a in (annotation, *typing.get_args(annotation))
+                      if isinstance(a, type) and issubclass(a, BaseModel)]
+            if nested:
+                bad.extend(_booleans_for_numbers(nested[0], value, where + "."))
+    return bad
 
 
 def load_config(
@@ -119,6 +177,8 @@ def load_config(
         path, value = parse_override(o)
         _set_path(tree, path, value)
         sources.append("overrides")
+    if bad := _booleans_for_numbers(model, tree):
+        raise ConfigError(f"invalid config in {', '.join(dict.fromkeys(sources)) or 'defaults'}: " + "; ".join(bad))
     try:
         return model.model_validate(tree)
     except ValidationError as e:

@@ -533,9 +533,11 @@ def interrupt_lock_waits_on_signals() -> None:
         os.kill(os.getpid(), signum)  # SIG_DFL: terminate as if we had not been here (flocks are released)
         return None
 
+    handler.stops_lock_waits = True  # type: ignore[attr-defined]
     previous_handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
-    for sig in previous_handlers:
-        signal.signal(sig, handler)
+    for sig, previous in previous_handlers.items():
+        if not getattr(previous, "stops_lock_waits", False):  # installed once per process
+            signal.signal(sig, handler)
 
 
 def _shutting_down() -> bool:

@@ -192,6 +192,20 @@ def read_model_type(path: Path) -> str:
         raise StageInputError(f"{cfg_file} is not valid JSON: {e}") from None
 
 
+def require_supported_model(path: Path) -> str:
+    """``model_type`` of a local checkpoint, which must be one the pipeline can fine-tune and prompt.
+
+    Raises:
+        StageInputError: the folder or config.json is missing or unreadable, or the type is unsupported.
+    """
+    model_type = read_model_type(path)
+    if model_type not in SUPPORTED_MODEL_TYPES:
+        raise StageInputError(
+            f"{Path(path)}/config.json has model_type {model_type!r}; supported: {list(SUPPORTED_MODEL_TYPES)}"
+        )
+    return model_type
+
+
 def _model_class(model_type: str):
     if model_type == "qwen2_vl":
         from transformers import Qwen2VLForConditionalGeneration as cls
@@ -302,11 +316,7 @@ def run_backbone_stage(ctx: StageContext) -> dict[str, Any]:
     else:
         model_dir = Path(cfg.model).expanduser().resolve()
         record = {"kind": "local", "path": str(model_dir)}
-    model_type = read_model_type(model_dir)
-    if model_type not in SUPPORTED_MODEL_TYPES:
-        raise StageInputError(
-            f"{model_dir}/config.json has model_type {model_type!r}; supported: {list(SUPPORTED_MODEL_TYPES)}"
-        )
+    model_type = require_supported_model(model_dir)
     record["model_type"] = model_type
     hf_cfg = AutoConfig.from_pretrained(str(model_dir), local_files_only=True)
     processor = AutoProcessor.from_pretrained(str(model_dir), local_files_only=True)

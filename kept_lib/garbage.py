@@ -1,0 +1,125 @@
+"""``kept gc``: find (and remove) what the store no longer needs.
+
+Three kinds of garbage (docs/contracts.md, "Garbage collection"):
+
+* leftovers of interrupted builds: ``<stage>/.tmp/<key>-…`` folders and ``_checkpoints/<stage>/<key>/``
+  whose key no process is building (its lock is free) — a checkpoint is kept while its key is referenced
+  and not yet committed, since a rerun resumes from it;
+* damaged artifacts moved aside: ``<stage>/.damaged/…``;
+* unreferenced artifacts: folders of the pipeline's stages that no root needs. The roots are the stages of
+  the current plan (the config ``kept gc`` is given, the default config when none), the stages listed in
+  any run record ``_runs/*.json`` (``only_plan`` drops these), and every artifact of a stage that is not in
+  the pipeline (ablation tables, kept always); a root needs itself and, through the manifests' ``parents``,
+  all its ancestors.
+
+Nothing is removed while its key lock is held by another process (a build in progress).
+"""
+
+from __future__ import annotations
+
+import fcntl
+import os
+import shutil
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+
+from kept_lib.lineage import all_runs, run_stages
+from kept_lib.store import DAMAGED, ArtifactStore
+
+CHECKPOINTS = "_checkpoints"
+
+
+@dataclass(frozen=True)
+class Garbage:
+    path: Path
+    reason: str  # "interrupted build", "damaged, moved aside", "unreferenced artifact", "stale checkpoint"
+    bytes: int
+    stage: str
+    key: str  # the key whose lock guards it ("" for .damaged copies, which no process uses)
+
+
+def _size(path: Path) -> int:
+    if path.is_file():
+        return path.stat().st_size
+    return sum(p.stat().st_size for p in path.rglob("*") if p.is_file() and not p.is_symlink())
+
+
+def needed_artifacts(store: ArtifactStore, roots: Iterable[tuple[str, str]]) -> set[tuple[str, str]]:
+    """``roots`` and all their ancestors, through the parents their manifests record."""
+    needed: set[tuple[str, str]] = set()
+    stack = list(roots)
+    while stack:
+        stage, key = stack.pop()
+        if (stage, key) in needed:
+            continue
+        needed.add((stage, key))
+        m = store.read_manifest(stage, key) if "/" not in key and key and not key.startswith(".") else None
+        parents = (m or {}).get("parents")
+        if isinstance(parents, dict):
+            stack.extend((p.split("#")[0], k) for p, k in parents.items() if isinstance(k, str))
+    return needed
+
+
+def find_garbage(
+    store: ArtifactStore,
+    pipeline_stages: Iterable[str],
+    planned: Iterable[tuple[str, str]],
+    only_plan: bool = False,
+) -> list[Garbage]:
+    """Everything ``kept gc`` would remove (see the module docstring for the rules)."""
+    pipeline_stages = set(pipeline_stages)
+    roots = set(planned)
+    if not only_plan:
+        roots |= {(s["stage"], s["key"]) for run in all_runs(store) for s in run_stages(run)}
+    folders = list(store.artifact_folders())
+    roots |= {(st, k) for st, k in folders if st not in pipeline_stages}
+    needed = needed_artifacts(store, roots)
+    found: list[Garbage] = []
+    for st, k in folders:
+        if (st, k) not in needed:
+            path = store.root / st / k
+            found.append(Garbage(path, "unreferenced artifact", _size(path), st, k))
+    if store.root.is_dir():
+        for stage_dir in sorted(p for p in store.root.iterdir() if p.is_dir() and not p.name.startswith(("_", "."))):
+            for leftover in sorted((stage_dir / ".tmp").glob("*")) if (stage_dir / ".tmp").is_dir() else []:
+                found.append(Garbage(leftover, "interrupted build", _size(leftover), stage_dir.name,
+                                     leftover.name.split("-")[0]))
+            for copy in sorted((stage_dir / DAMAGED).glob("*")) if (stage_dir / DAMAGED).is_dir() else []:
+                found.append(Garbage(copy, "damaged, moved aside", _size(copy), stage_dir.name, ""))
+        checkpoints = store.root / CHECKPOINTS
+        for ckpt in sorted(checkpoints.glob("*/*")) if checkpoints.is_dir() else []:
+            st, k = ckpt.parent.name, ckpt.name
+            committed = store.read_manifest(st, k) is not None
+            if committed or (st, k) not in needed:
+                found.append(Garbage(ckpt, "stale checkpoint", _size(ckpt), st, k))
+    return found
+
+
+def _remove_now(store: ArtifactStore, item: Garbage) -> None:
+    if item.reason == "unreferenced artifact":
+        store.delete(item.stage, item.key)  # renamed away first: a reader never sees half a folder
+    else:
+        shutil.rmtree(item.path, ignore_errors=True)
+
+
+def remove(store: ArtifactStore, item: Garbage) -> bool:
+    """Remove one piece of garbage under its key's lock; False (left alone) if another process holds the lock
+    (is building that key right now)."""
+    lock = store.root / item.stage / ".locks" / f"{item.key}.lock"
+    if not item.key or not lock.is_file():
+        _remove_now(store, item)
+        return True
+    fd = os.open(lock, os.O_RDWR)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return False
+        try:
+            _remove_now(store, item)
+        finally:
+            fcntl.flock(fd, fcntl.LOCK_UN)
+        return True
+    finally:
+        os.close(fd)
