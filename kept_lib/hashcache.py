@@ -4,7 +4,9 @@ Reuse must not trust file sizes alone (two flipped bytes keep the size), but re-
 on every run would blow the cached-rerun budget. So a file's sha256 is computed once and remembered
 together with the file's stat stamp (size, mtime_ns, ctime_ns, inode, device); while the stamp is unchanged
 the remembered hash is used. Any write to the file changes its ctime (which no user can set back), so a
-changed file always misses the cache and is hashed again.
+changed file always misses the cache and is hashed again. File times tick coarsely (a few ms), so a write
+right after hashing could keep the stamp: as in git's "racy" index entries, a hash is only trusted if it was
+taken at least ``RACY_NS`` after the file's last change; a file hashed sooner is hashed again next time.
 
 The cache lives outside the store, in ``$KEPT_HASH_CACHE`` or ``$XDG_CACHE_HOME/kept/verified-sha256.sqlite``
 (default ``~/.cache/kept/...``): a store someone sends cannot bring its own "already verified" claims, and a
@@ -19,6 +21,7 @@ import logging
 import os
 import sqlite3
 import threading
+import time
 from pathlib import Path
 
 log = logging.getLogger("kept.store")
@@ -27,6 +30,7 @@ CACHE_ENV = "KEPT_HASH_CACHE"
 _HASH_CHUNK = 1 << 20
 
 Stamp = tuple[int, int, int, int, int]
+RACY_NS = 100_000_000  # 0.1 s: well above the coarse file-time tick (1-10 ms) of local filesystems
 
 
 def sha256_file(path: Path | str) -> str:
@@ -65,7 +69,7 @@ class HashCache:
                 conn = sqlite3.connect(self.path, timeout=10, check_same_thread=False, isolation_level=None)
                 conn.execute(
                     "CREATE TABLE IF NOT EXISTS verified (path TEXT PRIMARY KEY, size INTEGER, mtime_ns INTEGER, "
-                    "ctime_ns INTEGER, ino INTEGER, dev INTEGER, sha256 TEXT)"
+                    "ctime_ns INTEGER, ino INTEGER, dev INTEGER, sha256 TEXT, hashed_at_ns INTEGER)"
                 )
                 self._conn = conn
             except (OSError, sqlite3.Error) as e:
@@ -80,20 +84,26 @@ class HashCache:
                 return None
             try:
                 row = db.execute(
-                    "SELECT size, mtime_ns, ctime_ns, ino, dev, sha256 FROM verified WHERE path = ?", (path,)
+                    "SELECT size, mtime_ns, ctime_ns, ino, dev, sha256, hashed_at_ns FROM verified WHERE path = ?",
+                    (path,),
                 ).fetchone()
             except sqlite3.Error:
                 return None
-        return row[5] if row is not None and tuple(row[:5]) == stamp else None
+        if row is None or tuple(row[:5]) != stamp:
+            return None
+        last_change = max(stamp[1], stamp[2])
+        return row[5] if row[6] - last_change >= RACY_NS else None  # a racy entry is not trusted
 
-    def remember(self, path: Path | str, stamp: Stamp, sha256: str) -> None:
-        """Record that the file at ``path`` with ``stamp`` hashes to ``sha256``."""
+    def remember(self, path: Path | str, stamp: Stamp, sha256: str, hashed_at_ns: int) -> None:
+        """Record that the file at ``path`` with ``stamp`` hashed to ``sha256`` when the clock read
+        ``hashed_at_ns`` (``time.time_ns()`` taken before reading the file)."""
         with self._lock:
             db = self._db()
             if db is None:
                 return
             try:
-                db.execute("INSERT OR REPLACE INTO verified VALUES (?, ?, ?, ?, ?, ?, ?)", (str(path), *stamp, sha256))
+                db.execute("INSERT OR REPLACE INTO verified VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                           (str(path), *stamp, sha256, hashed_at_ns))
             except sqlite3.Error as e:  # locked for longer than the timeout, disk full, read-only home
                 log.debug("hash cache %s not updated (%s)", self.path, e)
 
@@ -103,9 +113,10 @@ class HashCache:
         before = stamp_of(os.stat(path))
         if trust_cache and (known := self._lookup(path, before)) is not None:
             return known
+        started = time.time_ns()
         value = sha256_file(path)
         if stamp_of(os.stat(path)) == before:  # not written to while we read it
-            self.remember(path, before, value)
+            self.remember(path, before, value, started)
         return value
 
 

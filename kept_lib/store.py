@@ -442,12 +442,12 @@ class ArtifactStore:
 
     @staticmethod
     def _hash_files(folder: Path) -> tuple[dict[str, dict[str, Any]], dict[str, tuple]]:
-        """The manifest's file table, and each file's stat stamp when it was hashed."""
+        """The manifest's file table, and each file's (stat stamp, clock) when it was hashed."""
         files, stamps = {}, {}
         for p in sorted(folder.rglob("*")):
             if p.is_file() and p.name != MANIFEST:
                 rel = p.relative_to(folder).as_posix()
-                stamps[rel] = stamp_of(p.stat())
+                stamps[rel] = (stamp_of(p.stat()), time.time_ns())
                 files[rel] = {"size": p.stat().st_size, "sha256": sha256_file(p)}
         return files, stamps
 
@@ -462,8 +462,8 @@ class ArtifactStore:
         for rel, info in m.get("files", {}).items():
             path = folder / rel
             with contextlib.suppress(OSError):
-                if stamp_of(path.stat()) == stamps.get(rel):
-                    cache.remember(os.path.abspath(path), stamps[rel], info["sha256"])
+                if rel in stamps and stamp_of(path.stat()) == stamps[rel][0]:
+                    cache.remember(os.path.abspath(path), stamps[rel][0], info["sha256"], stamps[rel][1])
 
     def _commit(self, tmp: Path, final: Path, replace: bool) -> None:
         if replace and final.exists():

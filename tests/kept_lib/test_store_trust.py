@@ -72,15 +72,35 @@ def test_verified_hashes_are_cached_by_stat_stamp(tmp_path, monkeypatch):
     hashed = []
     real = hashcache.sha256_file
     monkeypatch.setattr(hashcache, "sha256_file", lambda p: (hashed.append(Path(p).name), real(p))[1])
+    # the commit hashed the file right after writing it: that hash may be "racy" (not trusted) for one more check
+    assert store.check("s", key) is None
+    time.sleep(2 * hashcache.RACY_NS / 1e9)
+    assert store.check("s", key) is None
+    n = len(hashed)
+    assert n <= 2
     for _ in range(3):
         assert store.check("s", key) is None
-    assert hashed == []  # primed when the artifact was committed: a check is a stat
+    assert len(hashed) == n  # verified long after its last change: a check is a stat
     path = tmp_path / "s" / key / "data.txt"
     st = path.stat()
     _flip_bytes(path)
     os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns))  # even with the old mtime: the ctime moved
-    assert store.check("s", key) is not None and hashed == ["data.txt"]
-    assert store.check("s", key, deep=True) is not None and hashed == ["data.txt"] * 2  # deep never trusts the cache
+    assert store.check("s", key) is not None and len(hashed) == n + 1
+    assert store.check("s", key, deep=True) is not None and len(hashed) == n + 2  # deep never trusts the cache
+
+
+def test_hashes_primed_at_commit_are_trusted_when_the_build_wrote_early(tmp_path, monkeypatch):
+    store = ArtifactStore(tmp_path)
+
+    def slow_build(out: Path, ckpt: Path) -> dict:
+        (out / "data.txt").write_text("hello")
+        time.sleep(2 * hashcache.RACY_NS / 1e9)  # e.g. training after writing a file
+        return {}
+
+    store.compute("s", "k", slow_build, {"parents": {}})
+    hashed = []
+    monkeypatch.setattr(hashcache, "sha256_file", lambda p: hashed.append(p) or "0")
+    assert store.check("s", "k") is None and hashed == []
 
 
 def test_a_stage_never_consumes_a_changed_parent(tmp_path):
