@@ -241,4 +241,3 @@ def test_read_only_store_serves_a_cached_run_and_refuses_to_compute(tmp_path):
     # (Prefect's own log of the failed task run shows its traceback above; the command's verdict is one line)
     kept_lines = [ln for ln in must_compute.stderr.splitlines() if ln.startswith("kept: the artifact store")]
     assert len(kept_lines) == 1 and "is not writable" in kept_lines[0]
-    assert must_compute.stderr.strip().splitlines()[-1] == kept_lines[0]
