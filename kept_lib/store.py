@@ -102,12 +102,13 @@ def _environment() -> dict[str, str]:
     return env
 
 
-def _safe_relpath(base: Path, relative: str) -> Path:
-    """Resolve ``relative`` under ``base``; refuse anything that escapes it (path traversal)."""
+def _safe_relpath(base: Path, relative: str, resolved_base: Path | None = None) -> Path:
+    """Resolve ``relative`` under ``base``; refuse anything that escapes it (path traversal).
+    ``resolved_base``: ``base.resolve()`` if the caller already has it (a check of many files)."""
     if os.path.isabs(relative) or "\x00" in relative:
         raise StoreError(f"manifest of {base} lists an absolute or invalid path {relative!r}")
     p = (base / relative).resolve()
-    b = base.resolve()
+    b = resolved_base or base.resolve()
     if p != b and b not in p.parents:
         raise StoreError(f"manifest of {base} lists {relative!r}, which points outside the artifact")
     return p
@@ -236,9 +237,10 @@ class ArtifactStore:
         if problem:
             return Damage(problem)
         cache = shared_cache()
+        resolved = folder.resolve()
         for rel, info in m["files"].items():
             try:
-                p = _safe_relpath(folder, rel)
+                p = _safe_relpath(folder, rel, resolved)
             except StoreError as e:
                 return Damage(str(e))
             if not p.is_file():
@@ -538,6 +540,39 @@ def interrupt_lock_waits_on_signals() -> None:
     for sig, previous in previous_handlers.items():
         if not getattr(previous, "stops_lock_waits", False):  # installed once per process
             signal.signal(sig, handler)
+    _watch_signals_through_wakeup_fd()
+
+
+_wakeup_watched = False
+
+
+def _watch_signals_through_wakeup_fd() -> None:
+    """Also end lock waits when SIGINT / SIGTERM arrive while someone else's handler is installed: Prefect
+    swaps in its own SIGTERM handler during a flow run and calls the previous one only after its crash
+    handling, which waits for the task thread that is waiting for the lock. The interpreter writes every
+    signal's number to the wakeup fd whatever the Python handler, so a daemon thread reading it sees them."""
+    global _wakeup_watched
+    if _wakeup_watched:
+        return
+    try:
+        read_end, write_end = os.pipe()
+        os.set_blocking(write_end, False)
+        previous = signal.set_wakeup_fd(write_end, warn_on_full_buffer=False)
+    except (ValueError, OSError):  # not the main thread
+        return
+    if previous != -1:  # an event loop uses it: leave it to that loop
+        signal.set_wakeup_fd(previous)
+        os.close(read_end)
+        os.close(write_end)
+        return
+    _wakeup_watched = True
+
+    def watch() -> None:
+        while data := os.read(read_end, 64):
+            if signal.SIGINT in data or signal.SIGTERM in data:
+                stop_lock_waits()
+
+    threading.Thread(target=watch, name="kept-lock-wait-signals", daemon=True).start()
 
 
 def _shutting_down() -> bool:
