@@ -235,18 +235,44 @@ with ThreadPoolExecutor(1) as pool:
 """
 
 
+# Like a Prefect flow run: its own SIGTERM handler raises in the main thread, whose crash handling then waits
+# for the task thread (which is waiting for the lock) before anything else runs.
+_WAITER_UNDER_FOREIGN_HANDLER = """
+import logging, signal, sys
+from concurrent.futures import ThreadPoolExecutor
+from kept_lib.store import ArtifactStore, interrupt_lock_waits_on_signals
+logging.basicConfig(level=logging.INFO, format="%(message)s")
+interrupt_lock_waits_on_signals()
+class Terminated(Exception):
+    pass
+def raise_terminated(*a):
+    raise Terminated()
+signal.signal(signal.SIGTERM, raise_terminated)
+store = ArtifactStore(sys.argv[1])
+pool = ThreadPoolExecutor(1)
+future = pool.submit(store.compute, "s", "k" * 32, lambda out, ckpt: {}, {"parents": {}})
+try:
+    future.result()
+except Terminated:
+    pool.shutdown(wait=True)  # returns only once the lock wait has ended
+    print("task ended:", type(future.exception()).__name__, flush=True)
+    sys.exit(143)
+"""
+
+
 def _start(code: str, root: Path) -> subprocess.Popen:
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     return subprocess.Popen([sys.executable, "-c", textwrap.dedent(code), str(root)], env=env, text=True,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
-def test_lock_wait_is_announced_once_and_a_signal_ends_it(tmp_path, sig):
+@pytest.mark.parametrize("sig, waiter_code", [(signal.SIGINT, _WAITER), (signal.SIGTERM, _WAITER),
+                                              (signal.SIGTERM, _WAITER_UNDER_FOREIGN_HANDLER)])
+def test_lock_wait_is_announced_once_and_a_signal_ends_it(tmp_path, sig, waiter_code):
     holder = _start(_HOLDER, tmp_path)
     try:
         assert holder.stdout.readline().strip() == "holding"
-        waiter = _start(_WAITER, tmp_path)
+        waiter = _start(waiter_code, tmp_path)
         deadline = time.monotonic() + 30
         lines = []
         while time.monotonic() < deadline and not any("waiting for" in ln for ln in lines):
@@ -255,9 +281,11 @@ def test_lock_wait_is_announced_once_and_a_signal_ends_it(tmp_path, sig):
         time.sleep(1)  # a few polls: still one line
         started = time.monotonic()
         waiter.send_signal(sig)
-        _, err = waiter.communicate(timeout=15)
+        out, err = waiter.communicate(timeout=15)
         assert time.monotonic() - started < 10
         assert waiter.returncode != 0
+        if waiter_code is _WAITER_UNDER_FOREIGN_HANDLER:
+            assert "task ended: LockWaitInterrupted" in out
         assert ("".join(lines) + err).count("waiting for") == 1
     finally:
         holder.kill()
