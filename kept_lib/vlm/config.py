@@ -129,6 +129,25 @@ class VLMConfig(BaseModel):
         return (self.image_width, self.image_height)
 
 
+#: Largest magnitude the contract's spelling can carry: 3 integer digits and one decimal.
+CONTRACT_MAX_ABS = 999.9
+
+
+class ValueBounds(BaseModel):
+    """The physically plausible range of every number of the output contract.
+
+    The constrained decoder cannot spell a number outside it and the parser reports one outside it as a
+    failure (``out_of_range``), so an unconstrained model's 353.7 m is never scored as a trajectory.
+    Defaults: 60 m/s (216 km/h) for 3 s, i.e. |x|, |y| <= 180 m and 0 <= velocity <= 216 km/h. Bounds are
+    read at one decimal (the contract's precision), rounded down.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    max_abs_position_m: float = Field(180.0, ge=0.1, le=CONTRACT_MAX_ABS)  # |x| and |y| of every waypoint, m (t0 ego frame); 3 s at 60 m/s
+    max_velocity_kmh: float = Field(216.0, ge=0.1, le=CONTRACT_MAX_ABS)  # velocity of every waypoint, km/h (the contract's unit); 60 m/s
+
+
 class PredictConfig(BaseModel):
     """The ``predict`` stage: retrieval-augmented generation over one subset's clips."""
 
@@ -142,7 +161,8 @@ class PredictConfig(BaseModel):
     do_sample: bool = False  # False = greedy decoding (the default, deterministic)
     temperature: float = 1.0  # sampling temperature (only with do_sample)
     top_p: float = 1.0  # nucleus sampling mass (only with do_sample)
-    on_failure: Literal["fail", "constant_velocity"] = "constant_velocity"  # a failed parse stays a failure (pred null) or gets the constant-velocity fallback; both are counted
+    on_failure: Literal["fail", "constant_velocity"] = "constant_velocity"  # a failed parse stays a failure (pred null) or gets the constant-velocity fallback; evaluate counts both as failures and scores them by its own failure_policy
+    bounds: ValueBounds = Field(default_factory=ValueBounds)  # range of every generated number: the constrained grammar cannot leave it, the parser fails outside it
     limit: int | None = None  # predict only the first N clips of the subset (None = all)
     kv_cache: Literal["dynamic", "static"] = "static"  # transformers KV cache: static preallocates prompt+max_new_tokens (no per-step concatenation; same tokens, tested)
     cache_exemplar_pixels: bool = True  # cache decoded images, processed pixel_values and vision-tower outputs of every frame across queries (False = the naive path, for benchmarks)

@@ -4,7 +4,9 @@ The contract's canonical spelling (``kept_lib.vlm.contract.format_trajectory``) 
 
     {"0.5 seconds": {"x": N, "y": N, "velocity": U}, "1.0 seconds": {...}, ..., "3.0 seconds": {...}}
 
-with N = ``-?(0|[1-9][0-9]{0,2})\\.[0-9]`` and U the same without the sign. ``TrajectoryGrammar`` compiles
+with N = ``-?(0|[1-9][0-9]{0,2})\\.[0-9]`` bounded to |N| <= ``max_abs_position_m`` (default 180.0 m, 3 s at
+60 m/s) and U the same without the sign, bounded to ``max_velocity_kmh`` (default 216.0 km/h); the bounds
+are ``PredictConfig.bounds`` (``ValueBounds``). ``TrajectoryGrammar`` compiles
 it into a character automaton whose states are numbered in reading order (every transition goes forward,
 so the automaton is a DAG). ``ConstraintTables`` runs every token string of a vocabulary through the
 automaton once per state and keeps, per state, the allowed token ids, the state each leads to, and the
@@ -22,14 +24,24 @@ from dataclasses import dataclass, field
 
 from transformers import LogitsProcessor
 
-from kept_lib.vlm.contract import HORIZON_KEYS
+from kept_lib.vlm.config import ValueBounds
+from kept_lib.vlm.contract import HORIZON_KEYS, MAX_ABS_VALUE
 
 _DIGITS = "0123456789"
 
 
+def bound_tenths(limit: float) -> int:
+    """A bound in the contract's unit of 0.1, rounded down (179.96 -> 1799); at least 1 (0.1)."""
+    return max(1, int(math.floor(round(float(limit) * 10, 6))))
+
+
 @dataclass
 class TrajectoryGrammar:
-    """Character automaton of the contract.
+    """Character automaton of the contract, every number bounded to a plausible range.
+
+    Args:
+        max_abs_position_m: bound on |x| and |y| (m), read at one decimal, rounded down.
+        max_velocity_kmh: bound on velocity (km/h, >= 0), likewise.
 
     Attributes:
         transitions: per state, {char: next state}.
@@ -37,22 +49,25 @@ class TrajectoryGrammar:
         final: the state after the closing brace (only the end token may follow).
     """
 
-    max_int_digits: int = 3
+    max_abs_position_m: float = 180.0
+    max_velocity_kmh: float = 216.0
     transitions: list[dict[str, int]] = field(default_factory=list)
     start: int = 0
     final: int = -1
 
     def __post_init__(self) -> None:
-        if self.max_int_digits < 1:
-            raise ValueError(f"max_int_digits must be >= 1, got {self.max_int_digits}")
+        for name in ("max_abs_position_m", "max_velocity_kmh"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and 0.1 <= v <= MAX_ABS_VALUE):
+                raise ValueError(f"{name} must be in 0.1..{MAX_ABS_VALUE} (the contract has 3 integer digits), got {v}")
         pieces: list[tuple[str, object]] = []
         for i, key in enumerate(HORIZON_KEYS):
             pieces.append(("lit", ("{" if i == 0 else ", ") + f'"{key}": {{"x": '))
-            pieces.append(("num", True))
+            pieces.append(("num", (True, self.max_abs_position_m)))
             pieces.append(("lit", ', "y": '))
-            pieces.append(("num", True))
+            pieces.append(("num", (True, self.max_abs_position_m)))
             pieces.append(("lit", ', "velocity": '))
-            pieces.append(("num", False))
+            pieces.append(("num", (False, self.max_velocity_kmh)))
             pieces.append(("lit", "}"))
         pieces.append(("lit", "}"))
         self.transitions = []
@@ -62,40 +77,67 @@ class TrajectoryGrammar:
                     s = self._new()
                     self.transitions[s][ch] = s + 1
             else:
-                self._add_number(signed=bool(arg))
+                signed, limit = arg  # type: ignore[misc]
+                self._add_number(signed, bound_tenths(limit))
         self.final = self._new()
 
     def _new(self) -> int:
         self.transitions.append({})
         return len(self.transitions) - 1
 
-    def _add_number(self, signed: bool) -> None:
-        # Sub-states in forward order: START, [NEG], ZERO, INT_1..INT_D, DOT; DOT + digit -> exit state.
-        d = self.max_int_digits
+    def _add_number(self, signed: bool, limit_tenths: int) -> None:
+        """``-?(0|[1-9][0-9]*)\\.[0-9]`` with |value| <= limit_tenths / 10, as forward-numbered states.
+
+        A digit-by-digit comparison with the bound's integer part D (L digits): after k integer digits a
+        state remembers whether the prefix is below, equal to or above D's first k digits. Fewer than L
+        digits is always in range; exactly L digits needs "below", or "equal" and a tenth digit <= the
+        bound's. Sub-states: START, [NEG], ZERO, (k, cmp) for k = 1..L, DOT_FREE, DOT_TIGHT, EXIT.
+        """
+        digits, tenth = str(limit_tenths // 10), limit_tenths % 10
+        n = len(digits)
         base = len(self.transitions)
         start = base
         neg = base + 1 if signed else None
         zero = base + (2 if signed else 1)
-        ints = [zero + 1 + k for k in range(d)]
-        dot = ints[-1] + 1
-        exit_state = dot + 1
+        cmps = ("lt", "eq", "gt")
+        ints = {(k, c): zero + 1 + 3 * (k - 1) + j for k in range(1, n + 1) for j, c in enumerate(cmps)}
+        dot_free = zero + 1 + 3 * n
+        dot_tight = dot_free + 1
+        exit_state = dot_tight + 1
         for _ in range(exit_state - base):
             self._new()
         t = self.transitions
+
+        def cmp(c: str, k: int, prev: str) -> str:
+            if prev != "eq":
+                return prev
+            return "lt" if c < digits[k] else ("eq" if c == digits[k] else "gt")
+
+        def go(src: int, c: str, k: int, state: str) -> None:  # read digit c as integer digit k+1 (0-based k)
+            if state == "gt" and k + 1 == n:
+                return  # as many digits as the bound and larger: out of range
+            t[src][c] = ints[(k + 1, state)]
+
         for s in [start] + ([neg] if neg is not None else []):
             t[s]["0"] = zero
             for c in _DIGITS[1:]:
-                t[s][c] = ints[0]
+                go(s, c, 0, cmp(c, 0, "eq"))
         if neg is not None:
             t[start]["-"] = neg
-        t[zero]["."] = dot
-        for k, s in enumerate(ints):
-            t[s]["."] = dot
-            if k + 1 < d:
+        t[zero]["."] = dot_tight if digits == "0" else dot_free
+        for (k, c_state), s in ints.items():
+            if k < n:
+                t[s]["."] = dot_free  # fewer integer digits than the bound
                 for c in _DIGITS:
-                    t[s][c] = ints[k + 1]
+                    go(s, c, k, cmp(c, k, c_state))
+            elif c_state == "lt":
+                t[s]["."] = dot_free
+            elif c_state == "eq":
+                t[s]["."] = dot_tight
         for c in _DIGITS:
-            t[dot][c] = exit_state
+            t[dot_free][c] = exit_state
+            if int(c) <= tenth:
+                t[dot_tight][c] = exit_state
 
     @property
     def n_states(self) -> int:
@@ -182,16 +224,19 @@ class ConstraintTables:
         return int(self.dist[self.grammar.start])
 
 
-_TABLE_CACHE: dict[tuple[int, int, int, int], tuple[object, ConstraintTables]] = {}
+_TABLE_CACHE: dict[tuple[int, int, int, int, int], tuple[object, ConstraintTables]] = {}
 
 
-def get_constraint_tables(tokenizer, end_token_id: int, max_int_digits: int = 3) -> ConstraintTables:
-    """Cached ``ConstraintTables`` for (tokenizer, end token, digit bound)."""
-    key = (id(tokenizer), len(tokenizer), int(end_token_id), int(max_int_digits))
+def get_constraint_tables(tokenizer, end_token_id: int, bounds: ValueBounds | None = None) -> ConstraintTables:
+    """Cached ``ConstraintTables`` for (tokenizer, end token, value bounds; None: ``ValueBounds()``)."""
+    bounds = bounds if bounds is not None else ValueBounds()
+    pos, vel = bound_tenths(bounds.max_abs_position_m), bound_tenths(bounds.max_velocity_kmh)
+    key = (id(tokenizer), len(tokenizer), int(end_token_id), pos, vel)
     hit = _TABLE_CACHE.get(key)
     if hit is not None and hit[0] is tokenizer:
         return hit[1]
-    tables = ConstraintTables(tokenizer, TrajectoryGrammar(max_int_digits=max_int_digits), end_token_id)
+    grammar = TrajectoryGrammar(max_abs_position_m=pos / 10, max_velocity_kmh=vel / 10)
+    tables = ConstraintTables(tokenizer, grammar, end_token_id)
     _TABLE_CACHE[key] = (tokenizer, tables)  # holds the tokenizer so its id is not reused
     return tables
 
@@ -218,12 +263,14 @@ class TrajectoryJSONLogitsProcessor(LogitsProcessor):
             as ``eos_token_id`` to ``generate`` so the row stops there.
         max_new_tokens: the generation budget; when given, the processor steers so the contract always
             finishes within it. Raises ValueError if the budget is below the shortest instance.
-        max_int_digits: bound on integer digits of every number (3: |value| <= 999.9).
+        bounds: the plausible range of every number (``PredictConfig.bounds``); None: ``ValueBounds()``
+            (|x|, |y| <= 180 m, velocity 0..216 km/h).
     """
 
-    def __init__(self, tokenizer, end_token_id: int | None = None, max_new_tokens: int | None = None, max_int_digits: int = 3) -> None:
+    def __init__(self, tokenizer, end_token_id: int | None = None, max_new_tokens: int | None = None,
+                 bounds: ValueBounds | None = None) -> None:
         self.end_token_id = end_token_id_of(tokenizer) if end_token_id is None else int(end_token_id)
-        self.tables = get_constraint_tables(tokenizer, self.end_token_id, max_int_digits)
+        self.tables = get_constraint_tables(tokenizer, self.end_token_id, bounds)
         if max_new_tokens is not None and max_new_tokens < self.tables.min_tokens:
             raise ValueError(
                 f"max_new_tokens={max_new_tokens} is too small: the shortest contract instance needs "

@@ -8,7 +8,8 @@ x forward and y left in metres in the t0 ego frame (origin at the ego pose of th
 velocity in km/h, every number with exactly one decimal. ``format_trajectory`` writes the one canonical
 spelling (single line, ``", "`` / ``": "`` separators), which is also the exact language the constrained
 decoder (``kept_lib.vlm.constrained``) accepts. ``parse_trajectory`` reads it back tolerantly and never
-raises: a failure is a ``ParseResult`` with a typed reason.
+raises: a failure is a ``ParseResult`` with a typed reason. A number outside the plausible range
+(``ValueBounds``: |x|, |y| <= 180 m, velocity 0..216 km/h by default) is a failure too (``out_of_range``).
 """
 
 from __future__ import annotations
@@ -22,6 +23,8 @@ from enum import Enum
 
 import numpy as np
 
+from kept_lib.vlm.config import CONTRACT_MAX_ABS, ValueBounds
+
 #: Future horizons in seconds, one pose each.
 HORIZONS: tuple[float, ...] = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0)
 #: The JSON keys, in order.
@@ -29,7 +32,7 @@ HORIZON_KEYS: tuple[str, ...] = tuple(f"{h:.1f} seconds" for h in HORIZONS)
 #: Fields of one pose, in order.
 POSE_FIELDS: tuple[str, ...] = ("x", "y", "velocity")
 #: Largest magnitude a number may have: 3 integer digits (the constrained decoder's bound).
-MAX_ABS_VALUE = 999.9
+MAX_ABS_VALUE = CONTRACT_MAX_ABS
 KMH_PER_MPS = 3.6
 
 
@@ -43,6 +46,7 @@ class FailureReason(str, Enum):
     MISSING_KEY = "missing_key"  # a horizon or one of x / y / velocity is absent
     WRONG_COUNT = "wrong_count"  # horizons other than the six expected ones, or a list of the wrong length
     BAD_NUMBER = "bad_number"  # a value that is not a finite number
+    OUT_OF_RANGE = "out_of_range"  # a finite number outside the plausible range (ValueBounds)
 
 
 @dataclass(frozen=True)
@@ -188,19 +192,37 @@ def _poses_from(obj: object) -> tuple[list[object] | None, ParseResult | None]:
     return [by_h[round(h, 3)] for h in HORIZONS], None
 
 
-def parse_trajectory(text: str | None) -> ParseResult:
+def parse_trajectory(text: str | None, bounds: ValueBounds | None = None) -> ParseResult:
     """Read a contract trajectory out of model text; never raises.
 
     Tolerates code fences, text around the object, trailing commas, single quotes, numbers written as
     strings, keys like "0.5s", and one wrapper object. Speeds come back in m/s.
+
+    Args:
+        text: the generated text.
+        bounds: the plausible range of x / y (m) and velocity (km/h); a value outside it is an
+            ``OUT_OF_RANGE`` failure. None: the default ``ValueBounds()``.
     """
     try:
-        return _parse(text)
+        return _parse(text, bounds if bounds is not None else ValueBounds())
     except Exception as e:  # noqa: BLE001 -- the contract: parsing never crashes
         return ParseResult(False, reason=FailureReason.BAD_JSON, detail=f"unexpected {type(e).__name__}")
 
 
-def _parse(text: str | None) -> ParseResult:
+def _out_of_range(vals: np.ndarray, bounds: ValueBounds) -> str | None:
+    """A note naming the first value of vals (6, 3: x, y, km/h) outside bounds, or None."""
+    lim_xy, lim_v = bounds.max_abs_position_m, bounds.max_velocity_kmh
+    for i in range(vals.shape[0]):
+        for j, f in enumerate(POSE_FIELDS):
+            v = vals[i, j]
+            bad = (abs(v) > lim_xy) if f != "velocity" else not (0.0 <= v <= lim_v)
+            if bad:
+                rng = f"|{f}| <= {lim_xy:g} m" if f != "velocity" else f"0 <= velocity <= {lim_v:g} km/h"
+                return f"{HORIZON_KEYS[i]}.{f} = {v:g} outside {rng}"
+    return None
+
+
+def _parse(text: str | None, bounds: ValueBounds) -> ParseResult:
     if text is None or not str(text).strip():
         return ParseResult(False, reason=FailureReason.EMPTY)
     text = str(text)
@@ -229,4 +251,7 @@ def _parse(text: str | None) -> ParseResult:
                     False, reason=FailureReason.BAD_NUMBER, detail=f"{HORIZON_KEYS[i]}.{f} = {lower[f]!r}"
                 )
             vals[i, j] = num
+    too_far = _out_of_range(vals, bounds)
+    if too_far is not None:
+        return ParseResult(False, reason=FailureReason.OUT_OF_RANGE, detail=too_far)
     return ParseResult(True, x=vals[:, 0].copy(), y=vals[:, 1].copy(), speed_mps=vals[:, 2] / KMH_PER_MPS)

@@ -228,7 +228,8 @@ class Predictor:
             gen_kwargs["cache_implementation"] = "static"
         if self.cfg.constrained:
             gen_kwargs["logits_processor"] = LogitsProcessorList(
-                [TrajectoryJSONLogitsProcessor(self.processor.tokenizer, self.end_id, self.cfg.max_new_tokens)]
+                [TrajectoryJSONLogitsProcessor(self.processor.tokenizer, self.end_id, self.cfg.max_new_tokens,
+                                               self.cfg.bounds)]
             )
         t_gen = time.perf_counter()
         with torch.inference_mode():
@@ -244,7 +245,7 @@ class Predictor:
             n = next((j + 1 for j, t in enumerate(seq) if t in stop), len(seq))
             self.generated_tokens += n
             text = self.processor.tokenizer.decode(seq[:n], skip_special_tokens=True)
-            res = parse_trajectory(text)
+            res = parse_trajectory(text, self.cfg.bounds)
             fallback = False
             if res.ok:
                 px, py, ps = res.x.tolist(), res.y.tolist(), res.speed_mps.tolist()

@@ -11,13 +11,14 @@ from kept_lib.vlm.constrained import (
     TrajectoryJSONLogitsProcessor,
     end_token_id_of,
 )
-from kept_lib.vlm.contract import format_trajectory, parse_trajectory
+from kept_lib.vlm.config import ValueBounds
+from kept_lib.vlm.contract import FailureReason, format_trajectory, parse_trajectory
 from kept_lib.vlm.prompts import build_messages, encode_batch, prompt_corpus, scene_from_clip_row
 from kept_lib.vlm.tokenizer import build_tiny_tokenizer
 
 
 def test_grammar_is_exactly_the_canonical_format():
-    g = TrajectoryGrammar()
+    g = TrajectoryGrammar(max_abs_position_m=999.9, max_velocity_kmh=999.9)
     rng = np.random.RandomState(0)
     for _ in range(200):
         txt = format_trajectory(rng.uniform(-999, 999, 6), rng.uniform(-50, 50, 6), rng.uniform(0, 80, 6))
@@ -38,19 +39,52 @@ def test_grammar_is_exactly_the_canonical_format():
         assert not g.accepts(b), b
 
 
+@pytest.mark.parametrize("pos, vel", [(180.0, 216.0), (42.5, 90.0), (0.3, 0.1), (999.9, 999.9)])
+def test_grammar_bounds_every_number_exactly(pos, vel):
+    """Every one-decimal number 0..999.9 (both signs): accepted iff within the bound, for x, y and velocity."""
+    g = TrajectoryGrammar(max_abs_position_m=pos, max_velocity_kmh=vel)
+    zero = format_trajectory([0] * 6, [0] * 6, [0] * 6)
+    assert g.accepts(zero)
+    # the automaton state where each number of the first waypoint starts, and the text that must follow it
+    slots = [(zero.index(f'"{f}": ') + len(f'"{f}": '), after, lim) for f, after, lim in
+             (("x", ", ", pos), ("y", ", ", pos), ("velocity", "}", vel))]
+    for at, after, lim in slots:
+        state = g.run(g.start, zero[:at])
+        for tenths in range(10000):
+            v = f"{tenths // 10}.{tenths % 10}"
+            inside = tenths <= round(lim * 10)
+            assert (g.run(state, v + after) is not None) == inside, v
+            if after == ", ":  # x and y are signed
+                assert (g.run(state, "-" + v + after) is not None) == inside, v
+        assert g.run(state, "1000.0" + after) is None and g.run(state, "01.0" + after) is None
+
+
+def test_parser_fails_out_of_range_values():
+    txt = format_trajectory([1, 2, 353.7, 4, 5, 6], [0] * 6, [5] * 6)
+    res = parse_trajectory(txt)
+    assert not res.ok and res.reason is FailureReason.OUT_OF_RANGE and "1.5 seconds.x = 353.7" in res.detail
+    assert parse_trajectory(txt, ValueBounds(max_abs_position_m=400.0)).ok
+    fast = format_trajectory([1] * 6, [0] * 6, [70] * 6)  # 252 km/h
+    assert parse_trajectory(fast).reason is FailureReason.OUT_OF_RANGE
+
+
 @pytest.fixture(scope="module", params=["numbers", "qwen"])
 def tokenizer(request):
     return build_tiny_tokenizer(prompt_corpus(0, 32), 2048, request.param)
 
 
-def _simulate(tokenizer, n_rows, max_new, seed):
-    """Decode with random logits (no model) through the processor: the worst case for a constraint."""
-    proc = TrajectoryJSONLogitsProcessor(tokenizer, max_new_tokens=max_new)
+def _simulate(tokenizer, n_rows, max_new, seed, bias=None, bounds=None):
+    """Decode with random logits (no model) through the processor: the worst case for a constraint.
+
+    ``bias`` (V,) is added to every step's logits (a model that prefers some tokens)."""
+    proc = TrajectoryJSONLogitsProcessor(tokenizer, max_new_tokens=max_new, bounds=bounds)
     g = torch.Generator().manual_seed(seed)
     ids = torch.zeros((n_rows, 3), dtype=torch.long)
     done = torch.zeros(n_rows, dtype=torch.bool)
     for _ in range(max_new):
         scores = torch.randn((n_rows, len(tokenizer) + 7), generator=g) * 5  # model vocab may be padded
+        if bias is not None:
+            scores = scores + bias
         nxt = proc(ids, scores).argmax(dim=1)
         nxt[done] = tokenizer.pad_token_id
         done |= nxt == proc.end_token_id
@@ -66,6 +100,35 @@ def test_random_logits_always_give_the_contract(tokenizer):
     for t in texts:
         assert TrajectoryGrammar().accepts(t), t
         assert parse_trajectory(t).ok
+
+
+def _prefers_big_numbers(tokenizer):
+    """Logit bias (V + 7,) of a model that wants the largest numbers: +100 for a run of '9's, -100 for a
+    token that closes the integer part early (holds a '.' after other characters)."""
+    from kept_lib.vlm.tokenizer import token_strings
+
+    bias = torch.zeros(len(tokenizer) + 7)
+    for i, s in enumerate(token_strings(tokenizer)):
+        s = s or ""  # special tokens have no string
+        bias[i] = 100.0 * (s != "" and set(s) == {"9"}) - 100.0 * ("." in s and s != ".")
+    return bias
+
+
+@pytest.mark.parametrize("bounds", [ValueBounds(), ValueBounds(max_abs_position_m=42.5, max_velocity_kmh=90.0)])
+def test_a_model_preferring_huge_values_stays_in_range(tokenizer, bounds):
+    bias = _prefers_big_numbers(tokenizer)
+    wide = ValueBounds(max_abs_position_m=999.9, max_velocity_kmh=999.9)
+    _, free, _ = _simulate(tokenizer, 16, 200, seed=2, bias=bias, bounds=wide)
+    free_vals = [parse_trajectory(t, wide) for t in free]
+    assert max(np.abs(r.x).max() for r in free_vals) > 900  # the bias does push the numbers up (test bites)
+    proc, texts, done = _simulate(tokenizer, 16, 200, seed=2, bias=bias, bounds=bounds)
+    assert done.all()
+    parsed = [parse_trajectory(t, bounds) for t in texts]
+    assert all(r.ok for r in parsed), [t for t, r in zip(texts, parsed) if not r.ok][:2]
+    xy = np.concatenate([np.abs(np.r_[r.x, r.y]) for r in parsed])
+    kmh = np.concatenate([r.speed_mps * 3.6 for r in parsed])
+    assert xy.max() <= bounds.max_abs_position_m + 1e-9 and kmh.max() <= bounds.max_velocity_kmh + 1e-6
+    assert xy.max() >= 9.9  # still the model's big digits, only cut where the bound needs it
 
 
 def test_budget_is_respected_at_the_minimum(tokenizer):
