@@ -139,7 +139,8 @@ class EvaluateConfig(BaseModel):
     subset: str = "test"  # evaluated clips subset (test = official val split, held out)
     protocols: list[str] = Field(default_factory=lambda: ["uniad_noavg", "stp3_temavg"])  # frozen protocol names
     include_pedestrians: bool | None = None  # override the protocols' occupancy classes; None: each protocol's own
-    failure_policy: FailurePolicy = "stay_still"  # what a failed KEPT parse is scored as; "exclude" drops it from every method's sample set and reports it
+    failure_policy: FailurePolicy = "stay_still"  # what every KEPT failure (not parsed from the model's own text, predict's fallback included) is scored as; "exclude" drops it from every method's sample set and reports it
+    max_abs_position_m: float = Field(default=180.0, gt=0)  # a KEPT (or scored file's) waypoint with |x| or |y| above this is a failure ("out_of_range"); 3 s at 60 m/s, like predict.bounds
     sample_set: Literal["predicted", "subset"] = "predicted"  # predicted: the subset's clips the predict stage ran on; subset: all (unpredicted = failed)
     methods: list[str] | None = None  # baselines to include (None: every file in the baselines artifact)
     kept_label: str = "KEPT"  # table row name of the predict artifact

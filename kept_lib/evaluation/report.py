@@ -213,7 +213,8 @@ def render_report(
 
     counts = (f"Scored <b>{sample_set['n_evaluated']}</b> of {sample_set['n_subset_clips']} clips "
               f"({sample_set['n_predicted']} predicted, {sample_set['n_complete_future']} with a complete 3 s future). "
-              f"{kept_label} failures: <b>{sample_set['n_failed']}</b>, scored as <code>{sample_set['failure_policy']}</code>. "
+              f"{kept_label} failures: <b>{sample_set['n_failed']}</b>, scored as <code>{sample_set['failure_policy']}</code>"
+              + _failure_details(sample_set) + ". "
               "Clips whose GT itself collides on the grid (excluded steps): "
               + ", ".join(f"{k} {v}" for k, v in sample_set["n_clips_with_gt_collision"].items()) + ".")
     h.append(f"<p>{counts}</p>")
@@ -224,7 +225,8 @@ def render_report(
 
     h.append("<h2>Metrics (L2 in m, collision in %)</h2>")
     show = table[["protocol", "method", "ego_status", *METRIC_COLUMNS,
-                  *[c for c in ("ColExact_avg", "n_samples", "n_failed") if c in table.columns]]]
+                  *[c for c in ("ColExact_avg", "n_samples", "n_failed", "parse_rate", "n_fallback_used", "failure_policy")
+                    if c in table.columns]]]
     h.append(_html_table(show))
     h.append("<p class='note'>NoAvg (UniAD): value at the horizon. TemAvg (ST-P3/VAD): mean of the 0.5 s steps up "
              "to the horizon. Collision: per sample and step on a 200×200 BEV grid at 0.5 m, steps where the GT "
@@ -290,6 +292,16 @@ def render_report(
     paths["html"].write_text("\n".join(h), encoding="utf-8")
     paths["md"].write_text("\n".join(md), encoding="utf-8")
     return paths
+
+
+def _failure_details(sample_set: dict) -> str:
+    """`` (parse rate 0.800; by reason: truncated 1; 1 predict fallback not scored)`` from sample_set.json."""
+    if sample_set.get("parse_rate") is None:
+        return ""
+    by = ", ".join(f"{html.escape(str(k))} {v}" for k, v in sample_set.get("failures_by_reason", {}).items()) or "none"
+    fb = sample_set.get("n_fallback_used")
+    fallback = "" if fb is None else f"; predict filled {fb} with its fallback, not scored as the model's answer"
+    return f" (parse rate <b>{sample_set['parse_rate']:.3f}</b>; by reason: {by}{fallback})"
 
 
 def _has_tabulate() -> bool:

@@ -24,7 +24,7 @@ import numpy as np
 import pandas as pd
 
 from kept_lib.evaluation import data as D
-from kept_lib.evaluation.baselines import USES_EGO_STATUS, constant_velocity
+from kept_lib.evaluation.baselines import USES_EGO_STATUS
 from kept_lib.evaluation.collision import (
     counted_hits,
     exact_collisions,
@@ -32,7 +32,8 @@ from kept_lib.evaluation.collision import (
     object_level_ratio,
 )
 from kept_lib.evaluation.config import BASELINE_METHODS, EvalProtocol, EvaluateConfig, get_protocol
-from kept_lib.evaluation.metrics import HORIZONS_S, fill_failed, l2_per_step, per_step_mean, score_protocol
+from kept_lib.evaluation.failures import apply_failure_policy, describe_failures, failure_counts
+from kept_lib.evaluation.metrics import HORIZONS_S, l2_per_step, per_step_mean, score_protocol
 from kept_lib.stage_api import StageContext, StageInputError
 
 METRIC_COLUMNS = [f"L2_{k}" for k in ("1s", "2s", "3s", "avg")] + [f"Col_{k}" for k in ("1s", "2s", "3s", "avg")]
@@ -61,11 +62,23 @@ def kept_uses_ego_status(config: Any) -> bool | None:
     return None
 
 
+KEPT_PREDICTION_COLUMNS = (*D.PREDICTION_COLUMNS, "parsed", "failure_reason", "fallback_used")
+
+
 def _load_kept(ctx: StageContext, cfg: EvaluateConfig, clips: pd.DataFrame):
-    """KEPT predictions aligned to the sample set; returns (clips, pred [N,6,2] with NaN rows, failure reasons, info)."""
+    """KEPT predictions aligned to the sample set.
+
+    Every row not parsed from the model's own text is a failure (``kept_lib.evaluation.failures``),
+    whatever trajectory the predict stage filled in.
+
+    Returns:
+        (clips, pred [N,6,2] with NaN rows for failures, failure reasons [N], fallback_used [N], info).
+    """
+    from kept_lib.evaluation.failures import check_predictions
+
     view = ctx.parent("predict")
     where = f"predict/{view.key}/predictions.parquet"
-    pred = D.read_table(view, "predictions.parquet", D.PREDICTION_COLUMNS).set_index("clip_id", drop=False)
+    pred = D.read_table(view, "predictions.parquet", KEPT_PREDICTION_COLUMNS).set_index("clip_id", drop=False)
     in_subset = set(clips["clip_id"])
     stray = [c for c in pred.index if c not in in_subset]
     if stray:
@@ -78,32 +91,18 @@ def _load_kept(ctx: StageContext, cfg: EvaluateConfig, clips: pd.DataFrame):
         if clips.empty:
             raise StageInputError(f"{where}: no predicted clip is in subset {cfg.subset!r}")
     ids = clips["clip_id"].tolist()
-    aligned = pred.reindex(ids)
-    reasons: list[str | None] = []
-    arr = np.full((len(ids), 6, 2), np.nan)
-    for i, (cid, row) in enumerate(zip(ids, aligned.itertuples(index=False))):
-        if cid not in pred.index:
-            reasons.append("not_predicted")
-            continue
-        px, py = row.pred_x, row.pred_y
-        ok = px is not None and py is not None and not (np.isscalar(px) and pd.isna(px))
-        if ok:
-            a = np.stack([np.asarray(px, np.float64), np.asarray(py, np.float64)], -1)
-            ok = a.shape == (6, 2) and np.isfinite(a).all()
-        if ok:
-            arr[i] = a
-            reasons.append(None)
-        else:
-            r = getattr(row, "failure_reason", None) if "failure_reason" in pred.columns else None
-            reasons.append(str(r) if r is not None and not pd.isna(r) else "no_trajectory")
+    records = {str(r["clip_id"]): r for r in pred.to_dict("records")}
+    rows = [records.get(c) for c in ids]
+    arr, reasons = check_predictions(rows, cfg.max_abs_position_m)
+    fallback = [bool(r["fallback_used"]) if r is not None and not pd.isna(r["fallback_used"]) else False for r in rows]
     info = {
         "n_predicted": int(len(pred)),
-        "n_parsed": int(pred["parsed"].astype(bool).sum()) if "parsed" in pred.columns else None,
-        "n_fallback_used": int(pred["fallback_used"].astype(bool).sum()) if "fallback_used" in pred.columns else None,
+        "n_parsed": int(pred["parsed"].astype(bool).sum()),
+        "n_fallback_used": int(pred["fallback_used"].astype(bool).sum()),
         "latency_s_mean": float(pred["latency_s"].mean()) if "latency_s" in pred.columns and len(pred) else None,
         "ego_status": kept_uses_ego_status(view.config),
     }
-    return clips, arr, reasons, info
+    return clips, arr, reasons, fallback, info
 
 
 def _load_baselines(ctx: StageContext, cfg: EvaluateConfig, ids: list[str]) -> tuple[dict[str, np.ndarray], dict[str, bool | None]]:
@@ -196,12 +195,46 @@ def _fmt(v: Any, digits: int = 2) -> str:
     return f"{v:.{digits}f}" if isinstance(v, float) else str(v)
 
 
+def add_failure_columns(table: pd.DataFrame, label: str, counts: dict[str, Any], policy: str) -> None:
+    """The failure block (``failures.failure_counts``) as columns of ``label``'s rows; other rows: 0 failed."""
+    mine = (table["method"] == label).to_numpy()
+    fb = counts["n_fallback_used"]
+    table["n_failed"] = np.where(mine, counts["n_failed"], 0)
+    table["n_parsed"] = np.where(mine, counts["n_parsed"], table["n_samples"])
+    table["parse_rate"] = np.where(mine, np.nan if counts["parse_rate"] is None else counts["parse_rate"], np.nan)
+    table["n_fallback_used"] = np.where(mine, np.nan if fb is None else fb, np.nan)
+    table["failures_by_reason"] = np.where(mine, json.dumps(counts["failures_by_reason"], sort_keys=True), "{}")
+    table["failure_policy"] = policy
+
+
+def _failure_lines(table: pd.DataFrame) -> list[str]:
+    """Under a table: per method with a parse rate, how many failed, why, and how they were scored."""
+    from kept_lib.evaluation.failures import describe_failures
+
+    if "parse_rate" not in table.columns:
+        return []
+    lines = []
+    for m, r in table.drop_duplicates("method").set_index("method").iterrows():
+        if pd.isna(r["parse_rate"]) and not r.get("n_failed", 0):
+            continue
+        fb = r.get("n_fallback_used")
+        counts = {"n_samples": int(r["n_parsed"]) + int(r["n_failed"]), "n_parsed": int(r["n_parsed"]),
+                  "parse_rate": None if pd.isna(r["parse_rate"]) else float(r["parse_rate"]),
+                  "n_failed": int(r["n_failed"]), "failures_by_reason": json.loads(r["failures_by_reason"]),
+                  "n_fallback_used": None if fb is None or pd.isna(fb) else int(fb)}
+        lines.append(describe_failures(counts, str(r["failure_policy"]), str(m)))
+    return lines
+
+
 def table_markdown(table: pd.DataFrame, title: str = "") -> str:
-    """Render the metric table like the paper's Table 2: one block per protocol, ``*`` marks ego status."""
+    """Render the metric table like the paper's Table 2: one block per protocol, ``*`` marks ego status.
+
+    The ``failed`` column and the lines under the table say how many predictions failed and how they were
+    scored."""
     lines = [f"### {title}", ""] if title else []
     lines += [
-        "| Protocol | Method | L2 1s | L2 2s | L2 3s | L2 Avg | Col 1s | Col 2s | Col 3s | Col Avg | exact Col Avg | n |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| Protocol | Method | L2 1s | L2 2s | L2 3s | L2 Avg | Col 1s | Col 2s | Col 3s | Col Avg | exact Col Avg | n | failed |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for _, r in table.iterrows():
         flag = r.get("ego_status")
@@ -209,7 +242,8 @@ def table_markdown(table: pd.DataFrame, title: str = "") -> str:
         name = f"{r['method']}{'?' if unknown else ('*' if bool(flag) else '')}"
         vals = [_fmt(r[c]) for c in METRIC_COLUMNS]
         lines.append(f"| {r['protocol']} | {name} | " + " | ".join(vals)
-                     + f" | {_fmt(r.get('ColExact_avg'))} | {int(r['n_samples'])} |")
+                     + f" | {_fmt(r.get('ColExact_avg'))} | {int(r['n_samples'])} | {int(r.get('n_failed', 0))} |")
+    lines += [""] + _failure_lines(table)
     lines += ["", "L2 in m, collision in % (per sample and step, BEV grid, GT-colliding steps excluded). "
               "`*` = uses ego status (v, a, yaw rate); `?` = unknown. NoAvg: value at the horizon; "
               "TemAvg: mean of the 0.5 s steps up to the horizon."]
@@ -234,7 +268,9 @@ def build_ablation_table(
         columns: metric columns to keep.
 
     Returns:
-        One row per run: the label columns, then the metric columns (L2 in m, collision in %), then extras.
+        One row per run: the label columns, the metric columns (L2 in m, collision in %), ``n_failed``,
+        ``parse_rate`` and ``failure_policy`` (how many predictions failed and how they were scored), then
+        extras.
 
     Raises:
         ValueError: a run lacks labels, or the method/protocol is not in it.
@@ -250,15 +286,20 @@ def build_ablation_table(
             if sel.empty:
                 raise ValueError(f"runs[{i}]: table has no row for method {method!r} under protocol {protocol!r}")
             metrics = sel.iloc[0].to_dict()
+            failures = {k: metrics.get(k) for k in ("n_failed", "parse_rate", "failure_policy")}
         elif "summary" in run:
             try:
                 metrics = run["summary"]["metrics"][protocol][method]
             except KeyError:
                 raise ValueError(f"runs[{i}]: summary has no metrics[{protocol!r}][{method!r}]") from None
+            failures = {k: run["summary"].get(k) for k in ("n_failed", "parse_rate", "failure_policy")}
         else:
             raise ValueError(f"runs[{i}]: needs 'summary' (evaluate summary) or 'table' (table.parquet)")
         row = dict(run["labels"])
         row.update({c: metrics.get(c, np.nan) for c in cols})
+        # how many of the method's predictions failed and how they were scored, in every table
+        row.update({k: (np.nan if v is None else v) for k, v in failures.items() if k != "failure_policy"})
+        row["failure_policy"] = failures["failure_policy"] if failures["failure_policy"] is not None else "–"
         row.update(run.get("extra", {}))
         rows.append(row)
     return pd.DataFrame(rows)
@@ -299,19 +340,16 @@ def run_evaluate_stage(ctx: StageContext) -> dict:
     protocols = [get_protocol(p) for p in cfg.protocols]
     clips_view = ctx.parent("clips")
     subset_clips = D.load_clips(clips_view, cfg.subset)
-    clips, kept_raw, reasons, kinfo = _load_kept(ctx, cfg, subset_clips)
+    clips, kept_raw, reasons, fallback, kinfo = _load_kept(ctx, cfg, subset_clips)
     failed = np.array([r is not None for r in reasons], bool)
+    fail_counts = failure_counts(reasons, fallback)
 
     gt, valid = D.gt_arrays(clips, f"clips/{clips_view.key}/{cfg.subset}.parquet")
-    if cfg.failure_policy == "stay_still":
-        kept = fill_failed(kept_raw, failed, np.zeros_like(kept_raw))
-        keep = np.ones(len(clips), bool)
-    elif cfg.failure_policy == "constant_velocity":
-        kept = fill_failed(kept_raw, failed, constant_velocity(clips["speed_mps"].to_numpy(np.float64)))
-        keep = np.ones(len(clips), bool)
-    else:  # exclude: dropped from every method's sample set, and reported
-        kept, keep = kept_raw, ~failed
-    failures = [{"clip_id": c, "reason": r} for c, r in zip(clips["clip_id"], reasons) if r is not None]
+    # stay_still / constant_velocity: failures scored as that trajectory; exclude: dropped from every
+    # method's sample set, and reported
+    kept, keep = apply_failure_policy(cfg.failure_policy, kept_raw, failed, clips["speed_mps"].to_numpy(np.float64))
+    failures = [{"clip_id": c, "reason": r, "fallback_used": f}
+                for c, r, f in zip(clips["clip_id"], reasons, fallback) if r is not None]
     scored = clips[keep].reset_index(drop=True)
     if scored.empty:
         raise StageInputError(f"predict/{ctx.parent('predict').key}: every prediction failed; nothing to score under failure_policy='exclude'")
@@ -327,8 +365,7 @@ def run_evaluate_stage(ctx: StageContext) -> dict:
 
     table = pd.DataFrame(scores["rows"])
     table.insert(3, "ego_status", table["method"].map(ego_status))
-    table["n_failed"] = np.where(table["method"] == cfg.kept_label, int(failed.sum()), 0)
-    table["failure_policy"] = cfg.failure_policy
+    add_failure_columns(table, cfg.kept_label, fail_counts, cfg.failure_policy)
     table.to_parquet(ctx.out_dir / "table.parquet", index=False)
 
     # per-step vectors and per-sample arrays
@@ -373,6 +410,10 @@ def run_evaluate_stage(ctx: StageContext) -> dict:
         "n_failed": int(failed.sum()),
         "failure_policy": cfg.failure_policy,
         "n_excluded": int((~keep).sum()),
+        "parse_rate": fail_counts["parse_rate"],
+        "n_parsed": fail_counts["n_parsed"],
+        "n_fallback_used": fail_counts["n_fallback_used"],
+        "failures_by_reason": fail_counts["failures_by_reason"],
         "n_complete_future": int(valid.all(1).sum()),
         "n_samples_per_protocol": {p.name: int(table[(table.protocol == p.name)].n_samples.iloc[0]) for p in protocols},
         "n_clips_with_gt_collision": gt_col,
@@ -382,8 +423,8 @@ def run_evaluate_stage(ctx: StageContext) -> dict:
     ctx.write_json("sample_set.json", sample_set)
 
     md = [f"# Evaluation on `{cfg.subset}`", "",
-          f"Scored {len(ids)} of {len(subset_clips)} clips ({kinfo['n_predicted']} predicted); "
-          f"{int(failed.sum())} {cfg.kept_label} failures, scored as `{cfg.failure_policy}`.", "",
+          f"Scored {len(ids)} of {len(subset_clips)} clips ({kinfo['n_predicted']} predicted).",
+          describe_failures(fail_counts, cfg.failure_policy, cfg.kept_label), "",
           table_markdown(table)]
     (ctx.out_dir / "table.md").write_text("\n".join(md), encoding="utf-8")
 
@@ -413,6 +454,9 @@ def run_evaluate_stage(ctx: StageContext) -> dict:
         "n_failed": int(failed.sum()),
         "failure_rate": float(failed.mean()) if len(failed) else 0.0,
         "failure_policy": cfg.failure_policy,
+        "parse_rate": fail_counts["parse_rate"],
+        "n_fallback_used": fail_counts["n_fallback_used"],
+        "failures_by_reason": fail_counts["failures_by_reason"],
         "methods": list(preds),
         "kept_ego_status": kinfo["ego_status"],
         "kept_latency_s_mean": kinfo["latency_s_mean"],

@@ -50,7 +50,7 @@ def test_evaluate_stage(tmp_path, parents):
     # KEPT's failed clip is scored as stay-still: its step errors equal the stay-still baseline's
     per_sample = pd.read_parquet(out / "per_sample.parquet")
     failed = json.loads((out / "sample_set.json").read_text())["failures"]
-    assert failed == [{"clip_id": clips.clip_id[1], "reason": "json_decode"}]
+    assert failed == [{"clip_id": clips.clip_id[1], "reason": "json_decode", "fallback_used": False}]
     a = per_sample[(per_sample.clip_id == clips.clip_id[1]) & (per_sample.method == "KEPT")].l2.to_numpy()
     b = per_sample[(per_sample.clip_id == clips.clip_id[1]) & (per_sample.method == "stay_still")].l2.to_numpy()
     np.testing.assert_allclose(a, b)
@@ -94,3 +94,68 @@ def test_build_ablation_table():
     assert df.loc[3, "Avg. Inf. Time (s)"] == 7.36
     with pytest.raises(ValueError, match="runs\\[0\\]"):
         build_ablation_table([{"labels": {"a": 1}, "summary": {"metrics": {}}}])
+
+
+def _forced_failures(tmp_path, parents):
+    """The demo predict artifact with every clip failed a different way; clip 0's fallback is the GT itself."""
+    clips = pd.read_parquet(parents["clips"].path / "test.parquet")
+    pred = pd.read_parquet(parents["predict"].path / "predictions.parquet")
+    gt_x, gt_y = list(clips.fut_x[0]), list(clips.fut_y[0])
+    # 0: not parsed, the predict stage filled in a fallback (here the GT: a perfect score if it counted)
+    pred.at[0, "parsed"], pred.at[0, "failure_reason"], pred.at[0, "fallback_used"] = False, "truncated", True
+    pred.at[0, "pred_x"], pred.at[0, "pred_y"] = gt_x, gt_y
+    pred.at[2, "pred_x"] = list(clips.fut_x[2])[:5]  # wrong length
+    pred.at[3, "pred_y"] = [0.0, float("nan"), 0.0, 0.0, 0.0, 0.0]  # NaN
+    pred.at[4, "pred_x"] = [353.7] * 6  # absurd
+    view = ArtifactView("predict", "forced", tmp_path / "predict", parents["predict"].manifest)
+    view.path.mkdir()
+    pred.to_parquet(view.path / "predictions.parquet", index=False)
+    return {**parents, "predict": view}
+
+
+@pytest.mark.parametrize("policy, same_as", [("stay_still", "stay_still"), ("constant_velocity", "constant_velocity")])
+def test_forced_failures_are_failures_in_table_and_report(tmp_path, parents, policy, same_as):
+    forced = _forced_failures(tmp_path, parents)
+    summary, out = _run(tmp_path, forced, failure_policy=policy, n_report_clips=1, object_level_ratio=False)
+    expected = {"json_decode": 1, "not_finite": 1, "out_of_range": 1, "truncated": 1, "wrong_length": 1}
+    assert summary["failures_by_reason"] == expected and summary["n_failed"] == 5 and summary["parse_rate"] == 0.0
+    assert summary["n_fallback_used"] == 1
+    ss = json.loads((out / "sample_set.json").read_text())
+    assert ss["failures_by_reason"] == expected and ss["n_parsed"] == 0 and ss["n_fallback_used"] == 1
+    assert {f["reason"] for f in ss["failures"]} == set(expected)
+    table = pd.read_parquet(out / "table.parquet").set_index(["protocol", "method"])
+    kept = table.loc[("uniad_noavg", "KEPT")]
+    assert kept.n_failed == 5 and kept.parse_rate == 0.0 and kept.n_fallback_used == 1 and kept.failure_policy == policy
+    assert json.loads(kept.failures_by_reason) == expected
+    # every failure is scored as the policy's trajectory, not as the GT fallback predict filled in
+    for col in ("L2_1s", "L2_2s", "L2_3s", "Col_avg"):
+        assert kept[col] == pytest.approx(table.loc[("uniad_noavg", same_as), col])
+    assert kept.L2_avg > 0.1
+    md = (out / "table.md").read_text()
+    assert "KEPT: 0 of 5 scored from the model's own text (parse rate 0.000); 5 failures" in md
+    assert f"scored as `{policy}`" in md and "filled 1 with its fallback" in md
+    html = (out / "report.html").read_text()
+    assert "parse rate <b>0.000</b>" in html and "out_of_range 1" in html and "FAILED (" in html
+    assert "KEPT: 0 of 5" in (out / "report.md").read_text()
+
+
+def test_all_failed_and_excluded_is_an_input_error(tmp_path, parents):
+    forced = _forced_failures(tmp_path, parents)
+    with pytest.raises(StageInputError, match="every prediction failed"):
+        _run(tmp_path, forced, failure_policy="exclude", n_report_clips=0)
+
+
+def test_check_trajectory_names_every_defect():
+    from kept_lib.evaluation.failures import check_predictions, check_trajectory
+
+    ok = [1.0, 2, 3, 4, 5, 6]
+    assert check_trajectory(ok, ok, 180.0)[1] is None
+    assert check_trajectory(None, ok, 180.0) == (None, "missing")
+    assert check_trajectory(ok[:5], ok[:5], 180.0) == (None, "wrong_length")
+    assert check_trajectory(ok, ok[:4], 180.0) == (None, "wrong_length")
+    assert check_trajectory(["a"] * 6, ok, 180.0) == (None, "bad_type")
+    assert check_trajectory([[1, 2]] * 6, ok, 180.0) == (None, "wrong_length")
+    assert check_trajectory([float("inf")] + ok[1:], ok, 180.0) == (None, "not_finite")
+    assert check_trajectory([-180.5] + ok[1:], ok, 180.0) == (None, "out_of_range")
+    arr, reasons = check_predictions([None, {"pred_x": ok, "pred_y": ok, "parsed": False}, {"pred_x": ok, "pred_y": ok}], 180.0)
+    assert reasons == ["not_predicted", "not_parsed", None] and np.isnan(arr[:2]).all() and arr[2, 5, 0] == 6
