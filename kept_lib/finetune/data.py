@@ -293,47 +293,31 @@ def build_stage_c_samples(
         max_samples: cap (0 = none), a seeded subset.
         seed: seeds the subset.
 
+    Exemplars are chosen by ``kept_lib.vlm.exemplars.choose_exemplars``, the rule predict uses: the first
+    top_k neighbours with a finite future, a neighbour from the clip's own scene being an error.
+
     Raises:
-        StageInputError: a clip has no retrieval row, fewer than top_k neighbours, or a neighbour id
-            that is not in ``exemplar_clips``.
+        StageInputError: a clip has no retrieval row, fewer than top_k usable neighbours, a neighbour id
+            that is not in ``exemplar_clips``, or one from its own scene.
     """
+    from kept_lib.vlm.exemplars import choose_exemplars
     from kept_lib.vlm.prompts import build_messages
 
     clips = _valid_future(clips)
-    neighbours: dict[str, list[str]] = {}
-    kb: dict[str, dict[str, Any]] = {}
-    if top_k > 0:
-        if retrieval is None or exemplar_clips is None:
-            raise StageInputError("Stage C with top_k > 0 needs the retrieve artifact and the kb clips")
-        for c in ("clip_id", "neighbor_ids"):
-            if c not in retrieval.columns:
-                raise StageInputError(f"retrieval table lacks column {c!r}")
-        neighbours = {str(c): [str(n) for n in ids] for c, ids in zip(retrieval["clip_id"], retrieval["neighbor_ids"])}
-        kb = {str(r["clip_id"]): r for r in exemplar_clips.to_dict("records")}
     rng = np.random.RandomState(seed)
     order = rng.permutation(len(clips))
     if max_samples and len(order) > max_samples:
         order = order[:max_samples]
     records = clips.to_dict("records")
+    chosen = [records[i] for i in order]
+    # the one exemplar rule predict uses at inference (skip non-finite futures, own scene = leak error)
+    choice = choose_exemplars(chosen, retrieval, exemplar_clips, top_k, "the retrieval table")
     out = []
-    for i in order:
-        row = records[i]
+    for row, ex_rows in zip(chosen, choice.rows):
         cid = str(row["clip_id"])
-        ex_ids: list[str] = []
-        if top_k > 0:
-            if cid not in neighbours:
-                raise StageInputError(f"clip {cid!r} has no row in the retrieval table")
-            ex_ids = neighbours[cid][:top_k]
-            if len(ex_ids) < top_k:
-                raise StageInputError(f"clip {cid!r} has {len(ex_ids)} retrieved neighbours, top_k is {top_k}")
-            unknown = [e for e in ex_ids if e not in kb]
-            if unknown:
-                raise StageInputError(f"neighbour ids {unknown} of clip {cid!r} are not in the kb clips")
-            own = str(row.get("scene_name", ""))
-            if own and any(str(kb[e].get("scene_name", "")) == own for e in ex_ids):
-                raise StageInputError(f"clip {cid!r} retrieved an exemplar from its own scene {own!r} (leak)")
+        ex_ids = [str(r["clip_id"]) for r in ex_rows]
         target = _path_scene(row, load_surround=False, load_front=True)
-        exemplars = [_path_scene(kb[e], load_surround=False, load_front=True) for e in ex_ids]
+        exemplars = [_path_scene(r, load_surround=False, load_front=True) for r in ex_rows]
         msgs, answer = _split_messages(
             build_messages(target, exemplars, include_ego_status, task="front", with_answer=True)
         )

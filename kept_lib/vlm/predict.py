@@ -32,6 +32,7 @@ from kept_lib.parallel import map_parallelism, shard_count, shard_slices
 from kept_lib.stage_api import StageContext, StageInputError
 from kept_lib.vlm.config import PredictConfig, VLMConfig
 from kept_lib.vlm.contract import HORIZONS, parse_trajectory
+from kept_lib.vlm.exemplars import choose_exemplars
 from kept_lib.vlm.prompts import (
     IMAGE_KEY,
     ImageCache,
@@ -300,43 +301,7 @@ class Predictor:
 # ----------------------------------------------------------------------------------------------- stage
 
 
-_CLIP_COLUMNS = ("clip_id", "front_paths", "hist_x", "hist_y", "hist_speed", "speed_mps", "accel_forward", "accel_left", "yaw_rate")
-
-
-def _exemplars_for(
-    queries: pd.DataFrame, neighbors: pd.DataFrame | None, kb: pd.DataFrame | None, k: int, subset: str
-) -> tuple[list[list[dict]], int]:
-    """Per query, its first K kb rows with a finite future; returns (rows, exemplars skipped for NaN futures)."""
-    if k == 0:
-        return [[] for _ in range(len(queries))], 0
-    if neighbors is None or kb is None:
-        raise ValueError("top_k > 0 needs the retrieve table and the kb clips")
-    by_query = neighbors.drop_duplicates("clip_id").set_index("clip_id")["neighbor_ids"]
-    kb_rows = {str(r["clip_id"]): r for r in kb.to_dict("records")}
-    out, skipped = [], 0
-    for cid in queries["clip_id"].astype(str):
-        if cid not in by_query.index:
-            raise StageInputError(f"retrieve/{subset}.parquet has no row for clip_id {cid!r}")
-        ids = [str(i) for i in list(by_query[cid])]
-        chosen = []
-        for nid in ids:
-            row = kb_rows.get(nid)
-            if row is None:
-                raise StageInputError(f"retrieve/{subset}.parquet neighbour {nid!r} of {cid!r} is not in clips/kb.parquet")
-            fut = np.concatenate([np.asarray(row[c], float) for c in ("fut_x", "fut_y", "fut_speed")])
-            if not np.all(np.isfinite(fut)):
-                skipped += 1
-                continue
-            chosen.append(row)
-            if len(chosen) == k:
-                break
-        if len(chosen) < k:
-            raise StageInputError(
-                f"retrieve/{subset}.parquet: clip {cid!r} has {len(chosen)} usable neighbour(s) "
-                f"(neighbor_ids {len(ids)}, {skipped} with invalid futures) but predict.top_k = {k}"
-            )
-        out.append(chosen)
-    return out, skipped
+_CLIP_COLUMNS = ("clip_id", "scene_name", "front_paths", "hist_x", "hist_y", "hist_speed", "speed_mps", "accel_forward", "accel_left", "yaw_rate")
 
 
 def write_predictions(rows: Sequence[PredictionRow], path: Path) -> None:
@@ -440,7 +405,9 @@ def run_predict_stage(ctx: StageContext) -> dict[str, Any]:
     if cfg.top_k > 0:
         neighbors = ctx.parent("retrieve").read_parquet(f"{cfg.subset}.parquet", ("clip_id", "neighbor_ids"))
         kb = clips.read_parquet("kb.parquet", (*_CLIP_COLUMNS, "fut_x", "fut_y", "fut_speed"))
-    exemplars, skipped = _exemplars_for(queries, neighbors, kb, cfg.top_k, cfg.subset)
+    # the one exemplar rule Stage C trains with (skip non-finite futures, own scene = leak error)
+    choice = choose_exemplars(queries.to_dict("records"), neighbors, kb, cfg.top_k, f"retrieve/{cfg.subset}.parquet")
+    exemplars, skipped = choice.rows, choice.skipped_invalid_future
 
     device, default_dtype = select_device(vlm.device)
     dtype = resolve_dtype(vlm.dtype, device) if vlm.dtype != "auto" else default_dtype

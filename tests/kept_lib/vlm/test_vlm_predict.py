@@ -96,3 +96,34 @@ def test_caches_do_not_change_predictions(tmp_path, parents):
     s_naive, naive = _run(tmp_path / "naive", parents, top_k=2, batch_size=1, limit=4, cache_exemplar_pixels=False, kv_cache="dynamic")
     assert fast["raw_text"].tolist() == naive["raw_text"].tolist()
     assert s_fast["vision_feature_cache"]["hits"] > 0 and s_naive["vision_feature_cache"] is None
+
+
+def test_predict_and_stage_c_choose_the_same_exemplars(tmp_path, parents):
+    """One rule on both paths: same exemplars per clip, a partial-future neighbour skipped, a leak refused."""
+    from kept_lib.finetune.data import build_stage_c_samples
+
+    clips = parents["clips"]
+    test = pd.read_parquet(clips.path / "test.parquet")
+    kb = pd.read_parquet(clips.path / "kb.parquet")
+    kb.at[0, "fut_x"] = list(kb.fut_x[0][:5]) + [float("nan")]  # a partial future: never an exemplar
+    ids = kb.clip_id.tolist()
+    retrieval = pd.DataFrame({"clip_id": test.clip_id, "neighbor_ids": [[ids[(i + j) % 4] for j in range(4)] for i in range(6)]})
+    root = tmp_path / "store"
+    mine = {**parents, "clips": view(root, "clips"), "retrieve": view(root, "retrieve")}
+    test.to_parquet(mine["clips"].path / "test.parquet")
+    kb.to_parquet(mine["clips"].path / "kb.parquet")
+    retrieval.to_parquet(mine["retrieve"].path / "test.parquet")
+    summary, df = _run(tmp_path / "p", mine, top_k=2, batch_size=6, constrained=False, max_new_tokens=16)
+    from_predict = dict(zip(df.clip_id, (list(e) for e in df.exemplar_ids)))
+    samples = build_stage_c_samples(test, retrieval, kb, top_k=2, include_ego_status=True)
+    from_stage_c = {s["clip_id"]: s["exemplar_ids"] for s in samples}
+    assert from_predict == from_stage_c and len(from_predict) == 6
+    assert summary["exemplars_skipped_invalid_future"] > 0 and all(ids[0] not in e for e in from_predict.values())
+    assert from_predict[test.clip_id[1]] == [ids[1], ids[2]]  # retrieval order kept
+    leak = kb.copy()
+    leak.at[1, "scene_name"] = test.scene_name[1]  # query 1's best neighbour is now from its own scene
+    leak.to_parquet(mine["clips"].path / "kb.parquet")
+    with pytest.raises(StageInputError, match="own scene"):
+        _run(tmp_path / "q", mine, top_k=2)
+    with pytest.raises(StageInputError, match="own scene"):
+        build_stage_c_samples(test, retrieval, leak, top_k=2, include_ego_status=True)
