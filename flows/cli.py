@@ -11,6 +11,10 @@
     kept verify [STAGE/KEY]                           re-hash artifact files against their manifests
     kept config [--config FILE] [key=value ...]       print the resolved config
     kept render-scene SCENE [--out FILE]              front-camera frames beside a bird's-eye view
+    kept export-predictions [EVALUATE] --out FILE [--frame ego|lidar] [--method NAME]
+                                                      one method's predictions as {sample_token: [[x, y] x 6]} JSON
+    kept score FILE [--against EVALUATE] [--frame ego|lidar] [--label NAME]
+                                                      score such a file with evaluate's protocols and sample set
 """
 
 from __future__ import annotations
@@ -81,7 +85,25 @@ def _parser() -> argparse.ArgumentParser:
     rs.add_argument("--dataroot", help="nuScenes dataroot (default: the dataset artifact of the latest run)")
     rs.add_argument("--version", help="nuScenes version (with --dataroot)")
     rs.add_argument("--every", type=int, default=1, help="use every n-th keyframe")
+    _add_export_score_parsers(sub)
     return ap
+
+
+def _add_export_score_parsers(sub) -> None:
+    ex = sub.add_parser("export-predictions", help="write one method's predictions as {sample_token: [[x, y] x 6]} JSON")
+    ex.add_argument("evaluate", nargs="?", default="evaluate", metavar="EVALUATE",
+                    help="the evaluate artifact whose subset and predictions to export (default: the latest)")
+    ex.add_argument("--out", required=True, metavar="FILE", help="output .json")
+    ex.add_argument("--frame", choices=["ego", "lidar"], default="ego",
+                    help="ego: x forward, y left (rear axle); lidar: t0 LIDAR_TOP frame, x right, y forward (UniAD/VAD)")
+    ex.add_argument("--method", metavar="NAME", help="KEPT (default: the evaluate label) or a baseline name")
+
+    sc = sub.add_parser("score", help="score a {sample_token: [[x, y] x 6]} JSON (or Parquet) like evaluate")
+    sc.add_argument("file", metavar="FILE")
+    sc.add_argument("--against", default="evaluate", metavar="EVALUATE",
+                    help="the evaluate artifact whose protocols and sample set to use (default: the latest)")
+    sc.add_argument("--frame", choices=["ego", "lidar"], default="ego", help="the file's frame (see export-predictions)")
+    sc.add_argument("--label", default=None, metavar="NAME", help="row name in the table (default: the file name)")
 
 
 def _store(args):
@@ -283,6 +305,47 @@ def cmd_render_scene(args) -> int:
     return 0
 
 
+def _evaluate_artifact(args, target: str):
+    from kept_lib.evaluation.export import evaluate_parents
+    from kept_lib.lineage import resolve_target
+
+    store = _store(args)
+    stage, key = resolve_target(store, target)
+    if stage != "evaluate":
+        raise SystemExit(f"kept: {target!r} is a {stage} artifact; name an evaluate artifact")
+    view = store.view(stage, key)
+    return view, evaluate_parents(store, view)
+
+
+def cmd_export_predictions(args) -> int:
+    from kept_lib.evaluation.export import export_predictions, write_prediction_file
+
+    view, parents = _evaluate_artifact(args, args.evaluate)
+    obj, info = export_predictions(view, parents, args.method, args.frame)
+    path = write_prediction_file(obj, Path(args.out))
+    omitted = ", ".join(f"{k} {v}" for k, v in info["omitted_by_reason"].items())
+    print(f"kept: wrote {info['n_written']} {info['method']} predictions of subset {info['subset']} "
+          f"({info['frame']} frame) to {path}" + (f"; {info['n_omitted']} failures left out ({omitted})" if omitted else ""),
+          file=sys.stderr)
+    return 0
+
+
+def cmd_score(args) -> int:
+    from kept_lib.evaluation.export import read_prediction_file, score_predictions
+    from kept_lib.evaluation.failures import describe_failures
+    from kept_lib.evaluation.stage import table_markdown
+
+    predictions = read_prediction_file(Path(args.file))  # a malformed file fails before the store is read
+    view, parents = _evaluate_artifact(args, args.against)
+    label = args.label or Path(args.file).stem
+    table, info = score_predictions(view, parents, predictions, frame=args.frame, label=label, where=args.file)
+    print(f"Scored {args.file} ({args.frame} frame) against {info['evaluate']}: {info['n_evaluated']} of "
+          f"{info['n_sample_set']} sample-set clips; {info['n_ignored_tokens']} tokens outside the sample set ignored.\n")
+    print(table_markdown(table), end="")
+    print(describe_failures(info, info["failure_policy"], label))
+    return 0
+
+
 COMMANDS = {
     "run": cmd_run,
     "ablate": cmd_ablate,
@@ -293,6 +356,8 @@ COMMANDS = {
     "show": cmd_show,
     "verify": cmd_verify,
     "render-scene": cmd_render_scene,
+    "export-predictions": cmd_export_predictions,
+    "score": cmd_score,
 }
 
 

@@ -1,8 +1,8 @@
 """A tiny, seeded set of parent artifacts for the evaluate stage (tests and the report screenshot).
 
 Writes clips (finetune + test + eval_agents), retrieve, predict and a dataset artifact whose dataroot
-holds one rendered CAM_FRONT image per test clip and the two nuScenes tables the report reads
-(``sample_data.json``, ``calibrated_sensor.json``). Not a substitute for the synthetic world: it only
+holds one rendered CAM_FRONT image per test clip and the nuScenes tables the report and the LiDAR-frame
+export read (``sample_data.json``, ``calibrated_sensor.json``, ``sensor.json``). Not a substitute for the synthetic world: it only
 exercises this package's code end to end.
 """
 
@@ -25,6 +25,17 @@ CAM_FRONT_CALIB = {
     "rotation": [0.4998015430569128, -0.5030316162024876, 0.4997798114386805, -0.49737083824542755],
     "camera_intrinsic": [[633.2086, 0.0, 408.1335], [0.0, 633.2086, 245.7535], [0.0, 0.0, 1.0]],
 }
+
+# nuScenes LIDAR_TOP calibration (scene-0061): about 0.94 m ahead of the rear axle, x axis to the right.
+LIDAR_TOP_CALIB = {
+    "token": "calib-lidar-top",
+    "sensor_token": "sensor-lidar-top",
+    "translation": [0.943713, 0.0, 1.84023],
+    "rotation": [0.7077955119163518, -0.006492242056004365, 0.010646214713995808, -0.7063073142877817],
+    "camera_intrinsic": [],
+}
+SENSORS = [{"token": "sensor-cam-front", "channel": "CAM_FRONT", "modality": "camera"},
+           {"token": "sensor-lidar-top", "channel": "LIDAR_TOP", "modality": "lidar"}]
 
 
 def _view(root: Path, stage: str, config: dict | None = None) -> ArtifactView:
@@ -139,6 +150,9 @@ def build_demo_artifacts(root: Path, n_test: int = 8, n_finetune: int = 60, k: i
         _render_front(dr / r.front_paths[-1], seed + i)
         sd.append({"token": f"sd-{i}", "sample_token": r.sample_token, "calibrated_sensor_token": CAM_FRONT_CALIB["token"],
                    "filename": r.front_paths[-1], "is_key_frame": True})
+        sd.append({"token": f"sd-lidar-{i}", "sample_token": r.sample_token, "calibrated_sensor_token": LIDAR_TOP_CALIB["token"],
+                   "filename": f"samples/LIDAR_TOP/{r.sample_token}.pcd.bin", "is_key_frame": True})
     (dr / version / "sample_data.json").write_text(json.dumps(sd))
-    (dr / version / "calibrated_sensor.json").write_text(json.dumps([CAM_FRONT_CALIB]))
+    (dr / version / "calibrated_sensor.json").write_text(json.dumps([CAM_FRONT_CALIB, LIDAR_TOP_CALIB]))
+    (dr / version / "sensor.json").write_text(json.dumps(SENSORS))
     return {"clips": clips, "retrieve": retrieve, "predict": predict, "dataset": dataset}

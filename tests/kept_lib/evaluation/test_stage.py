@@ -132,7 +132,7 @@ def test_forced_failures_are_failures_in_table_and_report(tmp_path, parents, pol
         assert kept[col] == pytest.approx(table.loc[("uniad_noavg", same_as), col])
     assert kept.L2_avg > 0.1
     md = (out / "table.md").read_text()
-    assert "KEPT: 0 of 5 scored from the model's own text (parse rate 0.000); 5 failures" in md
+    assert "KEPT: 0 of 5 scored from its own output (parse rate 0.000); 5 failures" in md
     assert f"scored as `{policy}`" in md and "filled 1 with its fallback" in md
     html = (out / "report.html").read_text()
     assert "parse rate <b>0.000</b>" in html and "out_of_range 1" in html and "FAILED (" in html
@@ -159,3 +159,55 @@ def test_check_trajectory_names_every_defect():
     assert check_trajectory([-180.5] + ok[1:], ok, 180.0) == (None, "out_of_range")
     arr, reasons = check_predictions([None, {"pred_x": ok, "pred_y": ok, "parsed": False}, {"pred_x": ok, "pred_y": ok}], 180.0)
     assert reasons == ["not_predicted", "not_parsed", None] and np.isnan(arr[:2]).all() and arr[2, 5, 0] == 6
+
+
+@pytest.mark.parametrize("frame", ["ego", "lidar"])
+@pytest.mark.parametrize("method, policy", [("KEPT", "stay_still"), ("KEPT", "exclude"), ("traj_mlp", "stay_still")])
+def test_export_then_score_gives_the_evaluate_numbers(tmp_path, parents, frame, method, policy):
+    from kept_lib.evaluation.config import EvaluateConfig
+    from kept_lib.evaluation.export import export_predictions, read_prediction_file, score_predictions, write_prediction_file
+
+    cfg = dict(failure_policy=policy, n_report_clips=0, object_level_ratio=False)
+    summary, out = _run(tmp_path, parents, **cfg)
+    evaluate = ArtifactView("evaluate", "e", out, {"config": {"evaluate": EvaluateConfig(**cfg).model_dump()}})
+    obj, info = export_predictions(evaluate, parents, method, frame)
+    clips = pd.read_parquet(parents["clips"].path / "test.parquet")
+    assert set(obj) <= set(clips.sample_token) and info["n_omitted"] == (1 if method == "KEPT" else 0)
+    assert all(len(v) == 6 and all(len(p) == 2 for p in v) for v in obj.values())
+    if frame == "lidar":  # x right, y forward: the forward motion is along +y, 0.94 m ahead of the rear axle
+        ego, _ = export_predictions(evaluate, parents, method, "ego")
+        tok = next(iter(obj))
+        assert obj[tok][5][1] == pytest.approx(ego[tok][5][0], abs=0.5) and obj[tok][5][1] != ego[tok][5][0]
+        assert obj[tok][5][0] == pytest.approx(-ego[tok][5][1], abs=0.5)
+    path = write_prediction_file(obj, tmp_path / f"{method}.json")
+    table, sinfo = score_predictions(evaluate, parents, read_prediction_file(path), frame=frame, label=method)
+    ours = pd.read_parquet(out / "table.parquet").set_index(["protocol", "method"])
+    for _, row in table.iterrows():
+        ref = ours.loc[(row.protocol, method)]
+        for col in ("L2_1s", "L2_2s", "L2_3s", "L2_avg", "Col_1s", "Col_2s", "Col_3s", "Col_avg", "ColExact_avg"):
+            assert row[col] == pytest.approx(ref[col], rel=1e-9, abs=1e-9), (row.protocol, col)
+        assert row.n_samples == ref.n_samples
+    if method == "KEPT" and policy == "stay_still":  # the failure left out of the file is the same failure
+        assert sinfo["n_failed"] == 1 and sinfo["failures_by_reason"] == {"not_predicted": 1}
+
+
+def test_score_counts_bad_entries_and_refuses_bad_files(tmp_path, parents):
+    from kept_lib.evaluation.config import EvaluateConfig
+    from kept_lib.evaluation.export import read_prediction_file, score_predictions
+
+    cfg = dict(n_report_clips=0, object_level_ratio=False, exact_collision=False)
+    _, out = _run(tmp_path, parents, **cfg)
+    evaluate = ArtifactView("evaluate", "e", out, {"config": {"evaluate": EvaluateConfig(**cfg).model_dump()}})
+    toks = pd.read_parquet(parents["clips"].path / "test.parquet").sample_token.tolist()
+    good = [[1.0 * t, 0.0] for t in range(1, 7)]
+    entries = {toks[0]: good, toks[1]: good[:5], toks[2]: [[float("nan"), 0.0]] + good[1:], toks[3]: [[900.0, 0.0]] * 6,
+               "someone-elses-token": good}
+    table, info = score_predictions(evaluate, parents, entries, label="other")
+    assert info["failures_by_reason"] == {"not_finite": 1, "not_predicted": 1, "out_of_range": 1, "wrong_length": 1}
+    assert info["n_ignored_tokens"] == 1 and table.n_failed.tolist() == [4, 4]
+    with pytest.raises(StageInputError, match="none of its 1 sample tokens"):
+        score_predictions(evaluate, parents, {"nope": good})
+    for text, match in [("{not json", "not a JSON file"), ("[1, 2]", "expected a JSON object"), ("{}", "no predictions")]:
+        (tmp_path / "bad.json").write_text(text)
+        with pytest.raises(StageInputError, match=match):
+            read_prediction_file(tmp_path / "bad.json")

@@ -1,0 +1,381 @@
+"""Planner outputs as plain JSON, and scoring of such a file with the protocols and sample set of ``evaluate``.
+
+File format (no pickle; the shape UniAD / VAD / Agent-Driver results are usually passed around in)::
+
+    {"<sample_token>": [[x, y], [x, y], [x, y], [x, y], [x, y], [x, y]], ...}
+
+the 6 waypoints at +0.5 … +3.0 s of the nuScenes keyframe ``sample_token``, in metres, in one of two frames:
+
+- ``ego``: the project's frame: the t0 ego pose (rear axle, ``ego_pose`` of LIDAR_TOP), x forward, y left;
+  the point is the rear-axle ego origin, as in the clips' ``fut_x`` / ``fut_y``.
+- ``lidar``: the t0 LIDAR_TOP frame of UniAD / VAD / ST-P3 (x right, y forward, origin at the sensor), with
+  the point those benchmarks take as "the ego position": the LIDAR_TOP origin of each future keyframe
+  (reference/planning-metrics.md §1.2).
+
+The LiDAR conversion uses each sample's own LIDAR_TOP ``calibrated_sensor`` (translation ℓ and rotation
+R_l, sensor → ego) from the dataset tables; the clips do not store it. With P_t the rear-axle point at step t
+and ψ_t its heading in the t0 ego frame, the future LiDAR origin is ``Q_t = P_t + R(ψ_t) ℓ_xy`` and its t0
+LiDAR coordinates ``q_t = (R_lᵀ)[:2, :2] (Q_t − ℓ_xy)`` (planar motion: Q_t and ℓ are at the same height).
+A planner's output has no heading, so ψ_t is the direction of the last 0.5 s chord of the trajectory (the
+rear axle moves along the car's heading), held at the previous heading while the chord is shorter than
+``HEADING_MIN_CHORD_M`` or points backwards; ψ_0 = 0. This costs ~d·Δψ/2 per step in turns (d ≈ 0.94 m,
+Δψ the heading change per 0.5 s; 0.07 m at 0.3 rad/s) against a planner that knows its heading. The
+inverse (lidar → ego) solves the same relation in closed form step by step, so ``export`` then ``score`` of
+one trajectory gives it back to rounding.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import uuid
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from kept_lib.stage_api import ArtifactView, StageInputError
+
+FRAMES = ("ego", "lidar")
+LIDAR_CHANNEL = "LIDAR_TOP"
+#: Chords shorter than this (m per 0.5 s, i.e. below 2 m/s) keep the previous heading: at the contract's
+#: 0.1 m precision a shorter chord's direction is noise.
+HEADING_MIN_CHORD_M = 1.0
+N_STEPS = 6
+
+
+# ------------------------------------------------------------------------------------------ calibration
+
+
+def lidar_calibrations(dataroot: Path, version: str, sample_tokens: Sequence[str]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """The LIDAR_TOP calibration of the keyframes ``sample_tokens``, read from the nuScenes tables.
+
+    Returns:
+        sample_token -> (translation (3,) m, rotation matrix (3, 3)), both sensor → ego.
+
+    Raises:
+        StageInputError: a table is missing or unreadable, or a sample has no LIDAR_TOP keyframe.
+    """
+    from pyquaternion import Quaternion
+
+    table_dir = Path(dataroot) / version
+    tables = {}
+    for name in ("sample_data", "calibrated_sensor", "sensor"):
+        try:
+            with open(table_dir / f"{name}.json", encoding="utf-8") as f:
+                tables[name] = json.load(f)
+        except (OSError, json.JSONDecodeError) as e:
+            raise StageInputError(f"dataset table {table_dir / (name + '.json')}: {e}") from e
+    lidar_sensors = {r["token"] for r in tables["sensor"] if r.get("channel") == LIDAR_CHANNEL}
+    calib = {r["token"]: r for r in tables["calibrated_sensor"] if r.get("sensor_token") in lidar_sensors}
+    wanted = set(map(str, sample_tokens))
+    out: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    for r in tables["sample_data"]:
+        tok = r.get("sample_token")
+        if tok in wanted and r.get("is_key_frame", True) and r.get("calibrated_sensor_token") in calib:
+            cs = calib[r["calibrated_sensor_token"]]
+            out[tok] = (np.asarray(cs["translation"], np.float64), Quaternion(cs["rotation"]).rotation_matrix)
+    missing = sorted(wanted - set(out))
+    if missing:
+        raise StageInputError(f"{table_dir}: no {LIDAR_CHANNEL} keyframe sample_data for {len(missing)} samples, "
+                              f"e.g. {missing[0]!r}")
+    return out
+
+
+# ---------------------------------------------------------------------------------------------- frames
+
+
+def _rot(psi: float) -> np.ndarray:
+    c, s = math.cos(psi), math.sin(psi)
+    return np.array([[c, -s], [s, c]])
+
+
+def _chord_heading(chord: np.ndarray, psi_prev: float) -> float:
+    """Heading after a chord: its direction, unless it is too short or points backwards (then held)."""
+    r = float(np.hypot(*chord))
+    if r < HEADING_MIN_CHORD_M:
+        return psi_prev
+    theta = math.atan2(chord[1], chord[0])
+    return theta if math.cos(theta - psi_prev) > 0 else psi_prev
+
+
+def ego_to_lidar(traj: np.ndarray, translation: np.ndarray, rotation: np.ndarray) -> np.ndarray:
+    """Rear-axle waypoints in the t0 ego frame -> future LIDAR_TOP origins in the t0 LiDAR frame.
+
+    Args:
+        traj: (6, 2) x forward, y left, m. translation: (3,) and rotation: (3, 3) LIDAR_TOP sensor → ego.
+
+    Returns:
+        (6, 2) x right, y forward, m (the module docstring gives the formula and the heading estimate).
+    """
+    lever = np.asarray(translation, np.float64)[:2]
+    to_lidar = np.asarray(rotation, np.float64).T[:2, :2]
+    out = np.empty((len(traj), 2))
+    prev, psi = np.zeros(2), 0.0
+    for t, p in enumerate(np.asarray(traj, np.float64)):
+        psi = _chord_heading(p - prev, psi)
+        out[t] = to_lidar @ (p + _rot(psi) @ lever - lever)
+        prev = p
+    return out
+
+
+def lidar_to_ego(traj: np.ndarray, translation: np.ndarray, rotation: np.ndarray) -> np.ndarray:
+    """The inverse of ``ego_to_lidar``: future LIDAR_TOP origins (t0 LiDAR frame) -> rear-axle waypoints (t0 ego).
+
+    Step by step: with w = Q_t − P_{t−1}, a chord of length r and direction θ satisfies
+    w = (r + ℓx) u(θ) + ℓy u⊥(θ), so r + ℓx = sqrt(|w|² − ℓy²) and θ = atan2(w) − atan2(ℓy, r + ℓx); when that
+    chord would not set the heading (short or backwards), the held heading gives P_t = Q_t − R(ψ_{t−1}) ℓ.
+    """
+    lever = np.asarray(translation, np.float64)[:2]
+    from_lidar = np.linalg.inv(np.asarray(rotation, np.float64).T[:2, :2])
+    out = np.empty((len(traj), 2))
+    prev, psi = np.zeros(2), 0.0
+    for t, q in enumerate(np.asarray(traj, np.float64)):
+        origin = from_lidar @ q + lever  # the future LiDAR origin in the t0 ego frame
+        w = origin - prev
+        m2 = float(w @ w) - lever[1] ** 2
+        point = None
+        if m2 > 0:
+            r_plus = math.sqrt(m2)
+            r = r_plus - lever[0]
+            theta = math.atan2(w[1], w[0]) - math.atan2(lever[1], r_plus)
+            if r >= HEADING_MIN_CHORD_M and math.cos(theta - psi) > 0:
+                point, psi = prev + r * np.array([math.cos(theta), math.sin(theta)]), theta
+        if point is None:
+            point = origin - _rot(psi) @ lever
+        out[t] = point
+        prev = point
+    return out
+
+
+# ------------------------------------------------------------------------------------------ artifacts
+
+
+def evaluate_config(evaluate: ArtifactView):
+    """The ``EvaluateConfig`` an evaluate artifact was computed with (from its manifest)."""
+    from kept_lib.evaluation.config import EvaluateConfig
+
+    cfg = evaluate.config
+    section = cfg.get("evaluate", cfg) if isinstance(cfg, dict) else {}
+    try:
+        return EvaluateConfig.model_validate(section)
+    except ValueError as e:
+        raise StageInputError(f"evaluate/{evaluate.key}: manifest config is not an evaluate config ({e})") from None
+
+
+def _tokens(clips: ArtifactView, subset: str) -> dict[str, str]:
+    df = clips.read_parquet(f"{subset}.parquet", ("clip_id", "sample_token"))
+    return dict(zip(df["clip_id"].astype(str), df["sample_token"].astype(str)))
+
+
+def _calibrations(parents: Mapping[str, ArtifactView], tokens: Sequence[str]):
+    from kept_lib.dataset import get_dataroot
+
+    if "dataset" not in parents:
+        raise StageInputError("the LiDAR frame needs the dataset artifact (its LIDAR_TOP calibration)")
+    dataroot, version = get_dataroot(parents["dataset"])
+    return lidar_calibrations(dataroot, version, tokens)
+
+
+def export_predictions(
+    evaluate: ArtifactView, parents: Mapping[str, ArtifactView], method: str | None = None, frame: str = "ego"
+) -> tuple[dict[str, list[list[float]]], dict[str, Any]]:
+    """One method's predictions of an evaluate artifact's subset as ``{sample_token: [[x, y] x 6]}``.
+
+    Args:
+        evaluate: the evaluate artifact (its config names the subset and the KEPT label).
+        parents: its parents by stage (``predict``, ``baselines``, ``clips``; ``dataset`` for the LiDAR frame).
+        method: the KEPT label (default) or a baseline name.
+        frame: ``ego`` or ``lidar``.
+
+    Returns:
+        (the JSON object, info: method, frame, n_written, failures omitted by reason). A KEPT failure (the
+        ``kept_lib.evaluation.failures`` rules) is left out of the file: a scorer counts it as missing and
+        applies its failure policy, as evaluate did.
+    """
+    from kept_lib.evaluation import data as D
+    from kept_lib.evaluation.failures import check_predictions, failure_counts
+    from kept_lib.evaluation.stage import KEPT_PREDICTION_COLUMNS
+
+    if frame not in FRAMES:
+        raise StageInputError(f"frame must be one of {FRAMES}, got {frame!r}")
+    cfg = evaluate_config(evaluate)
+    method = method or cfg.kept_label
+    if method == cfg.kept_label:
+        view, rel, cols = parents["predict"], "predictions.parquet", KEPT_PREDICTION_COLUMNS
+    else:
+        if "baselines" not in parents:
+            raise StageInputError(f"method {method!r}: evaluate/{evaluate.key} has no baselines parent")
+        view, rel, cols = parents["baselines"], f"predictions/{method}.parquet", D.PREDICTION_COLUMNS
+        if not (view.path / rel).is_file():
+            raise StageInputError(f"method {method!r}: baselines/{view.key} has no {rel} "
+                                  f"(methods: {cfg.kept_label}, {', '.join(sorted(p.stem for p in (view.path / 'predictions').glob('*.parquet')))})")
+    pred = D.read_table(view, rel, cols)
+    tokens = _tokens(parents["clips"], cfg.subset)
+    unknown = [c for c in pred["clip_id"].astype(str) if c not in tokens]
+    if unknown:
+        raise StageInputError(f"{view.stage}/{view.key}/{rel}: clip {unknown[0]!r} is not in clips subset {cfg.subset!r}")
+    rows = pred.to_dict("records")
+    arr, reasons = check_predictions(rows, cfg.max_abs_position_m)
+    ok = [i for i, r in enumerate(reasons) if r is None]
+    toks = [tokens[str(rows[i]["clip_id"])] for i in ok]
+    calib = _calibrations(parents, toks) if frame == "lidar" else {}
+    out: dict[str, list[list[float]]] = {}
+    for i, tok in zip(ok, toks):
+        traj = arr[i] if frame == "ego" else ego_to_lidar(arr[i], *calib[tok])
+        out[tok] = [[float(x), float(y)] for x, y in traj]
+    counts = failure_counts(reasons)
+    info = {"method": method, "frame": frame, "subset": cfg.subset, "n_written": len(out),
+            "n_omitted": counts["n_failed"], "omitted_by_reason": counts["failures_by_reason"]}
+    return out, info
+
+
+def write_prediction_file(obj: Mapping[str, Any], path: Path) -> Path:
+    """Write the JSON atomically (temporary file, fsync, rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
+    with open(tmp, "w", encoding="utf-8") as f:
+        json.dump(obj, f, allow_nan=False)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    return path
+
+
+def read_prediction_file(path: Path) -> dict[str, Any]:
+    """A ``{sample_token: [[x, y] x 6]}`` JSON file (or Parquet with ``sample_token``, ``pred_x``, ``pred_y``).
+
+    Entries are returned as read; ``score_predictions`` checks each (a bad entry is a failure with a reason).
+
+    Raises:
+        StageInputError: unreadable, not JSON / Parquet, not an object of sample tokens, or empty.
+    """
+    path = Path(path)
+    if path.suffix == ".parquet":
+        try:
+            df = pd.read_parquet(path)
+        except Exception as e:  # noqa: BLE001 - pyarrow raises several types for a corrupt file
+            raise StageInputError(f"{path}: unreadable parquet ({e})") from None
+        missing = [c for c in ("sample_token", "pred_x", "pred_y") if c not in df.columns]
+        if missing:
+            raise StageInputError(f"{path}: missing columns {missing}")
+        return {str(t): (x, y) for t, x, y in zip(df["sample_token"], df["pred_x"], df["pred_y"])}
+    try:
+        with open(path, encoding="utf-8") as f:
+            obj = json.load(f)
+    except FileNotFoundError:
+        raise StageInputError(f"{path}: no such file") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise StageInputError(f"{path}: not a JSON file ({e})") from None
+    if not isinstance(obj, dict):
+        raise StageInputError(f"{path}: expected a JSON object {{sample_token: [[x, y] x 6]}}, got {type(obj).__name__}")
+    if not obj:
+        raise StageInputError(f"{path}: holds no predictions")
+    return obj
+
+
+def check_entry(entry: Any, max_abs_position_m: float) -> tuple[np.ndarray | None, str | None]:
+    """One file entry as a (6, 2) trajectory, or why not: [[x, y] x 6] (JSON) or (pred_x, pred_y) (Parquet)."""
+    from kept_lib.evaluation.failures import check_trajectory
+
+    if isinstance(entry, tuple):
+        return check_trajectory(entry[0], entry[1], max_abs_position_m)
+    if entry is None:
+        return None, "missing"
+    try:
+        a = np.asarray(entry, dtype=np.float64)
+    except (TypeError, ValueError):  # strings, objects, ragged pairs
+        return None, "bad_type"
+    if a.shape != (N_STEPS, 2):
+        return None, "wrong_length"
+    return check_trajectory(a[:, 0], a[:, 1], max_abs_position_m)
+
+
+def score_predictions(
+    evaluate: ArtifactView,
+    parents: Mapping[str, ArtifactView],
+    predictions: Mapping[str, Any],
+    *,
+    frame: str = "ego",
+    label: str = "file",
+    where: str = "predictions",
+) -> tuple[pd.DataFrame, dict[str, Any]]:
+    """Score a ``{sample_token: [[x, y] x 6]}`` mapping like ``evaluate`` scored its artifact.
+
+    Same protocols, occupancy override, exact-collision switch, failure policy and sample set (the
+    evaluate artifact's ``sample_set.json`` clip ids) as the evaluate artifact. Tokens outside the sample
+    set are ignored (counted); a sample-set token without an entry is a failure (``not_predicted``), as is
+    a wrong-length, non-finite, out-of-range or malformed entry.
+
+    Returns:
+        (table: one row per protocol, the evaluate table's columns; info: counts, failures, ignored tokens).
+
+    Raises:
+        StageInputError: a bad frame, or no token of the file is in the sample set.
+    """
+    from kept_lib.evaluation import data as D
+    from kept_lib.evaluation.config import get_protocol
+    from kept_lib.evaluation.failures import apply_failure_policy, failure_counts
+    from kept_lib.evaluation.stage import add_failure_columns, score_methods
+
+    if frame not in FRAMES:
+        raise StageInputError(f"frame must be one of {FRAMES}, got {frame!r}")
+    cfg = evaluate_config(evaluate)
+    sample_set = evaluate.read_json("sample_set.json")
+    ids = [str(c) for c in sample_set["clip_ids"]]
+    clips_view = parents["clips"]
+    clips = D.load_clips(clips_view, cfg.subset).set_index("clip_id", drop=False).loc[ids].reset_index(drop=True)
+    tokens = _tokens(clips_view, cfg.subset)
+    toks = [tokens[c] for c in ids]
+    in_set = set(toks)
+    hits = [t for t in predictions if t in in_set]
+    if not hits:
+        raise StageInputError(f"{where}: none of its {len(predictions)} sample tokens is in the sample set of "
+                              f"evaluate/{evaluate.key} ({len(ids)} clips of subset {cfg.subset!r})")
+    arr = np.full((len(toks), N_STEPS, 2), np.nan)
+    reasons: list[str | None] = []
+    for i, tok in enumerate(toks):
+        traj, why = check_entry(predictions[tok], np.inf) if tok in predictions else (None, "not_predicted")
+        if traj is not None:
+            arr[i] = traj
+        reasons.append(why)  # the range is checked in the ego frame below
+    if frame == "lidar":
+        good = [i for i, r in enumerate(reasons) if r is None]
+        calib = _calibrations(parents, [toks[i] for i in good])
+        for i in good:
+            arr[i] = lidar_to_ego(arr[i], *calib[toks[i]])
+    for i, r in enumerate(reasons):
+        if r is None and np.abs(arr[i]).max() > cfg.max_abs_position_m:
+            arr[i], reasons[i] = np.nan, "out_of_range"
+    failed = np.array([r is not None for r in reasons], bool)
+    gt, valid = D.gt_arrays(clips, f"clips/{clips_view.key}/{cfg.subset}.parquet")
+    pred, keep = apply_failure_policy(cfg.failure_policy, arr, failed, clips["speed_mps"].to_numpy(np.float64))
+    if not keep.any():
+        raise StageInputError(f"{where}: every prediction failed; nothing to score under failure_policy='exclude'")
+    scored_ids = [c for c, k in zip(ids, keep) if k]
+    agents = D.load_agents(clips_view, scored_ids)
+    protocols = [get_protocol(p) for p in cfg.protocols]
+    scores = score_methods({label: pred[keep]}, gt[keep], valid[keep], agents, protocols,
+                           cfg.include_pedestrians, cfg.exact_collision)
+    table = pd.DataFrame(scores["rows"])
+    table.insert(3, "ego_status", None)
+    counts = failure_counts(reasons)
+    add_failure_columns(table, label, counts, cfg.failure_policy)
+    info = {"evaluate": f"evaluate/{evaluate.key}", "frame": frame, "subset": cfg.subset, "n_sample_set": len(ids),
+            "n_evaluated": len(scored_ids), "n_ignored_tokens": len(predictions) - len(hits), **counts,
+            "failure_policy": cfg.failure_policy,
+            "failures": [{"sample_token": t, "clip_id": c, "reason": r} for t, c, r in zip(toks, ids, reasons) if r]}
+    return table, info
+
+
+def evaluate_parents(store, evaluate: ArtifactView) -> dict[str, ArtifactView]:
+    """The parent artifacts of an evaluate artifact, by stage, read from its manifest."""
+    out = {}
+    for stage, key in (evaluate.manifest.get("parents") or {}).items():
+        name = stage.split("#")[0]
+        out[name] = store.view(name, key)
+    return out

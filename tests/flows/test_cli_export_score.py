@@ -1,0 +1,36 @@
+"""`kept export-predictions` and `kept score` through the command line."""
+
+from __future__ import annotations
+
+import json
+
+import pandas as pd
+import pytest
+from _smoke import kept, last_run
+
+
+def test_score_a_malformed_file_exits_2_with_one_line(tmp_path):
+    (tmp_path / "bad.json").write_text("{\"tok\": [[1, 2], ")
+    proc = kept(tmp_path / "store", tmp_path / "prefect", "score", str(tmp_path / "bad.json"), check=False, timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert lines[-1].startswith("kept: ") and "bad.json: not a JSON file" in lines[-1], proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+@pytest.mark.slow
+@pytest.mark.prefect
+@pytest.mark.parametrize("frame", ["ego", "lidar"])
+def test_export_then_score_reproduces_the_evaluate_table(full_store, prefect_home, tmp_path, frame):
+    out = tmp_path / f"kept_{frame}.json"
+    kept(full_store, prefect_home, "export-predictions", "--out", str(out), "--frame", frame)
+    obj = json.loads(out.read_text())
+    assert obj and all(len(v) == 6 for v in obj.values())
+    proc = kept(full_store, prefect_home, "score", str(out), "--frame", frame, "--label", "KEPT")
+    ev = full_store / "evaluate" / last_run(full_store)["evaluate"]["key"]
+    table = pd.read_parquet(ev / "table.parquet")
+    for _, row in table[table.method == "KEPT"].iterrows():
+        line = next(ln for ln in proc.stdout.splitlines() if ln.startswith(f"| {row.protocol} | KEPT"))
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        assert cells[2:6] == [f"{row[c]:.2f}" for c in ("L2_1s", "L2_2s", "L2_3s", "L2_avg")], line
+        assert cells[6:10] == [f"{row[c]:.2f}" for c in ("Col_1s", "Col_2s", "Col_3s", "Col_avg")], line
