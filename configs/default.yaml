@@ -323,6 +323,9 @@ predict:
   temperature: 1.0
   top_p: 1.0
   on_failure: constant_velocity
+  bounds:
+    max_abs_position_m: 180.0
+    max_velocity_kmh: 216.0
   limit: null
   kv_cache: static
   cache_exemplar_pixels: true
@@ -355,6 +358,7 @@ evaluate:
   - stp3_temavg
   include_pedestrians: null
   failure_policy: stay_still
+  max_abs_position_m: 180.0
   sample_set: predicted
   methods: null
   kept_label: KEPT
