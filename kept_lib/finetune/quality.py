@@ -29,9 +29,11 @@ NOAVG_STEPS = {"1s": 1, "2s": 3, "3s": 5}
 
 
 def _future_of(sample: Mapping[str, Any]) -> np.ndarray:
+    from kept_lib.vlm.config import CONTRACT_MAX_ABS, ValueBounds
     from kept_lib.vlm.contract import parse_trajectory
 
-    gt = parse_trajectory(sample["answer"])
+    # a target is data, not a model's answer: only the contract's own limit applies to it
+    gt = parse_trajectory(sample["answer"], ValueBounds(max_abs_position_m=CONTRACT_MAX_ABS, max_velocity_kmh=CONTRACT_MAX_ABS))
     if not gt.ok:
         raise ValueError(f"sample {sample.get('id')!r} has no trajectory answer (Stage B / C samples only)")
     return np.stack([gt.x, gt.y], axis=1)  # (6, 2)
