@@ -153,5 +153,6 @@ def describe_failures(counts: dict[str, Any], policy: str, label: str = "KEPT") 
     fallback = "" if fb is None else (f"; the predict stage filled {fb} with its fallback, "
                                       "which is not scored as the model's answer" if fb else "; no fallback used")
     return (f"{label}: {counts['n_parsed']} of {counts['n_samples']} scored from its own output"
-            f" (parse rate {'–' if rate is None else f'{rate:.3f}'}); {counts['n_failed']} failures"
+            f" (parse rate {'–' if rate is None else f'{rate:.3f}'}); {counts['n_failed']} failure"
+            f"{'' if counts['n_failed'] == 1 else 's'}"
             f" ({by}), scored as `{policy}`{fallback}.")
