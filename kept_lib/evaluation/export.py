@@ -166,6 +166,12 @@ def evaluate_config(evaluate: ArtifactView):
         raise StageInputError(f"evaluate/{evaluate.key}: manifest config is not an evaluate config ({e})") from None
 
 
+def _parent(parents: Mapping[str, ArtifactView], name: str, evaluate: ArtifactView) -> ArtifactView:
+    if name not in parents:
+        raise StageInputError(f"evaluate/{evaluate.key} has no {name!r} parent in the store (parents: {sorted(parents)})")
+    return parents[name]
+
+
 def _tokens(clips: ArtifactView, subset: str) -> dict[str, str]:
     df = clips.read_parquet(f"{subset}.parquet", ("clip_id", "sample_token"))
     return dict(zip(df["clip_id"].astype(str), df["sample_token"].astype(str)))
@@ -205,16 +211,14 @@ def export_predictions(
     cfg = evaluate_config(evaluate)
     method = method or cfg.kept_label
     if method == cfg.kept_label:
-        view, rel, cols = parents["predict"], "predictions.parquet", KEPT_PREDICTION_COLUMNS
+        view, rel, cols = _parent(parents, "predict", evaluate), "predictions.parquet", KEPT_PREDICTION_COLUMNS
     else:
-        if "baselines" not in parents:
-            raise StageInputError(f"method {method!r}: evaluate/{evaluate.key} has no baselines parent")
-        view, rel, cols = parents["baselines"], f"predictions/{method}.parquet", D.PREDICTION_COLUMNS
+        view, rel, cols = _parent(parents, "baselines", evaluate), f"predictions/{method}.parquet", D.PREDICTION_COLUMNS
         if not (view.path / rel).is_file():
             raise StageInputError(f"method {method!r}: baselines/{view.key} has no {rel} "
                                   f"(methods: {cfg.kept_label}, {', '.join(sorted(p.stem for p in (view.path / 'predictions').glob('*.parquet')))})")
     pred = D.read_table(view, rel, cols)
-    tokens = _tokens(parents["clips"], cfg.subset)
+    tokens = _tokens(_parent(parents, "clips", evaluate), cfg.subset)
     unknown = [c for c in pred["clip_id"].astype(str) if c not in tokens]
     if unknown:
         raise StageInputError(f"{view.stage}/{view.key}/{rel}: clip {unknown[0]!r} is not in clips subset {cfg.subset!r}")
@@ -327,7 +331,7 @@ def score_predictions(
     cfg = evaluate_config(evaluate)
     sample_set = evaluate.read_json("sample_set.json")
     ids = [str(c) for c in sample_set["clip_ids"]]
-    clips_view = parents["clips"]
+    clips_view = _parent(parents, "clips", evaluate)
     clips = D.load_clips(clips_view, cfg.subset).set_index("clip_id", drop=False).loc[ids].reset_index(drop=True)
     tokens = _tokens(clips_view, cfg.subset)
     toks = [tokens[c] for c in ids]
