@@ -332,7 +332,6 @@ def cmd_export_predictions(args) -> int:
 
 def cmd_score(args) -> int:
     from kept_lib.evaluation.export import read_prediction_file, score_predictions
-    from kept_lib.evaluation.failures import describe_failures
     from kept_lib.evaluation.stage import table_markdown
 
     predictions = read_prediction_file(Path(args.file))  # a malformed file fails before the store is read
@@ -341,8 +340,7 @@ def cmd_score(args) -> int:
     table, info = score_predictions(view, parents, predictions, frame=args.frame, label=label, where=args.file)
     print(f"Scored {args.file} ({args.frame} frame) against {info['evaluate']}: {info['n_evaluated']} of "
           f"{info['n_sample_set']} sample-set clips; {info['n_ignored_tokens']} tokens outside the sample set ignored.\n")
-    print(table_markdown(table), end="")
-    print(describe_failures(info, info["failure_policy"], label))
+    print(table_markdown(table), end="")  # its lines under the table say how many failed and how they were scored
     return 0
 
 
