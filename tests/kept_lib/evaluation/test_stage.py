@@ -207,6 +207,11 @@ def test_score_counts_bad_entries_and_refuses_bad_files(tmp_path, parents):
     assert info["n_ignored_tokens"] == 1 and table.n_failed.tolist() == [4, 4]
     with pytest.raises(StageInputError, match="none of its 1 sample tokens"):
         score_predictions(evaluate, parents, {"nope": good})
+    pq_path = tmp_path / "other.parquet"  # the same entries as Parquet: the same failures
+    pd.DataFrame({"sample_token": list(entries), "pred_x": [[p[0] for p in v] for v in entries.values()],
+                  "pred_y": [[p[1] for p in v] for v in entries.values()]}).to_parquet(pq_path)
+    _, pinfo = score_predictions(evaluate, parents, read_prediction_file(pq_path), label="other")
+    assert pinfo["failures_by_reason"] == info["failures_by_reason"]
     for text, match in [("{not json", "not a JSON file"), ("[1, 2]", "expected a JSON object"), ("{}", "no predictions")]:
         (tmp_path / "bad.json").write_text(text)
         with pytest.raises(StageInputError, match=match):
