@@ -1,16 +1,20 @@
 """The ``kept`` command line.
 
     kept run [--config FILE ...] [key=value ...]      run the pipeline (reusing every cached stage)
-    kept run --stage NAME [--force NAME]              rerun one stage on its cached parents
+    kept run --stage NAME                             run one stage (and missing parents); reuses it if cached
+    kept run --stage NAME --force NAME                recompute that one stage on its cached parents
     kept run --until NAME                             run the stages NAME needs, then stop
     kept ablate NAME [--config FILE] [key=value ...]  run an ablation (stages, top_k, retrieval, encoder, backbones)
     kept plan [--config FILE] [key=value ...]         the keys every stage would have, and which are stored
-    kept lineage STAGE_OR_ARTIFACT                    parent tree (stage, key, config digest, created, status)
+    kept lineage STAGE [--config FILE] [key=value]    parent tree of the artifact the config plans for STAGE
     kept artifacts [--stage NAME]                     list the store
-    kept show STAGE/KEY                               manifest and summary of one artifact
+    kept show STAGE [--config FILE] [key=value]       the artifact the config plans (or STAGE/KEY); evaluate: its table
     kept verify [STAGE/KEY]                           re-hash artifact files against their manifests
-    kept config [--config FILE] [key=value ...]       print the resolved config
+    kept config [--config FILE] [key=value ...]       print the resolved config (--digest D: find runs/artifacts)
+    kept results [--config FILE] --out FILE           write the demo figures file from the planned evaluate artifact
     kept render-scene SCENE [--out FILE]              front-camera frames beside a bird's-eye view
+
+``--store DIR`` goes before or after the subcommand.
 """
 
 from __future__ import annotations
@@ -35,15 +39,38 @@ def _add_config_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides, e.g. encoder.epochs=3")
 
 
+STORE_HELP = "artifact store root (default: store.root of the config, else $KEPT_ARTIFACTS, else ./artifacts)"
+
+
+def _kept_version() -> str:
+    from importlib import metadata
+
+    try:
+        return metadata.version("kept")
+    except metadata.PackageNotFoundError:  # a checkout on PYTHONPATH, not installed
+        return "unknown (not installed)"
+
+
+def _accept_store_after_subcommand(sub: argparse._SubParsersAction) -> None:
+    """``kept show evaluate --store DIR`` as well as ``kept --store DIR show evaluate``.
+
+    SUPPRESS as the default: a subcommand that is not given ``--store`` leaves the top-level value alone.
+    """
+    for p in sub.choices.values():
+        p.add_argument("--store", metavar="DIR", default=argparse.SUPPRESS, help=STORE_HELP)
+
+
 def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="kept", description="KEPT trajectory-prediction pipeline")
-    ap.add_argument("--store", metavar="DIR", help="artifact store root (default $KEPT_ARTIFACTS or ./artifacts)")
+    ap.add_argument("--store", metavar="DIR", help=STORE_HELP)
     ap.add_argument("-v", "--verbose", action="store_true")
+    ap.add_argument("--version", action="version", version=f"kept {_kept_version()}")
     sub = ap.add_subparsers(dest="command", required=True)
 
     run = sub.add_parser("run", help="run the pipeline or one stage")
     _add_config_args(run)
-    run.add_argument("--stage", metavar="NAME", help="rerun this stage (ancestors reused, or computed if missing)")
+    run.add_argument("--stage", metavar="NAME", help="run only this stage: reused if its artifact is stored (add "
+                     "--force NAME to recompute it); parents reused, or computed if missing")
     run.add_argument("--until", metavar="NAME", help="run only the stages NAME needs, NAME included")
     run.add_argument("--force", action="append", default=[], metavar="STAGE", help="recompute STAGE even if cached (repeatable)")
     run.add_argument("--upstream", choices=["reuse", "compute"], default="compute",
@@ -61,16 +88,34 @@ def _parser() -> argparse.ArgumentParser:
     _add_config_args(pl)
 
     cf = sub.add_parser("config", help="print the resolved config as YAML")
+    cf.add_argument("--digest", metavar="D", help="instead: list the runs and artifacts whose config digest starts with D")
     _add_config_args(cf)
 
-    li = sub.add_parser("lineage", help="print the parent tree of an artifact or of a stage's latest artifact")
-    li.add_argument("target", metavar="STAGE_OR_ARTIFACT")
+    target_help = ("a stage (the artifact the config and overrides plan for it), STAGE/KEY-prefix, or a stage "
+                   "outside the pipeline (ablation: its newest artifact)")
+    li = sub.add_parser("lineage", help="print the parent tree of the artifact the config plans for a stage")
+    li.add_argument("target", metavar="STAGE_OR_ARTIFACT", help=target_help)
+    _add_config_args(li)
 
     ar = sub.add_parser("artifacts", help="list the artifacts in the store")
     ar.add_argument("--stage")
 
-    sh = sub.add_parser("show", help="print an artifact's manifest and summary")
-    sh.add_argument("artifact", metavar="STAGE_OR_ARTIFACT", help="a stage (its latest artifact) or STAGE/KEY-prefix")
+    sh = sub.add_parser("show", help="describe the artifact the config plans for a stage (evaluate: its table)")
+    sh.add_argument("artifact", metavar="STAGE_OR_ARTIFACT", help=target_help)
+    sh.add_argument("--json", action="store_true", help="print the manifest as JSON")
+    _add_config_args(sh)
+
+    re_ = sub.add_parser("results", help="write the results file (the figures the docs quote) from evaluate artifacts")
+    re_.add_argument("--out", type=Path, metavar="FILE", help="results JSON to write (e.g. docs/results.json)")
+    re_.add_argument("--spread-key", action="append", default=[], metavar="STAGE/KEY",
+                     help="another evaluate artifact (e.g. a run with other seeds) for the run-to-run spread (repeatable)")
+    re_.add_argument("--spread-run", action="append", default=[], metavar="'k=v k=v'",
+                     help="overrides of another run whose planned evaluate artifact joins the spread (repeatable)")
+    re_.add_argument("--from", dest="from_file", type=Path, metavar="FILE",
+                     help="do not read the store: render the block from this results file")
+    re_.add_argument("--readme", type=Path, metavar="FILE",
+                     help="rewrite the <!-- results:begin/end --> block of this Markdown file from the results")
+    _add_config_args(re_)
 
     ve = sub.add_parser("verify", help="re-hash artifact files against their manifests")
     ve.add_argument("artifact", nargs="?", metavar="STAGE/KEY")
@@ -81,6 +126,7 @@ def _parser() -> argparse.ArgumentParser:
     rs.add_argument("--dataroot", help="nuScenes dataroot (default: the dataset artifact of the latest run)")
     rs.add_argument("--version", help="nuScenes version (with --dataroot)")
     rs.add_argument("--every", type=int, default=1, help="use every n-th keyframe")
+    _accept_store_after_subcommand(sub)
     return ap
 
 
@@ -120,11 +166,9 @@ def _preflight(cfg, the_plan) -> None:
         read_model_type(Path(vlm.model).expanduser())  # StageInputError naming the path -> exit 2
     dataset = getattr(cfg, "dataset", None)
     if dataset is not None and getattr(dataset, "source", None) == "nuscenes" and "dataset" in the_plan:
-        from kept_lib.stage_api import StageInputError
+        from kept_lib.dataset.dataroot import check_nuscenes_paths
 
-        root = Path(dataset.dataroot).expanduser()
-        if not (root / dataset.version).is_dir():
-            raise StageInputError(f"dataset.dataroot {root} has no {dataset.version}/ table folder")
+        check_nuscenes_paths(Path(dataset.dataroot).expanduser(), dataset.version)  # every missing path at once
 
 
 def cmd_run(args) -> int:
@@ -194,63 +238,233 @@ def cmd_ablate(args) -> int:
 
 
 def cmd_plan(args) -> int:
+    from kept_lib.lineage import config_digest
     from kept_lib.pipeline import plan
     from kept_lib.store import ArtifactStore
 
     definition, _, _, cfg = _load(args)
     store = ArtifactStore.for_config(cfg)
     the_plan = plan(definition.graph, cfg)
-    width = max(len(s.name) for s in the_plan.stages)
+    rows = []
     for s in the_plan.stages:
         damage = store.check(s.name, s.key)
         state = "stored" if damage is None else ("to compute" if damage.reason == "missing" else f"damaged: {damage.reason}")
-        parents = ", ".join(s.parents) or "-"
-        print(f"{s.name:<{width}}  {s.key[:12]}  code {s.code_version[:8]}  {state:<10}  <- {parents}")
+        rows.append([s.name, s.key[:12], s.code_version[:8], state, ", ".join(s.parents) or "-"])
+    print(_table(["stage", "key", "code", "in store", "parents"], rows))
     skipped = [n for n in definition.graph.names if n not in the_plan]
     if skipped:
         print(f"(switched off: {', '.join(skipped)})")
+    print(f"config digest {config_digest(cfg.model_dump(mode='json'))}{_overrides_note(args)}; store {store.root}\n"
+          "in store: 'stored' = a whole artifact with this key exists (a run reuses it), 'to compute' = it does "
+          "not, 'damaged' = it exists but is not whole (a run recomputes it)")
     return 0
+
+
+def _table(header: list[str], rows: list[list[str]]) -> str:
+    """Plain-text columns with a header row (no trailing blanks)."""
+    widths = [max(len(str(r[i])) for r in [header, *rows]) for i in range(len(header))]
+    return "\n".join("  ".join(str(c).ljust(w) for c, w in zip(r, widths)).rstrip() for r in [header, *rows])
+
+
+def _overrides_note(args) -> str:
+    """`` (configs/x.yaml; overrides a=1 b=2)``: where a config came from, for output that names its digest."""
+    files = ", ".join(args.config) or "default config"
+    return f" ({files}; overrides {' '.join(args.overrides) if args.overrides else 'none'})"
+
+
+def _effective_store_note(cfg) -> str:
+    """Where the store of ``cfg`` really is and why (``store.root`` null means the default, not "no store")."""
+    from kept_lib.store import STORE_ENV, ArtifactStore, configured_root
+
+    root = ArtifactStore.for_config(cfg).root
+    why = "--store or store.root" if configured_root(cfg) else (f"${STORE_ENV}" if os.environ.get(STORE_ENV) else "default ./artifacts")
+    return f"effective root: {root} (from {why})"
 
 
 def cmd_config(args) -> int:
     from kept_lib.configuration import dump_yaml
+    from kept_lib.lineage import config_digest
 
+    if args.digest:
+        return _lookup_digest(args)
     _, _, _, cfg = _load(args)
-    print(dump_yaml(cfg), end="")
+    text = dump_yaml(cfg)
+    # The YAML stays a valid config (`kept config > configs/default.yaml`): the effective root is a comment.
+    text = re.sub(r"^(store:\n  root: .*)$", lambda m: f"{m.group(1)}  # {_effective_store_note(cfg)}", text,
+                  count=1, flags=re.M)
+    print(f"# config digest {config_digest(cfg.model_dump(mode='json'))}{_overrides_note(args)}")
+    print(text, end="")
     return 0
 
 
-def cmd_lineage(args) -> int:
-    from kept_lib.lineage import lineage_tree, resolve_target
+def _lookup_digest(args) -> int:
+    """``kept config --digest D``: the runs (whole-config digest) and artifacts (section digest) that match."""
+    from kept_lib.lineage import artifact_config_digest, find_config_digest
 
-    store = _store(args)
-    stage, key = resolve_target(store, args.target)
-    print(lineage_tree(store, stage, key))
+    _, _, _, cfg = _load(args)
+    from kept_lib.store import ArtifactStore
+
+    store = ArtifactStore.for_config(cfg)
+    runs, manifests = find_config_digest(store, args.digest)
+    if not runs and not manifests:
+        print(f"kept: no run or artifact in {store.root} has a config digest starting with {args.digest!r}",
+              file=sys.stderr)
+        return 2
+    if runs:
+        print(f"runs with config digest {args.digest}* (the whole config; `kept show`/`plan` print it):")
+        print(_table(["run", "config digest", "started", "status", "command"],
+                     [[r.get("run_id", "?"), r.get("config_digest", "?"), str(r.get("started", ""))[:19],
+                       r.get("status", "?"), r.get("command", "")] for r in runs]))
+    if manifests:
+        print(f"artifacts with config digest {args.digest}* (their own config sections; `kept lineage` prints it):")
+        print(_table(["stage", "key", "config digest", "created", "sections"],
+                     [[m["stage"], m["key"][:12], artifact_config_digest(m), str(m.get("created", ""))[:19],
+                       ", ".join(m.get("config", {}))] for m in manifests]))
+        if len(manifests) == 1:
+            print(json.dumps(manifests[0].get("config", {}), indent=2, sort_keys=True))
+    return 0
+
+
+class _Target:
+    """The artifact a ``show`` / ``lineage`` target names, and how it was chosen (for the output's header)."""
+
+    def __init__(self, store, stage: str, key: str, origin: str):
+        self.store, self.stage, self.key, self.origin = store, stage, key, origin
+
+
+def _resolve_planned(args, target: str) -> _Target:
+    """A pipeline stage -> the artifact the config (+ overrides) plans; ``STAGE/KEY`` or a key prefix -> that
+    artifact; a stage outside the pipeline (``ablation``) -> its newest artifact. Never the last run's variant."""
+    from kept_lib.lineage import config_digest, resolve_target
+    from kept_lib.pipeline import plan
+    from kept_lib.store import ArtifactStore, StoreError
+
+    definition, _, _, cfg = _load(args)
+    store = ArtifactStore.for_config(cfg)
+    if "/" not in target and target in definition.graph.names:
+        the_plan = plan(definition.graph, cfg, until=target)
+        planned = the_plan.get(target)
+        digest12 = config_digest(cfg.model_dump(mode="json"))
+        if planned is None:
+            raise StoreError(f"stage {target!r} is switched off by this config (config digest {digest12}); "
+                             "name an artifact as STAGE/KEY instead")
+        if store.check(target, planned.key) is not None:
+            raise StoreError(f"{target}/{planned.key[:12]}, the artifact config digest {digest12}{_overrides_note(args)} "
+                             f"plans, is not in the store {store.root}; `kept run --until {target}` with the same "
+                             f"config computes it, `kept artifacts --stage {target}` lists the stored ones")
+        return _Target(store, target, planned.key, f"planned by config digest {digest12}{_overrides_note(args)}")
+    if "/" not in target and not any(m["stage"] == target for m in store.iter_manifests()):
+        if not re.fullmatch(r"[0-9a-f]{4,64}", target):
+            raise StoreError(f"unknown stage {target!r}: the pipeline's stages are {', '.join(definition.graph.names)}"
+                             f" (or give STAGE/KEY, or a key prefix)")
+        view = store.resolve(target)
+        return _Target(store, view.stage, view.key, "named by key")
+    if "/" in target:
+        view = store.resolve(target)
+        return _Target(store, view.stage, view.key, "named by address")
+    stage, key = resolve_target(store, target)  # an artifact stage outside the pipeline graph, e.g. ablation
+    return _Target(store, stage, key, f"the newest {stage} artifact in the store (no pipeline stage plans it)")
+
+
+def cmd_lineage(args) -> int:
+    from kept_lib.lineage import STATUS_LEGEND, latest_run, lineage_tree
+
+    t = _resolve_planned(args, args.target)
+    print(lineage_tree(t.store, t.stage, t.key))
+    run = latest_run(t.store)
+    print(f"\n{t.stage}/{t.key[:12]}: {t.origin}\ncolumns: stage, key, config digest of the artifact's own config "
+          f"sections (`kept config --digest`), code version, created, {STATUS_LEGEND}; 'not in last run': not part of it"
+          + (f" (last run {run.get('run_id')})" if run else " (no run recorded)"))
     return 0
 
 
 def cmd_artifacts(args) -> int:
-    from kept_lib.lineage import latest_run, run_statuses
+    from kept_lib.lineage import STATUS_LEGEND, latest_run, run_statuses
 
     store = _store(args)
-    statuses = run_statuses(latest_run(store))
+    run = latest_run(store)
+    statuses = run_statuses(run)
     rows = [m for m in store.iter_manifests() if not args.stage or m["stage"] == args.stage]
     if not rows:
         print(f"(no artifacts in {store.root})")
         return 0
+    table = []
     for m in sorted(rows, key=lambda m: (m["stage"], m.get("created", ""))):
         size = sum(f["size"] for f in m.get("files", {}).values()) / 1e6
         st = statuses.get((m["stage"], m["key"]), "-")
-        print(f"{m['stage']:<10} {m['key'][:12]}  {m.get('created', '')[:19]}  {size:9.2f} MB  {m.get('seconds', 0):8.1f} s  {st}")
+        table.append([m["stage"], m["key"][:12], m.get("created", "")[:19], f"{size:.2f} MB", f"{m.get('seconds', 0):.1f} s", st])
+    print(_table(["stage", "key", "created", "size", "compute time", "last run"], table))
+    print(f"\n{len(rows)} artifacts in {store.root}; {STATUS_LEGEND}; '-': not part of it"
+          + (f" (last run {run.get('run_id')})" if run else " (no run recorded)"))
     return 0
 
 
 def cmd_show(args) -> int:
-    from kept_lib.lineage import describe_artifact, resolve_target
+    from kept_lib.lineage import describe_artifact
 
-    store = _store(args)
-    stage, key = resolve_target(store, args.artifact)
-    print(describe_artifact(store, stage, key))
+    t = _resolve_planned(args, args.artifact)
+    manifest = t.store.read_manifest(t.stage, t.key)
+    if args.json:
+        print(json.dumps(manifest, indent=2, sort_keys=True, default=str))
+        return 0
+    print(f"{t.stage}/{t.key}: {t.origin}")
+    if t.stage == "evaluate":
+        return _show_evaluate(t, manifest)
+    print(describe_artifact(t.store, t.stage, t.key))
+    return 0
+
+
+def _show_evaluate(t: _Target, manifest: dict) -> int:
+    """``kept show evaluate``: what the result is, where its report is, and its table (``--json``: the manifest)."""
+    from kept_lib.evaluation.provenance import evaluation_provenance, provenance_lines
+
+    folder = t.store.path_for(t.stage, t.key)
+    print(f"report     {folder / 'report.html'}\ncreated    {manifest.get('created')}")
+    if not (folder / "provenance.json").is_file():  # an artifact from before table.md named what it is
+        parents = {p: t.store.read_manifest(p.split("#")[0], k) for p, k in (manifest.get("parents") or {}).items()}
+        for line in provenance_lines(evaluation_provenance(t.key, manifest.get("config", {}), parents)):
+            print(line)
+    print()
+    table = folder / "table.md"
+    print(table.read_text(encoding="utf-8") if table.is_file() else f"(no table.md in {folder})")
+    print(f"(the whole manifest: `kept show evaluate/{t.key[:12]} --json`)")
+    return 0
+
+
+def cmd_results(args) -> int:
+    """``kept results``: the results file from the planned evaluate artifact (+ spread runs), and the README block."""
+    import shlex
+
+    from kept_lib.lineage import config_digest
+    from kept_lib.results import build_results, read_results, render_block, replace_block, write_results
+    from kept_lib.store import StoreError
+
+    if args.from_file:
+        results = read_results(args.from_file)
+    else:
+        if not args.out:
+            raise StoreError("results: give --out FILE (e.g. docs/results.json), or --from FILE --readme README.md")
+        main_target = _resolve_planned(args, "evaluate")
+        _, files, _, cfg = _load(args)
+        spread = []
+        for address in args.spread_key:
+            view = main_target.store.resolve(address if "/" in address else f"evaluate/{address}")
+            if view.stage != "evaluate":
+                raise StoreError(f"--spread-key {address}: {view.stage}/{view.key[:12]} is not an evaluate artifact")
+            spread.append((view.key, f"--spread-key {address}"))
+        for extra in args.spread_run:
+            variant = argparse.Namespace(**{**vars(args), "overrides": [*args.overrides, *shlex.split(extra)]})
+            spread.append((_resolve_planned(variant, "evaluate").key, f"--spread-run {extra!r}"))
+        results = build_results(main_target.store, main_target.key, config_digest=config_digest(cfg.model_dump(mode="json")),
+                                config_files=list(args.config), overrides=list(args.overrides), spread=spread,
+                                command=" ".join(["kept results", *sys.argv[2:]]) if sys.argv[1:2] == ["results"] else "kept results")
+        print(write_results(args.out, results))
+    if args.readme:
+        block = render_block(results)
+        args.readme.write_text(replace_block(args.readme.read_text(encoding="utf-8"), block, str(args.readme)), encoding="utf-8")
+        print(f"{args.readme}: results block rewritten from {args.from_file or args.out}")
+    elif args.from_file:
+        print(render_block(results))
     return 0
 
 
@@ -277,8 +491,15 @@ def cmd_render_scene(args) -> int:
         store = _store(args)
         stage, key = resolve_target(store, "dataset")
         dataroot, version = get_dataroot(store.view(stage, key))
+    from kept_lib.dataset.dataroot import check_nuscenes_paths
+
+    check_nuscenes_paths(dataroot, version)  # a wrong --dataroot: one line naming what is missing
     out = Path(args.out or f"{args.scene}.png")
-    render_scene_preview(dataroot, version, args.scene, out, every=args.every)
+    try:
+        render_scene_preview(dataroot, version, args.scene, out, every=args.every)
+    except ValueError as e:  # unknown scene, bad --every or --out suffix: the user's input, one line
+        print(f"kept: render-scene: {e}", file=sys.stderr)
+        return 2
     print(out)
     return 0
 
@@ -293,6 +514,7 @@ COMMANDS = {
     "show": cmd_show,
     "verify": cmd_verify,
     "render-scene": cmd_render_scene,
+    "results": cmd_results,
 }
 
 

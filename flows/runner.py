@@ -22,9 +22,9 @@ from prefect import Task, get_run_logger
 from prefect.artifacts import create_link_artifact, create_markdown_artifact, create_table_artifact
 from prefect.context import get_run_context
 
-from kept_lib.lineage import RunRecord
+from kept_lib.lineage import RunRecord, config_digest
 from kept_lib.pipeline import Plan, PipelineDefinition, load_definition, plan
-from kept_lib.store import ArtifactRef, ArtifactStore, digest
+from kept_lib.store import ArtifactRef, ArtifactStore
 
 log = logging.getLogger("kept.flows")
 
@@ -69,7 +69,7 @@ class PipelineRun:
         if unknown:
             raise ValueError(f"--force names unknown stage(s) {sorted(unknown)}; stages: {definition.graph.names}")
         store = ArtifactStore.for_config(cfg)
-        record = RunRecord(store=store, command=command, config_digest=digest(cfg.model_dump(mode="json"), 12))
+        record = RunRecord(store=store, command=command, config_digest=config_digest(cfg.model_dump(mode="json")))
         try:
             record.flow_run_id = str(get_run_context().flow_run.id)  # type: ignore[union-attr]
         except Exception:

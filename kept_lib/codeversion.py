@@ -58,6 +58,18 @@ def _parse(path: Path) -> ast.Module:
 
 def _imports(name: str, path: Path) -> set[str]:
     """Module names imported anywhere in ``path`` (absolute, and relative resolved against ``name``)."""
+    st = path.stat()
+    # Parsed once per process per file version: one plan parses ~280 files, and commands that plan several
+    # configs (`kept results --spread-run`, the ablations, tests) would otherwise repeat it each time.
+    return set(_imports_of_version(name, str(path), st.st_mtime_ns, st.st_size))
+
+
+@lru_cache(maxsize=4096)
+def _imports_of_version(name: str, path_str: str, mtime_ns: int, size: int) -> frozenset[str]:
+    return frozenset(_parse_imports(name, Path(path_str)))
+
+
+def _parse_imports(name: str, path: Path) -> set[str]:
     tree = _parse(path)
     is_pkg = path.name == "__init__.py"
     package_parts = name.split(".") if is_pkg else name.split(".")[:-1]

@@ -7,6 +7,8 @@ and the reason (``ConfigError: encoder.epochs: Input should be greater than 0 (g
 from __future__ import annotations
 
 import copy
+import difflib
+import typing
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any, Literal, TypeVar
@@ -90,12 +92,35 @@ def read_yaml(path: Path | str) -> dict[str, Any]:
     return data
 
 
-def format_validation_error(err: ValidationError, source: str = "") -> str:
+def _model_at(model: type[BaseModel], path: Sequence[Any]) -> type[BaseModel] | None:
+    """The pydantic model class of the config section at ``path`` (field names), or None if not a model."""
+    for part in path:
+        field = model.model_fields.get(str(part)) if isinstance(part, str) else None
+        if field is None:
+            return None
+        candidates = [field.annotation, *typing.get_args(field.annotation)]  # X, or the members of X | None
+        model = next((c for c in candidates if isinstance(c, type) and issubclass(c, BaseModel)), None)
+        if model is None:
+            return None
+    return model
+
+
+def did_you_mean(model: type[BaseModel], loc: Sequence[Any]) -> str:
+    """`` (did you mean 'top_k'?)`` for an unknown field at ``loc`` close to a real one, else ""."""
+    parent = _model_at(model, loc[:-1])
+    if parent is None or not loc:
+        return ""
+    close = difflib.get_close_matches(str(loc[-1]), list(parent.model_fields), n=1, cutoff=0.6)
+    return f" (did you mean {'.'.join([*map(str, loc[:-1]), close[0]])!r}?)" if close else ""
+
+
+def format_validation_error(err: ValidationError, source: str = "", model: type[BaseModel] | None = None) -> str:
     lines = []
     for e in err.errors():
         loc = ".".join(str(p) for p in e["loc"]) or "<root>"
         got = f" (got {e['input']!r})" if "input" in e and not isinstance(e["input"], dict) else ""
-        lines.append(f"{loc}: {e['msg']}{got}")
+        hint = did_you_mean(model, e["loc"]) if model is not None and e["type"] == "extra_forbidden" else ""
+        lines.append(f"{loc}: {e['msg']}{got}{hint}")
     where = f" in {source}" if source else ""
     return f"invalid config{where}:\n  " + "\n  ".join(lines)
 
@@ -122,7 +147,7 @@ def load_config(
     try:
         return model.model_validate(tree)
     except ValidationError as e:
-        raise ConfigError(format_validation_error(e, ", ".join(dict.fromkeys(sources)))) from None
+        raise ConfigError(format_validation_error(e, ", ".join(dict.fromkeys(sources)), model)) from None
 
 
 def dump_yaml(cfg: BaseModel) -> str:

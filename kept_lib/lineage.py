@@ -17,6 +17,48 @@ from typing import Any
 from kept_lib.store import ArtifactStore, StoreError, digest, write_json_atomic
 
 RUNS_DIR = "_runs"
+# Config sections that are in no artifact key and cannot change a result (where the store is, progress bars,
+# the task runner): left out of the config digest, so moving the store does not change it.
+NON_RESULT_SECTIONS = ("store", "run")
+STATUS_LEGEND = ("last run: what the latest `kept run` did with the artifact (computed, reused, forced = "
+                 "recomputed on --force, repaired = recomputed after damage)")
+
+
+def config_digest(cfg_dump: dict[str, Any]) -> str:
+    """12 hex digits naming a whole pipeline config (a ``model_dump(mode="json")``), the ``store`` and ``run``
+    sections left out. Run records store it; ``kept show`` / ``lineage`` print it; ``kept config --digest``
+    looks it up."""
+    return digest({k: v for k, v in cfg_dump.items() if k not in NON_RESULT_SECTIONS}, 12)
+
+
+def artifact_config_digest(manifest: dict[str, Any]) -> str:
+    """8 hex digits naming the resolved config sections in one artifact's key (the ``config`` column of lineage)."""
+    return digest(manifest.get("config", {}), 8)
+
+
+def iter_runs(store: ArtifactStore) -> list[dict[str, Any]]:
+    """Every run record of the store (``latest.json`` excluded), oldest first; unreadable records are skipped."""
+    runs = []
+    for p in sorted((store.root / RUNS_DIR).glob("*.json")):
+        if p.name == "latest.json":
+            continue
+        try:
+            runs.append(json.loads(p.read_text(encoding="utf-8")))
+        except (OSError, json.JSONDecodeError):
+            continue
+    return runs
+
+
+def find_config_digest(store: ArtifactStore, prefix: str) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """Runs whose whole-config digest and artifacts whose section digest start with ``prefix``.
+
+    Returns:
+        (run records, manifests), oldest first.
+    """
+    prefix = prefix.strip().lower()
+    runs = [r for r in iter_runs(store) if str(r.get("config_digest", "")).startswith(prefix)]
+    manifests = [m for m in store.iter_manifests() if artifact_config_digest(m).startswith(prefix)]
+    return runs, sorted(manifests, key=lambda m: m.get("created", ""))
 
 
 @dataclass
@@ -104,10 +146,10 @@ def lineage_tree(store: ArtifactStore, stage: str, key: str, statuses: dict[tupl
         m = store.read_manifest(st, k)
         if m is None:
             return f"{st} {k[:12]}  (missing from the store)"
-        status = statuses.get((st, k), "not in last run")
+        status = statuses.get((st, k))
         return (
-            f"{st} {k[:12]}  config {digest(m.get('config', {}), 8)}  code {m.get('code_version', '?')[:8]}  "
-            f"created {m.get('created', '?')[:19]}  {status}"
+            f"{st} {k[:12]}  config {artifact_config_digest(m)}  code {m.get('code_version', '?')[:8]}  "
+            f"created {m.get('created', '?')[:19]}  {'last run: ' + status if status else 'not in last run'}"
         )
 
     expanded: set[tuple[str, str]] = set()  # a DAG, printed as a tree: each subtree is drawn once

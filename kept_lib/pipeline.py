@@ -250,6 +250,7 @@ def run_planned_stage(
             log=log,
             show_progress=show_progress,
             map=parallel_map or sequential_map,
+            key=stage.key,
         )
         summary = fn(ctx)
         if summary is None:

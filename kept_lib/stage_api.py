@@ -103,6 +103,7 @@ class StageContext:
         map: ``map(fn, items) -> list`` for embarrassingly parallel work (clip shards, embedding batches,
             prediction shards). Sequential by default; under ``run.task_runner=dask`` it fans the items out
             over the Dask cluster. ``fn`` must be a module-level function and items/results picklable.
+        key: the key the artifact will have, for files that name what they are (the evaluation report).
     """
 
     stage: str
@@ -114,6 +115,7 @@ class StageContext:
     log: logging.Logger = field(default_factory=lambda: logging.getLogger("kept"))
     show_progress: bool = True
     map: Callable[[Callable[[Any], Any], Sequence[Any]], list[Any]] = sequential_map
+    key: str = ""  # the artifact's key (planned before it is computed); "" outside the store (tests, demos)
 
     def parent(self, name: str) -> ArtifactView:
         try:

@@ -94,7 +94,11 @@ def _utcnow() -> str:
 def _environment() -> dict[str, str]:
     from importlib import metadata
 
-    env = {"python": ".".join(map(str, __import__("sys").version_info[:3]))}
+    import platform
+
+    # the machine too: results quoted from an artifact (`kept results`) name where they were measured
+    env = {"python": ".".join(map(str, __import__("sys").version_info[:3])), "platform": platform.platform(),
+           "machine": platform.machine(), "cpu_count": str(os.cpu_count())}
     for dist in ("torch", "transformers", "peft", "timm", "hnswlib", "nuscenes-devkit", "prefect", "numpy"):
         try:
             env[dist] = metadata.version(dist)

@@ -61,6 +61,39 @@ def get_dataroot(view: ArtifactView) -> tuple[Path, str]:
     return root.resolve(), str(record["version"])
 
 
+def missing_nuscenes_paths(dataroot: Path, version: str) -> list[Path]:
+    """Every path a nuScenes dataroot needs before the devkit can load it and is not there, all at once.
+
+    Checked: the dataroot, its ``<version>/`` table folder and each of the 13 table files (cheap ``stat`` calls,
+    so a wrong or half-unpacked download is reported in one message instead of one fix-and-rerun per file).
+
+    Returns:
+        The missing paths ([] if all are there); a missing folder stands for everything under it.
+    """
+    from kept_lib.synthetic.tables import TABLE_NAMES
+
+    dataroot = Path(dataroot)
+    if not dataroot.is_dir():
+        return [dataroot]
+    table_dir = dataroot / version
+    if not table_dir.is_dir():
+        return [table_dir]
+    return [table_dir / f"{name}.json" for name in TABLE_NAMES if not (table_dir / f"{name}.json").is_file()]
+
+
+def check_nuscenes_paths(dataroot: Path, version: str) -> None:
+    """Raise one StageInputError listing every path ``missing_nuscenes_paths`` finds (none: return)."""
+    missing = missing_nuscenes_paths(dataroot, version)
+    if not missing:
+        return
+    if missing == [Path(dataroot)]:
+        raise StageInputError(f"nuScenes dataroot {dataroot} does not exist")
+    if missing == [Path(dataroot) / version]:
+        raise StageInputError(f"nuScenes version folder {missing[0]} does not exist (version={version!r})")
+    names = ", ".join(p.name for p in missing)
+    raise StageInputError(f"nuScenes {version}: {len(missing)} table file(s) missing from {missing[0].parent}: {names}")
+
+
 def diagnose_tables(dataroot: Path, version: str) -> StageInputError | None:
     """Find the first nuScenes table file of ``<dataroot>/<version>/`` that is not a JSON list of records.
 

@@ -12,9 +12,8 @@ from pathlib import Path
 from typing import Any
 
 from kept_lib.dataset.config import DatasetConfig
-from kept_lib.dataset.dataroot import DATAROOT_JSON, get_official_splits, load_devkit
+from kept_lib.dataset.dataroot import DATAROOT_JSON, check_nuscenes_paths, get_official_splits, load_devkit
 from kept_lib.stage_api import StageContext, StageInputError
-from kept_lib.synthetic.tables import TABLE_NAMES
 
 SYNTHETIC_SUBDIR = "nuscenes"
 
@@ -34,24 +33,19 @@ def check_dataroot(dataroot: Path, version: str, spot_check_files: int) -> Any:
         StageInputError: naming the missing folder, the missing or damaged (not valid JSON) table file,
             the map mask or the sample_data file.
     """
-    if not dataroot.is_dir():
-        raise StageInputError(f"nuScenes dataroot {dataroot} does not exist")
-    table_dir = dataroot / version
-    if not table_dir.is_dir():
-        raise StageInputError(f"nuScenes version folder {table_dir} does not exist (version={version!r})")
-    for name in TABLE_NAMES:
-        if not (table_dir / f"{name}.json").is_file():
-            raise StageInputError(f"nuScenes table {name}.json is missing from {table_dir}")
+    check_nuscenes_paths(dataroot, version)  # every missing folder / table at once
     nusc = load_devkit(dataroot, version)
     records = nusc.sample_data
     if spot_check_files and records:
         step = max(1, len(records) // spot_check_files)
-        for record in records[::step][:spot_check_files]:
-            path = dataroot / record["filename"]
-            if not path.is_file():
-                raise StageInputError(
-                    f"sample_data file {record['filename']} (token {record['token']}) is missing under {dataroot}"
-                )
+        checked = records[::step][:spot_check_files]
+        missing = [r for r in checked if not (dataroot / r["filename"]).is_file()]
+        if missing:
+            shown = ", ".join(f"{r['filename']} (token {r['token']})" for r in missing[:5])
+            raise StageInputError(
+                f"{len(missing)} of {len(checked)} spot-checked sample_data files are missing under {dataroot}: "
+                f"{shown}{', ...' if len(missing) > 5 else ''} (are the samples/ and sweeps/ archives unpacked?)"
+            )
     return nusc
 
 

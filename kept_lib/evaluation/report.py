@@ -186,6 +186,7 @@ def render_report(
     kept_label: str,
     dataset_view=None,
     kept_info: dict | None = None,
+    provenance: dict | None = None,
 ) -> dict[str, Path]:
     """Write ``report.html``, ``report.md`` and ``figures/*.png`` under ``out_dir``.
 
@@ -196,6 +197,7 @@ def render_report(
         preds: method -> [N, 6, 2]. agents: N ``ClipAgents``.
         report_clip_ids: clips to draw. overlay_methods: baselines drawn beside KEPT in the BEV.
         dataset_view: the dataset artifact (for images and camera calibration); None skips camera frames.
+        provenance: ``kept_lib.evaluation.provenance.evaluation_provenance`` of this result, shown first.
 
     Returns:
         ``{"html": path, "md": path}``.
@@ -210,6 +212,11 @@ def render_report(
     h = [f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title><style>{_CSS}</style></head><body>",
          f"<h1>{html.escape(title)}</h1>"]
     md = [f"# {title}", ""]
+    if provenance is not None:
+        from kept_lib.evaluation.provenance import provenance_html, provenance_markdown
+
+        h.append(provenance_html(provenance))
+        md.append(provenance_markdown(provenance))
 
     counts = (f"Scored <b>{sample_set['n_evaluated']}</b> of {sample_set['n_subset_clips']} clips "
               f"({sample_set['n_predicted']} predicted, {sample_set['n_complete_future']} with a complete 3 s future). "

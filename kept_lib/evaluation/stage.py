@@ -9,6 +9,7 @@ Entry point: ``run_evaluate_stage(ctx)`` (parents predict, baselines, clips, dat
 - ``per_step.parquet``: per-step means (the primary vectors both protocols derive from).
 - ``per_sample.parquet``: per clip, method and step: L2, raw prediction collision, GT collision.
 - ``sample_set.json``: which clips were scored, counts, every failure with its reason.
+- ``provenance.json``: what the result is: artifact key, config digest, dataset, backbone (demo banner).
 - ``report.html`` (self-contained), ``report.md``, ``figures/``.
 """
 
@@ -33,6 +34,7 @@ from kept_lib.evaluation.collision import (
 )
 from kept_lib.evaluation.config import BASELINE_METHODS, EvalProtocol, EvaluateConfig, get_protocol
 from kept_lib.evaluation.metrics import HORIZONS_S, fill_failed, l2_per_step, per_step_mean, score_protocol
+from kept_lib.evaluation.provenance import provenance_markdown
 from kept_lib.stage_api import StageContext, StageInputError
 
 METRIC_COLUMNS = [f"L2_{k}" for k in ("1s", "2s", "3s", "avg")] + [f"Col_{k}" for k in ("1s", "2s", "3s", "avg")]
@@ -286,6 +288,15 @@ def _choose_report_clips(cfg: EvaluateConfig, ids: list[str], kept_err: np.ndarr
     return [ids[j] for j in order[picks]]
 
 
+def _provenance(ctx: StageContext, cfg: EvaluateConfig) -> dict[str, Any]:
+    """What this result is (key, config digest, dataset, backbone), from the manifests the stage was given."""
+    from kept_lib.evaluation.provenance import evaluation_provenance
+
+    sections = {name: section.model_dump(mode="json") for name, section in ctx.sections.items()} or {
+        "evaluate": cfg.model_dump(mode="json")}  # the manifest's `config`, as planned
+    return evaluation_provenance(ctx.key, sections, {name: view.manifest for name, view in ctx.parents.items()})
+
+
 def run_evaluate_stage(ctx: StageContext) -> dict:
     """Score KEPT and the baselines on the evaluated subset; write the tables and the report.
 
@@ -381,7 +392,9 @@ def run_evaluate_stage(ctx: StageContext) -> dict:
     }
     ctx.write_json("sample_set.json", sample_set)
 
-    md = [f"# Evaluation on `{cfg.subset}`", "",
+    provenance = _provenance(ctx, cfg)
+    ctx.write_json("provenance.json", provenance)
+    md = [f"# Evaluation on `{cfg.subset}`", "", provenance_markdown(provenance),
           f"Scored {len(ids)} of {len(subset_clips)} clips ({kinfo['n_predicted']} predicted); "
           f"{int(failed.sum())} {cfg.kept_label} failures, scored as `{cfg.failure_policy}`.", "",
           table_markdown(table)]
@@ -402,6 +415,7 @@ def run_evaluate_stage(ctx: StageContext) -> dict:
         kept_label=cfg.kept_label,
         dataset_view=ctx.parents.get("dataset"),
         kept_info=kinfo,
+        provenance=provenance,
     )
 
     metrics = {p.name: {} for p in protocols}

@@ -51,7 +51,7 @@ from pathlib import Path
 from typing import Any
 
 from kept_lib.pipeline import PlannedStage, load_definition, plan, run_planned_stage
-from kept_lib.store import ArtifactStore, digest
+from kept_lib.store import ArtifactStore
 
 KEPT_DEFINITION = "kept_lib.graph:KEPT"
 #: Stages whose entry lives here are trained by every rank; all others are built by rank 0 alone.
@@ -179,7 +179,7 @@ def run_stages(
         ConfigError: a config file or override is invalid.
         StageInputError: ``upstream="reuse"`` and an ancestor is not in the store.
     """
-    from kept_lib.lineage import RunRecord
+    from kept_lib.lineage import RunRecord, config_digest
     from kept_lib.stage_api import StageInputError
 
     definition = load_definition(definition_ref)
@@ -206,7 +206,7 @@ def run_stages(
     record = None
     if rank == 0:
         record = RunRecord(store=store, command=f"launch --stage {target} (data parallel, {world} ranks)",
-                           config_digest=digest(cfg.model_dump(mode="json"), 12))
+                           config_digest=config_digest(cfg.model_dump(mode="json")))
         record.save()
     done: dict[str, tuple[str, str]] = {}
     try:

@@ -45,9 +45,10 @@ def test_invalid_table_is_named(root, content, why):
         check_dataroot(root, VERSION, spot_check_files=0)
 
 
-def test_missing_table_is_named(root):
+def test_every_missing_table_is_named_at_once(root):
     (root / VERSION / "instance.json").unlink()
-    with pytest.raises(StageInputError, match="instance.json is missing"):
+    (root / VERSION / "ego_pose.json").unlink()
+    with pytest.raises(StageInputError, match=r"2 table file\(s\) missing from .*: ego_pose.json, instance.json"):
         check_dataroot(root, VERSION, spot_check_files=0)
 
 

@@ -1,0 +1,104 @@
+"""What an evaluation result is: its artifact key, config digest, dataset and backbone, from manifests only.
+
+The report (written inside the evaluate stage) and ``kept show evaluate`` (reading a stored artifact) both
+call ``evaluation_provenance`` with the evaluate artifact's key, its resolved config sections and its
+parents' manifests, so the two always say the same thing. A result of the tiny random-init demo backbone
+carries a banner: its numbers test the pipeline, they are not the paper's.
+"""
+
+from __future__ import annotations
+
+import html
+from pathlib import Path
+from typing import Any
+
+from kept_lib.store import digest
+
+TINY_BANNER = ("Demo model: the tiny randomly initialised Qwen2-VL built by the backbone stage (vlm.model=tiny), "
+               "fine-tuned for minutes on CPU. These numbers check that the pipeline works end to end; they are "
+               "not a reproduction of the paper's results.")
+
+
+def _dataset(manifest: dict[str, Any] | None) -> dict[str, Any]:
+    cfg = ((manifest or {}).get("config") or {}).get("dataset")
+    if not isinstance(cfg, dict):
+        return {"kind": "unknown", "text": "unknown (the dataset artifact names no dataset config)"}
+    if cfg.get("source") == "nuscenes":
+        return {"kind": "nuscenes", "version": cfg.get("version"), "dataroot": cfg.get("dataroot"),
+                "text": f"nuScenes {cfg.get('version')} at {cfg.get('dataroot')}"}
+    world = cfg.get("synthetic") or {}
+    return {"kind": "synthetic", "version": world.get("version"), "seed": world.get("seed"),
+            "n_scenes": world.get("n_scenes"),
+            "text": (f"synthetic nuScenes-format world {world.get('version')} ({world.get('n_scenes')} scenes, "
+                     f"seed {world.get('seed')}), not real driving data")}
+
+
+def _backbone(manifest: dict[str, Any] | None) -> dict[str, Any]:
+    vlm = ((manifest or {}).get("config") or {}).get("vlm")
+    model = vlm.get("model") if isinstance(vlm, dict) else None
+    if model is None:
+        return {"kind": "unknown", "model": None, "text": "unknown (the predict artifact names no vlm config)"}
+    if model == "tiny":
+        return {"kind": "tiny", "model": "tiny", "text": "tiny random-init Qwen2-VL (demo backbone, vlm.model=tiny)"}
+    return {"kind": "checkpoint", "model": model, "text": f"{Path(str(model)).name} (local checkpoint {model})"}
+
+
+def evaluation_provenance(key: str, config: dict[str, Any], parents: dict[str, dict[str, Any] | None]) -> dict[str, Any]:
+    """Describe one evaluate artifact.
+
+    Args:
+        key: the evaluate artifact's key ("" when evaluated outside the store).
+        config: its resolved config sections (the manifest's ``config``: ``{"evaluate": {...}}``).
+        parents: parent stage -> that parent's manifest (``predict`` and ``dataset`` are read; None if absent).
+
+    Returns:
+        ``{"key", "config_digest", "predict_key", "dataset": {...,"text"}, "backbone": {...,"text"},
+        "demo_backbone": bool, "banner": str | None}``; ``config_digest`` is the 8-digit digest ``kept lineage``
+        prints for the artifact (``kept config --digest`` finds it).
+    """
+    predict, dataset = parents.get("predict"), parents.get("dataset")
+    backbone = _backbone(predict)
+    tiny = backbone["kind"] == "tiny"
+    return {
+        "key": key,
+        "config_digest": digest(config, 8),
+        "predict_key": (predict or {}).get("key"),
+        "dataset": _dataset(dataset),
+        "backbone": backbone,
+        "demo_backbone": tiny,
+        "banner": TINY_BANNER if tiny else None,
+    }
+
+
+def provenance_lines(p: dict[str, Any]) -> list[str]:
+    """Plain-text lines (``kept show evaluate``, table.md)."""
+    lines = [
+        f"artifact   evaluate/{p['key'] or '(not in a store)'}",
+        f"config     digest {p['config_digest']} (the evaluate section; `kept config --digest {p['config_digest']}`)",
+        f"dataset    {p['dataset']['text']}",
+        f"backbone   {p['backbone']['text']}" + (f"  (predict/{p['predict_key'][:12]})" if p.get("predict_key") else ""),
+    ]
+    if p.get("banner"):
+        lines.append(f"NOTE       {p['banner']}")
+    return lines
+
+
+def provenance_html(p: dict[str, Any]) -> str:
+    """A block for the top of report.html: a banner for the demo backbone, then the provenance table."""
+    rows = [("artifact", f"evaluate/{p['key'] or '(not in a store)'}"),
+            ("config digest", f"{p['config_digest']} (evaluate section)"),
+            ("dataset", p["dataset"]["text"]), ("backbone", p["backbone"]["text"])]
+    if p.get("predict_key"):
+        rows.append(("predictions", f"predict/{p['predict_key']}"))
+    body = "".join(f"<tr><th>{html.escape(k)}</th><td>{html.escape(str(v))}</td></tr>" for k, v in rows)
+    banner = (f"<div class='banner' style='background:#fff3cd;border:2px solid #d39e00;padding:10px 14px;"
+              f"font-weight:600;margin:10px 0'>{html.escape(p['banner'])}</div>" if p.get("banner") else "")
+    return f"{banner}<table class='provenance'>{body}</table>"
+
+
+def provenance_markdown(p: dict[str, Any]) -> str:
+    """The same block in Markdown (report.md, table.md)."""
+    out = [f"> **{p['banner']}**", ""] if p.get("banner") else []
+    out += [f"- artifact: `evaluate/{p['key'] or '(not in a store)'}`", f"- config digest: `{p['config_digest']}` (evaluate section)",
+            f"- dataset: {p['dataset']['text']}", f"- backbone: {p['backbone']['text']}", ""]
+    return "\n".join(out)

@@ -1,0 +1,191 @@
+"""The results file: the one place the docs' demo figures come from.
+
+``kept results --out docs/results.json`` reads the evaluate artifact a config plans (and, for the run-to-run
+spread, other evaluate artifacts: other seeds, other machines) and writes one JSON file naming the run (key,
+date, config digest, overrides), the machine it ran on, what it is (dataset, backbone) and every metric.
+``kept results --from docs/results.json --readme README.md`` renders the Markdown block between
+``<!-- results:begin -->`` and ``<!-- results:end -->`` from that file; a test checks the README block and
+the file agree, so no hand-typed figure can drift from a real run.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import statistics
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+from kept_lib.evaluation.provenance import evaluation_provenance
+from kept_lib.lineage import iter_runs
+from kept_lib.store import ArtifactStore, StoreError, write_json_atomic
+
+RESULTS_SCHEMA = 1
+BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
+BLOCK_COLUMNS = ("L2_1s", "L2_2s", "L2_3s", "L2_avg", "Col_avg")  # what the block quotes, per method
+SPREAD_COLUMN = "L2_avg"
+MACHINE_FIELDS = ("platform", "machine", "cpu_count", "python", "torch")
+
+
+def _evaluate_manifest(store: ArtifactStore, key: str) -> dict[str, Any]:
+    m = store.read_manifest("evaluate", key)
+    if m is None or store.check("evaluate", key) is not None:
+        raise StoreError(f"evaluate/{key[:12]} is not (whole) in the store {store.root}")
+    if not isinstance((m.get("summary") or {}).get("metrics"), dict):
+        raise StoreError(f"evaluate/{key[:12]}: its manifest summary has no metrics")
+    return m
+
+
+def _run_of(store: ArtifactStore, key: str) -> dict[str, Any]:
+    """The run that computed the evaluate artifact, and the newest run that used it (from ``_runs/``)."""
+    touched = [(r, s) for r in iter_runs(store) for s in r.get("stages", []) if s.get("stage") == "evaluate"
+               and s.get("key") == key]
+    computed = [(r, s) for r, s in touched if s.get("status") in ("computed", "forced", "repaired")]
+    out: dict[str, Any] = {"computed_by_run": None, "latest_run": None}
+    if computed:
+        r, s = computed[-1]
+        out["computed_by_run"] = {"run_id": r.get("run_id"), "started": r.get("started"), "command": r.get("command"),
+                                  "config_digest": r.get("config_digest"), "evaluate_seconds": s.get("seconds")}
+    if touched:
+        out["latest_run"] = touched[-1][0].get("run_id")
+    return out
+
+
+def spread_of(metric_sets: list[dict[str, dict[str, dict[str, Any]]]]) -> dict[str, Any]:
+    """Run-to-run spread of every metric over several evaluate summaries' ``metrics``.
+
+    Args:
+        metric_sets: one ``metrics[protocol][method][column]`` per run (the first is the quoted run).
+
+    Returns:
+        ``{protocol: {method: {column: {"n", "mean", "std", "min", "max"}}}}`` over the runs holding the value;
+        ``std`` is the sample standard deviation (None for one run).
+    """
+    first = metric_sets[0]
+    out: dict[str, Any] = {}
+    for proto, methods in first.items():
+        for method, cols in methods.items():
+            for col in cols:
+                if col == "n_samples":
+                    continue
+                vals = [float(m[proto][method][col]) for m in metric_sets
+                        if m.get(proto, {}).get(method, {}).get(col) is not None]
+                vals = [v for v in vals if math.isfinite(v)]
+                if not vals:
+                    continue
+                out.setdefault(proto, {}).setdefault(method, {})[col] = {
+                    "n": len(vals), "mean": statistics.fmean(vals), "std": statistics.stdev(vals) if len(vals) > 1 else None,
+                    "min": min(vals), "max": max(vals)}
+    return out
+
+
+def build_results(store: ArtifactStore, key: str, *, config_digest: str, config_files: list[str],
+                  overrides: list[str], spread: list[tuple[str, str]] = (), command: str = "") -> dict[str, Any]:
+    """The results record of evaluate artifact ``key`` (see the module docstring).
+
+    Args:
+        store: the store holding the artifacts.
+        key: the quoted evaluate artifact (the one the config plans).
+        config_digest: the whole-config digest that planned it (``lineage.config_digest``).
+        config_files / overrides: what that config was made of.
+        spread: ``(key, how it was named)`` of further evaluate artifacts for the run-to-run spread.
+        command: the command line, recorded.
+
+    Raises:
+        StoreError: an artifact is missing, damaged or has no metrics.
+    """
+    m = _evaluate_manifest(store, key)
+    parents = {p: store.read_manifest(p.split("#")[0], k) for p, k in (m.get("parents") or {}).items()}
+    prov = evaluation_provenance(key, m.get("config", {}), parents)
+    env = m.get("environment") or {}
+    summary = m["summary"]
+    others = [(k, how, _evaluate_manifest(store, k)) for k, how in spread if k != key]
+    runs = [{"key": key, "how": "the quoted run", "created": m.get("created")}] + [
+        {"key": k, "how": how, "created": om.get("created")} for k, how, om in others]
+    return {
+        "schema": RESULTS_SCHEMA,
+        "generated": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "command": command,
+        "run": {"evaluate": f"evaluate/{key}", "key": key, "created": m.get("created"), "config_digest": config_digest,
+                "config_files": list(config_files), "overrides": list(overrides), **_run_of(store, key)},
+        # the machine that computed the artifact (its manifest's environment); None where not recorded
+        "machine": {f: env.get(f) for f in MACHINE_FIELDS},
+        "provenance": {"dataset": prov["dataset"]["text"], "backbone": prov["backbone"]["text"],
+                       "demo_backbone": prov["demo_backbone"], "evaluate_config_digest": prov["config_digest"]},
+        "sample_set": {k: summary.get(k) for k in ("subset", "n_evaluated", "n_failed", "failure_policy")},
+        "metrics": summary["metrics"],
+        "spread": {"n_runs": len(runs), "runs": runs,
+                   "metrics": spread_of([summary["metrics"]] + [om["summary"]["metrics"] for _, _, om in others]),
+                   "note": ("min / max / sample std over the listed runs' evaluate artifacts" if others else
+                            "one run only: no run-to-run spread measured (add --spread-key / --spread-run)")},
+    }
+
+
+def write_results(path: Path, results: dict[str, Any]) -> Path:
+    write_json_atomic(Path(path), results)
+    return Path(path)
+
+
+def read_results(path: Path) -> dict[str, Any]:
+    path = Path(path)
+    try:
+        results = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise StoreError(f"results file {path} does not exist (write it with `kept results --out {path}`)") from None
+    except json.JSONDecodeError as e:
+        raise StoreError(f"results file {path} is not valid JSON ({e})") from None
+    if not isinstance(results, dict) or results.get("schema") != RESULTS_SCHEMA or "metrics" not in results:
+        raise StoreError(f"results file {path} is not a kept results file (schema {RESULTS_SCHEMA})")
+    return results
+
+
+def _num(v: Any) -> str:
+    return "–" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{float(v):.2f}"
+
+
+def render_block(results: dict[str, Any], protocols: tuple[str, ...] = ("uniad_noavg",)) -> str:
+    """The Markdown between the markers (markers included): provenance line, one table per protocol."""
+    run, mach, prov, spread = results["run"], results["machine"], results["provenance"], results["spread"]
+    overrides = " ".join(run["overrides"]) or "none"
+    files = ", ".join(run["config_files"]) or "default config"
+    machine = (f"{mach.get('platform')}, {mach.get('cpu_count')} CPUs" if mach.get("platform")
+               else "machine not recorded in the artifact")
+    lines = [BEGIN,
+             f"Generated by `kept results` from `docs/results.json`: `{run['evaluate'][:21]}` created "
+             f"{str(run['created'])[:19]} UTC on {machine}; config digest `{run['config_digest']}` ({files}; overrides "
+             f"{overrides}). Dataset: {prov['dataset']}. Backbone: {prov['backbone']}. Scored "
+             f"{results['sample_set'].get('n_evaluated')} clips of `{results['sample_set'].get('subset')}`, "
+             f"{results['sample_set'].get('n_failed')} KEPT failures scored as "
+             f"`{results['sample_set'].get('failure_policy')}`.", ""]
+    if prov.get("demo_backbone"):
+        lines += ["**Demo backbone: these numbers test the pipeline, they are not the paper's.**", ""]
+    n_runs = spread["n_runs"]
+    for proto in protocols:
+        methods = results["metrics"].get(proto)
+        if not methods:
+            continue
+        lines += [f"{proto} (L2 in m, collision in %; spread: L2 Avg min–max over {n_runs} run(s))", "",
+                  "| method | L2 1s | L2 2s | L2 3s | L2 Avg | Col Avg | L2 Avg spread |",
+                  "|---|---|---|---|---|---|---|"]
+        for method, cols in methods.items():
+            sp = spread["metrics"].get(proto, {}).get(method, {}).get(SPREAD_COLUMN)
+            sp_text = f"{_num(sp['min'])}–{_num(sp['max'])}" if sp and sp["n"] > 1 else "–"
+            lines.append(f"| {method} | " + " | ".join(_num(cols.get(c)) for c in BLOCK_COLUMNS) + f" | {sp_text} |")
+        lines.append("")
+    lines += [f"Run-to-run spread: {spread['note']}.", END]
+    return "\n".join(lines)
+
+
+def replace_block(text: str, block: str, where: str = "the file") -> str:
+    """``text`` with its results block replaced by ``block`` (exactly one begin and one end marker)."""
+    if text.count(BEGIN) != 1 or text.count(END) != 1 or text.index(BEGIN) > text.index(END):
+        raise StoreError(f"{where} needs exactly one {BEGIN} ... {END} block")
+    return re.sub(re.escape(BEGIN) + r".*?" + re.escape(END), lambda _: block, text, count=1, flags=re.S)
+
+
+def read_block(text: str) -> str | None:
+    """The results block of ``text`` (markers included), or None."""
+    m = re.search(re.escape(BEGIN) + r".*?" + re.escape(END), text, flags=re.S)
+    return m.group(0) if m else None

@@ -1,0 +1,65 @@
+"""The evaluation report and table name what they are: key, config digest, dataset, backbone, demo banner."""
+
+import json
+
+import pytest
+
+from kept_lib.evaluation._demo import build_demo_artifacts
+from kept_lib.evaluation.baselines import run_baselines_stage
+from kept_lib.evaluation.config import BaselinesConfig, EgoMLPConfig, EvaluateConfig
+from kept_lib.evaluation.provenance import TINY_BANNER, evaluation_provenance, provenance_html
+from kept_lib.evaluation.stage import run_evaluate_stage
+from kept_lib.lineage import artifact_config_digest
+from kept_lib.stage_api import ArtifactView, StageContext
+
+WORLD = {"dataset": {"source": "synthetic", "synthetic": {"version": "v1.0-synth", "n_scenes": 8, "seed": 3}}}
+
+
+@pytest.fixture(scope="module")
+def parents(tmp_path_factory):
+    root = tmp_path_factory.mktemp("prov")
+    views = build_demo_artifacts(root, n_test=4, n_finetune=12)
+    out = root / "baselines" / "k"
+    out.mkdir(parents=True)
+    s = run_baselines_stage(StageContext("baselines", BaselinesConfig(mlp=EgoMLPConfig(epochs=2, hidden_dim=8)),
+                                         {"clips": views["clips"], "retrieve": views["retrieve"]}, out, show_progress=False))
+    views["baselines"] = ArtifactView("baselines", "k", out, {"summary": s})
+    return views
+
+
+def _with_config(view: ArtifactView, config: dict) -> ArtifactView:
+    return ArtifactView(view.stage, view.key, view.path, {**view.manifest, "key": view.key, "config": {**view.config, **config}})
+
+
+def test_report_and_table_carry_the_provenance(tmp_path, parents):
+    views = dict(parents)
+    views["predict"] = _with_config(views["predict"], {"vlm": {"model": "tiny"}})
+    views["dataset"] = _with_config(views["dataset"], WORLD)
+    cfg = EvaluateConfig(n_report_clips=1)
+    out = tmp_path / "evaluate"
+    out.mkdir()
+    run_evaluate_stage(StageContext("evaluate", cfg, views, out, show_progress=False, key="ab12" * 8,
+                                    sections={"evaluate": cfg}))
+    prov = json.loads((out / "provenance.json").read_text())
+    html, table = (out / "report.html").read_text(), (out / "table.md").read_text()
+    # the digest lineage prints for the stored artifact (its manifest's config is the planned sections)
+    assert prov["config_digest"] == artifact_config_digest({"config": {"evaluate": cfg.model_dump(mode="json")}})
+    for text in (html, table):
+        assert "evaluate/" + "ab12" * 8 in text and prov["config_digest"] in text
+        assert "synthetic nuScenes-format world v1.0-synth (8 scenes, seed 3)" in text
+    assert prov["demo_backbone"] and "class='banner'" in html and TINY_BANNER[:40] in table
+    assert html.index("class='banner'") < html.index("<h2>")  # on top, before any figure
+
+
+def test_a_named_checkpoint_has_no_demo_banner():
+    p = evaluation_provenance("k", {}, {"predict": {"key": "pk", "config": {"vlm": {"model": "/m/Qwen2-VL-2B-Instruct"}}}})
+    html = provenance_html(p)
+    assert not p["demo_backbone"] and "banner" not in html and "Qwen2-VL-2B-Instruct (local checkpoint" in html
+    assert "predict/pk" in html
+
+
+def test_nuscenes_and_unknown_parents_are_named_as_such():
+    p = evaluation_provenance("k", {}, {"dataset": {"config": {"dataset": {"source": "nuscenes", "version": "v1.0-mini",
+                                                                           "dataroot": "/data/nuscenes"}}}})
+    assert p["dataset"]["text"] == "nuScenes v1.0-mini at /data/nuscenes"
+    assert p["backbone"]["kind"] == "unknown" and p["banner"] is None  # no predict manifest: never claimed tiny
