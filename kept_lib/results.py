@@ -169,7 +169,7 @@ def render_block(results: dict[str, Any], protocols: tuple[str, ...] = ("uniad_n
         lines += [f"{proto} (L2 in m, collision in %; spread: L2 Avg min–max over {n_runs} run(s))", "",
                   "| method | L2 1s | L2 2s | L2 3s | L2 Avg | Col Avg | L2 Avg spread |",
                   "|---|---|---|---|---|---|---|"]
-        for method, cols in methods.items():
+        for method, cols in sorted(methods.items()):  # the same order from memory and from the sorted JSON file
             sp = spread["metrics"].get(proto, {}).get(method, {}).get(SPREAD_COLUMN)
             sp_text = f"{_num(sp['min'])}–{_num(sp['max'])}" if sp and sp["n"] > 1 else "–"
             lines.append(f"| {method} | " + " | ".join(_num(cols.get(c)) for c in BLOCK_COLUMNS) + f" | {sp_text} |")

@@ -15,6 +15,8 @@ from pathlib import Path
 
 REPO = Path(__file__).parents[2]
 SMOKE = REPO / "tests" / "assets" / "smoke.yaml"
+# commands that plan with a config: the smoke one (show and lineage default to the artifact it plans)
+CONFIGURED_COMMANDS = ("run", "plan", "show", "lineage", "results")
 STAGES = ["dataset", "split", "clips", "encoder", "kb", "retrieve", "backbone", "stage_a", "stage_b", "stage_c",
           "predict", "baselines", "evaluate"]
 
@@ -91,7 +93,7 @@ def _env(store: Path, prefect_home: Path, ephemeral: bool = False) -> dict[str, 
 
 def kept(store: Path, prefect_home: Path, *args: str, check: bool = True, timeout: int = 600,
          ephemeral: bool = False) -> subprocess.CompletedProcess:
-    cmd = [sys.executable, "-m", "flows.cli", *args[:1], *(["--config", str(SMOKE)] if args[0] == "run" else []), *args[1:]]
+    cmd = [sys.executable, "-m", "flows.cli", *args[:1], *(["--config", str(SMOKE)] if args[0] in CONFIGURED_COMMANDS else []), *args[1:]]
     proc = subprocess.run(cmd, env=_env(store, prefect_home, ephemeral), cwd=REPO, capture_output=True, text=True,
                           timeout=timeout)
     if check and proc.returncode != 0:

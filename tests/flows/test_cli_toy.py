@@ -33,7 +33,7 @@ def toy(tmp_path, prefect_home):
     env = with_prefect_api(env)
 
     def kept(*args, check=True):
-        cmd = [sys.executable, "-m", "flows.cli", *args[:1], *(["--pipeline", "toy_kept.graph:TOY"] if args[0] in ("run", "plan") else []), *args[1:]]
+        cmd = [sys.executable, "-m", "flows.cli", *args[:1], *(["--pipeline", "toy_kept.graph:TOY"] if args[0] in ("run", "plan", "show", "lineage") else []), *args[1:]]
         proc = subprocess.run(cmd, env=env, cwd=tmp_path, capture_output=True, text=True, timeout=300)
         if check and proc.returncode != 0:
             raise AssertionError(f"kept {' '.join(args)} failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}")
@@ -59,7 +59,7 @@ def test_second_run_reuses_everything_and_is_much_faster(toy):
     for stage in first:
         assert second[stage]["key"] == first[stage]["key"]
         assert second[stage]["seconds"] * 10 <= first[stage]["seconds"], (stage, first[stage], second[stage])
-    out = toy("lineage", "total").stdout
+    out = toy("lineage", "total", *slow).stdout  # the artifact this config plans
     lines = out.strip().splitlines()
     assert lines[0].startswith("total ") and "reused" in lines[0]
     assert "double" in lines[1] and "source" in lines[2]
