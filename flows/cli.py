@@ -459,6 +459,9 @@ def cmd_results(args) -> int:
                                 config_files=list(args.config), overrides=list(args.overrides), spread=spread,
                                 command=" ".join(["kept results", *sys.argv[2:]]) if sys.argv[1:2] == ["results"] else "kept results")
         print(write_results(args.out, results))
+        report = main_target.store.path_for("evaluate", main_target.key) / "report.html"
+        print(f"report of the quoted run: {report} (docs/images/report.png: "
+              f"python bench/screenshot_report.py --report {report})")
     if args.readme:
         block = render_block(results)
         args.readme.write_text(replace_block(args.readme.read_text(encoding="utf-8"), block, str(args.readme)), encoding="utf-8")
