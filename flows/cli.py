@@ -26,7 +26,9 @@ import os
 import re
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from flows.prefect_env import configure_prefect_env
 
@@ -300,10 +302,9 @@ def cmd_config(args) -> int:
 def _lookup_digest(args) -> int:
     """``kept config --digest D``: the runs (whole-config digest) and artifacts (section digest) that match."""
     from kept_lib.lineage import artifact_config_digest, find_config_digest
-
-    _, _, _, cfg = _load(args)
     from kept_lib.store import ArtifactStore
 
+    _, _, _, cfg = _load(args)
     store = ArtifactStore.for_config(cfg)
     runs, manifests = find_config_digest(store, args.digest)
     if not runs and not manifests:
@@ -325,11 +326,14 @@ def _lookup_digest(args) -> int:
     return 0
 
 
+@dataclass(frozen=True)
 class _Target:
     """The artifact a ``show`` / ``lineage`` target names, and how it was chosen (for the output's header)."""
 
-    def __init__(self, store, stage: str, key: str, origin: str):
-        self.store, self.stage, self.key, self.origin = store, stage, key, origin
+    store: Any  # ArtifactStore
+    stage: str
+    key: str
+    origin: str  # "planned by config digest ... (files; overrides ...)", "named by address", ...
 
 
 def _resolve_planned(args, target: str) -> _Target:
