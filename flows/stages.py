@@ -1,6 +1,6 @@
-"""One flow per stage: rerun a single stage on its cached parents.
+"""One flow per stage: run a single stage on its cached parents (reused if stored; force=True recomputes it).
 
-    kept run --stage clips                 # = clips_flow(): reuse or compute clips' ancestors, then clips
+    kept run --stage clips                 # = clips_flow(): ancestors and clips reused if stored, else computed
     kept run --stage clips --force clips   # recompute clips even if its artifact exists
     prefect deployment run kept-clips/clips --param upstream=reuse
 
