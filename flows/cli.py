@@ -113,6 +113,9 @@ def _parser() -> argparse.ArgumentParser:
                      help="another evaluate artifact (e.g. a run with other seeds) for the run-to-run spread (repeatable)")
     re_.add_argument("--spread-run", action="append", default=[], metavar="'k=v k=v'",
                      help="overrides of another run whose planned evaluate artifact joins the spread (repeatable)")
+    re_.add_argument("--seeds", metavar="S1,S2,...",
+                     help="for the spread: the runs with every training seed (encoder, kb, vlm, stage_a/b/c, "
+                          "baselines.mlp) set to each of these (their evaluate artifacts must be stored)")
     re_.add_argument("--from", dest="from_file", type=Path, metavar="FILE",
                      help="do not read the store: render the block from this results file")
     re_.add_argument("--readme", type=Path, metavar="FILE",
@@ -440,7 +443,7 @@ def cmd_results(args) -> int:
     import shlex
 
     from kept_lib.lineage import config_digest
-    from kept_lib.results import build_results, read_results, render_block, replace_block, write_results
+    from kept_lib.results import build_results, read_results, render_block, replace_block, seed_overrides, write_results
     from kept_lib.store import StoreError
 
     if args.from_file:
@@ -456,9 +459,12 @@ def cmd_results(args) -> int:
             if view.stage != "evaluate":
                 raise StoreError(f"--spread-key {address}: {view.stage}/{view.key[:12]} is not an evaluate artifact")
             spread.append((view.key, f"--spread-key {address}"))
-        for extra in args.spread_run:
-            variant = argparse.Namespace(**{**vars(args), "overrides": [*args.overrides, *shlex.split(extra)]})
-            spread.append((_resolve_planned(variant, "evaluate").key, f"--spread-run {extra!r}"))
+        runs = [(shlex.split(extra), f"--spread-run {extra!r}") for extra in args.spread_run]
+        for seed in _seed_list(args.seeds):
+            runs.append((seed_overrides(seed), f"--seeds: {' '.join(seed_overrides(seed))}"))
+        for extra, how in runs:
+            variant = argparse.Namespace(**{**vars(args), "overrides": [*args.overrides, *extra]})
+            spread.append((_resolve_planned(variant, "evaluate").key, how))
         results = build_results(main_target.store, main_target.key, config_digest=config_digest(cfg.model_dump(mode="json")),
                                 config_files=list(args.config), overrides=list(args.overrides), spread=spread,
                                 command=" ".join(["kept results", *sys.argv[2:]]) if sys.argv[1:2] == ["results"] else "kept results")
@@ -473,6 +479,17 @@ def cmd_results(args) -> int:
     elif args.from_file:
         print(render_block(results))
     return 0
+
+
+def _seed_list(text: str | None) -> list[int]:
+    from kept_lib.configuration import ConfigError
+
+    if not text:
+        return []
+    try:
+        return [int(t) for t in text.split(",") if t.strip()]
+    except ValueError:
+        raise ConfigError(f"--seeds takes comma-separated integers, e.g. 1,2,3 (got {text!r})") from None
 
 
 def cmd_verify(args) -> int:

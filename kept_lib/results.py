@@ -27,6 +27,16 @@ BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
 BLOCK_COLUMNS = ("L2_1s", "L2_2s", "L2_3s", "L2_avg", "Col_avg")  # what the block quotes, per method
 SPREAD_COLUMN = "L2_avg"
 MACHINE_FIELDS = ("platform", "machine", "cpu_count", "python", "torch")
+# What `kept results --seeds` varies for the run-to-run spread: every seed of a model's initialisation or training
+# order (encoder, k-means, tiny backbone, LoRA stages, baseline MLP). The world and the split stay, so every run
+# is scored on the same test clips.
+TRAINING_SEEDS = ("encoder.seed", "kb.seed", "vlm.seed", "stage_a.seed", "stage_b.seed", "stage_c.seed",
+                  "baselines.mlp.seed")
+
+
+def seed_overrides(seed: int) -> list[str]:
+    """The overrides of one ``--seeds`` run: every training seed set to ``seed``."""
+    return [f"{name}={int(seed)}" for name in TRAINING_SEEDS]
 
 
 def _evaluate_manifest(store: ArtifactStore, key: str) -> dict[str, Any]:

@@ -22,7 +22,7 @@ from _smoke import SMOKE
 from flows.cli import KEPT_DEFINITION, main
 from kept_lib.lineage import RunRecord, artifact_config_digest, config_digest
 from kept_lib.pipeline import load_definition, plan
-from kept_lib.results import BEGIN, END, read_block
+from kept_lib.results import BEGIN, END, read_block, seed_overrides
 from kept_lib.store import ArtifactStore
 
 VARIANT = "evaluate.n_report_clips=2"  # an override that changes only the evaluate key
@@ -64,13 +64,15 @@ def layout(tmp_path_factory):
     for s in main_plan.stages:
         _put(store, s, "main", 5.0)
     _put(store, variant_plan.get("evaluate"), "variant", 7.0)
+    seed_plan = plan(definition.graph, definition.load_config([str(SMOKE)], seed_overrides(1)), until="evaluate")
+    _put(store, seed_plan.get("evaluate"), "seed 1", 6.0)  # only what `kept results --seeds 1` reads
     for p, c in ((main_plan, cfg), (variant_plan, variant_cfg)):
         run = RunRecord(store=store, command="kept-pipeline", config_digest=config_digest(c.model_dump(mode="json")))
         for s in p.stages:
             run.add(s.name, s.key, "computed" if p is main_plan or s.name == "evaluate" else "reused", 0.1)
         run.finish()
     assert main_plan.get("evaluate").key != variant_plan.get("evaluate").key
-    return {"root": root, "main": main_plan, "variant": variant_plan, "digest": config_digest(cfg.model_dump(mode="json")),
+    return {"root": root, "main": main_plan, "variant": variant_plan, "seed_1": seed_plan, "digest": config_digest(cfg.model_dump(mode="json")),
             "variant_digest": config_digest(variant_cfg.model_dump(mode="json"))}
 
 
@@ -246,6 +248,15 @@ def test_results_quote_the_planned_run_and_its_spread(layout, kept_cli, tmp_path
     assert (kept_l2["min"], kept_l2["max"], kept_l2["n"]) == (5.0, 7.0, 2) and kept_l2["std"] == pytest.approx(2 ** 0.5)
     rc, printed, _ = kept_cli("results", "--from", str(out))
     assert rc == 0 and "| KEPT | 2.50 | 5.00 | 7.50 | 5.00 | 1.00 | 5.00–7.00 |" in printed
+    rc, _, err = kept_cli("results", "-c", str(SMOKE), "--store", str(layout["root"]), "--out", str(out), "--seeds", "1")
+    spread = json.loads(out.read_text())["spread"]
+    assert rc == 0 and [r["key"] for r in spread["runs"]] == [layout["main"].get("evaluate").key,
+                                                             layout["seed_1"].get("evaluate").key], err
+    assert spread["metrics"]["uniad_noavg"]["KEPT"]["L2_avg"]["max"] == 6.0 and "stage_c.seed=1" in spread["runs"][1]["how"]
+    rc, _, err = kept_cli("results", "-c", str(SMOKE), "--store", str(layout["root"]), "--out", str(out), "--seeds", "2")
+    assert rc == 2 and "is not in the store" in err and "stage_c.seed=2" in err  # names the run to do
+    rc, _, err = kept_cli("results", "-c", str(SMOKE), "--store", str(layout["root"]), "--out", str(out), "--seeds", "x")
+    assert rc == 2 and err.startswith("kept: --seeds takes comma-separated integers")
 
 
 @pytest.mark.slow
