@@ -268,9 +268,11 @@ def test_results_of_a_real_smoke_run_equal_its_evaluate_table(full_store, kept_c
     rc, _, err = kept_cli("results", "-c", str(SMOKE), "--store", str(full_store), "--out", str(out))
     assert rc == 0, err
     results = json.loads(out.read_text())
-    latest = json.loads((full_store / "_runs" / "latest.json").read_text())
-    evaluate = next(s for s in latest["stages"] if s["stage"] == "evaluate")
-    assert results["run"]["key"] == evaluate["key"] and results["run"]["computed_by_run"]["run_id"] == latest["run_id"]
+    runs = [json.loads(p.read_text()) for p in sorted((full_store / "_runs").glob("2*.json"))]
+    first = runs[0]  # the smoke run that built the store computed every stage
+    evaluate = next(s for s in first["stages"] if s["stage"] == "evaluate")
+    assert evaluate["status"] == "computed"
+    assert results["run"]["key"] == evaluate["key"] and results["run"]["computed_by_run"]["run_id"] == first["run_id"]
     table = pd.read_parquet(full_store / "evaluate" / evaluate["key"] / "table.parquet")
     for row in table.itertuples():
         assert results["metrics"][row.protocol][row.method]["L2_avg"] == pytest.approx(row.L2_avg)
