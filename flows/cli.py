@@ -374,19 +374,18 @@ def _resolve_planned(args, target: str) -> _Target:
 
 
 def cmd_lineage(args) -> int:
-    from kept_lib.lineage import STATUS_LEGEND, latest_run, lineage_tree
+    from kept_lib.lineage import latest_run, lineage_tree, status_legend
 
     t = _resolve_planned(args, args.target)
     print(lineage_tree(t.store, t.stage, t.key))
-    run = latest_run(t.store)
     print(f"\n{t.stage}/{t.key[:12]}: {t.origin}\ncolumns: stage, key, config digest of the artifact's own config "
-          f"sections (`kept config --digest`), code version, created, {STATUS_LEGEND}; 'not in last run': not part of it"
-          + (f" (last run {run.get('run_id')})" if run else " (no run recorded)"))
+          f"sections (`kept config --digest D`), code version, created, last-run status\n"
+          f"{status_legend(latest_run(t.store), 'not in last run')}")
     return 0
 
 
 def cmd_artifacts(args) -> int:
-    from kept_lib.lineage import STATUS_LEGEND, latest_run, run_statuses
+    from kept_lib.lineage import latest_run, run_statuses, status_legend
 
     store = _store(args)
     run = latest_run(store)
@@ -401,8 +400,7 @@ def cmd_artifacts(args) -> int:
         st = statuses.get((m["stage"], m["key"]), "-")
         table.append([m["stage"], m["key"][:12], m.get("created", "")[:19], f"{size:.2f} MB", f"{m.get('seconds', 0):.1f} s", st])
     print(_table(["stage", "key", "created", "size", "compute time", "last run"], table))
-    print(f"\n{len(rows)} artifacts in {store.root}; {STATUS_LEGEND}; '-': not part of it"
-          + (f" (last run {run.get('run_id')})" if run else " (no run recorded)"))
+    print(f"\n{len(rows)} artifacts in {store.root}\n{status_legend(run, '-')}")
     return 0
 
 

@@ -20,8 +20,13 @@ RUNS_DIR = "_runs"
 # Config sections that are in no artifact key and cannot change a result (where the store is, progress bars,
 # the task runner): left out of the config digest, so moving the store does not change it.
 NON_RESULT_SECTIONS = ("store", "run")
-STATUS_LEGEND = ("last run: what the latest `kept run` did with the artifact (computed, reused, forced = "
-                 "recomputed on --force, repaired = recomputed after damage)")
+
+
+def status_legend(run: dict[str, Any] | None, absent: str) -> str:
+    """One line explaining the last-run status column; ``absent`` is how the column marks an untouched artifact."""
+    which = f"run {run.get('run_id')}, {str(run.get('started', ''))[:19]}" if run else "none recorded"
+    return (f"last run ({which}): what the latest `kept run` did with the artifact: computed | reused | "
+            f"forced (recomputed on --force) | repaired (recomputed after damage) | {absent} (not part of it)")
 
 
 def config_digest(cfg_dump: dict[str, Any]) -> str:

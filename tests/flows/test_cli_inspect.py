@@ -167,7 +167,7 @@ def test_plan_and_artifacts_have_headers_and_explain_the_status(layout, kept_cli
     assert rc == 0 and lines[0].split() == ["stage", "key", "created", "size", "compute", "time", "last", "run"]
     evaluates = [line for line in lines if line.startswith("evaluate ")]
     assert len(evaluates) == 2 and sorted(line.split()[-1] for line in evaluates) == ["-", "computed"]
-    assert "last run: what the latest `kept run` did" in out
+    assert "what the latest `kept run` did with the artifact: computed | reused" in out
 
 
 def test_config_digest_lookup_finds_runs_and_artifacts(layout, kept_cli):
