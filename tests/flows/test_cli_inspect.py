@@ -166,7 +166,7 @@ def test_plan_and_artifacts_have_headers_and_explain_the_status(layout, kept_cli
     lines = out.splitlines()
     assert rc == 0 and lines[0].split() == ["stage", "key", "created", "size", "compute", "time", "last", "run"]
     evaluates = [line for line in lines if line.startswith("evaluate ")]
-    assert len(evaluates) == 2 and sorted(line.split()[-1] for line in evaluates) == ["-", "computed"]
+    assert sorted(line.split()[-1] for line in evaluates) == ["-", "-", "computed"]  # main, seed 1; the variant ran last
     assert "what the latest `kept run` did with the artifact: computed | reused" in out
 
 
