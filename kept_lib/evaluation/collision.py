@@ -2,23 +2,41 @@
 
 Frame and conventions (docs/evaluation.md §Conventions):
 
-- Every trajectory and box is in the t0 ego frame: x forward, y left, metres, origin at the ego pose
-  of the current keyframe. In nuScenes the ego pose is the **rear axle on the ground**; the legacy
-  protocols' trajectory point is the LIDAR_TOP origin, about 0.986 m further forward.
-- Ego footprint: 4.084 m × 1.85 m. The legacy protocols centre it 0.5 m ahead of the LiDAR point, so
-  for our rear-axle point it is centred ``protocol.ego_box_center_ahead_m`` = 0.5 + 0.985793 m ahead
-  (BEV-Planner's ego-frame compensation). It spans [-0.556, +3.528] m longitudinally, ±0.925 m laterally.
+- Every trajectory and box given to this module is in the t0 ego frame: x forward, y left, metres, origin
+  at the ego pose of the current keyframe. In nuScenes the ego pose is the **rear axle on the ground**;
+  the legacy protocols' trajectory point is the LIDAR_TOP origin, ``protocol.lidar_ahead_m`` (0.985793 m)
+  further forward, and their grid lives in a protocol-specific frame (below).
+- A waypoint is used as a displacement: the LiDAR origin moves by the same vector as the rear axle
+  (exact without yaw change; in turns they differ by d·(cos Δψ − 1, sin Δψ), as for L2).
 
 Three variants:
 
 1. ``grid`` (the published numbers; planning-metrics.md §3-§4): a 200 × 200 BEV occupancy grid at 0.5 m
-   (±50 m) per future step, rows ↔ x forward, columns ↔ y left (ST-P3's axis order); box vertices snap to
-   ``round((u + 50) / 0.5)`` and polygons fill OpenCV-style, boundary included. The ego footprint is the
-   legacy fixed block of cells (skimage ``polygon`` semantics on the box at the origin), shifted by whole
-   cells ``floor`` (or ``ceil`` for VAD) of the waypoint / 0.5 m, clipped into the grid. A step counts
-   only if the GT footprint itself is collision-free there (``counted_hits``).
-2. ``exact`` (diagnostic): the ego box oriented along the trajectory heading (consecutive waypoints),
-   shapely polygon overlap with the oriented agent boxes; the same GT exclusion.
+   (±50 m) per future step, in each protocol's own frame and axis order, reproducing its official code
+   step-hit for step-hit (tests/kept_lib/evaluation/oracles/ hold numpy re-implementations of the
+   official functions):
+
+   ========== ======================== ====================== ============================ ============
+   protocol   grid centre              rows                   columns                      fwd rounding
+   ========== ======================== ====================== ============================ ============
+   uniad      t0 LiDAR (0.986 m ahead) forward (LiDAR y)      right (LiDAR x)              floor
+   vad        t0 LiDAR                 backward (image, −y)   right (LiDAR x)              ceil
+   stp3       rear axle (ego frame)    forward (ego x)        left (ego y)                 floor
+   ========== ======================== ====================== ============================ ============
+
+   Box vertices snap to ``round((u + 50) / 0.5)`` in the grid frame and polygons fill with OpenCV's
+   ``fillPoly`` (boundary included). The ego footprint is the legacy fixed block of cells (skimage
+   ``polygon`` of the 4.084 m × 1.85 m box centred ``ego_box_center_ahead_m`` = 0.5 m ahead of the point:
+   8 forward × 4 lateral cells), shifted by whole cells ``floor`` of the displacement / 0.5 m along each
+   grid axis (VAD's backward rows make the forward shift a ``ceil``), indices clipped into the grid,
+   never dropped. A step counts only if the GT footprint itself is collision-free there
+   (``counted_hits``). The block is asymmetric (lateral −1.0 … +0.5 m along the column axis), so the
+   column direction decides which side it leans to; with ST-P3's rear-axle grid the box is effectively
+   0.5 m ahead of the rear axle, with UniAD's/VAD's LiDAR grid 1.486 m.
+2. ``kept_obb`` (KEPT's own metric, not a published one; columns ``ColOBB_*``): the physical ego box,
+   centred ``lidar_ahead_m + ego_box_center_ahead_m`` = 1.486 m ahead of the rear axle, oriented along the
+   trajectory heading (consecutive waypoints), shapely area overlap (touching is not a collision) with
+   the oriented agent boxes; the same GT exclusion.
 3. ``object-level cumulative ratio`` (the KEPT reference code, comparison only): colliding boxes over
    annotated boxes, accumulated over steps 1..t, ego box centred on the point, 0.1 m inflation.
 
@@ -57,17 +75,27 @@ class ClipAgents:
         )
 
     def select(self, prefixes: Sequence[str]) -> tuple[np.ndarray, ...]:
-        """Boxes per step whose category starts with one of ``prefixes`` (e.g. ``("vehicle", "human")``)."""
+        """Boxes per step whose category is one of ``prefixes`` or below one in the dotted name tree.
+
+        ``"vehicle"`` matches every ``vehicle.*``; ``"vehicle.bus"`` matches ``vehicle.bus.bendy`` and
+        ``vehicle.bus.rigid`` but ``"vehicle.car"`` never matches ``vehicle.carriage``.
+        """
         out = []
         for b, c in zip(self.boxes, self.categories):
-            keep = np.array([any(str(x).split(".")[0] == p for p in prefixes) for x in c], bool)
+            keep = np.array([any(str(x) == p or str(x).startswith(p + ".") for p in prefixes) for x in c], bool)
             out.append(b[keep] if len(b) else b)
         return tuple(out)
 
 
-def occupancy_classes(include_pedestrians: bool) -> tuple[str, ...]:
-    """Category-name prefixes that go into the occupancy grid (selected by name, never by index)."""
-    return ("vehicle", "human") if include_pedestrians else ("vehicle",)
+def occupancy_classes(protocol: EvalProtocol, include_pedestrians: bool | None = None) -> tuple[str, ...]:
+    """Category-name prefixes that go into a protocol's occupancy grid (selected by name, never by index).
+
+    Args:
+        protocol: gives ``vehicle_categories`` and ``include_pedestrians``.
+        include_pedestrians: overrides the protocol's choice when not None (adds or removes ``human``).
+    """
+    peds = protocol.include_pedestrians if include_pedestrians is None else include_pedestrians
+    return tuple(protocol.vehicle_categories) + (("human",) if peds else ())
 
 
 def box_corners(boxes: np.ndarray) -> np.ndarray:
@@ -94,23 +122,59 @@ def box_corners(boxes: np.ndarray) -> np.ndarray:
 # ------------------------------------------------------------------------------------------------ grid
 
 
+@dataclass(frozen=True)
+class GridAxes:
+    """How ego-frame coordinates map to a protocol's grid indices.
+
+    Attributes:
+        row_sign: +1 when the row index grows forward (UniAD, ST-P3), -1 when it grows backward (VAD's
+            image rows, forward is up).
+        col_sign: +1 when the column index grows to the left (ST-P3: ego y), -1 to the right (UniAD, VAD:
+            LiDAR x).
+        origin_x: ego-frame x of the grid centre: the t0 LiDAR origin (UniAD, VAD) or the rear axle (ST-P3).
+    """
+
+    row_sign: int
+    col_sign: int
+    origin_x: float
+
+    @staticmethod
+    def of(protocol: EvalProtocol) -> GridAxes:
+        return GridAxes(
+            row_sign=1 if protocol.grid_rows == "forward" else -1,
+            col_sign=1 if protocol.grid_cols == "left" else -1,
+            origin_x=protocol.lidar_ahead_m if protocol.grid_origin == "lidar" else 0.0,
+        )
+
+
+def grid_signature(protocol: EvalProtocol, include_pedestrians: bool | None = None) -> tuple:
+    """Everything that decides a protocol's grid hits; protocols with equal signatures share one computation."""
+    fields = ("grid_rows", "grid_cols", "grid_origin", "lidar_ahead_m", "ego_box_center_ahead_m",
+              "grid_resolution_m", "grid_half_extent_m", "ego_length_m", "ego_width_m")
+    return tuple(getattr(protocol, f) for f in fields) + (occupancy_classes(protocol, include_pedestrians),)
+
+
 def rasterize_boxes(boxes: np.ndarray, protocol: EvalProtocol) -> np.ndarray:
-    """Binary BEV occupancy of agent boxes at one step.
+    """Binary BEV occupancy of agent boxes at one step, in the protocol's grid frame and axis order.
 
     Args:
-        boxes: [M, 5] (x, y, yaw, length, width), t0 frame.
-        protocol: gives the grid (resolution, half extent).
+        boxes: [M, 5] (x, y, yaw, length, width), t0 ego frame.
+        protocol: grid (resolution, half extent) and axes (``GridAxes``).
 
     Returns:
-        [n_cells, n_cells] bool; ``occ[row, col]`` with row ↔ x forward, col ↔ y left, cell k centred at
-        ``res * k - half``. Vertices snap to ``round((u + half) / res)`` and polygons fill with boundary.
+        [n_cells, n_cells] bool ``occ[row, col]``: row index ``round((row_sign·(x − origin_x) + half) / res)``,
+        column ``round((col_sign·y + half) / res)`` at the vertices (numpy's round half to even, as the
+        official label code), polygons filled by ``cv2.fillPoly`` with their boundary.
     """
     n, res, half = protocol.n_cells, protocol.grid_resolution_m, protocol.grid_half_extent_m
+    ax = GridAxes.of(protocol)
     occ = np.zeros((n, n), np.uint8)
     if len(boxes):
         corners = box_corners(boxes)  # [M, 4, 2] (x, y)
-        idx = np.round((corners + half) / res).astype(np.int32)  # [M, 4, 2] (row, col)
-        polys = [np.ascontiguousarray(p[:, ::-1]) for p in idx]  # OpenCV wants (col, row)
+        rows = np.round((ax.row_sign * (corners[..., 0] - ax.origin_x) + half) / res)
+        cols = np.round((ax.col_sign * corners[..., 1] + half) / res)
+        # OpenCV points are (x = column, y = row)
+        polys = [np.ascontiguousarray(p) for p in np.stack([cols, rows], -1).astype(np.int32)]
         cv2.fillPoly(occ, polys, 1)
     return occ.astype(bool)
 
@@ -121,22 +185,23 @@ def occupancy(agent_steps: Sequence[np.ndarray], protocol: EvalProtocol) -> np.n
 
 
 def footprint_block(protocol: EvalProtocol) -> tuple[int, int, int, int]:
-    """The legacy ego footprint as a block of cell offsets from the grid centre cell.
+    """The legacy ego footprint as a block of cell offsets from the grid centre cell, forward-positive.
 
-    The box (``ego_length_m`` × ``ego_width_m``, centred ``ego_box_center_ahead_m`` ahead) is placed at the
-    origin; its corners map to fractional indices ``(c + half - res/2) / res`` and the integer indices inside
-    are kept. With the legacy 0.5 m centre offset this is the 8 × 4 = 32-cell block, forward -3..+4,
-    lateral -2..+1 (planning-metrics.md §4.1); with our 1.486 m offset, forward -1..+6.
+    The box (``ego_length_m`` × ``ego_width_m``, centred ``ego_box_center_ahead_m`` ahead of the point) is
+    placed at the grid origin; its corners map to fractional indices ``(c + half - res/2) / res`` and the
+    integer indices inside or on the polygon are kept (skimage ``polygon``). With the legacy 0.5 m offset
+    this is the 8 × 4 = 32-cell block, forward -3..+4, lateral -2..+1 (planning-metrics.md §4.1).
 
     Returns:
-        (fwd_lo, fwd_hi, lat_lo, lat_hi), inclusive, relative to cell ``n_cells // 2``.
+        (fwd_lo, fwd_hi, lat_lo, lat_hi), inclusive, relative to cell ``n_cells // 2``; lateral counts along
+        the protocol's column direction.
     """
     res, half, c = protocol.grid_resolution_m, protocol.grid_half_extent_m, protocol.n_cells // 2
     f0 = protocol.ego_box_center_ahead_m - protocol.ego_length_m / 2
     f1 = protocol.ego_box_center_ahead_m + protocol.ego_length_m / 2
     l0, l1 = -protocol.ego_width_m / 2, protocol.ego_width_m / 2
     to_idx = lambda u: (u + half - res / 2) / res  # noqa: E731
-    eps = 1e-9
+    eps = 1e-12  # skimage's vertex tolerance
     return (
         int(np.ceil(to_idx(f0) - eps)) - c,
         int(np.floor(to_idx(f1) + eps)) - c,
@@ -146,50 +211,68 @@ def footprint_block(protocol: EvalProtocol) -> tuple[int, int, int, int]:
 
 
 def footprint_cells(point: Sequence[float], protocol: EvalProtocol) -> tuple[np.ndarray, np.ndarray]:
-    """Rows and columns of the footprint at one waypoint (for plots and tests), clipped into the grid."""
-    (r0, r1), (c0, c1) = _footprint_ranges(np.asarray(point, np.float64).reshape(1, 1, 2), protocol)
-    rows, cols = np.arange(r0[0, 0], r1[0, 0] + 1), np.arange(c0[0, 0], c1[0, 0] + 1)
-    return rows, cols
+    """Grid rows and columns of the footprint at one waypoint (for plots and tests), clipped into the grid."""
+    rows, cols = _footprint_indices(np.asarray(point, np.float64).reshape(1, 1, 2), protocol)
+    return np.unique(rows[0, 0]), np.unique(cols[0, 0])
 
 
-def _footprint_ranges(traj: np.ndarray, protocol: EvalProtocol):
-    """Inclusive row/col ranges of the footprint at every waypoint; each [N, T] int, clipped into the grid."""
+def _footprint_indices(traj: np.ndarray, protocol: EvalProtocol) -> tuple[np.ndarray, np.ndarray]:
+    """Row and column index of every footprint cell at every waypoint, clipped into the grid.
+
+    The waypoint is a displacement from the grid origin (the LiDAR or rear-axle point moved with the ego).
+    Forward: cell ``centre + block + floor(x / res)``; on a backward row axis the official code takes
+    ``trunc(n - (centre + block + x / res))``, i.e. row ``n - (centre + block + ceil(x / res))`` (trunc and
+    floor agree once clipped). Lateral: ``centre + block + floor(col_sign · y / res)``. Each cell is clipped
+    into ``[0, n - 1]`` (legacy: an off-grid footprint lands on the border cells, it is never dropped).
+
+    Args:
+        traj: [..., 2] finite waypoints.
+
+    Returns:
+        (rows, cols), each [..., F·L] int64 for the F × L cells of the block.
+    """
     res, n = protocol.grid_resolution_m, protocol.n_cells
+    ax = GridAxes.of(protocol)
+    c = n // 2
     fwd_lo, fwd_hi, lat_lo, lat_hi = footprint_block(protocol)
-    rnd = np.floor if protocol.forward_rounding == "floor" else np.ceil
-    base_r = n // 2 + rnd(traj[..., 0] / res).astype(np.int64)
-    base_c = n // 2 + np.floor(traj[..., 1] / res).astype(np.int64)
-    clip = lambda a: np.clip(a, 0, n - 1)  # noqa: E731  legacy: clipped, not dropped
-    return (clip(base_r + fwd_lo), clip(base_r + fwd_hi)), (clip(base_c + lat_lo), clip(base_c + lat_hi))
+    fwd, lat = np.meshgrid(np.arange(fwd_lo, fwd_hi + 1), np.arange(lat_lo, lat_hi + 1), indexing="ij")
+    fwd, lat = fwd.ravel(), lat.ravel()  # [F·L]
+    if ax.row_sign > 0:
+        rows = c + fwd + np.floor(traj[..., 0] / res).astype(np.int64)[..., None]
+    else:
+        rows = n - (c + fwd + np.ceil(traj[..., 0] / res).astype(np.int64)[..., None])
+    cols = c + lat + np.floor(ax.col_sign * traj[..., 1] / res).astype(np.int64)[..., None]
+    return np.clip(rows, 0, n - 1), np.clip(cols, 0, n - 1)
 
 
 def footprint_collides(occ: np.ndarray, traj: np.ndarray, protocol: EvalProtocol) -> np.ndarray:
     """Whether the ego footprint overlaps an occupied cell, per trajectory and step (vectorised).
 
     Args:
-        occ: [T, n_cells, n_cells] bool occupancy of one clip's future steps.
-        traj: [M, T, 2] waypoints of M trajectories for that clip (methods, GT), t0 frame.
-        protocol: grid, footprint and forward rounding.
+        occ: [T, n_cells, n_cells] bool occupancy of one clip's future steps (``occupancy``).
+        traj: [M, T, 2] waypoints of M trajectories for that clip (methods, GT), t0 ego frame.
+        protocol: grid axes and footprint.
 
     Returns:
-        [M, T] bool.
+        [M, T] bool; False where a waypoint is not finite.
     """
     occ = np.asarray(occ, bool)
     traj = np.asarray(traj, np.float64)
     T = occ.shape[0]
     if traj.ndim != 3 or traj.shape[1] != T:
         raise ValueError(f"traj: expected [M, {T}, 2], got {traj.shape}")
-    integral = np.zeros((T, occ.shape[1] + 1, occ.shape[2] + 1), np.int32)
-    integral[:, 1:, 1:] = occ.cumsum(1).cumsum(2)
-    (r0, r1), (c0, c1) = _footprint_ranges(traj, protocol)  # [M, T] each
-    t = np.broadcast_to(np.arange(T), r0.shape)
-    total = integral[t, r1 + 1, c1 + 1] - integral[t, r0, c1 + 1] - integral[t, r1 + 1, c0] + integral[t, r0, c0]
     finite = np.isfinite(traj).all(-1)
-    return (total > 0) & finite
+    rows, cols = _footprint_indices(np.where(finite[..., None], traj, 0.0), protocol)  # [M, T, F·L]
+    steps = np.arange(T)[None, :, None]
+    return occ[steps, rows, cols].any(-1) & finite
 
 
 def counted_hits(pred_hit: np.ndarray, gt_hit: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    """Collisions that count: the prediction collides, the GT does not, and the GT step exists. [N, T] bool."""
+    """Collisions that count: the prediction collides, the GT does not, and the GT step exists. [N, T] bool.
+
+    A missing GT step is excluded like a colliding one: UniAD gives it an all-255 (ignore) map, so its GT
+    footprint always "collides".
+    """
     return np.asarray(pred_hit, bool) & ~np.asarray(gt_hit, bool) & np.asarray(valid, bool)
 
 
@@ -218,8 +301,7 @@ def grid_collisions(
     stack = np.stack([np.asarray(trajs[m], np.float64) for m in names] + [np.asarray(gt, np.float64)], 1)  # [N, M+1, T, 2]
     if len(agents) != stack.shape[0]:
         raise ValueError(f"agents: {len(agents)} clips for {stack.shape[0]} trajectories")
-    peds = protocol.include_pedestrians if include_pedestrians is None else include_pedestrians
-    classes = occupancy_classes(peds)
+    classes = occupancy_classes(protocol, include_pedestrians)
     hits = np.zeros(stack.shape[:3], bool)  # [N, M+1, T]
     it = range(len(agents)) if progress is None else progress(range(len(agents)))
     for i in it:
@@ -276,7 +358,12 @@ def _overlaps(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return shapely.intersects(A, B) & ~shapely.touches(A, B)
 
 
-def exact_collisions(
+def exact_box_center_ahead_m(protocol: EvalProtocol) -> float:
+    """Where ``kept_obb`` puts the ego box centre ahead of the rear axle: the legacy 0.5 m ahead of the LiDAR."""
+    return protocol.lidar_ahead_m + protocol.ego_box_center_ahead_m
+
+
+def obb_collisions(
     trajs: Mapping[str, np.ndarray],
     gt: np.ndarray,
     agents: Sequence[ClipAgents],
@@ -284,18 +371,19 @@ def exact_collisions(
     include_pedestrians: bool | None = None,
     progress=None,
 ) -> tuple[dict[str, np.ndarray], np.ndarray]:
-    """Oriented-box polygon collisions (diagnostic; not comparable with published numbers).
+    """``kept_obb``: KEPT's own oriented-box collision (not a published metric; not comparable with one).
 
-    Same arguments and returns as ``grid_collisions``: the ego box (``protocol`` size and centre offset)
-    rotated to the heading from consecutive waypoints, overlap with the oriented agent boxes at that step.
+    Same arguments and returns as ``grid_collisions``: the ego box (``protocol`` size, centred
+    ``exact_box_center_ahead_m(protocol)`` = 1.486 m ahead of the rear-axle waypoint) rotated to the heading
+    from consecutive waypoints; a hit is an area overlap with an oriented agent box of the protocol's
+    classes at that step (touching is not a hit).
     """
     names = list(trajs)
     stack = np.stack([np.asarray(trajs[m], np.float64) for m in names] + [np.asarray(gt, np.float64)], 1)
     N, M1, T, _ = stack.shape
-    peds = protocol.include_pedestrians if include_pedestrians is None else include_pedestrians
-    classes = occupancy_classes(peds)
+    classes = occupancy_classes(protocol, include_pedestrians)
     ego = ego_boxes(stack.reshape(N * M1, T, 2), protocol.ego_length_m, protocol.ego_width_m,
-                    protocol.ego_box_center_ahead_m).reshape(N, M1, T, 5)
+                    exact_box_center_ahead_m(protocol)).reshape(N, M1, T, 5)
     hits = np.zeros((N, M1, T), bool)
     it = range(N) if progress is None else progress(range(N))
     for i in it:

@@ -33,7 +33,11 @@ BASELINE_METHODS: tuple[str, ...] = get_args(BaselineMethod)
 
 
 class EvalProtocol(BaseModel):
-    """One named open-loop planning protocol (frozen). Fields mirror planning-metrics.md §6."""
+    """One named open-loop planning protocol (frozen). Fields mirror planning-metrics.md §6.
+
+    The grid fields reproduce each official implementation's frame and axis order (docs/evaluation.md
+    §Collision variants); tests/kept_lib/evaluation/oracles/ re-implement the official functions.
+    """
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
@@ -41,14 +45,23 @@ class EvalProtocol(BaseModel):
     description: str  # one sentence saying what the protocol reproduces
     horizon_mode: Literal["noavg", "temavg"]  # noavg: value at step 2k; temavg: mean of steps 1..2k
     sample_filter: Literal["all_masked", "complete_future"]  # all clips + masks (UniAD) or complete futures only
-    include_pedestrians: bool  # occupancy grid: vehicles only (False) or vehicles ∪ humans (True)
-    forward_rounding: Literal["floor", "ceil"]  # how a waypoint's forward coordinate snaps to cells (ceil = VAD)
+    vehicle_categories: tuple[str, ...] = Field(min_length=1)  # nuScenes category-name prefixes of the vehicles in the grid
+    include_pedestrians: bool  # occupancy grid: also every ``human.*`` box (ST-P3, VAD) or not (UniAD)
     any_collision_so_far: bool  # BEV-Planner: Col@k = share of samples with any hit at steps <= 2k
+    grid_origin: Literal["lidar", "rear_axle"]  # grid centre: the t0 LIDAR_TOP origin (UniAD, VAD) or the ego pose (ST-P3)
+    grid_rows: Literal["forward", "backward"]  # row index grows forward (UniAD, ST-P3) or backward (VAD image rows: forward shift rounds up)
+    grid_cols: Literal["left", "right"]  # column index grows to the left (ST-P3: ego y) or right (UniAD, VAD: LiDAR x)
+    lidar_ahead_m: float = Field(ge=0)  # LIDAR_TOP origin ahead of the rear axle, 0.985793 m in nuScenes
     grid_resolution_m: float = Field(gt=0)  # BEV cell size, 0.5 m in every legacy protocol
     grid_half_extent_m: float = Field(gt=0)  # grid covers [-h, h] m on both axes (200 cells at 0.5 m)
     ego_length_m: float = Field(gt=0)  # ego footprint length, 4.084 m (nuScenes Renault Zoe)
     ego_width_m: float = Field(gt=0)  # ego footprint width, 1.85 m
-    ego_box_center_ahead_m: float  # footprint centre ahead of the trajectory point; 0.5 + 0.985793 for our rear-axle origin
+    ego_box_center_ahead_m: float  # footprint centre ahead of the trajectory point in the grid, 0.5 m in the legacy code
+
+    @property
+    def forward_rounding(self) -> str:
+        """How a waypoint's forward displacement snaps to whole cells: ``floor``, or ``ceil`` on backward rows (VAD)."""
+        return "floor" if self.grid_rows == "forward" else "ceil"
 
     @property
     def n_cells(self) -> int:

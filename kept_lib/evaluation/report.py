@@ -224,11 +224,12 @@ def render_report(
 
     h.append("<h2>Metrics (L2 in m, collision in %)</h2>")
     show = table[["protocol", "method", "ego_status", *METRIC_COLUMNS,
-                  *[c for c in ("ColExact_avg", "n_samples", "n_failed") if c in table.columns]]]
+                  *[c for c in ("ColOBB_avg", "n_samples", "n_failed") if c in table.columns]]]
     h.append(_html_table(show))
     h.append("<p class='note'>NoAvg (UniAD): value at the horizon. TemAvg (ST-P3/VAD): mean of the 0.5 s steps up "
              "to the horizon. Collision: per sample and step on a 200×200 BEV grid at 0.5 m, steps where the GT "
-             "itself collides excluded. ColExact: oriented ego box, polygon overlap (diagnostic).</p>")
+             "itself collides excluded, each protocol in its official grid frame. ColOBB: <code>kept_obb</code>, KEPT's own "
+             "oriented-box polygon overlap (not a published metric).</p>")
     md.append(table_markdown(table, "Metrics"))
     if object_level is not None:
         ol = object_level.drop(columns=["per_step"])

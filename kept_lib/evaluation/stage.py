@@ -27,16 +27,24 @@ from kept_lib.evaluation import data as D
 from kept_lib.evaluation.baselines import USES_EGO_STATUS, constant_velocity
 from kept_lib.evaluation.collision import (
     counted_hits,
-    exact_collisions,
     grid_collisions,
+    grid_signature,
+    obb_collisions,
     object_level_ratio,
 )
 from kept_lib.evaluation.config import BASELINE_METHODS, EvalProtocol, EvaluateConfig, get_protocol
-from kept_lib.evaluation.metrics import HORIZONS_S, fill_failed, l2_per_step, per_step_mean, score_protocol
+from kept_lib.evaluation.metrics import (
+    HORIZONS_S,
+    fill_failed,
+    l2_per_step,
+    per_step_mean,
+    sample_filter_mask,
+    score_protocol,
+)
 from kept_lib.stage_api import StageContext, StageInputError
 
 METRIC_COLUMNS = [f"L2_{k}" for k in ("1s", "2s", "3s", "avg")] + [f"Col_{k}" for k in ("1s", "2s", "3s", "avg")]
-EXACT_COLUMNS = [f"ColExact_{k}" for k in ("1s", "2s", "3s", "avg")]
+EXACT_COLUMNS = [f"ColOBB_{k}" for k in ("1s", "2s", "3s", "avg")]  # kept_obb: KEPT's own oriented-box metric
 EGO_STATUS_KEYS = ("use_ego_status", "ego_status", "with_ego_status", "include_ego_status")
 
 
@@ -150,7 +158,7 @@ def score_methods(
         gt: [N, 6, 2]. valid: [N, 6]. agents: N ``ClipAgents``.
         protocols: frozen protocols to score under.
         include_pedestrians: occupancy override (None: each protocol's own classes).
-        exact: also compute the oriented-box polygon variant.
+        exact: also compute ``kept_obb``, KEPT's own oriented-box polygon variant (``ColOBB_*``).
 
     Returns:
         ``{"err": method -> [N,6], "grid": (protocol, method) -> (raw hits, gt hits), "exact": ..., "rows": [...]}``
@@ -161,16 +169,15 @@ def score_methods(
     rows, grid_hits, exact_hits = [], {}, {}
     for proto in protocols:
         peds = proto.include_pedestrians if include_pedestrians is None else include_pedestrians
-        gkey = (proto.forward_rounding, peds, proto.ego_box_center_ahead_m, proto.grid_resolution_m,
-                proto.grid_half_extent_m, proto.ego_length_m, proto.ego_width_m)
+        gkey = grid_signature(proto, include_pedestrians)
         if gkey not in grid_cache:
             grid_cache[gkey] = grid_collisions(preds, gt, agents, proto, peds, progress)
         raw, gt_hit = grid_cache[gkey]
         ex_raw = ex_gt = None
         if exact:
-            ekey = (peds, proto.ego_box_center_ahead_m, proto.ego_length_m, proto.ego_width_m)
+            ekey = (gkey[-1], proto.lidar_ahead_m, proto.ego_box_center_ahead_m, proto.ego_length_m, proto.ego_width_m)
             if ekey not in exact_cache:
-                exact_cache[ekey] = exact_collisions(preds, gt, agents, proto, peds, progress)
+                exact_cache[ekey] = obb_collisions(preds, gt, agents, proto, peds, progress)
             ex_raw, ex_gt = exact_cache[ekey]
         for m in preds:
             hit = counted_hits(raw[m], gt_hit, valid)
@@ -179,7 +186,7 @@ def score_methods(
                    "include_pedestrians": bool(peds), **s}
             if exact:
                 se = score_protocol(err[m], valid, proto, counted_hits(ex_raw[m], ex_gt, valid))
-                row.update({f"ColExact_{k}": se[f"Col_{k}"] for k in ("1s", "2s", "3s", "avg")})
+                row.update({f"ColOBB_{k}": se[f"Col_{k}"] for k in ("1s", "2s", "3s", "avg")})
             rows.append(row)
             grid_hits[(proto.name, m)] = (raw[m], gt_hit)
             if exact:
@@ -200,7 +207,7 @@ def table_markdown(table: pd.DataFrame, title: str = "") -> str:
     """Render the metric table like the paper's Table 2: one block per protocol, ``*`` marks ego status."""
     lines = [f"### {title}", ""] if title else []
     lines += [
-        "| Protocol | Method | L2 1s | L2 2s | L2 3s | L2 Avg | Col 1s | Col 2s | Col 3s | Col Avg | exact Col Avg | n |",
+        "| Protocol | Method | L2 1s | L2 2s | L2 3s | L2 Avg | Col 1s | Col 2s | Col 3s | Col Avg | kept_obb Col Avg | n |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for _, r in table.iterrows():
@@ -209,10 +216,11 @@ def table_markdown(table: pd.DataFrame, title: str = "") -> str:
         name = f"{r['method']}{'?' if unknown else ('*' if bool(flag) else '')}"
         vals = [_fmt(r[c]) for c in METRIC_COLUMNS]
         lines.append(f"| {r['protocol']} | {name} | " + " | ".join(vals)
-                     + f" | {_fmt(r.get('ColExact_avg'))} | {int(r['n_samples'])} |")
+                     + f" | {_fmt(r.get('ColOBB_avg'))} | {int(r['n_samples'])} |")
     lines += ["", "L2 in m, collision in % (per sample and step, BEV grid, GT-colliding steps excluded). "
               "`*` = uses ego status (v, a, yaw rate); `?` = unknown. NoAvg: value at the horizon; "
-              "TemAvg: mean of the 0.5 s steps up to the horizon."]
+              "TemAvg: mean of the 0.5 s steps up to the horizon. kept_obb: KEPT's own oriented-box "
+              "collision (not a published metric)."]
     return "\n".join(lines) + "\n"
 
 
@@ -334,14 +342,17 @@ def run_evaluate_stage(ctx: StageContext) -> dict:
     # per-step vectors and per-sample arrays
     per_step, per_sample = [], []
     for proto in protocols:
+        keep_p = sample_filter_mask(valid, proto.sample_filter)  # the table's sample set for this protocol
         for m in preds:
             raw, g = scores["grid"][(proto.name, m)]
-            hit = counted_hits(raw, g, valid)
-            L = per_step_mean(scores["err"][m], valid)
-            C = per_step_mean(hit.astype(float), valid)
+            hit = counted_hits(raw, g, valid)[keep_p]
+            L = per_step_mean(scores["err"][m][keep_p], valid[keep_p])
+            C = per_step_mean(hit.astype(float), valid[keep_p])
+            G = per_step_mean(g[keep_p].astype(float), valid[keep_p])
             for t in range(6):
                 per_step.append({"protocol": proto.name, "method": m, "step": t + 1, "time_s": 0.5 * (t + 1),
-                                 "L2": float(L[t]), "Col": 100 * float(C[t]), "gt_col": 100 * float(g[:, t].mean())})
+                                 "L2": float(L[t]), "Col": 100 * float(C[t]), "gt_col": 100 * float(G[t]),
+                                 "n_samples": int(keep_p.sum())})
     first = protocols[0].name
     for m in preds:
         raw, g = scores["grid"][(first, m)]

@@ -6,7 +6,7 @@ import pytest
 from kept_lib.evaluation.collision import (
     ClipAgents,
     counted_hits,
-    exact_collisions,
+    obb_collisions,
     footprint_block,
     footprint_cells,
     footprint_collides,
@@ -19,8 +19,8 @@ from kept_lib.evaluation.config import get_protocol
 from kept_lib.evaluation.metrics import l2_per_step, score_protocol
 
 UNIAD = get_protocol("uniad_noavg")
-LEGACY = UNIAD.model_copy(update={"ego_box_center_ahead_m": 0.5})  # the LiDAR-origin footprint
-VAD_LEGACY = get_protocol("vad_temavg").model_copy(update={"ego_box_center_ahead_m": 0.5})
+STP3 = get_protocol("stp3_temavg")  # grid centred on the rear axle, rows forward
+STP3_BACKWARD_ROWS = STP3.model_copy(update={"grid_rows": "backward"})  # VAD's image rows on ST-P3's grid
 
 
 def same_boxes(box, cat="vehicle.car"):
@@ -33,26 +33,42 @@ def straight(speed):
 
 
 def test_legacy_footprint_is_32_cells():
-    assert footprint_block(LEGACY) == (-3, 4, -2, 1)
-    rows, cols = footprint_cells((0.0, 0.0), LEGACY)
+    for proto in (UNIAD, STP3, get_protocol("vad_temavg")):
+        assert footprint_block(proto) == (-3, 4, -2, 1)
+    rows, cols = footprint_cells((0.0, 0.0), STP3)
     assert len(rows) * len(cols) == 32
     np.testing.assert_allclose(rows * 0.5 - 50, [-1.5, -1, -0.5, 0, 0.5, 1, 1.5, 2.0])
     np.testing.assert_allclose(cols * 0.5 - 50, [-1.0, -0.5, 0.0, 0.5])
 
 
-def test_our_footprint_offset():
-    # centre 0.5 + 0.985793 m ahead of the rear axle: box spans [-0.556, 3.528] m -> cells -1..+6
-    assert footprint_block(UNIAD) == (-1, 6, -2, 1)
+def test_footprint_leans_along_each_protocols_column_axis():
+    # the block spans lateral cells -2..+1 along the column direction: ST-P3's columns grow to the left
+    # (ego y), UniAD's to the right (LiDAR x), so the 1.0 m side is on the right for ST-P3, the left for UniAD
+    occ = np.zeros((6, 200, 200), bool)
+    assert footprint_cells((0.0, 0.0), STP3)[1].tolist() == [98, 99, 100, 101]
+    assert footprint_cells((0.0, 0.0), UNIAD)[1].tolist() == [98, 99, 100, 101]
+    # an agent 0.75 m to the ego's right (y = -0.75): cell col 98 in ST-P3 (y = -1.0 .. -0.5), col 101 in UniAD
+    stp3_occ, uniad_occ = occ.copy(), occ.copy()
+    stp3_occ[:, 99:103, 98] = True
+    uniad_occ[:, 99:103, 101] = True
+    still = np.zeros((1, 6, 2))
+    assert footprint_collides(stp3_occ, still, STP3).all() and footprint_collides(uniad_occ, still, UNIAD).all()
+    right_box = same_boxes([0.5, -1.6, 0.0, 2.0, 1.0])  # spans y -2.1 .. -1.1: inside 1.0 m only on ST-P3's side
+    hit_stp3 = grid_collisions({"m": still}, still, [right_box], STP3)[0]["m"]
+    hit_uniad = grid_collisions({"m": still}, still, [right_box], UNIAD)[0]["m"]
+    assert hit_stp3.all() and not hit_uniad.any()
 
 
 def test_quantisation_probe():
-    occ = rasterize_boxes(np.array([[4.0, 0.0, 0.0, 2.0, 2.0]]), LEGACY)
+    occ = rasterize_boxes(np.array([[4.0, 0.0, 0.0, 2.0, 2.0]]), STP3)
     r, c = np.nonzero(occ)
     assert (r.min(), r.max(), c.min(), c.max()) == (106, 110, 98, 102)
     occ6 = np.stack([occ] * 6)
-    probe = lambda p, proto: footprint_collides(occ6, np.full((1, 6, 2), [p, 0.0]), proto)[0, 0]
-    assert not probe(0.9, LEGACY) and probe(1.0, LEGACY)  # forward floor
-    assert not probe(0.5, VAD_LEGACY) and probe(0.9, VAD_LEGACY)  # forward ceil
+    probe = lambda p, proto: footprint_collides(np.stack([rasterize_boxes(np.array([[4.0, 0.0, 0.0, 2.0, 2.0]]), proto)] * 6),
+                                                np.full((1, 6, 2), [p, 0.0]), proto)[0, 0]  # noqa: E731
+    assert footprint_collides(occ6, np.full((1, 6, 2), [1.0, 0.0]), STP3)[0, 0]
+    assert not probe(0.9, STP3) and probe(1.0, STP3)  # forward floor
+    assert not probe(0.5, STP3_BACKWARD_ROWS) and probe(0.9, STP3_BACKWARD_ROWS)  # backward rows: forward ceil
 
 
 def test_head_on_collides_adjacent_lane_does_not():
@@ -65,13 +81,13 @@ def test_head_on_collides_adjacent_lane_does_not():
     raw, g = grid_collisions({"m": traj}, gt_safe, [head_on], UNIAD)
     hits = counted_hits(raw["m"], g, np.ones((1, 6), bool))
     # ego spans [x - 0.556, x + 3.528]; the car [a - 2.25, a + 2.25]: they overlap only at step 4 (x = a = 20).
-    # grid: ego rows 139..146, car rows round(135.5)=136 .. round(144.5)=144
+    # UniAD grid (centred on the LiDAR, 0.986 m ahead): ego rows 137..144, car rows round(133.53)=134 .. round(142.53)=143
     np.testing.assert_array_equal(hits[0], [False, False, False, True, False, False])
     raw, g = grid_collisions({"m": traj}, gt_safe, [adjacent], UNIAD)
     assert not raw["m"].any() and not g.any()
-    ex, _ = exact_collisions({"m": traj}, gt_safe, [adjacent], UNIAD)
+    ex, _ = obb_collisions({"m": traj}, gt_safe, [adjacent], UNIAD)
     assert not ex["m"].any()
-    ex, _ = exact_collisions({"m": traj}, gt_safe, [head_on], UNIAD)
+    ex, _ = obb_collisions({"m": traj}, gt_safe, [head_on], UNIAD)
     np.testing.assert_array_equal(ex["m"][0], [False, False, False, True, False, False])
 
 
