@@ -132,3 +132,46 @@ def test_headings_and_object_level_ratio():
     r = object_level_ratio(traj, [ClipAgents(boxes, cats)])
     # colliding boxes per step: 0, 0, 1, 0, 0, 0 -> cumulative / (2 per step)
     np.testing.assert_allclose(r, 100 * np.array([0, 0, 1, 1, 1, 1]) / (2 * np.arange(1, 7)))
+
+
+def test_kept_obb_touching_is_not_a_collision():
+    # a 2 m wide ego (exact in binary) at x = 10 heading 0; an agent whose edge lies exactly on y = 1.0
+    proto = UNIAD.model_copy(update={"ego_width_m": 2.0})
+    traj = np.full((1, 6, 2), [10.0, 0.0])
+    far_gt = np.full((1, 6, 2), [-30.0, 0.0])
+    touching = same_boxes([11.5, 2.0, 0.0, 2.0, 2.0])
+    overlapping = same_boxes([11.5, 1.99, 0.0, 2.0, 2.0])
+    assert not obb_collisions({"m": traj}, far_gt, [touching], proto)[0]["m"].any()
+    assert obb_collisions({"m": traj}, far_gt, [overlapping], proto)[0]["m"].all()
+
+
+def test_kept_obb_box_sits_ahead_of_the_rear_axle():
+    # centred 0.985793 + 0.5 m ahead of the point: spans x in [9.444, 13.528] at x = 10 (heading 0)
+    traj = np.full((1, 6, 2), [10.0, 0.0])
+    far_gt = np.full((1, 6, 2), [-30.0, 0.0])
+    ahead = same_boxes([13.3, 0.0, 0.0, 0.4, 1.0])  # x in [13.1, 13.5]: only the offset box reaches it
+    behind = same_boxes([8.6, 0.0, 0.0, 1.0, 1.0])  # x in [8.1, 9.1]: only a box centred on the point reaches it
+    assert obb_collisions({"m": traj}, far_gt, [ahead], UNIAD)[0]["m"].all()
+    assert not obb_collisions({"m": traj}, far_gt, [behind], UNIAD)[0]["m"].any()
+
+
+def test_off_grid_footprint_is_clipped_onto_the_border():
+    # 60 m ahead is off the ±50 m grid: the footprint lands on the outermost forward row (VAD's image row 0,
+    # the others' row 199), which a box straddling the border occupies
+    border_box = same_boxes([50.5, 0.0, 0.0, 2.0, 2.0])
+    traj = np.full((1, 6, 2), [60.0, 0.0])
+    gt = np.zeros((1, 6, 2))
+    for proto in (UNIAD, STP3, get_protocol("vad_temavg")):
+        raw, g = grid_collisions({"m": traj}, gt, [border_box], proto)
+        assert raw["m"].all() and not g.any(), proto.name
+
+
+def test_missing_gt_steps_never_count():
+    agent = same_boxes([4.0, 0.0, 0.0, 2.0, 2.0])
+    pred = np.full((1, 6, 2), [3.0, 0.0])  # collides at every step
+    gt = np.full((1, 6, 2), [-30.0, 0.0])
+    valid = np.array([[True, True, True, False, False, False]])
+    gt[~valid] = np.nan  # our clips: no GT past the scene end
+    raw, g = grid_collisions({"p": pred}, gt, [agent], UNIAD)
+    assert raw["p"].all() and not g.any()
+    np.testing.assert_array_equal(counted_hits(raw["p"], g, valid), valid)

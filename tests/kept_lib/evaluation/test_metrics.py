@@ -104,3 +104,14 @@ def test_failure_penalty_stay_still():
     s = score_protocol(l2_per_step(filled, gt), np.ones((2, 6), bool), UNIAD)
     # the failed sample scores |gt| at each step: 2, 4, 6 m at 1, 2, 3 s, halved by the perfect one
     assert (s["L2_1s"], s["L2_2s"], s["L2_3s"]) == pytest.approx((1.0, 2.0, 3.0))
+
+
+def test_collision_at_missing_gt_step_never_counts_and_sample_stays_in_denominator():
+    err = np.zeros((2, 6))
+    valid = np.ones((2, 6), bool)
+    valid[0, 3:] = False
+    hit = np.zeros((2, 6), bool)
+    hit[0, :] = True  # raw hits, also at the three missing steps
+    u = score_protocol(err, valid, UNIAD, hit)
+    per_step = np.array([u["Col_1s"], u["Col_2s"], u["Col_3s"]])
+    np.testing.assert_allclose(per_step, [50.0, 0.0, 0.0])  # step 2: 1 of 2 samples; steps 4, 6: missing

@@ -123,18 +123,26 @@ class PlanningMetric:
         self.L2 = np.zeros(n_future)
         self.total = 0
 
+    def _footprint_cells(self) -> np.ndarray:
+        """The ego box's cells at the origin, (row, col) [32, 2]. The official code rebuilds this on every
+        call from the same constants; it is cached here only for speed."""
+        if getattr(self, "_rc", None) is None:
+            pts = np.array([
+                [-self.H / 2.0 + 0.5, self.W / 2.0],
+                [self.H / 2.0 + 0.5, self.W / 2.0],
+                [self.H / 2.0 + 0.5, -self.W / 2.0],
+                [-self.H / 2.0 + 0.5, -self.W / 2.0],
+            ])
+            pts = (pts - self.bx) / self.dx
+            pts[:, [0, 1]] = pts[:, [1, 0]]
+            rr, cc = polygon(pts[:, 1], pts[:, 0])  # rr: along y (forward), cc: along x
+            rc = np.concatenate([rr[:, None], cc[:, None]], axis=-1)  # [32, 2]
+            self._rc = rc
+        return self._rc
+
     def evaluate_single_coll(self, traj: np.ndarray, segmentation: np.ndarray) -> np.ndarray:
         """Footprint collision per step. traj: [n_future, 2] (x, y); segmentation: [n_future, 200, 200]."""
-        pts = np.array([
-            [-self.H / 2.0 + 0.5, self.W / 2.0],
-            [self.H / 2.0 + 0.5, self.W / 2.0],
-            [self.H / 2.0 + 0.5, -self.W / 2.0],
-            [-self.H / 2.0 + 0.5, -self.W / 2.0],
-        ])
-        pts = (pts - self.bx) / self.dx
-        pts[:, [0, 1]] = pts[:, [1, 0]]
-        rr, cc = polygon(pts[:, 1], pts[:, 0])  # rr: along y (forward), cc: along x
-        rc = np.concatenate([rr[:, None], cc[:, None]], axis=-1)  # [32, 2]
+        rc = self._footprint_cells()  # [32, 2]
 
         n_future = traj.shape[0]
         trajs = np.array(traj, np.float64).reshape(n_future, 1, 2)

@@ -86,18 +86,26 @@ class PlanningMetric:
 
     # --------------------------------------------------------------------------------------- collision
 
+    def _footprint_cells(self) -> np.ndarray:
+        """The ego box's cells at the origin, (row, col) [32, 2]. The official code rebuilds this on every
+        call from the same constants; it is cached here only for speed."""
+        if getattr(self, "_rc", None) is None:
+            pts = np.array([
+                [-self.H / 2.0 + 0.5, self.W / 2.0],
+                [self.H / 2.0 + 0.5, self.W / 2.0],
+                [self.H / 2.0 + 0.5, -self.W / 2.0],
+                [-self.H / 2.0 + 0.5, -self.W / 2.0],
+            ])
+            pts = (pts - self.bx) / self.dx
+            pts[:, [0, 1]] = pts[:, [1, 0]]
+            rr, cc = polygon(pts[:, 1], pts[:, 0])
+            rc = np.concatenate([rr[:, None], cc[:, None]], axis=-1)
+            self._rc = rc
+        return self._rc
+
     def evaluate_single_coll(self, traj: np.ndarray, segmentation: np.ndarray) -> np.ndarray:
         """traj: [n_future, 2] LiDAR (x, y); segmentation: [>= n_future, 200, 200]. Returns [n_future] bool."""
-        pts = np.array([
-            [-self.H / 2.0 + 0.5, self.W / 2.0],
-            [self.H / 2.0 + 0.5, self.W / 2.0],
-            [self.H / 2.0 + 0.5, -self.W / 2.0],
-            [-self.H / 2.0 + 0.5, -self.W / 2.0],
-        ])
-        pts = (pts - self.bx) / self.dx
-        pts[:, [0, 1]] = pts[:, [1, 0]]
-        rr, cc = polygon(pts[:, 1], pts[:, 0])
-        rc = np.concatenate([rr[:, None], cc[:, None]], axis=-1)
+        rc = self._footprint_cells()  # [32, 2]
 
         n_future = traj.shape[0]
         trajs_ = np.array(traj, np.float64).reshape(n_future, 1, 2)  # the official code deep-copies
@@ -132,19 +140,25 @@ class PlanningMetric:
 
 
 def compute_planner_metric_stp3(metric: PlanningMetric, pred: np.ndarray, gt: np.ndarray,
-                                occupancy: np.ndarray, fut_valid_flag: bool) -> dict[str, float]:
-    """One sample's numbers (``VAD.compute_planner_metric_stp3``). pred, gt: [1, 6, 2]; occupancy: [1, 6, 200, 200]."""
+                                occupancy: np.ndarray, fut_valid_flag: bool) -> tuple[dict[str, float], np.ndarray]:
+    """One sample's numbers (``VAD.compute_planner_metric_stp3``). pred, gt: [1, 6, 2]; occupancy: [1, 6, 200, 200].
+
+    Returns:
+        (the metric dict, the per-step box-collision counts [6] of its 3 s call, zeros when not valid).
+    """
     out: dict[str, float] = {"fut_valid_flag": fut_valid_flag}
+    counts = np.zeros(6)
     for i in range(3):
         cur_time = (i + 1) * 2
         if fut_valid_flag:
             out[f"plan_L2_{i + 1}s"] = metric.compute_L2(pred[0, :cur_time], gt[0, :cur_time])
             obj_box_coll = metric.evaluate_coll(pred[:, :cur_time], gt[:, :cur_time], occupancy)
             out[f"plan_obj_box_col_{i + 1}s"] = float(obj_box_coll.mean())
+            counts = obj_box_coll
         else:
             out[f"plan_L2_{i + 1}s"] = 0.0
             out[f"plan_obj_box_col_{i + 1}s"] = 0.0
-    return out
+    return out, counts
 
 
 def dataset_average(per_sample: Sequence[dict[str, float]]) -> dict[str, float]:
