@@ -108,10 +108,15 @@ def test_failure_penalty_stay_still():
 
 def test_collision_at_missing_gt_step_never_counts_and_sample_stays_in_denominator():
     err = np.zeros((2, 6))
+    err[1] = 2.0  # the complete sample is 2 m off everywhere
     valid = np.ones((2, 6), bool)
     valid[0, 3:] = False
     hit = np.zeros((2, 6), bool)
-    hit[0, :] = True  # raw hits, also at the three missing steps
+    hit[0, 3:] = True  # raw hits only at the missing steps of sample 0
+    hit[1, 5] = True
     u = score_protocol(err, valid, UNIAD, hit)
-    per_step = np.array([u["Col_1s"], u["Col_2s"], u["Col_3s"]])
-    np.testing.assert_allclose(per_step, [50.0, 0.0, 0.0])  # step 2: 1 of 2 samples; steps 4, 6: missing
+    # denominator 2 at every step, also where sample 0 is missing
+    assert (u["L2_1s"], u["L2_2s"], u["L2_3s"]) == pytest.approx((1.0, 1.0, 1.0))
+    assert (u["Col_1s"], u["Col_2s"], u["Col_3s"]) == pytest.approx((0.0, 0.0, 50.0))
+    so_far = score_protocol(err, valid, UNIAD.model_copy(update={"any_collision_so_far": True}), hit)
+    assert (so_far["Col_1s"], so_far["Col_2s"], so_far["Col_3s"]) == pytest.approx((0.0, 0.0, 50.0))
