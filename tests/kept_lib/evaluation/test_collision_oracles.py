@@ -234,6 +234,7 @@ def test_stp3_temavg_equals_official_every_sample_step(scenes):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1500)  # about 40 s on an idle 2-core machine, 250 s on a loaded one
 def test_all_protocols_equal_official_on_3000_scenes():
     full = _scenes(N_FULL, seed=3000)
     check_uniad_noavg(full, min_hits=150)
