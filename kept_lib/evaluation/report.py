@@ -236,14 +236,15 @@ def render_report(
     h.append("<h2>Metrics (L2 in m, collision in %)</h2>")
     show = table[["protocol", "method", *[c for c in ("input_protocol", "ego_status", "gt_command") if c in table.columns],
                   *METRIC_COLUMNS,
-                  *[c for c in ("ColExact_avg", "n_samples", "n_failed", "parse_rate", "n_fallback_used", "failure_policy")
+                  *[c for c in ("ColOBB_avg", "n_samples", "n_failed", "parse_rate", "n_fallback_used", "failure_policy")
                     if c in table.columns]]].copy()
     show["method"] = [marked_name(r) for _, r in table.iterrows()]
     h.append(_html_table(show))
     h.append(f"<p class='note'>{html.escape(MARKS_LEGEND).replace('`', '')}.</p>")
     h.append("<p class='note'>NoAvg (UniAD): value at the horizon. TemAvg (ST-P3/VAD): mean of the 0.5 s steps up "
              "to the horizon. Collision: per sample and step on a 200×200 BEV grid at 0.5 m, steps where the GT "
-             "itself collides excluded. ColExact: oriented ego box, polygon overlap (diagnostic).</p>")
+             "itself collides excluded, each protocol in its official grid frame. ColOBB: <code>kept_obb</code>, KEPT's own "
+             "oriented-box polygon overlap (not a published metric).</p>")
     md.append(table_markdown(table, "Metrics"))
     if object_level is not None:
         ol = object_level.drop(columns=["per_step"])

@@ -104,3 +104,19 @@ def test_failure_penalty_stay_still():
     s = score_protocol(l2_per_step(filled, gt), np.ones((2, 6), bool), UNIAD)
     # the failed sample scores |gt| at each step: 2, 4, 6 m at 1, 2, 3 s, halved by the perfect one
     assert (s["L2_1s"], s["L2_2s"], s["L2_3s"]) == pytest.approx((1.0, 2.0, 3.0))
+
+
+def test_collision_at_missing_gt_step_never_counts_and_sample_stays_in_denominator():
+    err = np.zeros((2, 6))
+    err[1] = 2.0  # the complete sample is 2 m off everywhere
+    valid = np.ones((2, 6), bool)
+    valid[0, 3:] = False
+    hit = np.zeros((2, 6), bool)
+    hit[0, 3:] = True  # raw hits only at the missing steps of sample 0
+    hit[1, 5] = True
+    u = score_protocol(err, valid, UNIAD, hit)
+    # denominator 2 at every step, also where sample 0 is missing
+    assert (u["L2_1s"], u["L2_2s"], u["L2_3s"]) == pytest.approx((1.0, 1.0, 1.0))
+    assert (u["Col_1s"], u["Col_2s"], u["Col_3s"]) == pytest.approx((0.0, 0.0, 50.0))
+    so_far = score_protocol(err, valid, UNIAD.model_copy(update={"any_collision_so_far": True}), hit)
+    assert (so_far["Col_1s"], so_far["Col_2s"], so_far["Col_3s"]) == pytest.approx((0.0, 0.0, 50.0))

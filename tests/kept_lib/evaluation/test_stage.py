@@ -207,7 +207,7 @@ def test_export_then_score_gives_the_evaluate_numbers(tmp_path, parents, frame, 
     ours = pd.read_parquet(out / "table.parquet").set_index(["protocol", "method"])
     for _, row in table.iterrows():
         ref = ours.loc[(row.protocol, method)]
-        for col in ("L2_1s", "L2_2s", "L2_3s", "L2_avg", "Col_1s", "Col_2s", "Col_3s", "Col_avg", "ColExact_avg"):
+        for col in ("L2_1s", "L2_2s", "L2_3s", "L2_avg", "Col_1s", "Col_2s", "Col_3s", "Col_avg", "ColOBB_avg"):
             assert row[col] == pytest.approx(ref[col], rel=1e-9, abs=1e-9), (row.protocol, col)
         assert row.n_samples == ref.n_samples
     if method == "KEPT" and policy == "stay_still":  # the failure left out of the file is the same failure
