@@ -26,7 +26,7 @@ def test_per_step_vectors_reduce_to_the_table_on_a_partial_clip(tmp_path):
 
     out_b = tmp_path / "baselines" / "k"
     out_b.mkdir(parents=True)
-    cfg_b = BaselinesConfig(methods=["stay_still", "constant_velocity"], mlp=EgoMLPConfig(epochs=1, hidden_dim=8))
+    cfg_b = BaselinesConfig(methods=["stay_still", "constant_velocity_current_speed"], mlp=EgoMLPConfig(epochs=1, hidden_dim=8))
     s = run_baselines_stage(StageContext("baselines", cfg_b, {"clips": views["clips"], "retrieve": views["retrieve"]},
                                          out_b, show_progress=False))
     views["baselines"] = ArtifactView("baselines", "k", out_b, {"summary": s})
