@@ -3,8 +3,15 @@
 Prefect's TASK_SOURCE hashes only a task's own body, so a change in a helper module would leave a stale
 cache (reference/prefect-notes.md §1.3.2). Here the entry module's source is parsed (never imported,
 which keeps planning fast and side-effect free), its imports of the same top-level package are followed
-transitively — including imports inside functions — and the sources of the whole closure, plus the
-``__init__.py`` of every package on the way, are hashed together.
+transitively — including imports inside functions — and the code of the whole closure, plus the
+``__init__.py`` of every package on the way, is hashed together.
+
+What is hashed is each module's syntax tree, not its bytes: comments, blank lines, formatting and the
+docstrings of modules, classes and functions are not part of it, so fixing a typo in a docstring keeps
+every artifact key (on real data a recomputation of all stages takes hours). Any other edit -- a
+statement, a name, a constant, a default argument -- changes the tree and so the key of every stage
+whose closure holds the module. The one behaviour a docstring can still have, ``__doc__`` read at run
+time, is not used for results anywhere in kept_lib (an ``argparse`` description at most).
 """
 
 from __future__ import annotations
@@ -42,24 +49,80 @@ _PARSE_ATTEMPTS = 3
 
 
 def _parse(path: Path) -> ast.Module:
-    """``ast.parse`` of a source file, retried on CPython 3.11's spurious ``SystemError: AST constructor
+    """``ast.parse`` of a source file (see :func:`_parse_source`)."""
+    return _parse_source(path.read_text(encoding="utf-8"), str(path))
+
+
+def _parse_source(source: str, filename: str) -> ast.Module:
+    """``ast.parse`` of ``source``, retried on CPython 3.11's spurious ``SystemError: AST constructor
     recursion depth mismatch`` (python/cpython#106905: the AST builder's depth counter can be left off by
     an earlier failed construction in a threaded process, e.g. beside a Dask client's threads; fixed in
     later releases). The source is parsed again from scratch, so a retry cannot give a different tree."""
-    source = path.read_text(encoding="utf-8")
     for _ in range(_PARSE_ATTEMPTS - 1):
         try:
-            return ast.parse(source, filename=str(path))
+            return ast.parse(source, filename=filename)
         except SystemError as e:
             if "recursion depth mismatch" not in str(e):
                 raise
-    return ast.parse(source, filename=str(path))  # the last attempt raises whatever it raises
+    return ast.parse(source, filename=filename)  # the last attempt raises whatever it raises
 
 
-def _imports(name: str, path: Path) -> set[str]:
+_DOCSTRING_OWNERS = (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)
+
+
+def _is_docstring(stmt: ast.stmt) -> bool:
+    return isinstance(stmt, ast.Expr) and isinstance(stmt.value, ast.Constant) and isinstance(stmt.value.value, str)
+
+
+def _canonical(node: object) -> str:
+    """A text form of an AST with no positions, in which a field that is None or an empty list is left out.
+
+    Leaving out empty fields keeps the text the same across Python 3.10-3.12 for the same source (3.12 adds
+    ``type_params=[]`` to every function and class), so a cache filled on one interpreter serves another.
+    """
+    if isinstance(node, ast.AST):
+        fields = []
+        for name in node._fields:
+            value = getattr(node, name, None)
+            if value is None or value == []:
+                continue
+            fields.append(f"{name}={_canonical(value)}")
+        return f"{type(node).__name__}({','.join(fields)})"
+    if isinstance(node, list):
+        return "[" + ",".join(_canonical(v) for v in node) + "]"
+    return repr(node)
+
+
+def normalised_code(source: str, filename: str = "<module>") -> str:
+    """The text that stands for ``source`` in a code version: its syntax tree without docstrings.
+
+    A docstring is the first statement of a module, class or function body when it is a string
+    literal; it is dropped (a body left empty stays empty, which no real source can produce, so it
+    cannot collide with ``pass``). Comments and formatting never reach the tree.
+    """
+    tree = _parse_source(source, filename)
+    for node in ast.walk(tree):
+        if isinstance(node, _DOCSTRING_OWNERS) and node.body and _is_docstring(node.body[0]):
+            node.body = node.body[1:]
+    return _canonical(tree)
+
+
+@lru_cache(maxsize=1024)
+def _normalised_digest(source: str, filename: str) -> str:
+    """sha256 of :func:`normalised_code`, cached by the source text (a changed file is parsed again)."""
+    return hashlib.sha256(normalised_code(source, filename).encode()).hexdigest()
+
+
+def _imports(name: str, path: Path) -> frozenset[str]:
     """Module names imported anywhere in ``path`` (absolute, and relative resolved against ``name``)."""
-    tree = _parse(path)
-    is_pkg = path.name == "__init__.py"
+    return _imports_in_source(name, path.name == "__init__.py", path.read_text(encoding="utf-8"), str(path))
+
+
+@lru_cache(maxsize=1024)
+def _imports_in_source(name: str, is_pkg: bool, source: str, filename: str) -> frozenset[str]:
+    """:func:`_imports` of a module's source text (cached by the text: planning 13 stages reads each module
+    once per stage, and a module whose text changed is parsed again)."""
+    tree = _parse_source(source, filename)
     package_parts = name.split(".") if is_pkg else name.split(".")[:-1]
     found: set[str] = set()
     for node in ast.walk(tree):
@@ -74,7 +137,7 @@ def _imports(name: str, path: Path) -> set[str]:
             found.add(mod)
             # `from pkg import sub` may import a submodule rather than a name
             found.update(f"{mod}.{alias.name}" for alias in node.names if alias.name != "*")
-    return found
+    return frozenset(found)
 
 
 def module_closure(entry: str) -> list[str]:
@@ -97,14 +160,15 @@ def module_closure(entry: str) -> list[str]:
 
 
 def code_version(entry: str) -> tuple[str, list[str]]:
-    """(hash of the sources of ``module_closure(entry)``, the module list)."""
+    """(hash of the normalised code of ``module_closure(entry)``, the module list)."""
     modules = module_closure(entry)
     if entry.split(".")[0] and not modules:
         raise ModuleNotFoundError(f"stage entry module {entry!r} not found")
-    h = hashlib.sha256()
+    h = hashlib.sha256(b"ast-v1\0")  # the scheme: "ast-v1" hashes normalised_code, not file bytes
     for name in modules:
+        path = module_file(name)
         h.update(name.encode())
         h.update(b"\0")
-        h.update(module_file(name).read_bytes())  # type: ignore[union-attr]
+        h.update(_normalised_digest(path.read_text(encoding="utf-8"), str(path)).encode())  # type: ignore[union-attr]
         h.update(b"\0")
     return h.hexdigest()[:16], modules

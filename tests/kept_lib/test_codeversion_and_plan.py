@@ -36,10 +36,74 @@ def test_closure_sees_imports_inside_functions_and_relative(toy_pkg):
 
 def test_editing_a_helper_changes_only_its_users(toy_pkg):
     before = {m: codeversion.code_version(f"toy_kept.{m}")[0] for m in ("source", "double", "total")}
-    (toy_pkg / "helpers.py").write_text((toy_pkg / "helpers.py").read_text() + "\n# changed\n")
+    (toy_pkg / "helpers.py").write_text((toy_pkg / "helpers.py").read_text().replace("v * factor", "factor * v"))
     after = {m: codeversion.code_version(f"toy_kept.{m}")[0] for m in ("source", "double", "total")}
     assert before["double"] != after["double"]
     assert before["source"] == after["source"] and before["total"] == after["total"]
+
+
+def _toy_keys():
+    from toy_kept.graph import TOY
+
+    return {s.name: s.key for s in plan(TOY.graph, load_config(TOY.config_model, overrides=["flaky.enabled=true"])).stages}
+
+
+def test_comment_docstring_and_formatting_edits_keep_every_key(toy_pkg):
+    before = _toy_keys()
+    helpers = toy_pkg / "helpers.py"
+    helpers.write_text(
+        '"""Helpers of the toy pipeline."""\n\n# a comment\n'
+        'def scale(values,   factor):\n    """Multiply every value."""\n\n'
+        "    return [  # one per input\n        v * factor for v in values\n    ]\n"
+    )
+    (toy_pkg / "double.py").write_text((toy_pkg / "double.py").read_text() + "\n\n# trailing note\n")
+    assert _toy_keys() == before
+    helpers.write_text(helpers.read_text().replace("v * factor", "v * factor + 0"))  # a real edit
+    after = _toy_keys()
+    users = {s for s in before if "toy_kept.helpers" in codeversion.module_closure(f"toy_kept.{s}")}
+    assert users == {"double"}
+    # the users and their descendants get new keys; every other stage keeps its key
+    assert {s for s in before if after[s] != before[s]} == {"double", "total"}
+
+
+def test_string_constants_that_are_not_docstrings_are_code():
+    """A string statement after the first is no docstring, and a string value is data: both count."""
+    norm = codeversion.normalised_code
+    base = "def f():\n    'doc'\n    return 'a'\n"
+    assert norm(base) == norm(base.replace("'doc'", "'other doc'")) == norm("def f():\n    return 'a'\n")
+    assert norm(base) != norm(base.replace("'a'", "'b'"))
+    assert norm(base) != norm("def f():\n    'doc'\n    x = 1\n    'late'\n    return 'a'\n")
+    assert norm("class C:\n    'doc'\n    x = 1\n") == norm("class C:\n    x = 1\n")
+    assert norm("x = 1\n") != norm("x = 2\n") and norm("f(a=1)\n") != norm("f(b=1)\n")
+
+
+def test_docstring_edit_in_the_stage_api_keeps_every_kept_stage_key(tmp_path, monkeypatch):
+    """A typo fix in stage_api.py (imported by every stage) must not recompute all stages; a code edit in
+    kb/index.py changes the stages that import it and their descendants, no other."""
+    from kept_lib.graph import KEPT
+
+    copy = tmp_path / "kept_lib"
+    shutil.copytree(Path(codeversion.__file__).parent, copy, ignore=shutil.ignore_patterns("__pycache__"))
+    real = codeversion._package_dir
+    monkeypatch.setattr(codeversion, "_package_dir", lambda top: copy if top == "kept_lib" else real(top))
+    cfg = load_config(KEPT.config_model)
+
+    def keys():
+        return {s.name: s.key for s in plan(KEPT.graph, cfg).stages}
+
+    before = keys()
+    api = copy / "stage_api.py"
+    src = api.read_text()
+    api.write_text(src.replace('"""', '"""Typo fixed. ', 1) + "\n# a new comment\n")
+    assert api.read_text() != src and keys() == before
+    index = copy / "kb" / "index.py"
+    index.write_text(index.read_text() + "\n_EDITED = True\n")
+    after = keys()
+    changed = {s for s in before if after[s] != before[s]}
+    users = {s.name for s in KEPT.graph.stages if "kept_lib.kb.index" in codeversion.module_closure(s.module)}
+    assert users and changed != set(before)
+    downstream = {s for s in before if any(u in KEPT.graph.ancestors(s, cfg) for u in users)}
+    assert changed == downstream
 
 
 def test_plan_keys_change_for_stage_and_descendants_only(toy_pkg):
