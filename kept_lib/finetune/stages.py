@@ -131,7 +131,6 @@ def run_lora_stage(
     build_sets: Callable[[Path], tuple[list[dict[str, Any]], list[dict[str, Any]]]],
     *,
     export_name: str,
-    stop_after_step: int | None = None,
 ) -> dict[str, Any]:
     """Everything the three stages share (see the module docstring).
 
@@ -140,7 +139,6 @@ def run_lora_stage(
         cfg: the stage's config.
         build_sets: ``dataroot -> (train samples, val samples)``.
         export_name: dataset name in the LLaMA-Factory export (``kept_stage_a`` ...).
-        stop_after_step: test hook forwarded to ``train_lora``.
 
     Returns:
         The summary: data sizes, token statistics, parameter counts, losses, timings.
@@ -193,7 +191,7 @@ def run_lora_stage(
         result = train_lora(
             model, train_set, val_set, cfg,
             pad_token_id=encoder.pad_id, checkpoint_dir=ckpt_dir, device=device, dtype=dtype,
-            progress=ctx.progress, log=ctx.log, stop_after_step=stop_after_step, data_digest=data_digest,
+            progress=ctx.progress, log=ctx.log, data_digest=data_digest,
         )
     t_train = time.monotonic() - t0 - t_data
 
@@ -263,7 +261,7 @@ def _val_clips(clips_view: ArtifactView, limit: int) -> pd.DataFrame | None:
 # ------------------------------------------------------------------------------------------ the stages
 
 
-def run_stage_a(ctx: StageContext, *, stop_after_step: int | None = None) -> dict[str, Any]:
+def run_stage_a(ctx: StageContext) -> dict[str, Any]:
     """Stage A: spatial VQA (class, size, distance) on the CAM_FRONT t0 image of the finetune clips."""
     cfg = _check_config(ctx, StageAConfig)
     clips_view = ctx.parent("clips")
@@ -279,10 +277,10 @@ def run_stage_a(ctx: StageContext, *, stop_after_step: int | None = None) -> dic
                                                                  max_samples=cfg.val_limit, **kw)
         return train, val
 
-    return run_lora_stage(ctx, cfg, build, export_name="kept_stage_a", stop_after_step=stop_after_step)
+    return run_lora_stage(ctx, cfg, build, export_name="kept_stage_a")
 
 
-def run_stage_b(ctx: StageContext, *, stop_after_step: int | None = None) -> dict[str, Any]:
+def run_stage_b(ctx: StageContext) -> dict[str, Any]:
     """Stage B: surround-view (6 cameras at t0) trajectory SFT on the finetune clips."""
     cfg = _check_config(ctx, StageBConfig)
     vlm_cfg = _vlm_config(ctx)
@@ -295,10 +293,10 @@ def run_stage_b(ctx: StageContext, *, stop_after_step: int | None = None) -> dic
         val = [] if val_clips is None else build_stage_b_samples(val_clips, max_samples=cfg.val_limit, **kw)
         return train, val
 
-    return run_lora_stage(ctx, cfg, build, export_name="kept_stage_b", stop_after_step=stop_after_step)
+    return run_lora_stage(ctx, cfg, build, export_name="kept_stage_b")
 
 
-def run_stage_c(ctx: StageContext, *, stop_after_step: int | None = None) -> dict[str, Any]:
+def run_stage_c(ctx: StageContext) -> dict[str, Any]:
     """Stage C: front-view 7-frame trajectory SFT with top-K retrieved exemplars, as at inference."""
     cfg = _check_config(ctx, StageCConfig)
     vlm_cfg = _vlm_config(ctx)
@@ -320,7 +318,7 @@ def run_stage_c(ctx: StageContext, *, stop_after_step: int | None = None) -> dic
                                         kb, max_samples=cfg.val_limit, **kw)
         return train, val
 
-    return run_lora_stage(ctx, cfg, build, export_name="kept_stage_c", stop_after_step=stop_after_step)
+    return run_lora_stage(ctx, cfg, build, export_name="kept_stage_c")
 
 
 __all__ = [

@@ -4,12 +4,12 @@ A plain PyTorch loop (no ``transformers.Trainer``) made data-parallel by ``accel
 
 - loss: token-level cross-entropy on the assistant answer only (``labels == -100`` elsewhere), normalised by
   the number of answer tokens in the whole accumulation window (so micro-batch size does not reweight);
-- AdamW on the trainable parameters, linear warm-up then cosine (``transformers.get_*_schedule_with_warmup``),
-  gradient accumulation, gradient clipping;
+- AdamW on the trainable parameters, linear warm-up then cosine (``kept_lib.training.lr_scheduler``,
+  transformers' schedules, as the encoder), gradient accumulation, gradient clipping;
 - the sample order is a pure function of ``(seed, epoch)`` and the batch settings, so a run can be resumed
-  exactly: every ``checkpoint_every_steps`` optimizer steps it writes, under ``checkpoint_dir``, the trainable
-  weights and the AdamW moments (safetensors), the scheduler / step counter / loss curves / RNG (JSON +
-  safetensors). A rerun with the same ``checkpoint_dir`` continues from the newest complete checkpoint and
+  exactly: every ``checkpoint_every_steps`` optimizer steps it writes, under ``checkpoint_dir``, a checkpoint in
+  the format of ``kept_lib.training``: the trainable weights and the AdamW moments (safetensors), the
+  scheduler / step counter / loss curves / RNG (JSON + safetensors). A rerun with the same ``checkpoint_dir`` continues from the newest complete checkpoint and
   reaches the same weights as an uninterrupted run (tested). No pickle anywhere.
 
 Data parallel (every rank of ``torchrun`` / ``accelerate launch`` calls ``train_lora`` on the same data;
@@ -49,8 +49,6 @@ from __future__ import annotations
 import json
 import logging
 import math
-import os
-import shutil
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -62,9 +60,9 @@ from torch import nn
 
 from kept_lib.finetune.config import LoRAStageConfig
 from kept_lib.finetune.lora import component_of
+from kept_lib.training import checkpoint_path, lr_scheduler, newest_checkpoint, read_checkpoint, save_checkpoint
 
 IGNORE_INDEX = -100
-_CKPT_PREFIX = "step_"
 
 ProgressFn = Callable[..., Iterator[Any]]
 
@@ -80,10 +78,6 @@ class SFTDataset(Protocol):
     def __len__(self) -> int: ...
 
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]: ...
-
-
-class StopTraining(RuntimeError):
-    """Raised by the ``stop_after_step`` test hook to simulate an interrupted run."""
 
 
 @dataclass
@@ -298,103 +292,22 @@ def total_optimizer_steps(n_micro: int, cfg: LoRAStageConfig, world: int = 1) ->
 
 
 def build_scheduler(optimizer: torch.optim.Optimizer, cfg: LoRAStageConfig, total_steps: int):
-    from transformers import (
-        get_constant_schedule_with_warmup,
-        get_cosine_schedule_with_warmup,
-        get_linear_schedule_with_warmup,
-    )
-
-    warmup = math.ceil(cfg.warmup_ratio * total_steps)
-    if cfg.scheduler == "cosine":
-        return get_cosine_schedule_with_warmup(optimizer, warmup, total_steps)
-    if cfg.scheduler == "linear":
-        return get_linear_schedule_with_warmup(optimizer, warmup, total_steps)
-    return get_constant_schedule_with_warmup(optimizer, warmup)
+    """``cfg.scheduler`` over ``total_steps`` with ``ceil(warmup_ratio * total_steps)`` warm-up steps."""
+    return lr_scheduler(optimizer, cfg.scheduler, math.ceil(cfg.warmup_ratio * total_steps), total_steps)
 
 
 # ------------------------------------------------------------------------------------------ checkpoints
 
 
-def _optimizer_to_flat(state: dict[str, Any]) -> tuple[dict[str, torch.Tensor], list[dict[str, Any]]]:
-    tensors: dict[str, torch.Tensor] = {}
-    for idx, pstate in state["state"].items():
-        for k, v in pstate.items():
-            t = v if isinstance(v, torch.Tensor) else torch.tensor(v)
-            tensors[f"{idx}.{k}"] = t.detach().cpu().contiguous()
-    groups = [{k: (list(v) if isinstance(v, tuple) else v) for k, v in g.items()} for g in state["param_groups"]]
-    return tensors, groups
-
-
-def _optimizer_from_flat(tensors: dict[str, torch.Tensor], groups: list[dict[str, Any]]) -> dict[str, Any]:
-    state: dict[int, dict[str, torch.Tensor]] = {}
-    for name, t in tensors.items():
-        idx, k = name.split(".", 1)
-        state.setdefault(int(idx), {})[k] = t
-    groups = [{k: (tuple(v) if k == "betas" else v) for k, v in g.items()} for g in groups]
-    return {"state": state, "param_groups": groups}
-
-
-def list_checkpoints(checkpoint_dir: Path) -> list[Path]:
-    """Complete step checkpoints under ``checkpoint_dir``, oldest first."""
-    if not checkpoint_dir.is_dir():
-        return []
-    done = [p for p in checkpoint_dir.glob(f"{_CKPT_PREFIX}*") if (p / "state.json").is_file()]
-    return sorted(done, key=lambda p: int(p.name[len(_CKPT_PREFIX) :]))
-
-
-def save_checkpoint(
-    checkpoint_dir: Path,
-    step: int,
-    named_params: Sequence[tuple[str, nn.Parameter]],
-    optimizer: torch.optim.Optimizer,
-    scheduler: Any,
-    state: dict[str, Any],
-    keep: int,
-) -> Path:
-    """Write ``step_<n>/`` atomically (temp folder + rename) and prune to the newest ``keep``."""
-    from safetensors.torch import save_file
-
-    checkpoint_dir.mkdir(parents=True, exist_ok=True)
-    final = checkpoint_dir / f"{_CKPT_PREFIX}{step:07d}"
-    tmp = checkpoint_dir / f".tmp_{final.name}_{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    save_file({n: p.detach().cpu().contiguous() for n, p in named_params}, str(tmp / "trainable.safetensors"))
-    opt_tensors, groups = _optimizer_to_flat(optimizer.state_dict())
-    save_file(opt_tensors, str(tmp / "optimizer.safetensors"))
-    save_file({"cpu": torch.get_rng_state()}, str(tmp / "rng.safetensors"))
-    sched = {k: v for k, v in scheduler.state_dict().items() if k != "lr_lambdas"}
-    payload = {"step": step, "optimizer_param_groups": groups, "scheduler": sched, **state}
-    (tmp / "state.json").write_text(json.dumps(payload, indent=1, default=float), encoding="utf-8")
-    shutil.rmtree(final, ignore_errors=True)
-    tmp.rename(final)
-    for old in list_checkpoints(checkpoint_dir)[:-keep]:
-        shutil.rmtree(old, ignore_errors=True)
-    return final
-
-
-def load_checkpoint(
-    path: Path,
-    named_params: Sequence[tuple[str, nn.Parameter]],
-    optimizer: torch.optim.Optimizer,
-    scheduler: Any,
-) -> dict[str, Any]:
-    """Restore weights, optimizer, scheduler and RNG from ``path``; returns its state.json."""
-    from safetensors.torch import load_file
-
-    state = json.loads((path / "state.json").read_text(encoding="utf-8"))
-    weights = load_file(str(path / "trainable.safetensors"))
+def _load_trainable(weights: dict[str, torch.Tensor], named_params: Sequence[tuple[str, nn.Parameter]],
+                    path: Path) -> None:
+    """Copy a checkpoint's ``trainable`` tensors into the model's trainable parameters."""
     missing = [n for n, _ in named_params if n not in weights]
     if missing:
         raise ValueError(f"checkpoint {path} lacks trainable tensors {missing[:3]}...")
     with torch.no_grad():
         for n, p in named_params:
             p.copy_(weights[n].to(p.device, p.dtype))
-    opt = _optimizer_from_flat(load_file(str(path / "optimizer.safetensors")), state["optimizer_param_groups"])
-    optimizer.load_state_dict(opt)
-    scheduler.load_state_dict({**state["scheduler"], "lr_lambdas": [None] * len(optimizer.param_groups)})
-    torch.set_rng_state(load_file(str(path / "rng.safetensors"))["cpu"])
-    return state
 
 
 # --------------------------------------------------------------------------------------------- the loop
@@ -457,7 +370,6 @@ def train_lora(
     dtype: torch.dtype = torch.float32,
     progress: ProgressFn | None = None,
     log: logging.Logger | None = None,
-    stop_after_step: int | None = None,
     accelerator: Any = None,
     data_digest: str | None = None,
 ) -> TrainResult:
@@ -475,8 +387,6 @@ def train_lora(
         dtype: dtype of the frozen base weights (bf16 on GPU, fp32 on CPU); pixel values are cast to it.
         progress: ``ctx.progress``-like wrapper for the step loop.
         log: logger.
-        stop_after_step: test hook -- raise ``StopTraining`` right after this optimizer step (and its
-            checkpoint, if one is due) to simulate an interrupted run.
         accelerator: an ``accelerate.Accelerator``; one is made when None (single process unless launched
             under ``accelerate launch`` / ``torchrun``).
         data_digest: a digest of the training data; under data parallelism every rank must pass the same
@@ -535,20 +445,15 @@ def train_lora(
 
     # ---- resume: rank 0 picks the checkpoint, every rank loads that one
     step, curves, resumed_from = 0, [], 0
-    chosen = None
-    if accelerator.is_main_process:
-        ckpts = list_checkpoints(checkpoint_dir)
-        if ckpts:
-            state = json.loads((ckpts[-1] / "state.json").read_text(encoding="utf-8"))
-            if state.get("fingerprint") == fingerprint:
-                chosen = ckpts[-1]
-            else:
-                log.warning("ignoring checkpoint %s: it was made for %s, this run is %s",
-                            ckpts[-1], state.get("fingerprint"), fingerprint)
+    ck = newest_checkpoint(checkpoint_dir, fingerprint, log, ("curves",)) if accelerator.is_main_process else None
     if world > 1:
-        chosen = _broadcast_checkpoint_choice(accelerator, checkpoint_dir, chosen)
-    if chosen is not None:
-        state = load_checkpoint(chosen, named, optimizer, scheduler)
+        chosen = _broadcast_checkpoint_choice(accelerator, checkpoint_dir, ck.step if ck is not None else None)
+        if chosen is not None and ck is None:
+            ck = read_checkpoint(chosen, ("curves",))
+    if ck is not None:
+        _load_trainable(ck.tensors["trainable"], named, ck.path)
+        ck.restore(optimizer, scheduler)
+        state = ck.state
         step, curves, resumed_from = int(state["step"]), list(state["curves"]), int(state["step"])
         log.info("resuming %s from step %d/%d", checkpoint_dir, step, total_steps)
     start_diff = _max_abs_diff_to_rank0(accelerator, named) if world > 1 else 0.0
@@ -558,8 +463,9 @@ def train_lora(
 
     def checkpoint(at: int) -> None:
         if accelerator.is_main_process:
-            save_checkpoint(checkpoint_dir, at, named, optimizer, scheduler,
-                            {"curves": curves, "fingerprint": fingerprint}, cfg.keep_checkpoints)
+            save_checkpoint(checkpoint_dir, at, tensors={"trainable": dict(named)}, optimizer=optimizer,
+                            scheduler=scheduler, state={"curves": curves, "fingerprint": fingerprint},
+                            keep=cfg.keep_checkpoints)
         accelerator.wait_for_everyone()
 
     def val_loss() -> float:
@@ -624,8 +530,6 @@ def train_lora(
         curves.append(row)
         if (cfg.checkpoint_every_steps and done % cfg.checkpoint_every_steps == 0) or done == total_steps:
             checkpoint(done)
-        if stop_after_step is not None and done >= stop_after_step and done < total_steps:
-            raise StopTraining(f"stopped after step {done} (test hook)")
     rank_samples, weight_diff = [n_samples], 0.0
     if world > 1:
         rank_samples = [int(v) for v in accelerator.gather(torch.tensor([n_samples], device=device)).cpu()]
@@ -681,15 +585,16 @@ def _ranks_agree(accelerator: Any, what: str, value: Any) -> None:
                            "run the same stage with the same config and data")
 
 
-def _broadcast_checkpoint_choice(accelerator: Any, checkpoint_dir: Path, chosen: Path | None) -> Path | None:
-    """Rank 0's resume decision (a step number, -1 = fresh) on every rank; the folder must be visible to all."""
+def _broadcast_checkpoint_choice(accelerator: Any, checkpoint_dir: Path, chosen: int | None) -> Path | None:
+    """Rank 0's resume decision (``chosen``: its checkpoint's step, None = fresh) on every rank; the folder must
+    be visible to all."""
     from accelerate.utils import broadcast
 
-    step = int(chosen.name[len(_CKPT_PREFIX) :]) if chosen is not None else -1
+    step = chosen if chosen is not None else -1
     step = int(broadcast(torch.tensor([step], dtype=torch.int64, device=accelerator.device), from_process=0)[0])
     if step < 0:
         return None
-    path = checkpoint_dir / f"{_CKPT_PREFIX}{step:07d}"
+    path = checkpoint_path(checkpoint_dir, step)
     if not (path / "state.json").is_file():
         raise RuntimeError(f"rank {accelerator.process_index}: rank 0 resumes from {path}, which this rank cannot "
                            "read; checkpoint_dir (the artifact store) must be on a filesystem shared by all ranks")
@@ -752,17 +657,13 @@ def save_curves(curves: list[dict[str, float]], out_dir: Path, title: str = "") 
 __all__ = [
     "IGNORE_INDEX",
     "SFTDataset",
-    "StopTraining",
     "TrainResult",
     "answer_token_loss",
     "collate",
     "epoch_order",
     "evaluate_loss",
     "grad_accum_per_rank",
-    "list_checkpoints",
-    "load_checkpoint",
     "micro_batch_plan",
-    "save_checkpoint",
     "save_curves",
     "total_optimizer_steps",
     "train_lora",

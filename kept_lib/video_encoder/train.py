@@ -15,7 +15,8 @@ encoder.parquet when ``val_source="holdout"``:
   lower is better), plus the effective rank of the validation embeddings (collapse flag).
 
 The checkpoint with the best ``select_by`` score (default: the lowest validation loss) is the one saved.
-Learning rates follow a linear warm-up and then a cosine or flat schedule (:func:`lr_factor`).
+Learning rates follow a linear warm-up and then a cosine or flat schedule (``kept_lib.training.lr_scheduler``,
+transformers' schedules, as in fine-tuning).
 
 Stage outputs (docs/contracts.md, "encoder"): ``model.safetensors``, ``encoder_config.json``,
 ``curves.parquet`` (epoch, step, train_loss, val_loss, the mean positive and hard-negative cosine
@@ -24,8 +25,8 @@ val_eff_rank, lr_encoder; epoch 0 = the untrained encoder), ``curves.png``.
 
 Resume (docs/encoder.md, "Resume"): with a ``checkpoint_dir`` (the stage's ``ctx.checkpoint_dir``) every
 epoch end -- and every ``checkpoint_every_steps`` optimizer steps when that keyword is > 0 -- writes an atomic
-checkpoint (model, best-so-far model, AdamW moments, FIFO queue, curves, counters, torch RNG; safetensors +
-JSON, no pickle). A rerun whose config and clips match the checkpoint's digest continues from it and ends
+checkpoint in the format of ``kept_lib.training`` (model, best-so-far model, FIFO queue, AdamW moments, LR
+scheduler, curves, counters, torch RNG; safetensors + JSON, no pickle). A rerun whose config and clips match the checkpoint's digest continues from it and ends
 with the same weights and curves as an uninterrupted run.
 """
 
@@ -36,8 +37,6 @@ import itertools
 import json
 import logging
 import math
-import os
-import shutil
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -50,6 +49,7 @@ import torch
 from kept_lib.dataset import get_dataroot
 from kept_lib.parallel import torch_threads
 from kept_lib.stage_api import StageContext, StageInputError
+from kept_lib.training import CHECKPOINT_FORMAT, lr_scheduler, newest_checkpoint, save_checkpoint
 from kept_lib.video_encoder.config import EncoderTrainConfig, TFSFModelConfig
 from kept_lib.video_encoder.data import ClipViews, check_clips
 from kept_lib.video_encoder.losses import HardNegativeInfoNCE
@@ -60,13 +60,8 @@ log = logging.getLogger(__name__)
 CONFIG_FILE = "encoder_config.json"
 WEIGHTS_FILE = "model.safetensors"
 CONFIG_FORMAT = 1
-CHECKPOINT_FORMAT = 2  # 2: best_score, retrieval curves
-_CKPT_PREFIX = "encoder_step_"
-_CKPT_STATE = "state.json"  # written last: a checkpoint folder without it is incomplete
-
-
-class StopTraining(RuntimeError):
-    """Raised by the ``stop_after_epoch`` / ``stop_after_step`` test hooks to simulate an interrupted run."""
+# what an encoder checkpoint's state.json holds besides the shared entries (kept_lib.training)
+_STATE_KEYS = ("epoch", "batch", "curves", "best_val_loss", "best_score", "best_epoch", "partial", "seconds")
 
 
 @dataclass
@@ -83,23 +78,6 @@ class TrainResult:
     resumed_from_epoch: int = 0  # completed epochs restored from a checkpoint (0 = a fresh run)
     resumed_from_step: int = 0  # optimizer steps restored from a checkpoint (0 = a fresh run)
     best_val_retrieval_ade: float = math.nan  # val_retrieval_ade of the saved checkpoint, metres
-
-
-def lr_factor(step: int, total_steps: int, warmup_steps: int, schedule: str) -> float:
-    """Multiplier of the base learning rates for optimizer step ``step`` (0-based) of ``total_steps``.
-
-    Linear warm-up ``(step + 1) / warmup_steps`` over the first ``warmup_steps`` steps, then 1 (``constant``)
-    or a half cosine from 1 down to 0 at ``total_steps`` (``cosine``). A pure function of the step, so a
-    resumed run needs no scheduler state.
-    """
-    if warmup_steps > 0 and step < warmup_steps:
-        return (step + 1) / warmup_steps
-    if schedule == "constant":
-        return 1.0
-    if schedule != "cosine":
-        raise ValueError(f"schedule must be 'constant' or 'cosine', got {schedule!r}")
-    span = max(total_steps - warmup_steps, 1)
-    return 0.5 * (1.0 + math.cos(math.pi * min(step - warmup_steps, span) / span))
 
 
 def build_optimizer(model: TFSFEncoder, cfg: EncoderTrainConfig) -> torch.optim.AdamW:
@@ -146,114 +124,6 @@ def train_digest(cfg: EncoderTrainConfig, train_clips: pd.DataFrame, val_clips: 
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode("utf-8")).hexdigest()
 
 
-def list_encoder_checkpoints(checkpoint_dir: Path) -> list[Path]:
-    """Complete encoder checkpoints under ``checkpoint_dir`` (those with a state.json), oldest first."""
-    checkpoint_dir = Path(checkpoint_dir)
-    if not checkpoint_dir.is_dir():
-        return []
-    done = [p for p in checkpoint_dir.glob(f"{_CKPT_PREFIX}*") if (p / _CKPT_STATE).is_file()]
-    return sorted(done, key=lambda p: int(p.name[len(_CKPT_PREFIX):]) if p.name[len(_CKPT_PREFIX):].isdigit() else -1)
-
-
-def _cpu_state(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    return {k: v.detach().cpu().contiguous() for k, v in state.items()}
-
-
-def save_encoder_checkpoint(checkpoint_dir: Path, step: int, model: TFSFEncoder,
-                            best_state: dict[str, torch.Tensor], optimizer: torch.optim.Optimizer,
-                            loss_fn: HardNegativeInfoNCE, state: dict) -> Path:
-    """Write ``encoder_step_<step>/`` atomically (temp folder, state.json last, rename); keep only it.
-
-    Files: model.safetensors, best.safetensors, optimizer.safetensors (``<param index>.<key>``: step,
-    exp_avg, exp_avg_sq), queue.safetensors (embeddings, scene_ids, t0), rng.safetensors (torch CPU
-    generator state, uint8) and state.json (``state`` plus the optimizer's param groups).
-    """
-    from safetensors.torch import save_file
-
-    checkpoint_dir = Path(checkpoint_dir)
-    checkpoint_dir.mkdir(parents=True, exist_ok=True)
-    final = checkpoint_dir / f"{_CKPT_PREFIX}{step:08d}"
-    tmp = checkpoint_dir / f".tmp_{final.name}_{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    save_file(_cpu_state(model.state_dict()), str(tmp / "model.safetensors"))
-    save_file(_cpu_state(best_state), str(tmp / "best.safetensors"))
-    opt = optimizer.state_dict()
-    opt_tensors = {f"{idx}.{k}": (v if isinstance(v, torch.Tensor) else torch.tensor(v)).detach().cpu().contiguous()
-                   for idx, pstate in opt["state"].items() for k, v in pstate.items()}
-    save_file(opt_tensors, str(tmp / "optimizer.safetensors"))
-    save_file(loss_fn.queue.state_tensors(), str(tmp / "queue.safetensors"))
-    save_file({"cpu": torch.get_rng_state()}, str(tmp / "rng.safetensors"))
-    groups = [{k: (list(v) if isinstance(v, tuple) else v) for k, v in g.items()} for g in opt["param_groups"]]
-    payload = {"format": CHECKPOINT_FORMAT, "step": step, "optimizer_param_groups": groups,
-               "queue_write_pointer": len(loss_fn.queue), **state}
-    with open(tmp / _CKPT_STATE, "w", encoding="utf-8") as f:
-        json.dump(payload, f, indent=1)  # NaN allowed (epoch 0's train loss)
-        f.flush()
-        os.fsync(f.fileno())
-    shutil.rmtree(final, ignore_errors=True)
-    tmp.rename(final)
-    for old in checkpoint_dir.iterdir():
-        if old != final and old.is_dir() and (old.name.startswith(_CKPT_PREFIX) or old.name.startswith(".tmp_")):
-            shutil.rmtree(old, ignore_errors=True)
-    return final
-
-
-def read_encoder_checkpoint(path: Path) -> dict:
-    """Load every file of a checkpoint into memory (raises on a missing or corrupt file)."""
-    from safetensors.torch import load_file
-
-    path = Path(path)
-    with open(path / _CKPT_STATE, encoding="utf-8") as f:
-        state = json.load(f)
-    if state.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"checkpoint format {state.get('format')!r}, expected {CHECKPOINT_FORMAT}")
-    missing = [k for k in ("digest", "step", "epoch", "batch", "curves", "best_val_loss", "best_score", "best_epoch",
-                           "partial", "seconds", "optimizer_param_groups") if k not in state]
-    if missing:
-        raise ValueError(f"state.json lacks {missing}")
-    opt_state: dict[int, dict[str, torch.Tensor]] = {}
-    for name, t in load_file(str(path / "optimizer.safetensors")).items():
-        idx, k = name.split(".", 1)
-        opt_state.setdefault(int(idx), {})[k] = t
-    groups = [{k: (tuple(v) if k == "betas" else v) for k, v in g.items()} for g in state["optimizer_param_groups"]]
-    return {"state": state,
-            "model": load_file(str(path / "model.safetensors")),
-            "best": load_file(str(path / "best.safetensors")),
-            "optimizer": {"state": opt_state, "param_groups": groups},
-            "queue": load_file(str(path / "queue.safetensors")),
-            "rng": load_file(str(path / "rng.safetensors"))["cpu"]}
-
-
-def _try_resume(checkpoint_dir: Path, digest: str, model: TFSFEncoder, optimizer: torch.optim.Optimizer,
-                loss_fn: HardNegativeInfoNCE) -> dict | None:
-    """Restore the newest complete, compatible checkpoint into model / optimizer / queue / torch RNG.
-
-    Returns the checkpoint (its ``state`` and ``best`` tensors) or None when there is none to use (an
-    incompatible or unreadable one is reported with a warning). Raises only when applying failed halfway
-    (the caller rebuilds a fresh state).
-    """
-    ckpts = list_encoder_checkpoints(checkpoint_dir)
-    if not ckpts:
-        return None
-    path = ckpts[-1]
-    try:
-        ck = read_encoder_checkpoint(path)
-    except Exception as e:  # json / safetensors raise several types for a half-written or corrupt file
-        log.warning("ignoring encoder checkpoint %s: unreadable (%s: %s); training from scratch",
-                    path, type(e).__name__, e)
-        return None
-    if ck["state"].get("digest") != digest:
-        log.warning("ignoring encoder checkpoint %s: made for another config or other clips "
-                    "(digest %s, this run %s); training from scratch", path, ck["state"].get("digest"), digest)
-        return None
-    model.load_state_dict(ck["model"], strict=True)
-    optimizer.load_state_dict(ck["optimizer"])
-    loss_fn.queue.load_state_tensors(ck["queue"])
-    torch.set_rng_state(ck["rng"])
-    return ck
-
-
 def _curve_row(epoch: int, step: int, val: dict[str, float], *, train_loss: float = math.nan,
                pos_sim: float = math.nan, hard_neg_sim: float = math.nan, lr_encoder: float = math.nan) -> dict:
     """One row of curves.parquet, columns in the contract's order; ``val``: the epoch's validation metrics
@@ -270,8 +140,7 @@ def _state_copy(model: TFSFEncoder) -> dict[str, torch.Tensor]:
 
 def train_encoder(cfg: EncoderTrainConfig, train_clips: pd.DataFrame, val_clips: pd.DataFrame, dataroot: Path, *,
                   progress: Callable | None = None, checkpoint_dir: Path | None = None,
-                  checkpoint_every_steps: int = 0, stop_after_epoch: int | None = None,
-                  stop_after_step: int | None = None, retrieval_db: pd.DataFrame | None = None,
+                  checkpoint_every_steps: int = 0, retrieval_db: pd.DataFrame | None = None,
                   on_epoch_end: Callable[[int, TFSFEncoder], None] | None = None) -> TrainResult:
     """Train a TFSF encoder from scratch (or from local Swin weights) on ``train_clips``.
 
@@ -286,8 +155,6 @@ def train_encoder(cfg: EncoderTrainConfig, train_clips: pd.DataFrame, val_clips:
             one found there is resumed from. None = no checkpoints.
         checkpoint_every_steps: also checkpoint every N optimizer steps mid-epoch (0 = epoch ends only; the
             results do not depend on it).
-        stop_after_epoch, stop_after_step: test hooks -- raise :class:`StopTraining` right after that epoch's
-            (step's) checkpoint to simulate a killed run.
         retrieval_db: the clips the validation retrieval metric searches (the stage passes clips/kb.parquet when
             ``cfg.retrieval_database == "kb"``); None = ``train_clips``. Capped at ``cfg.retrieval_max_clips``.
         on_epoch_end: ``on_epoch_end(epoch, model)`` after each epoch's validation (epoch 0 = untrained), for
@@ -306,19 +173,23 @@ def train_encoder(cfg: EncoderTrainConfig, train_clips: pd.DataFrame, val_clips:
     progress = progress or (lambda it, total=None, desc=None: it)
     start = time.monotonic()
 
-    def fresh() -> tuple[TFSFEncoder, HardNegativeInfoNCE, torch.optim.AdamW]:
+    train_data = ClipViews(train_clips, dataroot, cfg.model.image_size, cfg.augment, seed=cfg.seed)
+    val_data = ClipViews(val_clips, dataroot, cfg.model.image_size, cfg.augment, seed=cfg.seed + 1)
+    n_batches = train_data.num_batches(cfg.batch_size, drop_last=True)
+    total_steps, warmup_steps = cfg.epochs * n_batches, int(round(cfg.warmup_epochs * n_batches))
+
+    def fresh() -> tuple[TFSFEncoder, HardNegativeInfoNCE, torch.optim.AdamW, torch.optim.lr_scheduler.LambdaLR]:
         torch.manual_seed(cfg.seed)
         model = _create_tfsf(cfg.model, seed=cfg.seed)
         loss_fn = HardNegativeInfoNCE(cfg.model.embed_dim, cfg.temperature, cfg.hard_negatives, cfg.queue_size,
                                       cfg.negatives_include_positive,
                                       exclude_same_scene=cfg.exclude_same_scene_negatives, window=cfg.negative_window)
-        return model, loss_fn, build_optimizer(model, cfg)
+        optimizer = build_optimizer(model, cfg)
+        return model, loss_fn, optimizer, lr_scheduler(optimizer, cfg.lr_schedule, warmup_steps, total_steps)
 
     from kept_lib.video_encoder.embed import RetrievalProbe  # embed imports this module (save/load helpers)
 
-    model, loss_fn, optimizer = fresh()
-    train_data = ClipViews(train_clips, dataroot, cfg.model.image_size, cfg.augment, seed=cfg.seed)
-    val_data = ClipViews(val_clips, dataroot, cfg.model.image_size, cfg.augment, seed=cfg.seed + 1)
+    model, loss_fn, optimizer, scheduler = fresh()
     database = train_clips if retrieval_db is None else retrieval_db
     check_clips(database, cfg.model.frames, "retrieval database clips")
     probe = RetrievalProbe(val_clips, _subsample(database, cfg.retrieval_max_clips, cfg.seed + 2), dataroot,
@@ -331,20 +202,22 @@ def train_encoder(cfg: EncoderTrainConfig, train_clips: pd.DataFrame, val_clips:
                **probe(model)}
         return {**out, "score": out["val_retrieval_ade"] if cfg.select_by == "val_retrieval" else out["val_loss"]}
 
-    ck = None
-    if checkpoint_dir is not None:
+    ck = newest_checkpoint(Path(checkpoint_dir), digest, log, _STATE_KEYS) if checkpoint_dir is not None else None
+    if ck is not None:
         try:
-            ck = _try_resume(Path(checkpoint_dir), digest, model, optimizer, loss_fn)
+            model.load_state_dict(ck.tensors["model"], strict=True)
+            loss_fn.queue.load_state_tensors(ck.tensors["queue"])
+            ck.restore(optimizer, scheduler)
         except Exception as e:  # applying failed halfway: start over from a clean state
-            log.warning("ignoring encoder checkpoint in %s: cannot be restored (%s: %s); training from scratch",
-                        checkpoint_dir, type(e).__name__, e)
-            model, loss_fn, optimizer = fresh()
+            log.warning("ignoring encoder checkpoint %s: cannot be restored (%s: %s); training from scratch",
+                        ck.path, type(e).__name__, e)
+            model, loss_fn, optimizer, scheduler = fresh()
             ck = None
     if ck is not None:
-        st = ck["state"]
+        st = ck.state
         rows = list(st["curves"])
         best_val, best_score, best_epoch = float(st["best_val_loss"]), float(st["best_score"]), int(st["best_epoch"])
-        best_state = ck["best"]
+        best_state = ck.tensors["best"]
         done_epochs, done_batches, step = int(st["epoch"]), int(st["batch"]), int(st["step"])
         partial = st["partial"]
         prior_seconds = float(st["seconds"])
@@ -366,16 +239,17 @@ def train_encoder(cfg: EncoderTrainConfig, train_clips: pd.DataFrame, val_clips:
     def checkpoint(epoch_done: int, batch: int, lists: dict) -> None:
         if checkpoint_dir is None:
             return
-        save_encoder_checkpoint(Path(checkpoint_dir), step, model, best_state, optimizer, loss_fn, {
-            "digest": digest, "epoch": epoch_done, "batch": batch, "curves": rows,
+        save_checkpoint(Path(checkpoint_dir), step,
+                        tensors={"model": model.state_dict(), "best": best_state,
+                                 "queue": loss_fn.queue.state_tensors()},  # queue: embeddings, scene_ids, t0
+                        optimizer=optimizer, scheduler=scheduler, state={
+            "fingerprint": digest, "epoch": epoch_done, "batch": batch, "curves": rows,
             "best_val_loss": best_val, "best_score": best_score, "best_epoch": best_epoch, "partial": lists,
-            "seconds": prior_seconds + time.monotonic() - start,
+            "seconds": prior_seconds + time.monotonic() - start, "queue_write_pointer": len(loss_fn.queue),
             "data_rng": "numpy default_rng([seed, epoch, index]) per clip view, [seed, epoch, 10**6] per batch "
                         "order: derived, nothing to store"})
 
-    n_batches = train_data.num_batches(cfg.batch_size, drop_last=True)
-    total_steps, warmup_steps = cfg.epochs * n_batches, int(round(cfg.warmup_epochs * n_batches))
-    base_lr = {"encoder": cfg.lr_encoder, "head": cfg.lr_head}  # by param-group name (build_optimizer)
+    lr_encoder = math.nan  # the encoder group's learning rate in the latest optimizer step
     for epoch in range(done_epochs + 1, cfg.epochs + 1):
         model.train()
         loss_fn.train()
@@ -392,21 +266,17 @@ def train_encoder(cfg: EncoderTrainConfig, train_clips: pd.DataFrame, val_clips:
                           times=train_data.times[idx])  # z1, z2: (B, m)
             optimizer.zero_grad(set_to_none=True)
             out["loss"].backward()
-            factor = lr_factor(step, total_steps, warmup_steps, cfg.lr_schedule)
-            for group in optimizer.param_groups:
-                group["lr"] = base_lr[group["name"]] * factor
+            lr_encoder = next(g["lr"] for g in optimizer.param_groups if g["name"] == "encoder")
             optimizer.step()
+            scheduler.step()
             losses.append(out["loss"].item())
             pos_sims.append(out["pos_sim"].item())
             neg_sims.append(out["hard_neg_sim"].item())
             step += 1
             if b < n_batches and checkpoint_every_steps and step % checkpoint_every_steps == 0:
                 checkpoint(epoch - 1, b, {"losses": losses, "pos_sims": pos_sims, "neg_sims": neg_sims})
-            if stop_after_step is not None and step >= stop_after_step and b < n_batches:
-                raise StopTraining(f"stopped after step {step} (test hook)")
         v = validate()
         neg = np.asarray(neg_sims)[~np.isnan(neg_sims)]  # NaN: a step whose every candidate was masked
-        lr_encoder = next(g["lr"] for g in optimizer.param_groups if g["name"] == "encoder")
         rows.append(_curve_row(epoch, step, v, train_loss=float(np.mean(losses)), pos_sim=float(np.mean(pos_sims)),
                                hard_neg_sim=float(neg.mean()) if len(neg) else math.nan, lr_encoder=float(lr_encoder)))
         if v["score"] < best_score:
@@ -419,8 +289,6 @@ def train_encoder(cfg: EncoderTrainConfig, train_clips: pd.DataFrame, val_clips:
                  v["val_loss"], v["val_retrieval_ade"], v["val_eff_rank"], cfg.select_by, best_score, best_epoch,
                  rows[-1]["pos_sim"], rows[-1]["hard_neg_sim"], len(loss_fn.queue), time.monotonic() - start)
         checkpoint(epoch, 0, {"losses": [], "pos_sims": [], "neg_sims": []})
-        if stop_after_epoch is not None and epoch >= stop_after_epoch and epoch < cfg.epochs:
-            raise StopTraining(f"stopped after epoch {epoch} (test hook)")
     model.load_state_dict(best_state)
     model.eval()
     curves = pd.DataFrame(rows)
@@ -513,7 +381,7 @@ def split_train_val(encoder_clips: pd.DataFrame, val_clips: pd.DataFrame | None,
     return _subsample(train, cfg.max_train_clips, cfg.seed), _subsample(val, cfg.max_val_clips, cfg.seed + 1)
 
 
-def run_encoder_stage(ctx: StageContext, *, stop_after_epoch: int | None = None) -> dict:
+def run_encoder_stage(ctx: StageContext) -> dict:
     """Stage ``encoder``: train the TFSF encoder on clips/encoder.parquet; save the best-validation checkpoint.
 
     Parents: ``dataset`` (the dataroot), ``clips`` (encoder.parquet, val.parquet; kb.parquet as the database of
@@ -523,7 +391,7 @@ def run_encoder_stage(ctx: StageContext, *, stop_after_epoch: int | None = None)
         Summary: best_val_loss, best_epoch, untrained_val_loss, select_by, best_val_retrieval_ade,
         untrained_val_retrieval_ade (metres), final_train_loss, epochs, steps,
         train_clips, val_clips, parameters, seconds, resumed_from_epoch (0 = a fresh run; resumes from the
-        newest compatible checkpoint in ``ctx.checkpoint_dir``). ``stop_after_epoch`` is a test hook.
+        newest compatible checkpoint in ``ctx.checkpoint_dir``).
     """
     cfg = ctx.config
     if not isinstance(cfg, EncoderTrainConfig):
@@ -536,7 +404,7 @@ def run_encoder_stage(ctx: StageContext, *, stop_after_epoch: int | None = None)
     retrieval_db = clips_view.read_parquet("kb.parquet") if cfg.retrieval_database == "kb" else None
     with torch_threads(cfg.torch_threads):
         result = train_encoder(cfg, train, val, dataroot, progress=ctx.progress, checkpoint_dir=ctx.checkpoint_dir,
-                               stop_after_epoch=stop_after_epoch, retrieval_db=retrieval_db)
+                               retrieval_db=retrieval_db)
 
     save_encoder(result.model, ctx.out_dir)
     result.curves.to_parquet(ctx.out_dir / "curves.parquet", index=False)

@@ -93,7 +93,7 @@ def _has_checkpoint(root: Path, folder_prefix: str):
 def test_kill_during_encoder_training_resumes_from_its_last_epoch(store_copy, prefect_home):
     overrides = ["encoder.seed=1", "encoder.epochs=2"]
     _run_and_kill(store_copy, prefect_home, ["--until", "encoder", *overrides],
-                  _has_checkpoint(store_copy / "_checkpoints" / "encoder", "encoder_step_"))
+                  _has_checkpoint(store_copy / "_checkpoints" / "encoder", "step_"))
     kept(store_copy, prefect_home, "run", "--until", "encoder", *overrides)
     st = statuses(store_copy)
     assert st.pop("encoder") == "computed" and set(st.values()) == {"reused"}

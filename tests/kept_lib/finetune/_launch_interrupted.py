@@ -2,39 +2,54 @@
 
     python -m torch.distributed.run --nproc_per_node 2 _launch_interrupted.py STEP [launch arguments ...]
 
-First every rank runs ``launch.main(arguments)`` with the stage functions' ``stop_after_step=STEP`` test
-hook, so all ranks raise ``StopTraining`` right after optimizer step STEP and its checkpoint (an interrupted
-job; the other stages are built by rank 0 as usual). Rank 0 then prints one line
+First every rank runs ``launch.main(arguments)`` with a simulated kill: rank 0 writes each checkpoint and
+every rank waits for it (``Accelerator.wait_for_everyone`` in ``train_lora``); once the checkpoint of an
+optimizer step >= STEP is on disk, that barrier raises ``SimulatedKill`` on all ranks (an interrupted job;
+the other stages are built by rank 0 as usual). Rank 0 then prints one line
 ``CHECKPOINTS <json list of the checkpoint folder>``. Then the same ranks run ``launch.main(arguments)``
-unchanged, which resumes from that checkpoint; the exit status is that run's. The stage code is unchanged
-(keys hash the source files): only the module attributes that ``load_entry`` looks up are wrapped.
+unchanged, which resumes from that checkpoint; the exit status is that run's. The library has no stop
+hook: only accelerate's barrier is wrapped, in this process.
 """
 
-import functools
 import json
 import os
 import sys
+from pathlib import Path
 
-import kept_lib.finetune.stages as stages
+from accelerate import Accelerator
+
 from kept_lib.finetune import launch
-from kept_lib.finetune.train import StopTraining
 
-NAMES = ("run_stage_a", "run_stage_b", "run_stage_c")
+
+class SimulatedKill(RuntimeError):
+    """Stands for the job killed right after a checkpoint."""
+
+
+def _checkpoint_steps() -> list[int]:
+    root = os.environ.get("KEPT_ARTIFACTS")  # set by launch.main from --store
+    if not root:
+        return []
+    return [int(p.parent.name.split("_")[1]) for p in Path(root, "_checkpoints").glob("*/*/step_*/state.json")]
+
 
 if __name__ == "__main__":
     step, args = int(sys.argv[1]), sys.argv[2:]
-    original = {n: getattr(stages, n) for n in NAMES}
-    for n in NAMES:
-        setattr(stages, n, functools.partial(original[n], stop_after_step=step))
+    real_wait = Accelerator.wait_for_everyone
+
+    def wait_then_die(self):
+        real_wait(self)
+        if any(s >= step for s in _checkpoint_steps()):
+            raise SimulatedKill(f"killed after the checkpoint of step {step}")
+
+    Accelerator.wait_for_everyone = wait_then_die
     try:
         launch.main(args)
         sys.exit("the run was not interrupted")
-    except StopTraining:
+    except SimulatedKill:
         pass
-    for n in NAMES:
-        setattr(stages, n, original[n])
+    Accelerator.wait_for_everyone = real_wait
     if os.environ.get("RANK") == "0":
-        root = os.environ["KEPT_ARTIFACTS"]  # set by launch.main from --store
+        root = os.environ["KEPT_ARTIFACTS"]
         ckpt = os.path.join(root, "_checkpoints")
         found = sorted(os.path.relpath(os.path.join(d, f), ckpt) for d, dirs, _ in os.walk(ckpt) for f in dirs
                        if f.startswith("step_"))

@@ -192,7 +192,7 @@ def test_two_cpu_ranks_train_the_artifact_one_process_trains_from_the_same_confi
     proc = _torchrun([str(HERE / "_launch_interrupted.py"), "1"], store_root)
     assert proc.returncode == 0, proc.stderr[-4000:]
     ckpts = [json.loads(line.split(" ", 1)[1]) for line in proc.stdout.splitlines() if line.startswith("CHECKPOINTS ")]
-    assert ckpts == [[f"stage_b/{key}/step_0000001"]]  # one checkpoint, written once (by rank 0)
+    assert ckpts == [[f"stage_b/{key}/step_00000001"]]  # one checkpoint, written once (by rank 0)
     runs = [json.loads(p.read_text()) for p in sorted((store_root / RUNS_DIR).glob("2*.json"))]
     assert [r["status"] for r in runs] == ["failed", "completed"] and all("2 ranks" in r["command"] for r in runs)
     assert [(s["stage"], s["status"]) for s in runs[0]["stages"]] == [(s.name, "computed") for s in upstream]

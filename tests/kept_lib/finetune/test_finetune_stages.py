@@ -8,10 +8,11 @@ import shutil
 import pandas as pd
 import pytest
 from _finetune_helpers import make_world, tiny_vlm_dir
+from _simulated_kill import SimulatedKill, kill_after_checkpoint
 
 import kept_lib.finetune.stages as stages
 from kept_lib.finetune.config import StageAConfig, StageBConfig, StageCConfig
-from kept_lib.finetune.train import StopTraining
+from kept_lib.finetune import train as train_mod
 from kept_lib.stage_api import ArtifactView, StageContext, StageInputError
 from kept_lib.vlm.config import VLMConfig
 
@@ -132,12 +133,13 @@ def test_one_adapter_mode_continues_the_parent_adapter_on_its_base(store):
     assert lineage["continued_adapter"] and lineage["adapter_base"] == {"stage": "backbone", "key": "b0"}
 
 
-def test_interrupted_stage_resumes_from_its_checkpoint(store, tmp_path):
+def test_interrupted_stage_resumes_from_its_checkpoint(store, tmp_path, monkeypatch):
     cfg = StageBConfig(max_samples=8, **{**FAST, "epochs": 2})
     ref, _ = run(store, "stage_b", cfg, {**BASE, "backbone": ("backbone", "b0")}, "r_ref", ckpt=tmp_path / "ref")
-    with pytest.raises(StopTraining):
-        run(store, "stage_b", cfg, {**BASE, "backbone": ("backbone", "b0")}, "r1", ckpt=tmp_path / "ck",
-            stop_after_step=1)
+    with monkeypatch.context() as m:
+        kill_after_checkpoint(m, train_mod, step=1)
+        with pytest.raises(SimulatedKill):
+            run(store, "stage_b", cfg, {**BASE, "backbone": ("backbone", "b0")}, "r1", ckpt=tmp_path / "ck")
     again, _ = run(store, "stage_b", cfg, {**BASE, "backbone": ("backbone", "b0")}, "r1", ckpt=tmp_path / "ck")
     assert again["resumed_from_step"] == 1 and again["steps_done"] == ref["steps_done"] == 2
     assert again["final_train_loss"] == pytest.approx(ref["final_train_loss"], rel=1e-5)

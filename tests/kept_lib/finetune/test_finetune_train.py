@@ -7,20 +7,21 @@ import math
 import pytest
 import torch
 from _finetune_helpers import PAD, ToySFT, tiny_qwen2vl
+from _simulated_kill import SimulatedKill, kill_after_checkpoint
 
+from kept_lib.finetune import train as train_mod
 from kept_lib.finetune.config import StageCConfig
 from kept_lib.finetune.lora import apply_trainable
 from kept_lib.finetune.train import (
     IGNORE_INDEX,
-    StopTraining,
     answer_token_loss,
     build_scheduler,
     collate,
-    list_checkpoints,
     micro_batch_plan,
     save_curves,
     train_lora,
 )
+from kept_lib.training import list_checkpoints
 
 
 def _cfg(**kw):
@@ -97,7 +98,7 @@ def _weights(model):
     return {n: p.detach().clone() for n, p in model.named_parameters() if p.requires_grad}
 
 
-def test_interrupted_run_resumes_to_identical_weights(tmp_path):
+def test_interrupted_run_resumes_to_identical_weights(tmp_path, monkeypatch):
     cfg = _cfg()
     train, val = ToySFT(12, seed=1), ToySFT(4, seed=2)
 
@@ -105,9 +106,11 @@ def test_interrupted_run_resumes_to_identical_weights(tmp_path):
     r_ref = train_lora(ref, train, val, cfg, pad_token_id=PAD, checkpoint_dir=tmp_path / "a")
 
     run = apply_trainable(tiny_qwen2vl(), cfg)
-    with pytest.raises(StopTraining):
-        train_lora(run, train, val, cfg, pad_token_id=PAD, checkpoint_dir=tmp_path / "b", stop_after_step=3)
-    assert [p.name for p in list_checkpoints(tmp_path / "b")] == ["step_0000002"]  # step 3 was not saved
+    with monkeypatch.context() as m:
+        kill_after_checkpoint(m, train_mod, step=2)  # killed after the checkpoint of step 2, in step 3
+        with pytest.raises(SimulatedKill):
+            train_lora(run, train, val, cfg, pad_token_id=PAD, checkpoint_dir=tmp_path / "b")
+    assert [p.name for p in list_checkpoints(tmp_path / "b")] == ["step_00000002"]
 
     again = apply_trainable(tiny_qwen2vl(), cfg)  # a fresh process: new model, same config
     r = train_lora(again, train, val, cfg, pad_token_id=PAD, checkpoint_dir=tmp_path / "b")

@@ -8,9 +8,12 @@ import pandas as pd
 import pytest
 import torch
 from _encoder_helpers import single_torch_thread, tiny_model_config, tiny_train_config, write_world
+from _simulated_kill import SimulatedKill, kill_after_checkpoint
 from safetensors.torch import load_file
 
-from kept_lib.video_encoder.train import StopTraining, list_encoder_checkpoints, train_encoder
+from kept_lib.training import list_checkpoints
+from kept_lib.video_encoder import train as train_mod
+from kept_lib.video_encoder.train import train_encoder
 
 __all__ = ["single_torch_thread"]  # autouse fixture: one torch thread per test
 
@@ -38,7 +41,7 @@ def reference(world, tmp_path_factory):
         result = train_encoder(_cfg(), train, val, root, checkpoint_dir=ck)
     finally:
         torch.set_num_threads(before)
-    (last,) = list_encoder_checkpoints(ck)
+    (last,) = list_checkpoints(ck)
     return result, load_file(str(last / "model.safetensors"))
 
 
@@ -52,12 +55,14 @@ def _assert_same_run(result, last_weights, ref) -> None:
         assert torch.allclose(last_weights[name], t, atol=1e-6), name
 
 
-def test_resume_after_an_epoch_matches_the_uninterrupted_run(world, reference, tmp_path, caplog):
+def test_resume_after_an_epoch_matches_the_uninterrupted_run(world, reference, tmp_path, caplog, monkeypatch):
     root, train, val = world
     ck = tmp_path / "ck"
-    with pytest.raises(StopTraining):
-        train_encoder(_cfg(), train, val, root, checkpoint_dir=ck, stop_after_epoch=1)
-    (saved,) = list_encoder_checkpoints(ck)
+    with monkeypatch.context() as m:
+        kill_after_checkpoint(m, train_mod, step=3)  # the end of epoch 1
+        with pytest.raises(SimulatedKill):
+            train_encoder(_cfg(), train, val, root, checkpoint_dir=ck)
+    (saved,) = list_checkpoints(ck)
     assert {p.name for p in saved.iterdir()} == {"model.safetensors", "best.safetensors", "optimizer.safetensors",
                                                  "queue.safetensors", "rng.safetensors", "state.json"}
     assert len(load_file(str(saved / "queue.safetensors"))["embeddings"]) == 12  # 3 steps x B=4 rows enqueued
@@ -66,19 +71,21 @@ def test_resume_after_an_epoch_matches_the_uninterrupted_run(world, reference, t
     assert "resumed encoder training from epoch 1 step 3" in caplog.text
     assert (result.resumed_from_epoch, result.resumed_from_step) == (1, 3)
     assert reference[0].resumed_from_epoch == 0
-    (last,) = list_encoder_checkpoints(ck)
+    (last,) = list_checkpoints(ck)
     _assert_same_run(result, load_file(str(last / "model.safetensors")), reference)
 
 
-def test_resume_mid_epoch_with_checkpoint_every_steps(world, reference, tmp_path):
+def test_resume_mid_epoch_with_checkpoint_every_steps(world, reference, tmp_path, monkeypatch):
     root, train, val = world
     ck = tmp_path / "ck"
     cfg = _cfg()  # checkpoints at steps 2, 3 (epoch end), 4, 6 (end)
-    with pytest.raises(StopTraining):
-        train_encoder(cfg, train, val, root, checkpoint_dir=ck, checkpoint_every_steps=2, stop_after_step=5)
+    with monkeypatch.context() as m:
+        kill_after_checkpoint(m, train_mod, step=4)
+        with pytest.raises(SimulatedKill):
+            train_encoder(cfg, train, val, root, checkpoint_dir=ck, checkpoint_every_steps=2)
     result = train_encoder(cfg, train, val, root, checkpoint_dir=ck, checkpoint_every_steps=2)
     assert (result.resumed_from_epoch, result.resumed_from_step) == (1, 4)  # epoch 2, one batch in
-    (last,) = list_encoder_checkpoints(ck)
+    (last,) = list_checkpoints(ck)
     _assert_same_run(result, load_file(str(last / "model.safetensors")), reference)
 
 
@@ -90,12 +97,12 @@ def test_incompatible_or_half_written_checkpoint_is_ignored(world, tmp_path, cap
     with caplog.at_level(logging.WARNING, logger="kept_lib.video_encoder.train"):
         other = train_encoder(one.model_copy(update={"lr_head": 5e-4}), train, val, root, checkpoint_dir=ck)
     assert other.resumed_from_epoch == 0 and "another config" in caplog.text
-    (saved,) = list_encoder_checkpoints(ck)  # now the lr_head=5e-4 run's
+    (saved,) = list_checkpoints(ck)  # now the lr_head=5e-4 run's
     (saved / "optimizer.safetensors").write_bytes((saved / "optimizer.safetensors").read_bytes()[:100])
     caplog.clear()
     with caplog.at_level(logging.WARNING, logger="kept_lib.video_encoder.train"):
         again = train_encoder(one.model_copy(update={"lr_head": 5e-4}), train, val, root, checkpoint_dir=ck)
     assert again.resumed_from_epoch == 0 and "unreadable" in caplog.text
     pd.testing.assert_frame_equal(again.curves, other.curves)  # a clean fresh run, not a half-restored one
-    (ck / list_encoder_checkpoints(ck)[0].name / "state.json").unlink()  # incomplete: no state.json
-    assert list_encoder_checkpoints(ck) == []
+    (ck / list_checkpoints(ck)[0].name / "state.json").unlink()  # incomplete: no state.json
+    assert list_checkpoints(ck) == []

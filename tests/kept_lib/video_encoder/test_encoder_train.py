@@ -9,9 +9,11 @@ import pandas as pd
 import pytest
 import torch
 from _encoder_helpers import single_torch_thread, tiny_train_config, write_world
+from _simulated_kill import SimulatedKill, kill_after_checkpoint
 from pydantic import ValidationError
 
 from kept_lib.stage_api import ArtifactView, StageContext, StageInputError
+from kept_lib.training import list_checkpoints
 from kept_lib.video_encoder import train as train_mod
 from kept_lib.video_encoder.config import EncoderTrainConfig, encoder_train_config_paper
 from kept_lib.video_encoder.data import ClipViews, preprocess_frame
@@ -19,7 +21,7 @@ from kept_lib.video_encoder.embed import RetrievalProbe, embed_clips, embed_clip
 from kept_lib.video_encoder.losses import HardNegativeInfoNCE
 from kept_lib.video_encoder.model import _create_tfsf
 from kept_lib.video_encoder.quality import effective_rank, futures, knn_future_ade
-from kept_lib.video_encoder.train import build_optimizer, lr_factor, save_encoder, split_train_val, train_encoder
+from kept_lib.video_encoder.train import build_optimizer, save_encoder, split_train_val, train_encoder
 
 __all__ = ["single_torch_thread"]  # autouse fixture: one torch thread per test
 
@@ -96,23 +98,14 @@ def test_retrieval_probe_equals_the_embedding_path(tmp_path):
         RetrievalProbe(queries.drop(columns=["fut_x"]), db, root, (32, 32))
 
 
-def test_lr_factor_warmup_then_cosine():
-    assert [lr_factor(s, 10, 2, "constant") for s in (0, 1, 2, 9)] == [0.5, 1.0, 1.0, 1.0]
-    assert lr_factor(0, 10, 0, "cosine") == 1.0
-    assert lr_factor(2, 10, 2, "cosine") == 1.0  # first step after warm-up: full lr
-    assert lr_factor(6, 10, 2, "cosine") == pytest.approx(0.5)  # half way through the 8 cosine steps
-    assert lr_factor(10, 10, 2, "cosine") == pytest.approx(0.0, abs=1e-12)
-    with pytest.raises(ValueError, match="schedule"):
-        lr_factor(5, 10, 0, "step")
-
-
 def test_training_applies_the_schedule_to_both_groups(tmp_path):
     root, clips = write_world(tmp_path, scenes=4)
     held = clips.scene_name == "scene-3"
     cfg = tiny_train_config(epochs=2, lr_schedule="cosine", warmup_epochs=1.0, lr_encoder=1e-3, lr_head=4e-3)
     c = train_encoder(cfg, clips[~held], clips[held], root).curves  # 12 clips, B=4: 3 steps per epoch
-    # the lr of each epoch's last step: warm-up step 3 of 3 -> 1.0; cosine step 3 of 3 -> cos(pi * 2 / 3)
-    np.testing.assert_allclose(c["lr_encoder"].iloc[1:], [1e-3, 1e-3 * 0.5 * (1 + np.cos(np.pi * 2 / 3))])
+    # the lr of each epoch's last step (transformers' schedule): warm-up step s of 3 -> s / 3, so 2/3 at s = 2;
+    # cosine step 2 of 3 (s = 5) -> 0.5 * (1 + cos(pi * 2 / 3))
+    np.testing.assert_allclose(c["lr_encoder"].iloc[1:], [1e-3 * 2 / 3, 1e-3 * 0.5 * (1 + np.cos(np.pi * 2 / 3))])
 
 
 def test_holdout_split_is_scene_wise():
@@ -169,7 +162,8 @@ def test_encoder_stage_writes_contract_files_and_checkpoint_embeds(tmp_path, mon
     emb = embed_clips(ctx.out_dir, clips, root, batch_size=3)
     assert emb.shape == (len(clips), 32) and emb.dtype == np.float32
     np.testing.assert_allclose(np.linalg.norm(emb, axis=1), 1.0, atol=1e-5)
-    np.testing.assert_array_equal(emb, embed_clips(ctx.out_dir, clips, root, batch_size=5))
+    # another batch size sums in another order: equal up to float rounding (8.9e-8 seen under load), not bit for bit
+    np.testing.assert_allclose(emb, embed_clips(ctx.out_dir, clips, root, batch_size=5), rtol=0, atol=1e-5)
 
 
 def test_encoder_stage_resumes_from_its_checkpoint_dir(tmp_path, monkeypatch):
@@ -177,9 +171,11 @@ def test_encoder_stage_resumes_from_its_checkpoint_dir(tmp_path, monkeypatch):
     cfg = tiny_train_config(epochs=2)
     ctx = _stage_context(tmp_path, root, clips, cfg, monkeypatch)
     ctx.checkpoint_dir = tmp_path / "checkpoints" / "encoder" / "k3"  # outside out_dir, survives the crash
-    with pytest.raises(train_mod.StopTraining):
-        train_mod.run_encoder_stage(ctx, stop_after_epoch=1)
-    assert len(train_mod.list_encoder_checkpoints(ctx.checkpoint_dir)) == 1
+    with monkeypatch.context() as m:
+        kill_after_checkpoint(m, train_mod, step=3)  # the end of epoch 1 of 2
+        with pytest.raises(SimulatedKill):
+            train_mod.run_encoder_stage(ctx)
+    assert len(list_checkpoints(ctx.checkpoint_dir)) == 1
     summary = train_mod.run_encoder_stage(ctx)
     assert summary["resumed_from_epoch"] == 1 and summary["epochs"] == 2 and summary["steps"] == 6
     fresh = tiny_train_config(epochs=2)
@@ -201,10 +197,10 @@ def test_encoder_stage_trains_on_the_configured_torch_threads(tmp_path, monkeypa
 
     def record_threads(*args, **kwargs):
         seen.append(torch.get_num_threads())
-        raise train_mod.StopTraining("enough")
+        raise SimulatedKill("enough")
 
     monkeypatch.setattr(train_mod, "train_encoder", record_threads)
-    with pytest.raises(train_mod.StopTraining):
+    with pytest.raises(SimulatedKill):
         train_mod.run_encoder_stage(ctx)
     assert seen == [threads] and torch.get_num_threads() == before
     # the thread count is not part of what a checkpoint must match: a resumed run may use other cores

@@ -1,0 +1,101 @@
+"""The training utilities both loops share: transformers' LR schedule and the one checkpoint format."""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import pytest
+import torch
+
+from kept_lib.training import (
+    STATE_FILE,
+    checkpoint_path,
+    list_checkpoints,
+    lr_scheduler,
+    newest_checkpoint,
+    read_checkpoint,
+    save_checkpoint,
+)
+
+
+def _lrs(schedule, warmup, total, base=1.0):
+    p = torch.nn.Parameter(torch.zeros(1))
+    opt = torch.optim.AdamW([p], lr=base)
+    sched = lr_scheduler(opt, schedule, warmup, total)
+    out = []
+    for _ in range(total):
+        out.append(opt.param_groups[0]["lr"])  # the rate optimizer step s trains at
+        opt.step()
+        sched.step()
+    return out
+
+
+def test_schedule_warms_up_linearly_then_decays():
+    assert _lrs("constant", 2, 6) == [0.0, 0.5, 1.0, 1.0, 1.0, 1.0]
+    cos = _lrs("cosine", 2, 10)
+    assert cos[:3] == [0.0, 0.5, 1.0]  # the peak right after the warm-up
+    assert all(a > b for a, b in zip(cos[2:], cos[3:]))  # then strictly falling, a half cosine
+    assert cos[6] == pytest.approx(0.5)  # half way through the 8 decay steps
+    assert cos[-1] == pytest.approx(0.5 * (1 + math.cos(math.pi * 7 / 8)))
+    assert _lrs("cosine", 0, 4) == pytest.approx([0.5 * (1 + math.cos(math.pi * s / 4)) for s in range(4)])
+    assert _lrs("linear", 0, 4) == pytest.approx([1.0, 0.75, 0.5, 0.25])
+    with pytest.raises(ValueError, match="schedule"):
+        _lrs("step", 0, 4)
+
+
+def _run(seed=0):
+    torch.manual_seed(seed)
+    model = torch.nn.Linear(3, 2)
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-2)
+    sched = lr_scheduler(opt, "cosine", 1, 10)
+    for _ in range(3):
+        model(torch.randn(4, 3)).sum().backward()
+        opt.step()
+        sched.step()
+        opt.zero_grad()
+    return model, opt, sched
+
+
+def test_checkpoint_round_trip_restores_optimizer_scheduler_and_rng(tmp_path):
+    model, opt, sched = _run()
+    path = save_checkpoint(tmp_path, 3, tensors={"model": model.state_dict()}, optimizer=opt, scheduler=sched,
+                           state={"fingerprint": {"n": 1}, "curves": [{"loss": math.nan}]})
+    assert path == checkpoint_path(tmp_path, 3) and path.name == "step_00000003"
+    assert {p.name for p in path.iterdir()} == {"model.safetensors", "optimizer.safetensors", "rng.safetensors",
+                                                STATE_FILE}
+    expected_draw = torch.rand(3)  # the RNG state was saved before this draw
+    ck = read_checkpoint(path, required=("curves",))
+    assert ck.step == 3 and math.isnan(ck.state["curves"][0]["loss"])
+    fresh_model, fresh_opt, fresh_sched = _run(seed=1)
+    fresh_model.load_state_dict(ck.tensors["model"])
+    ck.restore(fresh_opt, fresh_sched)
+    assert torch.equal(torch.rand(3), expected_draw)
+    assert fresh_sched.last_epoch == sched.last_epoch and fresh_opt.param_groups[0]["lr"] == opt.param_groups[0]["lr"]
+    for a, b in zip(fresh_opt.state_dict()["state"].values(), opt.state_dict()["state"].values()):
+        assert all(torch.equal(a[k], b[k]) for k in ("exp_avg", "exp_avg_sq"))
+    with pytest.raises(ValueError, match="lacks"):
+        read_checkpoint(path, required=("epoch",))
+
+
+def test_pruning_incomplete_folders_and_fingerprints(tmp_path, caplog):
+    model, opt, sched = _run()
+    log = logging.getLogger("test_training")
+    for step in (1, 2, 3):
+        save_checkpoint(tmp_path, step, tensors={"model": model.state_dict()}, optimizer=opt, scheduler=sched,
+                        state={"fingerprint": "a"}, keep=2)
+    assert [p.name for p in list_checkpoints(tmp_path)] == ["step_00000002", "step_00000003"]
+    assert newest_checkpoint(tmp_path, "a", log).step == 3
+    with caplog.at_level(logging.WARNING, logger="test_training"):
+        assert newest_checkpoint(tmp_path, "b", log) is None
+    assert "another config" in caplog.text
+    (checkpoint_path(tmp_path, 3) / "optimizer.safetensors").write_bytes(b"broken")
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="test_training"):
+        assert newest_checkpoint(tmp_path, "a", log) is None
+    assert "unreadable" in caplog.text
+    (checkpoint_path(tmp_path, 3) / STATE_FILE).unlink()  # a folder without state.json is no checkpoint
+    assert newest_checkpoint(tmp_path, "a", log).step == 2
+    assert newest_checkpoint(tmp_path / "missing", "a", log) is None
+    with pytest.raises(ValueError, match="keep"):
+        save_checkpoint(tmp_path, 4, tensors={}, optimizer=opt, scheduler=None, state={}, keep=0)
