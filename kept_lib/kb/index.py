@@ -16,7 +16,6 @@ wrong neighbours.
 
 from __future__ import annotations
 
-import hashlib
 import json
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -30,6 +29,7 @@ from kept_lib.kb.config import KBConfig
 from kept_lib.kb.kmeans import KMeansPartition, normalize_rows
 from kept_lib.kb.strategies import Searcher, build_searcher, load_searcher, strategy_files
 from kept_lib.stage_api import StageInputError
+from kept_lib.store import sha256_file  # the store's file hash: one definition for manifests and the index
 
 FORMAT = "kept-kb-index"
 FORMAT_VERSION = 1
@@ -191,14 +191,6 @@ def build_knowledge_base(
 
 
 # ------------------------------------------------------------------------------------------------ save / load
-
-
-def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
-    return h.hexdigest()
 
 
 def save_index(kb: KnowledgeBase, directory: Path) -> dict[str, Any]:

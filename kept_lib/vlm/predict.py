@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from kept_lib.caching import LRUCache
 from kept_lib.dataset import get_dataroot
 from kept_lib.parallel import map_parallelism, shard_count, shard_slices
 from kept_lib.stage_api import StageContext, StageInputError
@@ -89,7 +90,7 @@ def constant_velocity_trajectory(hist_x: np.ndarray, hist_y: np.ndarray, speed_m
     return vx * t, vy * t, np.full(len(t), math.hypot(vx, vy))
 
 
-class VisionFeatureCache:
+class VisionFeatureCache(LRUCache[str, Any]):
     """The vision tower's output (merged visual tokens) per image key, for one model.
 
     A frame seen by many queries (kb exemplars, overlapping stride-1 windows) goes through the vision
@@ -97,45 +98,19 @@ class VisionFeatureCache:
     """
 
     def __init__(self, max_items: int = 8192) -> None:
-        from collections import OrderedDict
-
-        self.max_items = max_items
-        self._items: OrderedDict = OrderedDict()
-        self.hits = 0
-        self.misses = 0
+        super().__init__(max_items)
 
     def features(self, model, keys: Sequence[str | None], pixels: Sequence[tuple[Any, Any]]):
         """Per image (n_tokens_i, hidden); runs the vision tower once on all misses."""
         import torch
 
-        out: list[Any] = [None] * len(keys)
-        todo: dict[Any, list[int]] = {}
-        for i, key in enumerate(keys):
-            hit = self._items.get(key) if key is not None else None
-            if hit is not None:
-                self.hits += 1
-                self._items.move_to_end(key)
-                out[i] = hit
-            elif key is not None and key in todo:
-                self.hits += 1
-                todo[key].append(i)
-            else:
-                self.misses += 1
-                todo[key if key is not None else ("nokey", i)] = [i]
-        if todo:
-            firsts = [pos[0] for pos in todo.values()]
+        def encode(firsts: list[int]) -> list[Any]:
             pv = torch.cat([pixels[i][0] for i in firsts], dim=0).to(model.device, model.dtype)  # (sum patches, D)
             grid = torch.stack([pixels[i][1] for i in firsts], dim=0).to(model.device)  # (n, 3)
             with torch.inference_mode():
-                feats = model.model.get_image_features(pv, grid, return_dict=True).pooler_output  # n x (tokens, hidden)
-            for j, (key, positions) in enumerate(todo.items()):
-                for i in positions:
-                    out[i] = feats[j]
-                if not isinstance(key, tuple):
-                    self._items[key] = feats[j]
-                    if len(self._items) > self.max_items:
-                        self._items.popitem(last=False)
-        return out
+                return list(model.model.get_image_features(pv, grid, return_dict=True).pooler_output)  # n x (tokens, hidden)
+
+        return self.get_or_compute_many(list(keys), encode)
 
 
 @dataclass

@@ -21,7 +21,6 @@ visual token, so no literal placeholder text ever reaches the model. Every image
 from __future__ import annotations
 
 import math
-from collections import OrderedDict
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,6 +29,7 @@ from typing import Any, Literal
 import numpy as np
 from PIL import Image
 
+from kept_lib.caching import LRUCache
 from kept_lib.stage_api import StageInputError
 from kept_lib.vlm.contract import KMH_PER_MPS, format_trajectory
 from kept_lib.vlm.tokenizer import IMAGE_PAD
@@ -82,7 +82,7 @@ class SceneInputs:
 # ----------------------------------------------------------------------------------------------- images
 
 
-class ImageCache:
+class ImageCache(LRUCache[str, Image.Image]):
     """Loaded, resized, RGB images by (path, size), least-recently-used eviction.
 
     Exemplars come from the kb and recur across queries, so the predict stage keeps their frames here
@@ -90,24 +90,10 @@ class ImageCache:
     """
 
     def __init__(self, max_items: int = 4096) -> None:
-        self.max_items = max_items
-        self._items: OrderedDict[str, Image.Image] = OrderedDict()
-        self.hits = 0
-        self.misses = 0
+        super().__init__(max_items)
 
     def get(self, path: Path, size: tuple[int, int]) -> Image.Image:
-        key = f"{path}@{size[0]}x{size[1]}"
-        img = self._items.get(key)
-        if img is not None:
-            self.hits += 1
-            self._items.move_to_end(key)
-            return img
-        self.misses += 1
-        img = load_image(path, size)
-        self._items[key] = img
-        if len(self._items) > self.max_items:
-            self._items.popitem(last=False)
-        return img
+        return self.get_or_compute(f"{path}@{size[0]}x{size[1]}", lambda: load_image(path, size))
 
 
 def load_image(path: Path, size: tuple[int, int]) -> Image.Image:
@@ -433,7 +419,7 @@ def encode_messages(processor, messages: Sequence[Mapping[str, Any]], images: Se
     return encode_batch(processor, [messages], add_generation_prompt, images=[images] if images is not None else None)
 
 
-class PixelCache:
+class PixelCache(LRUCache[str, tuple[Any, Any]]):
     """Processed ``pixel_values`` and ``image_grid_thw`` per image key (``Image.info[IMAGE_KEY]``).
 
     The Qwen2-VL image processor treats each image independently, so an exemplar frame seen by many
@@ -442,43 +428,18 @@ class PixelCache:
     """
 
     def __init__(self, max_items: int = 8192) -> None:
-        self.max_items = max_items
-        self._items: OrderedDict[str, tuple[Any, Any]] = OrderedDict()
-        self.hits = 0
-        self.misses = 0
+        super().__init__(max_items)
 
     def lookup(self, processor, images: Sequence[Image.Image]) -> list[tuple[Any, Any]]:
         """(pixel_values (n_i, D), grid_thw (3,)) for each image, processing only the misses in one call."""
-        out: list[tuple[Any, Any] | None] = [None] * len(images)
-        todo: dict[Any, list[int]] = {}  # key (or a unique stand-in for key-less images) -> positions
-        for i, img in enumerate(images):
-            key = img.info.get(IMAGE_KEY)
-            hit = self._items.get(key) if key is not None else None
-            if hit is not None:
-                self.hits += 1
-                self._items.move_to_end(key)
-                out[i] = hit
-            elif key is not None and key in todo:
-                self.hits += 1  # the same frame twice in one batch: processed once
-                todo[key].append(i)
-            else:
-                self.misses += 1
-                todo[key if key is not None else ("nokey", i)] = [i]
-        if todo:
-            firsts = [pos[0] for pos in todo.values()]
+
+        def process(firsts: list[int]) -> list[tuple[Any, Any]]:
             feats = processor.image_processor(images=[images[i] for i in firsts], return_tensors="pt")
             grids = feats["image_grid_thw"]  # (n, 3)
-            counts = grids.prod(dim=1).tolist()
-            pv = feats["pixel_values"].split(counts, dim=0)  # n x (patches_i, C*T*P*P)
-            for j, (key, positions) in enumerate(todo.items()):
-                item = (pv[j], grids[j])
-                for i in positions:
-                    out[i] = item
-                if not isinstance(key, tuple):
-                    self._items[key] = item
-                    if len(self._items) > self.max_items:
-                        self._items.popitem(last=False)
-        return out  # type: ignore[return-value]
+            pv = feats["pixel_values"].split(grids.prod(dim=1).tolist(), dim=0)  # n x (patches_i, C*T*P*P)
+            return [(pv[j], grids[j]) for j in range(len(firsts))]
+
+        return self.get_or_compute_many([img.info.get(IMAGE_KEY) for img in images], process)
 
 
 def encode_batch(
