@@ -47,9 +47,11 @@ def screenshot(html: Path, out: Path, width: int = 1280, height: int = 2400, tim
 
 
 def build_demo_report(workdir: Path) -> Path:
-    """Evaluate the demo artifacts (kept_lib.evaluation._demo) and return the report path."""
+    """Evaluate the demo artifacts (tests/kept_lib/evaluation/_demo_artifacts.py, the tests' fixture builder)
+    and return the report path."""
     sys.path.insert(0, str(ROOT))
-    from kept_lib.evaluation._demo import build_demo_artifacts
+    sys.path.insert(0, str(ROOT / "tests" / "kept_lib" / "evaluation"))
+    from _demo_artifacts import build_demo_artifacts
     from kept_lib.evaluation.baselines import run_baselines_stage
     from kept_lib.evaluation.config import BaselinesConfig, EvaluateConfig
     from kept_lib.evaluation.stage import run_evaluate_stage

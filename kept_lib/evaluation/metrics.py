@@ -15,8 +15,6 @@ Masking (UniAD): a missing GT step contributes 0 to the numerator and still 1 to
 
 from __future__ import annotations
 
-from collections.abc import Mapping
-
 import numpy as np
 
 from kept_lib.evaluation.config import EvalProtocol
@@ -178,8 +176,3 @@ def fill_failed(pred: np.ndarray, failed: np.ndarray, replacement: np.ndarray) -
         raise ValueError(f"shapes: pred {pred.shape}, replacement {replacement.shape}, failed {failed.shape}")
     pred[failed] = replacement[failed]
     return pred
-
-
-def metrics_row(scores: Mapping[str, float], digits: int = 2) -> dict[str, float]:
-    """Round a ``score_protocol`` result for display (tables keep the full precision)."""
-    return {k: (round(float(v), digits) if isinstance(v, float) else v) for k, v in scores.items()}

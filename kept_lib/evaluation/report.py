@@ -11,7 +11,6 @@ import base64
 import html
 import io
 from pathlib import Path
-from typing import Any
 
 import matplotlib
 import matplotlib.ticker
@@ -298,8 +297,3 @@ def _has_tabulate() -> bool:
     except ImportError:
         return False
     return True
-
-
-def report_summary(paths: dict[str, Path]) -> dict[str, Any]:
-    """Sizes of the written report files (for a summary or a Prefect artifact link)."""
-    return {k: {"path": str(p), "bytes": p.stat().st_size} for k, p in paths.items()}

@@ -260,21 +260,6 @@ class EncoderTrainConfig(BaseModel):
         return v
 
 
-class EmbedConfig(BaseModel):
-    """Deterministic clip embedding with a trained encoder (paper §3.3, Algorithm 2 step 1)."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    batch_size: int = 16  # clips per temporal/head forward; frames are encoded once each, in batches of 8x this
-
-    @field_validator("batch_size")
-    @classmethod
-    def _positive(cls, v: int) -> int:
-        if v < 1:
-            raise ValueError(f"batch_size must be >= 1, got {v}")
-        return v
-
-
 def tfsf_model_config_paper(**overrides) -> TFSFModelConfig:
     """The paper's encoder: Swin-T at 224x224, P=16, C'=64, 4 x 8-head temporal layers, 7 frames, m=128."""
     base = dict(variant="full", swin="tiny", image_size=(224, 224), patch_size=16, fused_channels=64,

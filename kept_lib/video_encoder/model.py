@@ -357,12 +357,6 @@ def tfsf_encoder_swin_tiny(**kwargs) -> TFSFEncoder:
                            "temporal_heads": 8, "temporal_dropout": 0.1, **kwargs})
 
 
-def tfsf_encoder_demo(**kwargs) -> TFSFEncoder:
-    """The embedded demo's encoder (1.0 M parameters, 0.8 M of them a four-stage Swin) at 64 x 64, C' = 32."""
-    return tfsf_encoder(**{"swin": "demo", "image_size": (64, 64), "patch_size": 8, "fused_channels": 32,
-                           "temporal_heads": 4, **kwargs})
-
-
 def tfsf_encoder_test(**kwargs) -> TFSFEncoder:
     """The smallest encoder for unit tests: 32 x 32 frames, tiny Swin, C' = 16, one temporal layer."""
     return tfsf_encoder(**{"swin": "test", "image_size": (32, 32), "patch_size": 8, "fused_channels": 16,

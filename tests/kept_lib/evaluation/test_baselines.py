@@ -2,7 +2,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from kept_lib.evaluation._demo import build_demo_artifacts
+from _demo_artifacts import build_demo_artifacts
 from kept_lib.evaluation.baselines import (
     constant_velocity,
     constant_velocity_yaw_rate,
