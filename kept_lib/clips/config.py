@@ -76,21 +76,21 @@ class ClipsConfig(BaseModel):
 
     history_frames: int = 6  # keyframes before t0 (t0-3.0 ... t0-0.5 s at 2 Hz); the contract fixes 6
     future_frames: int = 6  # keyframes after t0 (+0.5 ... +3.0 s); the contract fixes 6
-    stride: int = 1  # t0 step for encoder / finetune / kb / val / test: 1 = every keyframe (overlapping clips)
-    finetune_sft_stride: int = 7  # t0 step for finetune_sft (Stage C): 7 = non-overlapping 7-frame inputs
+    stride: int = Field(1, ge=1)  # t0 step for encoder / finetune / kb / val / test: 1 = every keyframe (overlapping clips)
+    finetune_sft_stride: int = Field(7, ge=1)  # t0 step for finetune_sft (Stage C): 7 = non-overlapping 7-frame inputs
     pose_channel: Literal["LIDAR_TOP", "CAM_FRONT"] = "LIDAR_TOP"  # whose keyframe ego_pose is "the" ego pose
     navigation: Literal["command", "waypoint", "none"] = "command"  # what nav_* holds; command/waypoint leak GT
-    command_threshold_m: float = 2.0  # |y| at the last future step beyond which the command turns (UniAD: 2 m)
-    waypoint_steps: int = 6  # navigation="waypoint": GT ego position this many keyframes ahead (capped at scene end)
+    command_threshold_m: float = Field(2.0, gt=0)  # |y| at the last future step beyond which the command turns (UniAD: 2 m)
+    waypoint_steps: int = Field(6, ge=1)  # navigation="waypoint": GT ego position this many keyframes ahead (capped at scene end)
     require_full_future: bool = True  # False keeps test t0s with < future_frames later keyframes (fut_valid False)
     on_missing_image: Literal["fail", "skip", "ignore"] = "fail"  # missing or corrupt image: fail raises naming the path; skip drops the clip (counted); ignore checks nothing
     verify_images: Literal["none", "header", "decode"] = "header"  # header: JPEG/PNG start and end markers (2 small reads per file, fine at trainval scale); decode: full PIL decode (thorough, ~10 ms per nuScenes image)
     on_unknown_category: Literal["fail", "unknown"] = "fail"  # annotation category outside the nuScenes taxonomy: fail names it; unknown maps it to "unknown" (counted; not in the collision grid)
     eval_agents_subsets: list[str] = Field(default_factory=lambda: ["val", "test"])  # subsets with future agents
     vqa_subsets: list[str] = Field(default_factory=lambda: ["finetune", "val"])  # subsets whose t0 objects feed Stage A (finetune: training, val: its validation loss)
-    vqa_max_distance_m: float = 50.0  # objects farther than this from the ego are not VQA rows (nuScenes det range)
+    vqa_max_distance_m: float = Field(50.0, gt=0)  # objects farther than this from the ego are not VQA rows (nuScenes det range)
     vqa_min_visibility: int = 2  # nuScenes visibility level 1..4 (0-40/40-60/60-80/80-100 %); keep >= this
-    vqa_min_box_px: float = 4.0  # drop objects whose clipped 2D box is thinner than this many pixels
+    vqa_min_box_px: float = Field(4.0, ge=0)  # drop objects whose clipped 2D box is thinner than this many pixels
 
     @field_validator("history_frames")
     @classmethod
@@ -106,27 +106,6 @@ class ClipsConfig(BaseModel):
     def _check_future(cls, v: int) -> int:
         if v != 6:
             raise ValueError(f"future_frames must be 6 (+0.5 ... +3.0 s per docs/contracts.md), got {v}")
-        return v
-
-    @field_validator("stride", "finetune_sft_stride", "waypoint_steps")
-    @classmethod
-    def _check_positive(cls, v: int, info) -> int:
-        if v < 1:
-            raise ValueError(f"{info.field_name} must be >= 1 keyframe, got {v}")
-        return v
-
-    @field_validator("command_threshold_m", "vqa_max_distance_m")
-    @classmethod
-    def _check_positive_float(cls, v: float, info) -> float:
-        if not (v > 0.0):
-            raise ValueError(f"{info.field_name} must be > 0 metres, got {v}")
-        return v
-
-    @field_validator("vqa_min_box_px")
-    @classmethod
-    def _check_box_px(cls, v: float) -> float:
-        if not (v >= 0.0):
-            raise ValueError(f"vqa_min_box_px must be >= 0 pixels, got {v}")
         return v
 
     @field_validator("vqa_min_visibility")

@@ -28,26 +28,19 @@ class KBConfig(BaseModel):
     ablation_strategies: list[Strategy] = Field(
         default_factory=lambda: list(STRATEGIES)
     )  # also built and saved under ablation/<name>/ for the Table 5 benchmark; [] skips them
-    n_clusters: int = 10  # k-means clusters (reference code: 10); clamped to the kb size for tiny kbs
-    n_init: int = 10  # sklearn KMeans restarts, best inertia kept (reference refined variants: 10)
-    max_iter: int = 300  # sklearn KMeans Lloyd iterations per restart (sklearn default)
+    n_clusters: int = Field(10, ge=1)  # k-means clusters (reference code: 10); clamped to the kb size for tiny kbs
+    n_init: int = Field(10, ge=1)  # sklearn KMeans restarts, best inertia kept (reference refined variants: 10)
+    max_iter: int = Field(300, ge=1)  # sklearn KMeans Lloyd iterations per restart (sklearn default)
     seed: int = 42  # KMeans random_state and hnswlib random_seed (reference: 42)
     space: Literal["cosine"] = "cosine"  # embeddings are L2-normalised; the paper's distance is 1 - cos
     M: int = 16  # hnswlib graph out-degree (paper: 16; ALGO_PARAMS.md: reasonable 2-100)
     ef_construction: int = 200  # hnswlib build-time candidate list (paper: 200); higher = better graph, slower build
     ef_search: int = 50  # hnswlib query candidate list; must be >= k, so queries use max(ef_search, k) (ALGO_PARAMS.md)
-    n_probe: int = 2  # most clusters searched per query (reference: 1); 2 recovers neighbours across cell borders
+    n_probe: int = Field(2, ge=1)  # most clusters searched per query (reference: 1); 2 recovers neighbours across cell borders
     probe_margin: float | None = 0.1  # probe a further cell only if its centroid cosine is within this of the best
     # (border queries search both sides, interior ones one cell); None = always probe n_probe cells
     num_threads: int = -1  # hnswlib threads for add_items and batched knn_query; -1 = all cores (KMeans: sklearn's pool)
-    embed_batch_size: int = 16  # clips per encoder forward pass when embedding
-
-    @field_validator("n_clusters", "n_init", "max_iter", "n_probe", "embed_batch_size")
-    @classmethod
-    def _positive(cls, v: int, info) -> int:
-        if v < 1:
-            raise ValueError(f"{info.field_name} must be >= 1, got {v}")
-        return v
+    embed_batch_size: int = Field(16, ge=1)  # clips per encoder forward pass when embedding
 
     @field_validator("M")
     @classmethod
@@ -96,34 +89,20 @@ class RetrieveConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    top_k: int = 5  # neighbours stored per clip; consumers slice the first K (paper default K=2, Table 4 sweeps 0-4)
+    top_k: int = Field(5, ge=1, le=MAX_TOP_K)  # neighbours stored per clip; consumers slice the first K (paper default K=2, Table 4 sweeps 0-4)
     strategy: Strategy | None = None  # index that answers: None = the kb artifact's main index/ (kb.strategy);
     # a name = index/ if it is that strategy, else ablation/<name>/ (built only if listed in kb.ablation_strategies),
     # so the Table 5 ablation varies this and reuses the kb artifact instead of re-embedding every clip
-    ef_search: int | None = None  # query-time override of the kb's ef_search (None = keep); clamped to >= k
-    n_probe: int | None = None  # query-time override of the kb's n_probe (None = keep)
+    ef_search: int | None = Field(None, ge=1)  # query-time override of the kb's ef_search (None = keep); clamped to >= k
+    n_probe: int | None = Field(None, ge=1)  # query-time override of the kb's n_probe (None = keep)
     subsets: list[Literal["finetune", "val", "test"]] = Field(
         default_factory=lambda: list(QUERY_SUBSETS)
     )  # query subsets answered, one parquet each
     bench: bool = True  # measure the latency/recall table (latency.parquet/.md) on the real kb
     bench_top_ks: list[int] = Field(default_factory=lambda: [1, 2, 3, 4, 5])  # Table 5 columns
-    bench_max_queries: int = 2000  # query embeddings timed per (strategy, k), drawn from the query subsets
-    bench_warmup: int = 200  # untimed queries first, so caches and branch predictors are warm
+    bench_max_queries: int = Field(2000, ge=1)  # query embeddings timed per (strategy, k), drawn from the query subsets
+    bench_warmup: int = Field(200, ge=0)  # untimed queries first, so caches and branch predictors are warm
     bench_seed: int = 0  # which queries are drawn when there are more than bench_max_queries
-
-    @field_validator("top_k")
-    @classmethod
-    def _top_k(cls, v: int) -> int:
-        if not 1 <= v <= MAX_TOP_K:
-            raise ValueError(f"top_k must be in [1, {MAX_TOP_K}], got {v}")
-        return v
-
-    @field_validator("ef_search", "n_probe")
-    @classmethod
-    def _opt_positive(cls, v: int | None, info) -> int | None:
-        if v is not None and v < 1:
-            raise ValueError(f"{info.field_name} must be >= 1 or None, got {v}")
-        return v
 
     @field_validator("bench_top_ks")
     @classmethod
@@ -131,20 +110,6 @@ class RetrieveConfig(BaseModel):
         if not v or any(not 1 <= k <= MAX_TOP_K for k in v):
             raise ValueError(f"bench_top_ks must be a non-empty list of ints in [1, {MAX_TOP_K}], got {v}")
         return sorted(set(v))
-
-    @field_validator("bench_max_queries")
-    @classmethod
-    def _bench_q(cls, v: int) -> int:
-        if v < 1:
-            raise ValueError(f"bench_max_queries must be >= 1, got {v}")
-        return v
-
-    @field_validator("bench_warmup")
-    @classmethod
-    def _warmup(cls, v: int) -> int:
-        if v < 0:
-            raise ValueError(f"bench_warmup must be >= 0, got {v}")
-        return v
 
     @field_validator("subsets")
     @classmethod

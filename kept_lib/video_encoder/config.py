@@ -28,19 +28,12 @@ class SwinConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    embed_dim: int = 24  # channels of stage 1; stage l has embed_dim * 2**(l-1) (Swin-T: 96)
+    embed_dim: int = Field(24, ge=1)  # channels of stage 1; stage l has embed_dim * 2**(l-1) (Swin-T: 96)
     depths: tuple[int, int, int, int] = (1, 1, 2, 1)  # blocks per stage, always four stages (Swin-T: 2, 2, 6, 2)
     num_heads: tuple[int, int, int, int] = (1, 2, 4, 8)  # attention heads per stage (Swin-T: 3, 6, 12, 24)
-    window_size: int = 4  # attention window in tokens (Swin-T: 7)
-    patch_size: int = 4  # Swin patch embedding stride (Swin-T: 4)
+    window_size: int = Field(4, ge=1)  # attention window in tokens (Swin-T: 7)
+    patch_size: int = Field(4, ge=1)  # Swin patch embedding stride (Swin-T: 4)
     drop_path_rate: float = 0.0  # stochastic depth (timm default for Swin-T: 0.1)
-
-    @field_validator("embed_dim", "window_size", "patch_size")
-    @classmethod
-    def _positive(cls, v: int, info) -> int:
-        if v < 1:
-            raise ValueError(f"{info.field_name} must be >= 1, got {v}")
-        return v
 
     @model_validator(mode="after")
     def _heads_divide_dims(self) -> SwinConfig:
@@ -68,16 +61,16 @@ class TFSFModelConfig(BaseModel):
     variant: Literal["full", "spatial_only", "frequency_only"] = "full"  # ablation of paper Table 7: which branches
     swin: Literal["tiny", "demo", "test"] | SwinConfig = "demo"  # preset name or explicit dims (paper: "tiny" = Swin-T)
     image_size: tuple[int, int] = (64, 64)  # (H, W) every frame is resized to; multiple of 32 (paper: 224, 224)
-    patch_size: int = 8  # P, frequency-branch patch side in pixels; frames are padded to a multiple (paper: 16)
-    freq_hidden: int = 256  # hidden width of the frequency MLP a (N_p) -> w_f (N_p)
-    fused_channels: int = 32  # C', output channels of the 1x1 fusion conv = d (paper: 64)
-    temporal_layers: int = 4  # L, transformer encoder layers over the frame sequence (paper: 4)
+    patch_size: int = Field(8, ge=1)  # P, frequency-branch patch side in pixels; frames are padded to a multiple (paper: 16)
+    freq_hidden: int = Field(256, ge=1)  # hidden width of the frequency MLP a (N_p) -> w_f (N_p)
+    fused_channels: int = Field(32, ge=1)  # C', output channels of the 1x1 fusion conv = d (paper: 64)
+    temporal_layers: int = Field(4, ge=1)  # L, transformer encoder layers over the frame sequence (paper: 4)
     temporal_heads: int = 4  # attention heads of the temporal transformer; must divide C' (paper: 8)
     temporal_mlp_ratio: float = 4.0  # feed-forward width = ratio * C' (paper: not stated; 4 as in ViT)
     temporal_dropout: float = 0.0  # dropout inside the temporal transformer (reference code: 0.1)
-    frames: int = 7  # T, frames per clip; positional embeddings cover T + 1 tokens (paper: 7)
-    head_hidden: int = 256  # width of the projection head's two hidden layers
-    embed_dim: int = 128  # m, dimension of the L2-normalised embedding (paper: 128)
+    frames: int = Field(7, ge=1)  # T, frames per clip; positional embeddings cover T + 1 tokens (paper: 7)
+    head_hidden: int = Field(256, ge=1)  # width of the projection head's two hidden layers
+    embed_dim: int = Field(128, ge=1)  # m, dimension of the L2-normalised embedding (paper: 128)
     fast_fusion: bool = True  # per-stage 1x1 conv at native resolution then upsample+sum (same math, less memory)
     pretrained_swin_path: str | None = None  # local .safetensors of timm Swin weights; never downloaded (paper: IN-1k)
 
@@ -91,14 +84,6 @@ class TFSFModelConfig(BaseModel):
     def _image_size(cls, v: tuple[int, int]) -> tuple[int, int]:
         if any(s < 32 or s % 32 for s in v):
             raise ValueError(f"image_size must be multiples of 32 (Swin patch 4 x three 2x merges), got {v}")
-        return v
-
-    @field_validator("patch_size", "freq_hidden", "fused_channels", "temporal_layers", "frames", "head_hidden",
-                     "embed_dim")
-    @classmethod
-    def _positive(cls, v: int, info) -> int:
-        if v < 1:
-            raise ValueError(f"{info.field_name} must be >= 1, got {v}")
         return v
 
     @field_validator("pretrained_swin_path")
@@ -130,22 +115,15 @@ class AugmentConfig(BaseModel):
 
     crop_scale: tuple[float, float] = (0.8, 1.0)  # RandomResizedCrop area fraction (paper/reference code: 0.8, 1.0)
     crop_ratio: tuple[float, float] = (0.75, 1.3333333)  # RandomResizedCrop aspect ratio range (torchvision default)
-    hflip_p: float = 0.0  # probability of a horizontal flip of the view; mirrors left/right turns (reference: 0.5)
-    jitter_p: float = 0.8  # probability that colour jitter is applied to the view
-    brightness: float = 0.2  # ColorJitter brightness (reference code: 0.4; 0.4 collapses the demo embedding)
-    contrast: float = 0.2  # ColorJitter contrast (reference code: 0.4)
-    saturation: float = 0.2  # ColorJitter saturation (reference code: 0.4)
+    hflip_p: float = Field(0.0, ge=0, le=1)  # probability of a horizontal flip of the view; mirrors left/right turns (reference: 0.5)
+    jitter_p: float = Field(0.8, ge=0, le=1)  # probability that colour jitter is applied to the view
+    brightness: float = Field(0.2, ge=0)  # ColorJitter brightness (reference code: 0.4; 0.4 collapses the demo embedding)
+    contrast: float = Field(0.2, ge=0)  # ColorJitter contrast (reference code: 0.4)
+    saturation: float = Field(0.2, ge=0)  # ColorJitter saturation (reference code: 0.4)
     hue: float = 0.05  # ColorJitter hue, <= 0.5 (reference code: 0.1)
-    blur_p: float = 0.2  # probability of a Gaussian blur of the view (reference code: 0.5)
+    blur_p: float = Field(0.2, ge=0, le=1)  # probability of a Gaussian blur of the view (reference code: 0.5)
     blur_sigma: tuple[float, float] = (0.1, 1.5)  # Gaussian blur sigma range in output pixels
     load_scale: float = 1.5  # frames are decoded once at load_scale * image_size, then cropped (speed; 1.0 = exact)
-
-    @field_validator("hflip_p", "jitter_p", "blur_p")
-    @classmethod
-    def _prob(cls, v: float, info) -> float:
-        if not 0.0 <= v <= 1.0:
-            raise ValueError(f"{info.field_name} must be a probability in [0, 1], got {v}")
-        return v
 
     @field_validator("crop_scale", "crop_ratio", "blur_sigma")
     @classmethod
@@ -163,13 +141,6 @@ class AugmentConfig(BaseModel):
             raise ValueError(f"hue must be in [0, 0.5] (torchvision ColorJitter), got {v}")
         return v
 
-    @field_validator("brightness", "contrast", "saturation")
-    @classmethod
-    def _jitter(cls, v: float, info) -> float:
-        if v < 0:
-            raise ValueError(f"{info.field_name} must be >= 0, got {v}")
-        return v
-
     @field_validator("load_scale")
     @classmethod
     def _load_scale(cls, v: float) -> float:
@@ -185,37 +156,30 @@ class EncoderTrainConfig(BaseModel):
 
     model: TFSFModelConfig = Field(default_factory=TFSFModelConfig)  # the encoder to train
     augment: AugmentConfig = Field(default_factory=AugmentConfig)  # per-view augmentation
-    epochs: int = 10  # E, passes over the encoder clips (paper: 50)
+    epochs: int = Field(10, ge=1)  # E, passes over the encoder clips (paper: 50)
     batch_size: int = 8  # B, clips per mini-batch (paper: 8)
-    lr_encoder: float = 1e-4  # AdamW lr of the TFSF backbone theta, random-init Swin (paper: 1e-5, pretrained Swin)
-    lr_head: float = 3e-4  # AdamW lr of the projection head phi (paper: 1e-4)
+    lr_encoder: float = Field(1e-4, gt=0)  # AdamW lr of the TFSF backbone theta, random-init Swin (paper: 1e-5, pretrained Swin)
+    lr_head: float = Field(3e-4, gt=0)  # AdamW lr of the projection head phi (paper: 1e-4)
     lr_schedule: Literal["constant", "cosine"] = "cosine"  # lr after warm-up: flat or cosine to 0 (paper: none stated)
-    warmup_epochs: float = 0.5  # linear lr warm-up over this many epochs (paper: none stated, i.e. 0)
-    weight_decay: float = 1e-4  # AdamW weight decay of both groups (paper: 1e-4)
-    temperature: float = 0.07  # tau of the InfoNCE loss (paper: 0.07)
-    queue_size: int = 1024  # M_Q, FIFO memory queue of detached z^(2), starts empty (paper: 1024)
-    hard_negatives: int = 10  # K, most similar negatives kept per anchor (paper: 10)
+    warmup_epochs: float = Field(0.5, ge=0)  # linear lr warm-up over this many epochs (paper: none stated, i.e. 0)
+    weight_decay: float = Field(1e-4, ge=0)  # AdamW weight decay of both groups (paper: 1e-4)
+    temperature: float = Field(0.07, gt=0)  # tau of the InfoNCE loss (paper: 0.07)
+    queue_size: int = Field(1024, ge=0)  # M_Q, FIFO memory queue of detached z^(2), starts empty (paper: 1024)
+    hard_negatives: int = Field(10, ge=1)  # K, most similar negatives kept per anchor (paper: 10)
     negatives_include_positive: bool = True  # paper's in-batch set {z_j^k: j != i or k = 2} holds z_i^(2) itself
     exclude_same_scene_negatives: bool = True  # deviation: same-scene clips are never negatives (paper: False)
     negative_window: int | None = None  # ...only those within this many keyframes of the anchor; None = whole scene
     batch_sampler: Literal["random", "scene_diverse"] = "scene_diverse"  # batch order (paper: "random")
     val_source: Literal["val_subset", "holdout"] = "val_subset"  # clips/val.parquet, or scene-wise holdout of encoder
-    val_fraction: float = 0.1  # share of encoder scenes held out when val_source == "holdout" (reference: 0.1)
-    max_train_clips: int | None = None  # cap on training clips (seeded subsample); None = all
-    max_val_clips: int | None = 64  # cap on validation clips (seeded subsample); None = all
+    val_fraction: float = Field(0.1, gt=0, lt=1)  # share of encoder scenes held out when val_source == "holdout" (reference: 0.1)
+    max_train_clips: int | None = Field(None, ge=2)  # cap on training clips (seeded subsample); None = all
+    max_val_clips: int | None = Field(64, ge=2)  # cap on validation clips (seeded subsample); None = all
     select_by: Literal["val_loss", "val_retrieval"] = "val_loss"  # lowest validation loss or val_retrieval_ade
     retrieval_database: Literal["kb", "train"] = "kb"  # clips val_retrieval searches: clips/kb.parquet or train
-    retrieval_k: int = 1  # val_retrieval: future L2 (ADE) of each val clip's k nearest database clips by embedding
-    retrieval_max_clips: int | None = 1024  # cap on the database clips val_retrieval searches (seeded); None = all
+    retrieval_k: int = Field(1, ge=1)  # val_retrieval: future L2 (ADE) of each val clip's k nearest database clips by embedding
+    retrieval_max_clips: int | None = Field(1024, ge=2)  # cap on the database clips val_retrieval searches (seeded); None = all
     seed: int = 0  # seeds init, batch order, augmentation and subsampling
     torch_threads: int | None = Field(None, ge=1)  # torch intra-op threads while training; None = torch's default (all cores)
-
-    @field_validator("epochs", "batch_size", "hard_negatives", "retrieval_k")
-    @classmethod
-    def _positive(cls, v: int, info) -> int:
-        if v < 1:
-            raise ValueError(f"{info.field_name} must be >= 1, got {v}")
-        return v
 
     @field_validator("batch_size")
     @classmethod
@@ -224,39 +188,11 @@ class EncoderTrainConfig(BaseModel):
             raise ValueError(f"batch_size must be >= 2 (BatchNorm in the projection head, in-batch negatives), got {v}")
         return v
 
-    @field_validator("lr_encoder", "lr_head", "temperature")
-    @classmethod
-    def _strictly_positive(cls, v: float, info) -> float:
-        if v <= 0:
-            raise ValueError(f"{info.field_name} must be > 0, got {v}")
-        return v
-
-    @field_validator("weight_decay", "queue_size", "warmup_epochs")
-    @classmethod
-    def _non_negative(cls, v, info):
-        if v < 0:
-            raise ValueError(f"{info.field_name} must be >= 0, got {v}")
-        return v
-
     @field_validator("negative_window")
     @classmethod
     def _window(cls, v: int | None) -> int | None:
         if v is not None and v < 0:
             raise ValueError(f"negative_window must be >= 0 keyframes or None (whole scene), got {v}")
-        return v
-
-    @field_validator("val_fraction")
-    @classmethod
-    def _fraction(cls, v: float) -> float:
-        if not 0.0 < v < 1.0:
-            raise ValueError(f"val_fraction must be in (0, 1), got {v}")
-        return v
-
-    @field_validator("max_train_clips", "max_val_clips", "retrieval_max_clips")
-    @classmethod
-    def _cap(cls, v: int | None, info) -> int | None:
-        if v is not None and v < 2:
-            raise ValueError(f"{info.field_name} must be >= 2 or None, got {v}")
         return v
 
 

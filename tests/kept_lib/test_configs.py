@@ -2,10 +2,11 @@
 
 from pathlib import Path
 
+import pytest
 import yaml
 
 from kept_lib.config import PipelineConfig
-from kept_lib.configuration import load_config
+from kept_lib.configuration import ConfigError, load_config
 
 REPO = Path(__file__).parents[2]
 
@@ -23,3 +24,17 @@ def test_nuscenes_example_validates():
 
 def test_smoke_config_validates():
     load_config(PipelineConfig, [REPO / "tests" / "assets" / "smoke.yaml"])
+
+
+@pytest.mark.parametrize("override, needle", [
+    ("kb.n_clusters=0", r"kb\.n_clusters: .*greater than or equal to 1"),
+    ("encoder.model.frames=0", r"encoder\.model\.frames: .*greater than or equal to 1"),
+    ("encoder.val_fraction=1.0", r"encoder\.val_fraction: .*less than 1"),
+    ("retrieve.top_k=9", r"retrieve\.top_k: .*less than or equal to 5"),
+    ("encoder.max_val_clips=1", r"encoder\.max_val_clips: .*greater than or equal to 2"),
+])
+def test_field_constraints_name_the_field_in_the_config_error(override, needle):
+    """Bounds are pydantic Field constraints (ge / gt / le / lt); the error still names section.field."""
+    with pytest.raises(ConfigError, match=needle):
+        load_config(PipelineConfig, overrides=[override])
+    assert load_config(PipelineConfig, overrides=["encoder.max_val_clips=null"]).encoder.max_val_clips is None

@@ -29,9 +29,10 @@ def test_eval_on_official_test_is_refused_with_reason():
     [
         ({"history_frames": 5}, "history_frames must be 6"),
         ({"future_frames": 12}, "future_frames must be 6"),
-        ({"finetune_sft_stride": 0}, "finetune_sft_stride must be >= 1"),
+        ({"finetune_sft_stride": 0}, r"finetune_sft_stride\n.*greater than or equal to 1"),  # pydantic Field(ge=1)
         ({"vqa_min_visibility": 5}, "vqa_min_visibility"),
-        ({"vqa_max_distance_m": 0.0}, "vqa_max_distance_m must be > 0"),
+        ({"vqa_max_distance_m": 0.0}, r"vqa_max_distance_m\n.*greater than 0"),
+        ({"vqa_max_distance_m": float("nan")}, "vqa_max_distance_m"),  # NaN fails gt=0 as it failed the old check
         ({"eval_agents_subsets": ["val", "nope"]}, "eval_agents_subsets has unknown subsets"),
         ({"navigation": "waypoint", "waypoint_steps": 40}, "waypoint_steps"),
         ({"unknown_field": 1}, "unknown_field"),
