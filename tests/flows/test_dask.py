@@ -2,7 +2,9 @@
 
 ``kept run --until kb`` on the smoke world on a local 2-worker Dask cluster (DaskTaskRunner), against the
 session's sequential smoke run (tests/flows/conftest.py), in separate stores. The task runner is not in any key, so every key must agree; the
-clip tables must be equal and the embeddings allclose, and the Dask run must really have sharded.
+clip tables must be equal and the embeddings allclose, and the Dask run must really have sharded. The
+encoder (not a sharded stage, and most of the time) is the session run's, copied into the Dask store: its
+key is the same, so the Dask run reuses it and the kb embeds with the same weights.
 (predict's sharded path is checked without Dask in tests/kept_lib/vlm/test_vlm_predict_sharded.py: the
 smoke run up to predict trains three LoRA stages, too long for this test.)
 """
@@ -32,12 +34,13 @@ def test_dask_runner_gives_the_sequential_artifacts(tmp_path, full_store):
     from kept_lib.kb.stage import read_embeddings
 
     seq, dsk = full_store, tmp_path / "dask"  # the session's sequential smoke run is the reference
+    shutil.copytree(seq / "encoder", dsk / "encoder")  # trained once per session, not again here
     kept(dsk, tmp_path / "prefect_dask", "run", "--until", "kb", "run.task_runner=dask", "run.dask_workers=2")
     a = {s: r for s, r in last_run(seq).items() if s in UNTIL_KB}
     b = last_run(dsk)
     assert list(a) == list(b) == UNTIL_KB
     assert {s: r["key"] for s, r in a.items()} == {s: r["key"] for s, r in b.items()}
-    assert all(r["status"] == "computed" for r in b.values())
+    assert {s: r["status"] for s, r in b.items()} == {**{s: "computed" for s in UNTIL_KB}, "encoder": "reused"}
 
     clips_key, kb_key = a["clips"]["key"], a["kb"]["key"]
     assert _manifest(dsk, "clips", clips_key)["summary"]["shards"] > 1
