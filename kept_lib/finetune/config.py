@@ -42,17 +42,17 @@ class LoRAStageConfig(BaseModel):
     enabled: bool = True  # ablation switch (Table 3): off -> the next stage starts from this stage's parent
     epochs: float = 5.0  # passes over the training set (paper: A 5, B 10, C 10); fractions allowed
     max_steps: int = 0  # hard cap on optimizer steps (0 = no cap, epochs decide)
-    lr: float = 1e-4  # peak AdamW learning rate (reference yamls: 1e-4)
+    lr: float = Field(1e-4, gt=0)  # peak AdamW learning rate (reference yamls: 1e-4)
     weight_decay: float = 0.0  # AdamW weight decay (LLaMA-Factory / HF default 0)
     adam_betas: tuple[float, float] = (0.9, 0.999)  # AdamW betas
-    warmup_ratio: float = 0.1  # fraction of optimizer steps with linear warm-up
+    warmup_ratio: float = Field(0.1, ge=0, lt=1)  # fraction of optimizer steps with linear warm-up
     scheduler: Literal["cosine", "linear", "constant"] = "cosine"  # LR decay after warm-up
     max_grad_norm: float = 1.0  # gradient clipping (HF Trainer default); 0 disables
-    per_device_batch_size: int = 1  # micro-batch per device (reference: 1)
-    grad_accum: int = 8  # micro-batches per optimizer step (effective batch = batch x accum = 8 on any number of ranks W: each rank accumulates accum / W, W must divide it)
-    lora_rank: int = 8  # LoRA rank r (LLaMA-Factory default 8)
+    per_device_batch_size: int = Field(1, ge=1)  # micro-batch per device (reference: 1)
+    grad_accum: int = Field(8, ge=1)  # micro-batches per optimizer step (effective batch = batch x accum = 8 on any number of ranks W: each rank accumulates accum / W, W must divide it)
+    lora_rank: int = Field(8, ge=1)  # LoRA rank r (LLaMA-Factory default 8)
     lora_alpha: float = 16.0  # LoRA alpha (LLaMA-Factory default 2 * rank)
-    lora_dropout: float = 0.0  # LoRA dropout (LLaMA-Factory default 0)
+    lora_dropout: float = Field(0.0, ge=0, lt=1)  # LoRA dropout (LLaMA-Factory default 0)
     target_modules: list[str] = Field(default_factory=lambda: list(LLM_LINEAR_LAYERS))  # leaf names of the linear layers that get LoRA, inside components marked "lora" (["all"] = every nn.Linear there)
     trainable: dict[str, TrainMode] = Field(default_factory=_default_trainable)  # freeze policy per component (COMPONENTS); unnamed components are frozen
     gradient_checkpointing: bool = False  # recompute activations in backward (saves memory on real backbones)
@@ -64,34 +64,6 @@ class LoRAStageConfig(BaseModel):
     eval_every_steps: int = 0  # validation loss every N optimizer steps (0 = once per epoch and at the end)
     seed: int = 0  # seeds sample selection, templates, LoRA init and shuffling
     save_merged: bool = True  # also write model/ (the merged model, same layout as backbone/model)
-
-    @field_validator("epochs")
-    @classmethod
-    def _epochs_positive(cls, v: float) -> float:
-        if v <= 0:
-            raise ValueError(f"epochs must be > 0, got {v}")
-        return v
-
-    @field_validator("lr")
-    @classmethod
-    def _lr_positive(cls, v: float) -> float:
-        if not v > 0:
-            raise ValueError(f"lr must be > 0, got {v}")
-        return v
-
-    @field_validator("warmup_ratio")
-    @classmethod
-    def _warmup_in_range(cls, v: float) -> float:
-        if not 0.0 <= v < 1.0:
-            raise ValueError(f"warmup_ratio must be in [0, 1), got {v}")
-        return v
-
-    @field_validator("per_device_batch_size", "grad_accum", "lora_rank")
-    @classmethod
-    def _at_least_one(cls, v: int, info) -> int:
-        if v < 1:
-            raise ValueError(f"{info.field_name} must be >= 1, got {v}")
-        return v
 
     @field_validator("max_steps", "checkpoint_every_steps", "max_samples", "val_limit", "eval_every_steps")
     @classmethod
@@ -107,11 +79,13 @@ class LoRAStageConfig(BaseModel):
             raise ValueError(f"keep_checkpoints must be >= 1 (resume needs the last one), got {v}")
         return v
 
-    @field_validator("lora_dropout")
+    # a hand-written validator, not Field(gt=0): the stage configs redefine the field (their own default), and
+    # a redefinition drops Field constraints while inherited validators still apply
+    @field_validator("epochs")
     @classmethod
-    def _dropout_range(cls, v: float) -> float:
-        if not 0.0 <= v < 1.0:
-            raise ValueError(f"lora_dropout must be in [0, 1), got {v}")
+    def _epochs_positive(cls, v: float) -> float:
+        if not v > 0:
+            raise ValueError(f"epochs must be > 0, got {v}")
         return v
 
     @field_validator("target_modules")
@@ -155,7 +129,7 @@ class StageAConfig(LoRAStageConfig):
     epochs: float = 5.0  # reference step1.yaml: 5
     max_samples: int = 100_000  # reference step1.yaml max_samples (the paper: "over 100,000" QA pairs)
     tasks: list[Literal["classify", "size", "distance"]] = Field(default_factory=lambda: ["classify", "size", "distance"])  # VQA tasks to generate
-    questions_per_object: int = 3  # QA pairs drawn per visible object (one per task, templates drawn by seed)
+    questions_per_object: int = Field(3, ge=1)  # QA pairs drawn per visible object (one per task, templates drawn by seed)
     min_visibility: int = 2  # keep objects whose nuScenes visibility level (1..4) is at least this
     max_distance_m: float = 80.0  # skip objects farther than this (metres)
 
@@ -164,13 +138,6 @@ class StageAConfig(LoRAStageConfig):
     def _tasks_non_empty(cls, v: list[str]) -> list[str]:
         if not v or len(set(v)) != len(v):
             raise ValueError(f"tasks must be a non-empty list without repeats, got {v}")
-        return v
-
-    @field_validator("questions_per_object")
-    @classmethod
-    def _qpo_positive(cls, v: int) -> int:
-        if v < 1:
-            raise ValueError(f"questions_per_object must be >= 1, got {v}")
         return v
 
     @field_validator("min_visibility")

@@ -33,9 +33,9 @@ class SyntheticWorldConfig(BaseModel):
     night_fraction: float = Field(0.15, ge=0.0, le=1.0)  # share of scenes driven at night
     dusk_glare_fraction: float = Field(0.1, ge=0.0, le=1.0)  # share of scenes with a low sun (glare), day only
     rain_fraction: float = Field(0.15, ge=0.0, le=1.0)  # share of scenes in rain (darker, fog, streaks)
-    lidar_rings: int = 8  # LIDAR_TOP elevation rings (nuScenes: 32); sets num_lidar_pts resolution
-    lidar_azimuth_steps: int = 180  # LIDAR_TOP rays per ring (nuScenes: ~1000)
-    annotation_radius_m: float = 60.0  # agents within this distance of the ego are annotated
+    lidar_rings: int = Field(8, ge=1)  # LIDAR_TOP elevation rings (nuScenes: 32); sets num_lidar_pts resolution
+    lidar_azimuth_steps: int = Field(180, ge=1)  # LIDAR_TOP rays per ring (nuScenes: ~1000)
+    annotation_radius_m: float = Field(60.0, gt=0)  # agents within this distance of the ego are annotated
 
     @field_validator("n_scenes")
     @classmethod
@@ -72,20 +72,6 @@ class SyntheticWorldConfig(BaseModel):
     def _density(cls, v: float) -> float:
         if not 0.0 <= v <= 5.0:
             raise ValueError(f"agent_density must be in [0, 5] (a multiplier on the default traffic), got {v}")
-        return v
-
-    @field_validator("lidar_rings", "lidar_azimuth_steps")
-    @classmethod
-    def _lidar(cls, v: int, info) -> int:
-        if v < 1:
-            raise ValueError(f"{info.field_name} must be >= 1, got {v}")
-        return v
-
-    @field_validator("annotation_radius_m")
-    @classmethod
-    def _radius(cls, v: float) -> float:
-        if v <= 0:
-            raise ValueError(f"annotation_radius_m must be > 0, got {v}")
         return v
 
     @field_validator("version")

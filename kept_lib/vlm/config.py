@@ -35,19 +35,19 @@ class VLMConfig(BaseModel):
     dtype: Literal["auto", "float32", "bfloat16", "float16"] = "auto"  # auto: bfloat16 on cuda, float32 elsewhere
     cpu_threads: int | None = Field(None, ge=1)  # torch intra-op threads on CPU; None: 1 for the tiny backbone (its ops are too small to gain from threads and OpenMP spin-waits cost ~10x on a busy machine), torch's default for real checkpoints
     # --- tiny backbone (used only when model == "tiny") ---
-    tiny_hidden_size: int = 128  # language model width
-    tiny_intermediate_size: int = 256  # language model MLP width
-    tiny_num_layers: int = 2  # language model decoder layers
-    tiny_num_heads: int = 4  # attention heads (head_dim = hidden / heads, must be even and divisible into the M-RoPE sections)
-    tiny_num_kv_heads: int = 2  # key/value heads (grouped-query attention); divides tiny_num_heads
-    tiny_vision_depth: int = 2  # vision transformer blocks
-    tiny_vision_embed_dim: int = 64  # vision transformer width
-    tiny_vision_num_heads: int = 2  # vision attention heads; divides tiny_vision_embed_dim
-    tiny_vision_mlp_ratio: int = 2  # vision MLP width / embed dim
-    tiny_patch_size: int = 14  # vision patch side in pixels (Qwen2-VL: 14)
-    tiny_spatial_merge_size: int = 2  # patches merged per side into one visual token (Qwen2-VL: 2)
+    tiny_hidden_size: int = Field(128, ge=1)  # language model width
+    tiny_intermediate_size: int = Field(256, ge=1)  # language model MLP width
+    tiny_num_layers: int = Field(2, ge=1)  # language model decoder layers
+    tiny_num_heads: int = Field(4, ge=1)  # attention heads (head_dim = hidden / heads, must be even and divisible into the M-RoPE sections)
+    tiny_num_kv_heads: int = Field(2, ge=1)  # key/value heads (grouped-query attention); divides tiny_num_heads
+    tiny_vision_depth: int = Field(2, ge=1)  # vision transformer blocks
+    tiny_vision_embed_dim: int = Field(64, ge=1)  # vision transformer width
+    tiny_vision_num_heads: int = Field(2, ge=1)  # vision attention heads; divides tiny_vision_embed_dim
+    tiny_vision_mlp_ratio: int = Field(2, ge=1)  # vision MLP width / embed dim
+    tiny_patch_size: int = Field(14, ge=1)  # vision patch side in pixels (Qwen2-VL: 14)
+    tiny_spatial_merge_size: int = Field(2, ge=1)  # patches merged per side into one visual token (Qwen2-VL: 2)
     tiny_vocab_size: int = 2048  # target size of the byte-level BPE vocabulary trained on the prompt corpus (the result may be smaller)
-    tiny_max_position_embeddings: int = 8192  # longest sequence the tiny model is configured for
+    tiny_max_position_embeddings: int = Field(8192, ge=1)  # longest sequence the tiny model is configured for
 
     @field_validator("model")
     @classmethod
@@ -64,26 +64,6 @@ class VLMConfig(BaseModel):
                 f"image side must be a multiple of {VISUAL_TOKEN_PX} (patch 14 x merge 2) and >= 56 "
                 f"(Qwen2-VL's processor upscales smaller images), got {v}"
             )
-        return v
-
-    @field_validator(
-        "tiny_hidden_size",
-        "tiny_intermediate_size",
-        "tiny_num_layers",
-        "tiny_num_heads",
-        "tiny_num_kv_heads",
-        "tiny_vision_depth",
-        "tiny_vision_embed_dim",
-        "tiny_vision_num_heads",
-        "tiny_vision_mlp_ratio",
-        "tiny_patch_size",
-        "tiny_spatial_merge_size",
-        "tiny_max_position_embeddings",
-    )
-    @classmethod
-    def _positive(cls, v: int) -> int:
-        if v < 1:
-            raise ValueError(f"must be >= 1 (a model dimension), got {v}")
         return v
 
     @field_validator("tiny_vocab_size")
@@ -136,14 +116,14 @@ class PredictConfig(BaseModel):
 
     subset: Literal["test", "val", "finetune"] = "test"  # which clips to predict; `test` is the official val split (held out)
     top_k: int = 2  # exemplars (retrieved reference scenes) per query, 0..5; 0 = no retrieval in the prompt
-    batch_size: int = 16  # queries per generate() call (left padding)
+    batch_size: int = Field(16, ge=1)  # queries per generate() call (left padding)
     max_new_tokens: int = 96  # generation budget; with constraints on the decoder finishes the contract within it (error if it cannot)
     constrained: bool = True  # TrajectoryJSONLogitsProcessor: every generation is a valid contract instance
     do_sample: bool = False  # False = greedy decoding (the default, deterministic)
-    temperature: float = 1.0  # sampling temperature (only with do_sample)
-    top_p: float = 1.0  # nucleus sampling mass (only with do_sample)
+    temperature: float = Field(1.0, gt=0)  # sampling temperature (only with do_sample)
+    top_p: float = Field(1.0, gt=0, le=1)  # nucleus sampling mass (only with do_sample)
     on_failure: Literal["fail", "constant_velocity"] = "constant_velocity"  # a failed parse stays a failure (pred null) or gets the constant-velocity fallback; both are counted
-    limit: int | None = None  # predict only the first N clips of the subset (None = all)
+    limit: int | None = Field(None, ge=1)  # predict only the first N clips of the subset (None = all)
     kv_cache: Literal["dynamic", "static"] = "static"  # transformers KV cache: static preallocates prompt+max_new_tokens (no per-step concatenation; same tokens, tested)
     cache_exemplar_pixels: bool = True  # cache decoded images, processed pixel_values and vision-tower outputs of every frame across queries (False = the naive path, for benchmarks)
 
@@ -154,13 +134,6 @@ class PredictConfig(BaseModel):
             raise ValueError(f"top_k must be in 0..5 (paper Table 5 ablates 0-5), got {v}")
         return v
 
-    @field_validator("batch_size")
-    @classmethod
-    def _batch(cls, v: int) -> int:
-        if v < 1:
-            raise ValueError(f"batch_size must be >= 1, got {v}")
-        return v
-
     @field_validator("max_new_tokens")
     @classmethod
     def _max_new(cls, v: int) -> int:
@@ -168,23 +141,3 @@ class PredictConfig(BaseModel):
             raise ValueError(f"max_new_tokens must be >= 16 (the contract needs dozens of tokens), got {v}")
         return v
 
-    @field_validator("temperature")
-    @classmethod
-    def _temperature(cls, v: float) -> float:
-        if not v > 0:
-            raise ValueError(f"temperature must be > 0, got {v}")
-        return v
-
-    @field_validator("top_p")
-    @classmethod
-    def _top_p(cls, v: float) -> float:
-        if not 0 < v <= 1:
-            raise ValueError(f"top_p must be in (0, 1], got {v}")
-        return v
-
-    @field_validator("limit")
-    @classmethod
-    def _limit(cls, v: int | None) -> int | None:
-        if v is not None and v < 1:
-            raise ValueError(f"limit must be >= 1 or null (all clips), got {v}")
-        return v

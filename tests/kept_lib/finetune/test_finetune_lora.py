@@ -120,6 +120,8 @@ def test_reloading_an_adapter_with_other_targets_is_refused(tmp_path):
     "kwargs, field",
     [
         ({"lr": 0}, "lr"),
+        ({"epochs": 0}, "epochs"),  # StageCConfig redefines epochs: the base class's check must still apply
+        ({"lora_dropout": 1.0}, "lora_dropout"),
         ({"warmup_ratio": 1.0}, "warmup_ratio"),
         ({"grad_accum": 0}, "grad_accum"),
         ({"trainable": {"vision": "lora"}}, "unknown components"),
