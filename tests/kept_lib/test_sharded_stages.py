@@ -18,6 +18,8 @@ import pytest
 from kept_lib.parallel import shard_count, shard_slices, torch_threads
 from kept_lib.stage_api import ArtifactView, StageContext
 
+pytestmark = pytest.mark.slow  # a 6-scene synthetic world; every sharded stage runs twice (sequential, sharded)
+
 
 class ReversingMap:
     """A ``ctx.map`` with 3 workers' worth of parallelism that runs items last to first."""

@@ -115,6 +115,7 @@ def _concurrent_worker(root: str, counter: str, barrier) -> str:
     return status
 
 
+@pytest.mark.slow
 def test_two_processes_same_key_one_intact_artifact(tmp_path):
     ctx = mp.get_context("spawn")
     barrier = ctx.Manager().Barrier(2)

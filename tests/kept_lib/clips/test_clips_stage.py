@@ -66,6 +66,7 @@ def test_split_then_clips_on_the_fixture(tmp_path):
         _run("clips2", run_clips_stage, ClipsConfig(), {"dataset": dataset, "split": split_view}, tmp_path)
 
 
+@pytest.mark.slow
 def test_stages_on_a_small_synthetic_world(tmp_path):
     """Integration: the real synthetic generator, the dataset accessors, both stages."""
     from kept_lib.synthetic import SyntheticWorldConfig, generate_world

@@ -33,6 +33,7 @@ def _run(tmp_path, parents, **cfg):
     return run_evaluate_stage(ctx), out
 
 
+@pytest.mark.slow
 def test_evaluate_stage(tmp_path, parents):
     summary, out = _run(tmp_path, parents, n_report_clips=2)
     json.dumps(summary, allow_nan=False)  # strict JSON

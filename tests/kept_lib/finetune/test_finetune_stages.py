@@ -66,6 +66,7 @@ def run(root, stage, cfg, parents, key, ckpt=None, **kw):
 BASE = {"dataset": ("dataset", "d0"), "clips": ("clips", "c0")}
 
 
+@pytest.mark.slow
 def test_three_stages_chain_and_write_their_artifacts(store):
     from kept_lib.vlm.backbone import load_vlm
 
@@ -99,6 +100,7 @@ def test_three_stages_chain_and_write_their_artifacts(store):
     assert sc["cpu_threads"] == 1  # the tiny backbone trains on one thread, like predict
 
 
+@pytest.mark.slow
 def test_saved_model_reproduces_the_trained_val_loss(store):
     """model/ (merged LoRA + trained tied head, saved and reloaded) scores data/val.jsonl as in training."""
     import torch
@@ -124,6 +126,7 @@ def test_stage_c_falls_back_to_the_backbone_and_k0_needs_no_retrieval(store):
     assert sc["start_from"] == "backbone/b0" and sc["tokens_mean_image_tokens"] == 4 * 7
 
 
+@pytest.mark.slow
 def test_one_adapter_mode_continues_the_parent_adapter_on_its_base(store):
     lora_only = {**FAST, "trainable": {"language_model": "lora"}}
     run(store, "stage_b", StageBConfig(max_samples=2, **lora_only), {**BASE, "backbone": ("backbone", "b0")}, "b1")
@@ -133,6 +136,7 @@ def test_one_adapter_mode_continues_the_parent_adapter_on_its_base(store):
     assert lineage["continued_adapter"] and lineage["adapter_base"] == {"stage": "backbone", "key": "b0"}
 
 
+@pytest.mark.slow
 def test_interrupted_stage_resumes_from_its_checkpoint(store, tmp_path, monkeypatch):
     cfg = StageBConfig(max_samples=8, **{**FAST, "epochs": 2})
     ref, _ = run(store, "stage_b", cfg, {**BASE, "backbone": ("backbone", "b0")}, "r_ref", ckpt=tmp_path / "ref")

@@ -77,6 +77,7 @@ def test_schedule_warms_up_then_cosine_decays():
     assert all(a >= b for a, b in zip(lrs[2:], lrs[3:])) and lrs[-1] < 1e-5
 
 
+@pytest.mark.slow
 def test_training_reduces_train_and_val_loss(tmp_path):
     # a random tiny model needs its output head trained too (see demo_stage_configs)
     cfg = _cfg(epochs=4, lr=1e-2, trainable={"language_model": "lora", "lm_head": "full"})

@@ -6,6 +6,7 @@ import importlib.util
 from pathlib import Path
 
 import pandas as pd
+import pytest
 from _kb_helpers import clustered
 
 from kept_lib.kb.stage import write_embeddings
@@ -20,6 +21,7 @@ def _load():
     return mod
 
 
+@pytest.mark.slow
 def test_bench_script_tiny(tmp_path):
     x, _ = clustered(400, 0, seed=3)
     emb_path = tmp_path / "kbart" / "embeddings" / "kb.parquet"

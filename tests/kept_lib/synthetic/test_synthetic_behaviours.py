@@ -8,6 +8,8 @@ import pytest
 from kept_lib.synthetic import SyntheticWorldConfig, world
 from kept_lib.synthetic.agents import KINDS
 
+pytestmark = pytest.mark.slow  # a demo-sized world (40 scenes) simulated once per module
+
 
 @pytest.fixture(scope="module")
 def demo_scenes():

@@ -15,6 +15,8 @@ from kept_lib.training import list_checkpoints
 from kept_lib.video_encoder import train as train_mod
 from kept_lib.video_encoder.train import train_encoder
 
+pytestmark = pytest.mark.slow  # several complete encoder trainings
+
 __all__ = ["single_torch_thread"]  # autouse fixture: one torch thread per test
 
 

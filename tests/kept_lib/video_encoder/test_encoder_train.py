@@ -60,6 +60,7 @@ CURVE_COLUMNS = ["epoch", "step", "train_loss", "val_loss", "pos_sim", "hard_neg
 
 @pytest.mark.parametrize("literal", [False, True])  # demo false-negative mask + scene-diverse batches / paper
 @pytest.mark.parametrize("select_by", ["val_loss", "val_retrieval"])
+@pytest.mark.slow
 def test_train_encoder_returns_best_validation_model(tmp_path, literal, select_by):
     root, clips = write_world(tmp_path, scenes=5)
     held = clips.scene_name.isin(["scene-3", "scene-4"])
@@ -166,6 +167,7 @@ def test_encoder_stage_writes_contract_files_and_checkpoint_embeds(tmp_path, mon
     np.testing.assert_allclose(emb, embed_clips(ctx.out_dir, clips, root, batch_size=5), rtol=0, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_encoder_stage_resumes_from_its_checkpoint_dir(tmp_path, monkeypatch):
     root, clips = write_world(tmp_path / "world", scenes=4)
     cfg = tiny_train_config(epochs=2)
@@ -221,6 +223,7 @@ def test_encoder_stage_rejects_missing_inputs(tmp_path, monkeypatch):
 
 
 @pytest.mark.parametrize("database", ["kb", "train"])
+@pytest.mark.slow
 def test_validation_retrieval_searches_the_configured_database(tmp_path, monkeypatch, database):
     root, clips = write_world(tmp_path / "world", scenes=4)
     cfg = tiny_train_config(epochs=1, retrieval_database=database)

@@ -94,6 +94,7 @@ def _generate(model, processor, chats, constrained, max_new=96, seed=0):
     return processor.tokenizer.batch_decode(out[:, batch["input_ids"].shape[1]:], skip_special_tokens=True)
 
 
+@pytest.mark.slow
 def test_fifty_of_fifty_generations_parse_with_random_weights(tiny_vlm, tmp_path):
     model, processor = tiny_vlm
     rows = make_clip_rows(tmp_path, 5, "test", seed=3).to_dict("records")

@@ -43,6 +43,7 @@ def _run(tmp_path, parents, **kw):
     return summary, table.to_pandas()
 
 
+@pytest.mark.slow
 def test_predict_constrained_every_clip_parses(tmp_path, parents):
     summary, df = _run(tmp_path, parents, top_k=2, batch_size=4)
     assert len(df) == 6 and df["clip_id"].tolist() == pd.read_parquet(parents["clips"].file("test.parquet"))["clip_id"].tolist()
@@ -91,6 +92,7 @@ def test_constant_velocity_fallback():
     np.testing.assert_allclose(x, 3.0 * np.asarray(HORIZONS))
 
 
+@pytest.mark.slow
 def test_caches_do_not_change_predictions(tmp_path, parents):
     s_fast, fast = _run(tmp_path / "fast", parents, top_k=2, batch_size=6, limit=4)
     s_naive, naive = _run(tmp_path / "naive", parents, top_k=2, batch_size=1, limit=4, cache_exemplar_pixels=False, kv_cache="dynamic")

@@ -8,6 +8,7 @@ import shutil
 
 import pandas as pd
 import pyarrow.parquet as pq
+import pytest
 
 from _vlm_helpers import make_clip_rows, make_dataset_view, make_retrieve, view
 from kept_lib.stage_api import StageContext
@@ -30,6 +31,7 @@ class ReversingMap:
         return out[::-1]
 
 
+@pytest.mark.slow
 def test_predict_sharded_equals_sequential(tmp_path, tiny_model_dir):
     ds, dataroot = make_dataset_view(tmp_path)
     clips = view(tmp_path, "clips")
