@@ -9,8 +9,9 @@ A plain PyTorch loop (no ``transformers.Trainer``) made data-parallel by ``accel
 - the sample order is a pure function of ``(seed, epoch)`` and the batch settings, so a run can be resumed
   exactly: every ``checkpoint_every_steps`` optimizer steps it writes, under ``checkpoint_dir``, a checkpoint in
   the format of ``kept_lib.training``: the trainable weights and the AdamW moments (safetensors), the
-  scheduler / step counter / loss curves / RNG (JSON + safetensors). A rerun with the same ``checkpoint_dir`` continues from the newest complete checkpoint and
-  reaches the same weights as an uninterrupted run (tested). No pickle anywhere.
+  scheduler / step counter / loss curves / RNG (JSON + safetensors). A rerun with the same
+  ``checkpoint_dir`` continues from the newest complete checkpoint and reaches the same weights as an
+  uninterrupted run (tested). No pickle anywhere.
 
 Data parallel (every rank of ``torchrun`` / ``accelerate launch`` calls ``train_lora`` on the same data;
 ``kept_lib.finetune.launch`` is the entry point that arranges this for the pipeline's stages). A run on

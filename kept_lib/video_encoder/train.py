@@ -26,8 +26,9 @@ val_eff_rank, lr_encoder; epoch 0 = the untrained encoder), ``curves.png``.
 Resume (docs/encoder.md, "Resume"): with a ``checkpoint_dir`` (the stage's ``ctx.checkpoint_dir``) every
 epoch end -- and every ``checkpoint_every_steps`` optimizer steps when that keyword is > 0 -- writes an atomic
 checkpoint in the format of ``kept_lib.training`` (model, best-so-far model, FIFO queue, AdamW moments, LR
-scheduler, curves, counters, torch RNG; safetensors + JSON, no pickle). A rerun whose config and clips match the checkpoint's digest continues from it and ends
-with the same weights and curves as an uninterrupted run.
+scheduler, curves, counters, torch RNG; safetensors + JSON, no pickle). A rerun whose config and clips match
+the checkpoint's fingerprint continues from it and ends with the same weights and curves as an uninterrupted
+run.
 """
 
 from __future__ import annotations
