@@ -77,7 +77,7 @@ def _is_docstring(stmt: ast.stmt) -> bool:
 def _canonical(node: object) -> str:
     """A text form of an AST with no positions, in which a field that is None or an empty list is left out.
 
-    Leaving out empty fields keeps the text the same across Python 3.10-3.12 for the same source (3.12 adds
+    Leaving out empty fields keeps the text the same across Python 3.10-3.13 for the same source (3.12 adds
     ``type_params=[]`` to every function and class), so a cache filled on one interpreter serves another.
     """
     if isinstance(node, ast.AST):
@@ -104,6 +104,10 @@ def normalised_code(source: str, filename: str = "<module>") -> str:
     for node in ast.walk(tree):
         if isinstance(node, _DOCSTRING_OWNERS) and node.body and _is_docstring(node.body[0]):
             node.body = node.body[1:]
+        elif isinstance(node, ast.JoinedStr):
+            # CPython 3.12 adds an empty literal to some f-string format specs (f"{x:<{w}}"); it formats to
+            # nothing, and leaving it out gives 3.10, 3.11, 3.12 and 3.13 the same text for kept_lib
+            node.values = [v for v in node.values if not (isinstance(v, ast.Constant) and v.value == "")]
     return _canonical(tree)
 
 
