@@ -3,7 +3,7 @@
 import numpy as np
 from pyquaternion import Quaternion
 
-from kept_lib.evaluation._demo import LIDAR_TOP_CALIB
+from _demo_artifacts import LIDAR_TOP_CALIB
 from kept_lib.evaluation.export import ego_to_lidar, lidar_to_ego
 
 T = 0.5 * np.arange(1, 7)

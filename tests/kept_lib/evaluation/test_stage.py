@@ -6,7 +6,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from kept_lib.evaluation._demo import build_demo_artifacts
+from _demo_artifacts import build_demo_artifacts
 from kept_lib.evaluation.baselines import run_baselines_stage
 from kept_lib.evaluation.config import BaselinesConfig, EgoMLPConfig, EvaluateConfig
 from kept_lib.evaluation.stage import build_ablation_table, kept_input_protocol, run_evaluate_stage
@@ -33,6 +33,7 @@ def _run(tmp_path, parents, **cfg):
     return run_evaluate_stage(ctx), out
 
 
+@pytest.mark.slow
 def test_evaluate_stage(tmp_path, parents):
     summary, out = _run(tmp_path, parents, n_report_clips=2)
     json.dumps(summary, allow_nan=False)  # strict JSON
