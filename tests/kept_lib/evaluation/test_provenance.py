@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from kept_lib.evaluation._demo import build_demo_artifacts
+from _demo_artifacts import build_demo_artifacts
 from kept_lib.evaluation.baselines import run_baselines_stage
 from kept_lib.evaluation.config import BaselinesConfig, EgoMLPConfig, EvaluateConfig
 from kept_lib.evaluation.provenance import TINY_BANNER, evaluation_provenance, provenance_html

@@ -4,7 +4,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from kept_lib.evaluation._demo import build_demo_artifacts
+from _demo_artifacts import build_demo_artifacts
 from kept_lib.evaluation.baselines import run_baselines_stage
 from kept_lib.evaluation.config import BaselinesConfig, EgoMLPConfig, EvaluateConfig, get_protocol
 from kept_lib.evaluation.metrics import reduce_horizons
