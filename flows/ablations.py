@@ -14,23 +14,32 @@ The table is stored as an ``ablation`` artifact and published to Prefect.
 
 from __future__ import annotations
 
+import time
+
 from prefect import flow, get_run_logger
 from prefect.artifacts import create_markdown_artifact
 
+from flows.console import say, stage_lines_off, status_counts
 from flows.pipeline import KEPT, kept_pipeline
 from kept_lib.ablations import ablation_variants, write_ablation
 from kept_lib.pipeline import load_definition
 from kept_lib.store import ArtifactStore
 
 
-@flow(name="kept-ablation", log_prints=True)
+@flow(name="kept-ablation", log_prints=True, persist_result=False)
 def ablation_flow(ablation: str, config_files: list[str] | None = None, overrides: list[str] | None = None) -> dict:
     """Run every variant of ``ablation`` (lists from the config's ``ablations`` section) and store the table."""
     base = load_definition(KEPT).load_config(config_files or [], overrides or [])
     runs, store_root = [], None
     for variant in ablation_variants(ablation, base):
         get_run_logger().info("ablation %s: variant %s", ablation, variant.labels)
-        result = kept_pipeline(config_files or [], [*(overrides or []), *variant.overrides])
+        started = time.perf_counter()
+        with stage_lines_off():  # one console line per variant, not thirteen
+            result = kept_pipeline(config_files or [], [*(overrides or []), *variant.overrides])
+        labels = ", ".join(f"{k}={v}" for k, v in variant.labels.items())
+        computed = [n for n, ref in result["stages"].items() if ref["status"] != "reused"]
+        say(f"  {labels}: {status_counts(result['stages'])}{' (' + ', '.join(computed) + ')' if computed else ''}"
+            f" in {time.perf_counter() - started:.1f} s")
         runs.append({"labels": variant.labels, "stages": {n: ref["key"] for n, ref in result["stages"].items()}})
         store_root = result["store_root"]
     path, status = write_ablation(ArtifactStore(store_root), ablation, runs)

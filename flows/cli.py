@@ -20,11 +20,13 @@ import json
 import logging
 import os
 import re
+import signal
 import sys
 import time
 from pathlib import Path
 
-from flows.prefect_env import configure_prefect_env
+from flows.console import say
+from flows.prefect_env import configure_prefect_env, set_console_level
 
 KEPT_DEFINITION = "kept_lib.graph:KEPT"
 
@@ -140,36 +142,60 @@ def cmd_run(args) -> int:
         if f not in definition.graph.names:
             raise SystemExit(f"kept: --force names unknown stage {f!r}; stages: {', '.join(definition.graph.names)}")
     _export_store_root(cfg)
+    started = time.perf_counter()
+    say(f"kept: {len(the_plan.stages)} stages planned ({', '.join(the_plan.names)})")
+    result = None
+    if not (target and target not in the_plan):  # a disabled target: the flow says so
+        from flows.cached_run import run_if_all_cached
+
+        command = (f"stage {args.stage}" if args.stage else
+                   "kept-pipeline" if args.pipeline == KEPT_DEFINITION else "kept-graph")
+        result = run_if_all_cached(the_plan, cfg, command, force=args.force)
+    if result is None:
+        result = _run_flow(args, cfg, files, overrides)
+    _print_outcome(result, time.perf_counter() - started)
+    return 0
+
+
+def _run_flow(args, cfg, files: list[str], overrides: list[str]) -> dict:
+    """Run the pipeline (or one stage) as a Prefect flow; the flows' result dict."""
     from flows.runner import with_task_runner
 
-    started = time.perf_counter()
-    print(f"kept: {len(the_plan.stages)} stages planned ({', '.join(the_plan.names)})", file=sys.stderr)
-
+    set_console_level(args.verbose)
     if args.stage and args.pipeline == KEPT_DEFINITION:
         from flows.stages import STAGE_FLOWS
 
-        result = with_task_runner(STAGE_FLOWS[args.stage], cfg)(files, overrides, force=args.stage in args.force, upstream=args.upstream)
-    elif args.stage:
+        return with_task_runner(STAGE_FLOWS[args.stage], cfg)(files, overrides, force=args.stage in args.force, upstream=args.upstream)
+    if args.stage:
         from flows.stages import run_single_stage
         from prefect import flow
 
-        single = with_task_runner(flow(run_single_stage, name=f"kept-{args.stage.replace('_', '-')}", log_prints=True), cfg)
-        result = single(args.pipeline, args.stage, files, overrides, force=args.stage in args.force, upstream=args.upstream)
-    elif args.pipeline == KEPT_DEFINITION:
+        single = with_task_runner(flow(run_single_stage, name=f"kept-{args.stage.replace('_', '-')}", log_prints=True,
+                                       persist_result=False), cfg)
+        return single(args.pipeline, args.stage, files, overrides, force=args.stage in args.force, upstream=args.upstream)
+    if args.pipeline == KEPT_DEFINITION:
         from flows.pipeline import kept_pipeline
 
-        result = with_task_runner(kept_pipeline, cfg)(files, overrides, args.force, args.until)
-    else:
-        from flows.graph_flow import graph_pipeline
+        return with_task_runner(kept_pipeline, cfg)(files, overrides, args.force, args.until)
+    from flows.graph_flow import graph_pipeline
 
-        result = with_task_runner(graph_pipeline, cfg)(args.pipeline, files, overrides, args.force, args.until)
-    elapsed = time.perf_counter() - started
+    return with_task_runner(graph_pipeline, cfg)(args.pipeline, files, overrides, args.force, args.until)
+
+
+def _print_outcome(result: dict, elapsed: float) -> None:
+    """After the stage lines: the run, the last stage's headline numbers, and (last, on stdout) its result."""
+    from flows.console import headline, result_path, status_counts
+    from kept_lib.store import ArtifactStore
+
     stages = result["stages"]
-    width = max((len(n) for n in stages), default=5)
-    print(f"\nrun {result['run_id']} finished in {elapsed:.1f} s", file=sys.stderr)
-    for name, ref in stages.items():
-        print(f"  {name:<{width}}  {ref['key'][:12]}  {ref['status']}", file=sys.stderr)
-    return 0
+    say(f"run {result['run_id']}: {status_counts(stages)} in {elapsed:.1f} s")
+    if not stages:
+        return
+    last = list(stages.values())[-1]
+    view = ArtifactStore(result["store_root"]).view(last["stage"], last["key"])
+    if numbers := headline(view.summary):
+        say(f"{last['stage']}: {numbers}")
+    print(result_path(view.path, view.manifest.get("files", {})), flush=True)
 
 
 def cmd_ablate(args) -> int:
@@ -188,8 +214,12 @@ def cmd_ablate(args) -> int:
     _export_store_root(cfg)
     from flows.ablations import ablation_flow
 
+    set_console_level(args.verbose)
+    say(f"kept: ablation {args.ablation}, one line per variant")
     result = ablation_flow(args.ablation, args.config, overrides)
-    print((Path(result["artifact"]) / "table.md").read_text())
+    table = Path(result["artifact"]) / "table.md"
+    print(table.read_text(), end="", flush=True)
+    print(table, flush=True)  # last line: where the table is (the ablation artifact)
     return 0
 
 
@@ -325,20 +355,45 @@ def main(argv: list[str] | None = None) -> int:
               "kept_lib.finetune.launch --stage NAME ...` (docs/finetune.md, Multi-GPU)", file=sys.stderr)
         return 2
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    set_console_level(args.verbose)  # quiet unless -v: flows/console.py prints the run's own lines
     for noisy in ("httpx", "httpcore", "urllib3"):
         logging.getLogger(noisy).setLevel(logging.WARNING)
     if args.store:
         os.environ["KEPT_ARTIFACTS"] = str(Path(args.store).expanduser().resolve())
-    configure_prefect_env()
+    configure_prefect_env(verbose=args.verbose)
     from kept_lib.configuration import ConfigError
     from kept_lib.stage_api import StageInputError
     from kept_lib.store import StoreError
 
+    rc = 1
     try:
-        return COMMANDS[args.command](args)
+        rc = COMMANDS[args.command](args)
+        return rc
     except (ConfigError, StoreError, StageInputError) as e:
         print(f"kept: {e}", file=sys.stderr)
-        return 2
+        rc = 2
+        return rc
+    except BaseException as e:
+        if (signum := _interrupting_signal(e)) is None:
+            raise
+        print(f"kept: {args.command} interrupted by {signal.Signals(signum).name}; finished stages are kept "
+              "in the store, the run record says failed, and a rerun continues", file=sys.stderr)
+        rc = 128 + signum
+        return rc
+    finally:
+        if argv is None and args.command in ("run", "ablate"):  # a program, not an in-process call
+            from flows.shutdown import EXIT_GRACE_S, exit_within
+
+            exit_within(EXIT_GRACE_S, rc)
+
+
+def _interrupting_signal(e: BaseException) -> int | None:
+    """The signal behind ``e``: Ctrl-C, or Prefect's TerminationSignal for a SIGTERM during a flow."""
+    if isinstance(e, KeyboardInterrupt):
+        return signal.SIGINT
+    if type(e).__name__ == "TerminationSignal":  # prefect.exceptions, not imported on the cached path
+        return int(getattr(e, "signal", signal.SIGTERM))
+    return None
 
 
 if __name__ == "__main__":

@@ -15,7 +15,7 @@ from flows.runner import PipelineRun
 from tasks.stages import task_for
 
 
-@flow(name="kept-graph", log_prints=True)
+@flow(name="kept-graph", log_prints=True, persist_result=False)
 def graph_pipeline(
     definition: str,
     config_files: list[str] | None = None,

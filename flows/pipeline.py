@@ -20,7 +20,7 @@ from flows.runner import PipelineRun
 KEPT = "kept_lib.graph:KEPT"
 
 
-@flow(name="kept-pipeline", log_prints=True)
+@flow(name="kept-pipeline", log_prints=True, persist_result=False)
 def kept_pipeline(
     config_files: list[str] | None = None,
     overrides: list[str] | None = None,

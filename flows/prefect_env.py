@@ -4,18 +4,30 @@ Without ``PREFECT_API_URL`` the pipeline runs on Prefect's ephemeral server with
 ``PREFECT_HOME`` (``<repo>/.prefect``: SQLite DB, profiles), analytics off, and a server start-up
 timeout long enough for a cold start on a fresh database (15–22 s measured on 2 cores, above Prefect's
 20 s default; reference/prefect-notes.md §3.2). With ``PREFECT_API_URL`` set, it talks to that server.
+
+Quiet by default (``verbose=False``): Prefect's console handler shows warnings and errors only (its INFO
+lines, "Finished in state Completed()" and the like, still go to the API and the UI), libraries' progress
+bars and warnings are off, and ``flows.console`` prints one line per stage. ``kept -v`` shows them all.
 """
 
 from __future__ import annotations
 
+import logging
 import os
+import sys
+import warnings
 from pathlib import Path
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
-def configure_prefect_env(home: Path | None = None) -> None:
-    """Set Prefect environment defaults (never overriding what the user has set)."""
+# Modules whose warnings the quiet console keeps: this project's own (a library's warning, such as the
+# nuScenes devkit's divide-by-zero RuntimeWarning, is noise for a user of `kept`).
+OWN_MODULES = r"^(?!(kept_lib|flows|tasks)(\.|$))"
+
+
+def configure_prefect_env(home: Path | None = None, verbose: bool = False) -> None:
+    """Set Prefect environment defaults (never overriding what the user has set); quiet unless ``verbose``."""
     os.environ.setdefault("PREFECT_HOME", str(home or REPO_ROOT / ".prefect"))
     os.environ.setdefault("DO_NOT_TRACK", "1")
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
@@ -27,3 +39,22 @@ def configure_prefect_env(home: Path | None = None) -> None:
     os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
     if not os.environ.get("PREFECT_API_URL"):
         os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_ENABLED", "true")
+    if not verbose:
+        os.environ.setdefault("PREFECT_LOGGING_HANDLERS_CONSOLE_LEVEL", "WARNING")
+        os.environ.setdefault("HF_HUB_DISABLE_PROGRESS_BARS", "1")  # transformers' "Loading weights" bars
+        os.environ.setdefault("TRANSFORMERS_VERBOSITY", "error")
+        if not sys.warnoptions:  # a user's -W / PYTHONWARNINGS wins
+            warnings.filterwarnings("ignore", module=OWN_MODULES)
+
+
+def set_console_level(verbose: bool = False) -> None:
+    """Console handlers on the root logger (``kept``'s own, or Prefect's when it configured the root) show
+    warnings and errors only, unless ``verbose``. Records still reach every other handler, Prefect's API
+    handler included. Call it again after importing Prefect: Prefect reads
+    ``PREFECT_LOGGING_HANDLERS_CONSOLE_LEVEL`` once, at import, which a second call in one process misses."""
+    level = logging.NOTSET if verbose else logging.WARNING
+    consoles = (sys.stderr, sys.stdout, sys.__stderr__, sys.__stdout__)
+    for name in ("", "uvicorn", "fastapi"):
+        for handler in logging.getLogger(name).handlers:
+            if isinstance(handler, logging.StreamHandler) and handler.stream in consoles:
+                handler.setLevel(level)

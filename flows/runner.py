@@ -2,26 +2,26 @@
 
 ``PipelineRun.stage(task, *parents)`` is the one call a flow makes per stage. It skips stages that the
 plan does not contain (disabled by an ablation switch, or beyond ``until``), forces the stages named in
-``force``, distrusts a Prefect cache hit whose artifact folder is gone or damaged (recomputing it), and
-appends the outcome to the run record and to Prefect artifacts (summary markdown per stage, a lineage
-table per run).
+``force``, prints one console line per stage (flows/console.py) and appends the outcome to the run
+record and to Prefect artifacts (summary markdown per stage, a lineage table per run).
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import socket
 import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 from prefect import Task, get_run_logger
 from prefect.artifacts import create_link_artifact, create_markdown_artifact, create_table_artifact
 from prefect.context import get_run_context
 
+from flows.console import report_stage
 from kept_lib.lineage import RunRecord
 from kept_lib.pipeline import Plan, PipelineDefinition, load_definition, plan
 from kept_lib.store import ArtifactRef, ArtifactStore, digest
@@ -32,8 +32,9 @@ log = logging.getLogger("kept.flows")
 TABLE_FILES = {"latency.parquet", "table.parquet"}
 
 
-def _artifact_key(text: str) -> str:
-    """Prefect artifact keys allow lowercase letters, digits and dashes only."""
+def artifact_key_for(text: str) -> str:
+    """A Prefect artifact key: lowercase letters, digits and dashes only, so ``kept-stage_c`` becomes
+    ``kept-stage-c`` (README, "Prefect UI", documents the keys in this form)."""
     return "".join(c if c.isalnum() else "-" for c in text.lower()).strip("-")
 
 
@@ -99,12 +100,12 @@ class PipelineRun:
             "task_runner": getattr(getattr(self.config, "run", None), "task_runner", "sequential"),
         }
 
-    @property
-    def result_storage(self) -> Path:
-        return self.store.root / "_prefect" / "results-v1"
-
     def stage(self, task: Task, *parents: ArtifactRef | None) -> ArtifactRef | None:
-        """Run one stage (or skip it if the plan leaves it out); returns its artifact reference."""
+        """Run one stage (or skip it if the plan leaves it out); returns its artifact reference.
+
+        The task body reuses the stored artifact when its folder is whole (the store's manifest is the
+        cache; Prefect keeps no cache of its own, see tasks/stages.py) and computes or repairs it otherwise.
+        """
         planned = self.plan.get(task.name)
         if planned is None:
             return None
@@ -112,30 +113,28 @@ class PipelineRun:
         missing = set(planned.parents) - {p.stage for p in parent_refs}
         if missing:
             raise RuntimeError(f"flow bug: stage {task.name} was not given its parents {sorted(missing)}")
-        forced = task.name in self.force
-        configured = task.with_options(result_storage=self.result_storage, refresh_cache=True if forced else None)
         started = time.perf_counter()
-        state = _submit(configured, planned, self.task_context(), parent_refs)
+        state = self._run_task(task, planned, parent_refs)
         ref = ArtifactRef.model_validate(state.result())
-        status = "reused" if state.name == "Cached" else ref.status
-        if status == "reused":
-            damage = self.store.check(planned.name, planned.key)
-            if damage is not None:
-                get_run_logger().warning(
-                    "Prefect cached %s but its artifact is not whole (%s); recomputing", ref.short, damage.reason
-                )
-                # The task body's store.compute() moves a damaged folder aside before rebuilding it.
-                state = _submit(configured.with_options(refresh_cache=True), planned, self.task_context(), parent_refs)
-                ref = ArtifactRef.model_validate(state.result())
-                status = "repaired"
         seconds = time.perf_counter() - started
-        ref = ArtifactRef(stage=ref.stage, key=ref.key, status=status)
         self.refs[task.name] = ref
-        self.record.add(planned.name, planned.key, status, seconds)
-        get_run_logger().info("%-9s %s  %s in %.2f s", planned.name, planned.key[:12], status, seconds)
+        self.record.add(planned.name, planned.key, ref.status, seconds)
+        get_run_logger().info("%-9s %s  %s in %.2f s", planned.name, planned.key[:12], ref.status, seconds)
+        report_stage(planned.name, planned.key, ref.status, seconds)
         if self.publish:
-            self._publish_stage(planned.name, planned.key, status)
+            self._publish_stage(planned.name, planned.key, ref.status)
         return ref
+
+    def _run_task(self, task: Task, planned: Any, parent_refs: list[ArtifactRef]):
+        """The task's final state. Sequential runs call it in this (the main) thread, so a SIGTERM or
+        Ctrl-C reaches the stage at once, even while it waits on another process's store lock; a task
+        in a worker thread would keep the process alive after the flow crashed. Dask runs submit it."""
+        args = (planned, self.task_context(), parent_refs)
+        if self.task_context()["task_runner"] == "dask":
+            future = task.submit(*args)
+            future.wait()
+            return future.state
+        return task(*args, return_state=True)
 
     def _publish_stage(self, stage: str, key: str, status: str) -> None:
         view = self.store.view(stage, key)
@@ -145,22 +144,27 @@ class PipelineRun:
         for name in view.manifest.get("files", {}):
             if name.endswith(".md") and "/" not in name:
                 md += "\n" + (view.path / name).read_text(encoding="utf-8")
-        create_markdown_artifact(key=_artifact_key(f"kept-{stage}"), markdown=md, description=f"{stage} summary")
+        create_markdown_artifact(key=artifact_key_for(f"kept-{stage}"), markdown=md, description=f"{stage} summary")
         for name in view.manifest.get("files", {}):
             if name in TABLE_FILES:
                 import pandas as pd
 
                 rows = pd.read_parquet(view.path / name).head(200)
                 create_table_artifact(
-                    key=_artifact_key(f"kept-{stage}-{name.removesuffix('.parquet')}"),
+                    key=artifact_key_for(f"kept-{stage}-{name.removesuffix('.parquet')}"),
                     table=json.loads(rows.to_json(orient="records")),
                     description=f"{stage} {name} ({key[:12]})",
                 )
             if name.endswith(".html") and "/" not in name:
+                # A file:// link opens only on the machine that ran the stage (the table itself is
+                # published above); the description says which machine that is.
+                host = socket.gethostname()
                 create_link_artifact(
-                    key=_artifact_key(f"kept-{stage}-report"),
+                    key=artifact_key_for(f"kept-{stage}-report"),
                     link=(view.path / name).as_uri(),
-                    link_text=f"{stage} report ({key[:12]})",
+                    link_text=f"{stage} report ({key[:12]}, on {host})",
+                    description=f"file:// path on {host}, valid only on that machine; the metric table is "
+                                f"the {artifact_key_for(f'kept-{stage}-table')} artifact",
                 )
 
     def run_plan_in_order(self, task_for) -> None:
@@ -206,13 +210,6 @@ def with_task_runner(flow_obj, cfg: Any):
     else:
         runner = DaskTaskRunner(cluster_kwargs=local_cluster_kwargs(run_cfg.dask_workers))
     return flow_obj.with_options(task_runner=runner)
-
-
-def _submit(task: Task, *args: Any):
-    """Run a task through the flow's task runner (threads by default, Dask when configured); its final state."""
-    future = task.submit(*args)
-    future.wait()
-    return future.state
 
 
 def _fmt(v: Any) -> str:

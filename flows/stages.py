@@ -53,7 +53,7 @@ def _stage_flow(stage: str) -> Flow:
     rerun_stage.__doc__ = f"Rerun the {stage} stage on its cached parents (computing missing ones unless upstream='reuse')."
     rerun_stage.__name__ = f"{stage}_flow"
     rerun_stage.__qualname__ = f"{stage}_flow"
-    return flow(rerun_stage, name=f"kept-{stage.replace('_', '-')}", log_prints=True)
+    return flow(rerun_stage, name=f"kept-{stage.replace('_', '-')}", log_prints=True, persist_result=False)
 
 
 dataset_flow = _stage_flow("dataset")

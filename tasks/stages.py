@@ -1,9 +1,10 @@
 """One Prefect task per stage. Each is thin: look up or compute the planned artifact, return a reference.
 
-The cache key of every task is the artifact key (``kept_lib.pipeline.plan``), not Prefect's default
-policy (which contains RUN_ID and never hits across runs), and results are persisted as small JSON
-``ArtifactRef``s. A Prefect cache hit is only trusted after the flow checks that the artifact folder is
-still whole (``flows.runner.PipelineRun.stage``), since Prefect itself never looks at the files.
+The store's manifests are the only cache. A task has no Prefect cache policy and persists no result
+(``cache_policy=NO_CACHE``, ``persist_result=False``), so Prefect never reads a result record: a record
+names its own serializer, and Prefect honours ``pickle``, so a record planted in a shared store could
+run code (issue 20). The task body always runs; ``ArtifactStore.compute`` reuses the artifact when its
+folder is whole and builds it otherwise (docs/contracts.md, "The cache").
 """
 
 from __future__ import annotations
@@ -13,16 +14,10 @@ from contextlib import contextmanager
 from typing import Any
 
 from prefect import Task, get_run_logger, task
+from prefect.cache_policies import NO_CACHE
 
 from kept_lib.pipeline import PlannedStage, load_definition, run_planned_stage
 from kept_lib.store import ArtifactRef, ArtifactStore
-
-CACHE_LAYOUT = "v1"  # bump if the result-record format changes (prefect-notes §1.3.10)
-
-
-def artifact_cache_key(context: Any, parameters: dict[str, Any]) -> str:
-    stage = PlannedStage.model_validate(parameters["stage"])
-    return f"kept-{CACHE_LAYOUT}-{stage.name}-{stage.key}"
 
 
 def _run_stage(stage: PlannedStage, run: dict[str, Any], parents: list[ArtifactRef] | None = None) -> ArtifactRef:
@@ -155,15 +150,18 @@ class ClientMap(DaskMap):
 
 
 def stage_task(name: str) -> Task:
-    """The Prefect task for one stage (same body for every stage; the plan says what it computes)."""
+    """The Prefect task for one stage (same body for every stage; the plan says what it computes).
+
+    No cache policy and no persisted result: Prefect reads nothing from disk for it (the returned
+    ``ArtifactRef`` stays in memory, where the flow reads it).
+    """
     return task(
         _run_stage,
         name=name,
         task_run_name=f"{name}",
-        cache_key_fn=artifact_cache_key,
-        persist_result=True,
-        result_serializer="json",
-        cache_result_in_memory=False,
+        cache_policy=NO_CACHE,
+        persist_result=False,
+        cache_result_in_memory=True,
     )
 
 
