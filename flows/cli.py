@@ -365,6 +365,11 @@ def main(argv: list[str] | None = None) -> int:
     from kept_lib.stage_api import StageInputError
     from kept_lib.store import StoreError
 
+    program = argv is None and args.command in ("run", "ablate")  # a program, not an in-process call
+    if program:
+        from flows.shutdown import exit_on_sigterm
+
+        exit_on_sigterm()
     rc = 1
     try:
         rc = COMMANDS[args.command](args)
@@ -376,21 +381,25 @@ def main(argv: list[str] | None = None) -> int:
     except BaseException as e:
         if (signum := _interrupting_signal(e)) is None:
             raise
-        print(f"kept: {args.command} interrupted by {signal.Signals(signum).name}; finished stages are kept "
-              "in the store, the run record says failed, and a rerun continues", file=sys.stderr)
+        print(f"kept: {args.command} interrupted by {signal.Signals(signum).name}; every finished stage is kept "
+              "in the store and a rerun continues from there", file=sys.stderr)
         rc = 128 + signum
         return rc
     finally:
-        if argv is None and args.command in ("run", "ablate"):  # a program, not an in-process call
+        if program:
             from flows.shutdown import EXIT_GRACE_S, exit_within
 
             exit_within(EXIT_GRACE_S, rc)
 
 
 def _interrupting_signal(e: BaseException) -> int | None:
-    """The signal behind ``e``: Ctrl-C, or Prefect's TerminationSignal for a SIGTERM during a flow."""
+    """The signal behind ``e``: Ctrl-C, a SIGTERM (flows/shutdown.py), or Prefect's TerminationSignal."""
+    from flows.shutdown import Terminated
+
     if isinstance(e, KeyboardInterrupt):
         return signal.SIGINT
+    if isinstance(e, Terminated):
+        return e.signum
     if type(e).__name__ == "TerminationSignal":  # prefect.exceptions, not imported on the cached path
         return int(getattr(e, "signal", signal.SIGTERM))
     return None

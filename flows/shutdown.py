@@ -7,15 +7,39 @@ client retrying its websocket to the temporary server that the same signal alrea
 run was seen hanging there until kill -9). ``exit_within`` bounds all of it: once the command is over,
 a daemon timer stops the temporary server and ends the process if it is still alive ``seconds`` later.
 Everything `kept` itself writes (artifacts, run records) is committed before the command returns.
+
+A SIGTERM ends the process the same way as a Ctrl-C: Prefect turns it into a crash of the flow run and
+then re-delivers it to the handler it found, which is ``raise_terminated`` (``exit_on_sigterm``), so the
+exception leaves the flow, `kept` prints one line and exits through the bounded shutdown, and Prefect's
+temporary server is stopped, not orphaned (with Python's default handler the process would die on the
+spot and leave the server running).
 """
 
 from __future__ import annotations
 
 import os
+import signal
 import sys
 import threading
 
 EXIT_GRACE_S = 20.0  # Prefect's own shutdown takes 1-5 s (it waits up to 5 s for its server to stop)
+
+
+class Terminated(BaseException):
+    """SIGTERM arrived (a BaseException, like KeyboardInterrupt, so no ``except Exception`` swallows it)."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(f"terminated by {signal.Signals(signum).name}")
+        self.signum = signum
+
+
+def raise_terminated(signum: int, frame: object) -> None:
+    raise Terminated(signum)
+
+
+def exit_on_sigterm() -> None:
+    """SIGTERM raises ``Terminated`` in the main thread (call from the main thread)."""
+    signal.signal(signal.SIGTERM, raise_terminated)
 
 
 def stop_temporary_servers() -> None:
