@@ -1,46 +1,53 @@
-"""The pipeline machinery end to end, through `kept` in fresh processes, on the four-stage toy graph."""
+"""The pipeline machinery end to end, through `kept` in this process (tests/flows/_inprocess.py), on the
+four-stage toy graph, with the session's shared Prefect server."""
 
 import json
-import os
 import shutil
-import subprocess
 import sys
 from pathlib import Path
 
 import pytest
-from _smoke import with_prefect_api
+from _inprocess import isolate_env, kept_main
+from _smoke import SHARED_SERVER
 
 pytestmark = [pytest.mark.prefect, pytest.mark.slow]
 
 ASSETS = Path(__file__).parents[1] / "assets"
-REPO = Path(__file__).parents[2]
 
 
-@pytest.fixture(scope="module")
-def prefect_home(tmp_path_factory):
-    return tmp_path_factory.mktemp("prefect-home")
+def _forget_toy_modules() -> None:
+    """Each test has its own copy of toy_kept (one edits it): drop the modules and the code-version
+    caches (source folders, parsed files) of the previous copy."""
+    import kept_lib.codeversion
+
+    for name in [m for m in sys.modules if m == "toy_kept" or m.startswith("toy_kept.")]:
+        del sys.modules[name]
+    for obj in vars(kept_lib.codeversion).values():
+        if callable(getattr(obj, "cache_clear", None)):
+            obj.cache_clear()
 
 
 @pytest.fixture
-def toy(tmp_path, prefect_home):
+def toy(tmp_path, monkeypatch, capfd):
     shutil.copytree(ASSETS / "toy_kept", tmp_path / "toy_kept")
-    env = {
-        **os.environ,
-        "PYTHONPATH": os.pathsep.join([str(tmp_path), str(REPO)]),
-        "KEPT_ARTIFACTS": str(tmp_path / "store"),
-        "PREFECT_HOME": str(prefect_home),
-    }
-    env = with_prefect_api(env)
+    url = SHARED_SERVER.url()
+    if url is None:
+        pytest.skip("no Prefect server for this session")
+    _forget_toy_modules()
+    monkeypatch.syspath_prepend(str(tmp_path))
+    isolate_env(monkeypatch, tmp_path / "store", tmp_path / "prefect-home", api_url=url)
+    monkeypatch.chdir(tmp_path)
 
     def kept(*args, check=True):
-        cmd = [sys.executable, "-m", "flows.cli", *args[:1], *(["--pipeline", "toy_kept.graph:TOY"] if args[0] in ("run", "plan") else []), *args[1:]]
-        proc = subprocess.run(cmd, env=env, cwd=tmp_path, capture_output=True, text=True, timeout=300)
-        if check and proc.returncode != 0:
-            raise AssertionError(f"kept {' '.join(args)} failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}")
-        return proc
+        argv = [*args[:1], *(["--pipeline", "toy_kept.graph:TOY"] if args[0] in ("run", "plan") else []), *args[1:]]
+        rc, out, err = kept_main(capfd, *argv, api_url=url)
+        if check and rc != 0:
+            raise AssertionError(f"kept {' '.join(args)} failed ({rc}):\n{out}\n{err}")
+        return rc, out, err
 
     kept.root = tmp_path
-    return kept
+    yield kept
+    _forget_toy_modules()
 
 
 def latest(root: Path) -> dict[str, dict]:
@@ -59,7 +66,7 @@ def test_second_run_reuses_everything_and_is_much_faster(toy):
     for stage in first:
         assert second[stage]["key"] == first[stage]["key"]
         assert second[stage]["seconds"] * 10 <= first[stage]["seconds"], (stage, first[stage], second[stage])
-    out = toy("lineage", "total").stdout
+    out = toy("lineage", "total")[1]
     lines = out.strip().splitlines()
     assert lines[0].startswith("total ") and "reused" in lines[0]
     assert "double" in lines[1] and "source" in lines[2]
@@ -83,16 +90,15 @@ def test_force_single_stage_and_damaged_artifact(toy):
     statuses = {s: r["status"] for s, r in latest(toy.root).items()}
     assert statuses == {"source": "reused", "double": "forced"}
     key = latest(toy.root)["double"]["key"]
-    (toy.root / "store" / "double" / key / "values.json").unlink()  # Prefect still has the cache record
+    (toy.root / "store" / "double" / key / "values.json").unlink()  # the manifest still lists it
     toy("run")
     statuses = {s: r["status"] for s, r in latest(toy.root).items()}
     assert statuses == {"source": "reused", "double": "repaired", "total": "reused"}
 
 
 def test_failure_mid_write_leaves_nothing_and_next_run_recomputes(toy):
-    proc = toy("run", "flaky.enabled=true", "flaky.fail_midway=true", check=False)
-    assert proc.returncode != 0
-    assert "failed half-way" in proc.stderr + proc.stdout
+    with pytest.raises(RuntimeError, match="failed half-way"):
+        toy("run", "flaky.enabled=true", "flaky.fail_midway=true", check=False)
     flaky_dir = toy.root / "store" / "flaky"
     assert [p for p in flaky_dir.iterdir() if not p.name.startswith(".")] == []
     assert not list((flaky_dir / ".tmp").iterdir())
@@ -103,9 +109,9 @@ def test_failure_mid_write_leaves_nothing_and_next_run_recomputes(toy):
 
 
 def test_bad_config_fails_before_any_work(toy):
-    proc = toy("run", "source.n=0", check=False)
-    assert proc.returncode == 2
-    assert "source.n" in proc.stderr and "greater than or equal to 1" in proc.stderr
+    rc, _, err = toy("run", "source.n=0", check=False)
+    assert rc == 2
+    assert "source.n" in err and "greater than or equal to 1" in err
     assert not (toy.root / "store").exists()
-    proc = toy("run", "--stage", "nope", check=False)
-    assert proc.returncode != 0 and "unknown stage 'nope'" in proc.stderr
+    rc, _, err = toy("run", "--stage", "nope", check=False)
+    assert rc != 0 and "unknown stage 'nope'" in err
