@@ -43,6 +43,13 @@ def configure_prefect_env(home: Path | None = None, verbose: bool = False) -> No
         os.environ.setdefault("PREFECT_LOGGING_HANDLERS_CONSOLE_LEVEL", "WARNING")
         os.environ.setdefault("HF_HUB_DISABLE_PROGRESS_BARS", "1")  # transformers' "Loading weights" bars
         os.environ.setdefault("TRANSFORMERS_VERBOSITY", "error")
+        # The variables above are read at import: libraries already imported (a second call in one
+        # process, as in the tests) are told directly.
+        if "huggingface_hub" in sys.modules:
+            sys.modules["huggingface_hub"].utils.disable_progress_bars()
+        if "transformers" in sys.modules:
+            sys.modules["transformers"].utils.logging.disable_progress_bar()
+            sys.modules["transformers"].utils.logging.set_verbosity_error()
         if not sys.warnoptions:  # a user's -W / PYTHONWARNINGS wins
             warnings.filterwarnings("ignore", module=OWN_MODULES)
 

@@ -17,12 +17,13 @@ import time
 from pathlib import Path
 
 import pytest
-from _smoke import REPO, SMOKE, STAGES, _env, assert_store_whole, kept, last_run, statuses  # noqa: F401 (test_dask imports some)
+from _inprocess import isolate_env, kept_main, stage_lines
+from _smoke import REPO, SHARED_SERVER, SMOKE, STAGES, _env, assert_store_whole, kept, last_run, statuses  # noqa: F401 (test_dask imports some)
 
 pytestmark = [pytest.mark.slow, pytest.mark.prefect]
 
 
-def test_every_stage_runs_and_a_rerun_reuses_everything(full_store, prefect_home):
+def test_every_stage_runs_and_a_rerun_reuses_everything(full_store, prefect_home, monkeypatch, capfd):
     assert statuses(full_store) == {s: "computed" for s in STAGES}
     first = last_run(full_store)
     ev = full_store / "evaluate" / first["evaluate"]["key"]
@@ -31,11 +32,19 @@ def test_every_stage_runs_and_a_rerun_reuses_everything(full_store, prefect_home
     assert (ev / "report.html").stat().st_size > 10_000
     summary = json.loads((ev / "manifest.json").read_text())["summary"]
     assert summary  # real measured numbers, not an empty dict
-    kept(full_store, prefect_home, "run")
+    isolate_env(monkeypatch, full_store, prefect_home)
+    rc, out, err = kept_main(capfd, "run", "--config", str(SMOKE))  # in-process: nothing is killed here
+    assert rc == 0, err
     assert statuses(full_store) == {s: "reused" for s in STAGES}
+    # Quiet by default (issue 21, point 3): one line per stage, the run, the headline, then the report.
+    lines = (err + out).splitlines()
+    assert len(lines) <= 20, lines
+    assert stage_lines(err) == {s: "reused" for s in STAGES}
+    assert "kept_uniad_noavg_L2_avg" in err
+    assert out.splitlines()[-1] == str(ev / "report.html")
     second = last_run(full_store)
     assert sum(r["seconds"] for r in second.values()) * 10 <= sum(r["seconds"] for r in first.values())
-    tree = kept(full_store, prefect_home, "lineage", "evaluate").stdout
+    tree = kept_main(capfd, "lineage", "evaluate")[1]
     for stage in STAGES:
         assert stage in tree
     assert_store_whole(full_store)
@@ -134,9 +143,16 @@ def test_two_runs_at_once_on_one_store(store_copy, prefect_home, tmp_path):
     assert_store_whole(store_copy)
 
 
-def test_top_k_ablation_reuses_everything_but_predict_and_evaluate(store_copy, prefect_home):
-    proc = kept(store_copy, prefect_home, "ablate", "top_k", "--config", str(SMOKE))
-    assert "Top-K" in proc.stdout
+def test_top_k_ablation_reuses_everything_but_predict_and_evaluate(store_copy, prefect_home, monkeypatch, capfd):
+    url = SHARED_SERVER.url()
+    isolate_env(monkeypatch, store_copy, prefect_home, api_url=url)
+    rc, out, err = kept_main(capfd, "ablate", "top_k", "--config", str(SMOKE), api_url=url)
+    assert rc == 0, err
+    assert "Top-K" in out
+    # Quiet (issue 21, point 3): a line per variant, no Prefect state lines, no library warnings or bars.
+    assert "Finished in state" not in err and "Warning" not in err and "Loading weights" not in err, err
+    assert len(err.splitlines()) <= 8, err
+    assert out.splitlines()[-1].endswith("table.md")
     runs = [json.loads(p.read_text()) for p in sorted((store_copy / "_runs").glob("2*.json"))]
     ablation_runs = [r for r in runs if r["command"] == "kept-pipeline"][-5:]
     for r in ablation_runs:
@@ -146,5 +162,5 @@ def test_top_k_ablation_reuses_everything_but_predict_and_evaluate(store_copy, p
 
     (ablation,) = [m for m in ArtifactStore(store_copy).iter_manifests() if m["stage"] == "ablation"]
     assert len(ablation["parents"]) == 5 and ablation["summary"]["variants"] == 5
-    tree = kept(store_copy, prefect_home, "lineage", "ablation").stdout
+    tree = kept_main(capfd, "lineage", "ablation")[1]
     assert tree.count("evaluate ") == 5
