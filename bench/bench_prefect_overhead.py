@@ -3,8 +3,8 @@
     .venv/bin/python bench/bench_prefect_overhead.py [--stages 20]
 
 Builds a chain of N no-op stages (the toy graph's `source` stage with delay 0, repeated), runs it once
-through `kept run` (every stage computed), once more (every stage a Prefect cache hit checked against the
-store), and reports the per-stage wall time of each, next to a direct call of the same kept_lib code.
+through `kept run --prefect` (every stage computed), once more (every stage reused from the store, through
+its Prefect task), and reports the per-stage wall time of each, next to a direct call of the same kept_lib code.
 """
 
 from __future__ import annotations
@@ -53,7 +53,8 @@ def main() -> None:
     (pkg / "graph.py").write_text(header + f"\nCHAIN = PipelineDefinition('chain', StageGraph(({specs},)), ChainConfig)\n")
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp), str(REPO)]), "KEPT_ARTIFACTS": str(tmp / "store"),
            "PREFECT_HOME": str(tmp / "prefect")}
-    cmd = [sys.executable, "-m", "flows.cli", "run", "--pipeline", "chain_kept.graph:CHAIN"]
+    # --prefect: a cached rerun would otherwise skip Prefect altogether (flows/cached_run.py)
+    cmd = [sys.executable, "-m", "flows.cli", "run", "--prefect", "--pipeline", "chain_kept.graph:CHAIN"]
     rows = []
     for label in ("first run (computed)", "second run (cached)"):
         t0 = time.perf_counter()

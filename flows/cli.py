@@ -50,6 +50,8 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--force", action="append", default=[], metavar="STAGE", help="recompute STAGE even if cached (repeatable)")
     run.add_argument("--upstream", choices=["reuse", "compute"], default="compute",
                      help="with --stage: 'reuse' fails if an ancestor is not in the store")
+    run.add_argument("--prefect", action="store_true",
+                     help="run through Prefect even when every stage is cached (so its database records the run)")
 
     ab = sub.add_parser("ablate", help="run an ablation study (stages, top_k, retrieval, encoder, backbones)")
     ab.add_argument("ablation", choices=["stages", "top_k", "retrieval", "encoder", "backbones"])
@@ -145,7 +147,7 @@ def cmd_run(args) -> int:
     started = time.perf_counter()
     say(f"kept: {len(the_plan.stages)} stages planned ({', '.join(the_plan.names)})")
     result = None
-    if not (target and target not in the_plan):  # a disabled target: the flow says so
+    if not args.prefect and not (target and target not in the_plan):  # a disabled target: the flow says so
         from flows.cached_run import run_if_all_cached
 
         command = (f"stage {args.stage}" if args.stage else

@@ -53,7 +53,7 @@ def test_a_cached_rerun_prints_one_line_per_stage_then_the_result_path(toy, capf
     assert Path(last) == store / "total" / keys["total"] and Path(last).is_dir()
 
 
-@pytest.mark.parametrize("change", ["force", "missing", "damaged", "server"])
+@pytest.mark.parametrize("change", ["force", "missing", "damaged", "server", "asked"])
 def test_anything_to_compute_or_a_configured_server_goes_through_prefect(toy, capfd, monkeypatch, change):
     store, keys = toy
     extra = []
@@ -63,8 +63,10 @@ def test_anything_to_compute_or_a_configured_server_goes_through_prefect(toy, ca
         extra = ["double.factor=3"]  # a new key for double and total
     elif change == "damaged":
         (store / "double" / keys["double"] / "values.json").write_text("[]")  # wrong size
-    else:
+    elif change == "server":
         monkeypatch.setenv("PREFECT_API_URL", "http://127.0.0.1:9/api")  # the Prefect run must be recorded there
+    else:
+        extra = ["--prefect"]
     with pytest.raises(FlowStarted):
         kept_main(capfd, "run", "--pipeline", TOY, *NO_DELAY, *extra)
 
