@@ -11,6 +11,10 @@ import contextlib
 import os
 from pathlib import Path
 
+# Imported now, at collection: Prefect's console handler keeps the sys.stderr it first sees, and a stream
+# that ``capfd`` swaps in for one test is closed after it.
+import prefect  # noqa: F401
+
 ASSETS = Path(__file__).parents[1] / "assets"
 TOY = "toy_kept.graph:TOY"
 NO_DELAY = ("source.delay_s=0", "double.delay_s=0", "total.delay_s=0")  # toy stages that take no time
