@@ -18,6 +18,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
+from kept_lib.input_protocol import INPUT_PROTOCOLS, MARKS_LEGEND
 from kept_lib.evaluation.provenance import evaluation_provenance
 from kept_lib.lineage import iter_runs
 from kept_lib.store import ArtifactStore, StoreError, write_json_atomic
@@ -124,7 +125,10 @@ def build_results(store: ArtifactStore, key: str, *, config_digest: str, config_
         "machine": {f: env.get(f) for f in MACHINE_FIELDS},
         "provenance": {"dataset": prov["dataset"]["text"], "backbone": prov["backbone"]["text"],
                        "demo_backbone": prov["demo_backbone"], "evaluate_config_digest": prov["config_digest"]},
-        "sample_set": {k: summary.get(k) for k in ("subset", "n_evaluated", "n_failed", "failure_policy")},
+        "sample_set": {k: summary.get(k) for k in ("subset", "n_evaluated", "n_failed", "failure_policy", "parse_rate",
+                                                    "n_fallback_used", "failures_by_reason")},
+        # each row's input protocol (kept_lib/input_protocol.py): the block marks `*` ego status, `†` GT command
+        "input_protocols": summary.get("input_protocols") or {},
         "metrics": summary["metrics"],
         "spread": {"n_runs": len(runs), "runs": runs,
                    "metrics": spread_of([summary["metrics"]] + [om["summary"]["metrics"] for _, _, om in others]),
@@ -168,7 +172,7 @@ def render_block(results: dict[str, Any], protocols: tuple[str, ...] = ("uniad_n
              f"{overrides}). Dataset: {prov['dataset']}. Backbone: {prov['backbone']}. Scored "
              f"{results['sample_set'].get('n_evaluated')} clips of `{results['sample_set'].get('subset')}`, "
              f"{results['sample_set'].get('n_failed')} KEPT failures scored as "
-             f"`{results['sample_set'].get('failure_policy')}`.", ""]
+             f"`{results['sample_set'].get('failure_policy')}`{_parse_text(results['sample_set'])}.", ""]
     if prov.get("demo_backbone"):
         lines += ["**Demo backbone: these numbers test the pipeline, they are not the paper's.**", ""]
     n_runs = spread["n_runs"]
@@ -182,10 +186,32 @@ def render_block(results: dict[str, Any], protocols: tuple[str, ...] = ("uniad_n
         for method, cols in sorted(methods.items()):  # the same order from memory and from the sorted JSON file
             sp = spread["metrics"].get(proto, {}).get(method, {}).get(SPREAD_COLUMN)
             sp_text = f"{_num(sp['min'])}–{_num(sp['max'])}" if sp and sp["n"] > 1 else "–"
-            lines.append(f"| {method} | " + " | ".join(_num(cols.get(c)) for c in BLOCK_COLUMNS) + f" | {sp_text} |")
+            lines.append(f"| {_marked(method, results)} | " + " | ".join(_num(cols.get(c)) for c in BLOCK_COLUMNS) + f" | {sp_text} |")
         lines.append("")
+    if results.get("input_protocols"):
+        kept = results["input_protocols"].get("KEPT")
+        lines += [f"KEPT input protocol: `{kept or '?'}`. {MARKS_LEGEND}; `?` = not stated.", ""]
     lines += [f"Run-to-run spread: {spread['note']}.", END]
     return "\n".join(lines)
+
+
+def _marked(method: str, results: dict[str, Any]) -> str:
+    """``method`` with the paper's marks for its input protocol (``*`` ego status, ``†`` GT command)."""
+    protocols = results.get("input_protocols")
+    if not protocols:  # a results file from before the protocols were recorded
+        return method
+    p = INPUT_PROTOCOLS.get(protocols.get(method))
+    return f"{method}{p.marks if p else '?'}"
+
+
+def _parse_text(sample_set: dict[str, Any]) -> str:
+    """", parse rate 0.97 (failures by reason: ...)" when the evaluate summary recorded it."""
+    if sample_set.get("parse_rate") is None:
+        return ""
+    reasons = ", ".join(f"{k} {v}" for k, v in sorted((sample_set.get("failures_by_reason") or {}).items()))
+    return (f" (parse rate {sample_set['parse_rate']:.3f}; fallbacks filled by predict "
+            f"{sample_set.get('n_fallback_used')}, not scored as the model's answer"
+            + (f"; failures by reason: {reasons}" if reasons else "") + ")")
 
 
 def replace_block(text: str, block: str, where: str = "the file") -> str:

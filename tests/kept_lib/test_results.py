@@ -24,7 +24,7 @@ def _block_numbers(block: str) -> dict[tuple[str, str, str], float]:
         if protocol and cells and cells[0] not in ("method",) and not cells[0].startswith("---"):
             for col, text in zip(BLOCK_COLUMNS, cells[1:]):
                 if text != "–":
-                    numbers[(protocol, cells[0], col)] = float(text)
+                    numbers[(protocol, cells[0].rstrip("*†?"), col)] = float(text)  # the name without its marks
     return numbers
 
 
@@ -40,6 +40,8 @@ def test_readme_figures_are_the_results_file():
     assert len(kept_rows) == len(BLOCK_COLUMNS)  # KEPT's row is there, complete
     assert results["run"]["key"][:12] in block and results["run"]["config_digest"] in block
     assert block == render_block(results), REGENERATE  # nothing hand-edited in the block either
+    if results.get("input_protocols"):  # every row names what it reads, with the paper's marks
+        assert "KEPT input protocol:" in block and "`*` = uses ego status" in block
 
 
 def test_docs_quote_no_demo_l2_figure_outside_the_block():
@@ -65,3 +67,14 @@ def test_replace_block_needs_exactly_one_block():
     for text in ("no markers", f"{BEGIN}{END}{BEGIN}{END}", f"{END}{BEGIN}"):
         with pytest.raises(StoreError, match="exactly one"):
             replace_block(text, "x")
+
+
+def test_block_marks_each_row_with_its_input_protocol():
+    results = read_results(REPO / "docs" / "results.json")
+    results = {**results, "input_protocols": {m: "no_command" for methods in results["metrics"].values() for m in methods}}
+    results["input_protocols"]["KEPT"] = "paper_ego"
+    block = render_block(results)
+    assert "| KEPT*† |" in block and "KEPT input protocol: `paper_ego`" in block
+    assert "| stay_still |" in block  # no_command: no mark
+    numbers = _block_numbers(block)
+    assert ("uniad_noavg", "KEPT", "L2_avg") in numbers
