@@ -64,8 +64,11 @@ class ToySFT:
 CAMS = ["CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT"]
 
 
-def make_world(root, n_scenes: int = 4, clips_per_scene: int = 3, seed: int = 0):
+def make_world(root, n_scenes: int = 4, clips_per_scene: int = 3, seed: int = 0, finetune_speeds=None):
     """Write small PNG frames under ``root`` and return clip tables in the docs/contracts.md schema.
+
+    ``finetune_speeds`` (m/s, one per finetune clip, in order) replaces the seeded speeds of the finetune
+    clips (the random stream is unchanged, so the other subsets stay the same).
 
     Returns:
         dict subset -> DataFrame for "finetune", "finetune_sft", "kb", "val", plus "vqa" (vqa_objects),
@@ -86,6 +89,8 @@ def make_world(root, n_scenes: int = 4, clips_per_scene: int = 3, seed: int = 0)
             for c in range(clips_per_scene):
                 tok = f"{scene}-t{c}"
                 speed = float(rng.uniform(2, 12))
+                if finetune_speeds is not None and subset == "finetune":
+                    speed = float(finetune_speeds[len(subsets["finetune"])])
                 paths = []
                 for f in range(7):
                     rel = f"samples/CAM_FRONT/{tok}_{f}.png"
