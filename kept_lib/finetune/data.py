@@ -368,7 +368,12 @@ def sample_images(sample: Mapping[str, Any]) -> list[str]:
 
 
 def to_sharegpt(sample: Mapping[str, Any]) -> dict[str, Any]:
-    """One sample in LLaMA-Factory's sharegpt multimodal format (``<image>`` tags + ``images`` list)."""
+    """One sample in LLaMA-Factory's sharegpt multimodal format (``<image>`` tags + ``images`` list).
+
+    The turns are the sample's own (system, then user/assistant pairs: a Stage C exemplar is a user turn and
+    its real future the assistant turn) plus the final assistant answer; ``sharegpt_problems`` is empty for
+    every sample the stage builders make.
+    """
     messages = []
     for m in sample["messages"]:
         content = m["content"]
@@ -379,15 +384,67 @@ def to_sharegpt(sample: Mapping[str, Any]) -> dict[str, Any]:
     return {"messages": messages, "images": sample_images(sample)}
 
 
-def export_llamafactory(samples: Sequence[Mapping[str, Any]], out_dir: Path, name: str) -> dict[str, Path]:
-    """Write ``<name>.json`` (sharegpt) and ``dataset_info.json`` registering it, under ``out_dir``.
+#: LLaMA-Factory's placeholder for one image in a sharegpt turn (``IMAGE_PLACEHOLDER``).
+SHAREGPT_IMAGE_TAG = "<image>"
 
-    Image paths stay relative to the nuScenes dataroot: point LLaMA-Factory's ``media_dir`` at it.
+
+def sharegpt_problems(record: Mapping[str, Any]) -> list[str]:
+    """Why LLaMA-Factory would drop or refuse a sharegpt record (empty list: it is accepted).
+
+    The rules of its ``SharegptDatasetConverter`` (data/converter.py) with our ``dataset_info`` tags, and of
+    its multimodal plugin's input check (data/mm_plugin.py): an optional leading ``system`` turn; after it,
+    turns alternate ``user`` / ``assistant`` starting with ``user`` ("Invalid role tag" otherwise), in an even
+    count ("Invalid message count"); the ``<image>`` tags over all turns equal the ``images`` list in number.
     """
+    problems: list[str] = []
+    messages = list(record.get("messages") or [])
+    if messages and messages[0].get("role") == "system":
+        messages = messages[1:]
+    expected = ("user", "assistant")
+    for i, m in enumerate(messages):
+        if m.get("role") != expected[i % 2]:
+            problems.append(f"turn {i} after the system turn is {m.get('role')!r}, LLaMA-Factory expects {expected[i % 2]!r}")
+            break
+    if len(messages) % 2:
+        problems.append(f"{len(messages)} turns after the system turn; LLaMA-Factory needs an even count")
+    if not messages:
+        problems.append("no user/assistant turns")
+    tags = sum(str(m.get("content", "")).count(SHAREGPT_IMAGE_TAG) for m in record.get("messages") or [])
+    n_images = len(record.get("images") or [])
+    if tags != n_images:
+        problems.append(f"{tags} {SHAREGPT_IMAGE_TAG} tags but {n_images} images")
+    return problems
+
+
+#: LLaMA-Factory training arguments that make its run train what our stage trains (paper's recipe): the loss
+#: on the last turn only, LoRA on every LM linear layer, vision tower and projector frozen.
+LLAMAFACTORY_ARGS: dict[str, Any] = {
+    "stage": "sft", "do_train": True, "finetuning_type": "lora", "lora_target": "all", "lora_rank": 8,
+    "lora_alpha": 16, "lora_dropout": 0.0, "freeze_vision_tower": True, "freeze_multi_modal_projector": True,
+    "template": "qwen2_vl", "mask_history": True, "per_device_train_batch_size": 1, "gradient_accumulation_steps": 8,
+    "learning_rate": 1.0e-4, "lr_scheduler_type": "cosine", "warmup_ratio": 0.1, "bf16": True,
+}
+
+
+def export_llamafactory(samples: Sequence[Mapping[str, Any]], out_dir: Path, name: str,
+                        media_dir: Path | None = None) -> dict[str, Path]:
+    """Write ``<name>.json`` (sharegpt), ``dataset_info.json`` registering it and ``<name>_args.json``.
+
+    Image paths stay relative to the nuScenes dataroot: LLaMA-Factory's ``media_dir`` (in the args file when
+    ``media_dir`` is given) resolves them. The args file holds ``LLAMAFACTORY_ARGS`` plus ``dataset``,
+    ``dataset_dir`` and ``media_dir``; merge it into a LLaMA-Factory YAML (model path, epochs, output dir).
+
+    Raises:
+        ValueError: a record LLaMA-Factory would drop (``sharegpt_problems``): a bug in a stage builder.
+    """
+    records = [to_sharegpt(s) for s in samples]
+    for s, r in zip(samples, records):
+        if problems := sharegpt_problems(r):
+            raise ValueError(f"sample {s.get('id')!r} is not valid LLaMA-Factory sharegpt: {'; '.join(problems)}")
     out_dir.mkdir(parents=True, exist_ok=True)
     data = out_dir / f"{name}.json"
     with open(data, "w", encoding="utf-8") as f:
-        json.dump([to_sharegpt(s) for s in samples], f, ensure_ascii=False)
+        json.dump(records, f, ensure_ascii=False)
     info = {
         name: {
             "file_name": data.name,
@@ -399,7 +456,11 @@ def export_llamafactory(samples: Sequence[Mapping[str, Any]], out_dir: Path, nam
     }
     info_path = out_dir / "dataset_info.json"
     info_path.write_text(json.dumps(info, indent=2), encoding="utf-8")
-    return {"data": data, "dataset_info": info_path}
+    args = {**LLAMAFACTORY_ARGS, "dataset": name, "dataset_dir": str(out_dir),
+            "media_dir": str(media_dir) if media_dir is not None else None}
+    args_path = out_dir / f"{name}_args.json"
+    args_path.write_text(json.dumps(args, indent=2), encoding="utf-8")
+    return {"data": data, "dataset_info": info_path, "args": args_path}
 
 
 # --------------------------------------------------------------------------------------------- encoding
@@ -505,6 +566,7 @@ __all__ = [
     "export_llamafactory",
     "read_jsonl",
     "sample_images",
+    "sharegpt_problems",
     "stage_a_answer",
     "to_sharegpt",
     "token_stats",

@@ -166,7 +166,7 @@ def run_lora_stage(
         data_dir = ctx.out_dir / "data"
         write_jsonl(train_samples, data_dir / "train.jsonl")
         write_jsonl(val_samples, data_dir / "val.jsonl")
-        export_llamafactory(train_samples, data_dir / "llamafactory", export_name)
+        export_llamafactory(train_samples, data_dir / "llamafactory", export_name, media_dir=dataroot)
     data_digest = digest({"train": train_samples, "val": val_samples})
     t_data = time.monotonic() - t0
 

@@ -4,13 +4,15 @@ A conversation is, in Hugging Face chat format:
 
 1. ``system``: the role, the inputs, the planning considerations and the output contract; with K > 0 it
    also says that K reference scenes come first and are to be compared with the target.
-2. one ``user`` message per reference scene (exemplar): its 7 front frames (each introduced by its time
-   offset, as real image inputs), its past states, speed, navigation (and the ego-status block when
-   enabled) and **its ground-truth future in the contract format, inside the user text**. Choosing the
-   user text rather than an assistant turn keeps exactly one assistant turn per conversation, so the
-   training loss masks everything before the final ``<|im_start|>assistant``.
+2. per reference scene (exemplar) a few-shot pair: a ``user`` message with its 7 front frames (each
+   introduced by its time offset, as real image inputs), its past states, speed, navigation (and the
+   ego-status block when enabled) and the same request as the target's, then an ``assistant`` message
+   holding **its ground-truth future in the contract format**. The turns alternate user/assistant after
+   the system turn, the layout LLaMA-Factory's sharegpt converter requires (``to_sharegpt``); training
+   supervises only the last assistant turn (our ``SFTEncoder``: labels -100 on every earlier token;
+   LLaMA-Factory: ``mask_history: true``).
 3. one ``user`` message for the target scene, ending with the request.
-4. (training only, ``with_answer=True``) one ``assistant`` message: the target's future, contract format.
+4. (training only, ``with_answer=True``) the final ``assistant`` message: the target's future, contract format.
 
 Images are PIL images placed in ``{"type": "image", "image": img}`` items; the chat template turns each
 into ``<|vision_start|><|image_pad|><|vision_end|>`` and the processor expands the pad to one token per
@@ -268,7 +270,7 @@ def system_prompt(task: Literal["front", "surround"], n_exemplars: int, include_
     if n_exemplars > 0:
         rag = (
             f"\nFirst come {n_exemplars} reference scene(s) retrieved because they resemble the target scene, "
-            "each with the future the car really drove. Compare each of them with the target scene, note what "
+            "each answered with the future the car really drove. Compare each of them with the target scene, note what "
             "they share and where they differ, and use that to plan the target scene, which comes last."
         )
     return (
@@ -328,6 +330,10 @@ def _scene_content(s: SceneInputs, task: str, header: str) -> list[dict[str, Any
     return content
 
 
+#: The request closing every scene's user turn (the exemplars' and the target's alike).
+_REQUEST = "Predict the car's trajectory over the next 3 seconds."
+
+
 def build_messages(
     target: SceneInputs,
     exemplars: Sequence[SceneInputs],
@@ -336,7 +342,7 @@ def build_messages(
     *,
     with_answer: bool = False,
 ) -> list[dict[str, Any]]:
-    """The chat of one sample: system, one user message per exemplar, the target, (the answer).
+    """The chat of one sample: system, a user/assistant pair per exemplar, the target, (the answer).
 
     Args:
         target: the scene to plan.
@@ -364,17 +370,17 @@ def build_messages(
         content.append(
             {
                 "type": "text",
-                "text": "\n" + _state_text(ex, include_ego_status)
-                + "\nWhat the car really did over the next 3 seconds: " + format_trajectory(*ex.future),
+                "text": "\n" + _state_text(ex, include_ego_status) + "\n" + _REQUEST,
             }
         )
+        # the exemplar's real future is its answer turn: few-shot pairs keep user/assistant alternation
         messages.append({"role": "user", "content": content})
+        messages.append({"role": "assistant", "content": [{"type": "text", "text": format_trajectory(*ex.future)}]})
     content = _scene_content(target, task, "Target scene." if k else "Scene.")
     content.append(
         {
             "type": "text",
-            "text": "\n" + _state_text(target, include_ego_status)
-            + "\nPredict the car's trajectory over the next 3 seconds.",
+            "text": "\n" + _state_text(target, include_ego_status) + "\n" + _REQUEST,
         }
     )
     messages.append({"role": "user", "content": content})

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 import torch
@@ -18,6 +19,7 @@ from kept_lib.finetune.data import (
     export_llamafactory,
     read_jsonl,
     sample_images,
+    sharegpt_problems,
     write_jsonl,
 )
 from kept_lib.finetune.train import IGNORE_INDEX
@@ -84,13 +86,13 @@ def test_stage_c_samples_put_k_exemplars_first(world, k):
     for s in samples:
         assert len(s["exemplar_ids"]) == k
         assert len(sample_images(s)) == 7 * (k + 1)
-        assert [m["role"] for m in s["messages"]] == ["system"] + ["user"] * (k + 1)
+        assert [m["role"] for m in s["messages"]] == ["system"] + ["user", "assistant"] * k + ["user"]
         ret = t["retrieve_finetune"].set_index("clip_id").loc[s["clip_id"], "neighbor_ids"]
         assert s["exemplar_ids"] == list(ret)[:k]
         kb = t["kb"].set_index("clip_id")
-        for i, e in enumerate(s["exemplar_ids"]):  # each exemplar shows its own ground-truth future
+        for i, e in enumerate(s["exemplar_ids"]):  # each exemplar's answer turn is its own ground-truth future
             fut = format_trajectory(kb.loc[e, "fut_x"], kb.loc[e, "fut_y"], kb.loc[e, "fut_speed"])
-            assert fut in json.dumps(s["messages"][1 + i], ensure_ascii=False).replace('\\"', '"')
+            assert s["messages"][2 + 2 * i]["content"] == [{"type": "text", "text": fut}]
 
 
 def test_stage_c_rejects_missing_or_leaking_retrieval(world):
@@ -114,16 +116,55 @@ def test_jsonl_and_llamafactory_export_round_trip(world, tmp_path):
                                     include_ego_status=True)
     write_jsonl(samples, tmp_path / "train.jsonl")
     assert read_jsonl(tmp_path / "train.jsonl") == samples
-    paths = export_llamafactory(samples, tmp_path / "lf", "kept_stage_c")
+    paths = export_llamafactory(samples, tmp_path / "lf", "kept_stage_c", media_dir=root)
     info = json.loads(paths["dataset_info"].read_text())
     assert info["kept_stage_c"]["formatting"] == "sharegpt"
     assert info["kept_stage_c"]["columns"] == {"messages": "messages", "images": "images"}
+    args = json.loads(paths["args"].read_text())
+    assert args["mask_history"] is True and args["media_dir"] == str(root) and args["dataset"] == "kept_stage_c"
     data = json.loads(paths["data"].read_text())
     for rec, s in zip(data, samples):
         text = "".join(m["content"] for m in rec["messages"])
         assert text.count("<image>") == len(rec["images"]) == 14
         assert rec["messages"][-1] == {"role": "assistant", "content": s["answer"]}
-        assert all((root / p).is_file() for p in rec["images"])
+        assert all((Path(args["media_dir"]) / p).is_file() for p in rec["images"])  # as LLaMA-Factory resolves them
+
+
+@pytest.mark.parametrize("stage", ["a", "b", "c0", "c2"])
+def test_every_exported_sample_passes_llamafactory_rules(world, tmp_path, stage):
+    """LLaMA-Factory's sharegpt converter and multimodal check (written out in sharegpt_problems) accept
+    every exported sample of every stage: alternating user/assistant after the system turn, an even count,
+    one <image> per image."""
+    root, t = world
+    samples = {
+        "a": lambda: build_stage_a_samples(t["vqa"], t["finetune"], root),
+        "b": lambda: build_stage_b_samples(t["finetune"], include_ego_status=True),
+        "c0": lambda: build_stage_c_samples(t["finetune_sft"], None, None, top_k=0, include_ego_status=True),
+        "c2": lambda: build_stage_c_samples(t["finetune_sft"], t["retrieve_finetune"], t["kb"], top_k=2,
+                                            include_ego_status=True),
+    }[stage]()
+    paths = export_llamafactory(samples, tmp_path / "lf", f"kept_stage_{stage}", media_dir=root)
+    data = json.loads(paths["data"].read_text())
+    assert len(data) == len(samples) > 0
+    for rec in data:
+        assert sharegpt_problems(rec) == []
+        roles = [m["role"] for m in rec["messages"]]
+        assert roles[0] == "system" and roles[-1] == "assistant"
+
+
+def test_sharegpt_rules_reject_what_llamafactory_drops():
+    ok = {"messages": [{"role": "system", "content": "s"}, {"role": "user", "content": "<image>q"},
+                       {"role": "assistant", "content": "a"}], "images": ["x.jpg"]}
+    assert sharegpt_problems(ok) == []
+    old_stage_c = {"messages": [{"role": "system", "content": "s"}] + [{"role": "user", "content": "u"}] * 3
+                   + [{"role": "assistant", "content": "a"}], "images": []}  # the former exemplar layout
+    assert any("expects 'assistant'" in p for p in sharegpt_problems(old_stage_c))
+    odd = {"messages": ok["messages"] + [{"role": "user", "content": "more"}], "images": ["x.jpg"]}
+    assert any("even count" in p for p in sharegpt_problems(odd))
+    assert any("1 <image> tags but 2 images" in p for p in sharegpt_problems({**ok, "images": ["x.jpg", "y.jpg"]}))
+    with pytest.raises(ValueError, match="not valid LLaMA-Factory sharegpt"):
+        export_llamafactory([{"id": "bad", "messages": old_stage_c["messages"][:-1], "answer": "a"}],
+                            Path("/nonexistent-never-written"), "bad")
 
 
 @pytest.fixture(scope="module")
@@ -155,6 +196,9 @@ def test_labels_mask_everything_but_the_answer(world, processor, stage):
         assert (labels[:n] == IGNORE_INDEX).all()  # system, user text, image tokens: all masked
         assert (labels[n:] != IGNORE_INDEX).all() and torch.equal(labels[n:], ids[n:])
         assert processor.tokenizer.decode(ids[n:]) == s["answer"] + "<|im_end|>"
+        # only the last assistant turn is supervised: the exemplars' answer turns sit in the masked prompt
+        turns = processor.tokenizer.decode(ids[:n]).count("<|im_start|>assistant")
+        assert turns == len(s["exemplar_ids"]) + 1
         image_id = processor.image_token_id
         n_img = len(sample_images(s))
         assert int((ids == image_id).sum()) == 4 * n_img  # 56x56 -> 2x2 visual tokens per image

@@ -4,7 +4,7 @@ import torch
 
 from _vlm_helpers import make_clip_rows
 from kept_lib.stage_api import StageInputError
-from kept_lib.vlm.contract import parse_trajectory
+from kept_lib.vlm.contract import format_trajectory, parse_trajectory
 from kept_lib.vlm.prompts import (
     IMAGE_KEY,
     ImageCache,
@@ -55,7 +55,7 @@ def test_build_messages_structure(rows, k):
     scenes = _scenes(rows)
     target, ex = scenes[0], scenes[1 : 1 + k]
     msgs = build_messages(target, ex, include_ego_status=True)
-    assert [m["role"] for m in msgs] == ["system"] + ["user"] * (k + 1)
+    assert [m["role"] for m in msgs] == ["system"] + ["user", "assistant"] * k + ["user"]  # few-shot pairs
     imgs = collect_images(msgs)
     assert len(imgs) == 7 * (k + 1)
     assert imgs[:7] == (ex[0].front_images if k else target.front_images)  # exemplars first, oldest frame first
@@ -64,11 +64,12 @@ def test_build_messages_structure(rows, k):
     assert "<image>" not in text and "<|image_pad|>" not in text
     assert ("reference scene" in msgs[0]["content"][0]["text"]) == (k > 0)
     assert "Ego status" in text
-    for m in msgs[1:-1]:  # each exemplar carries its ground truth in the contract format
-        t = messages_text([m])
-        r = parse_trajectory(t[t.index("{") :])
-        assert r.ok
-        np.testing.assert_allclose(r.x, ex[msgs.index(m) - 1].future[0], atol=0.051)
+    for i in range(k):  # each exemplar's answer turn is its ground truth, exactly the contract format
+        user, answer = msgs[1 + 2 * i], msgs[2 + 2 * i]
+        assert "{" not in messages_text([user]) and collect_images([user]) == ex[i].front_images
+        r = parse_trajectory(messages_text([answer]))
+        assert r.ok and messages_text([answer]) == format_trajectory(*ex[i].future)
+        np.testing.assert_allclose(r.x, ex[i].future[0], atol=0.051)
     assert "{" not in messages_text([msgs[-1]])  # the target's future is never in the prompt
     no_ego = build_messages(target, ex, include_ego_status=False)
     assert "Ego status" not in messages_text(no_ego)
