@@ -11,7 +11,11 @@ Components (parameter-name prefixes in transformers 5):
 | ``lm_head`` | ``lm_head.*`` |
 
 A component is ``"frozen"``, ``"lora"`` (peft LoRA adapters on its linear layers named by
-``target_modules``; its own weights stay frozen) or ``"full"`` (every weight trains). The default map
+``target_modules``; its own weights stay frozen) or ``"full"`` (every weight trains). Next to LoRA, a
+``"full"`` component is a peft ``modules_to_save`` entry (with ``ensure_weight_tying``, so a tied
+``lm_head`` / ``embed_tokens`` pair stays one trained tensor): the adapter folder then carries every trained
+weight, and ``PeftModel.from_pretrained(base, adapter).merge_and_unload()`` -- plain transformers + peft --
+is the model the stage trained (tested equal to the stage's merged ``model/``). The default map
 (``vision_tower``/``merger``/``embed_tokens``/``lm_head`` frozen, ``language_model`` LoRA) is
 LLaMA-Factory's ``lora_target: all`` with ``freeze_vision_tower`` and ``freeze_multi_modal_projector``.
 """
@@ -28,6 +32,8 @@ from torch import nn
 from kept_lib.finetune.config import COMPONENTS, LoRAStageConfig
 
 _PEFT_PREFIX = re.compile(r"^(base_model\.model\.)")
+#: peft's copy of a ``modules_to_save`` module (the trained one); ``original_module`` is the frozen base.
+_SAVED_COPY = ".modules_to_save.default."
 _COMPONENT_PATTERNS: tuple[tuple[str, re.Pattern[str]], ...] = (
     ("merger", re.compile(r"(^|\.)visual\.merger(\.|$)")),
     ("vision_tower", re.compile(r"(^|\.)visual(\.|$)")),
@@ -43,7 +49,7 @@ def component_of(name: str) -> str | None:
     Works on plain model names (``model.visual.merger.mlp.0.weight``) and on peft-wrapped ones
     (``base_model.model.model.language_model.layers.0.self_attn.q_proj.lora_A.default.weight``).
     """
-    bare = _PEFT_PREFIX.sub("", name)
+    bare = _PEFT_PREFIX.sub("", name).replace(_SAVED_COPY, ".").replace(".original_module.", ".")
     for comp, pat in _COMPONENT_PATTERNS:
         if pat.search(bare):
             return comp
@@ -79,6 +85,31 @@ def lora_target_names(model: nn.Module, trainable: Mapping[str, str], target_mod
     return sorted(names)
 
 
+def full_module_names(model: nn.Module, trainable: Mapping[str, str]) -> list[str]:
+    """The smallest set of module names that holds every parameter of the ``"full"`` components.
+
+    A component that is one module (``lm_head``, ``embed_tokens``, ``merger``) is named as that module;
+    otherwise (``language_model``, ``vision_tower``) every module with parameters of its own in it. These
+    are the peft ``modules_to_save`` of a stage that also trains LoRA.
+    """
+    full = {c for c, mode in trainable.items() if mode == "full"}
+    names: list[str] = []
+    for name, module in model.named_modules():
+        comp = component_of(name) if name else None
+        if comp not in full or any(name.startswith(n + ".") for n in names):
+            continue
+        whole = all(component_of(f"{name}.{pn}") == comp for pn, _ in module.named_parameters())
+        single = name.rsplit(".", 1)[-1] in ("lm_head", "embed_tokens", "merger")
+        if (single and whole) or (not single and next(module.parameters(recurse=False), None) is not None):
+            names.append(name)
+    return sorted(names)
+
+
+def _has_tied_head(model: nn.Module) -> bool:
+    head, emb = model.get_output_embeddings(), model.get_input_embeddings()
+    return head is not None and emb is not None and head.weight is emb.weight
+
+
 def apply_trainable(
     model: nn.Module,
     cfg: LoRAStageConfig,
@@ -112,24 +143,32 @@ def apply_trainable(
                 )
         else:
             torch.manual_seed(cfg.seed)
+            saved = full_module_names(model, cfg.trainable)
             lcfg = LoraConfig(
                 r=cfg.lora_rank,
                 lora_alpha=cfg.lora_alpha,
                 lora_dropout=cfg.lora_dropout,
                 target_modules=targets,
                 bias="none",
+                # full components travel in the adapter folder; a tied head and embedding stay one tensor
+                modules_to_save=saved or None,
+                ensure_weight_tying=bool(saved) and _has_tied_head(model),
             )
             wrapped = get_peft_model(model, lcfg)
+        return wrapped  # peft sets requires_grad on the LoRA weights and the modules_to_save copies only
+    # no LoRA: plain model, full components train in place
     # remove_duplicate=False: a tied lm_head / embed_tokens tensor is reached under both names
     for name, p in wrapped.named_parameters(remove_duplicate=False):
-        if cfg.trainable.get(component_of(name) or "", "frozen") == "full" and "lora_" not in name:
+        if cfg.trainable.get(component_of(name) or "", "frozen") == "full":
             p.requires_grad_(True)
     return wrapped
 
 
 def trainable_parameter_names(model: nn.Module) -> list[str]:
-    """Sorted names of parameters with ``requires_grad`` (peft prefix stripped)."""
-    return sorted(_PEFT_PREFIX.sub("", n) for n, p in model.named_parameters() if p.requires_grad)
+    """Sorted names of parameters with ``requires_grad``, in the base model's naming (peft prefix and
+    ``modules_to_save`` copy stripped: ``lm_head.modules_to_save.default.weight`` -> ``lm_head.weight``)."""
+    return sorted(_PEFT_PREFIX.sub("", n).replace(_SAVED_COPY, ".")
+                  for n, p in model.named_parameters() if p.requires_grad)
 
 
 def expected_trainable_names(base: nn.Module, cfg: LoRAStageConfig) -> list[str]:
@@ -177,6 +216,7 @@ __all__ = [
     "component_of",
     "count_parameters",
     "expected_trainable_names",
+    "full_module_names",
     "lora_target_names",
     "merge_lora",
     "trainable_parameter_names",

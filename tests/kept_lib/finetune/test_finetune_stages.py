@@ -152,3 +152,33 @@ def test_bad_inputs_raise_stage_input_errors(store):
             "bad1")
     with pytest.raises(StageInputError, match="disabled"):
         run(store, "stage_a", StageAConfig(enabled=False, **FAST), {**BASE, "backbone": ("backbone", "b0")}, "bad2")
+
+
+@pytest.mark.parametrize("preset", ["demo", "paper"])
+def test_adapter_through_plain_peft_is_the_stage_model(store, preset):
+    """What a stage ships loads with plain transformers + peft and is the model it trained: base +
+    adapter/ merged by peft equals model/ (demo: the tied head/embedding trained fully travels in the
+    adapter as a modules_to_save entry; paper: LoRA only)."""
+    import torch
+    from peft import PeftModel
+    from transformers import Qwen2VLForConditionalGeneration
+
+    from kept_lib.finetune.config import demo_stage_configs
+
+    trainable = demo_stage_configs()["stage_c"].trainable if preset == "demo" else StageCConfig().trainable
+    cfg = StageCConfig(max_samples=2, top_k=1, **{**FAST, "lr": 5e-2, "warmup_ratio": 0.0, "trainable": trainable})
+    run(store, "stage_c", cfg, {**BASE, "backbone": ("backbone", "b0"), "retrieve": ("retrieve", "r0")}, f"c_{preset}")
+    out = store / "stage_c" / f"c_{preset}"
+    base_dir = store / "backbone" / "b0" / "model"
+    kw = dict(local_files_only=True, dtype=torch.float32)
+    shipped = Qwen2VLForConditionalGeneration.from_pretrained(str(out / "model"), **kw).state_dict()
+    base = Qwen2VLForConditionalGeneration.from_pretrained(str(base_dir), **kw)
+    before = {k: v.clone() for k, v in base.state_dict().items()}
+    rebuilt = PeftModel.from_pretrained(base, str(out / "adapter")).merge_and_unload().state_dict()
+    assert set(rebuilt) == set(shipped)
+    worst = max(float((rebuilt[k] - shipped[k]).abs().max()) for k in shipped)
+    assert worst < 1e-5, worst
+    head = "lm_head.weight"
+    moved = float((shipped[head] - before[head]).abs().max())
+    assert (moved > 1e-3) == (preset == "demo")  # the head trained (demo) or stayed frozen (paper)
+    assert max(float((shipped[k] - before[k]).abs().max()) for k in shipped if "layers.0.self_attn.q_proj" in k) > 0
