@@ -1,22 +1,27 @@
-"""Time one K=2 KEPT sample end to end on a randomly initialised Qwen2-VL-2B (paper Table 7: 7.36 s on an A800).
+"""Device check (issue 19): the rehearsal's predict and Stage C on a GPU, on a stand-in Qwen2-VL-2B checkpoint.
 
-How to run (from the repository root; nothing is downloaded):
+One prepared script, under 5 minutes on one H100 / A100 (nothing is downloaded):
 
-    .venv/bin/python bench/gpu_qwen2vl_2b_latency.py                       # cuda, bf16, Qwen2-VL-2B architecture
-    .venv/bin/python bench/gpu_qwen2vl_2b_latency.py --image-size 812x448  # larger frames (~1.0 M px per 3 frames)
-    .venv/bin/python bench/gpu_qwen2vl_2b_latency.py --tiny                # CPU dry run with the tiny dims
+    .venv/bin/python bench/gpu_qwen2vl_2b_latency.py                        # cuda, bf16, full 2B stand-in, 504x280
+    .venv/bin/python bench/gpu_qwen2vl_2b_latency.py --preset qwen2.5-vl-3b-instruct
+    .venv/bin/python bench/gpu_qwen2vl_2b_latency.py --tiny --device cpu    # CPU dry run: 2 layers, 56x56, few samples
 
-The model is Qwen2VLForConditionalGeneration built from Qwen2-VL-2B-Instruct's architecture written out
-below (28 layers, hidden 1536, 12 heads / 2 KV heads, MLP 8960, vocab 151936, vision 32 x 1280 with patch
-14 and merge 2), random weights in bf16 on the GPU. The tokenizer is the tiny one built here with Qwen2's
-pre-tokenizer (digits one by one), so the prompt and the answer have about the token counts the real
-tokenizer gives; the special-token ids in the config are pointed at it (the architecture is unchanged).
-The sample is our real prompt (system, 2 exemplars with their futures, the target: 21 frames) through
-the real processor and the constrained decoder, greedy. With random weights the constrained decoder
-still emits a full contract instance, so the generated length is realistic.
+What runs is KEPT's own code on a checkpoint folder with the published layout (kept_lib.vlm.standin: real
+config, 151k-token tokenizer with the real special ids, sharded bf16 safetensors, random weights):
 
-Reported per repeat: encode (processor) s, generate s (prefill + decode), total s, prompt tokens,
-generated tokens; then the mean total over repeats after one warm-up. JSON to --out.
+1. ``load_vlm`` (Auto classes, ``local_files_only``) of the written folder;
+2. predict: ``Predictor`` (the predict stage's class) with K = 2 exemplars per query (21 frames at the
+   paper's 504x280 -> 180 visual tokens each), constrained decoding, greedy, static KV cache, the exemplar
+   pixel/vision-feature caches; at batch 1 and at each batch size of ``--batch-sizes``; s/sample = wall
+   seconds of ``predict`` over the queries (after one warm-up batch), the best batch reported;
+3. Stage C: ``apply_trainable`` with the paper's policy (LoRA r 8 / alpha 16 on the LM linear layers, vision
+   tower and projector frozen), ``build_stage_c_samples`` + ``SFTEncoder`` (K = 2) and ``train_lora`` with
+   gradient checkpointing; s/step over ``--train-steps`` optimizer steps after one warm-up step
+   (per-device batch 1, grad_accum 1: one 21-frame sample per step; the paper's recipe is 1 x 8).
+
+With random weights the constrained decoder still writes a full contract instance; its length is set by
+the grammar and the budget, so it is close to a trained model's. The paper: 7.36 s/sample on an A800;
+our goal: under 1 s/sample batched. JSON to --out.
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ import json
 import os
 import platform
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -34,145 +40,189 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
-#: Qwen2-VL-2B-Instruct's architecture (config.json of the release), without token ids.
-QWEN2_VL_2B = {
-    "text_config": {
-        "vocab_size": 151936,
-        "hidden_size": 1536,
-        "intermediate_size": 8960,
-        "num_hidden_layers": 28,
-        "num_attention_heads": 12,
-        "num_key_value_heads": 2,
-        "hidden_act": "silu",
-        "max_position_embeddings": 32768,
-        "rms_norm_eps": 1e-6,
-        "rope_parameters": {"rope_type": "default", "rope_theta": 1000000.0, "mrope_section": [16, 24, 24]},
-        "use_sliding_window": False,
-    },
-    "vision_config": {
-        "depth": 32,
-        "embed_dim": 1280,
-        "hidden_size": 1536,
-        "mlp_ratio": 4,
-        "num_heads": 16,
-        "in_channels": 3,
-        "patch_size": 14,
-        "spatial_merge_size": 2,
-        "temporal_patch_size": 2,
-    },
-    "tie_word_embeddings": True,
-}
 
-
-def build_model(tokenizer, tiny: bool, device, dtype):
-    import torch
-    from transformers import Qwen2VLConfig, Qwen2VLForConditionalGeneration
-
-    ids = tokenizer.convert_tokens_to_ids
-    arch = json.loads(json.dumps(QWEN2_VL_2B))
-    if tiny:
-        arch["text_config"].update(vocab_size=len(tokenizer), hidden_size=64, intermediate_size=128, num_hidden_layers=2,
-                                   num_attention_heads=4, num_key_value_heads=2)
-        arch["text_config"]["rope_parameters"]["mrope_section"] = [2, 3, 3]
-        arch["vision_config"].update(depth=2, embed_dim=32, hidden_size=64, num_heads=2, mlp_ratio=2)
-    arch["text_config"].update(bos_token_id=ids("<|endoftext|>"), eos_token_id=ids("<|im_end|>"), pad_token_id=ids("<|endoftext|>"))
-    cfg = Qwen2VLConfig(
-        **arch,
-        image_token_id=ids("<|image_pad|>"),
-        video_token_id=ids("<|video_pad|>"),
-        vision_start_token_id=ids("<|vision_start|>"),
-        vision_end_token_id=ids("<|vision_end|>"),
-    )
-    torch.manual_seed(0)
-    with torch.device(device):
-        model = Qwen2VLForConditionalGeneration._from_config(cfg, dtype=dtype)
-    return model.eval()
-
-
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--tiny", action="store_true", help="CPU dry run with tiny dims (checks the script, times nothing useful)")
-    ap.add_argument("--image-size", default="448x252", help="WxH every frame is resized to (multiples of 28)")
-    ap.add_argument("--k", type=int, default=2)
-    ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--max-new-tokens", type=int, default=256)
-    ap.add_argument("--out", type=Path, default=Path("bench/out/gpu_qwen2vl_2b_latency.json"))
-    args = ap.parse_args()
-
-    import torch
+def make_clips(root: Path, n: int, w: int, h: int, seed: int):
+    """``n`` clip rows (docs/contracts.md fields the prompt reads) whose 7 front frames are noise PNGs
+    under ``root``; their futures are a smooth drive. Returns a DataFrame."""
+    import pandas as pd
     from PIL import Image
-    from transformers import LogitsProcessorList
 
-    from kept_lib.vlm.backbone import build_tiny_processor
-    from kept_lib.vlm.config import VLMConfig
-    from kept_lib.vlm.constrained import TrajectoryJSONLogitsProcessor, end_token_id_of
-    from kept_lib.vlm.contract import parse_trajectory
-    from kept_lib.vlm.prompts import SceneInputs, build_messages, encode_messages, prompt_corpus
-    from kept_lib.vlm.tokenizer import build_tiny_tokenizer
-
-    w, h = (int(v) for v in args.image_size.lower().split("x"))
-    if args.tiny:
-        w, h = 56, 56
-        device, dtype = torch.device("cpu"), torch.float32
-        torch.set_num_threads(1)  # tiny ops: threads only add OpenMP spin-waits
-    else:
-        if not torch.cuda.is_available():
-            sys.exit("no CUDA device: run with --tiny for a CPU dry run")
-        device, dtype = torch.device("cuda"), torch.bfloat16
-    vlm = VLMConfig(image_width=w, image_height=h)
-    tokenizer = build_tiny_tokenizer(prompt_corpus(0), vocab_size=2048, pre_split="qwen")
-    processor = build_tiny_processor(vlm, tokenizer)
-    model = build_model(tokenizer, args.tiny, device, dtype)
-    n_params = sum(p.numel() for p in model.parameters())
-
-    rng = np.random.RandomState(0)
-
-    def scene(with_future: bool) -> SceneInputs:
-        imgs = [Image.fromarray(rng.randint(0, 255, (h, w, 3), dtype=np.uint8)) for _ in range(7)]
+    rng = np.random.RandomState(seed)
+    rows = []
+    for i in range(n):
+        paths = []
+        for j in range(7):
+            rel = f"samples/CAM_FRONT/c{i:03d}_{j}.png"
+            (root / rel).parent.mkdir(parents=True, exist_ok=True)
+            Image.fromarray(rng.randint(0, 255, (h, w, 3), dtype=np.uint8)).save(root / rel)
+            paths.append(rel)
         v = float(rng.uniform(3, 12))
         t = np.arange(-6, 1) * 0.5
-        fut = (v * np.arange(1, 7) * 0.5, np.zeros(6), np.full(6, v)) if with_future else None
-        return SceneInputs(imgs, None, v * t, 0.1 * t, np.full(7, v), v, 0.2, 0.0, 0.01, "straight", 30.0, 0.5, fut)
+        rows.append({
+            "clip_id": f"scene-{i:04d}/0", "scene_name": f"scene-{i:04d}", "front_paths": paths,
+            "hist_x": (v * t).tolist(), "hist_y": (0.1 * t).tolist(), "hist_speed": [v] * 7,
+            "speed_mps": v, "accel_forward": 0.2, "accel_left": -0.1, "yaw_rate": 0.01,
+            "nav_command": "go straight", "nav_x": 30.0, "nav_y": 0.5,
+            "fut_x": (v * np.arange(1, 7) * 0.5).tolist(), "fut_y": rng.normal(0, 0.3, 6).cumsum().tolist(),
+            "fut_speed": [v] * 6,
+        })
+    return pd.DataFrame(rows)
 
-    end = end_token_id_of(tokenizer)
-    runs = []
-    for i in range(args.repeats + 1):
-        msgs = build_messages(scene(False), [scene(True) for _ in range(args.k)], include_ego_status=True)
-        if device.type == "cuda":
-            torch.cuda.synchronize()
-        t0 = time.perf_counter()
-        batch = encode_messages(processor, msgs, None, add_generation_prompt=True).to(device)
-        batch["pixel_values"] = batch["pixel_values"].to(dtype)
-        t1 = time.perf_counter()
-        lp = TrajectoryJSONLogitsProcessor(tokenizer, end, args.max_new_tokens)
-        with torch.inference_mode():
-            out = model.generate(**batch, max_new_tokens=args.max_new_tokens, do_sample=False, temperature=None,
-                                 top_p=None, top_k=None, eos_token_id=[end], pad_token_id=tokenizer.pad_token_id,
-                                 logits_processor=LogitsProcessorList([lp]))
-        if device.type == "cuda":
-            torch.cuda.synchronize()
-        t2 = time.perf_counter()
-        gen = out[0, batch["input_ids"].shape[1]:]
-        text = tokenizer.decode(gen, skip_special_tokens=True)
-        run = {"encode_s": round(t1 - t0, 3), "generate_s": round(t2 - t1, 3), "total_s": round(t2 - t0, 3),
-               "prompt_tokens": int(batch["input_ids"].shape[1]), "generated_tokens": int(gen.numel()),
-               "parsed": parse_trajectory(text).ok}
-        print(("warm-up " if i == 0 else f"run {i}  ") + json.dumps(run), flush=True)
-        if i:
-            runs.append(run)
-    result = {
-        "command": "python " + " ".join(sys.argv),
-        "device": torch.cuda.get_device_name(0) if device.type == "cuda" else f"cpu ({platform.machine()})",
-        "dtype": str(dtype), "parameters": n_params, "k": args.k, "image_size": [w, h], "frames": 7 * (args.k + 1),
-        "runs": runs, "mean_total_s": round(float(np.mean([r["total_s"] for r in runs])), 3),
-        "paper_s_per_sample": 7.36, "torch": torch.__version__,
-    }
+
+def sync(device) -> None:
+    import torch
+
     if device.type == "cuda":
-        result["max_memory_gib"] = round(torch.cuda.max_memory_allocated() / 2**30, 2)
+        torch.cuda.synchronize()
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--device", default="cuda", choices=["cuda", "cpu"])
+    ap.add_argument("--tiny", action="store_true", help="2 layers, 56x56 frames, few samples (a CPU dry run)")
+    ap.add_argument("--preset", default="qwen2-vl-2b-instruct")
+    ap.add_argument("--layers", type=int, default=None, help="decoder layers (default: published; --tiny: 2)")
+    ap.add_argument("--standin", type=Path, default=None, help="reuse this stand-in folder (else one is written)")
+    ap.add_argument("--image-size", default="504x280", help="WxH of every frame (multiples of 28)")
+    ap.add_argument("--batch-sizes", default="4,8,16", help="predict batch sizes to try after batch 1")
+    ap.add_argument("--queries", type=int, default=16, help="queries per batched measurement")
+    ap.add_argument("--queries-b1", type=int, default=4, help="queries at batch 1")
+    ap.add_argument("--train-steps", type=int, default=3)
+    ap.add_argument("--max-new-tokens", type=int, default=200)
+    ap.add_argument("--budget-s", type=float, default=270.0, help="skip larger batches once this much time is used")
+    ap.add_argument("--out", type=Path, default=Path("bench/out/gpu_qwen2vl_2b_latency.json"))
+    args = ap.parse_args()
+    t_start = time.perf_counter()
+
+    import torch
+
+    from kept_lib.finetune.config import StageCConfig
+    from kept_lib.finetune.data import EncodedSFTDataset, SFTEncoder, build_stage_c_samples
+    from kept_lib.finetune.lora import apply_trainable, count_parameters, expected_trainable_names, trainable_parameter_names
+    from kept_lib.finetune.train import train_lora
+    from kept_lib.vlm.backbone import load_vlm
+    from kept_lib.vlm.config import PredictConfig, VLMConfig
+    from kept_lib.vlm.predict import Predictor
+    from kept_lib.vlm.standin import write_standin_checkpoint
+
+    if args.device == "cuda" and not torch.cuda.is_available():
+        print("kept: --device cuda but torch.cuda.is_available() is False (use --tiny --device cpu for a dry run)",
+              file=sys.stderr)
+        return 2
+    device = torch.device(args.device)
+    dtype = torch.bfloat16 if device.type == "cuda" else torch.float32
+    w, h = (int(v) for v in args.image_size.lower().split("x"))
+    layers = args.layers
+    if args.tiny:
+        w, h, layers = 56, 56, layers or 2
+        args.queries, args.queries_b1, args.train_steps, args.batch_sizes = 2, 1, 1, "2"
+        torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "2")))
+    work = Path(tempfile.mkdtemp(prefix="kept-gpu-check-"))
+    result: dict = {"command": "python " + " ".join(sys.argv), "torch": torch.__version__, "dtype": str(dtype),
+                    "image_size": [w, h], "k": 2, "frames_per_prompt": 21,
+                    "device": torch.cuda.get_device_name(0) if device.type == "cuda" else f"cpu ({platform.machine()})"}
+
+    # ---- 1. the stand-in checkpoint and its load through the Auto classes
+    t0 = time.perf_counter()
+    model_dir = args.standin
+    if model_dir is None:
+        model_dir = work / args.preset
+        result["standin"] = write_standin_checkpoint(model_dir, args.preset, layers=layers, init_device=args.device)
+    result["standin_write_s"] = round(time.perf_counter() - t0, 1)
+    t0 = time.perf_counter()
+    model, processor = load_vlm(model_dir, device=device, dtype=dtype)
+    sync(device)
+    result["load_s"] = round(time.perf_counter() - t0, 1)
+    result["parameters"] = sum(p.numel() for p in model.parameters())
+    print(json.dumps({k: result[k] for k in ("device", "parameters", "standin_write_s", "load_s")}), flush=True)
+
+    dataroot = work / "data"
+    n_clips = max(args.queries, args.queries_b1) + 8
+    clips = make_clips(dataroot, n_clips, w, h, seed=0)
+    queries, kb = clips.iloc[:-8].to_dict("records"), clips.iloc[-8:].to_dict("records")
+    exemplars = [[kb[i % 8], kb[(i + 1) % 8]] for i in range(len(queries))]
+    vlm = VLMConfig(model=str(model_dir), image_width=w, image_height=h, include_ego_status=True)
+
+    # ---- 2. predict at batch 1 and batched
+    def measure(batch: int, n: int) -> dict:
+        cfg = PredictConfig(top_k=2, batch_size=batch, max_new_tokens=args.max_new_tokens)
+        pred = Predictor(model, processor, vlm, cfg, dataroot)
+        pred.predict(queries[:batch], exemplars[:batch])  # warm-up: kernels, caches of these exemplars
+        if device.type == "cuda":
+            torch.cuda.reset_peak_memory_stats()
+        sync(device)
+        t = time.perf_counter()
+        rows = pred.predict(queries[:n], exemplars[:n])
+        sync(device)
+        wall = time.perf_counter() - t
+        out = {"batch": batch, "queries": n, "s_per_sample": round(wall / n, 3), "wall_s": round(wall, 2),
+               "parsed": sum(r.parsed for r in rows), "prompt_tokens_mean": float(np.mean([r.prompt_tokens for r in rows])),
+               "generated_tokens_mean": float(np.mean([r.generated_tokens for r in rows]))}
+        if device.type == "cuda":
+            out["max_memory_gib"] = round(torch.cuda.max_memory_allocated() / 2**30, 2)
+        print("predict", json.dumps(out), flush=True)
+        return out
+
+    runs = [measure(1, args.queries_b1)]
+    for b in (int(v) for v in args.batch_sizes.split(",") if v.strip()):
+        if time.perf_counter() - t_start > args.budget_s * 0.6:
+            print(f"skipping batch {b}: {time.perf_counter() - t_start:.0f} s used of the {args.budget_s:.0f} s budget")
+            break
+        try:
+            runs.append(measure(b, max(b, args.queries)))
+        except torch.OutOfMemoryError as e:  # the best batch is the largest that fits
+            print(f"batch {b}: out of memory ({e})", flush=True)
+            torch.cuda.empty_cache()
+            break
+    result["predict"] = runs
+    best = min(runs, key=lambda r: r["s_per_sample"])
+    result["predict_s_per_sample_batch1"] = runs[0]["s_per_sample"]
+    result["predict_best"] = {"batch": best["batch"], "s_per_sample": best["s_per_sample"]}
+    del model
+    if device.type == "cuda":
+        torch.cuda.empty_cache()
+
+    # ---- 3. Stage C LoRA steps (the paper's policy, K = 2, gradient checkpointing)
+    import pandas as pd
+
+    train_clips = clips.iloc[: args.train_steps + 1]
+    retrieval = pd.DataFrame({"clip_id": train_clips["clip_id"],
+                              "neighbor_ids": [[kb[i % 8]["clip_id"], kb[(i + 1) % 8]["clip_id"]]
+                                               for i in range(len(train_clips))]})
+    samples = build_stage_c_samples(train_clips, retrieval, clips.iloc[-8:], top_k=2, include_ego_status=True)
+    model, processor = load_vlm(model_dir, device="cpu", dtype=dtype, for_training=True)
+    cfg = StageCConfig(per_device_batch_size=1, grad_accum=1, checkpoint_every_steps=0, gradient_checkpointing=True,
+                       warmup_ratio=0.0, val_limit=0)
+    expected = expected_trainable_names(model, cfg)
+    model = apply_trainable(model, cfg)
+    result["trainable_ok"] = trainable_parameter_names(model) == expected
+    result["trainable_parameters"] = count_parameters(model)["trainable"]
+    enc = SFTEncoder(processor, dataroot, (w, h))
+    timings = []
+    for steps in (1, args.train_steps):  # warm-up step, then the timed ones
+        data = EncodedSFTDataset(samples[:steps], enc)
+        step_cfg = cfg.model_copy(update={"max_steps": steps, "epochs": 1.0})
+        if device.type == "cuda":
+            torch.cuda.reset_peak_memory_stats()
+        res = train_lora(model, data, None, step_cfg, pad_token_id=enc.pad_id, checkpoint_dir=work / f"ck{steps}",
+                         device=device, dtype=dtype)
+        sync(device)
+        timings.append({"steps": res.steps_done, "wall_s": round(res.wall_s, 2),
+                        "s_per_step": round(res.wall_s / max(res.steps_done, 1), 3),
+                        "tokens_per_sample": float(np.mean([int(enc.encode(s)["input_ids"].numel()) for s in samples[:1]]))})
+        if device.type == "cuda":
+            timings[-1]["max_memory_gib"] = round(torch.cuda.max_memory_allocated() / 2**30, 2)
+        print("stage_c", json.dumps(timings[-1]), flush=True)
+    result["stage_c"] = timings
+    result["stage_c_s_per_step"] = timings[-1]["s_per_step"]
+    result["wall_s"] = round(time.perf_counter() - t_start, 1)
+    result["paper_s_per_sample"] = 7.36
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2))
-    print(json.dumps({k: v for k, v in result.items() if k != "runs"}))
+    print(json.dumps({k: result[k] for k in ("device", "predict_s_per_sample_batch1", "predict_best",
+                                             "stage_c_s_per_step", "trainable_ok", "wall_s")}))
+    return 0 if result["trainable_ok"] else 1
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -243,7 +243,8 @@ def build_qwen2_tokenizer(preset: str = "qwen2-vl-2b-instruct", seed: int = 0, c
 
 
 def write_standin_checkpoint(out_dir: Path, preset: str = "qwen2-vl-2b-instruct", *, layers: int | None = None,
-                             seed: int = 0, max_shard_size: str = "4GB", log=None) -> dict[str, Any]:
+                             seed: int = 0, max_shard_size: str = "4GB", init_device: str = "cpu",
+                             log=None) -> dict[str, Any]:
     """Write a stand-in checkpoint folder for ``preset`` (see the module docstring), atomically.
 
     Args:
@@ -252,6 +253,8 @@ def write_standin_checkpoint(out_dir: Path, preset: str = "qwen2-vl-2b-instruct"
         layers: decoder layers and vision blocks (None: the published depth).
         seed: seeds the weights and the tokenizer's filler merges.
         max_shard_size: safetensors shard size (the releases use ~4 GB shards: 2 for 2B, 2 for 3B).
+        init_device: where the random weights are drawn ("cuda" is ~100x faster for the full depth; the
+            draws then differ from CPU ones, the layout does not).
 
     Returns:
         A summary: preset, path, parameter counts, vocabulary sizes, shard files, wall seconds.
@@ -280,7 +283,8 @@ def write_standin_checkpoint(out_dir: Path, preset: str = "qwen2-vl-2b-instruct"
                 raise RuntimeError(f"stand-in tokenizer puts {name} at {ids(name)}, the release at {cfg_dict[key]}")
         (tmp / "config.json").write_text(json.dumps(cfg_dict, indent=2), encoding="utf-8")
         hf_cfg = AutoConfig.from_pretrained(str(tmp), local_files_only=True)
-        with torch.random.fork_rng(devices=[]):
+        on_cuda = torch.device(init_device).type == "cuda"
+        with torch.random.fork_rng(devices=[torch.device(init_device)] if on_cuda else []), torch.device(init_device):
             torch.manual_seed(seed)
             model = _model_class(cfg_dict["model_type"])._from_config(hf_cfg, dtype=torch.bfloat16)
         n_params = sum(p.numel() for p in model.parameters())
