@@ -88,7 +88,7 @@ def main() -> int:
     ap.add_argument("--queries", type=int, default=16, help="queries per batched measurement")
     ap.add_argument("--queries-b1", type=int, default=4, help="queries at batch 1")
     ap.add_argument("--train-steps", type=int, default=3)
-    ap.add_argument("--max-new-tokens", type=int, default=200)
+    ap.add_argument("--max-new-tokens", type=int, default=256)
     ap.add_argument("--budget-s", type=float, default=270.0, help="skip larger batches once this much time is used")
     ap.add_argument("--out", type=Path, default=Path("bench/out/gpu_qwen2vl_2b_latency.json"))
     args = ap.parse_args()

@@ -113,7 +113,7 @@ def grammar_overhead(tokenizer, vocab_rows: int, steps: int = 60, batch: int = 2
         if bool((nxt == end).all()):
             break
     return {"table_build_s": round(build_s, 3), "tokens_stepped": len(per_token),
-            "min_answer_tokens": int(tables.min_tokens()) if hasattr(tables, "min_tokens") else None,
+            "min_answer_tokens": int(tables.min_tokens),
             "per_token_ms": round(1e3 * float(np.median(per_token)), 3),
             "argmax_only_ms": round(1e3 * float(np.median(plain)), 3), "batch": batch, "vocab_rows": vocab_rows}
 

@@ -60,6 +60,8 @@ predict:
   subset: test
   top_k: 2
   constrained: true
+  max_new_tokens: 256                  # Qwen's tokenizer writes digits one by one: a contract answer is ~190 tokens (docs/gpu-plan.md)
+  batch_size: 16
 
 # What `kept ablate NAME` sweeps (in no artifact key). Table 7 needs the local checkpoints named:
 # ablations:

@@ -46,7 +46,7 @@ predict:
   top_k: 2
   limit: 2
   batch_size: 2
-  max_new_tokens: 200                 # the real tokenizer writes digits one by one: a contract answer is ~120 tokens
+  max_new_tokens: 256                 # the real tokenizer writes digits one by one: a contract answer is ~190 tokens
 baselines:
   mlp: {epochs: 20, hidden_dim: 16}
 evaluate:
