@@ -23,3 +23,18 @@ def test_nuscenes_example_validates():
 
 def test_smoke_config_validates():
     load_config(PipelineConfig, [REPO / "tests" / "assets" / "smoke.yaml"])
+
+
+def test_rehearsal_config_is_the_paper_recipe():
+    """configs/rehearsal.yaml (issue 19) shrinks sizes only: the paper's LoRA policy, K = 2, constrained decoding,
+    and a generation budget that fits a contract answer in Qwen's digit-by-digit tokens (~190)."""
+    from kept_lib.finetune.config import StageCConfig
+
+    cfg = load_config(PipelineConfig, [REPO / "configs" / "rehearsal.yaml"])
+    paper = StageCConfig()
+    for stage in (cfg.stage_a, cfg.stage_b, cfg.stage_c):
+        assert stage.trainable == paper.trainable and stage.target_modules == paper.target_modules
+        assert (stage.lora_rank, stage.lora_alpha, stage.lr) == (8, 16.0, 1e-4) and stage.gradient_checkpointing
+    assert cfg.stage_c.top_k == cfg.predict.top_k == 2 and cfg.predict.constrained
+    nuscenes = load_config(PipelineConfig, [REPO / "configs" / "nuscenes.yaml"])
+    assert cfg.predict.max_new_tokens >= 200 and nuscenes.predict.max_new_tokens >= 200
