@@ -199,15 +199,16 @@ def main() -> int:
     result["trainable_parameters"] = count_parameters(model)["trainable"]
     enc = SFTEncoder(processor, dataroot, (w, h))
     timings = []
-    for steps in (1, args.train_steps):  # warm-up step, then the timed ones
+    for phase, steps in (("warm-up", 1), ("timed", args.train_steps)):  # a fresh checkpoint folder each: no resume
         data = EncodedSFTDataset(samples[:steps], enc)
         step_cfg = cfg.model_copy(update={"max_steps": steps, "epochs": 1.0})
         if device.type == "cuda":
             torch.cuda.reset_peak_memory_stats()
-        res = train_lora(model, data, None, step_cfg, pad_token_id=enc.pad_id, checkpoint_dir=work / f"ck{steps}",
+        res = train_lora(model, data, None, step_cfg, pad_token_id=enc.pad_id, checkpoint_dir=work / f"ck-{phase}",
                          device=device, dtype=dtype)
         sync(device)
-        timings.append({"steps": res.steps_done, "wall_s": round(res.wall_s, 2),
+        timings.append({"phase": phase, "steps": res.steps_done, "resumed_from": res.resumed_from_step,
+                        "wall_s": round(res.wall_s, 2),
                         "s_per_step": round(res.wall_s / max(res.steps_done, 1), 3),
                         "tokens_per_sample": float(np.mean([int(enc.encode(s)["input_ids"].numel()) for s in samples[:1]]))})
         if device.type == "cuda":
