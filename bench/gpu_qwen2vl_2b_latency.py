@@ -141,7 +141,7 @@ def main() -> int:
     clips = make_clips(dataroot, n_clips, w, h, seed=0)
     queries, kb = clips.iloc[:-8].to_dict("records"), clips.iloc[-8:].to_dict("records")
     exemplars = [[kb[i % 8], kb[(i + 1) % 8]] for i in range(len(queries))]
-    vlm = VLMConfig(model=str(model_dir), image_width=w, image_height=h, include_ego_status=True)
+    vlm = VLMConfig(model=str(model_dir), image_width=w, image_height=h, input_protocol="paper_ego")
 
     # ---- 2. predict at batch 1 and batched
     def measure(batch: int, n: int) -> dict:

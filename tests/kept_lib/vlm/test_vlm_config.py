@@ -46,18 +46,29 @@ def test_predict_config_rejects_with_field_name(kwargs, field):
     assert field in str(e.value)
 
 
+def _import_roots(module: str) -> tuple[set[str], set[str]]:
+    """(top-level packages, kept_lib modules) that ``module``'s source imports."""
+    path = Path(__import__(module, fromlist=["x"]).__file__)
+    roots, kept = set(), set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        names = [a.name for a in node.names] if isinstance(node, ast.Import) else (
+            [node.module] if isinstance(node, ast.ImportFrom) and node.module else [])
+        for name in names:
+            (kept if name.startswith("kept_lib.") else roots).add(name.split(".")[0] if not name.startswith("kept_lib.") else name)
+    return roots, kept
+
+
 def test_config_module_imports_only_pydantic_and_stdlib():
+    """The config is cheap to import (no torch / transformers): pydantic, the stdlib, and kept_lib modules that
+    themselves import only the stdlib (the input protocols)."""
     import sys
 
-    path = Path(__import__("kept_lib.vlm.config", fromlist=["x"]).__file__)
-    tree = ast.parse(path.read_text())
-    roots = set()
-    for node in ast.walk(tree):
-        if isinstance(node, ast.Import):
-            roots |= {a.name.split(".")[0] for a in node.names}
-        elif isinstance(node, ast.ImportFrom) and node.module:
-            roots.add(node.module.split(".")[0])
-    assert roots <= {"pydantic", "__future__"} | set(sys.stdlib_module_names), roots
+    allowed = {"pydantic", "__future__"} | set(sys.stdlib_module_names)
+    roots, kept = _import_roots("kept_lib.vlm.config")
+    assert roots <= allowed, roots
+    for module in kept:
+        inner_roots, inner_kept = _import_roots(module)
+        assert inner_roots <= allowed - {"pydantic"} and not inner_kept, (module, inner_roots, inner_kept)
 
 
 def test_kept_lib_vlm_never_imports_prefect():
