@@ -71,6 +71,10 @@ class HashCache:
                     "CREATE TABLE IF NOT EXISTS verified (path TEXT PRIMARY KEY, size INTEGER, mtime_ns INTEGER, "
                     "ctime_ns INTEGER, ino INTEGER, dev INTEGER, sha256 TEXT, hashed_at_ns INTEGER)"
                 )
+                # one row per artifact folder whose every file was verified: the digest of all their stamps
+                # and expected hashes, so an unchanged folder of 10k files costs 10k stats, not 10k lookups
+                conn.execute("CREATE TABLE IF NOT EXISTS verified_folder (folder TEXT PRIMARY KEY, "
+                             "signature TEXT, verified_at_ns INTEGER)")
                 self._conn = conn
             except (OSError, sqlite3.Error) as e:
                 log.debug("hash cache %s unavailable (%s); files are hashed on every check", self.path, e)
@@ -107,6 +111,32 @@ class HashCache:
             except sqlite3.Error as e:  # locked for longer than the timeout, disk full, read-only home
                 log.debug("hash cache %s not updated (%s)", self.path, e)
 
+    def folder_verified(self, folder: str, signature: str, newest_change_ns: int) -> bool:
+        """Whether ``folder`` was verified whole with exactly this ``signature`` (``folder_signature``), at
+        least ``RACY_NS`` after its newest file change (the same racy rule as single files)."""
+        with self._lock:
+            db = self._db()
+            if db is None:
+                return False
+            try:
+                row = db.execute("SELECT signature, verified_at_ns FROM verified_folder WHERE folder = ?",
+                                 (folder,)).fetchone()
+            except sqlite3.Error:
+                return False
+        return row is not None and row[0] == signature and row[1] - newest_change_ns >= RACY_NS
+
+    def remember_folder(self, folder: str, signature: str, verified_at_ns: int) -> None:
+        """Record that every file of ``folder`` matched its manifest when the clock read ``verified_at_ns``
+        (taken before the first file was read)."""
+        with self._lock:
+            db = self._db()
+            if db is None:
+                return
+            try:
+                db.execute("INSERT OR REPLACE INTO verified_folder VALUES (?, ?, ?)", (folder, signature, verified_at_ns))
+            except sqlite3.Error as e:
+                log.debug("hash cache %s not updated (%s)", self.path, e)
+
     def sha256(self, path: Path | str, trust_cache: bool = True) -> str:
         """The file's sha256: remembered if its stamp is unchanged (and ``trust_cache``), else hashed now."""
         path = os.path.abspath(path)
@@ -118,6 +148,17 @@ class HashCache:
         if stamp_of(os.stat(path)) == before:  # not written to while we read it
             self.remember(path, before, value, started)
         return value
+
+
+def folder_signature(entries: list[tuple[str, Stamp, str]]) -> tuple[str, int]:
+    """(digest, newest change in ns) of an artifact folder's files: each (relative path, stat stamp,
+    sha256 the manifest expects). Any rewrite, replacement or manifest edit changes the digest."""
+    h = hashlib.sha256()
+    newest = 0
+    for rel, stamp, expected in entries:
+        h.update(f"{rel}\0{stamp}\0{expected}\n".encode())
+        newest = max(newest, stamp[1], stamp[2])
+    return h.hexdigest(), newest
 
 
 _shared: dict[Path, HashCache] = {}

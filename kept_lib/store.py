@@ -29,6 +29,7 @@ import os
 import shutil
 import signal
 import socket
+import stat
 import threading
 import time
 import uuid
@@ -40,7 +41,7 @@ from typing import Any
 
 from pydantic import BaseModel
 
-from kept_lib.hashcache import sha256_file, shared_cache, stamp_of
+from kept_lib.hashcache import folder_signature, sha256_file, shared_cache, stamp_of
 from kept_lib.stage_api import ArtifactView
 
 log = logging.getLogger("kept.store")
@@ -116,6 +117,35 @@ def _safe_relpath(base: Path, relative: str, resolved_base: Path | None = None) 
     if p != b and b not in p.parents:
         raise StoreError(f"manifest of {base} lists {relative!r}, which points outside the artifact")
     return p
+
+
+def _file_stat(base: Path, resolved_base: Path, relative: str, resolved_dirs: dict[str, bool]) -> os.stat_result | None:
+    """``_safe_relpath`` + stat for a check of many files, without resolving every path: the relative path
+    is refused lexically (absolute, NUL, ``..``), each directory it lies in is resolved once
+    (``resolved_dirs`` caches that), and the file itself is ``lstat``-ed; only a symlinked file takes the
+    slow path. Returns the file's stat, or None if it is not a regular file there."""
+    if os.path.isabs(relative) or "\x00" in relative:
+        raise StoreError(f"manifest of {base} lists an absolute or invalid path {relative!r}")
+    if ".." in relative.split("/"):
+        raise StoreError(f"manifest of {base} lists {relative!r}, which points outside the artifact")
+    parent = os.path.dirname(relative)
+    inside = resolved_dirs.get(parent)
+    if inside is None:
+        d = (base / parent).resolve()
+        inside = resolved_dirs[parent] = d == resolved_base or resolved_base in d.parents
+    if not inside:
+        raise StoreError(f"manifest of {base} lists {relative!r}, which points outside the artifact")
+    try:
+        st = os.lstat(os.path.join(resolved_base, relative))
+    except OSError:
+        return None
+    if stat.S_ISLNK(st.st_mode):  # a link may point anywhere: resolve it the careful way
+        p = _safe_relpath(base, relative, resolved_base)
+        try:
+            st = os.stat(p)
+        except OSError:
+            return None
+    return st if stat.S_ISREG(st.st_mode) else None
 
 
 def _fsync_dir(path: Path) -> None:
@@ -242,21 +272,32 @@ class ArtifactStore:
             return Damage(problem)
         cache = shared_cache()
         resolved = folder.resolve()
+        entries = []  # (relative path, stat stamp, expected sha256): the folder's signature in the cache
+        resolved_dirs: dict[str, bool] = {}
         for rel, info in m["files"].items():
             try:
-                p = _safe_relpath(folder, rel, resolved)
+                st = _file_stat(folder, resolved, rel, resolved_dirs)
             except StoreError as e:
                 return Damage(str(e))
-            if not p.is_file():
+            if st is None:
                 return Damage(f"file {rel} is missing")
-            if p.stat().st_size != info["size"]:
-                return Damage(f"file {rel} has {p.stat().st_size} bytes, manifest says {info['size']}")
+            if st.st_size != info["size"]:
+                return Damage(f"file {rel} has {st.st_size} bytes, manifest says {info['size']}")
+            entries.append((rel, stamp_of(st), info["sha256"]))
+        manifest_stamp = stamp_of((folder / MANIFEST).stat())
+        signature, newest = folder_signature([*entries, (MANIFEST, manifest_stamp, "")])
+        if not deep and cache.folder_verified(str(resolved), signature, newest):
+            return None
+        verified_at = time.time_ns()
+        for rel, info in m["files"].items():
+            p = _safe_relpath(folder, rel, resolved)
             try:
                 actual = cache.sha256(p, trust_cache=not deep)
             except OSError as e:
                 return Damage(f"file {rel} is unreadable ({e.strerror})")
             if actual != info["sha256"]:
                 return Damage(f"file {rel} does not match its sha256 in the manifest")
+        cache.remember_folder(str(resolved), signature, verified_at)
         return None
 
     def get(self, stage: str, key: str) -> ArtifactView | None:

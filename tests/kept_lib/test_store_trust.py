@@ -89,6 +89,34 @@ def test_verified_hashes_are_cached_by_stat_stamp(tmp_path, monkeypatch):
     assert store.check("s", key, deep=True) is not None and len(hashed) == n + 2  # deep never trusts the cache
 
 
+def test_an_unchanged_verified_folder_costs_one_lookup_not_one_per_file(tmp_path, monkeypatch):
+    """A 10k-file dataset artifact is checked by every stage that reads it: once verified, a check stats its
+    files and looks the folder's signature up once; any change of a file or of the manifest misses it."""
+    store = ArtifactStore(tmp_path)
+
+    def build(out: Path, ckpt: Path) -> dict:
+        for i in range(50):
+            (out / "frames").mkdir(exist_ok=True)
+            (out / "frames" / f"{i}.txt").write_text(str(i))
+        return {}
+
+    store.compute("s", "k", build, {"parents": {}})
+    time.sleep(2 * hashcache.RACY_NS / 1e9)
+    assert store.check("s", "k") is None  # verifies every file, then remembers the folder
+    lookups = []
+    real = hashcache.HashCache.sha256
+    monkeypatch.setattr(hashcache.HashCache, "sha256", lambda self, p, trust_cache=True: (lookups.append(p), real(self, p, trust_cache))[1])
+    for _ in range(3):
+        assert store.check("s", "k") is None
+    assert lookups == []
+    path = tmp_path / "s" / "k" / "frames" / "7.txt"
+    st = path.stat()
+    path.write_text("8")  # same size, other content
+    os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns))
+    damage = store.check("s", "k")
+    assert damage is not None and "frames/7.txt" in damage.reason and lookups
+
+
 def test_hashes_primed_at_commit_are_trusted_when_the_build_wrote_early(tmp_path, monkeypatch):
     store = ArtifactStore(tmp_path)
 
