@@ -67,6 +67,11 @@ class HashCache:
             try:
                 self.path.parent.mkdir(parents=True, exist_ok=True)
                 conn = sqlite3.connect(self.path, timeout=10, check_same_thread=False, isolation_level=None)
+                # WAL + synchronous=NORMAL: a commit does not fsync (about 25x faster: committing the dataset
+                # artifact records 11k hashes), and the file stays consistent after a crash; losing the last
+                # few records only means hashing those files again
+                conn.execute("PRAGMA journal_mode=WAL")
+                conn.execute("PRAGMA synchronous=NORMAL")
                 conn.execute(
                     "CREATE TABLE IF NOT EXISTS verified (path TEXT PRIMARY KEY, size INTEGER, mtime_ns INTEGER, "
                     "ctime_ns INTEGER, ino INTEGER, dev INTEGER, sha256 TEXT, hashed_at_ns INTEGER)"
