@@ -31,6 +31,11 @@ def test_export_then_score_reproduces_the_evaluate_table(full_store, prefect_hom
     table = pd.read_parquet(ev / "table.parquet")
     for _, row in table[table.method == "KEPT"].iterrows():
         line = next(ln for ln in proc.stdout.splitlines() if ln.startswith(f"| {row.protocol} | KEPT"))
-        cells = [c.strip() for c in line.strip("|").split("|")]
-        assert cells[2:6] == [f"{row[c]:.2f}" for c in ("L2_1s", "L2_2s", "L2_3s", "L2_avg")], line
-        assert cells[6:10] == [f"{row[c]:.2f}" for c in ("Col_1s", "Col_2s", "Col_3s", "Col_avg")], line
+        cells = [c.strip() for c in line.strip("|").split("|")]  # protocol, method, inputs, L2 x4, Col x4, ...
+        assert cells[3:7] == [f"{row[c]:.2f}" for c in ("L2_1s", "L2_2s", "L2_3s", "L2_avg")], line
+        if frame == "ego":  # the ego frame is the evaluate frame: every figure is the same
+            assert cells[7:11] == [f"{row[c]:.2f}" for c in ("Col_1s", "Col_2s", "Col_3s", "Col_avg")], line
+        else:  # a LiDAR-frame file carries no heading: its inverse is approximate, so a grid hit on a cell
+            # boundary can flip (docs/evaluation.md, export); the rates stay within a percentage point
+            for c, cell in zip(("Col_1s", "Col_2s", "Col_3s", "Col_avg"), cells[7:11]):
+                assert float(cell) == pytest.approx(row[c], abs=1.0), (c, line)
