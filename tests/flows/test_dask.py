@@ -118,7 +118,10 @@ def test_remote_cluster_by_address_from_the_cli_and_from_a_deployment_flow(tmp_p
 
     script = ("import sys; from flows.pipeline import kept_pipeline; "
               "kept_pipeline(config_files=[sys.argv[1]], overrides=sys.argv[2:], until='clips')")
-    env = {**_env(deploy, tmp_path / "ph_deploy"), "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    env = {**_env(deploy, tmp_path / "ph_deploy"), "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""),
+           # the stage task's INFO line is the evidence below; `kept` hides Prefect's INFO lines by default, and an
+           # in-process `kept` call earlier in this session may have left that default in os.environ
+           "PREFECT_LOGGING_HANDLERS_CONSOLE_LEVEL": "INFO"}
     proc = subprocess.run([sys.executable, "-c", script, str(SMOKE), "run.task_runner=dask", address], cwd=REPO,
                           env=env, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-4000:]
