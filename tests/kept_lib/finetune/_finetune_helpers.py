@@ -153,3 +153,25 @@ def tiny_vlm_dir():
         atexit.register(shutil.rmtree, d, True)
         _TINY_DIR = build_tiny_vlm(d / "model", VLMConfig())
     return _TINY_DIR
+
+
+def write_stage_inputs(root, tables, vqa: bool = False) -> None:
+    """Lay out ``make_world``'s tables as the clips (c0), retrieve (r0) and backbone (b0, the tiny VLM)
+    artifact folders a LoRA stage reads under ``root``; ``vqa``: also Stage A's VQA rows."""
+    import json
+    import shutil
+
+    clips = root / "clips" / "c0"
+    clips.mkdir(parents=True)
+    for name in ("finetune", "finetune_sft", "kb", "val"):
+        tables[name].to_parquet(clips / f"{name}.parquet")
+    if vqa:
+        tables["vqa"].to_parquet(clips / "vqa_objects.parquet")
+    ret = root / "retrieve" / "r0"
+    ret.mkdir(parents=True)
+    tables["retrieve_finetune"].to_parquet(ret / "finetune.parquet")
+    tables["retrieve_val"].to_parquet(ret / "val.parquet")
+    bb = root / "backbone" / "b0"
+    bb.mkdir(parents=True)
+    shutil.copytree(tiny_vlm_dir(), bb / "model")
+    (bb / "model_source.json").write_text(json.dumps({"kind": "tiny", "path": "model", "model_type": "qwen2_vl"}))

@@ -7,7 +7,7 @@ import shutil
 
 import pandas as pd
 import pytest
-from _finetune_helpers import make_world, tiny_vlm_dir
+from _finetune_helpers import make_world, write_stage_inputs
 from _simulated_kill import SimulatedKill, kill_after_checkpoint
 
 import kept_lib.finetune.stages as stages
@@ -26,19 +26,7 @@ def store(tmp_path_factory):
     data = root / "dataset" / "d0" / "nuscenes"
     data.mkdir(parents=True)
     tables = make_world(data, n_scenes=2, clips_per_scene=2, seed=0)
-    clips = root / "clips" / "c0"
-    clips.mkdir(parents=True)
-    for name in ("finetune", "finetune_sft", "kb", "val"):
-        tables[name].to_parquet(clips / f"{name}.parquet")
-    tables["vqa"].to_parquet(clips / "vqa_objects.parquet")
-    ret = root / "retrieve" / "r0"
-    ret.mkdir(parents=True)
-    tables["retrieve_finetune"].to_parquet(ret / "finetune.parquet")
-    tables["retrieve_val"].to_parquet(ret / "val.parquet")
-    bb = root / "backbone" / "b0"
-    bb.mkdir(parents=True)
-    shutil.copytree(tiny_vlm_dir(), bb / "model")
-    (bb / "model_source.json").write_text(json.dumps({"kind": "tiny", "path": "model", "model_type": "qwen2_vl"}))
+    write_stage_inputs(root, tables, vqa=True)
     return root
 
 

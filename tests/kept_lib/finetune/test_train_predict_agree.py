@@ -6,13 +6,12 @@ Slow: the tiny random LM needs ~640 full-fine-tuning steps to memorise 8 K=2 pro
 
 from __future__ import annotations
 
-import json
 import shutil
 
 import numpy as np
 import pandas as pd
 import pytest
-from _finetune_helpers import make_world, tiny_vlm_dir
+from _finetune_helpers import make_world, write_stage_inputs
 
 import kept_lib.finetune.stages as stages
 import kept_lib.vlm.predict as predict
@@ -45,18 +44,7 @@ def train_memorised(root, **overrides):
     data = root / "dataset" / "d0" / "nuscenes"
     data.mkdir(parents=True)
     tables = make_world(data, n_scenes=2, clips_per_scene=N_CLIPS // 2, seed=3, finetune_speeds=SPEEDS)
-    clips = root / "clips" / "c0"
-    clips.mkdir(parents=True)
-    for name in ("finetune", "finetune_sft", "kb", "val"):
-        tables[name].to_parquet(clips / f"{name}.parquet")
-    ret = root / "retrieve" / "r0"
-    ret.mkdir(parents=True)
-    tables["retrieve_finetune"].to_parquet(ret / "finetune.parquet")
-    tables["retrieve_val"].to_parquet(ret / "val.parquet")
-    bb = root / "backbone" / "b0"
-    bb.mkdir(parents=True)
-    shutil.copytree(tiny_vlm_dir(), bb / "model")
-    (bb / "model_source.json").write_text(json.dumps({"kind": "tiny", "path": "model", "model_type": "qwen2_vl"}))
+    write_stage_inputs(root, tables)
     cfg = StageCConfig(**{**MEMORISE, **overrides})
     out = root / "stage_c" / "s0"
     out.mkdir(parents=True)
