@@ -31,19 +31,19 @@ deployments:
     entrypoint: flows/pipeline.py:kept_pipeline
     parameters: {config_files: [], overrides: [], force: [], until: null}
     work_pool: *gpu_pool
-  - {name: dataset, entrypoint: flows/stages.py:dataset_flow, parameters: *stage_params, work_pool: *cpu_pool}
-  - {name: split, entrypoint: flows/stages.py:split_flow, parameters: *stage_params, work_pool: *cpu_pool}
-  - {name: clips, entrypoint: flows/stages.py:clips_flow, parameters: *stage_params, work_pool: *cpu_pool}
-  - {name: encoder, entrypoint: flows/stages.py:encoder_flow, parameters: *stage_params, work_pool: *gpu_pool}
-  - {name: kb, entrypoint: flows/stages.py:kb_flow, parameters: *stage_params, work_pool: *gpu_pool}
-  - {name: retrieve, entrypoint: flows/stages.py:retrieve_flow, parameters: *stage_params, work_pool: *cpu_pool}
-  - {name: backbone, entrypoint: flows/stages.py:backbone_flow, parameters: *stage_params, work_pool: *cpu_pool}
-  - {name: stage-a, entrypoint: flows/stages.py:stage_a_flow, parameters: *stage_params, work_pool: *gpu_pool}
-  - {name: stage-b, entrypoint: flows/stages.py:stage_b_flow, parameters: *stage_params, work_pool: *gpu_pool}
-  - {name: stage-c, entrypoint: flows/stages.py:stage_c_flow, parameters: *stage_params, work_pool: *gpu_pool}
-  - {name: predict, entrypoint: flows/stages.py:predict_flow, parameters: *stage_params, work_pool: *gpu_pool}
-  - {name: baselines, entrypoint: flows/stages.py:baselines_flow, parameters: *stage_params, work_pool: *cpu_pool}
-  - {name: evaluate, entrypoint: flows/stages.py:evaluate_flow, parameters: *stage_params, work_pool: *cpu_pool}
+  - {name: dataset, entrypoint: flows/single_stage.py:dataset_flow, parameters: *stage_params, work_pool: *cpu_pool}
+  - {name: split, entrypoint: flows/single_stage.py:split_flow, parameters: *stage_params, work_pool: *cpu_pool}
+  - {name: clips, entrypoint: flows/single_stage.py:clips_flow, parameters: *stage_params, work_pool: *cpu_pool}
+  - {name: encoder, entrypoint: flows/single_stage.py:encoder_flow, parameters: *stage_params, work_pool: *gpu_pool}
+  - {name: kb, entrypoint: flows/single_stage.py:kb_flow, parameters: *stage_params, work_pool: *gpu_pool}
+  - {name: retrieve, entrypoint: flows/single_stage.py:retrieve_flow, parameters: *stage_params, work_pool: *cpu_pool}
+  - {name: backbone, entrypoint: flows/single_stage.py:backbone_flow, parameters: *stage_params, work_pool: *cpu_pool}
+  - {name: stage-a, entrypoint: flows/single_stage.py:stage_a_flow, parameters: *stage_params, work_pool: *gpu_pool}
+  - {name: stage-b, entrypoint: flows/single_stage.py:stage_b_flow, parameters: *stage_params, work_pool: *gpu_pool}
+  - {name: stage-c, entrypoint: flows/single_stage.py:stage_c_flow, parameters: *stage_params, work_pool: *gpu_pool}
+  - {name: predict, entrypoint: flows/single_stage.py:predict_flow, parameters: *stage_params, work_pool: *gpu_pool}
+  - {name: baselines, entrypoint: flows/single_stage.py:baselines_flow, parameters: *stage_params, work_pool: *cpu_pool}
+  - {name: evaluate, entrypoint: flows/single_stage.py:evaluate_flow, parameters: *stage_params, work_pool: *cpu_pool}
   - name: ablation-stages
     description: Table 3 - Stage A / Stage B on or off.
     entrypoint: flows/ablations.py:ablation_flow

@@ -251,8 +251,7 @@ def cmd_run(args) -> int:
     if not args.prefect:  # (_plan_run already refused a switched-off --stage / --until)
         from flows.cached_run import run_if_all_cached
 
-        command = (f"stage {args.stage}" if args.stage else
-                   "kept-pipeline" if args.pipeline == KEPT_DEFINITION else "kept-graph")
+        command = f"stage {args.stage}" if args.stage else "kept-pipeline"
         result = run_if_all_cached(the_plan, cfg, command, force=args.force)
     if result is None:
         result = _run_flow(args, cfg, files, overrides)
@@ -266,23 +265,19 @@ def _run_flow(args, cfg, files: list[str], overrides: list[str]) -> dict:
 
     set_console_level(args.verbose)
     if args.stage and args.pipeline == KEPT_DEFINITION:
-        from flows.stages import STAGE_FLOWS
+        from flows.single_stage import STAGE_FLOWS
 
         return with_task_runner(STAGE_FLOWS[args.stage], cfg)(files, overrides, force=args.stage in args.force, upstream=args.upstream)
     if args.stage:
-        from flows.stages import run_single_stage
+        from flows.single_stage import run_single_stage
         from prefect import flow
 
         single = with_task_runner(flow(run_single_stage, name=f"kept-{args.stage.replace('_', '-')}", log_prints=True,
                                        persist_result=False), cfg)
         return single(args.pipeline, args.stage, files, overrides, force=args.stage in args.force, upstream=args.upstream)
-    if args.pipeline == KEPT_DEFINITION:
-        from flows.pipeline import kept_pipeline
+    from flows.pipeline import kept_pipeline
 
-        return with_task_runner(kept_pipeline, cfg)(files, overrides, args.force, args.until)
-    from flows.graph_flow import graph_pipeline
-
-    return with_task_runner(graph_pipeline, cfg)(args.pipeline, files, overrides, args.force, args.until)
+    return with_task_runner(kept_pipeline, cfg)(files, overrides, args.force, args.until, pipeline=args.pipeline)
 
 
 def _print_outcome(result: dict, elapsed: float) -> None:

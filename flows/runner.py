@@ -1,7 +1,7 @@
 """Flow-side machinery shared by every flow: plan once, run stage tasks, record and publish.
 
-``PipelineRun.stage(task, *parents)`` is the one call a flow makes per stage. It skips stages that the
-plan does not contain (disabled by an ablation switch, or beyond ``until``), forces the stages named in
+``PipelineRun.stage(spec, *parents)`` is the ``stage`` a pipeline's DAG function is called with: one call
+per stage. It skips stages that the plan does not contain (disabled by an ablation switch, or beyond ``until``), forces the stages named in
 ``force``, prints one console line per stage (flows/console.py) and appends the outcome to the run
 record and to Prefect artifacts (summary markdown per stage, a lineage table per run).
 """
@@ -22,8 +22,9 @@ from prefect.artifacts import create_link_artifact, create_markdown_artifact, cr
 from prefect.context import get_run_context
 
 from flows.console import report_stage
+from tasks.stage_tasks import task_for
 from kept_lib.lineage import RunRecord, config_digest
-from kept_lib.pipeline import Plan, PipelineDefinition, load_definition, plan
+from kept_lib.pipeline import Plan, PipelineDefinition, Skipped, StageSpec, load_definition, plan
 from kept_lib.store import ArtifactRef, ArtifactStore
 
 log = logging.getLogger("kept.flows")
@@ -100,30 +101,33 @@ class PipelineRun:
             "task_runner": getattr(getattr(self.config, "run", None), "task_runner", "sequential"),
         }
 
-    def stage(self, task: Task, *parents: ArtifactRef | None) -> ArtifactRef | None:
+    def stage(self, spec: StageSpec, *parents: ArtifactRef | Skipped) -> ArtifactRef | Skipped:
         """Run one stage (or skip it if the plan leaves it out); returns its artifact reference.
 
-        The task body reuses the stored artifact when its folder is whole (the store's manifest is the
-        cache; Prefect keeps no cache of its own, see tasks/stages.py) and computes or repairs it otherwise.
+        This is the ``stage`` a pipeline's DAG function is called with (``definition.graph.dag(run.stage)``).
+        The stage's task body reuses the stored artifact when its folder is whole (the store's manifest is
+        the cache; Prefect keeps no cache of its own, see tasks/stage_tasks.py) and computes or repairs it
+        otherwise.
         """
-        planned = self.plan.get(task.name)
+        planned = self.plan.get(spec.name)
         if planned is None:
-            return None
-        parent_refs = [p for p in parents if p is not None]
-        missing = set(planned.parents) - {p.stage for p in parent_refs}
-        if missing:
-            raise RuntimeError(f"flow bug: stage {task.name} was not given its parents {sorted(missing)}")
+            return Skipped(spec.name)
+        parent_refs = [p for p in parents if isinstance(p, ArtifactRef)]
         started = time.perf_counter()
-        state = self._run_task(task, planned, parent_refs)
+        state = self._run_task(task_for(spec.name), planned, parent_refs)
         ref = ArtifactRef.model_validate(state.result())
         seconds = time.perf_counter() - started
-        self.refs[task.name] = ref
+        self.refs[spec.name] = ref
         self.record.add(planned.name, planned.key, ref.status, seconds)
         get_run_logger().info("%-9s %s  %s in %.2f s", planned.name, planned.key[:12], ref.status, seconds)
         report_stage(planned.name, planned.key, ref.status, seconds)
         if self.publish:
             self._publish_stage(planned.name, planned.key, ref.status)
         return ref
+
+    def run_dag(self) -> None:
+        """Run the pipeline's DAG function with this run's ``stage``: every planned stage, in DAG order."""
+        self.definition.graph.dag(self.stage)
 
     def _run_task(self, task: Task, planned: Any, parent_refs: list[ArtifactRef]):
         """The task's final state. Sequential runs call it in this (the main) thread, so a SIGTERM or
@@ -166,11 +170,6 @@ class PipelineRun:
                     description=f"file:// path on {host}, valid only on that machine; the metric table is "
                                 f"the {artifact_key_for(f'kept-{stage}-table')} artifact",
                 )
-
-    def run_plan_in_order(self, task_for) -> None:
-        """Run every planned stage in graph order (for flows over a graph given by reference)."""
-        for planned in self.plan.stages:
-            self.stage(task_for(planned.name), *(self.refs[p] for p in planned.parents))
 
     @contextmanager
     def failing_marks_record(self) -> Iterator["PipelineRun"]:

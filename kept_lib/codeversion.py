@@ -100,6 +100,11 @@ def normalised_code(source: str, filename: str = "<module>") -> str:
     literal; it is dropped (a body left empty stays empty, which no real source can produce, so it
     cannot collide with ``pass``). Comments and formatting never reach the tree.
     """
+    return _canonical(_normalised_tree(source, filename))
+
+
+def _normalised_tree(source: str, filename: str) -> ast.Module:
+    """The parsed ``source`` with docstrings (and 3.12's empty f-string parts) removed: see normalised_code."""
     tree = _parse_source(source, filename)
     for node in ast.walk(tree):
         if isinstance(node, _DOCSTRING_OWNERS) and node.body and _is_docstring(node.body[0]):
@@ -108,7 +113,7 @@ def normalised_code(source: str, filename: str = "<module>") -> str:
             # CPython 3.12 adds an empty literal to some f-string format specs (f"{x:<{w}}"); it formats to
             # nothing, and leaving it out gives 3.10, 3.11, 3.12 and 3.13 the same text for kept_lib
             node.values = [v for v in node.values if not (isinstance(v, ast.Constant) and v.value == "")]
-    return _canonical(tree)
+    return tree
 
 
 @lru_cache(maxsize=1024)
@@ -126,10 +131,14 @@ def _imports(name: str, path: Path) -> frozenset[str]:
 def _imports_in_source(name: str, is_pkg: bool, source: str, filename: str) -> frozenset[str]:
     """:func:`_imports` of a module's source text (cached by the text: planning 13 stages reads each module
     once per stage, and a module whose text changed is parsed again)."""
-    tree = _parse_source(source, filename)
+    return _imports_in_nodes(name, is_pkg, [_parse_source(source, filename)])
+
+
+def _imports_in_nodes(name: str, is_pkg: bool, nodes: list[ast.AST]) -> frozenset[str]:
+    """Module names imported anywhere inside ``nodes`` of module ``name``."""
     package_parts = name.split(".") if is_pkg else name.split(".")[:-1]
     found: set[str] = set()
-    for node in ast.walk(tree):
+    for node in (n for root in nodes for n in ast.walk(root)):
         if isinstance(node, ast.Import):
             found.update(alias.name for alias in node.names)
         elif isinstance(node, ast.ImportFrom):
@@ -146,9 +155,13 @@ def _imports_in_source(name: str, is_pkg: bool, source: str, filename: str) -> f
 
 def module_closure(entry: str) -> list[str]:
     """All first-party modules (same top-level package as ``entry``) reachable from ``entry``, sorted."""
-    top = entry.split(".")[0]
+    return _closure(entry.split(".")[0], [entry])
+
+
+def _closure(top: str, roots: list[str]) -> list[str]:
+    """First-party modules of package ``top`` reachable from ``roots`` (and their packages), sorted."""
     seen: set[str] = set()
-    stack = [entry]
+    stack = list(roots)
     while stack:
         name = stack.pop()
         if name in seen:
@@ -163,16 +176,82 @@ def module_closure(entry: str) -> list[str]:
     return sorted(seen - RESULT_NEUTRAL_MODULES)
 
 
+def _bound_names(node: ast.stmt) -> set[str]:
+    """Names a module-level statement binds (def, class, assignment, import)."""
+    if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+        return {node.name}
+    if isinstance(node, (ast.Import, ast.ImportFrom)):
+        return {(alias.asname or alias.name).split(".")[0] for alias in node.names}
+    targets = node.targets if isinstance(node, ast.Assign) else [getattr(node, "target", None)]
+    return {n.id for t in targets if t is not None for n in ast.walk(t) if isinstance(n, ast.Name)}
+
+
+def function_slice(module: str, function: str) -> tuple[list[ast.stmt], str]:
+    """The module-level statements of ``module`` that function ``function`` needs: its own ``def``
+    (decorators included), then every module-level def, class, constant and import whose name it (or
+    one of those, transitively) reads. Returns them in source order, and their normalised text.
+
+    This is what makes two stages in one ``stage.py`` independent: editing one stage function, or a
+    helper only it calls, leaves the other stage's code version alone.
+    """
+    path = module_file(module)
+    if path is None:
+        raise ModuleNotFoundError(f"stage entry module {module!r} not found")
+    tree = _normalised_tree(path.read_text(encoding="utf-8"), str(path))
+    binders: dict[str, list[ast.stmt]] = {}
+    for stmt in tree.body:
+        for name in _bound_names(stmt):
+            binders.setdefault(name, []).append(stmt)
+    if function not in binders:
+        raise ModuleNotFoundError(f"stage entry {module}:{function} not found")
+    chosen: dict[int, ast.stmt] = {}
+    stack = list(binders[function])
+    while stack:
+        stmt = stack.pop()
+        if id(stmt) in chosen:
+            continue
+        chosen[id(stmt)] = stmt
+        read = {n.id for n in ast.walk(stmt) if isinstance(n, ast.Name)}
+        stack.extend(b for name in read for b in binders.get(name, ()) if id(b) not in chosen)
+    ordered = [stmt for stmt in tree.body if id(stmt) in chosen]
+    return ordered, _canonical(ordered)
+
+
 def code_version(entry: str) -> tuple[str, list[str]]:
-    """(hash of the normalised code of ``module_closure(entry)``, the module list)."""
-    modules = module_closure(entry)
+    """(hash of the code a stage runs, the first-party modules it spans).
+
+    ``entry`` is ``"module:function"`` (a stage) or a module name. For a stage, the code is
+    :func:`function_slice` of its module plus the normalised code of every first-party module that slice
+    imports, transitively (:func:`module_closure` of each); for a module, its whole closure.
+    """
+    module, _, function = entry.partition(":")
+    top = module.split(".")[0]
+    if not function:
+        return _version_of(module_closure(module), entry)
+    nodes, own_text = function_slice(module, function)
+    path = module_file(module)
+    imported = _imports_in_nodes(module, path.name == "__init__.py", nodes)  # type: ignore[union-attr]
+    parts = module.split(".")
+    roots = [m for m in imported if m.split(".")[0] == top] + [".".join(parts[:i]) for i in range(1, len(parts))]
+    modules = [m for m in _closure(top, roots) if m != module]
+    h = hashlib.sha256(b"ast-fn-v1\0")  # the scheme: a stage function's slice + its modules' normalised code
+    h.update(f"{entry}\0{hashlib.sha256(own_text.encode()).hexdigest()}\0".encode())
+    _update_with_modules(h, modules)
+    return h.hexdigest()[:16], sorted([module, *modules])
+
+
+def _version_of(modules: list[str], entry: str) -> tuple[str, list[str]]:
     if entry.split(".")[0] and not modules:
         raise ModuleNotFoundError(f"stage entry module {entry!r} not found")
     h = hashlib.sha256(b"ast-v1\0")  # the scheme: "ast-v1" hashes normalised_code, not file bytes
+    _update_with_modules(h, modules)
+    return h.hexdigest()[:16], modules
+
+
+def _update_with_modules(h, modules: list[str]) -> None:
     for name in modules:
         path = module_file(name)
         h.update(name.encode())
         h.update(b"\0")
         h.update(_normalised_digest(path.read_text(encoding="utf-8"), str(path)).encode())  # type: ignore[union-attr]
         h.update(b"\0")
-    return h.hexdigest()[:16], modules

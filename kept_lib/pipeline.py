@@ -1,10 +1,19 @@
-"""The stage graph, planning (every artifact key is known before anything runs) and running one stage.
+"""Stage declarations, the DAG, planning (every artifact key is known before anything runs) and running one stage.
 
-A stage is declared once, as data (``StageSpec``): its entry point, the config sections that go into its
-key, and its parents (which may depend on the config — e.g. Stage B reads the backbone when Stage A is
-switched off). ``plan`` walks the graph in order and derives each key from the stage's code version,
-its resolved config sections and its parents' keys, so a change anywhere recomputes exactly that stage
-and its descendants. ``run_planned_stage`` is what a Prefect task calls; it needs no Prefect.
+A stage is declared once, next to its code, with :func:`stage`: its name, the config sections that go
+into its key, an optional ``enabled`` switch. A pipeline's DAG is one plain function that calls each
+stage with its parents, top to bottom (kept_lib/graph.py has KEPT's)::
+
+    def dag(stage):
+        source = stage(run_source)
+        stage(run_total, stage(run_double, source))
+
+The DAG is the only place parents are written. :func:`trace` runs it with a recording ``stage`` to get
+the stage list and, for a configuration, each stage's parents (a stage switched off comes back falsy, so
+``stage_b or stage_a or backbone`` picks the last enabled model); the Prefect flow runs the same function
+with a ``stage`` that submits tasks. ``plan`` derives each key from the stage's code version, its resolved
+config sections and its parents' keys, so a change anywhere recomputes exactly that stage and its
+descendants. ``run_planned_stage`` is what a Prefect task calls; it needs no Prefect.
 """
 
 from __future__ import annotations
@@ -14,44 +23,84 @@ import json
 import logging
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Any
 
 from pydantic import BaseModel
 
 from kept_lib.codeversion import code_version
 from kept_lib.configuration import load_config
-from kept_lib.stage_api import ArtifactView, StageContext, StageInputError, sequential_map
+from kept_lib.stage_api import ArtifactView, StageContext, StageInputError, StageSpec, sequential_map, stage
 from kept_lib.store import ArtifactStore, artifact_key
 
-ParentsFn = Callable[[Any], Sequence[str]]
+@dataclass(frozen=True)
+class Skipped:
+    """What the DAG gets for a stage this configuration switches off (or a run does not reach).
+
+    It is falsy, so ``stage_b or stage_a or backbone`` reads "the last enabled one"; passing it on as a
+    parent is an error that names it."""
+
+    name: str
+
+    def __bool__(self) -> bool:
+        return False
+
+
+Handle = Any  # what a DAG's ``stage`` call returns: a PlannedStage, an ArtifactRef, a stage name; or Skipped
+Compose = Callable[..., Handle]  # ``stage(spec, *parents) -> handle``: the one argument of a DAG function
+Dag = Callable[[Compose], Any]
+
+
+def handle_name(handle: Handle) -> str:
+    """The stage name behind a DAG handle."""
+    if isinstance(handle, str):
+        return handle
+    for attr in ("name", "stage"):
+        value = getattr(handle, attr, None)
+        if isinstance(value, str):
+            return value
+    raise TypeError(f"{handle!r} is not a stage of this DAG")
 
 
 @dataclass(frozen=True)
-class StageSpec:
-    """One stage of the DAG.
+class TracedStage:
+    """One stage as a DAG function wires it for one configuration: its declaration and its parents."""
 
-    Attributes:
-        name: stage name, also the artifact folder name.
-        entry: ``"module:function"`` of its ``run_*(ctx) -> summary`` function in kept_lib.
-        sections: config sections that go into its key; ``sections[-1]`` is the stage's own config.
-        parents: parent stage names, or a function of the pipeline config returning them.
-        enabled: a function of the pipeline config; a disabled stage is skipped (an ablation switch).
-        description: one line for ``kept stages`` and the docs.
+    spec: StageSpec
+    parents: tuple[str, ...]
+
+
+def trace(dag: Dag, cfg: Any = None) -> list[TracedStage]:
+    """Run ``dag`` with a recording ``stage``: the stages it calls, in call order, with their parents.
+
+    ``cfg`` None records every stage (the static graph); otherwise stages whose ``enabled(cfg)`` is false
+    come back as :class:`Skipped` and are not recorded.
+
+    Raises:
+        ValueError: a stage declared twice, or given a parent that is disabled (or not a stage of the DAG).
     """
+    traced: dict[str, TracedStage] = {}
 
-    name: str
-    entry: str
-    sections: tuple[str, ...]
-    parents: Sequence[str] | ParentsFn = ()
-    enabled: Callable[[Any], bool] = field(default=lambda cfg: True)
-    description: str = ""
+    def record(spec: StageSpec, *parents: Handle) -> Handle:
+        if not isinstance(spec, StageSpec):
+            raise TypeError(f"the DAG called stage() with {spec!r}, not a function declared with @stage")
+        if spec.name in traced:
+            raise ValueError(f"stage {spec.name!r} declared twice")
+        if cfg is not None and not spec.enabled(cfg):
+            return Skipped(spec.name)
+        names = []
+        for p in parents:
+            if isinstance(p, Skipped):
+                raise ValueError(f"stage {spec.name!r} needs {p.name!r}, which is disabled in this configuration")
+            name = handle_name(p)
+            if name not in traced:
+                raise ValueError(f"stage {spec.name!r} is given {name!r}, which the DAG has not called before it")
+            names.append(name)
+        traced[spec.name] = TracedStage(spec, tuple(names))
+        return spec.name
 
-    def parent_names(self, cfg: Any) -> list[str]:
-        return list(self.parents(cfg) if callable(self.parents) else self.parents)
-
-    @property
-    def module(self) -> str:
-        return self.entry.split(":")[0]
+    dag(record)
+    return list(traced.values())
 
 
 class PlannedStage(BaseModel):
@@ -88,16 +137,18 @@ class Plan(BaseModel):
 
 @dataclass(frozen=True)
 class StageGraph:
-    """An ordered list of stages (the order is a valid topological order)."""
+    """A pipeline's DAG: a function that calls ``stage(spec, *parents)`` once per stage, top to bottom.
 
-    stages: tuple[StageSpec, ...]
+    Everything else is derived from that one function: the stage list (for tasks, flows, deployments and
+    tests), the parents of each stage for a configuration, and the plan.
+    """
 
-    def __post_init__(self) -> None:
-        seen: set[str] = set()
-        for s in self.stages:
-            if s.name in seen:
-                raise ValueError(f"stage {s.name!r} declared twice")
-            seen.add(s.name)
+    dag: Dag
+
+    @cached_property
+    def stages(self) -> tuple[StageSpec, ...]:
+        """Every stage the DAG can run, in its order (each stage enabled)."""
+        return tuple(t.spec for t in trace(self.dag))
 
     def spec(self, name: str) -> StageSpec:
         for s in self.stages:
@@ -109,8 +160,13 @@ class StageGraph:
     def names(self) -> list[str]:
         return [s.name for s in self.stages]
 
+    def wiring(self, cfg: Any) -> list[TracedStage]:
+        """The enabled stages of ``cfg`` with their parents, in DAG order."""
+        return trace(self.dag, cfg)
+
     def ancestors(self, name: str, cfg: Any) -> list[str]:
-        """``name`` and every stage it depends on, in graph order."""
+        """``name`` and every stage it depends on under ``cfg``, in graph order."""
+        wiring = {t.spec.name: t for t in self.wiring(cfg)}
         needed: set[str] = set()
         stack = [name]
         while stack:
@@ -118,7 +174,8 @@ class StageGraph:
             if n in needed:
                 continue
             needed.add(n)
-            stack.extend(self.spec(n).parent_names(cfg))
+            if n in wiring:
+                stack.extend(wiring[n].parents)
         return [s for s in self.names if s in needed]
 
 
@@ -134,25 +191,22 @@ def plan(graph: StageGraph, cfg: BaseModel, until: str | Iterable[str] | None = 
     """Resolve keys for the enabled stages (all, or those needed for ``until``), in graph order.
 
     Raises:
-        ValueError: an enabled stage depends on a disabled or unknown one.
+        ValueError: an enabled stage depends on a disabled one.
     """
+    wiring = graph.wiring(cfg)
     if until is None:
-        wanted = set(graph.names)
+        wanted = {t.spec.name for t in wiring}
     else:
         targets = [until] if isinstance(until, str) else list(until)
         wanted = {a for t in targets for a in graph.ancestors(t, cfg)}
     planned: dict[str, PlannedStage] = {}
-    for spec in graph.stages:
-        if spec.name not in wanted or not spec.enabled(cfg):
+    for traced in wiring:
+        spec = traced.spec
+        if spec.name not in wanted:
             continue
-        parents = {}
-        for p in spec.parent_names(cfg):
-            if p not in planned:
-                state = "disabled" if p in graph.names else "unknown"
-                raise ValueError(f"stage {spec.name!r} needs {p!r}, which is {state} in this configuration")
-            parents[p] = planned[p].key
+        parents = {p: planned[p].key for p in traced.parents}
         config = {s: section_dump(cfg, s) for s in spec.sections}
-        version, modules = code_version(spec.module)
+        version, modules = code_version(spec.entry)
         planned[spec.name] = PlannedStage(
             name=spec.name,
             key=artifact_key(spec.name, version, config, parents),
@@ -180,6 +234,11 @@ class PipelineDefinition:
     graph: StageGraph
     config_model: type[BaseModel]
     default_config: str | None = None
+
+    @classmethod
+    def from_dag(cls, name: str, dag: Dag, config_model: type[BaseModel], default_config: str | None = None
+                 ) -> PipelineDefinition:
+        return cls(name=name, graph=StageGraph(dag), config_model=config_model, default_config=default_config)
 
     def config_files(self, files: Sequence[str] = ()) -> list[str]:
         """``files``, or this definition's default config file when none is named."""

@@ -1,7 +1,8 @@
-"""The contract between a stage's library code and the artifact store.
+"""The contract between a stage's library code and the artifact store, and how a stage is declared.
 
-Every stage is one plain function ``run_<stage>_stage(ctx: StageContext) -> dict`` living in the
-kept_lib module that does the work. It reads its parents through ``ctx.parents``, writes every file
+Every stage is one function ``run_<stage>_stage(ctx: StageContext) -> dict`` in its package's
+``stage.py``, declared with :func:`stage` (its name and the config sections of its key); the function
+only adapts the context to the package's pure functions. It reads its parents through ``ctx.parents``, writes every file
 it produces under ``ctx.out_dir`` (a private temporary folder that the store renames into place
 atomically once the function returns), and returns a small JSON-serialisable dict of summary
 metrics that goes into the artifact's manifest. It never writes anywhere else, never imports
@@ -137,3 +138,57 @@ class StageContext:
         with open(p, "w", encoding="utf-8") as f:
             json.dump(obj, f, indent=2, sort_keys=True, default=str)
         return p
+
+
+@dataclass(frozen=True)
+class StageSpec:
+    """What a stage is, declared once with its code by :func:`stage` (parents come from the pipeline's DAG).
+
+    Attributes:
+        name: stage name, also the artifact folder name.
+        run: the stage function ``run(ctx: StageContext) -> summary dict``.
+        sections: config sections that go into its key; ``sections[-1]`` is the stage's own config.
+        enabled: a function of the pipeline config; a disabled stage is skipped (an ablation switch).
+        description: one line for ``kept plan`` and the docs.
+    """
+
+    name: str
+    run: Callable[[StageContext], dict[str, Any] | None]
+    sections: tuple[str, ...]
+    enabled: Callable[[Any], bool] = field(default=lambda cfg: True)
+    description: str = ""
+
+    def __call__(self, ctx: StageContext) -> dict[str, Any] | None:
+        return self.run(ctx)
+
+    @property
+    def entry(self) -> str:
+        """``"module:function"``: how a task in another process (Dask, a deployment) finds the code."""
+        return f"{self.run.__module__}:{self.run.__name__}"
+
+    @property
+    def module(self) -> str:
+        return self.run.__module__
+
+
+def stage(
+    name: str,
+    *,
+    sections: Sequence[str],
+    enabled: Callable[[Any], bool] | None = None,
+    description: str = "",
+) -> Callable[[Callable[[StageContext], dict[str, Any] | None]], StageSpec]:
+    """Declare the function below as a stage; a pipeline's DAG calls it with its parents.
+
+        @stage("kb", sections=("kb",), description="k-means + per-cluster HNSW knowledge base")
+        def run_kb_stage(ctx: StageContext) -> dict: ...
+
+    The result is still callable with a ``StageContext`` (tests call stages directly).
+    """
+    if not sections:
+        raise ValueError(f"stage {name!r}: give the config sections of its key (the last is its own)")
+
+    def declare(fn: Callable[[StageContext], dict[str, Any] | None]) -> StageSpec:
+        return StageSpec(name, fn, tuple(sections), enabled or (lambda cfg: True), description)
+
+    return declare

@@ -13,12 +13,13 @@ import tempfile
 import warnings
 from pathlib import Path
 
+from kept_lib.graph import KEPT
+
 REPO = Path(__file__).parents[2]
 SMOKE = REPO / "tests" / "assets" / "smoke.yaml"
 # commands that plan with a config: the smoke one (show and lineage default to the artifact it plans)
 CONFIGURED_COMMANDS = ("run", "plan", "show", "lineage", "results")
-STAGES = ["dataset", "split", "clips", "encoder", "kb", "retrieve", "backbone", "stage_a", "stage_b", "stage_c",
-          "predict", "baselines", "evaluate"]
+STAGES = KEPT.graph.names  # derived from the DAG (kept_lib/graph.py)
 
 
 class SharedPrefectServer:

@@ -28,11 +28,23 @@ def test_entrypoint_imports_and_parameters_validate(dep):
     assert dep["work_pool"]["name"]
 
 
-def test_every_stage_has_a_deployment():
-    from kept_lib.graph import STAGES
+def test_the_stage_deployments_are_exactly_the_dags_stages():
+    """prefect.yaml stays a file a team edits; every stage of the DAG has its single-stage deployment,
+    pointing at the flow derived for it, and no deployment names a stage the DAG lacks."""
+    from kept_lib.graph import KEPT
 
-    names = {d["name"] for d in _deployments()}
-    assert {s.replace("_", "-") for s in STAGES.names} | {"pipeline"} <= names
+    stage_deployments = {d["name"]: d["entrypoint"] for d in _deployments() if d["entrypoint"].startswith("flows/single_stage.py:")}
+    assert stage_deployments == {s.replace("_", "-"): f"flows/single_stage.py:{s}_flow" for s in KEPT.graph.names}
+    assert "pipeline" in {d["name"] for d in _deployments()}
+
+
+def test_tasks_and_single_stage_flows_are_derived_from_the_dag():
+    from flows.single_stage import STAGE_FLOWS
+    from kept_lib.graph import KEPT
+    from tasks.stage_tasks import TASKS
+
+    assert list(STAGE_FLOWS) == KEPT.graph.names
+    assert all(name in TASKS and TASKS[name].name == name for name in KEPT.graph.names)
 
 
 def test_ci_runs_the_readme_test_command():

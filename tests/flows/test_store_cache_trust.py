@@ -1,7 +1,7 @@
 """Nothing in a store runs code (issue 20, point 1): Prefect result records planted in a store are never read.
 
 A Prefect result record names its own serializer, and Prefect honours ``pickle``. Until the stage tasks
-stopped persisting results (tasks/stages.py: ``NO_CACHE``, ``persist_result=False``), a record planted at
+stopped persisting results (tasks/stage_tasks.py: ``NO_CACHE``, ``persist_result=False``), a record planted at
 ``<store>/_prefect/results-v1/kept-v1-<stage>-<key>`` was unpickled on the next cached run. These tests plant
 such a record, whose payload creates a marker file when unpickled, for every stage, in the store and in
 Prefect's own default result storage, and check that a run, with or without a Prefect server, creates no
@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 from _inprocess import ASSETS, NO_DELAY, TOY, build_toy_store, isolate_env, kept_main, stage_lines
 
-# The cache-key names the stage tasks used (tasks/stages.py before the store became the only cache).
+# The cache-key names the stage tasks used (tasks/stage_tasks.py before the store became the only cache).
 OLD_CACHE_DIR = ("_prefect", "results-v1")
 
 

@@ -13,7 +13,9 @@ from pydantic import ValidationError
 from kept_lib.ablations import AblationsConfig, ablation_variants, markdown_table, variants, write_ablation
 from kept_lib.config import PipelineConfig
 from kept_lib.configuration import ConfigError, load_config, parse_override
-from kept_lib.graph import STAGES
+from kept_lib.graph import KEPT
+
+STAGES = KEPT.graph
 from kept_lib.pipeline import plan
 from kept_lib.store import ArtifactStore
 

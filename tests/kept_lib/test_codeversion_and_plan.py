@@ -42,6 +42,82 @@ def test_editing_a_helper_changes_only_its_users(toy_pkg):
     assert before["source"] == after["source"] and before["total"] == after["total"]
 
 
+TWO_STAGES = """
+from kept_lib.stage_api import stage
+from toy_kept.helpers import scale
+
+LIMIT = 3
+
+
+def _clip(values):
+    return values[:LIMIT]
+
+
+def _unused():
+    return 0
+
+
+@stage("left", sections=("source",))
+def run_left(ctx):
+    return {"n": len(_clip(ctx.config))}
+
+
+@stage("right", sections=("source",))
+def run_right(ctx):
+    from toy_kept import total  # lazy: still part of this stage's code
+
+    return {"n": len(scale([1], 2))}
+"""
+
+
+def test_two_stages_in_one_module_have_independent_code_versions(toy_pkg):
+    """A package's stage.py holds several stages: a stage's code version is its own function, the
+    module-level names it reads (transitively) and the modules those import, not the whole file."""
+    module = toy_pkg / "pair.py"
+
+    def versions(source):
+        module.write_text(source)
+        codeversion._normalised_digest.cache_clear()
+        return {f: codeversion.code_version(f"toy_kept.pair:{f}") for f in ("run_left", "run_right")}
+
+    base = versions(TWO_STAGES)
+    assert "toy_kept.total" in base["run_right"][1] and "toy_kept.helpers" in base["run_right"][1]
+    assert "toy_kept.total" not in base["run_left"][1] and "toy_kept.helpers" not in base["run_left"][1]
+    left, right = (lambda v: (v["run_left"][0], v["run_right"][0]))(base)
+    # edit one stage's body: only that stage changes
+    v = versions(TWO_STAGES.replace("len(scale([1], 2))", "len(scale([1], 3))"))
+    assert (v["run_left"][0], v["run_right"][0] != right) == (left, True)
+    # a helper or constant only the left stage reads: only left changes
+    for edit in (("values[:LIMIT]", "values[:LIMIT + 1]"), ("LIMIT = 3", "LIMIT = 4")):
+        v = versions(TWO_STAGES.replace(*edit))
+        assert v["run_left"][0] != left and v["run_right"][0] == right, edit
+    # the declaration is code too (a config section moves the key)
+    v = versions(TWO_STAGES.replace('@stage("right", sections=("source",))', '@stage("right", sections=("double",))'))
+    assert v["run_right"][0] != right and v["run_left"][0] == left
+    # an unused function, a docstring, a comment: nothing changes
+    v = versions(TWO_STAGES.replace("return 0", "return 1").replace("def run_left(ctx):", 'def run_left(ctx):\n    """Doc."""  # note'))
+    assert (v["run_left"][0], v["run_right"][0]) == (left, right)
+    # a module the right stage imports lazily
+    total = toy_pkg / "total.py"
+    total.write_text(total.read_text() + "\nEXTRA = 1\n")
+    v = versions(TWO_STAGES)
+    assert v["run_right"][0] != right and v["run_left"][0] == left
+
+
+def test_every_kept_stage_version_is_its_function_slice():
+    """KEPT's entries are module:function, and two stages sharing a stage.py get different versions."""
+    from kept_lib.graph import KEPT
+
+    cfg = KEPT.load_config()
+    planned = plan(KEPT.graph, cfg).stages
+    assert all(":" in s.entry for s in planned)
+    by_module: dict[str, set[str]] = {}
+    for s in planned:
+        by_module.setdefault(s.entry.partition(":")[0], set()).add(s.code_version)
+    shared = {m: v for m, v in by_module.items() if sum(1 for s in planned if s.entry.startswith(m + ":")) > 1}
+    assert shared and all(len(v) > 1 for v in shared.values())
+
+
 def _toy_keys():
     from toy_kept.graph import TOY
 

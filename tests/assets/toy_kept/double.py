@@ -1,8 +1,10 @@
 import time
 
+from kept_lib.pipeline import stage
 from toy_kept.helpers import scale
 
 
+@stage("double", sections=("double",), description="every number times the factor")
 def run_double(ctx):
     time.sleep(ctx.config.delay_s)
     values = ctx.parent("source").read_json("values.json")

@@ -1,3 +1,7 @@
+from kept_lib.pipeline import stage
+
+
+@stage("flaky", sections=("flaky",), enabled=lambda cfg: cfg.flaky.enabled, description="writes one file, may fail")
 def run_flaky(ctx):
     (ctx.out_dir / "part.bin").write_bytes(b"x" * 1000)
     if ctx.config.fail_midway:

@@ -1,15 +1,16 @@
-from kept_lib.pipeline import PipelineDefinition, StageGraph, StageSpec
+from kept_lib.pipeline import PipelineDefinition
 from toy_kept.config import ToyConfig
+from toy_kept.double import run_double
+from toy_kept.flaky import run_flaky
+from toy_kept.source import run_source
+from toy_kept.total import run_total
 
-TOY = PipelineDefinition(
-    name="toy",
-    graph=StageGraph(
-        (
-            StageSpec("source", "toy_kept.source:run_source", ("source",)),
-            StageSpec("double", "toy_kept.double:run_double", ("double",), ("source",)),
-            StageSpec("total", "toy_kept.total:run_total", ("total",), ("double",)),
-            StageSpec("flaky", "toy_kept.flaky:run_flaky", ("flaky",), ("source",), enabled=lambda c: c.flaky.enabled),
-        )
-    ),
-    config_model=ToyConfig,
-)
+
+def toy_dag(stage):
+    source = stage(run_source)
+    double = stage(run_double, source)
+    stage(run_total, double)
+    stage(run_flaky, source)
+
+
+TOY = PipelineDefinition.from_dag("toy", toy_dag, ToyConfig)

@@ -1,6 +1,9 @@
 import time
 
+from kept_lib.pipeline import stage
 
+
+@stage("source", sections=("source",), description="a list of numbers")
 def run_source(ctx):
     time.sleep(ctx.config.delay_s)
     values = list(range(ctx.config.n))

@@ -1,6 +1,9 @@
 import time
 
+from kept_lib.pipeline import stage
 
+
+@stage("total", sections=("total",), description="the sum")
 def run_total(ctx):
     time.sleep(ctx.config.delay_s)
     values = ctx.parent("double").read_json("values.json")

@@ -15,8 +15,8 @@ from typing import Literal
 from prefect import Flow, flow
 
 from flows.pipeline import KEPT
+from kept_lib.pipeline import load_definition
 from flows.runner import PipelineRun
-from tasks.stages import task_for
 
 
 class MissingUpstreamError(RuntimeError):
@@ -37,7 +37,7 @@ def run_single_stage(
             raise ValueError(f"stage {stage!r} is disabled in this configuration")
         if upstream == "reuse" and (missing := run.plan.missing_ancestors(run.store, stage)):
             raise MissingUpstreamError(f"stage {stage} needs {missing}, not in {run.store.root}; run with upstream=compute")
-        run.run_plan_in_order(task_for)
+        run.run_dag()
     return run.finish()
 
 
@@ -56,24 +56,7 @@ def _stage_flow(stage: str) -> Flow:
     return flow(rerun_stage, name=f"kept-{stage.replace('_', '-')}", log_prints=True, persist_result=False)
 
 
-dataset_flow = _stage_flow("dataset")
-split_flow = _stage_flow("split")
-clips_flow = _stage_flow("clips")
-encoder_flow = _stage_flow("encoder")
-kb_flow = _stage_flow("kb")
-retrieve_flow = _stage_flow("retrieve")
-backbone_flow = _stage_flow("backbone")
-stage_a_flow = _stage_flow("stage_a")
-stage_b_flow = _stage_flow("stage_b")
-stage_c_flow = _stage_flow("stage_c")
-predict_flow = _stage_flow("predict")
-baselines_flow = _stage_flow("baselines")
-evaluate_flow = _stage_flow("evaluate")
-
-STAGE_FLOWS: dict[str, Flow] = {
-    f.fn.__name__.removesuffix("_flow"): f
-    for f in (
-        dataset_flow, split_flow, clips_flow, encoder_flow, kb_flow, retrieve_flow, backbone_flow,
-        stage_a_flow, stage_b_flow, stage_c_flow, predict_flow, baselines_flow, evaluate_flow,
-    )
-}
+# One flow per stage, derived from the DAG; prefect.yaml names them flows/single_stage.py:<stage>_flow
+# (tests/flows/test_deployments.py checks the two agree).
+STAGE_FLOWS: dict[str, Flow] = {name: _stage_flow(name) for name in load_definition(KEPT).graph.names}
+globals().update({f"{name}_flow": f for name, f in STAGE_FLOWS.items()})

@@ -16,6 +16,7 @@ from typing import Any
 from prefect import Task, get_run_logger, task
 from prefect.cache_policies import NO_CACHE
 
+from kept_lib.graph import KEPT
 from kept_lib.pipeline import PlannedStage, load_definition, run_planned_stage
 from kept_lib.store import ArtifactRef, ArtifactStore
 
@@ -165,26 +166,12 @@ def stage_task(name: str) -> Task:
     )
 
 
-dataset = stage_task("dataset")
-split = stage_task("split")
-clips = stage_task("clips")
-encoder = stage_task("encoder")
-kb = stage_task("kb")
-retrieve = stage_task("retrieve")
-backbone = stage_task("backbone")
-stage_a = stage_task("stage_a")
-stage_b = stage_task("stage_b")
-stage_c = stage_task("stage_c")
-predict = stage_task("predict")
-baselines = stage_task("baselines")
-evaluate = stage_task("evaluate")
-
-TASKS: dict[str, Task] = {
-    t.name: t
-    for t in (dataset, split, clips, encoder, kb, retrieve, backbone, stage_a, stage_b, stage_c, predict, baselines, evaluate)
-}
+# One task per stage of KEPT, derived from its DAG (a custom pipeline's stages get theirs in task_for).
+TASKS: dict[str, Task] = {name: stage_task(name) for name in KEPT.graph.names}
 
 
 def task_for(name: str) -> Task:
-    """The task of a KEPT stage, or a fresh one for a stage of a custom graph."""
-    return TASKS.get(name) or stage_task(name)
+    """The task of a KEPT stage, or one made (once) for a stage of a custom pipeline."""
+    if name not in TASKS:
+        TASKS[name] = stage_task(name)
+    return TASKS[name]
