@@ -115,3 +115,42 @@ def test_bad_config_fails_before_any_work(toy):
     assert not (toy.root / "store").exists()
     rc, _, err = toy("run", "--stage", "nope", check=False)
     assert rc != 0 and "unknown stage 'nope'" in err
+
+
+SQUARE = '''from kept_lib.stage_api import stage
+
+
+@stage("square", sections=("double",), description="every doubled number squared")
+def run_square(ctx):
+    values = ctx.parent("double").read_json("values.json")
+    ctx.write_json("values.json", [v * v for v in values])
+    return {"n": len(values)}
+'''
+
+
+def test_adding_a_stage_is_its_module_plus_one_line_of_the_dag(toy):
+    """The stage recipe (docs/adding-a-stage.md): write the module, add one `stage(...)` line to the DAG.
+    Planning, the Prefect task, the flow, single-stage runs and lineage pick it up; no other file changes,
+    and every existing stage keeps its key."""
+    toy("run")
+    before = {s: r["key"] for s, r in latest(toy.root).items()}
+    (toy.root / "toy_kept" / "square.py").write_text(SQUARE)
+    graph = toy.root / "toy_kept" / "graph.py"
+    text = graph.read_text()
+    graph.write_text(text.replace("from toy_kept.total import run_total\n",
+                                  "from toy_kept.square import run_square\nfrom toy_kept.total import run_total\n")
+                     .replace("    stage(run_total, double)\n", "    stage(run_total, double)\n    stage(run_square, double)\n"))
+    _forget_toy_modules()
+    out = toy("plan")[1]
+    assert "square" in out
+    toy("run")
+    after = latest(toy.root)
+    assert {s: r["status"] for s, r in after.items()} == {"source": "reused", "double": "reused", "total": "reused",
+                                                         "square": "computed"}
+    assert {s: after[s]["key"] for s in before} == before
+    square = json.loads((toy.root / "store" / "square" / after["square"]["key"] / "values.json").read_text())
+    assert square == [(2 * v) ** 2 for v in range(5)]
+    toy("run", "--stage", "square", "--force", "square")
+    assert {s: r["status"] for s, r in latest(toy.root).items()} == {"source": "reused", "double": "reused", "square": "forced"}
+    lines = toy("lineage", "square")[1].strip().splitlines()
+    assert lines[0].startswith("square ") and "double" in lines[1] and "source" in lines[2]
