@@ -87,12 +87,12 @@ def main() -> None:
 
     from nuscenes.nuscenes import NuScenes
 
-    from kept_lib.clips.split import _scene_samples, make_split
+    from kept_lib.clips.split import make_split, read_scene_samples
     from kept_lib.dataset import get_official_splits
 
     dataroot, version = _world(args)
     nusc = NuScenes(version, str(dataroot), verbose=False)
-    split = make_split(_scene_samples(dataroot, version), get_official_splits(dataroot, version), SplitConfig())
+    split = make_split(read_scene_samples(dataroot, version), get_official_splits(dataroot, version), SplitConfig())
     cfg = ClipsConfig(on_missing_image="ignore")
     after = extract_mod.extract_clips(nusc, split["subsets"], cfg)
     with mock.patch.object(extract_mod, "ego_kinematics", central_kinematics):

@@ -33,7 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from kept_lib.clips.config import ClipsConfig, SplitConfig  # noqa: E402
 from kept_lib.clips.extract import extract_clips, write_clips  # noqa: E402
-from kept_lib.clips.split import _scene_samples, make_split  # noqa: E402
+from kept_lib.clips.split import make_split, read_scene_samples  # noqa: E402
 
 
 def _world(args) -> tuple[Path, str]:
@@ -71,7 +71,7 @@ def main() -> None:
     t = time.perf_counter()
     nusc = NuScenes(version, str(dataroot), verbose=False)
     load_s = time.perf_counter() - t
-    split = make_split(_scene_samples(dataroot, version), get_official_splits(dataroot, version), SplitConfig())
+    split = make_split(read_scene_samples(dataroot, version), get_official_splits(dataroot, version), SplitConfig())
     cfg = ClipsConfig(on_missing_image="ignore")
 
     runs = []

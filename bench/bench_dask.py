@@ -82,8 +82,7 @@ def _trainval_clips_job(world_dir: Path, out_root: Path):
     from bench_clips import _world
 
     from kept_lib.clips.config import ClipsConfig, SplitConfig
-    from kept_lib.clips.extract import run_clips_stage
-    from kept_lib.clips.split import run_split_stage
+    from kept_lib.clips.stage import run_clips_stage, run_split_stage
 
     root, version = _world(SimpleNamespace(dataroot=None, version=None, world_dir=str(world_dir)))
     ds = out_root / "dataset"
@@ -114,7 +113,7 @@ def main() -> None:
     from distributed import Client, LocalCluster
 
     from kept_lib.clips.config import ClipsConfig
-    from kept_lib.clips.extract import run_clips_stage
+    from kept_lib.clips.stage import run_clips_stage
     from kept_lib.kb.config import KBConfig
     from kept_lib.kb.stage import run_kb_stage
 

@@ -25,9 +25,9 @@ STAGES = StageGraph(
     (
         StageSpec("dataset", "kept_lib.dataset.stage:run_dataset_stage", ("dataset",),
                   description="synthetic nuScenes-format world, or a checked nuScenes dataroot"),
-        StageSpec("split", "kept_lib.clips.split:run_split_stage", ("split",), ("dataset",),
+        StageSpec("split", "kept_lib.clips.stage:run_split_stage", ("split",), ("dataset",),
                   description="scene-level encoder / finetune / kb / val / test subsets with a leak check"),
-        StageSpec("clips", "kept_lib.clips.extract:run_clips_stage", ("clips",), ("dataset", "split"),
+        StageSpec("clips", "kept_lib.clips.stage:run_clips_stage", ("clips",), ("dataset", "split"),
                   description="7-frame clips, ego trajectories and status, eval agents, VQA rows (Parquet)"),
         StageSpec("encoder", "kept_lib.video_encoder.train:run_encoder_stage", ("encoder",), ("dataset", "clips"),
                   description="TFSF video encoder, self-supervised with hard negatives"),

@@ -1,4 +1,4 @@
-"""The ``split`` stage: a scene-level split of the official train scenes, with a leak check.
+"""Scene-level split of the official train scenes (the work of the ``split`` stage), with a leak check.
 
 Subsets ``encoder``, ``finetune``, ``kb`` and ``val`` are drawn from the official *train* scenes;
 ``test`` is the official *val* split. Whole scenes are assigned, never single samples: the paper
@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from kept_lib.clips.config import ALL_SUBSETS, TRAIN_SUBSETS, SplitConfig
-from kept_lib.stage_api import StageContext, StageInputError
+from kept_lib.stage_api import StageInputError
 
 
 class SplitLeakError(StageInputError):
@@ -149,8 +149,12 @@ def read_split(path: Path) -> dict[str, list[str]]:
     return {k: list(subsets[k]) for k in ALL_SUBSETS}
 
 
-def _scene_samples(dataroot: Path, version: str) -> dict[str, int]:
-    """Scene name -> nbr_samples from scene.json: the split needs no other table, so no full devkit load."""
+def read_scene_samples(dataroot: Path, version: str) -> dict[str, int]:
+    """Scene name -> nbr_samples from scene.json: the split needs no other table, so no full devkit load.
+
+    Raises:
+        StageInputError: scene.json is missing, not JSON, or a record lacks an integer ``nbr_samples``.
+    """
     path = Path(dataroot) / version / "scene.json"
     if not path.exists():
         raise StageInputError(f"nuScenes table {path} does not exist")
@@ -165,34 +169,3 @@ def _scene_samples(dataroot: Path, version: str) -> dict[str, int]:
         raise StageInputError(f"{path}: a scene record has no field {e.args[0]!r}") from None
     except (TypeError, ValueError):
         raise StageInputError(f"{path}: must be a list of scene records with an integer 'nbr_samples'") from None
-
-
-def run_split_stage(ctx: StageContext) -> dict:
-    """Stage ``split``: parent ``dataset``; writes ``split.json``.
-
-    Returns:
-        Summary: scenes and samples per subset, the achieved sample shares, the leak check.
-    """
-    from kept_lib.dataset import get_dataroot, get_official_splits
-
-    cfg = ctx.config
-    if not isinstance(cfg, SplitConfig):
-        raise StageInputError(f"split stage needs a SplitConfig, got {type(cfg).__name__}")
-    dataroot, version = get_dataroot(ctx.parent("dataset"))
-    official = get_official_splits(dataroot, version)
-    split = make_split(_scene_samples(dataroot, version), official, cfg)
-    ctx.write_json("split.json", split)
-    if split["empty_subsets"]:
-        ctx.log.warning("split: subsets %s received no scene; stages that read them will refuse to run "
-                        "(set split.proportions or use more scenes)", split["empty_subsets"])
-    ctx.log.info(
-        "split: %s",
-        ", ".join(f"{k} {v['scenes']} scenes / {v['samples']} samples" for k, v in split["counts"].items()),
-    )
-    return {
-        "scenes": {k: v["scenes"] for k, v in split["counts"].items()},
-        "samples": {k: v["samples"] for k, v in split["counts"].items()},
-        "achieved_share": split["achieved_share"],
-        "leak_check_passed": split["leak_check"]["passed"],
-        "empty_subsets": split["empty_subsets"],
-    }

@@ -52,7 +52,7 @@ def _run(stage, fn, cfg, parents, out, map_fn=None):
 def world(tmp_path_factory):
     """A 6-scene synthetic world with its dataset and split views."""
     from kept_lib.clips.config import SplitConfig
-    from kept_lib.clips.split import run_split_stage
+    from kept_lib.clips.stage import run_split_stage
     from kept_lib.synthetic import SyntheticWorldConfig, generate_world
 
     tmp = tmp_path_factory.mktemp("sharded")
@@ -93,7 +93,8 @@ def test_torch_threads_sets_and_restores_even_on_error():
 
 def test_clips_sharded_equals_sequential(world):
     from kept_lib.clips.config import ClipsConfig
-    from kept_lib.clips.extract import CLIP_FILES, run_clips_stage
+    from kept_lib.clips.extract import CLIP_FILES
+    from kept_lib.clips.stage import run_clips_stage
 
     tmp, dataset, split = world
     parents = {"dataset": dataset, "split": split}
@@ -113,7 +114,7 @@ def test_clips_sharded_equals_sequential(world):
 
 def test_kb_sharded_equals_sequential(world):
     from kept_lib.clips.config import ClipsConfig
-    from kept_lib.clips.extract import run_clips_stage
+    from kept_lib.clips.stage import run_clips_stage
     from kept_lib.kb.config import KBConfig
     from kept_lib.kb.stage import read_embeddings, run_kb_stage
     from kept_lib.video_encoder.config import TFSFModelConfig

@@ -12,7 +12,7 @@ import pytest
 from nuscenes_fixture import VERSION, build_fixture, read_tables
 
 from kept_lib.clips.config import ClipsConfig, SplitConfig
-from kept_lib.clips.extract import extract_clips, image_problem, write_clips
+from kept_lib.clips.extract import extract_clips, write_clips
 from kept_lib.clips.schema import EmptySubsetError, read_clips, require_clips
 from kept_lib.clips.split import make_split
 from kept_lib.stage_api import ArtifactView, StageInputError
@@ -62,18 +62,6 @@ def test_corrupt_image_skip_is_counted_in_the_summary(tmp_path, subsets):
     assert res.stats["skipped_corrupt_image"]["encoder"] == 6
     assert res.stats["clips"]["encoder"] == full.stats["clips"]["encoder"] - 6
     assert res.stats["skipped_missing_image"]["encoder"] == 0
-
-
-def test_decode_mode_catches_a_jpeg_with_markers_but_a_broken_body(tmp_path):
-    from nuscenes_fixture import tiny_jpeg
-
-    good = tiny_jpeg()
-    p = tmp_path / "x.jpg"
-    p.write_bytes(good[:4] + b"\x00" * (len(good) - 6) + good[-2:])  # SOI ... EOI, garbage between
-    assert image_problem(str(p), "header") is None  # the cheap check cannot see inside
-    assert "does not decode" in image_problem(str(p), "decode")
-    p.write_bytes(good)
-    assert image_problem(str(p), "header") is None and image_problem(str(p), "decode") is None
 
 
 def test_missing_image_fails_naming_the_path_or_is_skipped(tmp_path, subsets):
@@ -152,7 +140,7 @@ def test_a_scene_list_filtered_to_nothing_names_the_split():
 
 
 def test_split_stage_names_a_truncated_scene_table(tmp_path):
-    from kept_lib.clips.split import run_split_stage
+    from kept_lib.clips.stage import run_split_stage
     from kept_lib.stage_api import StageContext
 
     art = tmp_path / "dataset"

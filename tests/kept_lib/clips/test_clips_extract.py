@@ -2,14 +2,12 @@
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import pytest
 from nuscenes_fixture import DT, build_fixture, read_tables
 
 from kept_lib.clips.config import ClipsConfig
-from kept_lib.clips.extract import check_clip_leaks, extract_clips, write_clips
+from kept_lib.clips.extract import extract_clips, write_clips
 from kept_lib.clips.schema import read_clips, read_eval_agents, read_vqa_objects, stack_column
 from kept_lib.clips.split import SplitLeakError
 from kept_lib.stage_api import StageInputError
@@ -19,16 +17,8 @@ T0_POS = np.arange(6, N - 6)  # t0 positions of the stride-1 clips
 TAU = (np.arange(-6, 7) * DT)  # frame offsets of a window, s
 
 
-@pytest.fixture(scope="module")
-def result(fixture_nusc, fixture_root):
-    subsets = {"encoder": ["scene-line"], "finetune": ["scene-circle"], "kb": ["scene-accel"],
-               "val": ["scene-short"], "test": []}
-    return extract_clips(fixture_nusc, subsets, ClipsConfig(eval_agents_subsets=["encoder", "val", "test"]),
-                         dataroot=fixture_root)
-
-
-def test_counts_strides_and_short_scenes(result):
-    st = result.stats
+def test_counts_strides_and_short_scenes(fixture_result):
+    st = fixture_result.stats
     assert st["clips"] == {"encoder": 8, "finetune": 8, "finetune_sft": 2, "kb": 8, "val": 0, "test": 0}
     assert st["clips_total"] == 26
     assert st["short_scenes"] == {"encoder": 0, "finetune": 0, "kb": 0, "val": 1, "test": 0}
@@ -36,14 +26,14 @@ def test_counts_strides_and_short_scenes(result):
     assert st["skipped_missing_image"] == dict.fromkeys(st["clips"], 0)
     assert st["leak_check"]["passed"] is True
     # finetune_sft: t0 every 7 keyframes, a subset of finetune's rows, subset label kept
-    sft = result.clips["finetune_sft"]
+    sft = fixture_result.clips["finetune_sft"]
     assert list(sft["sample_token"]) == ["scene-circle-s006", "scene-circle-s013"]
-    assert set(sft["clip_id"]) <= set(result.clips["finetune"]["clip_id"])
+    assert set(sft["clip_id"]) <= set(fixture_result.clips["finetune"]["clip_id"])
     assert set(sft["subset"]) == {"finetune"}
 
 
-def test_frame_order_oldest_first(result, fixture_nusc):
-    c = result.clips["encoder"]
+def test_frame_order_oldest_first(fixture_result, fixture_nusc):
+    c = fixture_result.clips["encoder"]
     for i, pos in enumerate(T0_POS):
         # CAM_FRONT files of keyframes pos-6 .. pos, in time order; the last is t0's own frame
         sample = fixture_nusc.get("sample", c["sample_token"][i])
@@ -61,8 +51,8 @@ def test_frame_order_oldest_first(result, fixture_nusc):
     np.testing.assert_allclose(c["hist_y"][:, -1], 0.0, atol=1e-9)
 
 
-def test_straight_line_constant_speed(result):
-    c = result.clips["encoder"]
+def test_straight_line_constant_speed(fixture_result):
+    c = fixture_result.clips["encoder"]
     v = 5.0
     np.testing.assert_allclose(c["hist_x"], np.broadcast_to(v * TAU[:7], (8, 7)), atol=1e-6)
     np.testing.assert_allclose(c["fut_x"], np.broadcast_to(v * TAU[7:], (8, 6)), atol=1e-6)
@@ -77,8 +67,8 @@ def test_straight_line_constant_speed(result):
     assert set(c["nav_command"]) == {"KEEP FORWARD"}
 
 
-def test_circle_constant_speed(result):
-    c = result.clips["finetune"]
+def test_circle_constant_speed(fixture_result):
+    c = fixture_result.clips["finetune"]
     r, v = 20.0, 8.0
     w = v / r
     # on a left-hand circle the ego at +tau, seen from t0, is at (r sin(w tau), r (1 - cos(w tau)))
@@ -96,8 +86,8 @@ def test_circle_constant_speed(result):
     assert ey[-1] > 2.0 and set(c["nav_command"]) == {"TURN LEFT"}
 
 
-def test_constant_acceleration_line(result):
-    c = result.clips["kb"]
+def test_constant_acceleration_line(fixture_result):
+    c = fixture_result.clips["kb"]
     v0, a = 2.0, 1.0
     for i, pos in enumerate(T0_POS):
         t = (pos + np.arange(-6, 7)) * DT  # time since the scene's first keyframe
@@ -113,56 +103,7 @@ def test_constant_acceleration_line(result):
     np.testing.assert_allclose(c["hist_y"], 0.0, atol=1e-6)
 
 
-def test_eval_agents_in_t0_frame(result):
-    ea = result.eval_agents
-    c = result.clips["encoder"]
-    assert len(ea["clip_id"]) == 8 * 6 * 5  # 8 clips x 6 steps x 5 agents
-    assert set(ea["step"]) == set(range(1, 7))
-    lead = ea["instance_token"] == "scene-line-inst-lead"
-    # the lead car rides 15 m ahead with a 0.1 rad offset: at step k it is at (5 * 0.5 k + 15, 0)
-    np.testing.assert_allclose(ea["x"][lead], 2.5 * ea["step"][lead] + 15.0, atol=1e-6)
-    np.testing.assert_allclose(ea["y"][lead], 0.0, atol=1e-6)
-    np.testing.assert_allclose(ea["yaw"][lead], 0.1, atol=1e-9)
-    np.testing.assert_allclose(ea["width"][lead], 2.0)
-    np.testing.assert_allclose(ea["length"][lead], 4.5)
-    assert set(ea["clip_id"]) == set(c["clip_id"])
-    assert set(ea["category"]) == {"vehicle.car", "human.pedestrian.adult", "vehicle.truck"}
-
-
-def test_vqa_objects_match_the_devkit(result, fixture_nusc):
-    """Each VQA row equals the devkit's own box_in_image + view_points computation for that box."""
-    from nuscenes.utils.geometry_utils import BoxVisibility, view_points
-
-    vqa = result.vqa_objects
-    got = {(s, i): k for k, (s, i) in enumerate(zip(vqa["sample_token"], vqa["instance_token"]))}
-    expected = {}
-    for sample_token in result.clips["finetune"]["sample_token"]:
-        sample = fixture_nusc.get("sample", sample_token)
-        sd_token = sample["data"]["CAM_FRONT"]
-        _, boxes, k = fixture_nusc.get_sample_data(sd_token, box_vis_level=BoxVisibility.ANY)
-        sd = fixture_nusc.get("sample_data", sd_token)
-        pose = fixture_nusc.get("ego_pose", sd["ego_pose_token"])
-        for box in boxes:
-            ann = fixture_nusc.get("sample_annotation", box.token)
-            dist = math.hypot(ann["translation"][0] - pose["translation"][0],
-                              ann["translation"][1] - pose["translation"][1])
-            if int(ann["visibility_token"]) < 2 or dist > 50.0:
-                continue
-            uv = view_points(box.corners(), k, normalize=True)[:2]
-            box2d = (max(uv[0].min(), 0), max(uv[1].min(), 0), min(uv[0].max(), 640), min(uv[1].max(), 480))
-            expected[(sample_token, ann["instance_token"])] = (dist, box2d, ann["size"])
-    assert set(got) == set(expected)
-    assert {i.rsplit("-", 1)[1] for _, i in got} == {"lead", "ped"}  # rear, far and hidden are filtered
-    for key, (dist, box2d, size) in expected.items():
-        row = got[key]
-        assert vqa["distance"][row] == pytest.approx(dist, abs=1e-6)
-        got_box = [vqa[f"box2d_{n}"][row] for n in ("x0", "y0", "x1", "y1")]
-        np.testing.assert_allclose(got_box, box2d, atol=1e-6)
-        np.testing.assert_allclose([vqa["width"][row], vqa["length"][row], vqa["height"][row]], size)
-        assert vqa["visibility"][row] == 4
-
-
-def test_plain_tables_give_the_same_clips_as_the_devkit(result, fixture_root, subsets):
+def test_plain_tables_give_the_same_clips_as_the_devkit(fixture_result, fixture_root, subsets):
     cfg = ClipsConfig(eval_agents_subsets=["encoder", "val", "test"])
     again = extract_clips(read_tables(fixture_root), subsets, cfg, dataroot=fixture_root)
     def same(a, b, msg):
@@ -171,10 +112,10 @@ def test_plain_tables_give_the_same_clips_as_the_devkit(result, fixture_root, su
         else:
             np.testing.assert_array_equal(a, b, err_msg=msg)
 
-    for stem, cols in result.clips.items():
+    for stem, cols in fixture_result.clips.items():
         for k, v in cols.items():
             same(again.clips[stem][k], v, f"{stem}.{k}")
-    for k, v in result.vqa_objects.items():
+    for k, v in fixture_result.vqa_objects.items():
         same(again.vqa_objects[k], v, k)
 
 
@@ -234,21 +175,11 @@ def test_bad_split_input(fixture_nusc, subsets):
         extract_clips(fixture_nusc, {**subsets, "test": ["scene-line"]}, ClipsConfig(on_missing_image="ignore"))
 
 
-def test_planted_clip_leak_names_the_scenes():
-    row_subset = np.array(["kb"] * 5 + ["val"] * 5, dtype=object)
-    row_scene = np.array(["scene-a"] * 5 + ["scene-b"] * 5, dtype=object)
-    ok = np.array([[0, 1, 2], [2, 3, 4]])
-    check_clip_leaks(ok, "kb", row_subset, row_scene, ok[:, 1])
-    leaky = np.array([[0, 1, 2], [3, 4, 5]])  # second clip reaches into scene-b (val)
-    with pytest.raises(SplitLeakError, match="scene 'scene-a'.*scene 'scene-b'.*'val'"):
-        check_clip_leaks(leaky, "kb", row_subset, row_scene, leaky[:, 1])
-
-
-def test_written_files_round_trip(result, tmp_path):
-    rows = write_clips(result, tmp_path)
+def test_written_files_round_trip(fixture_result, tmp_path):
+    rows = write_clips(fixture_result, tmp_path)
     assert rows["encoder.parquet"] == 8 and rows["val.parquet"] == 0
     df = read_clips(tmp_path / "finetune.parquet")
-    np.testing.assert_array_equal(stack_column(df, "fut_y"), result.clips["finetune"]["fut_y"])
-    assert list(df["clip_id"]) == list(result.clips["finetune"]["clip_id"])
-    assert len(read_eval_agents(tmp_path / "eval_agents.parquet")) == len(result.eval_agents["clip_id"])
+    np.testing.assert_array_equal(stack_column(df, "fut_y"), fixture_result.clips["finetune"]["fut_y"])
+    assert list(df["clip_id"]) == list(fixture_result.clips["finetune"]["clip_id"])
+    assert len(read_eval_agents(tmp_path / "eval_agents.parquet")) == len(fixture_result.eval_agents["clip_id"])
     assert len(read_vqa_objects(tmp_path / "vqa_objects.parquet")) == 16

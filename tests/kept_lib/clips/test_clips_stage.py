@@ -10,9 +10,9 @@ import pytest
 from nuscenes_fixture import VERSION, build_fixture
 
 from kept_lib.clips.config import ClipsConfig, SplitConfig
-from kept_lib.clips.extract import run_clips_stage
 from kept_lib.clips.schema import read_clips, read_eval_agents, read_vqa_objects, stack_column
-from kept_lib.clips.split import SplitLeakError, run_split_stage
+from kept_lib.clips.split import SplitLeakError
+from kept_lib.clips.stage import run_clips_stage, run_split_stage
 from kept_lib.stage_api import ArtifactView, StageContext
 
 FILES = ["encoder", "finetune", "finetune_sft", "kb", "val", "test"]

@@ -1,0 +1,132 @@
+"""The columns of the clips schema for a set of t0 keyframes: the 13-keyframe window of each clip, its ego
+trajectory and status in the t0 ego frame, its navigation command; and the frame-level leak check.
+
+A clip is a keyframe t0 with ``history_frames`` earlier and ``future_frames`` later keyframes of the same
+scene (docs/contracts.md). Everything is one gather of ``(M, 13)`` window indices and one einsum into the
+t0 ego frames; there is no Python loop per clip or per pose.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from kept_lib.clips.config import ClipsConfig
+from kept_lib.clips.geometry import to_frame
+from kept_lib.clips.schema import SURROUND_CHANNELS
+from kept_lib.clips.split import SplitLeakError
+from kept_lib.clips.tables import Keyframes
+
+COMMANDS = ("TURN LEFT", "TURN RIGHT", "KEEP FORWARD")
+
+
+def check_clip_leaks(windows: np.ndarray, clip_subset: str, row_subset: np.ndarray, row_scene: np.ndarray,
+                     clip_rows: np.ndarray) -> None:
+    """Check that every frame of every clip lies in the clip's own scene and subset.
+
+    Args:
+        windows: ``(M, T)`` keyframe indices of each clip's frames (history, t0, future).
+        clip_subset: the subset the clips are filed under.
+        row_subset: ``(N,)`` subset of each keyframe's scene (object; None when in no subset).
+        row_scene: ``(N,)`` scene name of each keyframe.
+        clip_rows: ``(M,)`` t0 keyframe index of each clip.
+
+    Raises:
+        SplitLeakError: naming the clip's scene and the scene/subset of the offending frame.
+    """
+    if windows.size == 0:
+        return
+    bad = (row_subset[windows] != clip_subset) | (row_scene[windows] != row_scene[clip_rows][:, None])
+    if bad.any():
+        m, t = np.argwhere(bad)[0]
+        f = windows[m, t]
+        raise SplitLeakError(
+            f"clip leak: a {clip_subset!r} clip of scene {row_scene[clip_rows[m]]!r} has a frame from scene "
+            f"{row_scene[f]!r} (subset {row_subset[f]!r})"
+        )
+
+
+def clip_columns(kf: Keyframes, kin: dict[str, np.ndarray], g: np.ndarray, subset: str,
+                 cfg: ClipsConfig) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Columns of the clips schema for t0 keyframes ``g``; also returns the ``(M, 13)`` windows.
+
+    Args:
+        kf: the keyframe index.
+        kin: per-keyframe ego kinematics (:func:`kept_lib.clips.geometry.ego_kinematics`).
+        g: ``(M,)`` t0 keyframe indices.
+        subset: the subset label of the rows.
+        cfg: the clips config (window lengths, navigation).
+    """
+    h, f = cfg.history_frames, cfg.future_frames
+    end = kf.scene_end[g][:, None]
+    win = g[:, None] + np.arange(-h, f + 1)[None, :]  # (M, 13), oldest first
+    fut_valid = win[:, h + 1:] <= end  # (M, 6)
+    win = np.minimum(win, end)  # partial futures repeat the last keyframe; masked below
+    local = to_frame(kf.translation[win], kf.translation[g], kf.rotation[g])  # (M, 13, 3) t0 frame
+    speed = kin["speed"][win]
+    fut_x = np.where(fut_valid, local[:, h + 1:, 0], np.nan)
+    fut_y = np.where(fut_valid, local[:, h + 1:, 1], np.nan)
+    fut_speed = np.where(fut_valid, speed[:, h + 1:], np.nan)
+    m = len(g)
+    nav_command, nav_x, nav_y = _navigation(kf, g, local, fut_valid, cfg)
+
+    scene_name = kf.scene_name[g]
+    sample_token = kf.sample_token[g]
+    clip_id = (scene_name + "/" + sample_token).astype(object)  # elementwise str + on object arrays
+    cols = {
+        "clip_id": clip_id,
+        "subset": np.full(m, subset, dtype=object),
+        "scene_name": scene_name,
+        "scene_token": kf.scene_token[g],
+        "sample_token": sample_token,
+        "t0_timestamp": kf.timestamp[g],
+        "front_paths": kf.filename["CAM_FRONT"][win[:, : h + 1]],
+        "surround_paths": np.stack([kf.filename[ch][g] for ch in SURROUND_CHANNELS], axis=1)
+        if m
+        else np.zeros((0, len(SURROUND_CHANNELS)), dtype=object),
+        "hist_x": local[:, : h + 1, 0],
+        "hist_y": local[:, : h + 1, 1],
+        "hist_speed": speed[:, : h + 1],
+        "fut_x": fut_x,
+        "fut_y": fut_y,
+        "fut_speed": fut_speed,
+        "fut_valid": fut_valid,
+        "speed_mps": kin["speed"][g],
+        "speed_kmh": kin["speed"][g] * 3.6,
+        "accel_forward": kin["accel_forward"][g],
+        "accel_left": kin["accel_left"][g],
+        "yaw_rate": kin["yaw_rate"][g],
+        "nav_command": nav_command,
+        "nav_x": nav_x,
+        "nav_y": nav_y,
+    }
+    return cols, win
+
+
+def _navigation(kf: Keyframes, g: np.ndarray, local: np.ndarray, fut_valid: np.ndarray,
+                cfg: ClipsConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(nav_command, nav_x, nav_y)`` of each clip under ``cfg.navigation`` (None / NaN where not used).
+
+    The command comes from the last valid future point's lateral offset (``command_threshold_m``); the
+    waypoint is the ego position ``waypoint_steps`` keyframes ahead, capped at the scene's last keyframe.
+    """
+    h = cfg.history_frames
+    m = len(g)
+    if cfg.navigation == "none":
+        nav_command = np.full(m, None, dtype=object)
+    else:
+        n_valid = fut_valid.sum(axis=1)
+        end_y = local[np.arange(m), h + n_valid, 1]  # last valid future point (t0 itself when none)
+        cmd = np.where(end_y >= cfg.command_threshold_m, 0, np.where(end_y <= -cfg.command_threshold_m, 1, 2))
+        nav_command = np.array(COMMANDS, dtype=object)[cmd]
+    if cfg.navigation == "waypoint":
+        nav_idx = np.minimum(g + cfg.waypoint_steps, kf.scene_end[g])
+        wp = to_frame(kf.translation[nav_idx][:, None, :], kf.translation[g], kf.rotation[g])[:, 0]
+        nav_x, nav_y = wp[:, 0], wp[:, 1]
+    else:
+        nav_x = nav_y = np.full(m, np.nan)
+    return nav_command, nav_x, nav_y
+
+
+def take_rows(cols: dict[str, np.ndarray], keep: np.ndarray) -> dict[str, np.ndarray]:
+    """The rows ``keep`` (a bool mask or indices) of every column."""
+    return {k: v[keep] for k, v in cols.items()}
