@@ -29,7 +29,7 @@ STAGES = StageGraph(
                   description="scene-level encoder / finetune / kb / val / test subsets with a leak check"),
         StageSpec("clips", "kept_lib.clips.extract:run_clips_stage", ("clips",), ("dataset", "split"),
                   description="7-frame clips, ego trajectories and status, eval agents, VQA rows (Parquet)"),
-        StageSpec("encoder", "kept_lib.video_encoder.train:run_encoder_stage", ("encoder",), ("dataset", "clips"),
+        StageSpec("encoder", "kept_lib.video_encoder.stage:run_encoder_stage", ("encoder",), ("dataset", "clips"),
                   description="TFSF video encoder, self-supervised with hard negatives"),
         StageSpec("kb", "kept_lib.kb.stage:run_kb_stage", ("kb",), ("dataset", "clips", "encoder"),
                   description="clip embeddings and the k-means + per-cluster HNSW knowledge base"),

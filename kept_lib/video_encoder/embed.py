@@ -6,8 +6,9 @@ fusion, BN with running statistics, GAP) depends on the frame alone, so every di
 once even when clips overlap (stride-1 clips share 6 of 7 frames), and the temporal transformer + head run
 per clip. The result equals ``model(clip)`` exactly (tests check it).
 
-:class:`RetrievalProbe` runs the same computation on frames decoded once, for the per-epoch validation
-retrieval metric of training (a monitor, and the checkpoint selection with ``select_by="val_retrieval"``).
+The trained encoder is read with ``kept_lib.video_encoder.artifact.load_encoder``. The per-epoch validation
+retrieval metric of training (``kept_lib.video_encoder.validation.RetrievalProbe``) runs the same
+computation (:func:`frame_index`, :func:`clips_from_frame_features`) on frames decoded once.
 """
 
 from __future__ import annotations
@@ -19,32 +20,9 @@ import numpy as np
 import pandas as pd
 import torch
 
-from kept_lib.stage_api import StageInputError
-from kept_lib.video_encoder.data import check_clips, load_frame, normalize, preprocess_frame
-from kept_lib.video_encoder.model import TFSFEncoder, _create_tfsf
-from kept_lib.video_encoder.quality import effective_rank, futures, knn_future_ade
-from kept_lib.video_encoder.train import WEIGHTS_FILE, read_model_config
-
-
-def load_encoder(encoder_dir: Path) -> TFSFEncoder:
-    """Rebuild the encoder from ``encoder_config.json`` and load ``model.safetensors``; eval mode.
-
-    Raises:
-        StageInputError: a file is missing or the weights do not match the config.
-    """
-    from safetensors.torch import load_file
-
-    encoder_dir = Path(encoder_dir)
-    cfg = read_model_config(encoder_dir)
-    weights = encoder_dir / WEIGHTS_FILE
-    if not weights.is_file():
-        raise StageInputError(f"encoder folder {encoder_dir} has no {WEIGHTS_FILE}")
-    model = _create_tfsf(cfg, seed=0)
-    try:
-        model.load_state_dict(load_file(str(weights)), strict=True)
-    except RuntimeError as e:
-        raise StageInputError(f"{weights} does not match {encoder_dir / 'encoder_config.json'}: {e}") from e
-    return model.eval()
+from kept_lib.video_encoder.artifact import load_encoder
+from kept_lib.video_encoder.data import check_clips, preprocess_frame
+from kept_lib.video_encoder.model import TFSFEncoder
 
 
 @torch.inference_mode()
@@ -93,53 +71,6 @@ def embed_clips_with(model: TFSFEncoder, clips: pd.DataFrame, dataroot: Path, ba
     unique, index = frame_index(clips)  # (N, T) into the distinct frames
     frame_feats = embed_frames(model, unique, dataroot, batch_size=8 * batch_size, progress=progress)  # (F, C')
     return clips_from_frame_features(model, frame_feats, index, batch_size)
-
-
-class RetrievalProbe:
-    """The validation retrieval metric of a model under training, on frames decoded once.
-
-    Queries (the validation clips) and a database (clips/kb.parquet, or the training clips) are preprocessed
-    exactly as :func:`embed_clips` does (the uint8 resized frames are cached; ImageNet normalisation at use);
-    each call embeds both with the model in eval mode and scores :func:`quality.knn_future_ade` (the futures of
-    each query's k nearest database clips) and the effective rank of the query embeddings.
-
-    Args:
-        queries, database: clips tables with ``front_paths``, ``fut_x``, ``fut_y``.
-        dataroot: the dataset root.
-        image_size: (H, W) of the encoder.
-        k: neighbours per query.
-        batch_size: clips per temporal forward; frames go in batches of 8 x this.
-    """
-
-    def __init__(self, queries: pd.DataFrame, database: pd.DataFrame, dataroot: Path, image_size: tuple[int, int],
-                 k: int = 1, batch_size: int = 16):
-        missing = [c for c in ("fut_x", "fut_y") for t in (queries, database) if c not in t.columns]
-        if missing:
-            raise StageInputError(f"validation retrieval needs future columns fut_x, fut_y in the clips; "
-                                  f"missing {sorted(set(missing))}")
-        unique, index = frame_index(pd.concat([queries[["front_paths"]], database[["front_paths"]]],
-                                              ignore_index=True))
-        size = tuple(image_size)
-        self.frames = torch.stack([load_frame(Path(dataroot) / p, size) for p in unique])  # (F, 3, H, W) uint8
-        self.query_index, self.db_index = index[:len(queries)], index[len(queries):]
-        self.query_fut = futures(queries["fut_x"], queries["fut_y"])  # (Nq, 6, 2)
-        self.db_fut = futures(database["fut_x"], database["fut_y"])  # (Nd, 6, 2)
-        self.k = min(k, len(database))
-        self.batch_size = batch_size
-
-    @torch.inference_mode()
-    def __call__(self, model: TFSFEncoder) -> dict[str, float]:
-        """-> {"val_retrieval_ade": metres (lower is better), "val_eff_rank": of the query embeddings}."""
-        was_training = model.training
-        model.eval()
-        step = 8 * self.batch_size
-        feats = torch.cat([model.forward_frames(normalize(self.frames[i:i + step]))
-                           for i in range(0, len(self.frames), step)])  # (F, C')
-        q = clips_from_frame_features(model, feats, self.query_index, self.batch_size)
-        db = clips_from_frame_features(model, feats, self.db_index, self.batch_size)
-        model.train(was_training)
-        return {"val_retrieval_ade": knn_future_ade(q, self.query_fut, db, self.db_fut, self.k),
-                "val_eff_rank": effective_rank(q.astype(np.float64))}
 
 
 def embed_clips(encoder_dir: Path, clips: pd.DataFrame, dataroot: Path, batch_size: int = 16,
