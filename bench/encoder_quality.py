@@ -37,10 +37,11 @@ import pandas as pd
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from kept_lib.video_encoder.embed import RetrievalProbe, embed_clips_with, load_encoder  # noqa: E402
+from kept_lib.video_encoder.artifact import load_encoder, read_model_config  # noqa: E402
+from kept_lib.video_encoder.embed import embed_clips_with  # noqa: E402
 from kept_lib.video_encoder.model import _create_tfsf  # noqa: E402
 from kept_lib.video_encoder.quality import futures, paired_gain, retrieval_errors  # noqa: E402
-from kept_lib.video_encoder.train import read_model_config  # noqa: E402
+from kept_lib.video_encoder.validation import RetrievalProbe  # noqa: E402
 
 
 def _from_store(store_root: Path, address: str | None) -> tuple[Path, Path, Path]:
@@ -70,7 +71,9 @@ def _train(enc_dir: Path, clips_dir: Path, dataroot: Path, overrides: dict, subs
            per_epoch: bool) -> dict:
     """Train with EncoderTrainConfig(**overrides) as the encoder stage does and save to ``enc_dir``."""
     from kept_lib.video_encoder.config import EncoderTrainConfig
-    from kept_lib.video_encoder.train import save_encoder, split_train_val, train_encoder
+    from kept_lib.video_encoder.artifact import save_encoder
+    from kept_lib.video_encoder.splits import split_train_val
+    from kept_lib.video_encoder.train import train_encoder
 
     cfg = EncoderTrainConfig.model_validate(overrides)
     train, val = split_train_val(pd.read_parquet(clips_dir / "encoder.parquet"),

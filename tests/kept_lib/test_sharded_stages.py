@@ -118,7 +118,7 @@ def test_kb_sharded_equals_sequential(world):
     from kept_lib.kb.stage import read_embeddings, run_kb_stage
     from kept_lib.video_encoder.config import TFSFModelConfig
     from kept_lib.video_encoder.model import _create_tfsf
-    from kept_lib.video_encoder.train import save_encoder
+    from kept_lib.video_encoder.artifact import save_encoder
 
     tmp, dataset, split = world
     clips, _ = _run("clips", run_clips_stage, ClipsConfig(), {"dataset": dataset, "split": split}, tmp / "clips_kb")

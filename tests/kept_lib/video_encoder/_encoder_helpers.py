@@ -22,6 +22,11 @@ def single_torch_thread():
     torch.set_num_threads(before)
 
 
+# the columns of curves.parquet, in the contract's order (docs/contracts.md, "encoder")
+CURVE_COLUMNS = ["epoch", "step", "train_loss", "val_loss", "pos_sim", "hard_neg_sim", "val_retrieval_ade",
+                 "val_eff_rank", "lr_encoder"]
+
+
 def tiny_model_config(**overrides) -> TFSFModelConfig:
     """The ``tfsf_encoder_test`` dimensions as a config (32 x 32, 3 frames)."""
     base = dict(swin="test", image_size=(32, 32), patch_size=8, fused_channels=16, temporal_layers=1,

@@ -1,4 +1,5 @@
-"""Resumable encoder training (issue 10): checkpoints in checkpoint_dir, exact resume, bad checkpoints ignored."""
+"""Resumable encoder training (issue 10): checkpoints in checkpoint_dir, exact resume, bad checkpoints ignored,
+the fingerprint a checkpoint must match."""
 
 from __future__ import annotations
 
@@ -12,10 +13,9 @@ from _simulated_kill import SimulatedKill, kill_after_checkpoint
 from safetensors.torch import load_file
 
 from kept_lib.training import list_checkpoints
-from kept_lib.video_encoder import train as train_mod
+from kept_lib.video_encoder import checkpoint as checkpoint_mod
+from kept_lib.video_encoder.checkpoint import train_digest
 from kept_lib.video_encoder.train import train_encoder
-
-pytestmark = pytest.mark.slow  # several complete encoder trainings
 
 __all__ = ["single_torch_thread"]  # autouse fixture: one torch thread per test
 
@@ -57,11 +57,12 @@ def _assert_same_run(result, last_weights, ref) -> None:
         assert torch.allclose(last_weights[name], t, atol=1e-6), name
 
 
+@pytest.mark.slow  # complete encoder trainings
 def test_resume_after_an_epoch_matches_the_uninterrupted_run(world, reference, tmp_path, caplog, monkeypatch):
     root, train, val = world
     ck = tmp_path / "ck"
     with monkeypatch.context() as m:
-        kill_after_checkpoint(m, train_mod, step=3)  # the end of epoch 1
+        kill_after_checkpoint(m, checkpoint_mod, step=3)  # the end of epoch 1
         with pytest.raises(SimulatedKill):
             train_encoder(_cfg(), train, val, root, checkpoint_dir=ck)
     (saved,) = list_checkpoints(ck)
@@ -77,12 +78,13 @@ def test_resume_after_an_epoch_matches_the_uninterrupted_run(world, reference, t
     _assert_same_run(result, load_file(str(last / "model.safetensors")), reference)
 
 
+@pytest.mark.slow  # complete encoder trainings
 def test_resume_mid_epoch_with_checkpoint_every_steps(world, reference, tmp_path, monkeypatch):
     root, train, val = world
     ck = tmp_path / "ck"
     cfg = _cfg()  # checkpoints at steps 2, 3 (epoch end), 4, 6 (end)
     with monkeypatch.context() as m:
-        kill_after_checkpoint(m, train_mod, step=4)
+        kill_after_checkpoint(m, checkpoint_mod, step=4)
         with pytest.raises(SimulatedKill):
             train_encoder(cfg, train, val, root, checkpoint_dir=ck, checkpoint_every_steps=2)
     result = train_encoder(cfg, train, val, root, checkpoint_dir=ck, checkpoint_every_steps=2)
@@ -91,20 +93,29 @@ def test_resume_mid_epoch_with_checkpoint_every_steps(world, reference, tmp_path
     _assert_same_run(result, load_file(str(last / "model.safetensors")), reference)
 
 
+@pytest.mark.slow  # complete encoder trainings
 def test_incompatible_or_half_written_checkpoint_is_ignored(world, tmp_path, caplog):
     root, train, val = world
     ck = tmp_path / "ck"
     one = _cfg(epochs=1)
     train_encoder(one, train, val, root, checkpoint_dir=ck)
-    with caplog.at_level(logging.WARNING, logger="kept_lib.video_encoder.train"):
+    with caplog.at_level(logging.WARNING, logger="kept_lib.video_encoder.checkpoint"):
         other = train_encoder(one.model_copy(update={"lr_head": 5e-4}), train, val, root, checkpoint_dir=ck)
     assert other.resumed_from_epoch == 0 and "another config" in caplog.text
     (saved,) = list_checkpoints(ck)  # now the lr_head=5e-4 run's
     (saved / "optimizer.safetensors").write_bytes((saved / "optimizer.safetensors").read_bytes()[:100])
     caplog.clear()
-    with caplog.at_level(logging.WARNING, logger="kept_lib.video_encoder.train"):
+    with caplog.at_level(logging.WARNING, logger="kept_lib.video_encoder.checkpoint"):
         again = train_encoder(one.model_copy(update={"lr_head": 5e-4}), train, val, root, checkpoint_dir=ck)
     assert again.resumed_from_epoch == 0 and "unreadable" in caplog.text
     pd.testing.assert_frame_equal(again.curves, other.curves)  # a clean fresh run, not a half-restored one
     (ck / list_checkpoints(ck)[0].name / "state.json").unlink()  # incomplete: no state.json
     assert list_checkpoints(ck) == []
+
+
+def test_fingerprint_ignores_the_thread_count(world):
+    """The thread count is not part of what a checkpoint must match: a resumed run may use other cores."""
+    _, clips, _ = world
+    cfg = tiny_train_config(epochs=1)
+    assert train_digest(cfg, clips, clips) == train_digest(cfg.model_copy(update={"torch_threads": 1}), clips, clips)
+    assert train_digest(cfg, clips, clips) != train_digest(cfg.model_copy(update={"lr_head": 5e-4}), clips, clips)
