@@ -57,12 +57,13 @@ class RunState:
     epoch: int = 0  # completed epochs
     batch: int = 0  # batches done of epoch ``epoch + 1`` (a mid-epoch checkpoint; 0 at an epoch end)
     step: int = 0  # optimizer steps done
-    partial: dict[str, list[float]] = field(default_factory=empty_partial)  # per-step losses, pos_sims, neg_sims
-    # of the epoch in progress
+    # the epoch in progress: per-step losses, pos_sims, neg_sims (restored with a mid-epoch checkpoint)
+    partial: dict[str, list[float]] = field(default_factory=empty_partial)
     prior_seconds: float = 0.0  # training seconds spent by earlier processes of this run (resumed from)
 
     @classmethod
     def from_checkpoint(cls, ck: Checkpoint) -> RunState:
+        """The run state stored in ``ck`` (its state.json and best weights)."""
         st = ck.state
         return cls(curves=list(st["curves"]), best_val_loss=float(st["best_val_loss"]),
                    best_score=float(st["best_score"]), best_epoch=int(st["best_epoch"]),
