@@ -52,9 +52,8 @@ def build_demo_report(workdir: Path) -> Path:
     sys.path.insert(0, str(ROOT))
     sys.path.insert(0, str(ROOT / "tests" / "kept_lib" / "evaluation"))
     from _demo_artifacts import build_demo_artifacts
-    from kept_lib.evaluation.baselines import run_baselines_stage
     from kept_lib.evaluation.config import BaselinesConfig, EvaluateConfig
-    from kept_lib.evaluation.stage import run_evaluate_stage
+    from kept_lib.evaluation.stage import run_baselines_stage, run_evaluate_stage
     from kept_lib.stage_api import ArtifactView, StageContext
 
     if workdir.exists():

@@ -683,7 +683,7 @@ def cmd_export_predictions(args) -> int:
 
 def cmd_score(args) -> int:
     from kept_lib.evaluation.export import read_prediction_file, score_predictions
-    from kept_lib.evaluation.stage import table_markdown
+    from kept_lib.evaluation.tables import table_markdown
 
     predictions = read_prediction_file(Path(args.file))  # a malformed file fails before the store is read
     view, parents = _evaluate_artifact(args, args.against)

@@ -216,7 +216,7 @@ def write_ablation(store: ArtifactStore, name: str, runs: list[dict[str, Any]]) 
     """
     import pandas as pd
 
-    from kept_lib.evaluation.stage import build_ablation_table
+    from kept_lib.evaluation.tables import build_ablation_table
 
     parents = {f"evaluate#{i}": r["stages"]["evaluate"] for i, r in enumerate(runs)}
     labels = [r["labels"] for r in runs]

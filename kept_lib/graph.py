@@ -50,7 +50,7 @@ STAGES = StageGraph(
         StageSpec("predict", "kept_lib.vlm.predict:run_predict_stage", ("vlm", "predict"),
                   ("stage_c", "dataset", "clips", "retrieve"),
                   description="RAG generation on the evaluation subset, parsed to trajectories"),
-        StageSpec("baselines", "kept_lib.evaluation.baselines:run_baselines_stage", ("baselines",), ("clips", "retrieve"),
+        StageSpec("baselines", "kept_lib.evaluation.stage:run_baselines_stage", ("baselines",), ("clips", "retrieve"),
                   description="stay-still, constant velocity (+yaw rate), ego MLP, retrieval-only"),
         StageSpec("evaluate", "kept_lib.evaluation.stage:run_evaluate_stage", ("evaluate",),
                   ("predict", "baselines", "clips", "dataset"),

@@ -116,3 +116,28 @@ def front_calibrations(dataroot: Path, version: str, filenames: Sequence[str]) -
                 raise StageInputError(f"{table_dir}/calibrated_sensor.json: no token {r['calibrated_sensor_token']!r}")
             out[r["filename"]] = {k: cs[k] for k in ("translation", "rotation", "camera_intrinsic")}
     return out
+
+
+def neighbour_futures(view: ArtifactView, subset: str, clip_ids: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
+    """The retrieved neighbours' futures of ``clip_ids`` from the retrieve artifact's ``{subset}.parquet``.
+
+    Returns:
+        (x, y): [N, K, 6] each, best neighbour first, K the smallest neighbour count over the clips.
+    """
+    where = f"retrieve/{view.key}/{subset}.parquet"
+    df = read_table(view, f"{subset}.parquet", RETRIEVE_COLUMNS).set_index("clip_id")
+    missing = [c for c in clip_ids if c not in df.index]
+    if missing:
+        raise StageInputError(f"{where}: no neighbours for {len(missing)} clips, e.g. {missing[0]!r}")
+    df = df.loc[clip_ids]
+    out = []
+    for col in ("neighbor_fut_x", "neighbor_fut_y"):
+        rows = []
+        for cid, v in zip(clip_ids, df[col]):
+            a = np.asarray([np.asarray(r, np.float64) for r in v]) if v is not None and len(v) else np.zeros((0, 6))
+            if a.ndim != 2 or a.shape[1] != 6 or len(a) == 0:
+                raise StageInputError(f"{where}: field {col!r} of clip {cid!r} must be [K >= 1][6], got {a.shape}")
+            rows.append(a)
+        k = min(len(r) for r in rows)
+        out.append(np.stack([r[:k] for r in rows]))
+    return out[0], out[1]

@@ -204,7 +204,7 @@ def export_predictions(
     """
     from kept_lib.evaluation import data as D
     from kept_lib.evaluation.failures import check_predictions, failure_counts
-    from kept_lib.evaluation.stage import KEPT_PREDICTION_COLUMNS
+    from kept_lib.evaluation.predictions import KEPT_PREDICTION_COLUMNS
 
     if frame not in FRAMES:
         raise StageInputError(f"frame must be one of {FRAMES}, got {frame!r}")
@@ -324,7 +324,8 @@ def score_predictions(
     from kept_lib.evaluation import data as D
     from kept_lib.evaluation.config import get_protocol
     from kept_lib.evaluation.failures import apply_failure_policy, failure_counts
-    from kept_lib.evaluation.stage import add_failure_columns, score_methods
+    from kept_lib.evaluation.scoring import score_methods
+    from kept_lib.evaluation.tables import add_failure_columns
 
     if frame not in FRAMES:
         raise StageInputError(f"frame must be one of {FRAMES}, got {frame!r}")

@@ -201,7 +201,7 @@ def render_report(
     Returns:
         ``{"html": path, "md": path}``.
     """
-    from kept_lib.evaluation.stage import METRIC_COLUMNS, input_protocol_line, marked_name, table_markdown
+    from kept_lib.evaluation.tables import METRIC_COLUMNS, input_protocol_line, marked_name, table_markdown
     from kept_lib.input_protocol import MARKS_LEGEND
 
     out_dir = Path(out_dir)

@@ -33,8 +33,8 @@ from kept_lib.evaluation.baselines import (
     constant_velocity_current_speed,
     constant_velocity_last_displacement,
     constant_velocity_yaw_rate,
-    mlp_features,
 )
+from kept_lib.evaluation.mlp_baseline import mlp_features
 from kept_lib.finetune.data import build_stage_b_samples, build_stage_c_samples
 from kept_lib.input_protocol import INPUT_PROTOCOLS
 from kept_lib.vlm.config import VLMConfig

@@ -9,13 +9,11 @@ from kept_lib.evaluation.baselines import (
     constant_velocity_current_speed,
     constant_velocity_last_displacement,
     constant_velocity_yaw_rate,
-    load_mlp,
-    mlp_features,
-    predict_mlp,
     retrieval_mean,
-    run_baselines_stage,
 )
 from kept_lib.evaluation.config import BASELINE_METHODS, BaselinesConfig, EgoMLPConfig, EvaluateConfig
+from kept_lib.evaluation.mlp_baseline import load_mlp, mlp_features, predict_mlp
+from kept_lib.evaluation.stage import run_baselines_stage
 from kept_lib.stage_api import StageContext, StageInputError
 
 

@@ -5,10 +5,9 @@ import json
 import pytest
 
 from _demo_artifacts import build_demo_artifacts
-from kept_lib.evaluation.baselines import run_baselines_stage
 from kept_lib.evaluation.config import BaselinesConfig, EgoMLPConfig, EvaluateConfig
 from kept_lib.evaluation.provenance import TINY_BANNER, evaluation_provenance, provenance_html
-from kept_lib.evaluation.stage import run_evaluate_stage
+from kept_lib.evaluation.stage import run_baselines_stage, run_evaluate_stage
 from kept_lib.lineage import artifact_config_digest
 from kept_lib.stage_api import ArtifactView, StageContext
 

@@ -7,9 +7,10 @@ import pandas as pd
 import pytest
 
 from _demo_artifacts import build_demo_artifacts
-from kept_lib.evaluation.baselines import run_baselines_stage
 from kept_lib.evaluation.config import BaselinesConfig, EgoMLPConfig, EvaluateConfig
-from kept_lib.evaluation.stage import build_ablation_table, kept_input_protocol, run_evaluate_stage
+from kept_lib.evaluation.predictions import kept_input_protocol
+from kept_lib.evaluation.stage import run_baselines_stage, run_evaluate_stage
+from kept_lib.evaluation.tables import build_ablation_table
 from kept_lib.stage_api import ArtifactView, StageContext, StageInputError
 
 

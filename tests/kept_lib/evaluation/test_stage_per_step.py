@@ -5,10 +5,9 @@ import pandas as pd
 import pytest
 
 from _demo_artifacts import build_demo_artifacts
-from kept_lib.evaluation.baselines import run_baselines_stage
 from kept_lib.evaluation.config import BaselinesConfig, EgoMLPConfig, EvaluateConfig, get_protocol
 from kept_lib.evaluation.metrics import reduce_horizons
-from kept_lib.evaluation.stage import run_evaluate_stage
+from kept_lib.evaluation.stage import run_baselines_stage, run_evaluate_stage
 from kept_lib.stage_api import ArtifactView, StageContext
 
 
