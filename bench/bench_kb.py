@@ -140,7 +140,7 @@ def main(argv: list[str] | None = None) -> pd.DataFrame:
 
     frames = []
     if args.kb_embeddings:
-        from kept_lib.kb.stage import read_embeddings
+        from kept_lib.kb.tables import read_embeddings
 
         _, x = read_embeddings(args.kb_embeddings)
         x = normalize_rows(x)

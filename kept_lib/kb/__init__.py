@@ -2,6 +2,9 @@
 
 Modules: ``config`` (KBConfig, RetrieveConfig), ``kmeans`` (cosine partition), ``strategies`` (the four
 Table 5 searchers behind one ``Searcher`` protocol), ``index`` (KnowledgeBase, save/load with checksums),
-``benchmark`` (latency / recall table), ``synthetic`` (clustered unit vectors), ``stage`` (stage entry points).
+``benchmark`` (latency / recall table), ``synthetic`` (clustered unit vectors), ``tables`` (the embeddings,
+clips and neighbours parquet files), ``embedding`` (embedding the clips subsets, sharded or not), ``build``
+(the k-means partition and each strategy's index), ``retrieval`` (which index answers, top-K per clip, the
+benchmark on a kb), ``stage`` (the adapters ``run_kb_stage`` and ``run_retrieve_stage``).
 See docs/kb.md.
 """

@@ -31,7 +31,7 @@ def _manifest(store: Path, stage: str, key: str) -> dict:
 
 
 def test_dask_runner_gives_the_sequential_artifacts(tmp_path, full_store):
-    from kept_lib.kb.stage import read_embeddings
+    from kept_lib.kb.tables import read_embeddings
 
     seq, dsk = full_store, tmp_path / "dask"  # the session's sequential smoke run is the reference
     shutil.copytree(seq / "encoder", dsk / "encoder")  # trained once per session, not again here

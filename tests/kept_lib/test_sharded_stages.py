@@ -115,7 +115,8 @@ def test_kb_sharded_equals_sequential(world):
     from kept_lib.clips.config import ClipsConfig
     from kept_lib.clips.extract import run_clips_stage
     from kept_lib.kb.config import KBConfig
-    from kept_lib.kb.stage import read_embeddings, run_kb_stage
+    from kept_lib.kb.stage import run_kb_stage
+    from kept_lib.kb.tables import read_embeddings
     from kept_lib.video_encoder.config import TFSFModelConfig
     from kept_lib.video_encoder.model import _create_tfsf
     from kept_lib.video_encoder.train import save_encoder

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from kept_lib.dataset import get_dataroot
-from kept_lib.dataset.stage import check_dataroot
+from kept_lib.dataset.check import check_dataroot
 from kept_lib.stage_api import ArtifactView, StageInputError
 
 sys.path.insert(0, str(Path(__file__).parents[1] / "clips"))

@@ -9,7 +9,7 @@ import pandas as pd
 import pytest
 from _kb_helpers import clustered
 
-from kept_lib.kb.stage import write_embeddings
+from kept_lib.kb.tables import write_embeddings
 
 SCRIPT = Path(__file__).resolve().parents[3] / "bench" / "bench_kb.py"
 

@@ -12,7 +12,8 @@ from _kb_helpers import clips_table, context, fake_embed, small_config, write_cl
 
 from kept_lib.kb.config import RetrieveConfig
 from kept_lib.kb.index import load_index
-from kept_lib.kb.stage import read_embeddings, run_kb_stage, run_retrieve_stage, write_embeddings
+from kept_lib.kb.stage import run_kb_stage, run_retrieve_stage
+from kept_lib.kb.tables import read_embeddings, write_embeddings
 from kept_lib.stage_api import ArtifactView, StageInputError
 
 

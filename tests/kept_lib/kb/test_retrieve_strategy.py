@@ -11,7 +11,9 @@ from _kb_helpers import clips_table, context, fake_embed, small_config, write_cl
 from pydantic import ValidationError
 
 from kept_lib.kb.config import STRATEGIES, RetrieveConfig
-from kept_lib.kb.stage import read_embeddings, run_kb_stage, run_retrieve_stage, select_index_folder
+from kept_lib.kb.retrieval import select_index_folder
+from kept_lib.kb.stage import run_kb_stage, run_retrieve_stage
+from kept_lib.kb.tables import read_embeddings
 from kept_lib.stage_api import ArtifactView, StageInputError
 
 TABLES = {
