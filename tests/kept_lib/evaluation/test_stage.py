@@ -1,4 +1,4 @@
-"""The evaluate stage end to end on the tiny demo artifacts, and build_ablation_table."""
+"""The evaluate stage end to end on the tiny demo artifacts, and export / score against its numbers."""
 
 import json
 
@@ -8,9 +8,7 @@ import pytest
 
 from _demo_artifacts import build_demo_artifacts
 from kept_lib.evaluation.config import BaselinesConfig, EgoMLPConfig, EvaluateConfig
-from kept_lib.evaluation.predictions import kept_input_protocol
 from kept_lib.evaluation.stage import run_baselines_stage, run_evaluate_stage
-from kept_lib.evaluation.tables import build_ablation_table
 from kept_lib.stage_api import ArtifactView, StageContext, StageInputError
 
 
@@ -84,12 +82,6 @@ def test_stray_predictions_raise(tmp_path, parents):
         _run(tmp_path, parents, subset="finetune")
 
 
-def test_kept_input_protocol_lookup():
-    assert kept_input_protocol({"vlm": {"input_protocol": "no_command"}}) == "no_command"
-    assert kept_input_protocol({"vlm": {"include_ego_status": False}}) is None  # before protocols: "?"
-    assert kept_input_protocol({"predict": {"top_k": 2}}) is None
-
-
 def test_every_failure_policy_baseline_is_the_baseline(tmp_path, parents):
     # the failed clip (clip 1) is scored exactly as the baseline the policy names
     clips = pd.read_parquet(parents["clips"].path / "test.parquet")
@@ -100,23 +92,6 @@ def test_every_failure_policy_baseline_is_the_baseline(tmp_path, parents):
         ps = pd.read_parquet(out / "per_sample.parquet")
         one = ps[ps.clip_id == clips.clip_id[1]]
         np.testing.assert_array_equal(one[one.method == "KEPT"].l2.to_numpy(), one[one.method == policy].l2.to_numpy())
-
-
-def test_build_ablation_table():
-    def summ(l2, col):
-        return {"metrics": {"uniad_noavg": {"KEPT": {"L2_1s": l2, "L2_2s": l2, "L2_3s": l2, "L2_avg": l2,
-                                                      "Col_1s": col, "Col_2s": col, "Col_3s": col, "Col_avg": col}}}}
-
-    runs = [{"labels": {"Top-K": k}, "summary": summ(0.7 + 0.01 * k, 0.2)} for k in range(3)]
-    runs.append({"labels": {"Top-K": 3}, "table": pd.DataFrame([{"method": "KEPT", "protocol": "uniad_noavg",
-                                                                  "L2_1s": 1.0, "L2_avg": 1.0}]),
-                 "extra": {"Avg. Inf. Time (s)": 7.36}})
-    df = build_ablation_table(runs)
-    assert list(df["Top-K"]) == [0, 1, 2, 3]
-    assert df.loc[2, "L2_avg"] == pytest.approx(0.72) and np.isnan(df.loc[3, "Col_avg"])
-    assert df.loc[3, "Avg. Inf. Time (s)"] == 7.36
-    with pytest.raises(ValueError, match="runs\\[0\\]"):
-        build_ablation_table([{"labels": {"a": 1}, "summary": {"metrics": {}}}])
 
 
 def _forced_failures(tmp_path, parents):

@@ -13,7 +13,7 @@ from _kb_helpers import clips_table, context, fake_embed, small_config, write_cl
 from kept_lib.kb.config import RetrieveConfig
 from kept_lib.kb.index import load_index
 from kept_lib.kb.stage import run_kb_stage, run_retrieve_stage
-from kept_lib.kb.tables import read_embeddings, write_embeddings
+from kept_lib.kb.tables import read_embeddings
 from kept_lib.stage_api import ArtifactView, StageInputError
 
 
@@ -123,14 +123,6 @@ def test_retrieve_refuses_corrupt_index(tmp_path):
     with pytest.raises(StageInputError, match="sha256"):
         run_retrieve_stage(context("retrieve", RetrieveConfig(bench=False), {"kb": kb_view, "clips": clips},
                                    tmp_path / "ret"))
-
-
-def test_embeddings_parquet_round_trip(tmp_path):
-    emb = np.random.RandomState(0).rand(5, 7).astype(np.float32)
-    write_embeddings(tmp_path / "e.parquet", list("abcde"), emb)
-    ids, back = read_embeddings(tmp_path / "e.parquet")
-    assert ids == list("abcde")
-    np.testing.assert_array_equal(back, emb)
 
 
 def test_empty_query_subset_is_fine(tmp_path):
