@@ -158,8 +158,8 @@ class StageSpec:
     enabled: Callable[[Any], bool] = field(default=lambda cfg: True)
     description: str = ""
 
-    def __call__(self, ctx: StageContext) -> dict[str, Any] | None:
-        return self.run(ctx)
+    def __call__(self, ctx: StageContext, **options: Any) -> dict[str, Any] | None:
+        return self.run(ctx, **options)
 
     @property
     def entry(self) -> str:

@@ -14,9 +14,10 @@ import time
 # library, the stage API and the package config at module level; the numpy/pandas/devkit modules that do
 # the work are imported inside the adapters.
 from kept_lib.clips.config import ClipsConfig, SplitConfig
-from kept_lib.stage_api import StageContext, StageInputError
+from kept_lib.stage_api import StageContext, StageInputError, stage
 
 
+@stage("split", sections=("split",), description="scene-level encoder / finetune / kb / val / test subsets with a leak check")
 def run_split_stage(ctx: StageContext) -> dict:
     """Stage ``split``: parent ``dataset``; writes ``split.json``.
 
@@ -49,6 +50,7 @@ def run_split_stage(ctx: StageContext) -> dict:
     }
 
 
+@stage("clips", sections=("clips",), description="7-frame clips, ego trajectories and status, eval agents, VQA rows (Parquet)")
 def run_clips_stage(ctx: StageContext) -> dict:
     """Stage ``clips``: parents ``dataset`` and ``split``; writes the clip, eval and VQA Parquet files.
 

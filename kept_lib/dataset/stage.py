@@ -17,11 +17,12 @@ from pathlib import Path
 from typing import Any
 
 from kept_lib.dataset.config import DatasetConfig
-from kept_lib.stage_api import StageContext
+from kept_lib.stage_api import StageContext, stage
 
 SYNTHETIC_SUBDIR = "nuscenes"
 
 
+@stage("dataset", sections=("dataset",), description="synthetic nuScenes-format world, or a checked nuScenes dataroot")
 def run_dataset_stage(ctx: StageContext) -> dict[str, Any]:
     """Produce the dataset artifact.
 

@@ -29,11 +29,12 @@ from __future__ import annotations
 from typing import Any
 
 from kept_lib.evaluation.config import BaselinesConfig, EvaluateConfig, get_protocol
-from kept_lib.stage_api import StageContext, StageInputError
+from kept_lib.stage_api import StageContext, StageInputError, stage
 
 # ---------------------------------------------------------------------------------------------- baselines
 
 
+@stage("baselines", sections=("baselines",), description="stay-still, constant velocity (+yaw rate), ego MLP, retrieval-only")
 def run_baselines_stage(ctx: StageContext) -> dict:
     """Predict every configured baseline for the configured subsets.
 
@@ -123,6 +124,7 @@ def _train_mlp_baselines(ctx: StageContext, cfg: BaselinesConfig, methods: list[
 # ----------------------------------------------------------------------------------------------- evaluate
 
 
+@stage("evaluate", sections=("evaluate",), description="L2 / collision tables (NoAvg and TemAvg) and the HTML report")
 def run_evaluate_stage(ctx: StageContext) -> dict:
     """Score KEPT and the baselines on the evaluated subset; write the tables and the report.
 

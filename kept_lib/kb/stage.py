@@ -23,7 +23,7 @@ import time
 from typing import TYPE_CHECKING, Any
 
 from kept_lib.kb.config import SUBSETS, KBConfig, RetrieveConfig
-from kept_lib.stage_api import StageContext, StageInputError
+from kept_lib.stage_api import StageContext, StageInputError, stage
 
 if TYPE_CHECKING:
     import numpy as np
@@ -34,6 +34,7 @@ if TYPE_CHECKING:
 # ------------------------------------------------------------------------------------------------ kb stage
 
 
+@stage("kb", sections=("kb",), description="clip embeddings and the k-means + per-cluster HNSW knowledge base")
 def run_kb_stage(ctx: StageContext, *, embed_fn: EmbedFn | None = None) -> dict[str, Any]:
     """Embed the kb/finetune/val/test clips and build the knowledge-base index over the kb clips.
 
@@ -147,6 +148,7 @@ def _embed_subsets(ctx: StageContext, cfg: KBConfig, tables: dict[str, pd.DataFr
 # ------------------------------------------------------------------------------------------------ retrieve stage
 
 
+@stage("retrieve", sections=("retrieve",), description="top-K neighbours (other scenes only) for every finetune / val / test clip")
 def run_retrieve_stage(ctx: StageContext) -> dict[str, Any]:
     """Top-K kb neighbours of every finetune/val/test clip (never from its own scene), plus the benchmark.
 

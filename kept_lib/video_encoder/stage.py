@@ -10,10 +10,11 @@ from ``ctx.checkpoint_dir`` is ``checkpoint``'s (docs/encoder.md, "Resume").
 
 from __future__ import annotations
 
-from kept_lib.stage_api import StageContext, StageInputError
+from kept_lib.stage_api import StageContext, StageInputError, stage
 from kept_lib.video_encoder.config import EncoderTrainConfig
 
 
+@stage("encoder", sections=("encoder",), description="TFSF video encoder, self-supervised with hard negatives")
 def run_encoder_stage(ctx: StageContext) -> dict:
     """Stage ``encoder``: train the TFSF encoder on clips/encoder.parquet; save the best-validation checkpoint.
 
