@@ -119,7 +119,7 @@ class LoRAStageConfig(BaseModel):
     @property
     def effective_batch_size(self) -> int:
         """Samples per optimizer step: the same in one process and over ``W`` data-parallel ranks (each rank
-        accumulates ``grad_accum / W`` micro-batches; ``kept_lib.finetune.train.grad_accum_per_rank``)."""
+        accumulates ``grad_accum / W`` micro-batches; ``kept_lib.finetune.batch_plan.grad_accum_per_rank``)."""
         return self.per_device_batch_size * self.grad_accum
 
 

@@ -1,7 +1,7 @@
 """Does fine-tuning help? Greedy generation on held-out SFT samples, unconstrained, against the ground truth.
 
 ``evaluate_lora_quality`` generates for Stage B / C samples (``data/val.jsonl`` of a stage artifact, or any
-built with ``kept_lib.finetune.data``) with the tokens left free (no constrained decoding), and reports the
+built with ``kept_lib.finetune.samples``) with the tokens left free (no constrained decoding), and reports the
 parse rate and the L2 error (NoAvg: at 1, 2 and 3 s, and their mean) over the parsed answers, plus the
 stay-still and both constant-velocity baselines on the same samples (``kept_lib.evaluation.baselines``): the
 last displacement from the prompt's past states (shown under every input protocol), the current speed from
@@ -116,7 +116,7 @@ def evaluate_lora_quality(
     """
     import torch
 
-    from kept_lib.finetune.data import SFTEncoder
+    from kept_lib.finetune.encoding import SFTEncoder
     from kept_lib.vlm.backbone import load_vlm
     from kept_lib.vlm.contract import parse_trajectory
     from kept_lib.vlm.prompts import encode_batch
@@ -169,7 +169,7 @@ def compare_models(model_dirs: Sequence[Path], samples, dataroot, image_size, **
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    from kept_lib.finetune.data import read_jsonl
+    from kept_lib.finetune.sft_files import read_jsonl
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--model", action="append", required=True, help="model folder (repeatable)")

@@ -1,4 +1,4 @@
-"""SFT data of the three stages: builders, JSON-lines storage, LLaMA-Factory export, and tensor encoding.
+"""The SFT sample sets of the three stages, built from the clip tables.
 
 A *sample* is a plain JSON-serialisable dict::
 
@@ -6,10 +6,8 @@ A *sample* is a plain JSON-serialisable dict::
 
 ``messages`` is the prompt (system + user turns, no assistant turn) in Hugging Face chat format, with each
 image item holding the image's path relative to the dataroot (``{"type": "image", "image": "samples/..."}``)
-instead of pixels; ``answer`` is the assistant text the loss is computed on. ``SFTEncoder`` turns a sample
-into model tensors at training time: it loads and resizes the images to the one ``VLMConfig.image_size``,
-encodes the prompt with ``add_generation_prompt=True`` -- exactly what inference sees -- and appends the
-answer tokens plus ``<|im_end|>``; labels are ``-100`` on every prompt and image token.
+instead of pixels; ``answer`` is the assistant text the loss is computed on. Storing and exporting samples
+is ``kept_lib.finetune.sft_files``; turning them into model tensors is ``kept_lib.finetune.encoding``.
 
 - Stage A (spatial VQA, paper §3.4.1): from ``vqa_objects.parquet``, per visible object up to three
   questions -- classify it (marked by its 2-D box, or described by its distance and side), its size
@@ -23,15 +21,13 @@ answer tokens plus ``<|im_end|>``; labels are ``-100`` on every prompt and image
 from __future__ import annotations
 
 import json
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pandas as pd
-import torch
 
-from kept_lib.finetune.train import IGNORE_INDEX
 from kept_lib.stage_api import StageInputError
 
 # ------------------------------------------------------------------------------------------ Stage A: VQA
@@ -334,234 +330,13 @@ def build_stage_c_samples(
     return out
 
 
-# ---------------------------------------------------------------------------------------------- storage
-
-
-def write_jsonl(samples: Iterable[Mapping[str, Any]], path: Path) -> int:
-    """One sample per line (UTF-8); returns the count."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    n = 0
-    with open(path, "w", encoding="utf-8") as f:
-        for s in samples:
-            f.write(json.dumps(s, ensure_ascii=False) + "\n")
-            n += 1
-    return n
-
-
-def read_jsonl(path: Path) -> list[dict[str, Any]]:
-    with open(path, encoding="utf-8") as f:
-        return [json.loads(line) for line in f if line.strip()]
-
-
-def sample_images(sample: Mapping[str, Any]) -> list[str]:
-    """The image paths of a sample, in prompt order."""
-    return [item["image"] for m in sample["messages"] if not isinstance(m["content"], str)
-            for item in m["content"] if item.get("type") == "image"]
-
-
-def to_sharegpt(sample: Mapping[str, Any]) -> dict[str, Any]:
-    """One sample in LLaMA-Factory's sharegpt multimodal format (``<image>`` tags + ``images`` list).
-
-    The turns are the sample's own (system, then user/assistant pairs: a Stage C exemplar is a user turn and
-    its real future the assistant turn) plus the final assistant answer; ``sharegpt_problems`` is empty for
-    every sample the stage builders make.
-    """
-    messages = []
-    for m in sample["messages"]:
-        content = m["content"]
-        if not isinstance(content, str):
-            content = "".join("<image>" if it.get("type") == "image" else it.get("text", "") for it in content)
-        messages.append({"role": m["role"], "content": content})
-    messages.append({"role": "assistant", "content": sample["answer"]})
-    return {"messages": messages, "images": sample_images(sample)}
-
-
-#: LLaMA-Factory's placeholder for one image in a sharegpt turn (``IMAGE_PLACEHOLDER``).
-SHAREGPT_IMAGE_TAG = "<image>"
-
-
-def sharegpt_problems(record: Mapping[str, Any]) -> list[str]:
-    """Why LLaMA-Factory would drop or refuse a sharegpt record (empty list: it is accepted).
-
-    The rules of its ``SharegptDatasetConverter`` (data/converter.py) with our ``dataset_info`` tags, and of
-    its multimodal plugin's input check (data/mm_plugin.py): an optional leading ``system`` turn; after it,
-    turns alternate ``user`` / ``assistant`` starting with ``user`` ("Invalid role tag" otherwise), in an even
-    count ("Invalid message count"); the ``<image>`` tags over all turns equal the ``images`` list in number.
-    """
-    problems: list[str] = []
-    messages = list(record.get("messages") or [])
-    if messages and messages[0].get("role") == "system":
-        messages = messages[1:]
-    expected = ("user", "assistant")
-    for i, m in enumerate(messages):
-        if m.get("role") != expected[i % 2]:
-            problems.append(f"turn {i} after the system turn is {m.get('role')!r}, LLaMA-Factory expects {expected[i % 2]!r}")
-            break
-    if len(messages) % 2:
-        problems.append(f"{len(messages)} turns after the system turn; LLaMA-Factory needs an even count")
-    if not messages:
-        problems.append("no user/assistant turns")
-    tags = sum(str(m.get("content", "")).count(SHAREGPT_IMAGE_TAG) for m in record.get("messages") or [])
-    n_images = len(record.get("images") or [])
-    if tags != n_images:
-        problems.append(f"{tags} {SHAREGPT_IMAGE_TAG} tags but {n_images} images")
-    return problems
-
-
-#: LLaMA-Factory training arguments that make its run train what our stage trains (paper's recipe): the loss
-#: on the last turn only, LoRA on every LM linear layer, vision tower and projector frozen.
-LLAMAFACTORY_ARGS: dict[str, Any] = {
-    "stage": "sft", "do_train": True, "finetuning_type": "lora", "lora_target": "all", "lora_rank": 8,
-    "lora_alpha": 16, "lora_dropout": 0.0, "freeze_vision_tower": True, "freeze_multi_modal_projector": True,
-    "template": "qwen2_vl", "mask_history": True, "per_device_train_batch_size": 1, "gradient_accumulation_steps": 8,
-    "learning_rate": 1.0e-4, "lr_scheduler_type": "cosine", "warmup_ratio": 0.1, "bf16": True,
-}
-
-
-def export_llamafactory(samples: Sequence[Mapping[str, Any]], out_dir: Path, name: str,
-                        media_dir: Path | None = None) -> dict[str, Path]:
-    """Write ``<name>.json`` (sharegpt), ``dataset_info.json`` registering it and ``<name>_args.json``.
-
-    Image paths stay relative to the nuScenes dataroot: LLaMA-Factory's ``media_dir`` (in the args file when
-    ``media_dir`` is given) resolves them. The args file holds ``LLAMAFACTORY_ARGS`` plus ``dataset``,
-    ``dataset_dir`` and ``media_dir``; merge it into a LLaMA-Factory YAML (model path, epochs, output dir).
-
-    Raises:
-        ValueError: a record LLaMA-Factory would drop (``sharegpt_problems``): a bug in a stage builder.
-    """
-    records = [to_sharegpt(s) for s in samples]
-    for s, r in zip(samples, records):
-        if problems := sharegpt_problems(r):
-            raise ValueError(f"sample {s.get('id')!r} is not valid LLaMA-Factory sharegpt: {'; '.join(problems)}")
-    out_dir.mkdir(parents=True, exist_ok=True)
-    data = out_dir / f"{name}.json"
-    with open(data, "w", encoding="utf-8") as f:
-        json.dump(records, f, ensure_ascii=False)
-    info = {
-        name: {
-            "file_name": data.name,
-            "formatting": "sharegpt",
-            "columns": {"messages": "messages", "images": "images"},
-            "tags": {"role_tag": "role", "content_tag": "content", "user_tag": "user",
-                     "assistant_tag": "assistant", "system_tag": "system"},
-        }
-    }
-    info_path = out_dir / "dataset_info.json"
-    info_path.write_text(json.dumps(info, indent=2), encoding="utf-8")
-    args = {**LLAMAFACTORY_ARGS, "dataset": name, "dataset_dir": str(out_dir),
-            "media_dir": str(media_dir) if media_dir is not None else None}
-    args_path = out_dir / f"{name}_args.json"
-    args_path.write_text(json.dumps(args, indent=2), encoding="utf-8")
-    return {"data": data, "dataset_info": info_path, "args": args_path}
-
-
-# --------------------------------------------------------------------------------------------- encoding
-
-
-class SFTEncoder:
-    """Turns samples into model tensors with answer-only labels (see the module docstring).
-
-    Args:
-        processor: the VLM's processor (``load_vlm``).
-        dataroot: root the samples' image paths are relative to.
-        image_size: (width, height) every image is resized to (``VLMConfig.image_size``).
-    """
-
-    def __init__(self, processor, dataroot: Path, image_size: tuple[int, int]) -> None:
-        from kept_lib.vlm.prompts import ImageCache, PixelCache
-
-        self.processor = processor
-        self.dataroot = Path(dataroot)
-        self.image_size = tuple(image_size)
-        self.images = ImageCache(max_items=2048)
-        self.pixels = PixelCache(max_items=2048)
-        tok = processor.tokenizer
-        self.eos_id = tok.convert_tokens_to_ids("<|im_end|>")
-        if self.eos_id is None or self.eos_id == tok.unk_token_id:
-            raise StageInputError("the tokenizer has no <|im_end|> token (not a Qwen chat tokenizer)")
-        self.pad_id = tok.pad_token_id if tok.pad_token_id is not None else self.eos_id
-
-    def chat(self, sample: Mapping[str, Any]) -> list[dict[str, Any]]:
-        """The sample's prompt with image paths replaced by loaded, resized PIL images."""
-        out = []
-        for m in sample["messages"]:
-            content = m["content"]
-            if not isinstance(content, str):
-                content = [
-                    {"type": "image", "image": self.images.get(self.dataroot / it["image"], self.image_size)}
-                    if it.get("type") == "image" else dict(it)
-                    for it in content
-                ]
-            out.append({"role": m["role"], "content": content})
-        return out
-
-    def encode(self, sample: Mapping[str, Any]) -> dict[str, torch.Tensor]:
-        """input_ids / labels / mm_token_type_ids (T,), pixel_values and image_grid_thw when images."""
-        from kept_lib.vlm.prompts import encode_batch
-
-        feats = encode_batch(self.processor, [self.chat(sample)], add_generation_prompt=True,
-                             pixel_cache=self.pixels)
-        prompt = feats["input_ids"][0]
-        answer = self.processor.tokenizer(sample["answer"], add_special_tokens=False)["input_ids"]
-        answer_t = torch.tensor(list(answer) + [self.eos_id], dtype=torch.long)
-        item = {
-            "input_ids": torch.cat([prompt, answer_t]),
-            "labels": torch.cat([torch.full_like(prompt, IGNORE_INDEX), answer_t]),
-        }
-        if "mm_token_type_ids" in feats:
-            item["mm_token_type_ids"] = torch.cat([feats["mm_token_type_ids"][0].long(),
-                                                   torch.zeros_like(answer_t)])
-        if "pixel_values" in feats:
-            item["pixel_values"] = feats["pixel_values"]
-            item["image_grid_thw"] = feats["image_grid_thw"]
-        return item
-
-
-class EncodedSFTDataset:
-    """An ``SFTDataset`` (kept_lib.finetune.train) over samples, encoding each item when it is read."""
-
-    def __init__(self, samples: Sequence[Mapping[str, Any]], encoder: SFTEncoder) -> None:
-        self.samples = list(samples)
-        self.encoder = encoder
-
-    def __len__(self) -> int:
-        return len(self.samples)
-
-    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
-        return self.encoder.encode(self.samples[i])
-
-
-def token_stats(dataset: EncodedSFTDataset, limit: int = 16) -> dict[str, float]:
-    """Mean prompt / answer / image-token counts over the first ``limit`` samples (for the summary)."""
-    n = min(limit, len(dataset))
-    if n == 0:
-        return {}
-    tot = ans = img = 0
-    image_id = dataset.encoder.processor.image_token_id
-    for i in range(n):
-        it = dataset[i]
-        tot += int(it["input_ids"].numel())
-        ans += int((it["labels"] != IGNORE_INDEX).sum())
-        img += int((it["input_ids"] == image_id).sum())
-    return {"mean_tokens": tot / n, "mean_answer_tokens": ans / n, "mean_image_tokens": img / n,
-            "measured_on": n}
-
 
 __all__ = [
+    "STAGE_A_SYSTEM",
     "STAGE_A_TEMPLATES",
-    "EncodedSFTDataset",
-    "SFTEncoder",
     "build_stage_a_samples",
     "build_stage_b_samples",
     "build_stage_c_samples",
     "category_name",
-    "export_llamafactory",
-    "read_jsonl",
-    "sample_images",
-    "sharegpt_problems",
     "stage_a_answer",
-    "to_sharegpt",
-    "token_stats",
-    "write_jsonl",
 ]
-

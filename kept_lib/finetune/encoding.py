@@ -1,0 +1,110 @@
+"""SFT samples as model tensors, with labels on the answer only.
+
+``SFTEncoder`` turns a sample (``kept_lib.finetune.samples``) into model tensors at training time: it
+loads and resizes the images to the one ``VLMConfig.image_size``, encodes the prompt with
+``add_generation_prompt=True`` -- exactly what inference sees -- and appends the answer tokens plus
+``<|im_end|>``; labels are ``-100`` on every prompt and image token.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from kept_lib.finetune.batches import IGNORE_INDEX
+from kept_lib.stage_api import StageInputError
+
+
+class SFTEncoder:
+    """Turns samples into model tensors with answer-only labels (see the module docstring).
+
+    Args:
+        processor: the VLM's processor (``load_vlm``).
+        dataroot: root the samples' image paths are relative to.
+        image_size: (width, height) every image is resized to (``VLMConfig.image_size``).
+    """
+
+    def __init__(self, processor, dataroot: Path, image_size: tuple[int, int]) -> None:
+        from kept_lib.vlm.prompts import ImageCache, PixelCache
+
+        self.processor = processor
+        self.dataroot = Path(dataroot)
+        self.image_size = tuple(image_size)
+        self.images = ImageCache(max_items=2048)
+        self.pixels = PixelCache(max_items=2048)
+        tok = processor.tokenizer
+        self.eos_id = tok.convert_tokens_to_ids("<|im_end|>")
+        if self.eos_id is None or self.eos_id == tok.unk_token_id:
+            raise StageInputError("the tokenizer has no <|im_end|> token (not a Qwen chat tokenizer)")
+        self.pad_id = tok.pad_token_id if tok.pad_token_id is not None else self.eos_id
+
+    def chat(self, sample: Mapping[str, Any]) -> list[dict[str, Any]]:
+        """The sample's prompt with image paths replaced by loaded, resized PIL images."""
+        out = []
+        for m in sample["messages"]:
+            content = m["content"]
+            if not isinstance(content, str):
+                content = [
+                    {"type": "image", "image": self.images.get(self.dataroot / it["image"], self.image_size)}
+                    if it.get("type") == "image" else dict(it)
+                    for it in content
+                ]
+            out.append({"role": m["role"], "content": content})
+        return out
+
+    def encode(self, sample: Mapping[str, Any]) -> dict[str, torch.Tensor]:
+        """input_ids / labels / mm_token_type_ids (T,), pixel_values and image_grid_thw when images."""
+        from kept_lib.vlm.prompts import encode_batch
+
+        feats = encode_batch(self.processor, [self.chat(sample)], add_generation_prompt=True,
+                             pixel_cache=self.pixels)
+        prompt = feats["input_ids"][0]
+        answer = self.processor.tokenizer(sample["answer"], add_special_tokens=False)["input_ids"]
+        answer_t = torch.tensor(list(answer) + [self.eos_id], dtype=torch.long)
+        item = {
+            "input_ids": torch.cat([prompt, answer_t]),
+            "labels": torch.cat([torch.full_like(prompt, IGNORE_INDEX), answer_t]),
+        }
+        if "mm_token_type_ids" in feats:
+            item["mm_token_type_ids"] = torch.cat([feats["mm_token_type_ids"][0].long(),
+                                                   torch.zeros_like(answer_t)])
+        if "pixel_values" in feats:
+            item["pixel_values"] = feats["pixel_values"]
+            item["image_grid_thw"] = feats["image_grid_thw"]
+        return item
+
+
+class EncodedSFTDataset:
+    """An ``SFTDataset`` (``kept_lib.finetune.batches``) over samples, encoding each item when it is read."""
+
+    def __init__(self, samples: Sequence[Mapping[str, Any]], encoder: SFTEncoder) -> None:
+        self.samples = list(samples)
+        self.encoder = encoder
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        return self.encoder.encode(self.samples[i])
+
+
+def token_stats(dataset: EncodedSFTDataset, limit: int = 16) -> dict[str, float]:
+    """Mean prompt / answer / image-token counts over the first ``limit`` samples (for the summary)."""
+    n = min(limit, len(dataset))
+    if n == 0:
+        return {}
+    tot = ans = img = 0
+    image_id = dataset.encoder.processor.image_token_id
+    for i in range(n):
+        it = dataset[i]
+        tot += int(it["input_ids"].numel())
+        ans += int((it["labels"] != IGNORE_INDEX).sum())
+        img += int((it["input_ids"] == image_id).sum())
+    return {"mean_tokens": tot / n, "mean_answer_tokens": ans / n, "mean_image_tokens": img / n,
+            "measured_on": n}
+
+
+__all__ = ["EncodedSFTDataset", "SFTEncoder", "token_stats"]
