@@ -92,7 +92,7 @@ def token_counts() -> dict[str, dict]:
     from rehearsal import count_prompt_tokens
     from transformers import Qwen2VLImageProcessor, Qwen2VLProcessor, Qwen2VLVideoProcessor
 
-    from kept_lib.finetune.data import STAGE_A_SYSTEM, STAGE_A_TEMPLATES
+    from kept_lib.finetune.samples import STAGE_A_SYSTEM, STAGE_A_TEMPLATES
     from kept_lib.vlm.standin import PUBLISHED_PREPROCESSOR, build_qwen2_tokenizer
 
     tok = build_qwen2_tokenizer()

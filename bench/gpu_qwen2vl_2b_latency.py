@@ -97,8 +97,9 @@ def main() -> int:
     import torch
 
     from kept_lib.finetune.config import StageCConfig
-    from kept_lib.finetune.data import EncodedSFTDataset, SFTEncoder, build_stage_c_samples
+    from kept_lib.finetune.encoding import EncodedSFTDataset, SFTEncoder
     from kept_lib.finetune.lora import apply_trainable, count_parameters, expected_trainable_names, trainable_parameter_names
+    from kept_lib.finetune.samples import build_stage_c_samples
     from kept_lib.finetune.train import train_lora
     from kept_lib.vlm.backbone import load_vlm
     from kept_lib.vlm.config import PredictConfig, VLMConfig

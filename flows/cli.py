@@ -738,7 +738,7 @@ def main(argv: list[str] | None = None) -> int:
         # Every rank would start its own Prefect run and block on the store's lock for the same key.
         print(f"kept: {args.command} under torchrun / accelerate launch (WORLD_SIZE={os.environ['WORLD_SIZE']}) "
               "would run one pipeline per rank; train data-parallel with `torchrun --nproc_per_node N -m "
-              "kept_lib.finetune.launch --stage NAME ...` (docs/finetune.md, Multi-GPU)", file=sys.stderr)
+              "flows.finetune_launch --stage NAME ...` (docs/finetune.md, Multi-GPU)", file=sys.stderr)
         return 2
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     set_console_level(args.verbose)  # quiet unless -v: flows/console.py prints the run's own lines

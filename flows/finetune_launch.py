@@ -1,9 +1,9 @@
 """Data-parallel fine-tuning: the entry point to run under ``torchrun`` or ``accelerate launch``.
 
-    torchrun --nproc_per_node 4 -m kept_lib.finetune.launch --stage stage_c [--config FILE ...] [key=value ...]
-    accelerate launch --num_processes 4 -m kept_lib.finetune.launch --stage stage_c
-    torchrun --nproc_per_node 2 -m kept_lib.finetune.launch --stage stage_b vlm.device=cpu    # CPU: gloo
-    python -m kept_lib.finetune.launch --stage stage_c                                        # one process
+    torchrun --nproc_per_node 4 -m flows.finetune_launch --stage stage_c [--config FILE ...] [key=value ...]
+    accelerate launch --num_processes 4 -m flows.finetune_launch --stage stage_c
+    torchrun --nproc_per_node 2 -m flows.finetune_launch --stage stage_b vlm.device=cpu    # CPU: gloo
+    python -m flows.finetune_launch --stage stage_c                                        # one process
 
 ``--stage NAME`` runs NAME and every stage it needs, like ``kept run --stage NAME`` (stored ones are
 reused; ``--force NAME`` recomputes one; ``--upstream reuse`` refuses to compute any ancestor).
@@ -23,7 +23,7 @@ deadlock, or at best one GPU training. (``kept run`` therefore refuses to start 
    rank 0 tell the other ranks to join -- if it is already whole they reuse it. The other ranks run the
    same stage function on the same parents, with a private output folder that must stay empty (only
    rank 0 writes; checked) and the store's checkpoint folder of the key (rank 0 picks the checkpoint to
-   resume from, every rank loads it);
+   resume from, every rank loads it), then wait for rank 0 to commit the artifact;
 4. after every stage the ranks meet on a barrier, so the next stage reads a committed artifact.
 
 Before any stage runs, the launch checks that the world size divides ``grad_accum`` of each fine-tuning
@@ -35,6 +35,10 @@ Waiting for rank 0 (a long upstream stage, another process holding the key's loc
 with its own timeout (``--wait-timeout-min``, default a day); the training collectives time out after
 ``--timeout-min`` (default 30). The artifact store must be on a filesystem every rank sees. The run is
 recorded in the store's run records (``kept artifacts``, ``kept lineage``), not in Prefect.
+
+Every rank uses the one ``ArtifactStore`` through its own contract: rank 0's announcement and the other
+ranks' joining are composed around it (``_AnnouncingStore``, ``_JoiningStore``: ``compute`` with the base
+signature and return value, every other attribute the store's own), not subclasses of it.
 """
 
 from __future__ import annotations
@@ -51,11 +55,12 @@ from pathlib import Path
 from typing import Any
 
 from kept_lib.pipeline import PlannedStage, load_definition, plan, run_planned_stage
+from kept_lib.stage_api import ArtifactView
 from kept_lib.store import ArtifactStore
 
 KEPT_DEFINITION = "kept_lib.graph:KEPT"
 #: Stages whose entry lives here are trained by every rank; all others are built by rank 0 alone.
-DATA_PARALLEL_MODULE = "kept_lib.finetune.stages"
+DATA_PARALLEL_MODULE = "kept_lib.finetune.stage"
 
 _REUSE, _BUILD = 0, 1
 log = logging.getLogger("kept.launch")
@@ -70,38 +75,68 @@ def is_data_parallel(stage: PlannedStage) -> bool:
     return stage.entry.partition(":")[0] == DATA_PARALLEL_MODULE
 
 
-class _LeaderStore(ArtifactStore):
-    """Rank 0's store: calls ``announce(_BUILD)`` right before it builds an artifact (under the key's lock)."""
+class _AnnouncingStore:
+    """Rank 0's store: ``store`` itself, except that ``compute`` calls ``announce()`` right before it builds an
+    artifact (under the key's lock), so the other ranks join a build only when one happens.
 
-    def __init__(self, root: Path, announce: Callable[[int], None]):
-        super().__init__(root)
+    Args:
+        store: the launch's artifact store.
+        announce: tells the other ranks that rank 0 builds (``_BUILD``).
+    """
+
+    def __init__(self, store: ArtifactStore, announce: Callable[[], None]):
+        self.store = store
         self._announce = announce
         self.announced = False
 
-    def compute(self, stage, key, build, manifest_fields, force=False):
+    def __getattr__(self, name: str) -> Any:  # reads (get, view, check, root, ...) are the store's
+        return getattr(self.store, name)
+
+    def compute(self, stage: str, key: str, build: Callable[[Path, Path], dict[str, Any]],
+                manifest_fields: dict[str, Any], force: bool = False) -> tuple[ArtifactView, str]:
+        """``ArtifactStore.compute``, announcing the build first."""
+
         def announced_build(out_dir: Path, checkpoint_dir: Path) -> dict[str, Any]:
             self.announced = True
-            self._announce(_BUILD)
+            self._announce()
             return build(out_dir, checkpoint_dir)
 
-        return super().compute(stage, key, announced_build, manifest_fields, force=force)
+        return self.store.compute(stage, key, announced_build, manifest_fields, force=force)
 
 
-class _FollowerStore(ArtifactStore):
-    """A non-zero rank's store: runs the build in an empty scratch folder, commits nothing, locks nothing."""
+class _JoiningStore:
+    """A non-zero rank's store while rank 0 builds an artifact: ``compute`` runs the build with rank 0 and
+    returns rank 0's committed artifact (status ``"joined"``); it locks and writes nothing.
 
-    def __init__(self, root: Path, rank: int):
-        super().__init__(root)
+    The build runs in an empty scratch folder that must stay empty (only rank 0 writes an artifact's files)
+    with the store's checkpoint folder of the key (rank 0 picks the checkpoint to resume from); then the
+    rank waits for rank 0 to commit.
+
+    Args:
+        store: the launch's artifact store (read only).
+        rank: this rank, for messages.
+        wait_for_commit: returns once rank 0 has committed the artifact it built.
+    """
+
+    def __init__(self, store: ArtifactStore, rank: int, wait_for_commit: Callable[[], None]):
+        self.store = store
         self._rank = rank
+        self._wait_for_commit = wait_for_commit
 
-    def compute(self, stage, key, build, manifest_fields, force=False):
+    def __getattr__(self, name: str) -> Any:  # reads (get, view, check, root, ...) are the store's
+        return getattr(self.store, name)
+
+    def compute(self, stage: str, key: str, build: Callable[[Path, Path], dict[str, Any]],
+                manifest_fields: dict[str, Any], force: bool = False) -> tuple[ArtifactView, str]:
+        """Train with rank 0 (``manifest_fields`` and ``force`` are rank 0's to use), then return its artifact."""
         with tempfile.TemporaryDirectory(prefix=f"kept-{stage}-rank{self._rank}-") as scratch:
-            build(Path(scratch), self.checkpoint_dir(stage, key))
+            build(Path(scratch), self.store.checkpoint_dir(stage, key))
             written = sorted(str(p.relative_to(scratch)) for p in Path(scratch).rglob("*"))
         if written:
             raise RuntimeError(f"rank {self._rank} wrote {written[:5]} while building {stage}/{key[:12]}; "
                                "only rank 0 may write an artifact's files")
-        return None, "joined"
+        self._wait_for_commit()
+        return self.store.view(stage, key), "joined"
 
 
 class _Ranks:
@@ -214,7 +249,7 @@ def run_stages(
             started = time.perf_counter()
             forced = s.name in force
             if is_data_parallel(s) and world > 1:
-                status = _data_parallel_stage(ranks, store.root, s, cfg, forced, show_progress)
+                status = _data_parallel_stage(ranks, store, s, cfg, forced, show_progress)
             elif rank == 0:
                 _, status = run_planned_stage(store, s, cfg, force=forced, show_progress=show_progress,
                                               log=logging.getLogger(f"kept.{s.name}"))
@@ -238,13 +273,13 @@ def world_size_problems(the_plan: Any, cfg: Any, world: int) -> dict[str, str]:
     """Fine-tuning stages of ``the_plan`` whose ``grad_accum`` ``world`` ranks cannot share -> the error message.
 
     A ``W``-rank run accumulates ``grad_accum / W`` micro-batches per rank and step, so that it trains what
-    one process trains (``kept_lib.finetune.train.grad_accum_per_rank``). A pure function of the config:
+    one process trains (``kept_lib.finetune.batch_plan.grad_accum_per_rank``). A pure function of the config:
     every rank gets the same answer.
     """
     if world == 1:
         return {}
     from kept_lib.finetune.config import LoRAStageConfig
-    from kept_lib.finetune.train import grad_accum_per_rank
+    from kept_lib.finetune.batch_plan import grad_accum_per_rank
 
     problems: dict[str, str] = {}
     for s in the_plan.stages:
@@ -276,24 +311,27 @@ def _check_world_size(ranks: _Ranks, the_plan: Any, cfg: Any, store: ArtifactSto
         raise LaunchError(problems[names[first]])
 
 
-def _data_parallel_stage(ranks: _Ranks, root: Path, stage: PlannedStage, cfg: Any, force: bool,
+def _data_parallel_stage(ranks: _Ranks, store: ArtifactStore, stage: PlannedStage, cfg: Any, force: bool,
                          show_progress: bool) -> str:
-    """Build (or reuse) one fine-tuning stage with every rank; returns rank 0's status."""
+    """Build (or reuse) one fine-tuning stage with every rank; returns this rank's status."""
     stage_log = logging.getLogger(f"kept.{stage.name}")
     if ranks.rank == 0:
-        leader = _LeaderStore(root, ranks.broadcast_int)
+        leader = _AnnouncingStore(store, lambda: ranks.broadcast_int(_BUILD))
         _, status = run_planned_stage(leader, stage, cfg, force=force, show_progress=show_progress, log=stage_log)
-        if not leader.announced:  # whole already (maybe built by another process meanwhile): nothing to join
+        if leader.announced:
+            ranks.barrier()  # committed: the other ranks may read it
+        else:  # whole already (maybe built by another process meanwhile): nothing to join
             ranks.broadcast_int(_REUSE)
         return status
     if ranks.broadcast_int(-1) == _BUILD:
-        run_planned_stage(_FollowerStore(root, ranks.rank), stage, cfg, show_progress=False, log=stage_log)
-        return "joined"
+        _, status = run_planned_stage(_JoiningStore(store, ranks.rank, ranks.barrier), stage, cfg,
+                                      show_progress=False, log=stage_log)
+        return status
     return "reused"
 
 
 def _parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="python -m kept_lib.finetune.launch",
+    ap = argparse.ArgumentParser(prog="python -m flows.finetune_launch",
                                  description="Run a fine-tuning stage data-parallel under torchrun / accelerate.")
     ap.add_argument("--stage", required=True, metavar="NAME",
                     help="the stage to run (its ancestors reused or computed)")

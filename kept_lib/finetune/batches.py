@@ -74,5 +74,4 @@ def model_inputs(batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     return {k: v for k, v in batch.items() if k != "labels"}
 
 
-
 __all__ = ["IGNORE_INDEX", "SFTDataset", "collate", "model_inputs", "to_device"]

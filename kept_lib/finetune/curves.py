@@ -35,5 +35,4 @@ def save_curves(curves: list[dict[str, float]], out_dir: Path, title: str = "") 
     return {"parquet": pq, "png": png}
 
 
-
 __all__ = ["save_curves"]

@@ -330,7 +330,6 @@ def build_stage_c_samples(
     return out
 
 
-
 __all__ = [
     "STAGE_A_SYSTEM",
     "STAGE_A_TEMPLATES",

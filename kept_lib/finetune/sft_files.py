@@ -129,7 +129,6 @@ def export_llamafactory(samples: Sequence[Mapping[str, Any]], out_dir: Path, nam
     return {"data": data, "dataset_info": info_path, "args": args_path}
 
 
-
 __all__ = [
     "LLAMAFACTORY_ARGS",
     "SHAREGPT_IMAGE_TAG",

@@ -135,7 +135,6 @@ class TrainResult:
         }
 
 
-
 @dataclass
 class _Run:
     """One call of ``train_lora``, prepared: where it trains, what it trains, and its plan."""
@@ -457,7 +456,6 @@ def _load_trainable(weights: dict[str, torch.Tensor], named_params: Sequence[tup
 def _micro_batch_seed(seed: int, index: int) -> int:
     """The torch seed of micro-batch ``index`` of the single-process plan (any rank that trains it)."""
     return (int(seed) % 2**31) * 2**32 + int(index) % 2**32
-
 
 
 __all__ = ["ProgressFn", "TrainResult", "train_lora"]

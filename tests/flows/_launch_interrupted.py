@@ -1,4 +1,4 @@
-"""Test driver: an interrupted data-parallel run of ``kept_lib.finetune.launch``, then its resumption.
+"""Test driver: an interrupted data-parallel run of ``flows/finetune_launch.py``, then its resumption.
 
     python -m torch.distributed.run --nproc_per_node 2 _launch_interrupted.py STEP [launch arguments ...]
 
@@ -18,7 +18,7 @@ from pathlib import Path
 
 from accelerate import Accelerator
 
-from kept_lib.finetune import launch
+from flows import finetune_launch as launch
 
 
 class SimulatedKill(RuntimeError):

@@ -1,11 +1,11 @@
 """Data-parallel fine-tuning: two real CPU ranks (torchrun, gloo) train what one process trains.
 
-The slow tests run ``kept_lib.finetune.launch`` under ``python -m torch.distributed.run --nproc_per_node 2``
+The slow tests run ``flows/finetune_launch.py`` under ``python -m torch.distributed.run --nproc_per_node 2``
 on the smoke world (tests/assets/smoke.yaml, Stage B on 11 clips, 1.5 epochs, batch 1 x grad_accum 4, LoRA
 dropout on): interrupted after step 1, resumed, then compared with a single-process run of the *same*
 config -- the same key, so the single process first reuses the 2-rank artifact, then is forced to rebuild
 it. A world size that does not divide ``grad_accum`` is refused before anything is built. The plan itself
-(W-rank steps = single-process steps) is tested in test_train_plan.py.
+(W-rank steps = single-process steps) is tested in tests/kept_lib/finetune/test_batch_plan.py.
 """
 
 from __future__ import annotations
@@ -22,9 +22,9 @@ import pytest
 import torch
 
 from kept_lib.finetune.config import StageBConfig
-from kept_lib.finetune.train import micro_batch_plan
+from kept_lib.finetune.batch_plan import micro_batch_plan
 
-REPO = Path(__file__).resolve().parents[3]
+REPO = Path(__file__).resolve().parents[2]
 HERE = Path(__file__).resolve().parent
 SMOKE = REPO / "tests" / "assets" / "smoke.yaml"
 N_TRAIN = 11  # odd, and 1.5 epochs: 11 + round(5.5) = 17 micro-batches of 1 clip, 4 per step -> 5 steps
@@ -32,11 +32,6 @@ ACCUM = 4  # 2 per rank on 2 ranks; step 3 spans the epoch end (micro-batches 8.
 
 
 # ------------------------------------------------------------------------------------------ the plan
-
-
-def test_micro_batch_plan_rejects_a_rank_outside_the_world():
-    with pytest.raises(ValueError, match="outside"):
-        micro_batch_plan(4, StageBConfig(), rank=2, world=2)
 
 
 def test_the_smoke_run_below_spans_an_epoch_end_and_pads_rank_1():
@@ -54,7 +49,7 @@ def test_the_smoke_run_below_spans_an_epoch_end_and_pads_rank_1():
 
 def test_only_the_fine_tuning_stages_are_data_parallel():
     from kept_lib.configuration import load_config
-    from kept_lib.finetune.launch import is_data_parallel
+    from flows.finetune_launch import is_data_parallel
     from kept_lib.pipeline import load_definition, plan
 
     d = load_definition("kept_lib.graph:KEPT")
@@ -67,7 +62,7 @@ def test_kept_run_refuses_to_start_under_a_launcher(monkeypatch, capsys):
 
     monkeypatch.setenv("WORLD_SIZE", "2")
     assert main(["run", "--stage", "stage_b"]) == 2
-    assert "kept_lib.finetune.launch" in capsys.readouterr().err
+    assert "flows.finetune_launch" in capsys.readouterr().err
 
 
 def _smoke(overrides=()):
@@ -80,7 +75,7 @@ def _smoke(overrides=()):
 
 
 def test_launch_names_every_fine_tuning_stage_whose_grad_accum_the_world_cannot_share():
-    from kept_lib.finetune.launch import world_size_problems
+    from flows.finetune_launch import world_size_problems
 
     cfg, the_plan = _smoke(["stage_a.grad_accum=4", "stage_b.grad_accum=2", "stage_c.grad_accum=8"])
     assert world_size_problems(the_plan, cfg, 1) == {} and world_size_problems(the_plan, cfg, 2) == {}
@@ -107,7 +102,7 @@ class _Store:
 
 
 def test_launch_refuses_the_world_before_any_stage_unless_the_stage_is_stored():
-    from kept_lib.finetune.launch import LaunchError, _check_world_size
+    from flows.finetune_launch import LaunchError, _check_world_size
 
     cfg, the_plan = _smoke(["stage_a.grad_accum=3", "stage_b.grad_accum=2", "stage_c.grad_accum=4"])
     rank0 = SimpleNamespace(rank=0, world=2, broadcast_int=lambda v: v)
@@ -176,7 +171,7 @@ WEIGHTS = ("adapter/adapter_model.safetensors", "model/model.safetensors")
 
 @pytest.mark.slow
 def test_two_cpu_ranks_train_the_artifact_one_process_trains_from_the_same_config(tmp_path):
-    from kept_lib.finetune.launch import run_stages
+    from flows.finetune_launch import run_stages
     from kept_lib.lineage import RUNS_DIR, latest_run
     from kept_lib.store import ArtifactStore
     from kept_lib.vlm.backbone import load_vlm
@@ -254,7 +249,7 @@ def test_two_cpu_ranks_train_the_artifact_one_process_trains_from_the_same_confi
 @pytest.mark.slow
 def test_two_ranks_refuse_a_grad_accum_they_cannot_share_before_building_anything(tmp_path):
     store_root = tmp_path / "store"
-    proc = _torchrun(["-m", "kept_lib.finetune.launch"], store_root, extra=("stage_b.grad_accum=3",))
+    proc = _torchrun(["-m", "flows.finetune_launch"], store_root, extra=("stage_b.grad_accum=3",))
     assert proc.returncode != 0
     for rank in (0, 1):
         assert (f"kept launch [rank {rank}]: stage_b.grad_accum=3 cannot be split over 2 data-parallel ranks"

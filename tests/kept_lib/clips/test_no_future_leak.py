@@ -35,7 +35,7 @@ from kept_lib.evaluation.baselines import (
     constant_velocity_yaw_rate,
     mlp_features,
 )
-from kept_lib.finetune.data import build_stage_b_samples, build_stage_c_samples
+from kept_lib.finetune.samples import build_stage_b_samples, build_stage_c_samples
 from kept_lib.input_protocol import INPUT_PROTOCOLS
 from kept_lib.vlm.config import VLMConfig
 from kept_lib.vlm.predict import prediction_messages

@@ -31,12 +31,8 @@ from _finetune_helpers import PAD, ToySFT, tiny_qwen2vl
 
 from kept_lib.finetune.config import LoRAStageConfig, StageBConfig, StageCConfig
 from kept_lib.finetune.lora import apply_trainable
-from kept_lib.finetune.train import (
-    grad_accum_per_rank,
-    micro_batch_plan,
-    total_optimizer_steps,
-    train_lora,
-)
+from kept_lib.finetune.batch_plan import build_scheduler, grad_accum_per_rank, micro_batch_plan, total_optimizer_steps
+from kept_lib.finetune.train import train_lora
 
 # (n, per_device_batch_size, grad_accum, epochs, max_steps): uneven epoch ends on purpose
 CASES = [
@@ -176,3 +172,44 @@ def test_dropout_masks_come_from_the_micro_batch_not_from_the_global_generator(t
         assert torch.equal(a[n], b[n]), n
     no_dropout = _trained(cfg.model_copy(update={"lora_dropout": 0.0}), tmp_path, "c", global_seed=1)
     assert any(not torch.allclose(a[n], no_dropout[n]) for n in a)  # the dropout did act
+
+
+# ------------------------------------------------------------------------------- one process: plan, schedule
+
+
+def _cfg(**kw):
+    base = dict(epochs=2, lr=5e-3, per_device_batch_size=2, grad_accum=2, checkpoint_every_steps=2, seed=3)
+    base.update(kw)
+    return StageCConfig(**base)
+
+
+def test_micro_batch_plan_rejects_a_rank_outside_the_world():
+    with pytest.raises(ValueError, match="outside"):
+        micro_batch_plan(4, StageBConfig(), rank=2, world=2)
+
+
+def test_plan_covers_each_epoch_once_and_splits_ranks():
+    cfg = _cfg(epochs=2, per_device_batch_size=3)
+    plan = micro_batch_plan(10, cfg)
+    for e in range(2):
+        idx = [i for ep, b in plan if ep == e for i in b]
+        assert sorted(idx) == list(range(10))
+    assert plan == micro_batch_plan(10, cfg)  # deterministic
+    r0 = [i for _, b in micro_batch_plan(10, cfg, 0, 2) if _ == 0 for i in b]
+    r1 = [i for _, b in micro_batch_plan(10, cfg, 1, 2) if _ == 0 for i in b]
+    assert not set(r0) & set(r1) and sorted(r0 + r1) == list(range(10))
+    half = micro_batch_plan(10, _cfg(epochs=0.5, per_device_batch_size=1))
+    assert len(half) == 5
+
+
+def test_schedule_warms_up_then_cosine_decays():
+    p = torch.nn.Parameter(torch.zeros(1))
+    opt = torch.optim.AdamW([p], lr=1e-4)
+    sched = build_scheduler(opt, StageCConfig(), total_steps=20)
+    lrs = []
+    for _ in range(20):
+        lrs.append(opt.param_groups[0]["lr"])
+        opt.step()
+        sched.step()
+    assert lrs[0] == 0.0 and math.isclose(lrs[2], 1e-4)  # ceil(0.1 * 20) = 2 warm-up steps
+    assert all(a >= b for a, b in zip(lrs[2:], lrs[3:])) and lrs[-1] < 1e-5

@@ -1,4 +1,4 @@
-"""The LoRA training loop: loss masking, learning, schedule, batching plan, exact resume."""
+"""The LoRA training loop: learning, exact resume, checkpoints of another run, gradient checkpointing."""
 
 from __future__ import annotations
 
@@ -12,15 +12,8 @@ from _simulated_kill import SimulatedKill, kill_after_checkpoint
 from kept_lib.finetune import train as train_mod
 from kept_lib.finetune.config import StageCConfig
 from kept_lib.finetune.lora import apply_trainable
-from kept_lib.finetune.train import (
-    IGNORE_INDEX,
-    answer_token_loss,
-    build_scheduler,
-    collate,
-    micro_batch_plan,
-    save_curves,
-    train_lora,
-)
+from kept_lib.finetune.curves import save_curves
+from kept_lib.finetune.train import train_lora
 from kept_lib.training import list_checkpoints
 
 
@@ -28,53 +21,6 @@ def _cfg(**kw):
     base = dict(epochs=2, lr=5e-3, per_device_batch_size=2, grad_accum=2, checkpoint_every_steps=2, seed=3)
     base.update(kw)
     return StageCConfig(**base)
-
-
-def test_collate_pads_right_and_keeps_masks():
-    ds = ToySFT(3, seed=0)
-    batch = collate([ds[0], ds[1], ds[2]], pad_token_id=PAD)
-    n = [int(ds[i]["input_ids"].shape[0]) for i in range(3)]
-    assert batch["input_ids"].shape == (3, max(n))
-    for i in range(3):
-        assert batch["attention_mask"][i].sum() == n[i]
-        assert (batch["labels"][i, n[i]:] == IGNORE_INDEX).all()
-    assert batch["pixel_values"].shape == (32, 1176)  # items 0 and 2 carry one 16-patch image each
-    assert batch["image_grid_thw"].tolist() == [[1, 4, 4], [1, 4, 4]]
-
-
-def test_answer_token_loss_counts_only_supervised_tokens():
-    logits = torch.zeros(1, 5, 10)
-    labels = torch.tensor([[IGNORE_INDEX, IGNORE_INDEX, 4, 7, IGNORE_INDEX]])
-    loss, n = answer_token_loss(logits, labels)
-    assert n == 2
-    assert math.isclose(float(loss), 2 * math.log(10), rel_tol=1e-6)  # uniform logits
-
-
-def test_plan_covers_each_epoch_once_and_splits_ranks():
-    cfg = _cfg(epochs=2, per_device_batch_size=3)
-    plan = micro_batch_plan(10, cfg)
-    for e in range(2):
-        idx = [i for ep, b in plan if ep == e for i in b]
-        assert sorted(idx) == list(range(10))
-    assert plan == micro_batch_plan(10, cfg)  # deterministic
-    r0 = [i for _, b in micro_batch_plan(10, cfg, 0, 2) if _ == 0 for i in b]
-    r1 = [i for _, b in micro_batch_plan(10, cfg, 1, 2) if _ == 0 for i in b]
-    assert not set(r0) & set(r1) and sorted(r0 + r1) == list(range(10))
-    half = micro_batch_plan(10, _cfg(epochs=0.5, per_device_batch_size=1))
-    assert len(half) == 5
-
-
-def test_schedule_warms_up_then_cosine_decays():
-    p = torch.nn.Parameter(torch.zeros(1))
-    opt = torch.optim.AdamW([p], lr=1e-4)
-    sched = build_scheduler(opt, StageCConfig(), total_steps=20)
-    lrs = []
-    for _ in range(20):
-        lrs.append(opt.param_groups[0]["lr"])
-        opt.step()
-        sched.step()
-    assert lrs[0] == 0.0 and math.isclose(lrs[2], 1e-4)  # ceil(0.1 * 20) = 2 warm-up steps
-    assert all(a >= b for a, b in zip(lrs[2:], lrs[3:])) and lrs[-1] < 1e-5
 
 
 @pytest.mark.slow

@@ -13,7 +13,8 @@ import pandas as pd
 import pytest
 from _finetune_helpers import make_world, write_stage_inputs
 
-import kept_lib.finetune.stages as stages
+import kept_lib.finetune.recipe as recipe
+import kept_lib.finetune.stage as stage_mod
 import kept_lib.vlm.predict as predict
 from kept_lib.finetune.config import StageCConfig
 from kept_lib.stage_api import ArtifactView, StageContext
@@ -53,9 +54,9 @@ def train_memorised(root, **overrides):
     ctx = StageContext(stage="stage_c", config=cfg, parents={p: _view(root, *v) for p, v in parents.items()},
                        out_dir=out, sections={"vlm": VLMConfig(), "stage_c": cfg}, show_progress=False)
     mp = pytest.MonkeyPatch()
-    mp.setattr(stages, "get_dataroot", lambda view: (view.path / "nuscenes", "v1.0-synthetic"))
+    mp.setattr(recipe, "get_dataroot", lambda view: (view.path / "nuscenes", "v1.0-synthetic"))
     try:
-        summary = stages.run_stage_c(ctx)
+        summary = stage_mod.run_stage_c(ctx)
     finally:
         mp.undo()
     return tables, summary

@@ -106,7 +106,7 @@ def test_caches_do_not_change_predictions(tmp_path, parents):
 
 def test_predict_and_stage_c_choose_the_same_exemplars(tmp_path, parents):
     """One rule on both paths: same exemplars per clip, a partial-future neighbour skipped, a leak refused."""
-    from kept_lib.finetune.data import build_stage_c_samples
+    from kept_lib.finetune.samples import build_stage_c_samples
 
     clips = parents["clips"]
     test = pd.read_parquet(clips.path / "test.parquet")

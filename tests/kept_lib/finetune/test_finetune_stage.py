@@ -10,7 +10,8 @@ import pytest
 from _finetune_helpers import make_world, write_stage_inputs
 from _simulated_kill import SimulatedKill, kill_after_checkpoint
 
-import kept_lib.finetune.stages as stages
+import kept_lib.finetune.recipe as recipe
+import kept_lib.finetune.stage as stage_mod
 from kept_lib.finetune.config import StageAConfig, StageBConfig, StageCConfig
 from kept_lib.finetune import train as train_mod
 from kept_lib.stage_api import ArtifactView, StageContext, StageInputError
@@ -32,7 +33,7 @@ def store(tmp_path_factory):
 
 @pytest.fixture(autouse=True)
 def _dataroot(monkeypatch, store):
-    monkeypatch.setattr(stages, "get_dataroot", lambda view: (view.path / "nuscenes", "v1.0-synthetic"))
+    monkeypatch.setattr(recipe, "get_dataroot", lambda view: (view.path / "nuscenes", "v1.0-synthetic"))
 
 
 def view(root, stage, key):
@@ -47,7 +48,7 @@ def run(root, stage, cfg, parents, key, ckpt=None, **kw):
                        out_dir=out, sections={"vlm": VLMConfig(), stage: cfg}, show_progress=False)
     if ckpt is not None:
         ctx.checkpoint_dir = ckpt  # what the store provides (falls back to out_dir without it)
-    fn = {"stage_a": stages.run_stage_a, "stage_b": stages.run_stage_b, "stage_c": stages.run_stage_c}[stage]
+    fn = {"stage_a": stage_mod.run_stage_a, "stage_b": stage_mod.run_stage_b, "stage_c": stage_mod.run_stage_c}[stage]
     return fn(ctx, **kw), out
 
 
@@ -93,8 +94,9 @@ def test_saved_model_reproduces_the_trained_val_loss(store):
     """model/ (merged LoRA + trained tied head, saved and reloaded) scores data/val.jsonl as in training."""
     import torch
 
-    from kept_lib.finetune.data import EncodedSFTDataset, SFTEncoder, read_jsonl
-    from kept_lib.finetune.train import evaluate_loss
+    from kept_lib.finetune.encoding import EncodedSFTDataset, SFTEncoder
+    from kept_lib.finetune.loss import evaluate_loss
+    from kept_lib.finetune.sft_files import read_jsonl
     from kept_lib.vlm.backbone import load_vlm
 
     sc, c = run(store, "stage_c", StageCConfig(max_samples=4, top_k=1, **{**FAST, "epochs": 2, "per_device_batch_size": 1, "grad_accum": 1}),

@@ -1,0 +1,58 @@
+"""SFT samples as model tensors: the inference prompt, then the answer; labels on the answer only."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from _finetune_helpers import make_world, tiny_vlm_dir
+
+from kept_lib.finetune.batches import IGNORE_INDEX
+from kept_lib.finetune.encoding import EncodedSFTDataset, SFTEncoder
+from kept_lib.finetune.samples import build_stage_a_samples, build_stage_b_samples, build_stage_c_samples
+from kept_lib.finetune.sft_files import sample_images
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    root = tmp_path_factory.mktemp("world")
+    return root, make_world(root, n_scenes=3, clips_per_scene=2, seed=0)
+
+
+@pytest.fixture(scope="module")
+def processor():
+    from kept_lib.vlm.backbone import load_vlm
+
+    _, proc = load_vlm(tiny_vlm_dir(), device="cpu", for_training=True)
+    return proc
+
+
+@pytest.mark.parametrize("stage", ["a", "b", "c"])
+def test_labels_mask_everything_but_the_answer(world, processor, stage):
+    from kept_lib.vlm.prompts import encode_messages
+
+    root, t = world
+    samples = {
+        "a": lambda: build_stage_a_samples(t["vqa"], t["finetune"], root),
+        "b": lambda: build_stage_b_samples(t["finetune"], include_ego_status=True),
+        "c": lambda: build_stage_c_samples(t["finetune_sft"], t["retrieve_finetune"], t["kb"], top_k=2,
+                                           include_ego_status=True),
+    }[stage]()
+    enc = SFTEncoder(processor, root, (56, 56))
+    ds = EncodedSFTDataset(samples[:3], enc)
+    for s, item in zip(samples[:3], (ds[i] for i in range(3))):
+        ids, labels = item["input_ids"], item["labels"]
+        prompt = encode_messages(processor, enc.chat(s), None, add_generation_prompt=True)["input_ids"][0]
+        n = prompt.shape[0]
+        assert torch.equal(ids[:n], prompt)  # exactly the inference prompt, then the answer
+        assert (labels[:n] == IGNORE_INDEX).all()  # system, user text, image tokens: all masked
+        assert (labels[n:] != IGNORE_INDEX).all() and torch.equal(labels[n:], ids[n:])
+        assert processor.tokenizer.decode(ids[n:]) == s["answer"] + "<|im_end|>"
+        # only the last assistant turn is supervised: the exemplars' answer turns sit in the masked prompt
+        turns = processor.tokenizer.decode(ids[:n]).count("<|im_start|>assistant")
+        assert turns == len(s["exemplar_ids"]) + 1
+        image_id = processor.image_token_id
+        n_img = len(sample_images(s))
+        assert int((ids == image_id).sum()) == 4 * n_img  # 56x56 -> 2x2 visual tokens per image
+        assert not (labels == image_id).any()
+        assert item["image_grid_thw"].shape == (n_img, 3)
+        assert torch.equal(item["mm_token_type_ids"].bool(), ids == image_id)
