@@ -65,6 +65,34 @@ def test_kept_run_refuses_to_start_under_a_launcher(monkeypatch, capsys):
     assert "flows.finetune_launch" in capsys.readouterr().err
 
 
+def test_rank_stores_compose_the_base_store_and_keep_its_compute_contract(tmp_path):
+    """Rank 0 announces only a build that happens (under the key's lock); another rank trains in an empty
+    scratch folder, waits for rank 0's commit and gets the committed artifact back. Neither is a subclass."""
+    from flows.finetune_launch import _AnnouncingStore, _JoiningStore
+    from kept_lib.store import ArtifactStore
+
+    store = ArtifactStore(tmp_path / "store")
+    told = []
+    leader = _AnnouncingStore(store, lambda: told.append("build"))
+    assert not isinstance(leader, ArtifactStore) and leader.root == store.root  # reads are the store's
+
+    def build(out_dir, checkpoint_dir):
+        (out_dir / "a.txt").write_text("x")
+        return {"n": 1}
+
+    view, status = leader.compute("stage_b", "k1", build, {"parents": {}})
+    assert (status, told, leader.announced) == ("computed", ["build"], True) and view.summary == {"n": 1}
+    again = _AnnouncingStore(store, lambda: told.append("again"))
+    assert again.compute("stage_b", "k1", build, {})[1] == "reused" and not again.announced and told == ["build"]
+
+    seen = []
+    follower = _JoiningStore(store, 1, lambda: store.compute("stage_b", "k2", build, {}))  # rank 0 commits
+    view, status = follower.compute("stage_b", "k2", lambda out, ck: seen.append((out, ck)) or {}, {})
+    assert status == "joined" and view.summary == {"n": 1} and seen[0][1] == store.checkpoint_dir("stage_b", "k2")
+    with pytest.raises(RuntimeError, match="only rank 0 may write"):
+        _JoiningStore(store, 1, lambda: None).compute("stage_b", "k3", build, {})
+
+
 def _smoke(overrides=()):
     from kept_lib.configuration import load_config
     from kept_lib.pipeline import load_definition, plan
