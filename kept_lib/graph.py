@@ -13,9 +13,7 @@ from kept_lib.clips.stage import run_clips_stage, run_split_stage
 from kept_lib.config import PipelineConfig
 from kept_lib.dataset.stage import run_dataset_stage
 from kept_lib.evaluation.stage import run_baselines_stage, run_evaluate_stage
-from kept_lib.finetune.stages import run_stage_a as _stage_a
-from kept_lib.finetune.stages import run_stage_b as _stage_b
-from kept_lib.finetune.stages import run_stage_c as _stage_c
+from kept_lib.finetune.stage import run_stage_a, run_stage_b, run_stage_c
 from kept_lib.kb.stage import run_kb_stage, run_retrieve_stage
 from kept_lib.pipeline import PipelineDefinition, stage
 from kept_lib.video_encoder.stage import run_encoder_stage
@@ -23,9 +21,6 @@ from kept_lib.vlm.backbone import run_backbone_stage as _backbone
 from kept_lib.vlm.predict import run_predict_stage as _predict
 
 run_backbone_stage = stage("backbone", sections=("vlm",), description="the Qwen2-VL backbone: tiny (built here) or local weights")(_backbone)
-run_stage_a = stage("stage_a", sections=("vlm", "stage_a"), enabled=lambda cfg: cfg.stage_a.enabled, description="LoRA stage A: spatial VQA (class, size, distance)")(_stage_a)
-run_stage_b = stage("stage_b", sections=("vlm", "stage_b"), enabled=lambda cfg: cfg.stage_b.enabled, description="LoRA stage B: surround-view trajectory prediction")(_stage_b)
-run_stage_c = stage("stage_c", sections=("vlm", "stage_c"), description="LoRA stage C: 7 front frames with retrieved exemplars")(_stage_c)
 run_predict_stage = stage("predict", sections=("vlm", "predict"), description="RAG generation on the evaluation subset, parsed to trajectories")(_predict)
 
 

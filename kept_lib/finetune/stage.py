@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from kept_lib.finetune.config import LoRAStageConfig, StageAConfig, StageBConfig, StageCConfig
-from kept_lib.stage_api import ArtifactView, StageContext, StageInputError
+from kept_lib.stage_api import ArtifactView, StageContext, StageInputError, stage
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -39,6 +39,8 @@ def _val_clips(clips_view: ArtifactView, limit: int) -> pd.DataFrame | None:
     return clips_view.read_parquet("val.parquet")
 
 
+@stage("stage_a", sections=("vlm", "stage_a"), enabled=lambda cfg: cfg.stage_a.enabled,
+       description="LoRA stage A: spatial VQA (class, size, distance)")
 def run_stage_a(ctx: StageContext) -> dict[str, Any]:
     """Stage A: spatial VQA (class, size, distance) on the CAM_FRONT t0 image of the finetune clips."""
     from kept_lib.finetune.recipe import run_lora_stage
@@ -61,6 +63,8 @@ def run_stage_a(ctx: StageContext) -> dict[str, Any]:
     return run_lora_stage(ctx, cfg, build, export_name="kept_stage_a")
 
 
+@stage("stage_b", sections=("vlm", "stage_b"), enabled=lambda cfg: cfg.stage_b.enabled,
+       description="LoRA stage B: surround-view trajectory prediction")
 def run_stage_b(ctx: StageContext) -> dict[str, Any]:
     """Stage B: surround-view (6 cameras at t0) trajectory SFT on the finetune clips."""
     from kept_lib.finetune.recipe import run_lora_stage
@@ -81,6 +85,7 @@ def run_stage_b(ctx: StageContext) -> dict[str, Any]:
     return run_lora_stage(ctx, cfg, build, export_name="kept_stage_b")
 
 
+@stage("stage_c", sections=("vlm", "stage_c"), description="LoRA stage C: 7 front frames with retrieved exemplars")
 def run_stage_c(ctx: StageContext) -> dict[str, Any]:
     """Stage C: front-view 7-frame trajectory SFT with top-K retrieved exemplars, as at inference."""
     from kept_lib.finetune.recipe import run_lora_stage
