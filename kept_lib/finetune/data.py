@@ -212,7 +212,7 @@ def build_stage_a_samples(
 
 def _path_scene(row: Mapping[str, Any], load_surround: bool, load_front: bool):
     """SceneInputs of a clip row whose image slots hold relative path strings (no pixels loaded)."""
-    from kept_lib.vlm.prompts import scene_from_clip_row
+    from kept_lib.vlm.scene_inputs import scene_from_clip_row
 
     scene = scene_from_clip_row(row, Path("."), (0, 0), load_surround=False, load_front=False)
     if load_front:
@@ -468,7 +468,7 @@ class SFTEncoder:
     """
 
     def __init__(self, processor, dataroot: Path, image_size: tuple[int, int]) -> None:
-        from kept_lib.vlm.prompts import ImageCache, PixelCache
+        from kept_lib.vlm.caches import ImageCache, PixelCache
 
         self.processor = processor
         self.dataroot = Path(dataroot)
@@ -497,7 +497,7 @@ class SFTEncoder:
 
     def encode(self, sample: Mapping[str, Any]) -> dict[str, torch.Tensor]:
         """input_ids / labels / mm_token_type_ids (T,), pixel_values and image_grid_thw when images."""
-        from kept_lib.vlm.prompts import encode_batch
+        from kept_lib.vlm.chat_encoding import encode_batch
 
         feats = encode_batch(self.processor, [self.chat(sample)], add_generation_prompt=True,
                              pixel_cache=self.pixels)

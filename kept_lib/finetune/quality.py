@@ -119,7 +119,7 @@ def evaluate_lora_quality(
     from kept_lib.finetune.data import SFTEncoder
     from kept_lib.vlm.backbone import load_vlm
     from kept_lib.vlm.contract import parse_trajectory
-    from kept_lib.vlm.prompts import encode_batch
+    from kept_lib.vlm.chat_encoding import encode_batch
 
     samples = list(samples)[:limit]
     model, processor = load_vlm(Path(model_dir), device=device, dtype=torch.float32, for_training=False)

@@ -1,12 +1,9 @@
-"""The VLM backbone: device choice, the tiny Qwen2-VL, loading any local checkpoint, the ``backbone`` stage.
+"""The VLM backbone: device choice, checking and loading a local checkpoint (the tiny one or real weights).
 
-``vlm.model: tiny`` builds a ``Qwen2VLForConditionalGeneration`` from a small ``Qwen2VLConfig`` with
-seeded random weights, a byte-level BPE tokenizer trained here on our prompt corpus (Qwen's pre-tokenizer,
-special tokens and chat template) and a ``Qwen2VLProcessor``; all three are written with
-``save_pretrained`` into ``model/`` so that every later stage loads it through the Auto classes exactly as
-it loads real weights. ``vlm.model: /path/to/Qwen2-VL-2B-Instruct`` (or 7B, Qwen2.5-VL-3B/7B) is used in
-place: the backbone artifact records the path and its parameter counts but does not copy the weights.
-Nothing is ever fetched from a hub (``local_files_only=True``).
+``vlm.model: tiny`` is built by ``kept_lib.vlm.tiny_vlm`` into the backbone artifact's ``model/``;
+``vlm.model: /path/to/Qwen2-VL-2B-Instruct`` (or 7B, Qwen2.5-VL-3B/7B) is used in place: the backbone
+artifact records the path and its parameter counts but does not copy the weights. Both load through
+``load_vlm`` with the Auto classes. Nothing is ever fetched from a hub (``local_files_only=True``).
 """
 
 from __future__ import annotations
@@ -16,7 +13,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-from kept_lib.stage_api import ArtifactView, StageContext, StageInputError
+from kept_lib.stage_api import ArtifactView, StageInputError
 from kept_lib.vlm.config import VLMConfig
 
 #: Model types this package knows how to prompt (both use Qwen2VLProcessor-style inputs).
@@ -66,112 +63,7 @@ def cpu_threads_for(cfg: VLMConfig) -> int | None:
     return 1 if cfg.model == "tiny" else None
 
 
-# ----------------------------------------------------------------------------------------------- tiny model
-
-
-def _mrope_section(head_dim: int) -> list[int]:
-    """Split head_dim/2 rotary frequencies into (temporal, height, width) like Qwen2-VL's [16, 24, 24] of 64."""
-    half = head_dim // 2
-    t = half // 4
-    h = (half - t) // 2
-    return [t, h, half - t - h]
-
-
-def tiny_qwen2vl_config(cfg: VLMConfig, tokenizer):
-    """The ``Qwen2VLConfig`` of the tiny backbone for ``tokenizer``'s vocabulary."""
-    from transformers import Qwen2VLConfig
-
-    ids = tokenizer.convert_tokens_to_ids
-    head_dim = cfg.tiny_hidden_size // cfg.tiny_num_heads
-    pad, eos = ids("<|endoftext|>"), ids("<|im_end|>")
-    return Qwen2VLConfig(
-        text_config=dict(
-            vocab_size=len(tokenizer),
-            hidden_size=cfg.tiny_hidden_size,
-            intermediate_size=cfg.tiny_intermediate_size,
-            num_hidden_layers=cfg.tiny_num_layers,
-            num_attention_heads=cfg.tiny_num_heads,
-            num_key_value_heads=cfg.tiny_num_kv_heads,
-            max_position_embeddings=cfg.tiny_max_position_embeddings,
-            rope_parameters={"rope_type": "default", "rope_theta": 10000.0, "mrope_section": _mrope_section(head_dim)},
-            bos_token_id=pad,
-            eos_token_id=eos,
-            pad_token_id=pad,
-        ),
-        vision_config=dict(
-            depth=cfg.tiny_vision_depth,
-            embed_dim=cfg.tiny_vision_embed_dim,
-            hidden_size=cfg.tiny_hidden_size,  # the merger projects visual tokens to the LM width
-            num_heads=cfg.tiny_vision_num_heads,
-            mlp_ratio=cfg.tiny_vision_mlp_ratio,
-            patch_size=cfg.tiny_patch_size,
-            spatial_merge_size=cfg.tiny_spatial_merge_size,
-            temporal_patch_size=2,
-        ),
-        image_token_id=ids("<|image_pad|>"),
-        video_token_id=ids("<|video_pad|>"),
-        vision_start_token_id=ids("<|vision_start|>"),
-        vision_end_token_id=ids("<|vision_end|>"),
-        tie_word_embeddings=True,
-    )
-
-
-def build_tiny_processor(cfg: VLMConfig, tokenizer):
-    """A ``Qwen2VLProcessor`` whose image processor keeps ``cfg.image_size`` images as they are."""
-    from transformers import Qwen2VLImageProcessor, Qwen2VLProcessor, Qwen2VLVideoProcessor
-
-    side = cfg.tiny_patch_size * cfg.tiny_spatial_merge_size
-    pixels = cfg.image_width * cfg.image_height
-    common = dict(
-        patch_size=cfg.tiny_patch_size,
-        merge_size=cfg.tiny_spatial_merge_size,
-        temporal_patch_size=2,
-        min_pixels=min(side * side, pixels),
-        max_pixels=max(pixels, 28 * 28 * 1280),
-    )
-    image_processor = Qwen2VLImageProcessor(**common)
-    video_processor = Qwen2VLVideoProcessor(**common)
-    return Qwen2VLProcessor(
-        image_processor=image_processor,
-        tokenizer=tokenizer,
-        video_processor=video_processor,
-        chat_template=tokenizer.chat_template,
-    )
-
-
-def build_tiny_vlm(out_dir: Path, cfg: VLMConfig) -> Path:
-    """Build the tiny Qwen2-VL (seeded random weights, local tokenizer, processor) and save it.
-
-    Args:
-        out_dir: folder to write the save_pretrained files into (created).
-        cfg: the vlm section (tiny_* dims, image size, seed).
-
-    Returns:
-        ``out_dir``, loadable with ``load_vlm(out_dir)``.
-    """
-    import torch
-    from transformers import Qwen2VLForConditionalGeneration
-
-    from kept_lib.vlm.prompts import prompt_corpus
-    from kept_lib.vlm.tokenizer import build_tiny_tokenizer
-
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    tokenizer = build_tiny_tokenizer(prompt_corpus(cfg.seed), vocab_size=cfg.tiny_vocab_size)
-    model_cfg = tiny_qwen2vl_config(cfg, tokenizer)
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(cfg.seed)
-        model = Qwen2VLForConditionalGeneration(model_cfg)
-    model.generation_config.eos_token_id = model_cfg.text_config.eos_token_id
-    model.generation_config.pad_token_id = model_cfg.text_config.pad_token_id
-    model.generation_config.bos_token_id = model_cfg.text_config.bos_token_id
-    model.generation_config.do_sample = False
-    model.save_pretrained(out_dir)
-    build_tiny_processor(cfg, tokenizer).save_pretrained(out_dir)
-    return out_dir
-
-
-# ----------------------------------------------------------------------------------------------- loading
+# ----------------------------------------------------------------------------------------------- checkpoints
 
 
 def read_model_type(path: Path) -> str:
@@ -294,41 +186,22 @@ def count_parameters_safetensors(path: Path) -> dict[str, int]:
     return {"parameters": total, "vision_parameters": vision, "language_parameters": total - vision}
 
 
-def run_backbone_stage(ctx: StageContext) -> dict[str, Any]:
-    """Stage ``backbone``: build (tiny) or validate (local checkpoint) the VLM.
-
-    Writes ``model/`` (tiny only: the save_pretrained folder) and ``model_source.json``
-    ({"kind": "tiny"|"local", "path": "model" or the absolute checkpoint folder, "model_type"}).
-    A local checkpoint is not copied (multi-GB): its config, processor and tokenizer are loaded and its
-    parameters counted from the safetensors headers.
+def checkpoint_summary(model_dir: Path, cfg: VLMConfig) -> dict[str, Any]:
+    """What the backbone stage reports of a checkpoint folder, read without loading the weights.
 
     Returns:
-        summary: source, model_type, parameter counts, vocab size, hidden size, tokens per image.
+        parameter counts (``count_parameters_safetensors``), vocab_size (the tokenizer's),
+        model_vocab_size, hidden_size, num_layers, image_size [w, h] and tokens_per_image at ``cfg``'s size.
     """
     from transformers import AutoConfig, AutoProcessor
 
-    cfg = ctx.sections.get("vlm", ctx.config)
-    if not isinstance(cfg, VLMConfig):
-        raise StageInputError(f"stage {ctx.stage!r} needs the 'vlm' config section (VLMConfig), got {type(cfg).__name__}")
-    if cfg.model == "tiny":
-        model_dir = build_tiny_vlm(ctx.out_dir / "model", cfg)
-        record = {"kind": "tiny", "path": "model"}
-    else:
-        model_dir = Path(cfg.model).expanduser().resolve()
-        record = {"kind": "local", "path": str(model_dir)}
-    model_type = require_supported_model(model_dir)
-    record["model_type"] = model_type
     hf_cfg = AutoConfig.from_pretrained(str(model_dir), local_files_only=True)
     processor = AutoProcessor.from_pretrained(str(model_dir), local_files_only=True)
     counts = count_parameters_safetensors(model_dir)
-    ctx.write_json(MODEL_SOURCE_FILE, record)
     text_cfg = getattr(hf_cfg, "text_config", hf_cfg)
     ip = processor.image_processor
     tokens_per_image = (cfg.image_width // (ip.patch_size * ip.merge_size)) * (cfg.image_height // (ip.patch_size * ip.merge_size))
-    summary = {
-        "source": record["kind"],
-        "path": record["path"],
-        "model_type": model_type,
+    return {
         **counts,
         "vocab_size": len(processor.tokenizer),
         "model_vocab_size": int(text_cfg.vocab_size),
@@ -337,5 +210,3 @@ def run_backbone_stage(ctx: StageContext) -> dict[str, Any]:
         "image_size": [cfg.image_width, cfg.image_height],
         "tokens_per_image": int(tokens_per_image),
     }
-    ctx.log.info("backbone %s (%s): %d parameters", record["path"], model_type, counts["parameters"])
-    return summary
