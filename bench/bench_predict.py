@@ -40,9 +40,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a check
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 from kept_lib.parallel import torch_threads  # noqa: E402
-from kept_lib.vlm.backbone import build_tiny_vlm, load_vlm  # noqa: E402
+from kept_lib.vlm.backbone import load_vlm  # noqa: E402
 from kept_lib.vlm.config import PredictConfig, VLMConfig  # noqa: E402
 from kept_lib.vlm.predict import Predictor  # noqa: E402
+from kept_lib.vlm.tiny_vlm import build_tiny_vlm  # noqa: E402
 
 
 def make_clips(dataroot: Path, subset: str, n_scenes: int, frames: int, seed: int, px=(192, 108)) -> list[dict]:

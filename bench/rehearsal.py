@@ -41,7 +41,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 def _scene(rng, w: int, h: int, with_future: bool):
     from PIL import Image
 
-    from kept_lib.vlm.prompts import SceneInputs
+    from kept_lib.vlm.scene_inputs import SceneInputs
 
     imgs = [Image.fromarray(rng.randint(0, 255, (h, w, 3), dtype=np.uint8)) for _ in range(7)]
     v = float(rng.uniform(3, 12))

@@ -37,9 +37,11 @@ from kept_lib.evaluation.baselines import (
 )
 from kept_lib.finetune.data import build_stage_b_samples, build_stage_c_samples
 from kept_lib.input_protocol import INPUT_PROTOCOLS
+from kept_lib.vlm.caches import ImageCache
 from kept_lib.vlm.config import VLMConfig
+from kept_lib.vlm.images import IMAGE_KEY
 from kept_lib.vlm.predict import prediction_messages
-from kept_lib.vlm.prompts import IMAGE_KEY, ImageCache, scene_from_clip_row
+from kept_lib.vlm.scene_inputs import scene_from_clip_row
 
 LABEL_COLUMNS = {"fut_x", "fut_y", "fut_speed", "fut_valid"}
 GT_NAVIGATION_COLUMNS = {"nav_command", "nav_x", "nav_y"}  # derived from the GT endpoint by definition

@@ -138,7 +138,7 @@ _TINY_DIR = None
 
 
 def tiny_vlm_dir():
-    """The real tiny backbone (kept_lib.vlm.backbone.build_tiny_vlm), built once per test process."""
+    """The real tiny backbone (kept_lib.vlm.tiny_vlm.build_tiny_vlm), built once per test process."""
     global _TINY_DIR
     if _TINY_DIR is None:
         import atexit
@@ -146,7 +146,7 @@ def tiny_vlm_dir():
         import tempfile
         from pathlib import Path
 
-        from kept_lib.vlm.backbone import build_tiny_vlm
+        from kept_lib.vlm.tiny_vlm import build_tiny_vlm
         from kept_lib.vlm.config import VLMConfig
 
         d = Path(tempfile.mkdtemp(prefix="kept_ft_tiny_"))

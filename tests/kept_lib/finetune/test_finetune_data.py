@@ -177,7 +177,7 @@ def processor():
 
 @pytest.mark.parametrize("stage", ["a", "b", "c"])
 def test_labels_mask_everything_but_the_answer(world, processor, stage):
-    from kept_lib.vlm.prompts import encode_messages
+    from kept_lib.vlm.chat_encoding import encode_messages
 
     root, t = world
     samples = {

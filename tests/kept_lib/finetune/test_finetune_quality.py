@@ -9,7 +9,8 @@ import pytest
 from kept_lib.evaluation.baselines import constant_velocity_current_speed, constant_velocity_last_displacement
 from kept_lib.finetune.quality import cv_baselines
 from kept_lib.input_protocol import INPUT_PROTOCOLS
-from kept_lib.vlm.prompts import SceneInputs, build_messages
+from kept_lib.vlm.prompts import build_messages
+from kept_lib.vlm.scene_inputs import SceneInputs
 
 
 def _sample(protocol: str) -> dict:

@@ -15,9 +15,11 @@ from _finetune_helpers import make_world, write_stage_inputs
 
 import kept_lib.finetune.stages as stages
 import kept_lib.vlm.predict as predict
+import kept_lib.vlm.stage as vlm_stage
 from kept_lib.finetune.config import StageCConfig
 from kept_lib.stage_api import ArtifactView, StageContext
 from kept_lib.vlm.config import PredictConfig, VLMConfig
+from kept_lib.vlm.prediction_table import PREDICTIONS_FILE
 
 pytestmark = pytest.mark.slow
 
@@ -70,7 +72,8 @@ def memorised(tmp_path_factory):
 
 def _predict_finetune(root, monkeypatch) -> pd.DataFrame:
     """Run the predict stage (its own code) over the finetune clips with the memorised model."""
-    monkeypatch.setattr(predict, "get_dataroot", lambda view: (view.path / "nuscenes", "v1.0-synthetic"))
+    # the predict stage imports get_dataroot from kept_lib.dataset when it runs
+    monkeypatch.setattr("kept_lib.dataset.get_dataroot", lambda view: (view.path / "nuscenes", "v1.0-synthetic"))
     cfg = PredictConfig(subset="finetune", top_k=2, batch_size=4, constrained=True, on_failure="fail")
     out = root / "predict" / "p0"
     shutil.rmtree(out, ignore_errors=True)
@@ -79,8 +82,8 @@ def _predict_finetune(root, monkeypatch) -> pd.DataFrame:
                "retrieve": ("retrieve", "r0")}
     ctx = StageContext(stage="predict", config=cfg, parents={p: _view(root, *v) for p, v in parents.items()},
                        out_dir=out, sections={"vlm": VLMConfig(), "predict": cfg}, show_progress=False)
-    predict.run_predict_stage(ctx)
-    return pd.read_parquet(out / predict.PREDICTIONS_FILE)
+    vlm_stage.run_predict_stage(ctx)
+    return pd.read_parquet(out / PREDICTIONS_FILE)
 
 
 def _max_errors(preds: pd.DataFrame, truth: pd.DataFrame) -> dict[str, float]:

@@ -61,6 +61,14 @@ def make_clip_rows(dataroot: Path, n: int, subset: str, seed: int, image_px: int
     return pd.DataFrame(rows)
 
 
+def scenes_of(clip_rows: tuple[Path, pd.DataFrame], **kw) -> list:
+    """SceneInputs (56x56 images) of every row of the ``clip_rows`` fixture; ``kw`` go to ``scene_from_clip_row``."""
+    from kept_lib.vlm.scene_inputs import scene_from_clip_row
+
+    root, df = clip_rows
+    return [scene_from_clip_row(r, root, (56, 56), **kw) for r in df.to_dict("records")]
+
+
 def view(root: Path, stage: str, key: str = "k0") -> ArtifactView:
     path = root / stage / key
     path.mkdir(parents=True, exist_ok=True)

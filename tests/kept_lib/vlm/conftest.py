@@ -19,7 +19,7 @@ def tiny_cfg():
 
 @pytest.fixture(scope="session")
 def tiny_model_dir(tmp_path_factory, tiny_cfg):
-    from kept_lib.vlm.backbone import build_tiny_vlm
+    from kept_lib.vlm.tiny_vlm import build_tiny_vlm
 
     return build_tiny_vlm(tmp_path_factory.mktemp("tiny") / "model", tiny_cfg)
 
@@ -31,6 +31,15 @@ def tiny_vlm(tiny_model_dir):
     from kept_lib.vlm.backbone import load_vlm
 
     return load_vlm(tiny_model_dir, device=torch.device("cpu"), dtype=torch.float32)
+
+
+@pytest.fixture(scope="module")
+def clip_rows(tmp_path_factory):
+    """(dataroot, 4 test clip rows with real PNG frames): the prompt, scene and encoding tests' inputs."""
+    from _vlm_helpers import make_clip_rows
+
+    root = tmp_path_factory.mktemp("data")
+    return root, make_clip_rows(root, 4, "test", seed=0)
 
 
 @pytest.fixture(autouse=True)

@@ -10,9 +10,11 @@ from _vlm_helpers import make_clip_rows
 from PIL import Image
 
 from kept_lib.stage_api import StageContext, StageInputError
-from kept_lib.vlm.backbone import read_model_type, run_backbone_stage
+from kept_lib.vlm.backbone import read_model_type
 from kept_lib.vlm.config import VLMConfig
-from kept_lib.vlm.prompts import load_image, scene_from_clip_row
+from kept_lib.vlm.images import load_image
+from kept_lib.vlm.scene_inputs import scene_from_clip_row
+from kept_lib.vlm.stage import run_backbone_stage
 
 
 def _jpeg(path, size=(16, 12)):

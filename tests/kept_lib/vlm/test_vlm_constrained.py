@@ -13,7 +13,9 @@ from kept_lib.vlm.constrained import (
 )
 from kept_lib.vlm.config import ValueBounds
 from kept_lib.vlm.contract import FailureReason, format_trajectory, parse_trajectory
-from kept_lib.vlm.prompts import build_messages, encode_batch, prompt_corpus, scene_from_clip_row
+from kept_lib.vlm.chat_encoding import encode_batch
+from kept_lib.vlm.prompts import build_messages, prompt_corpus
+from kept_lib.vlm.scene_inputs import scene_from_clip_row
 from kept_lib.vlm.tokenizer import build_tiny_tokenizer
 
 

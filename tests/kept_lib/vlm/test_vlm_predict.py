@@ -12,7 +12,9 @@ from kept_lib.stage_api import StageContext, StageInputError
 from kept_lib.vlm.config import PredictConfig, VLMConfig
 from kept_lib.vlm.contract import HORIZONS
 from kept_lib.evaluation.baselines import constant_velocity_last_displacement
-from kept_lib.vlm.predict import last_displacement_fallback, predictions_schema, run_predict_stage
+from kept_lib.vlm.predict import last_displacement_fallback
+from kept_lib.vlm.prediction_table import predictions_schema
+from kept_lib.vlm.stage import run_predict_stage
 
 
 @pytest.fixture(scope="module")
