@@ -1,7 +1,11 @@
 """The vision-language half of KEPT: backbone, prompts, output contract, constrained decoding, prediction.
 
-Modules: ``config`` (VLMConfig, PredictConfig), ``backbone`` (device, tiny Qwen2-VL, load_vlm, backbone
-stage), ``tokenizer`` (tiny tokenizer, chat template), ``prompts`` (SceneInputs, build_messages, encoding),
-``contract`` (format / parse the JSON trajectory), ``constrained`` (the logits processor), ``predict``
-(the predict stage). Heavy imports (torch, transformers) happen inside the modules that need them.
+Modules: ``stage`` (the backbone and predict stage adapters), ``config`` (VLMConfig, PredictConfig),
+``backbone`` (device, checkpoint checks, load_vlm), ``tiny_vlm`` (the tiny Qwen2-VL), ``tokenizer`` (tiny
+tokenizer, chat template), ``images`` (load_image), ``caches`` (image / pixel / vision-feature LRU caches),
+``scene_inputs`` (SceneInputs from a clip row), ``prompts`` (build_messages, the prompt text),
+``chat_encoding`` (encode_batch), ``contract`` (format / parse the JSON trajectory), ``constrained`` (the
+logits processor), ``exemplars`` (choose_exemplars), ``predict`` (Predictor, batched generation),
+``prediction_table`` (predictions.parquet), ``standin`` (stand-in checkpoints). Heavy imports (torch,
+transformers) happen inside the modules that need them.
 """

@@ -155,8 +155,8 @@ def test_retrieval_ablation_reuses_one_kb_artifact(store_copy, kept_here):
 
 def _tiny_backbone(path: Path, seed: int, layers: int) -> Path:
     """A local Qwen2-VL checkpoint folder (save_pretrained), as a user's downloaded weights would be."""
-    from kept_lib.vlm.tiny_vlm import build_tiny_vlm
     from kept_lib.vlm.config import VLMConfig
+    from kept_lib.vlm.tiny_vlm import build_tiny_vlm
 
     return build_tiny_vlm(path, VLMConfig(seed=seed, tiny_num_layers=layers))
 
