@@ -28,7 +28,7 @@ class SFTEncoder:
     """
 
     def __init__(self, processor, dataroot: Path, image_size: tuple[int, int]) -> None:
-        from kept_lib.vlm.prompts import ImageCache, PixelCache
+        from kept_lib.vlm.caches import ImageCache, PixelCache
 
         self.processor = processor
         self.dataroot = Path(dataroot)
@@ -57,7 +57,7 @@ class SFTEncoder:
 
     def encode(self, sample: Mapping[str, Any]) -> dict[str, torch.Tensor]:
         """input_ids / labels / mm_token_type_ids (T,), pixel_values and image_grid_thw when images."""
-        from kept_lib.vlm.prompts import encode_batch
+        from kept_lib.vlm.chat_encoding import encode_batch
 
         feats = encode_batch(self.processor, [self.chat(sample)], add_generation_prompt=True,
                              pixel_cache=self.pixels)

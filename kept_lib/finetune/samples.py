@@ -208,7 +208,7 @@ def build_stage_a_samples(
 
 def _path_scene(row: Mapping[str, Any], load_surround: bool, load_front: bool):
     """SceneInputs of a clip row whose image slots hold relative path strings (no pixels loaded)."""
-    from kept_lib.vlm.prompts import scene_from_clip_row
+    from kept_lib.vlm.scene_inputs import scene_from_clip_row
 
     scene = scene_from_clip_row(row, Path("."), (0, 0), load_surround=False, load_front=False)
     if load_front:
