@@ -15,13 +15,9 @@ from kept_lib.dataset.stage import run_dataset_stage
 from kept_lib.evaluation.stage import run_baselines_stage, run_evaluate_stage
 from kept_lib.finetune.stage import run_stage_a, run_stage_b, run_stage_c
 from kept_lib.kb.stage import run_kb_stage, run_retrieve_stage
-from kept_lib.pipeline import PipelineDefinition, stage
+from kept_lib.pipeline import PipelineDefinition
 from kept_lib.video_encoder.stage import run_encoder_stage
-from kept_lib.vlm.backbone import run_backbone_stage as _backbone
-from kept_lib.vlm.predict import run_predict_stage as _predict
-
-run_backbone_stage = stage("backbone", sections=("vlm",), description="the Qwen2-VL backbone: tiny (built here) or local weights")(_backbone)
-run_predict_stage = stage("predict", sections=("vlm", "predict"), description="RAG generation on the evaluation subset, parsed to trajectories")(_predict)
+from kept_lib.vlm.stage import run_backbone_stage, run_predict_stage
 
 
 def kept_dag(stage):

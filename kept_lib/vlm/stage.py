@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from kept_lib.stage_api import StageContext, StageInputError
+from kept_lib.stage_api import StageContext, StageInputError, stage
 from kept_lib.vlm.config import PredictConfig, VLMConfig
 
 #: Columns of the clips tables the predict stage reads (kb rows add fut_x / fut_y / fut_speed).
@@ -28,6 +28,7 @@ _CLIP_COLUMNS = ("clip_id", "scene_name", "front_paths", "hist_x", "hist_y", "hi
 # ----------------------------------------------------------------------------------------------- backbone
 
 
+@stage("backbone", sections=("vlm",), description="the Qwen2-VL backbone: tiny (built here) or local weights")
 def run_backbone_stage(ctx: StageContext) -> dict[str, Any]:
     """Stage ``backbone``: build (tiny) or validate (local checkpoint) the VLM.
 
@@ -92,6 +93,7 @@ def _read_queries_and_exemplars(ctx: StageContext, cfg: PredictConfig):
     return queries.to_dict("records"), choice.rows, choice.skipped_invalid_future
 
 
+@stage("predict", sections=("vlm", "predict"), description="RAG generation on the evaluation subset, parsed to trajectories")
 def run_predict_stage(ctx: StageContext) -> dict[str, Any]:
     """Stage ``predict``: parents stage_c (its ``model/``), dataset, clips, retrieve.
 
