@@ -39,7 +39,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
-from kept_lib.parallel import torch_threads  # noqa: E402
+from kept_lib.engine.parallel import torch_threads  # noqa: E402
 from kept_lib.vlm.backbone import load_vlm  # noqa: E402
 from kept_lib.vlm.config import PredictConfig, VLMConfig  # noqa: E402
 from kept_lib.vlm.predict import Predictor  # noqa: E402

@@ -37,8 +37,8 @@ def main() -> None:
     )
     header = textwrap.dedent("""
         from pydantic import BaseModel, ConfigDict, Field
-        from kept_lib.configuration import RunConfig, StoreConfig
-        from kept_lib.pipeline import PipelineDefinition, StageGraph, StageSpec
+        from kept_lib.engine.config_loading import RunConfig, StoreConfig
+        from kept_lib.engine.dag import PipelineDefinition, StageGraph, StageSpec
 
         class Noop(BaseModel):
             model_config = ConfigDict(extra="forbid")
@@ -64,9 +64,9 @@ def main() -> None:
         per_stage = [s["seconds"] for s in run["stages"]]
         rows.append((label, wall, sum(per_stage) / len(per_stage)))
     sys.path[:0] = [str(tmp), str(REPO)]
-    from kept_lib.configuration import load_config
-    from kept_lib.pipeline import load_definition, plan, run_planned_stage
-    from kept_lib.store import ArtifactStore
+    from kept_lib.engine.config_loading import load_config
+    from kept_lib.engine.dag import load_definition, plan, run_planned_stage
+    from kept_lib.engine.store import ArtifactStore
 
     d = load_definition("chain_kept.graph:CHAIN")
     cfg = load_config(d.config_model)

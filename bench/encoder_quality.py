@@ -46,7 +46,7 @@ from kept_lib.video_encoder.validation import RetrievalProbe  # noqa: E402
 
 def _from_store(store_root: Path, address: str | None) -> tuple[Path, Path, Path]:
     from kept_lib.dataset import get_dataroot
-    from kept_lib.store import ArtifactStore
+    from kept_lib.engine.store import ArtifactStore
 
     store = ArtifactStore(store_root)
     if address:

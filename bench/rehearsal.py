@@ -138,7 +138,7 @@ def check_trainable(model_dir: Path) -> dict[str, object]:
 
 
 def _latest_summaries(store: Path) -> dict[str, dict]:
-    from kept_lib.store import ArtifactStore
+    from kept_lib.engine.store import ArtifactStore
 
     out: dict[str, dict] = {}
     for m in ArtifactStore(store).iter_manifests():

@@ -22,8 +22,8 @@ from prefect.artifacts import create_markdown_artifact
 from flows.console import say, stage_lines_off, status_counts
 from flows.pipeline import KEPT, kept_pipeline
 from kept_lib.ablations import ablation_variants, write_ablation
-from kept_lib.pipeline import load_definition
-from kept_lib.store import ArtifactStore
+from kept_lib.engine.dag import load_definition
+from kept_lib.engine.store import ArtifactStore
 
 
 @flow(name="kept-ablation", log_prints=True, persist_result=False)

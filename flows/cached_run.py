@@ -23,9 +23,9 @@ from pathlib import Path
 from typing import Any
 
 from flows.console import report_stage
-from kept_lib.pipeline import Plan
-from kept_lib.lineage import RunRecord, config_digest
-from kept_lib.store import ArtifactRef, ArtifactStore
+from kept_lib.engine.dag import Plan
+from kept_lib.engine.lineage import RunRecord, config_digest
+from kept_lib.engine.store import ArtifactRef, ArtifactStore
 
 
 def prefect_api_configured() -> bool:

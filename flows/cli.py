@@ -39,7 +39,7 @@ from typing import Any
 from flows.console import say
 from flows.prefect_env import configure_prefect_env, set_console_level
 
-KEPT_DEFINITION = "kept_lib.graph:KEPT"
+KEPT_DEFINITION = "kept_lib.pipeline:KEPT"
 
 
 def _add_config_args(p: argparse.ArgumentParser) -> None:
@@ -169,14 +169,14 @@ def _add_export_score_parsers(sub) -> None:
 
 
 def _store(args):
-    from kept_lib.store import ArtifactStore
+    from kept_lib.engine.store import ArtifactStore
 
     return ArtifactStore(args.store) if args.store else ArtifactStore()
 
 
 def _load(args):
     """Definition, validated config and plan — before any Prefect start-up, so bad input fails fast."""
-    from kept_lib.pipeline import load_definition
+    from kept_lib.engine.dag import load_definition
 
     definition = load_definition(args.pipeline)
     files = definition.config_files(args.config)
@@ -189,7 +189,7 @@ def _load(args):
 
 def _export_store_root(cfg) -> None:
     """A ``store.root`` the config names becomes ``KEPT_ARTIFACTS`` for the flows this process starts."""
-    from kept_lib.store import configured_root
+    from kept_lib.engine.store import configured_root
 
     if store_root := configured_root(cfg):
         os.environ["KEPT_ARTIFACTS"] = str(Path(store_root).expanduser().resolve())
@@ -217,8 +217,8 @@ def _plan_run(args, definition, cfg):
     """The plan of ``kept run``, after refusing what it cannot honour (UsageError / StoreError, exit 2): an
     unknown ``--stage`` / ``--until`` / ``--force`` name, a disabled ``--stage`` or ``--until`` target, a
     stage needing a disabled one, a store path that is a file, ``--upstream reuse`` with ancestors missing."""
-    from kept_lib.pipeline import plan
-    from kept_lib.store import ArtifactStore
+    from kept_lib.engine.dag import plan
+    from kept_lib.engine.store import ArtifactStore
 
     names = definition.graph.names
     for flag, name in [("--stage", args.stage), ("--until", args.until), *(("--force", f) for f in args.force)]:
@@ -283,7 +283,7 @@ def _run_flow(args, cfg, files: list[str], overrides: list[str]) -> dict:
 def _print_outcome(result: dict, elapsed: float) -> None:
     """After the stage lines: the run, the last stage's headline numbers, and (last, on stdout) its result."""
     from flows.console import headline, result_path, status_counts
-    from kept_lib.store import ArtifactStore
+    from kept_lib.engine.store import ArtifactStore
 
     stages = result["stages"]
     say(f"run {result['run_id']}: {status_counts(stages)} in {elapsed:.1f} s")
@@ -322,9 +322,9 @@ def cmd_ablate(args) -> int:
 
 
 def cmd_plan(args) -> int:
-    from kept_lib.lineage import config_digest
-    from kept_lib.pipeline import plan
-    from kept_lib.store import ArtifactStore
+    from kept_lib.engine.lineage import config_digest
+    from kept_lib.engine.dag import plan
+    from kept_lib.engine.store import ArtifactStore
 
     definition, _, _, cfg = _load(args)
     store = ArtifactStore.for_config(cfg)
@@ -358,7 +358,7 @@ def _overrides_note(args) -> str:
 
 def _effective_store_note(cfg) -> str:
     """Where the store of ``cfg`` really is and why (``store.root`` null means the default, not "no store")."""
-    from kept_lib.store import STORE_ENV, ArtifactStore, configured_root
+    from kept_lib.engine.store import STORE_ENV, ArtifactStore, configured_root
 
     root = ArtifactStore.for_config(cfg).root
     why = "--store or store.root" if configured_root(cfg) else (f"${STORE_ENV}" if os.environ.get(STORE_ENV) else "default ./artifacts")
@@ -366,8 +366,8 @@ def _effective_store_note(cfg) -> str:
 
 
 def cmd_config(args) -> int:
-    from kept_lib.configuration import dump_yaml
-    from kept_lib.lineage import config_digest
+    from kept_lib.engine.config_loading import dump_yaml
+    from kept_lib.engine.lineage import config_digest
 
     if args.digest:
         return _lookup_digest(args)
@@ -383,8 +383,8 @@ def cmd_config(args) -> int:
 
 def _lookup_digest(args) -> int:
     """``kept config --digest D``: the runs (whole-config digest) and artifacts (section digest) that match."""
-    from kept_lib.lineage import artifact_config_digest, find_config_digest
-    from kept_lib.store import ArtifactStore
+    from kept_lib.engine.lineage import artifact_config_digest, find_config_digest
+    from kept_lib.engine.store import ArtifactStore
 
     _, _, _, cfg = _load(args)
     store = ArtifactStore.for_config(cfg)
@@ -421,9 +421,9 @@ class _Target:
 def _resolve_planned(args, target: str) -> _Target:
     """A pipeline stage -> the artifact the config (+ overrides) plans; ``STAGE/KEY`` or a key prefix -> that
     artifact; a stage outside the pipeline (``ablation``) -> its newest artifact. Never the last run's variant."""
-    from kept_lib.lineage import config_digest, resolve_target
-    from kept_lib.pipeline import plan
-    from kept_lib.store import ArtifactStore, StoreError
+    from kept_lib.engine.lineage import config_digest, resolve_target
+    from kept_lib.engine.dag import plan
+    from kept_lib.engine.store import ArtifactStore, StoreError
 
     definition, _, _, cfg = _load(args)
     store = ArtifactStore.for_config(cfg)
@@ -453,7 +453,7 @@ def _resolve_planned(args, target: str) -> _Target:
 
 
 def cmd_lineage(args) -> int:
-    from kept_lib.lineage import latest_run, lineage_tree, status_legend
+    from kept_lib.engine.lineage import latest_run, lineage_tree, status_legend
 
     t = _resolve_planned(args, args.target)
     print(lineage_tree(t.store, t.stage, t.key))
@@ -464,7 +464,7 @@ def cmd_lineage(args) -> int:
 
 
 def cmd_artifacts(args) -> int:
-    from kept_lib.lineage import latest_run, run_statuses, status_legend
+    from kept_lib.engine.lineage import latest_run, run_statuses, status_legend
 
     store = _store(args)
     run = latest_run(store)
@@ -484,7 +484,7 @@ def cmd_artifacts(args) -> int:
 
 
 def cmd_show(args) -> int:
-    from kept_lib.lineage import describe_artifact
+    from kept_lib.engine.lineage import describe_artifact
 
     t = _resolve_planned(args, args.artifact)
     manifest = t.store.read_manifest(t.stage, t.key)
@@ -501,7 +501,7 @@ def cmd_show(args) -> int:
 def _verify_folders(store, target: str | None) -> list[tuple[str, str]]:
     """The artifact folders ``kept verify`` checks: all, a stage's (``clips``), or those matching ``stage/key-prefix``
     or a bare key prefix. Folders, not manifests: a folder whose manifest is damaged or foreign is still found."""
-    from kept_lib.store import StoreError
+    from kept_lib.engine.store import StoreError
 
     folders = list(store.artifact_folders())
     if not target:
@@ -534,9 +534,9 @@ def cmd_results(args) -> int:
     """``kept results``: the results file from the planned evaluate artifact (+ spread runs), and the README block."""
     import shlex
 
-    from kept_lib.lineage import config_digest
+    from kept_lib.engine.lineage import config_digest
     from kept_lib.results import build_results, read_results, render_block, replace_block, seed_overrides, write_results
-    from kept_lib.store import StoreError
+    from kept_lib.engine.store import StoreError
 
     if args.from_file:
         results = read_results(args.from_file)
@@ -574,7 +574,7 @@ def cmd_results(args) -> int:
 
 
 def _seed_list(text: str | None) -> list[int]:
-    from kept_lib.configuration import ConfigError
+    from kept_lib.engine.config_loading import ConfigError
 
     if not text:
         return []
@@ -599,9 +599,9 @@ def cmd_verify(args) -> int:
 
 
 def cmd_gc(args) -> int:
-    from kept_lib.garbage import find_garbage, remove
-    from kept_lib.pipeline import plan
-    from kept_lib.store import ArtifactStore
+    from kept_lib.engine.garbage import find_garbage, remove
+    from kept_lib.engine.dag import plan
+    from kept_lib.engine.store import ArtifactStore
 
     definition, _, _, cfg = _load(args)
     store = ArtifactStore.for_config(cfg)
@@ -633,7 +633,7 @@ def cmd_render_scene(args) -> int:
         dataroot, version = Path(args.dataroot), args.version or "v1.0-mini"
     else:
         from kept_lib.dataset import get_dataroot
-        from kept_lib.lineage import resolve_target
+        from kept_lib.engine.lineage import resolve_target
 
         store = _store(args)
         stage, key = resolve_target(store, "dataset")
@@ -653,7 +653,7 @@ def cmd_render_scene(args) -> int:
 
 def _evaluate_artifact(args, target: str):
     from kept_lib.evaluation.export import evaluate_parents
-    from kept_lib.lineage import resolve_target
+    from kept_lib.engine.lineage import resolve_target
 
     store = _store(args)
     stage, key = resolve_target(store, target)
@@ -742,9 +742,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.store:
         os.environ["KEPT_ARTIFACTS"] = str(Path(args.store).expanduser().resolve())
     configure_prefect_env(verbose=args.verbose)
-    from kept_lib.configuration import ConfigError
-    from kept_lib.stage_api import StageInputError
-    from kept_lib.store import StoreError, interrupt_lock_waits_on_signals
+    from kept_lib.engine.config_loading import ConfigError
+    from kept_lib.engine.context import StageInputError
+    from kept_lib.engine.store import StoreError, interrupt_lock_waits_on_signals
 
     program = argv is None and args.command in ("run", "ablate")  # a program, not an in-process call
     if program:

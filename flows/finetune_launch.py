@@ -13,7 +13,7 @@ store for the same key. The store's per-key lock lets rank 0 build while the oth
 blocks in DDP's first collective, and the other ranks -- once the lock frees -- reuse the artifact: a
 deadlock, or at best one GPU training. (``kept run`` therefore refuses to start under a launcher.) Here:
 
-1. every rank loads the same config and plans the same keys (``kept_lib.pipeline.plan``);
+1. every rank loads the same config and plans the same keys (``kept_lib.engine.dag.plan``);
 2. a stage that is not a fine-tuning stage (dataset, clips, encoder, kb, retrieve, backbone, ...) is
    reused, or built by rank 0 alone while the other ranks wait on a barrier;
 3. a fine-tuning stage (``stage_a`` / ``stage_b`` / ``stage_c``) is built by all ranks together, and
@@ -54,11 +54,11 @@ from datetime import timedelta
 from pathlib import Path
 from typing import Any
 
-from kept_lib.pipeline import PlannedStage, load_definition, plan, run_planned_stage
-from kept_lib.stage_api import ArtifactView
-from kept_lib.store import ArtifactStore
+from kept_lib.engine.dag import PlannedStage, load_definition, plan, run_planned_stage
+from kept_lib.engine.context import ArtifactView
+from kept_lib.engine.store import ArtifactStore
 
-KEPT_DEFINITION = "kept_lib.graph:KEPT"
+KEPT_DEFINITION = "kept_lib.pipeline:KEPT"
 #: Stages whose entry lives here are trained by every rank; all others are built by rank 0 alone.
 DATA_PARALLEL_MODULE = "kept_lib.finetune.stage"
 
@@ -214,8 +214,8 @@ def run_stages(
         ConfigError: a config file or override is invalid.
         StageInputError: ``upstream="reuse"`` and an ancestor is not in the store.
     """
-    from kept_lib.lineage import RunRecord, config_digest
-    from kept_lib.stage_api import StageInputError
+    from kept_lib.engine.lineage import RunRecord, config_digest
+    from kept_lib.engine.context import StageInputError
 
     definition = load_definition(definition_ref)
     if target not in definition.graph.names:
@@ -352,9 +352,9 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from kept_lib.configuration import ConfigError
-    from kept_lib.stage_api import StageInputError
-    from kept_lib.store import StoreError
+    from kept_lib.engine.config_loading import ConfigError
+    from kept_lib.engine.context import StageInputError
+    from kept_lib.engine.store import StoreError
 
     args = _parser().parse_args(argv)
     rank = int(os.environ.get("RANK", "0"))

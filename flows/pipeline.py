@@ -1,4 +1,4 @@
-"""The KEPT pipeline flow: every stage of the DAG in kept_lib/graph.py (``kept_dag``), top to bottom.
+"""The KEPT pipeline flow: every stage of the DAG in kept_lib/pipeline.py (``kept_dag``), top to bottom.
 
 Run it:
     kept run                                  # the embedded default (synthetic world, tiny Qwen2-VL)
@@ -17,7 +17,7 @@ from prefect import flow
 
 from flows.runner import PipelineRun
 
-KEPT = "kept_lib.graph:KEPT"
+KEPT = "kept_lib.pipeline:KEPT"
 
 
 @flow(name="kept-pipeline", log_prints=True, persist_result=False)
@@ -31,5 +31,5 @@ def kept_pipeline(
     """Run (or reuse) every stage of the pipeline (KEPT unless ``pipeline`` names another), or those needed for ``until``."""
     run = PipelineRun.start(pipeline, config_files or [], overrides or [], force or [], until, command="kept-pipeline")
     with run.failing_marks_record():
-        run.run_dag()  # kept_lib/graph.py: kept_dag
+        run.run_dag()  # kept_lib/pipeline.py: kept_dag
     return run.finish()

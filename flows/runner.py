@@ -23,9 +23,9 @@ from prefect.context import get_run_context
 
 from flows.console import report_stage
 from tasks.stage_tasks import task_for
-from kept_lib.lineage import RunRecord, config_digest
-from kept_lib.pipeline import Plan, PipelineDefinition, Skipped, StageSpec, load_definition, plan
-from kept_lib.store import ArtifactRef, ArtifactStore
+from kept_lib.engine.lineage import RunRecord, config_digest
+from kept_lib.engine.dag import Plan, PipelineDefinition, Skipped, StageSpec, load_definition, plan
+from kept_lib.engine.store import ArtifactRef, ArtifactStore
 
 log = logging.getLogger("kept.flows")
 
@@ -202,7 +202,7 @@ def with_task_runner(flow_obj, cfg: Any):
         return flow_obj
     from prefect_dask import DaskTaskRunner
 
-    from kept_lib.parallel import local_cluster_kwargs
+    from kept_lib.engine.parallel import local_cluster_kwargs
 
     if run_cfg.dask_address:
         runner = DaskTaskRunner(address=run_cfg.dask_address)

@@ -15,7 +15,7 @@ from typing import Literal
 from prefect import Flow, flow
 
 from flows.pipeline import KEPT
-from kept_lib.pipeline import load_definition
+from kept_lib.engine.dag import load_definition
 from flows.runner import PipelineRun
 
 

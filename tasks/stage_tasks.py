@@ -16,9 +16,9 @@ from typing import Any
 from prefect import Task, get_run_logger, task
 from prefect.cache_policies import NO_CACHE
 
-from kept_lib.graph import KEPT
-from kept_lib.pipeline import PlannedStage, load_definition, run_planned_stage
-from kept_lib.store import ArtifactRef, ArtifactStore
+from kept_lib.pipeline import KEPT
+from kept_lib.engine.dag import PlannedStage, load_definition, run_planned_stage
+from kept_lib.engine.store import ArtifactRef, ArtifactStore
 
 
 def _run_stage(stage: PlannedStage, run: dict[str, Any], parents: list[ArtifactRef] | None = None) -> ArtifactRef:
@@ -129,7 +129,7 @@ class ClientMap(DaskMap):
         if self._client is None:
             from distributed import Client, LocalCluster
 
-            from kept_lib.parallel import local_cluster_kwargs
+            from kept_lib.engine.parallel import local_cluster_kwargs
 
             if self.address:
                 get_run_logger().info("stage shards go to the Dask scheduler at %s", self.address)

@@ -10,7 +10,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 os.environ.setdefault("DO_NOT_TRACK", "1")
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
-# The store's verified-hash cache (kept_lib.hashcache) of this test session, not the user's ~/.cache/kept.
+# The store's verified-hash cache (kept_lib.engine.hashcache) of this test session, not the user's ~/.cache/kept.
 os.environ.setdefault("KEPT_HASH_CACHE", os.path.join(tempfile.mkdtemp(prefix="kept-test-hashes-"), "verified.sqlite"))
 if str(ASSETS) not in sys.path:
     sys.path.insert(0, str(ASSETS))

@@ -21,7 +21,7 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from kept_lib.stage_api import StageInputError
+from kept_lib.engine.context import StageInputError
 
 #: Bump on any change of column names, types or meaning.
 SCHEMA_VERSION = "1"

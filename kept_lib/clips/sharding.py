@@ -13,7 +13,7 @@ import numpy as np
 from kept_lib.clips.config import ALL_SUBSETS, ClipsConfig
 from kept_lib.clips.extract import CLIP_FILES, ClipsResult, extract_clips, gc_paused, scene_subsets
 from kept_lib.clips.tables import get_table
-from kept_lib.parallel import shard_slices
+from kept_lib.engine.parallel import shard_slices
 
 
 def scene_shards(subsets: dict[str, list[str]], n_shards: int) -> list[dict[str, list[str]]]:

@@ -14,7 +14,7 @@ import time
 # library, the stage API and the package config at module level; the numpy/pandas/devkit modules that do
 # the work are imported inside the adapters.
 from kept_lib.clips.config import ClipsConfig, SplitConfig
-from kept_lib.stage_api import StageContext, StageInputError, stage
+from kept_lib.engine.context import StageContext, StageInputError, stage
 
 
 @stage("split", sections=("split",), description="scene-level encoder / finetune / kb / val / test subsets with a leak check")
@@ -62,7 +62,7 @@ def run_clips_stage(ctx: StageContext) -> dict:
     from kept_lib.clips.sharding import extract_clips_sharded
     from kept_lib.clips.split import read_split
     from kept_lib.dataset import get_dataroot, load_nuscenes
-    from kept_lib.parallel import map_parallelism, shard_count
+    from kept_lib.engine.parallel import map_parallelism, shard_count
 
     cfg = ctx.config
     if not isinstance(cfg, ClipsConfig):

@@ -18,7 +18,7 @@ import pandas as pd
 
 from kept_lib.clips.geometry import quaternion_to_matrix, yaw_of
 from kept_lib.clips.schema import SURROUND_CHANNELS
-from kept_lib.stage_api import StageInputError
+from kept_lib.engine.context import StageInputError
 from kept_lib.synthetic.tables import CATEGORIES
 
 #: Every category name of the nuScenes taxonomy: the 23 annotated classes of v1.0 plus the 9 that

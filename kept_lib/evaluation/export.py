@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from kept_lib.stage_api import ArtifactView, StageInputError
+from kept_lib.engine.context import ArtifactView, StageInputError
 
 FRAMES = ("ego", "lidar")
 LIDAR_CHANNEL = "LIDAR_TOP"

@@ -12,7 +12,7 @@ import html
 from pathlib import Path
 from typing import Any
 
-from kept_lib.store import digest
+from kept_lib.engine.store import digest
 
 TINY_BANNER = ("Demo model: the tiny randomly initialised Qwen2-VL built by the backbone stage (vlm.model=tiny), "
                "fine-tuned for minutes on CPU. These numbers check that the pipeline works end to end; they are "

@@ -29,7 +29,7 @@ from __future__ import annotations
 from typing import Any
 
 from kept_lib.evaluation.config import BaselinesConfig, EvaluateConfig, get_protocol
-from kept_lib.stage_api import StageContext, StageInputError, stage
+from kept_lib.engine.context import StageContext, StageInputError, stage
 
 # ---------------------------------------------------------------------------------------------- baselines
 

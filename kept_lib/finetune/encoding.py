@@ -15,7 +15,7 @@ from typing import Any
 import torch
 
 from kept_lib.finetune.batches import IGNORE_INDEX
-from kept_lib.stage_api import StageInputError
+from kept_lib.engine.context import StageInputError
 
 
 class SFTEncoder:

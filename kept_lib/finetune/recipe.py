@@ -37,7 +37,7 @@ from kept_lib.finetune.lora import apply_trainable, count_parameters, merge_lora
 from kept_lib.finetune.sft_files import export_llamafactory, write_jsonl
 from kept_lib.finetune.start_model import LINEAGE_FILE, resolve_start, vlm_config
 from kept_lib.finetune.train import train_lora
-from kept_lib.stage_api import StageContext, StageInputError
+from kept_lib.engine.context import StageContext, StageInputError
 
 
 def run_lora_stage(
@@ -60,8 +60,8 @@ def run_lora_stage(
     """
     from accelerate import PartialState
 
-    from kept_lib.parallel import torch_threads
-    from kept_lib.store import digest
+    from kept_lib.engine.parallel import torch_threads
+    from kept_lib.engine.store import digest
     from kept_lib.vlm.backbone import cpu_threads_for, load_vlm, resolve_dtype, select_device
 
     if not cfg.enabled:

@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from kept_lib.stage_api import StageInputError
+from kept_lib.engine.context import StageInputError
 
 # ------------------------------------------------------------------------------------------ Stage A: VQA
 

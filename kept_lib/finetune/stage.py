@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from kept_lib.finetune.config import LoRAStageConfig, StageAConfig, StageBConfig, StageCConfig
-from kept_lib.stage_api import ArtifactView, StageContext, StageInputError, stage
+from kept_lib.engine.context import ArtifactView, StageContext, StageInputError, stage
 
 if TYPE_CHECKING:
     import pandas as pd

@@ -23,7 +23,7 @@ import time
 from typing import TYPE_CHECKING, Any
 
 from kept_lib.kb.config import SUBSETS, KBConfig, RetrieveConfig
-from kept_lib.stage_api import StageContext, StageInputError, stage
+from kept_lib.engine.context import StageContext, StageInputError, stage
 
 if TYPE_CHECKING:
     import numpy as np
@@ -110,7 +110,7 @@ def _embed_subsets(ctx: StageContext, cfg: KBConfig, tables: dict[str, pd.DataFr
     from kept_lib.dataset import get_dataroot
     from kept_lib.kb.embedding import checked_embeddings, embed_sharded, encoder_embedder
     from kept_lib.kb.tables import write_embeddings
-    from kept_lib.parallel import map_parallelism
+    from kept_lib.engine.parallel import map_parallelism
 
     parallelism = map_parallelism(ctx.map)
     sharded: dict[str, np.ndarray | None] = {}

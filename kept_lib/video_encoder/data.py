@@ -21,7 +21,7 @@ import torch
 import torchvision.transforms.v2.functional as TF
 from PIL import Image
 
-from kept_lib.stage_api import StageInputError
+from kept_lib.engine.context import StageInputError
 from kept_lib.video_encoder.config import AugmentConfig
 from kept_lib.video_encoder.model import IMAGENET_MEAN, IMAGENET_STD
 

@@ -10,7 +10,7 @@ from ``ctx.checkpoint_dir`` is ``checkpoint``'s (docs/encoder.md, "Resume").
 
 from __future__ import annotations
 
-from kept_lib.stage_api import StageContext, StageInputError, stage
+from kept_lib.engine.context import StageContext, StageInputError, stage
 from kept_lib.video_encoder.config import EncoderTrainConfig
 
 
@@ -28,7 +28,7 @@ def run_encoder_stage(ctx: StageContext) -> dict:
         newest compatible checkpoint in ``ctx.checkpoint_dir``).
     """
     from kept_lib.dataset import get_dataroot
-    from kept_lib.parallel import torch_threads
+    from kept_lib.engine.parallel import torch_threads
     from kept_lib.video_encoder import train
     from kept_lib.video_encoder.artifact import save_encoder
     from kept_lib.video_encoder.curves import render_curves

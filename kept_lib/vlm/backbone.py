@@ -13,7 +13,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-from kept_lib.stage_api import ArtifactView, StageInputError
+from kept_lib.engine.context import ArtifactView, StageInputError
 from kept_lib.vlm.config import VLMConfig
 
 #: Model types this package knows how to prompt (both use Qwen2VLProcessor-style inputs).

@@ -254,7 +254,7 @@ def predict_rows(
         (prediction rows in input order, wall seconds of the generation loop (model load excluded),
         generate() seconds, cache hit/miss counts).
     """
-    from kept_lib.parallel import torch_threads
+    from kept_lib.engine.parallel import torch_threads
     from kept_lib.vlm.backbone import load_vlm
 
     device, dtype, threads = inference_device(vlm)

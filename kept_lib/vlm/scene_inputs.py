@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
-from kept_lib.stage_api import StageInputError
+from kept_lib.engine.context import StageInputError
 from kept_lib.vlm.caches import ImageCache
 from kept_lib.vlm.images import load_image
 

@@ -65,8 +65,8 @@ def kept_main(capfd, *argv: str, api_url: str | None = None) -> tuple[int, str, 
 def build_toy_store(store: Path, overrides: tuple[str, ...] = NO_DELAY) -> dict[str, str]:
     """Compute every planned toy stage straight through kept_lib (no Prefect): stage -> key (the keys
     `kept run --pipeline toy_kept.graph:TOY OVERRIDES` plans)."""
-    from kept_lib.pipeline import load_definition, plan, run_planned_stage
-    from kept_lib.store import ArtifactStore
+    from kept_lib.engine.dag import load_definition, plan, run_planned_stage
+    from kept_lib.engine.store import ArtifactStore
 
     definition = load_definition(TOY)
     cfg = definition.load_config([], list(overrides))

@@ -13,13 +13,13 @@ import tempfile
 import warnings
 from pathlib import Path
 
-from kept_lib.graph import KEPT
+from kept_lib.pipeline import KEPT
 
 REPO = Path(__file__).parents[2]
 SMOKE = REPO / "tests" / "assets" / "smoke.yaml"
 # commands that plan with a config: the smoke one (show and lineage default to the artifact it plans)
 CONFIGURED_COMMANDS = ("run", "plan", "show", "lineage", "results")
-STAGES = KEPT.graph.names  # derived from the DAG (kept_lib/graph.py)
+STAGES = KEPT.graph.names  # derived from the DAG (kept_lib/pipeline.py)
 
 
 class SharedPrefectServer:
@@ -112,7 +112,7 @@ def statuses(store: Path) -> dict[str, str]:
 
 
 def assert_store_whole(store: Path) -> None:
-    from kept_lib.store import ArtifactStore
+    from kept_lib.engine.store import ArtifactStore
 
     st = ArtifactStore(store)
     manifests = list(st.iter_manifests())

@@ -71,7 +71,7 @@ def ablate(kept_here, store: Path, name: str, *overrides: str, configs: tuple[Pa
            ) -> tuple[dict, list[dict[str, dict]]]:
     """Run ``kept ablate NAME`` on the smoke config (+ ``configs``); (ablation manifest, per variant
     {stage: run record entry}, in variant order)."""
-    from kept_lib.store import ArtifactStore
+    from kept_lib.engine.store import ArtifactStore
 
     before = {p.name for p in (store / "_runs").glob("2*.json")}
     # key=value right after NAME: argparse takes no positionals after an option once NAME is consumed

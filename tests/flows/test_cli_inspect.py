@@ -20,10 +20,10 @@ import yaml
 from _smoke import SMOKE
 
 from flows.cli import KEPT_DEFINITION, main
-from kept_lib.lineage import RunRecord, artifact_config_digest, config_digest
-from kept_lib.pipeline import load_definition, plan
+from kept_lib.engine.lineage import RunRecord, artifact_config_digest, config_digest
+from kept_lib.engine.dag import load_definition, plan
 from kept_lib.results import BEGIN, END, read_block, seed_overrides
-from kept_lib.store import ArtifactStore
+from kept_lib.engine.store import ArtifactStore
 
 VARIANT = "evaluate.n_report_clips=2"  # an override that changes only the evaluate key
 

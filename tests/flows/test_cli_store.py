@@ -13,10 +13,10 @@ from pathlib import Path
 import pytest
 
 from flows.cli import main
-from kept_lib import hashcache
-from kept_lib.lineage import RunRecord
-from kept_lib.pipeline import plan, run_planned_stage
-from kept_lib.store import ArtifactStore
+from kept_lib.engine import hashcache
+from kept_lib.engine.lineage import RunRecord
+from kept_lib.engine.dag import plan, run_planned_stage
+from kept_lib.engine.store import ArtifactStore
 
 REPO = Path(__file__).parents[2]
 ASSETS = REPO / "tests" / "assets"
@@ -181,7 +181,7 @@ def test_gc_leaves_a_build_in_progress_alone(store_root, capsys):
     leftover = store_root / "double" / ".tmp" / f"{current['double']}-0123abcd"
     leftover.mkdir(parents=True)
     holder = subprocess.Popen(
-        [sys.executable, "-c", "import sys, time\nfrom kept_lib.store import ArtifactStore\n"
+        [sys.executable, "-c", "import sys, time\nfrom kept_lib.engine.store import ArtifactStore\n"
          f"with ArtifactStore(sys.argv[1])._lock('double', {current['double']!r}):\n"
          "    print('holding', flush=True); time.sleep(60)", str(store_root)],
         env={**os.environ, "PYTHONPATH": str(REPO)}, stdout=subprocess.PIPE, text=True)

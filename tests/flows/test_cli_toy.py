@@ -18,11 +18,11 @@ ASSETS = Path(__file__).parents[1] / "assets"
 def _forget_toy_modules() -> None:
     """Each test has its own copy of toy_kept (one edits it): drop the modules and the code-version
     caches (source folders, parsed files) of the previous copy."""
-    import kept_lib.codeversion
+    import kept_lib.engine.codeversion
 
     for name in [m for m in sys.modules if m == "toy_kept" or m.startswith("toy_kept.")]:
         del sys.modules[name]
-    for obj in vars(kept_lib.codeversion).values():
+    for obj in vars(kept_lib.engine.codeversion).values():
         if callable(getattr(obj, "cache_clear", None)):
             obj.cache_clear()
 
@@ -117,7 +117,7 @@ def test_bad_config_fails_before_any_work(toy):
     assert rc != 0 and "unknown stage 'nope'" in err
 
 
-SQUARE = '''from kept_lib.stage_api import stage
+SQUARE = '''from kept_lib.engine.context import stage
 
 
 @stage("square", sections=("double",), description="every doubled number squared")

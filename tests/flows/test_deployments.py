@@ -31,7 +31,7 @@ def test_entrypoint_imports_and_parameters_validate(dep):
 def test_the_stage_deployments_are_exactly_the_dags_stages():
     """prefect.yaml stays a file a team edits; every stage of the DAG has its single-stage deployment,
     pointing at the flow derived for it, and no deployment names a stage the DAG lacks."""
-    from kept_lib.graph import KEPT
+    from kept_lib.pipeline import KEPT
 
     stage_deployments = {d["name"]: d["entrypoint"] for d in _deployments() if d["entrypoint"].startswith("flows/single_stage.py:")}
     assert stage_deployments == {s.replace("_", "-"): f"flows/single_stage.py:{s}_flow" for s in KEPT.graph.names}
@@ -40,7 +40,7 @@ def test_the_stage_deployments_are_exactly_the_dags_stages():
 
 def test_tasks_and_single_stage_flows_are_derived_from_the_dag():
     from flows.single_stage import STAGE_FLOWS
-    from kept_lib.graph import KEPT
+    from kept_lib.pipeline import KEPT
     from tasks.stage_tasks import TASKS
 
     assert list(STAGE_FLOWS) == KEPT.graph.names

@@ -48,11 +48,11 @@ def test_the_smoke_run_below_spans_an_epoch_end_and_pads_rank_1():
 
 
 def test_only_the_fine_tuning_stages_are_data_parallel():
-    from kept_lib.configuration import load_config
+    from kept_lib.engine.config_loading import load_config
     from flows.finetune_launch import is_data_parallel
-    from kept_lib.pipeline import load_definition, plan
+    from kept_lib.engine.dag import load_definition, plan
 
-    d = load_definition("kept_lib.graph:KEPT")
+    d = load_definition("kept_lib.pipeline:KEPT")
     the_plan = plan(d.graph, load_config(d.config_model, [SMOKE]))
     assert [s.name for s in the_plan.stages if is_data_parallel(s)] == ["stage_a", "stage_b", "stage_c"]
 
@@ -69,7 +69,7 @@ def test_rank_stores_compose_the_base_store_and_keep_its_compute_contract(tmp_pa
     """Rank 0 announces only a build that happens (under the key's lock); another rank trains in an empty
     scratch folder, waits for rank 0's commit and gets the committed artifact back. Neither is a subclass."""
     from flows.finetune_launch import _AnnouncingStore, _JoiningStore
-    from kept_lib.store import ArtifactStore
+    from kept_lib.engine.store import ArtifactStore
 
     store = ArtifactStore(tmp_path / "store")
     told = []
@@ -94,10 +94,10 @@ def test_rank_stores_compose_the_base_store_and_keep_its_compute_contract(tmp_pa
 
 
 def _smoke(overrides=()):
-    from kept_lib.configuration import load_config
-    from kept_lib.pipeline import load_definition, plan
+    from kept_lib.engine.config_loading import load_config
+    from kept_lib.engine.dag import load_definition, plan
 
-    d = load_definition("kept_lib.graph:KEPT")
+    d = load_definition("kept_lib.pipeline:KEPT")
     cfg = load_config(d.config_model, [SMOKE], list(overrides))
     return cfg, plan(d.graph, cfg, until="stage_c")
 
@@ -180,10 +180,10 @@ def _torchrun(args: list[str], store: Path, extra: tuple[str, ...] = ()) -> subp
 
 
 def _planned(store: Path, extra: tuple[str, ...] = ()):
-    from kept_lib.configuration import load_config
-    from kept_lib.pipeline import load_definition, plan
+    from kept_lib.engine.config_loading import load_config
+    from kept_lib.engine.dag import load_definition, plan
 
-    d = load_definition("kept_lib.graph:KEPT")
+    d = load_definition("kept_lib.pipeline:KEPT")
     cfg = load_config(d.config_model, [SMOKE], [*OVERRIDES, *extra, f"store.root={store}"])
     return cfg, plan(d.graph, cfg, until="stage_b")
 
@@ -200,8 +200,8 @@ WEIGHTS = ("adapter/adapter_model.safetensors", "model/model.safetensors")
 @pytest.mark.slow
 def test_two_cpu_ranks_train_the_artifact_one_process_trains_from_the_same_config(tmp_path):
     from flows.finetune_launch import run_stages
-    from kept_lib.lineage import RUNS_DIR, latest_run
-    from kept_lib.store import ArtifactStore
+    from kept_lib.engine.lineage import RUNS_DIR, latest_run
+    from kept_lib.engine.store import ArtifactStore
     from kept_lib.vlm.backbone import load_vlm
 
     store_root = tmp_path / "store"
@@ -249,7 +249,7 @@ def test_two_cpu_ranks_train_the_artifact_one_process_trains_from_the_same_confi
 
     # 2. one process, the same config X (the world-1 launch path): the same key, so it reuses the 2-rank
     # artifact -- then, forced, trains it again, and must reproduce it
-    args = ("kept_lib.graph:KEPT", "stage_b", [str(SMOKE)], [*OVERRIDES, f"store.root={store_root}"])
+    args = ("kept_lib.pipeline:KEPT", "stage_b", [str(SMOKE)], [*OVERRIDES, f"store.root={store_root}"])
     statuses = run_stages(*args)
     assert statuses["stage_b"] == (key, "reused") and statuses["clips"][1] == "reused"
     statuses = run_stages(*args, force=["stage_b"])

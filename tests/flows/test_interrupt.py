@@ -27,8 +27,8 @@ pytestmark = [pytest.mark.slow, pytest.mark.prefect]
 
 def test_sigterm_while_waiting_on_a_store_lock_exits_promptly(tmp_path, monkeypatch):
     monkeypatch.syspath_prepend(str(ASSETS))
-    from kept_lib.pipeline import load_definition, plan, run_planned_stage
-    from kept_lib.store import ArtifactStore
+    from kept_lib.engine.dag import load_definition, plan, run_planned_stage
+    from kept_lib.engine.store import ArtifactStore
 
     definition = load_definition(TOY)
     cfg = definition.load_config([], list(NO_DELAY))

@@ -161,7 +161,7 @@ def test_top_k_ablation_reuses_everything_but_predict_and_evaluate(store_copy, p
     for r in ablation_runs:
         recomputed = {s["stage"] for s in r["stages"] if s["status"] != "reused"}
         assert recomputed <= {"predict", "evaluate"}, recomputed
-    from kept_lib.store import ArtifactStore
+    from kept_lib.engine.store import ArtifactStore
 
     (ablation,) = [m for m in ArtifactStore(store_copy).iter_manifests() if m["stage"] == "ablation"]
     assert len(ablation["parents"]) == 5 and ablation["summary"]["variants"] == 5

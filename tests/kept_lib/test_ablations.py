@@ -12,12 +12,12 @@ from pydantic import ValidationError
 
 from kept_lib.ablations import AblationsConfig, ablation_variants, markdown_table, variants, write_ablation
 from kept_lib.config import PipelineConfig
-from kept_lib.configuration import ConfigError, load_config, parse_override
-from kept_lib.graph import KEPT
+from kept_lib.engine.config_loading import ConfigError, load_config, parse_override
+from kept_lib.pipeline import KEPT
 
 STAGES = KEPT.graph
-from kept_lib.pipeline import plan
-from kept_lib.store import ArtifactStore
+from kept_lib.engine.dag import plan
+from kept_lib.engine.store import ArtifactStore
 
 REPO = Path(__file__).parents[2]
 SMOKE = REPO / "tests" / "assets" / "smoke.yaml"
@@ -27,9 +27,9 @@ SMOKE = REPO / "tests" / "assets" / "smoke.yaml"
 def frozen_code(monkeypatch):
     """Hash each stage's sources once per test: the key comparisons below are about config, and a source
     edited while the test runs must not show up as a changed key (hashing also dominates planning time)."""
-    import kept_lib.pipeline
+    import kept_lib.engine.dag
 
-    monkeypatch.setattr(kept_lib.pipeline, "code_version", functools.lru_cache(kept_lib.pipeline.code_version))
+    monkeypatch.setattr(kept_lib.engine.dag, "code_version", functools.lru_cache(kept_lib.engine.dag.code_version))
 
 
 def test_default_variants_cover_the_paper_tables():

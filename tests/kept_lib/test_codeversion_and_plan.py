@@ -4,9 +4,9 @@ from pathlib import Path
 
 import pytest
 
-from kept_lib import codeversion
-from kept_lib.configuration import ConfigError, load_config, parse_override
-from kept_lib.pipeline import plan
+from kept_lib.engine import codeversion
+from kept_lib.engine.config_loading import ConfigError, load_config, parse_override
+from kept_lib.engine.dag import plan
 
 ASSETS = Path(__file__).parents[1] / "assets"
 
@@ -43,7 +43,7 @@ def test_editing_a_helper_changes_only_its_users(toy_pkg):
 
 
 TWO_STAGES = """
-from kept_lib.stage_api import stage
+from kept_lib.engine.context import stage
 from toy_kept.helpers import scale
 
 LIMIT = 3
@@ -106,7 +106,7 @@ def test_two_stages_in_one_module_have_independent_code_versions(toy_pkg):
 
 def test_every_kept_stage_version_is_its_function_slice():
     """KEPT's entries are module:function, and two stages sharing a stage.py get different versions."""
-    from kept_lib.graph import KEPT
+    from kept_lib.pipeline import KEPT
 
     cfg = KEPT.load_config()
     planned = plan(KEPT.graph, cfg).stages
@@ -153,13 +153,13 @@ def test_string_constants_that_are_not_docstrings_are_code():
     assert norm("x = 1\n") != norm("x = 2\n") and norm("f(a=1)\n") != norm("f(b=1)\n")
 
 
-def test_docstring_edit_in_the_stage_api_keeps_every_kept_stage_key(tmp_path, monkeypatch):
-    """A typo fix in stage_api.py (imported by every stage) must not recompute all stages; a code edit in
+def test_docstring_edit_in_the_engine_context_keeps_every_kept_stage_key(tmp_path, monkeypatch):
+    """A typo fix in engine/context.py (imported by every stage) must not recompute all stages; a code edit in
     kb/index.py changes the stages that import it and their descendants, no other."""
-    from kept_lib.graph import KEPT
+    from kept_lib.pipeline import KEPT
 
     copy = tmp_path / "kept_lib"
-    shutil.copytree(Path(codeversion.__file__).parent, copy, ignore=shutil.ignore_patterns("__pycache__"))
+    shutil.copytree(Path(codeversion.__file__).parents[1], copy, ignore=shutil.ignore_patterns("__pycache__"))
     real = codeversion._package_dir
     monkeypatch.setattr(codeversion, "_package_dir", lambda top: copy if top == "kept_lib" else real(top))
     cfg = load_config(KEPT.config_model)
@@ -168,7 +168,7 @@ def test_docstring_edit_in_the_stage_api_keeps_every_kept_stage_key(tmp_path, mo
         return {s.name: s.key for s in plan(KEPT.graph, cfg).stages}
 
     before = keys()
-    api = copy / "stage_api.py"
+    api = copy / "engine" / "context.py"
     src = api.read_text()
     api.write_text(src.replace('"""', '"""Typo fixed. ', 1) + "\n# a new comment\n")
     assert api.read_text() != src and keys() == before
@@ -176,7 +176,7 @@ def test_docstring_edit_in_the_stage_api_keeps_every_kept_stage_key(tmp_path, mo
     index.write_text(index.read_text() + "\n_EDITED = True\n")
     after = keys()
     changed = {s for s in before if after[s] != before[s]}
-    users = {s.name for s in KEPT.graph.stages if "kept_lib.kb.index" in codeversion.module_closure(s.module)}
+    users = {s.name for s in KEPT.graph.stages if "kept_lib.kb.index" in codeversion.code_version(s.entry)[1]}
     assert users and changed != set(before)
     downstream = {s for s in before if any(u in KEPT.graph.ancestors(s, cfg) for u in users)}
     assert changed == downstream
@@ -233,7 +233,7 @@ def test_source_parse_retries_cpython_spurious_recursion_depth_error(monkeypatch
     seen in CI beside a Dask client); the parse is retried, and any other SystemError still propagates."""
     import ast
 
-    from kept_lib import codeversion
+    from kept_lib.engine import codeversion
 
     src = tmp_path / "m.py"
     src.write_text("import os\n")

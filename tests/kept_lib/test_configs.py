@@ -6,7 +6,7 @@ import pytest
 import yaml
 
 from kept_lib.config import PipelineConfig
-from kept_lib.configuration import ConfigError, load_config
+from kept_lib.engine.config_loading import ConfigError, load_config
 
 REPO = Path(__file__).parents[2]
 

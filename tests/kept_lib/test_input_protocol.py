@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from kept_lib.config import PipelineConfig
-from kept_lib.configuration import ConfigError, load_config
+from kept_lib.engine.config_loading import ConfigError, load_config
 from kept_lib.input_protocol import INPUT_PROTOCOLS, get_input_protocol
 from kept_lib.vlm.config import VLMConfig
 

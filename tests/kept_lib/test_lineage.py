@@ -1,5 +1,5 @@
-from kept_lib.lineage import RunRecord, lineage_tree, resolve_target
-from kept_lib.store import ArtifactStore
+from kept_lib.engine.lineage import RunRecord, lineage_tree, resolve_target
+from kept_lib.engine.store import ArtifactStore
 
 
 def _art(store, stage, key, parents):

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from kept_lib.results import BEGIN, BLOCK_COLUMNS, END, read_block, read_results, render_block, replace_block, spread_of
-from kept_lib.store import StoreError
+from kept_lib.engine.store import StoreError
 
 REPO = Path(__file__).parents[2]
 REGENERATE = "regenerate with `kept results --from docs/results.json --readme README.md`"

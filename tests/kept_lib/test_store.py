@@ -5,7 +5,7 @@ from pathlib import Path
 
 import pytest
 
-from kept_lib.store import ArtifactStore, StoreError, artifact_key
+from kept_lib.engine.store import ArtifactStore, StoreError, artifact_key
 
 
 def _build_ok(out: Path, ckpt: Path) -> dict:

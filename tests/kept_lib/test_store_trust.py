@@ -15,11 +15,11 @@ from pathlib import Path
 
 import pytest
 
-from kept_lib import hashcache
-from kept_lib.lineage import RunRecord
-from kept_lib.pipeline import plan, run_planned_stage
-from kept_lib.stage_api import StageInputError
-from kept_lib.store import ArtifactStore, artifact_key
+from kept_lib.engine import hashcache
+from kept_lib.engine.lineage import RunRecord
+from kept_lib.engine.dag import plan, run_planned_stage
+from kept_lib.engine.context import StageInputError
+from kept_lib.engine.store import ArtifactStore, artifact_key
 
 REPO = Path(__file__).parents[2]
 
@@ -219,7 +219,7 @@ def test_verify_reports_every_damaged_folder_with_its_path(tmp_path):
 def test_run_record_on_a_read_only_store_warns_once_and_does_not_fail(tmp_path, monkeypatch, caplog):
     import errno
 
-    import kept_lib.lineage as lineage
+    import kept_lib.engine.lineage as lineage
 
     store = ArtifactStore(tmp_path)
 
@@ -240,7 +240,7 @@ def test_run_record_on_a_read_only_store_warns_once_and_does_not_fail(tmp_path, 
 
 _HOLDER = """
 import sys, time
-from kept_lib.store import ArtifactStore
+from kept_lib.engine.store import ArtifactStore
 store = ArtifactStore(sys.argv[1])
 with store._lock("s", "k" * 32):
     print("holding", flush=True)
@@ -251,7 +251,7 @@ with store._lock("s", "k" * 32):
 _WAITER = """
 import logging, sys
 from concurrent.futures import ThreadPoolExecutor
-from kept_lib.store import ArtifactStore, interrupt_lock_waits_on_signals
+from kept_lib.engine.store import ArtifactStore, interrupt_lock_waits_on_signals
 logging.basicConfig(level=logging.INFO, format="%(message)s")
 interrupt_lock_waits_on_signals()  # as the kept CLI does
 store = ArtifactStore(sys.argv[1])
@@ -268,7 +268,7 @@ with ThreadPoolExecutor(1) as pool:
 _WAITER_UNDER_FOREIGN_HANDLER = """
 import logging, signal, sys
 from concurrent.futures import ThreadPoolExecutor
-from kept_lib.store import ArtifactStore, interrupt_lock_waits_on_signals
+from kept_lib.engine.store import ArtifactStore, interrupt_lock_waits_on_signals
 logging.basicConfig(level=logging.INFO, format="%(message)s")
 interrupt_lock_waits_on_signals()
 class Terminated(Exception):

@@ -1,4 +1,4 @@
-from kept_lib.pipeline import PipelineDefinition
+from kept_lib.engine.dag import PipelineDefinition
 from toy_kept.config import ToyConfig
 from toy_kept.double import run_double
 from toy_kept.flaky import run_flaky

@@ -17,7 +17,7 @@ from kept_lib.clips.schema import (
     stack_column,
     write_table,
 )
-from kept_lib.stage_api import StageInputError
+from kept_lib.engine.context import StageInputError
 
 
 def _clip_columns(n, rng):

@@ -11,7 +11,7 @@ from nuscenes_fixture import read_tables
 from kept_lib.clips.config import ClipsConfig
 from kept_lib.clips.extract import extract_clips
 from kept_lib.clips.tables import gather_annotations, index_annotations, index_keyframes
-from kept_lib.stage_api import StageInputError
+from kept_lib.engine.context import StageInputError
 
 
 @pytest.fixture(scope="module")

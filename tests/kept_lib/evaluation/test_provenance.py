@@ -8,8 +8,8 @@ from _demo_artifacts import build_demo_artifacts
 from kept_lib.evaluation.config import BaselinesConfig, EgoMLPConfig, EvaluateConfig
 from kept_lib.evaluation.provenance import TINY_BANNER, evaluation_provenance, provenance_html
 from kept_lib.evaluation.stage import run_baselines_stage, run_evaluate_stage
-from kept_lib.lineage import artifact_config_digest
-from kept_lib.stage_api import ArtifactView, StageContext
+from kept_lib.engine.lineage import artifact_config_digest
+from kept_lib.engine.context import ArtifactView, StageContext
 
 WORLD = {"dataset": {"source": "synthetic", "synthetic": {"version": "v1.0-synth", "n_scenes": 8, "seed": 3}}}
 

@@ -12,7 +12,7 @@ from _kb_helpers import clustered, items_for, small_config
 
 from kept_lib.kb.index import IndexIntegrityError, KnowledgeBase, build_knowledge_base, load_index, save_index, sha256_file
 from kept_lib.kb.strategies import ExactSearcher
-from kept_lib.stage_api import StageInputError
+from kept_lib.engine.context import StageInputError
 
 STRATS = ["exact", "kmeans", "hnsw", "kmeans_hnsw"]
 

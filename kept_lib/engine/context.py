@@ -128,7 +128,7 @@ class StageContext:
 
     def progress(self, iterable: Iterable[T], total: int | None = None, desc: str | None = None) -> Iterator[T]:
         """Wrap a long loop so the user sees progress (tqdm on a terminal, periodic log lines otherwise)."""
-        from kept_lib.progress import track
+        from kept_lib.engine.progress import track
 
         return track(iterable, total=total, desc=desc or self.stage, enabled=self.show_progress, log=self.log)
 

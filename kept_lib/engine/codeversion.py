@@ -24,7 +24,7 @@ from pathlib import Path
 
 # Modules that cannot change what a stage computes (progress bars, logging). Editing them must not
 # invalidate every artifact in the store.
-RESULT_NEUTRAL_MODULES = frozenset({"kept_lib.progress"})
+RESULT_NEUTRAL_MODULES = frozenset({"kept_lib.engine.progress"})
 
 
 @lru_cache(maxsize=None)

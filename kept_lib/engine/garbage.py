@@ -24,8 +24,8 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
-from kept_lib.lineage import all_runs, run_stages
-from kept_lib.store import DAMAGED, ArtifactStore
+from kept_lib.engine.lineage import all_runs, run_stages
+from kept_lib.engine.store import DAMAGED, ArtifactStore
 
 CHECKPOINTS = "_checkpoints"
 

@@ -17,7 +17,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-from kept_lib.store import ArtifactStore, StoreError, digest, write_json_atomic
+from kept_lib.engine.store import ArtifactStore, StoreError, digest, write_json_atomic
 
 RUNS_DIR = "_runs"
 # Config sections that are in no artifact key and cannot change a result (where the store is, progress bars,

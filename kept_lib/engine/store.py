@@ -4,7 +4,7 @@ An artifact is written into ``<root>/<stage>/.tmp/<key>-<random>/`` and renamed 
 every file and the manifest are on disk, so a reader never sees half an artifact. A per-key lock file
 serialises two processes that compute the same key: the second one waits and reuses the first one's
 result. A hit is trusted only if the folder is whole (manifest present, every listed file there with its
-recorded size and sha256, the hash checked through a per-user stat-keyed cache, ``kept_lib.hashcache``);
+recorded size and sha256, the hash checked through a per-user stat-keyed cache, ``kept_lib.engine.hashcache``);
 a damaged folder is moved aside with a warning and recomputed. A manifest is trusted only if it is a JSON
 object that names its own folder's stage and key; ``verify`` additionally checks that its parents exist and
 that its key is the hash of what it claims (stage, code version, config, parents).
@@ -41,8 +41,8 @@ from typing import Any
 
 from pydantic import BaseModel
 
-from kept_lib.hashcache import folder_signature, sha256_file, shared_cache, stamp_of
-from kept_lib.stage_api import ArtifactView
+from kept_lib.engine.hashcache import folder_signature, sha256_file, shared_cache, stamp_of
+from kept_lib.engine.context import ArtifactView
 
 log = logging.getLogger("kept.store")
 

@@ -1,0 +1,10 @@
+"""The pipeline engine: how stages are declared, planned, cached, run and traced; it knows no stage of KEPT.
+
+- ``context``: ``@stage`` (declare a stage function) and ``StageContext`` (what a stage function receives)
+- ``dag``: a pipeline's DAG function, tracing, planning keys, running one planned stage
+- ``store``, ``hashcache``: the content-addressed artifact store and its verified reads
+- ``codeversion``: the code version in every key (a stage function's normalised code and its imports)
+- ``config_loading``: typed config from YAML files and ``key=value`` overrides
+- ``lineage``: run records and parent trees; ``garbage``: ``kept gc``
+- ``parallel``, ``progress``: sharding a stage's work; progress bars
+"""
