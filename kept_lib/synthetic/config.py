@@ -21,58 +21,21 @@ class SyntheticWorldConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     seed: int = 0  # master seed; every scene draws its own generator from (seed, scene index)
-    n_scenes: int = 40  # scenes in the world (nuScenes trainval: 850)
+    n_scenes: int = Field(40, ge=1, le=9999)  # scenes in the world (nuScenes trainval: 850); names are scene-NNNN
     n_val_scenes: int = 8  # of those, scenes in the official 'val' split (the last ones; trainval: 150)
-    scene_keyframes: int = 40  # keyframes per scene at 2 Hz (40 = 19.5 s, like nuScenes' ~20 s scenes)
-    image_width: int = 192  # camera image width in pixels (nuScenes: 1600)
-    image_height: int = 108  # camera image height in pixels (nuScenes: 900)
-    jpeg_quality: int = 85  # JPEG quality of the camera images (PIL scale 1..95)
+    scene_keyframes: int = Field(40, ge=_MIN_KEYFRAMES)  # keyframes per scene (>= 2: a prev/next chain) at 2 Hz (40 = 19.5 s, like nuScenes' ~20 s scenes)
+    image_width: int = Field(192, ge=16, le=4096)  # camera image width in pixels (nuScenes: 1600)
+    image_height: int = Field(108, ge=16, le=4096)  # camera image height in pixels (nuScenes: 900)
+    jpeg_quality: int = Field(85, ge=1, le=95)  # JPEG quality of the camera images (PIL's useful range 1..95)
     render_images: bool = True  # False: metadata-only world (tables, map masks; no camera/lidar files)
     version: str = "v1.0-synth"  # name of the table folder, i.e. the devkit's `version` argument
-    agent_density: float = 1.0  # multiplier on background traffic, parked cars and pedestrians per 100 m
+    agent_density: float = Field(1.0, ge=0.0, le=5.0)  # multiplier on background traffic, parked cars and pedestrians per 100 m
     night_fraction: float = Field(0.15, ge=0.0, le=1.0)  # share of scenes driven at night
     dusk_glare_fraction: float = Field(0.1, ge=0.0, le=1.0)  # share of scenes with a low sun (glare), day only
     rain_fraction: float = Field(0.15, ge=0.0, le=1.0)  # share of scenes in rain (darker, fog, streaks)
     lidar_rings: int = Field(8, ge=1)  # LIDAR_TOP elevation rings (nuScenes: 32); sets num_lidar_pts resolution
     lidar_azimuth_steps: int = Field(180, ge=1)  # LIDAR_TOP rays per ring (nuScenes: ~1000)
     annotation_radius_m: float = Field(60.0, gt=0)  # agents within this distance of the ego are annotated
-
-    @field_validator("n_scenes")
-    @classmethod
-    def _scenes_positive(cls, v: int) -> int:
-        if v < 1:
-            raise ValueError(f"n_scenes must be >= 1, got {v}")
-        if v > 9999:
-            raise ValueError(f"n_scenes must be <= 9999 (scene names are scene-NNNN), got {v}")
-        return v
-
-    @field_validator("scene_keyframes")
-    @classmethod
-    def _keyframes_min(cls, v: int) -> int:
-        if v < _MIN_KEYFRAMES:
-            raise ValueError(f"scene_keyframes must be >= {_MIN_KEYFRAMES} (a prev/next chain), got {v}")
-        return v
-
-    @field_validator("image_width", "image_height")
-    @classmethod
-    def _image_size(cls, v: int, info) -> int:
-        if not 16 <= v <= 4096:
-            raise ValueError(f"{info.field_name} must be in [16, 4096] pixels, got {v}")
-        return v
-
-    @field_validator("jpeg_quality")
-    @classmethod
-    def _quality(cls, v: int) -> int:
-        if not 1 <= v <= 95:
-            raise ValueError(f"jpeg_quality must be in [1, 95] (PIL's useful range), got {v}")
-        return v
-
-    @field_validator("agent_density")
-    @classmethod
-    def _density(cls, v: float) -> float:
-        if not 0.0 <= v <= 5.0:
-            raise ValueError(f"agent_density must be in [0, 5] (a multiplier on the default traffic), got {v}")
-        return v
 
     @field_validator("version")
     @classmethod
