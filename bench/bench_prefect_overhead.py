@@ -30,15 +30,17 @@ def main() -> None:
     pkg = tmp / "chain_kept"
     pkg.mkdir()
     (pkg / "__init__.py").write_text("")
-    (pkg / "stage.py").write_text("def run(ctx):\n    ctx.write_json('x.json', {'stage': ctx.stage})\n    return {}\n")
-    specs = ",\n".join(
-        f'StageSpec("s{i}", "chain_kept.stage:run", ("noop",), ({f"{chr(34)}s{i-1}{chr(34)}," if i else ""}))'
+    stage_fns = "\n".join(
+        f'@stage("s{i}", sections=("noop",))\ndef run_s{i}(ctx):\n    ctx.write_json("x.json", {{"stage": ctx.stage}})\n    return {{}}\n\n'
         for i in range(args.stages)
     )
+    (pkg / "stage.py").write_text("from kept_lib.engine.context import stage\n\n\n" + stage_fns)
+    chain = "\n".join(f"    s{i} = stage(run_s{i}{', s' + str(i - 1) if i else ''})" for i in range(args.stages))
     header = textwrap.dedent("""
         from pydantic import BaseModel, ConfigDict, Field
         from kept_lib.engine.config_loading import RunConfig, StoreConfig
-        from kept_lib.engine.dag import PipelineDefinition, StageGraph, StageSpec
+        from kept_lib.engine.dag import PipelineDefinition
+        from chain_kept.stage import *  # noqa: F403
 
         class Noop(BaseModel):
             model_config = ConfigDict(extra="forbid")
@@ -50,7 +52,7 @@ def main() -> None:
             run: RunConfig = Field(default_factory=lambda: RunConfig(show_progress=False))
             noop: Noop = Field(default_factory=Noop)
     """)
-    (pkg / "graph.py").write_text(header + f"\nCHAIN = PipelineDefinition('chain', StageGraph(({specs},)), ChainConfig)\n")
+    (pkg / "graph.py").write_text(header + f"\n\ndef chain(stage):\n{chain}\n\n\nCHAIN = PipelineDefinition.from_dag('chain', chain, ChainConfig)\n")
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp), str(REPO)]), "KEPT_ARTIFACTS": str(tmp / "store"),
            "PREFECT_HOME": str(tmp / "prefect")}
     # --prefect: a cached rerun would otherwise skip Prefect altogether (flows/cached_run.py)

@@ -24,7 +24,8 @@ from prefect.context import get_run_context
 from flows.console import report_stage
 from tasks.stage_tasks import task_for
 from kept_lib.engine.lineage import RunRecord, config_digest
-from kept_lib.engine.dag import Plan, PipelineDefinition, Skipped, StageSpec, load_definition, plan
+from kept_lib.engine.context import StageSpec
+from kept_lib.engine.dag import Plan, PipelineDefinition, Skipped, load_definition, plan
 from kept_lib.engine.store import ArtifactRef, ArtifactStore
 
 log = logging.getLogger("kept.flows")

@@ -22,7 +22,7 @@ import importlib
 import json
 import logging
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import cached_property
 from typing import Any
 
@@ -30,7 +30,7 @@ from pydantic import BaseModel
 
 from kept_lib.engine.codeversion import code_version
 from kept_lib.engine.config_loading import load_config
-from kept_lib.engine.context import ArtifactView, StageContext, StageInputError, StageSpec, sequential_map, stage
+from kept_lib.engine.context import ArtifactView, StageContext, StageInputError, StageSpec, sequential_map
 from kept_lib.engine.store import ArtifactStore, artifact_key
 
 @dataclass(frozen=True)

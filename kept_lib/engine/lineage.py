@@ -222,7 +222,7 @@ def describe_artifact(store: ArtifactStore, stage: str, key: str) -> str:
         f"path       {store.path_for(stage, key)}",
         f"created    {m.get('created')}  ({m.get('seconds')} s to compute)",
         f"code       {m.get('code_version')}  ({len(m.get('code_modules', []))} modules)  entry {m.get('entry')}",
-        f"parents    " + (", ".join(f"{p}/{str(k)[:12]}" for p, k in parents.items()) or "-"),
+        "parents    " + (", ".join(f"{p}/{str(k)[:12]}" for p, k in parents.items()) or "-"),
         f"files      {len(files)} ({total / 1e6:.2f} MB)",
         "summary:",
         json.dumps(m.get("summary", {}), indent=2, sort_keys=True, default=str),
