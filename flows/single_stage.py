@@ -15,8 +15,8 @@ from typing import Literal
 from prefect import Flow, flow
 
 from flows.pipeline import KEPT
-from kept_lib.engine.dag import load_definition
 from flows.runner import PipelineRun
+from kept_lib.engine.dag import load_definition
 
 
 class MissingUpstreamError(RuntimeError):
