@@ -154,18 +154,20 @@ def _parser() -> argparse.ArgumentParser:
 def _add_export_score_parsers(sub) -> None:
     ex = sub.add_parser("export-predictions", help="write one method's predictions as {sample_token: [[x, y] x 6]} JSON")
     ex.add_argument("evaluate", nargs="?", default="evaluate", metavar="EVALUATE",
-                    help="the evaluate artifact whose subset and predictions to export (default: the latest)")
+                    help="the evaluate artifact whose subset and predictions to export (default: the one the config plans)")
     ex.add_argument("--out", required=True, metavar="FILE", help="output .json")
     ex.add_argument("--frame", choices=["ego", "lidar"], default="ego",
                     help="ego: x forward, y left (rear axle); lidar: t0 LIDAR_TOP frame, x right, y forward (UniAD/VAD)")
     ex.add_argument("--method", metavar="NAME", help="KEPT (default: the evaluate label) or a baseline name")
+    _add_config_args(ex)
 
     sc = sub.add_parser("score", help="score a {sample_token: [[x, y] x 6]} JSON (or Parquet) like evaluate")
     sc.add_argument("file", metavar="FILE")
     sc.add_argument("--against", default="evaluate", metavar="EVALUATE",
-                    help="the evaluate artifact whose protocols and sample set to use (default: the latest)")
+                    help="the evaluate artifact whose protocols and sample set to use (default: the one the config plans)")
     sc.add_argument("--frame", choices=["ego", "lidar"], default="ego", help="the file's frame (see export-predictions)")
     sc.add_argument("--label", default=None, metavar="NAME", help="row name in the table (default: the file name)")
+    _add_config_args(sc)
 
 
 def _store(args):
@@ -652,15 +654,17 @@ def cmd_render_scene(args) -> int:
 
 
 def _evaluate_artifact(args, target: str):
+    """The evaluate artifact ``target`` names: ``evaluate`` is the one the config (+ overrides) plans, as for
+    show and lineage; ``STAGE/KEY`` or a key prefix names one directly."""
     from kept_lib.evaluation.export import evaluate_parents
-    from kept_lib.engine.lineage import resolve_target
 
-    store = _store(args)
-    stage, key = resolve_target(store, target)
-    if stage != "evaluate":
-        raise SystemExit(f"kept: {target!r} is a {stage} artifact; name an evaluate artifact")
-    view = store.view(stage, key)
-    return view, evaluate_parents(store, view)
+    if "=" in target:  # `kept export-predictions predict.top_k=2 --out f.json`: an override, not an artifact
+        args.overrides, target = [target, *args.overrides], "evaluate"
+    t = _resolve_planned(args, target)
+    if t.stage != "evaluate":
+        raise SystemExit(f"kept: {target!r} is a {t.stage} artifact; name an evaluate artifact")
+    view = t.store.view(t.stage, t.key)
+    return view, evaluate_parents(t.store, view)
 
 
 def cmd_export_predictions(args) -> int:

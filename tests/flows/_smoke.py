@@ -18,7 +18,7 @@ from kept_lib.pipeline import KEPT
 REPO = Path(__file__).parents[2]
 SMOKE = REPO / "tests" / "assets" / "smoke.yaml"
 # commands that plan with a config: the smoke one (show and lineage default to the artifact it plans)
-CONFIGURED_COMMANDS = ("run", "plan", "show", "lineage", "results")
+CONFIGURED_COMMANDS = ("run", "plan", "show", "lineage", "results", "export-predictions", "score")
 STAGES = KEPT.graph.names  # derived from the DAG (kept_lib/pipeline.py)
 
 
