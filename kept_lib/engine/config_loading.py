@@ -147,7 +147,9 @@ def format_validation_error(err: ValidationError, source: str = "", model: type[
         hint = did_you_mean(model, e["loc"]) if model is not None and e["type"] == "extra_forbidden" else ""
         lines.append(f"{loc}: {e['msg']}{got}{hint}")
     where = f" in {source}" if source else ""
-    return f"invalid config{where}:\n  " + "\n  ".join(lines)
+    if len(lines) == 1:  # the usual case: one line naming the field
+        return f"invalid config{where}: {lines[0]}"
+    return f"invalid config{where} ({len(lines)} fields):\n  " + "\n  ".join(lines)
 
 
 def _accepts(annotation: Any, kinds: tuple[type, ...]) -> bool:
