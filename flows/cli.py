@@ -601,7 +601,7 @@ def cmd_verify(args) -> int:
 
 
 def cmd_gc(args) -> int:
-    from kept_lib.engine.garbage import find_garbage, remove
+    from kept_lib.engine.garbage import find_garbage, in_use, remove
     from kept_lib.engine.dag import plan
     from kept_lib.engine.store import ArtifactStore
 
@@ -611,6 +611,7 @@ def cmd_gc(args) -> int:
     planned = [(s.name, s.key) for s in plan(definition.graph, cfg).stages]
     garbage = find_garbage(store, definition.graph.names, planned, only_plan=args.only_plan)
     removed = freed = 0
+    busy = [] if args.yes else [g for g in garbage if in_use(store, g)]  # a build in progress in another process
     for item in garbage:
         if args.yes:
             done = remove(store, item)
@@ -618,13 +619,13 @@ def cmd_gc(args) -> int:
             freed += item.bytes if done else 0
             verb = "removed" if done else "in use, kept"
         else:
-            verb = "would remove"
+            verb = "in use, kept" if item in busy else "would remove"
         print(f"{verb}  {item.path}  ({item.reason}, {item.bytes / 1e6:.2f} MB)")
-    total = sum(g.bytes for g in garbage) / 1e6
     if args.yes:
         print(f"removed {removed} of {len(garbage)} ({freed / 1e6:.2f} MB)", file=sys.stderr)
     else:
-        print(f"{len(garbage)} to remove ({total:.2f} MB); dry run: `kept gc --yes` removes them", file=sys.stderr)
+        total = sum(g.bytes for g in garbage if g not in busy) / 1e6
+        print(f"{len(garbage) - len(busy)} to remove ({total:.2f} MB); dry run: `kept gc --yes` removes them", file=sys.stderr)
     return 0
 
 

@@ -103,6 +103,24 @@ def _remove_now(store: ArtifactStore, item: Garbage) -> None:
         shutil.rmtree(item.path, ignore_errors=True)
 
 
+def in_use(store: ArtifactStore, item: Garbage) -> bool:
+    """Whether another process holds ``item``'s key lock right now (is building that key): what a dry run
+    reports as "in use, kept" and ``remove`` leaves alone. The lock is taken and released at once."""
+    lock = store.root / item.stage / ".locks" / f"{item.key}.lock"
+    if not item.key or not lock.is_file():
+        return False
+    fd = os.open(lock, os.O_RDWR)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return True
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        return False
+    finally:
+        os.close(fd)
+
+
 def remove(store: ArtifactStore, item: Garbage) -> bool:
     """Remove one piece of garbage under its key's lock; False (left alone) if another process holds the lock
     (is building that key right now)."""

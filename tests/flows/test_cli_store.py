@@ -187,6 +187,8 @@ def test_gc_leaves_a_build_in_progress_alone(store_root, capsys):
         env={**os.environ, "PYTHONPATH": str(REPO)}, stdout=subprocess.PIPE, text=True)
     try:
         assert holder.stdout.readline().strip() == "holding"
+        assert main(["--store", str(store.root), "gc", *TOY, *FAST]) == 0  # the dry run says so too
+        assert f"in use, kept  {leftover}" in capsys.readouterr().out
         assert main(["--store", str(store.root), "gc", *TOY, *FAST, "--yes"]) == 0
         assert f"in use, kept  {leftover}" in capsys.readouterr().out
         assert leftover.exists()
