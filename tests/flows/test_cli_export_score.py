@@ -6,16 +6,19 @@ import json
 
 import pandas as pd
 import pytest
+from _inprocess import isolate_env, kept_main
 from _smoke import kept, last_run
 
 
-def test_score_a_malformed_file_exits_2_with_one_line(tmp_path):
+def test_score_a_malformed_file_exits_2_with_one_line(tmp_path, monkeypatch, capfd):
+    """In this process (no interpreter or Prefect start-up: nothing is killed or run concurrently)."""
+    isolate_env(monkeypatch, tmp_path / "store", tmp_path / "prefect")
     (tmp_path / "bad.json").write_text("{\"tok\": [[1, 2], ")
-    proc = kept(tmp_path / "store", tmp_path / "prefect", "score", str(tmp_path / "bad.json"), check=False, timeout=120)
-    assert proc.returncode == 2, proc.stderr
-    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
-    assert lines[-1].startswith("kept: ") and "bad.json: not a JSON file" in lines[-1], proc.stderr
-    assert "Traceback" not in proc.stderr
+    rc, _, err = kept_main(capfd, "score", str(tmp_path / "bad.json"))
+    assert rc == 2, err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert lines[-1].startswith("kept: ") and "bad.json: not a JSON file" in lines[-1], err
+    assert "Traceback" not in err
 
 
 @pytest.mark.slow
