@@ -159,7 +159,6 @@ def main() -> int:
     ap.add_argument("overrides", nargs="*", help="extra key=value for kept run")
     args = ap.parse_args()
 
-    from kept_lib.vlm.backbone import load_vlm
     from kept_lib.vlm.standin import write_standin_checkpoint
 
     tag = f"{args.preset}-{args.layers or 'full'}"
@@ -175,7 +174,10 @@ def main() -> int:
     print("stand-in:", json.dumps({k: report["standin"][k] for k in ("parameters", "layers", "tokenizer_len")}))
     report["trainable_check"] = check_trainable(model_dir)
     print("trainable:", json.dumps(report["trainable_check"]), flush=True)
-    _, processor = load_vlm(model_dir, device="cpu")
+    # The processor only: the full-depth model is ~9 GB in fp32, and the `kept run` child below needs the memory.
+    from transformers import AutoProcessor
+
+    processor = AutoProcessor.from_pretrained(str(model_dir), local_files_only=True)
     report["prompt_tokens_504x280"] = count_prompt_tokens(processor, 504, 280)
     report["prompt_tokens_56x56"] = count_prompt_tokens(processor, 56, 56)
     print("prompt tokens at 504x280 (counted):", json.dumps(report["prompt_tokens_504x280"]), flush=True)
