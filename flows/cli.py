@@ -198,17 +198,29 @@ def _export_store_root(cfg) -> None:
 
 
 def _preflight(cfg, the_plan) -> None:
-    """Checks of inputs outside the store, so a wrong path fails before an hour of upstream stages."""
+    """Checks of inputs outside the store, so a wrong path fails before an hour of upstream stages. Every
+    check runs, and one error names every problem (a wrong dataroot and a wrong model folder at once)."""
+    from kept_lib.engine.context import StageInputError
+
+    problems = []
     vlm = getattr(cfg, "vlm", None)
     if vlm is not None and "backbone" in the_plan and vlm.model != "tiny":
         from kept_lib.vlm.backbone import require_supported_model
 
-        require_supported_model(Path(vlm.model).expanduser())  # StageInputError naming the path or type -> exit 2
+        try:
+            require_supported_model(Path(vlm.model).expanduser())  # names the path or the model type
+        except StageInputError as e:
+            problems.append(str(e))
     dataset = getattr(cfg, "dataset", None)
     if dataset is not None and getattr(dataset, "source", None) == "nuscenes" and "dataset" in the_plan:
         from kept_lib.dataset.dataroot import check_nuscenes_paths
 
-        check_nuscenes_paths(Path(dataset.dataroot).expanduser(), dataset.version)  # every missing path at once
+        try:
+            check_nuscenes_paths(Path(dataset.dataroot).expanduser(), dataset.version)  # every missing path at once
+        except StageInputError as e:
+            problems.append(str(e))
+    if problems:
+        raise StageInputError("; ".join(problems))
 
 
 class UsageError(Exception):

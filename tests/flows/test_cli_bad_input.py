@@ -39,3 +39,17 @@ def test_wrong_model_path_exits_2_naming_the_path(tmp_path):
     proc = _kept(tmp_path, "run", "--stage", "backbone", "vlm.model=/nonexistent/Qwen2-VL-2B-Instruct")
     assert proc.returncode == 2, proc.stderr[-3000:]
     assert "VLM checkpoint directory /nonexistent/Qwen2-VL-2B-Instruct does not exist" in proc.stderr
+
+
+def test_preflight_names_every_missing_input_at_once(tmp_path, monkeypatch, capfd):
+    """A real-data config with a wrong dataroot and a wrong model folder: one `kept:` line naming both,
+    before anything runs (in this process: nothing is killed or run concurrently)."""
+    from _inprocess import isolate_env, kept_main
+
+    isolate_env(monkeypatch, tmp_path / "store", tmp_path / "prefect")
+    rc, _, err = kept_main(capfd, "run", "--config", str(REPO / "configs" / "nuscenes.yaml"),
+                           f"dataset.dataroot={tmp_path / 'no-nuscenes'}", f"vlm.model={tmp_path / 'no-model'}")
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert rc == 2 and len(lines) == 1 and lines[0].startswith("kept: "), err
+    assert str(tmp_path / "no-nuscenes") in lines[0] and str(tmp_path / "no-model") in lines[0]
+    assert not (tmp_path / "store").exists()
