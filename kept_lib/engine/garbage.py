@@ -20,7 +20,8 @@ from __future__ import annotations
 import fcntl
 import os
 import shutil
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -103,41 +104,40 @@ def _remove_now(store: ArtifactStore, item: Garbage) -> None:
         shutil.rmtree(item.path, ignore_errors=True)
 
 
-def in_use(store: ArtifactStore, item: Garbage) -> bool:
-    """Whether another process holds ``item``'s key lock right now (is building that key): what a dry run
-    reports as "in use, kept" and ``remove`` leaves alone. The lock is taken and released at once."""
+@contextmanager
+def _unless_locked(store: ArtifactStore, item: Garbage) -> Iterator[bool]:
+    """Hold ``item``'s key lock for the block if no other process holds it: yields True (the lock is held,
+    or the item has no lock), or False (another process is building that key; nothing is held)."""
     lock = store.root / item.stage / ".locks" / f"{item.key}.lock"
     if not item.key or not lock.is_file():
-        return False
+        yield True
+        return
     fd = os.open(lock, os.O_RDWR)
     try:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            return True
-        fcntl.flock(fd, fcntl.LOCK_UN)
-        return False
+            yield False
+            return
+        try:
+            yield True
+        finally:
+            fcntl.flock(fd, fcntl.LOCK_UN)
     finally:
         os.close(fd)
+
+
+def in_use(store: ArtifactStore, item: Garbage) -> bool:
+    """Whether another process holds ``item``'s key lock right now (is building that key): what a dry run
+    reports as "in use, kept" and ``remove`` leaves alone. The lock is taken and released at once."""
+    with _unless_locked(store, item) as free:
+        return not free
 
 
 def remove(store: ArtifactStore, item: Garbage) -> bool:
     """Remove one piece of garbage under its key's lock; False (left alone) if another process holds the lock
     (is building that key right now)."""
-    lock = store.root / item.stage / ".locks" / f"{item.key}.lock"
-    if not item.key or not lock.is_file():
-        _remove_now(store, item)
-        return True
-    fd = os.open(lock, os.O_RDWR)
-    try:
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            return False
-        try:
+    with _unless_locked(store, item) as free:
+        if free:
             _remove_now(store, item)
-        finally:
-            fcntl.flock(fd, fcntl.LOCK_UN)
-        return True
-    finally:
-        os.close(fd)
+        return free
