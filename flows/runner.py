@@ -26,6 +26,7 @@ from tasks.stage_tasks import task_for
 from kept_lib.engine.lineage import RunRecord, config_digest
 from kept_lib.engine.context import StageSpec
 from kept_lib.engine.dag import Plan, PipelineDefinition, Skipped, load_definition, plan
+from kept_lib.engine.parallel import local_process_count
 from kept_lib.engine.store import ArtifactRef, ArtifactStore
 
 log = logging.getLogger("kept.flows")
@@ -93,13 +94,16 @@ class PipelineRun:
 
     def task_context(self) -> dict[str, Any]:
         """What every stage task receives (JSON-native, so Prefect can hash and log it)."""
+        run_cfg = getattr(self.config, "run", None)
+        task_runner = getattr(run_cfg, "task_runner", "sequential")
         return {
             "definition": self.definition_ref,
             "config": self.config.model_dump(mode="json"),
             "store_root": str(self.store.root),
             "force": sorted(self.force),
             "show_progress": self.show_progress,
-            "task_runner": getattr(getattr(self.config, "run", None), "task_runner", "sequential"),
+            "task_runner": task_runner,
+            "local_processes": local_process_count(getattr(run_cfg, "local_processes", None), task_runner),
         }
 
     def stage(self, spec: StageSpec, *parents: ArtifactRef | Skipped) -> ArtifactRef | Skipped:

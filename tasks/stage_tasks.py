@@ -39,6 +39,7 @@ def _run_stage(stage: PlannedStage, run: dict[str, Any], parents: list[ArtifactR
             show_progress=run.get("show_progress", True),
             log=get_run_logger(),
             parallel_map=parallel_map,
+            processes=int(run.get("local_processes", 1)),
         )
     return ArtifactRef(stage=view.stage, key=view.key, status=status)
 

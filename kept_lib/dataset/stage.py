@@ -46,14 +46,14 @@ def run_dataset_stage(ctx: StageContext) -> dict[str, Any]:
         version = cfg.synthetic.version
         ctx.log.info("generating the synthetic world (%d scenes x %d keyframes, images %s)", cfg.synthetic.n_scenes,
                      cfg.synthetic.scene_keyframes, "on" if cfg.synthetic.render_images else "off")
-        generate_world(cfg.synthetic, world_dir, progress=ctx.progress)
+        generate_world(cfg.synthetic, world_dir, progress=ctx.progress, processes=ctx.processes)
         generation_s = time.perf_counter() - start
         # images off = metadata-only: there are no sensor files to spot-check
         nusc = check_dataroot(world_dir, version, cfg.spot_check_files if cfg.synthetic.render_images else 0)
         ctx.write_json(DATAROOT_JSON, {"dataroot": SYNTHETIC_SUBDIR, "relative": True, "version": version,
                                        "source": "synthetic"})
         summary = {"source": "synthetic", **describe_dataset(nusc, world_dir, version),
-                   "generation_seconds": round(generation_s, 3),
+                   "generation_seconds": round(generation_s, 3), "generation_processes": ctx.processes,
                    "check_seconds": round(time.perf_counter() - start - generation_s, 3),
                    "size_bytes": folder_bytes(world_dir)}
     else:

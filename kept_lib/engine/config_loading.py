@@ -40,6 +40,7 @@ class RunConfig(BaseModel):
     task_runner: Literal["sequential", "dask"] = "sequential"  # dask: fan clips/embedding/predict work out
     dask_address: str | None = None  # tcp://scheduler:8786 of an existing cluster; None = local cluster
     dask_workers: int = Field(2, ge=1)  # workers of the local Dask cluster when dask_address is None
+    local_processes: int | None = Field(None, ge=1)  # processes a sequential-runner stage may start for independent work (the synthetic world's scenes); None = this machine's cores, at most 4
 
 
 class ConfigError(ValueError):

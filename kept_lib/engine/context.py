@@ -105,6 +105,8 @@ class StageContext:
             prediction shards). Sequential by default; under ``run.task_runner=dask`` it fans the items out
             over the Dask cluster. ``fn`` must be a module-level function and items/results picklable.
         key: the key the artifact will have, for files that name what they are (the evaluation report).
+        processes: worker processes the stage may start for independent CPU work on this machine
+            (``run.local_processes``; 1 under Dask and outside a run). The artifact must not depend on it.
     """
 
     stage: str
@@ -117,6 +119,7 @@ class StageContext:
     show_progress: bool = True
     map: Callable[[Callable[[Any], Any], Sequence[Any]], list[Any]] = sequential_map
     key: str = ""  # the artifact's key (planned before it is computed); "" outside the store (tests, demos)
+    processes: int = 1
 
     def parent(self, name: str) -> ArtifactView:
         try:

@@ -277,6 +277,7 @@ def run_planned_stage(
     show_progress: bool = True,
     log: logging.Logger | None = None,
     parallel_map: Callable[[Callable[[Any], Any], Sequence[Any]], list[Any]] | None = None,
+    processes: int = 1,
 ) -> tuple[ArtifactView, str]:
     """Reuse or compute one planned stage; its parents must already be in the store.
 
@@ -310,6 +311,7 @@ def run_planned_stage(
             show_progress=show_progress,
             map=parallel_map or sequential_map,
             key=stage.key,
+            processes=processes,
         )
         summary = fn(ctx)
         if summary is None:

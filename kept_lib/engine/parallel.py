@@ -10,11 +10,13 @@ other workers idle, and never more shards than ``n_items // min_size``. Shards a
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from typing import Any
 
 SHARDS_PER_WORKER = 2  # shards per unit of parallelism (load balance vs per-shard start-up cost)
+MAX_LOCAL_PROCESSES = 4  # default cap of run.local_processes: beyond it process start-up and disk I/O dominate
 
 
 def map_parallelism(map_fn: Callable[..., Any]) -> int:
@@ -41,6 +43,20 @@ def shard_slices(n_items: int, n_shards: int, unit: int = 1) -> list[slice]:
     bounds = [min(n_items, (i * n_units // n_shards) * unit) for i in range(n_shards + 1)]
     bounds[-1] = n_items
     return [slice(a, b) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+
+
+def local_process_count(requested: int | None, task_runner: str = "sequential") -> int:
+    """Worker processes a stage may start on this machine (``StageContext.processes``).
+
+    ``requested`` is ``run.local_processes`` (None: the machine's cores, at most ``MAX_LOCAL_PROCESSES``).
+    Under ``run.task_runner=dask`` it is 1: the cluster is the parallelism, and a Dask worker process
+    (a daemon) may not start processes of its own.
+    """
+    if task_runner == "dask":
+        return 1
+    if requested is not None:
+        return max(1, int(requested))
+    return max(1, min(MAX_LOCAL_PROCESSES, os.cpu_count() or 1))
 
 
 def local_cluster_kwargs(n_workers: int) -> dict[str, Any]:

@@ -14,9 +14,13 @@ MapMask expects. Only keyframes (2 Hz) are written; every sample_data is a keyfr
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import json
+import multiprocessing
 import time
 from collections.abc import Callable, Iterable
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -36,6 +40,9 @@ KEYFRAME_US = 500_000  # 2 Hz
 BASE_TIMESTAMP_US = 1_533_000_000_000_000  # 2018-07-31, the nuScenes collection period
 MAP_RESOLUTION = 0.1  # m/px: the devkit's MapMask default
 WORLD_JSON = "synthetic_world.json"
+# The tables a scene adds records to (the others are static: categories, sensors, ...).
+SCENE_TABLES = ("calibrated_sensor", "ego_pose", "instance", "log", "map", "sample", "sample_annotation",
+                "sample_data", "scene")
 ProgressFn = Callable[..., Iterable]
 
 _SCENERY_GREY = (90, 90, 95)
@@ -299,8 +306,7 @@ class _WorldWriter:
         seed = cfg.seed
         channels = [(c, "camera") for c in CAMERA_CHANNELS] + [(LIDAR_CHANNEL, "lidar")]
         self.tables = static_tables(seed, channels)
-        for name in ("calibrated_sensor", "ego_pose", "instance", "log", "map", "sample", "sample_annotation",
-                     "sample_data", "scene"):
+        for name in SCENE_TABLES:
             self.tables[name] = []
         self.sensor_token = {r["channel"]: r["token"] for r in self.tables["sensor"]}
         self.category_token = {r["name"]: r["token"] for r in self.tables["category"]}
@@ -458,7 +464,23 @@ def official_splits(cfg: SyntheticWorldConfig) -> dict[str, list[str]]:
     return {"train": names[:n_train], "val": names[n_train:], "test": []}
 
 
-def generate_world(cfg: SyntheticWorldConfig, out_dir: Path, progress: ProgressFn | None = None) -> Path:
+def write_scene(cfg: SyntheticWorldConfig, out_dir: Path, index: int) -> tuple[dict[str, list[dict]], dict]:
+    """Build scene ``index``, write its sensor files and map mask under ``out_dir``, and return its table
+    records (``{table: [record, ...]}`` for ``SCENE_TABLES``) and its facts for ``synthetic_world.json``.
+
+    Scenes are independent (each draws its generator from ``(cfg.seed, index)`` and writes files only it
+    names), so they can be written in any order and in other processes; ``generate_world`` concatenates
+    the records in scene order.
+    """
+    writer = _WorldWriter(cfg, out_dir)
+    scene = build_scene(cfg, index)
+    writer.add_scene(scene)
+    meta = {"name": scene.name, "description": scene.description, **scene.facts}
+    return {name: writer.tables[name] for name in SCENE_TABLES}, meta
+
+
+def generate_world(cfg: SyntheticWorldConfig, out_dir: Path, progress: ProgressFn | None = None,
+                   processes: int = 1) -> Path:
     """Write the complete synthetic nuScenes dataroot for ``cfg`` at ``out_dir``.
 
     Args:
@@ -466,21 +488,31 @@ def generate_world(cfg: SyntheticWorldConfig, out_dir: Path, progress: ProgressF
         out_dir: the dataroot to write (created; existing files of the same names are overwritten).
         progress: optional wrapper for the scene loop, called as ``progress(iterable, total=, desc=)``
             (e.g. ``StageContext.progress``).
+        processes: worker processes that write scenes at once (1: all in this process). The world does not
+            depend on it: scene records are gathered in scene order, so tables and files are byte-identical.
 
     Returns:
         ``out_dir``. Same ``cfg`` -> byte-identical tables, images, point clouds and masks.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    writer = _WorldWriter(cfg, out_dir)
-    scenes_meta = []
-    indices: Iterable[int] = range(cfg.n_scenes)
-    if progress is not None:
-        indices = progress(indices, total=cfg.n_scenes, desc="synthetic world")
-    for i in indices:
-        scene = build_scene(cfg, i)
-        writer.add_scene(scene)
-        scenes_meta.append({"name": scene.name, "description": scene.description, **scene.facts})
+    writer = _WorldWriter(cfg, out_dir)  # the static tables, and the folders before any worker writes
+    write_one = functools.partial(write_scene, cfg, out_dir)
+    with contextlib.ExitStack() as stack:
+        if processes > 1 and cfg.n_scenes > 1:
+            # spawn, not fork: the caller may hold threads (Prefect, torch) that a forked child would inherit
+            pool = stack.enter_context(ProcessPoolExecutor(max_workers=min(processes, cfg.n_scenes),
+                                                           mp_context=multiprocessing.get_context("spawn")))
+            results: Iterable = pool.map(write_one, range(cfg.n_scenes))  # lazily, in scene order
+        else:
+            results = map(write_one, range(cfg.n_scenes))
+        if progress is not None:
+            results = progress(results, total=cfg.n_scenes, desc="synthetic world")
+        scenes_meta = []
+        for records, meta in results:
+            for name in SCENE_TABLES:
+                writer.tables[name].extend(records[name])
+            scenes_meta.append(meta)
     table_dir = out_dir / cfg.version
     counts = write_tables(table_dir, writer.tables)
     meta = {

@@ -132,6 +132,19 @@ def test_generation_is_deterministic(tmp_path):
     assert other[f"{cfg.version}/scene.json"] != a[f"{cfg.version}/scene.json"]
 
 
+def test_worker_processes_write_the_same_world_byte_for_byte(tmp_path):
+    cfg = SyntheticWorldConfig.tiny().model_copy(update={"n_scenes": 3, "n_val_scenes": 1, "scene_keyframes": 3})
+    seen = []
+
+    def progress(items, total, desc):
+        seen.append(total)
+        return items
+
+    one = _digest(generate_world(cfg, tmp_path / "one"))
+    two = _digest(generate_world(cfg, tmp_path / "two", progress=progress, processes=2))
+    assert one == two and any(k.endswith(".jpg") for k in one) and seen == [3]
+
+
 def test_metadata_only_world_has_the_same_tables(tmp_path, tiny_world, tiny_cfg):
     meta_cfg = tiny_cfg.model_copy(update={"render_images": False})
     root = generate_world(meta_cfg, tmp_path / "meta")
