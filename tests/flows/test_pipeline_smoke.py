@@ -18,6 +18,7 @@ from pathlib import Path
 
 import pytest
 from _inprocess import isolate_env, kept_main, stage_lines
+from kept_lib.engine.parallel import local_process_count
 from _smoke import REPO, SHARED_SERVER, SMOKE, STAGES, _env, assert_store_whole, kept, last_run, statuses  # noqa: F401 (test_dask imports some)
 
 pytestmark = [pytest.mark.slow, pytest.mark.prefect]
@@ -35,6 +36,10 @@ def test_every_stage_runs_and_a_rerun_reuses_everything(full_store, prefect_home
     # the input protocol is named from the predict artifact's real config, and the rows carry the marks
     assert summary["kept_input_protocol"] == "paper_ego" and "KEPT input protocol: `paper_ego`" in table
     assert "| KEPT*† |" in table and "| constant_velocity_last_displacement | no_command |" in table
+    # the run hands the stages run.local_processes (default: the machine's cores, at most 4): the world's
+    # scenes were written by that many processes
+    dataset = json.loads((full_store / "dataset" / first["dataset"]["key"] / "manifest.json").read_text())["summary"]
+    assert dataset["generation_processes"] == local_process_count(None)
     isolate_env(monkeypatch, full_store, prefect_home)
     rc, out, err = kept_main(capfd, "run", "--config", str(SMOKE))  # in-process: nothing is killed here
     assert rc == 0, err

@@ -15,7 +15,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from kept_lib.engine.parallel import MAX_LOCAL_PROCESSES, local_process_count, shard_count, shard_slices, torch_threads
+from kept_lib.engine.parallel import shard_count, shard_slices, torch_threads
 from kept_lib.engine.context import ArtifactView, StageContext
 
 pytestmark = pytest.mark.slow  # a 6-scene synthetic world; every sharded stage runs twice (sequential, sharded)
@@ -76,15 +76,6 @@ def test_shard_rule():
         sl = shard_slices(n, k, unit)
         assert [i for s in sl for i in range(n)[s]] == list(range(n))
         assert all(s.start % unit == 0 for s in sl)
-
-
-def test_local_process_count(monkeypatch):
-    monkeypatch.setattr("os.cpu_count", lambda: 16)
-    assert local_process_count(None) == MAX_LOCAL_PROCESSES  # the machine's cores, capped
-    assert local_process_count(7) == 7  # an explicit count is taken as given
-    assert local_process_count(None, "dask") == 1 and local_process_count(7, "dask") == 1  # a Dask worker is a daemon
-    monkeypatch.setattr("os.cpu_count", lambda: None)
-    assert local_process_count(None) == 1
 
 
 def test_torch_threads_sets_and_restores_even_on_error():

@@ -1,0 +1,28 @@
+#!/usr/bin/env bash
+# Issue 17's seeded ablations on the embedded default (paper Tables 3 and 4, direction only), then the
+# results files with their spread over seeds 0, 1, 2. Run from a checkout whose ./artifacts holds (or will
+# hold) the default run; every run below reuses whatever its overrides do not reach.
+#
+#   bench/seed_ablations.sh            # ~45 min on a 2-core machine from an empty store
+#
+# Writes docs/results.json (+ the README block), docs/ablation-top_k0.json, docs/ablation-stage_c_only.json.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+KEPT=${KEPT:-.venv/bin/kept}
+PYTHON=${PYTHON:-.venv/bin/python}
+seeds() {  # seed 0 = the default config (kb.seed is 42 there); else kept_lib.results.seed_overrides($1)
+  [ "$1" = 0 ] && return 0
+  $PYTHON -c "import sys; from kept_lib.results import seed_overrides; print(' '.join(seed_overrides(int(sys.argv[1]))))" "$1"
+}
+STAGE_C_ONLY="stage_a.enabled=false stage_b.enabled=false"   # Table 3: Stage C alone
+TOP_K0="predict.top_k=0"                                      # Table 4: no exemplar at inference (Stage C trained with K=2)
+for s in 0 1 2; do  # the whole pipeline per seed (the encoder trains on both cores: run these alone)
+  $KEPT run $(seeds $s)
+done
+for s in 0 1 2; do  # the variants: predict + evaluate, or Stage C + predict + evaluate (one thread each)
+  $KEPT run $(seeds $s) $TOP_K0
+  $KEPT run $(seeds $s) $STAGE_C_ONLY
+done
+$KEPT results --out docs/results.json --readme README.md --seeds 1,2
+$KEPT results --out docs/ablation-top_k0.json --seeds 1,2 $TOP_K0
+$KEPT results --out docs/ablation-stage_c_only.json --seeds 1,2 $STAGE_C_ONLY
