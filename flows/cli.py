@@ -202,21 +202,21 @@ def _preflight(cfg, the_plan) -> None:
     check runs, and one error names every problem (a wrong dataroot and a wrong model folder at once)."""
     from kept_lib.engine.context import StageInputError
 
-    problems = []
+    checks = []  # each raises StageInputError naming what is wrong
     vlm = getattr(cfg, "vlm", None)
     if vlm is not None and "backbone" in the_plan and vlm.model != "tiny":
         from kept_lib.vlm.backbone import require_supported_model
 
-        try:
-            require_supported_model(Path(vlm.model).expanduser())  # names the path or the model type
-        except StageInputError as e:
-            problems.append(str(e))
+        checks.append(lambda: require_supported_model(Path(vlm.model).expanduser()))  # the path or the model type
     dataset = getattr(cfg, "dataset", None)
     if dataset is not None and getattr(dataset, "source", None) == "nuscenes" and "dataset" in the_plan:
         from kept_lib.dataset.dataroot import check_nuscenes_paths
 
+        checks.append(lambda: check_nuscenes_paths(Path(dataset.dataroot).expanduser(), dataset.version))  # every missing path
+    problems = []
+    for check in checks:
         try:
-            check_nuscenes_paths(Path(dataset.dataroot).expanduser(), dataset.version)  # every missing path at once
+            check()
         except StageInputError as e:
             problems.append(str(e))
     if problems:

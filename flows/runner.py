@@ -26,7 +26,6 @@ from tasks.stage_tasks import task_for
 from kept_lib.engine.lineage import RunRecord, config_digest
 from kept_lib.engine.context import StageSpec
 from kept_lib.engine.dag import Plan, PipelineDefinition, Skipped, load_definition, plan
-from kept_lib.engine.parallel import local_process_count
 from kept_lib.engine.store import ArtifactRef, ArtifactStore
 
 log = logging.getLogger("kept.flows")
@@ -94,16 +93,13 @@ class PipelineRun:
 
     def task_context(self) -> dict[str, Any]:
         """What every stage task receives (JSON-native, so Prefect can hash and log it)."""
-        run_cfg = getattr(self.config, "run", None)
-        task_runner = getattr(run_cfg, "task_runner", "sequential")
         return {
             "definition": self.definition_ref,
             "config": self.config.model_dump(mode="json"),
             "store_root": str(self.store.root),
             "force": sorted(self.force),
             "show_progress": self.show_progress,
-            "task_runner": task_runner,
-            "local_processes": local_process_count(getattr(run_cfg, "local_processes", None), task_runner),
+            "task_runner": getattr(getattr(self.config, "run", None), "task_runner", "sequential"),
         }
 
     def stage(self, spec: StageSpec, *parents: ArtifactRef | Skipped) -> ArtifactRef | Skipped:
@@ -138,8 +134,9 @@ class PipelineRun:
         """The task's final state. Sequential runs call it in this (the main) thread, so a SIGTERM or
         Ctrl-C reaches the stage at once, even while it waits on another process's store lock; a task
         in a worker thread would keep the process alive after the flow crashed. Dask runs submit it."""
-        args = (planned, self.task_context(), parent_refs)
-        if self.task_context()["task_runner"] == "dask":
+        context = self.task_context()
+        args = (planned, context, parent_refs)
+        if context["task_runner"] == "dask":
             future = task.submit(*args)
             future.wait()
             return future.state

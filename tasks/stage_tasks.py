@@ -18,6 +18,7 @@ from prefect.cache_policies import NO_CACHE
 
 from kept_lib.pipeline import KEPT
 from kept_lib.engine.dag import PlannedStage, load_definition, run_planned_stage
+from kept_lib.engine.parallel import local_process_count
 from kept_lib.engine.store import ArtifactRef, ArtifactStore
 
 
@@ -39,7 +40,9 @@ def _run_stage(stage: PlannedStage, run: dict[str, Any], parents: list[ArtifactR
             show_progress=run.get("show_progress", True),
             log=get_run_logger(),
             parallel_map=parallel_map,
-            processes=int(run.get("local_processes", 1)),
+            # counted here, on the machine that runs the stage (a Dask or Prefect worker may be another one)
+            processes=local_process_count(getattr(getattr(cfg, "run", None), "local_processes", None),
+                                          run.get("task_runner", "sequential")),
         )
     return ArtifactRef(stage=view.stage, key=view.key, status=status)
 
