@@ -38,6 +38,7 @@ deployments:
   - {name: kb, entrypoint: flows/single_stage.py:kb_flow, parameters: *stage_params, work_pool: *gpu_pool}
   - {name: retrieve, entrypoint: flows/single_stage.py:retrieve_flow, parameters: *stage_params, work_pool: *cpu_pool}
   - {name: backbone, entrypoint: flows/single_stage.py:backbone_flow, parameters: *stage_params, work_pool: *cpu_pool}
+  - {name: pretrain, entrypoint: flows/single_stage.py:pretrain_flow, parameters: *stage_params, work_pool: *gpu_pool}
   - {name: stage-a, entrypoint: flows/single_stage.py:stage_a_flow, parameters: *stage_params, work_pool: *gpu_pool}
   - {name: stage-b, entrypoint: flows/single_stage.py:stage_b_flow, parameters: *stage_params, work_pool: *gpu_pool}
   - {name: stage-c, entrypoint: flows/single_stage.py:stage_c_flow, parameters: *stage_params, work_pool: *gpu_pool}

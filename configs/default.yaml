@@ -187,6 +187,51 @@ vlm:
   tiny_spatial_merge_size: 2
   tiny_vocab_size: 2048
   tiny_max_position_embeddings: 8192
+pretrain:
+  enabled: true
+  epochs: 1.0
+  max_steps: 0
+  lr: 0.003
+  weight_decay: 0.0
+  adam_betas:
+  - 0.9
+  - 0.999
+  warmup_ratio: 0.05
+  scheduler: cosine
+  max_grad_norm: 1.0
+  per_device_batch_size: 8
+  grad_accum: 1
+  lora_rank: 8
+  lora_alpha: 16.0
+  lora_dropout: 0.0
+  target_modules:
+  - q_proj
+  - k_proj
+  - v_proj
+  - o_proj
+  - gate_proj
+  - up_proj
+  - down_proj
+  trainable:
+    vision_tower: frozen
+    merger: frozen
+    language_model: full
+    lm_head: full
+  gradient_checkpointing: false
+  checkpoint_every_steps: 100
+  keep_checkpoints: 2
+  merge_previous: true
+  max_samples: 4000
+  val_limit: 32
+  eval_every_steps: 0
+  seed: 0
+  save_merged: true
+  top_k: 2
+  reference_spread: 1.0
+  change_probability: 0.5
+  max_speed: 14.0
+  command_threshold_m: 2.0
+  noise_frames: 16
 stage_a:
   enabled: true
   epochs: 1.0

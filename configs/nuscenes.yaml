@@ -52,6 +52,7 @@ vlm:
   image_height: 280
   input_protocol: paper_ego             # ego status + GT-derived command (Table 2 `*` rows); paper_no_ego, ego_no_command, no_command
 
+pretrain: {enabled: false}               # real weights know numbers: no kinematics pretraining
 stage_a: {epochs: 5, lr: 1.0e-4, per_device_batch_size: 1, grad_accum: 8, max_samples: 100000}
 stage_b: {epochs: 10, lr: 1.0e-4, per_device_batch_size: 1, grad_accum: 8}
 stage_c: {epochs: 10, lr: 1.0e-4, per_device_batch_size: 1, grad_accum: 8, top_k: 2}

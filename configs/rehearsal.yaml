@@ -39,6 +39,7 @@ vlm:
   image_height: 56
   input_protocol: paper_ego
   dtype: float32                      # CPU; on a GPU: bfloat16
+pretrain: {enabled: false}               # real weights know numbers: no kinematics pretraining
 stage_a: {lr: 1.0e-4, trainable: {vision_tower: frozen, merger: frozen, language_model: lora, embed_tokens: frozen, lm_head: frozen}, max_samples: 2, epochs: 1, per_device_batch_size: 1, grad_accum: 1, checkpoint_every_steps: 0, val_limit: 1, gradient_checkpointing: true}
 stage_b: {lr: 1.0e-4, trainable: {vision_tower: frozen, merger: frozen, language_model: lora, embed_tokens: frozen, lm_head: frozen}, max_samples: 2, epochs: 1, per_device_batch_size: 1, grad_accum: 1, checkpoint_every_steps: 0, val_limit: 1, gradient_checkpointing: true}
 stage_c: {lr: 1.0e-4, trainable: {vision_tower: frozen, merger: frozen, language_model: lora, embed_tokens: frozen, lm_head: frozen}, max_samples: 2, epochs: 1, per_device_batch_size: 1, grad_accum: 1, checkpoint_every_steps: 0, val_limit: 1, gradient_checkpointing: true, top_k: 2, clips_file: finetune.parquet}

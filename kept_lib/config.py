@@ -15,7 +15,7 @@ from kept_lib.clips.config import ClipsConfig, SplitConfig
 from kept_lib.engine.config_loading import RunConfig, StoreConfig
 from kept_lib.dataset.config import DatasetConfig
 from kept_lib.evaluation.config import BaselinesConfig, EvaluateConfig
-from kept_lib.finetune.config import StageAConfig, StageBConfig, StageCConfig, demo_stage_configs
+from kept_lib.finetune.config import PretrainConfig, StageAConfig, StageBConfig, StageCConfig, demo_stage_configs
 from kept_lib.kb.config import KBConfig, RetrieveConfig
 from kept_lib.video_encoder.config import EncoderTrainConfig
 from kept_lib.vlm.config import PredictConfig, VLMConfig
@@ -36,7 +36,9 @@ class PipelineConfig(BaseModel):
     retrieve: RetrieveConfig = Field(default_factory=RetrieveConfig)  # top-K neighbours per clip
     vlm: VLMConfig = Field(default_factory=VLMConfig)  # backbone, image resolution, ego-status block
     # The LoRA stages default to the demo sizes (tiny random backbone, 2 CPU cores); the paper's values
-    # (5 / 10 / 10 epochs, lr 1e-4, effective batch 8) are the classes' own defaults and configs/nuscenes.yaml.
+    # (5 / 10 / 10 epochs, lr 1e-4, effective batch 8; no pretraining) are the classes' own defaults and
+    # configs/nuscenes.yaml.
+    pretrain: PretrainConfig = Field(default_factory=lambda: demo_stage_configs()["pretrain"])  # tiny backbone's kinematics prior
     stage_a: StageAConfig = Field(default_factory=lambda: demo_stage_configs()["stage_a"])  # spatial VQA LoRA
     stage_b: StageBConfig = Field(default_factory=lambda: demo_stage_configs()["stage_b"])  # surround-view LoRA
     stage_c: StageCConfig = Field(default_factory=lambda: demo_stage_configs()["stage_c"])  # front-view RAG LoRA

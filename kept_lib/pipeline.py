@@ -2,7 +2,9 @@
 
 ``kept_dag`` is the only place a stage's parents are written. Parents that depend on the config
 implement the paper's Table 3 ablations: with Stage A off, Stage B starts from the backbone; with Stage B
-off, Stage C starts from Stage A (or the backbone); only the affected artifacts' keys change.
+off, Stage C starts from Stage A (or the backbone); only the affected artifacts' keys change. The tiny demo
+backbone is first pretrained on a generated kinematics corpus (``pretrain``, off for real weights); "the
+backbone" of the sentence above is then the pretrained one.
 """
 
 from __future__ import annotations
@@ -13,7 +15,7 @@ from kept_lib.clips.stage import run_clips_stage, run_split_stage
 from kept_lib.config import PipelineConfig
 from kept_lib.dataset.stage import run_dataset_stage
 from kept_lib.evaluation.stage import run_baselines_stage, run_evaluate_stage
-from kept_lib.finetune.stage import run_stage_a, run_stage_b, run_stage_c
+from kept_lib.finetune.stage import run_pretrain, run_stage_a, run_stage_b, run_stage_c
 from kept_lib.kb.stage import run_kb_stage, run_retrieve_stage
 from kept_lib.engine.dag import PipelineDefinition
 from kept_lib.video_encoder.stage import run_encoder_stage
@@ -29,9 +31,10 @@ def kept_dag(stage):
     kb = stage(run_kb_stage, dataset, clips, encoder)
     retrieve = stage(run_retrieve_stage, kb, clips)
     backbone = stage(run_backbone_stage)
-    stage_a = stage(run_stage_a, backbone, dataset, clips)
-    stage_b = stage(run_stage_b, stage_a or backbone, dataset, clips)
-    stage_c = stage(run_stage_c, stage_b or stage_a or backbone, dataset, clips, retrieve)
+    base = stage(run_pretrain, backbone) or backbone
+    stage_a = stage(run_stage_a, base, dataset, clips)
+    stage_b = stage(run_stage_b, stage_a or base, dataset, clips)
+    stage_c = stage(run_stage_c, stage_b or stage_a or base, dataset, clips, retrieve)
     predict = stage(run_predict_stage, stage_c, dataset, clips, retrieve)
     baselines = stage(run_baselines_stage, clips, retrieve)
     stage(run_evaluate_stage, predict, baselines, clips, dataset)

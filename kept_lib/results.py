@@ -31,8 +31,8 @@ MACHINE_FIELDS = ("platform", "machine", "cpu_count", "python", "torch")
 # What `kept results --seeds` varies for the run-to-run spread: every seed of a model's initialisation or training
 # order (encoder, k-means, tiny backbone, LoRA stages, baseline MLP). The world and the split stay, so every run
 # is scored on the same test clips.
-TRAINING_SEEDS = ("encoder.seed", "kb.seed", "vlm.seed", "stage_a.seed", "stage_b.seed", "stage_c.seed",
-                  "baselines.mlp.seed")
+TRAINING_SEEDS = ("encoder.seed", "kb.seed", "vlm.seed", "pretrain.seed", "stage_a.seed", "stage_b.seed",
+                  "stage_c.seed", "baselines.mlp.seed")
 
 
 def seed_overrides(seed: int) -> list[str]:

@@ -172,6 +172,39 @@ class StageCConfig(LoRAStageConfig):
         return v
 
 
+class PretrainConfig(LoRAStageConfig):
+    """Stage ``pretrain``: the tiny backbone's number prior, from a generated kinematics corpus (issue 17).
+
+    The corpus (``kept_lib.finetune.kinematics``) is drawn from a seeded motion model, never from the
+    dataset: Stage C's prompt without images (``top_k`` references near the target's motion, then the
+    target), answered with the target's future. A real backbone arrives knowing numbers, so the class
+    default is off (the paper presets keep it off) and the pipeline runs it only for ``vlm.model: tiny``; the
+    embedded demo turns it on (``demo_stage_configs``) with every weight of the tiny LM trained (LoRA on a
+    random base adapts nothing).
+    """
+
+    enabled: bool = False  # off for real weights; the demo's tiny random backbone turns it on
+    epochs: float = 1.0  # passes over the generated corpus (a fresh corpus is cheaper than a second pass)
+    top_k: int = Field(2, ge=0, le=8)  # references per prompt, as Stage C and predict use them
+    reference_spread: float = Field(1.0, ge=0)  # how far the references' motions lie from the target's (1 = the default scales)
+    change_probability: float = Field(0.5, ge=0, le=1)  # chance that acceleration / yaw rate change at t0
+    max_speed: float = Field(14.0, gt=0)  # top of the uniform t0 speed range (m/s)
+    command_threshold_m: float = Field(2.0, gt=0)  # lateral end offset of a turn command (clips.command_threshold_m)
+    noise_frames: int = Field(16, ge=1)  # distinct content-free frames drawn into the 7 frame slots of every scene
+    max_samples: int = 4000  # generated training samples (the corpus size; 0 is refused)
+    val_limit: int = 32  # generated validation samples (another seed stream; 0 = no validation)
+    trainable: dict[str, TrainMode] = Field(
+        default_factory=lambda: {"vision_tower": "frozen", "merger": "frozen", "language_model": "full", "lm_head": "full"}
+    )  # every LM weight (and the tied head / embeddings) trains: the base is random
+
+    @field_validator("max_samples")
+    @classmethod
+    def _corpus_not_empty(cls, v: int) -> int:
+        if v < 1:
+            raise ValueError(f"max_samples is the generated corpus size and must be >= 1, got {v}")
+        return v
+
+
 def demo_stage_configs() -> dict[str, LoRAStageConfig]:
     """Stage configs sized for the embedded synthetic world and the tiny backbone on a 2-core CPU.
 
@@ -190,6 +223,8 @@ def demo_stage_configs() -> dict[str, LoRAStageConfig]:
     common = dict(lr=3e-3, per_device_batch_size=1, grad_accum=2, checkpoint_every_steps=20, val_limit=16,
                   trainable=trainable)
     return {
+        "pretrain": PretrainConfig(enabled=True, lr=3e-3, per_device_batch_size=8, grad_accum=1, warmup_ratio=0.05,
+                                   checkpoint_every_steps=100),
         "stage_a": StageAConfig(epochs=1.0, max_samples=320, **common),
         "stage_b": StageBConfig(epochs=2.0, max_samples=160, **common),
         "stage_c": StageCConfig(epochs=6.0, max_samples=256, top_k=2, clips_file="finetune.parquet", **common),

@@ -23,15 +23,16 @@ class SFTEncoder:
 
     Args:
         processor: the VLM's processor (``load_vlm``).
-        dataroot: root the samples' image paths are relative to.
+        dataroot: root the samples' image paths are relative to (None: text-only samples, e.g. the
+            generated kinematics corpus; an image item then raises).
         image_size: (width, height) every image is resized to (``VLMConfig.image_size``).
     """
 
-    def __init__(self, processor, dataroot: Path, image_size: tuple[int, int]) -> None:
+    def __init__(self, processor, dataroot: Path | None, image_size: tuple[int, int]) -> None:
         from kept_lib.vlm.caches import ImageCache, PixelCache
 
         self.processor = processor
-        self.dataroot = Path(dataroot)
+        self.dataroot = Path(dataroot) if dataroot is not None else None
         self.image_size = tuple(image_size)
         self.images = ImageCache(max_items=2048)
         self.pixels = PixelCache(max_items=2048)
@@ -43,6 +44,10 @@ class SFTEncoder:
 
     def chat(self, sample: Mapping[str, Any]) -> list[dict[str, Any]]:
         """The sample's prompt with image paths replaced by loaded, resized PIL images."""
+        if self.dataroot is None and any(
+            it.get("type") == "image" for m in sample["messages"] if not isinstance(m["content"], str) for it in m["content"]
+        ):
+            raise StageInputError(f"sample {sample.get('id')!r} has images but the stage has no dataroot to read them from")
         out = []
         for m in sample["messages"]:
             content = m["content"]

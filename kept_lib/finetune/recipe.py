@@ -52,7 +52,8 @@ def run_lora_stage(
     Args:
         ctx: the stage context.
         cfg: the stage's config.
-        build_sets: ``dataroot -> (train samples, val samples)``.
+        build_sets: ``media root -> (train samples, val samples)``: the dataset's dataroot, or, for a stage
+            without a dataset parent (generated samples), the artifact folder ``ctx.out_dir``.
         export_name: dataset name in the LLaMA-Factory export (``kept_stage_a`` ...).
 
     Returns:
@@ -71,7 +72,10 @@ def run_lora_stage(
     device, dtype = select_device(vlm_cfg.device)
     dtype = resolve_dtype(vlm_cfg.dtype, device) if vlm_cfg.dtype != "auto" else dtype
     main = PartialState(cpu=device.type == "cpu").is_main_process  # True without a launcher
-    dataroot, version = get_dataroot(ctx.parent("dataset"))
+    # A stage whose samples are generated (pretrain) has no dataset parent: its media root is its own
+    # artifact folder, where the set builder writes the frames it generates.
+    generated = "dataset" not in ctx.parents
+    dataroot, version = (ctx.out_dir, None) if generated else get_dataroot(ctx.parent("dataset"))
     train_samples, val_samples = build_sets(dataroot)
     if not train_samples:
         raise StageInputError(f"stage {ctx.stage!r}: the training set is empty (check the clips / VQA tables)")
@@ -79,7 +83,9 @@ def run_lora_stage(
         data_dir = ctx.out_dir / "data"
         write_jsonl(train_samples, data_dir / "train.jsonl")
         write_jsonl(val_samples, data_dir / "val.jsonl")
-        export_llamafactory(train_samples, data_dir / "llamafactory", export_name, media_dir=dataroot)
+        # generated media live in the artifact (relative paths); the temporary folder's name would go stale
+        export_llamafactory(train_samples, data_dir / "llamafactory", export_name,
+                            media_dir=None if generated else dataroot)
     data_digest = digest({"train": train_samples, "val": val_samples})
     t_data = time.monotonic() - t0
 
@@ -99,9 +105,10 @@ def run_lora_stage(
     ckpt_dir, ckpt_in_out = _checkpoint_dir(ctx)
     ctx.log.info("%s: %d train / %d val samples, %d trainable parameters, from %s",
                  ctx.stage, len(train_set), len(val_set), counts["trainable"], start["base_dir"])
-    # The tiny backbone trains on 1 torch thread on CPU, like predict (vlm.cpu_threads; docs/vlm.md):
-    # its ops are too small to gain from threads, and OpenMP spin-waits cost a lot on a busy machine.
-    threads = cpu_threads_for(vlm_cfg) if device.type == "cpu" else None
+    # The tiny backbone trains micro-batches of 1 on 1 torch thread on CPU, like predict (vlm.cpu_threads;
+    # docs/vlm.md): its ops are too small to gain from threads, and OpenMP spin-waits cost a lot on a busy
+    # machine; larger micro-batches (pretrain) get torch's default threads.
+    threads = cpu_threads_for(vlm_cfg, cfg.per_device_batch_size) if device.type == "cpu" else None
     with torch_threads(threads):
         result = train_lora(
             model, train_set, val_set, cfg,

@@ -229,7 +229,7 @@ def _valid_future(clips: pd.DataFrame) -> pd.DataFrame:
     return clips[ok.to_numpy()]
 
 
-def _split_messages(messages: list[dict[str, Any]]) -> tuple[list[dict[str, Any]], str]:
+def split_messages(messages: list[dict[str, Any]]) -> tuple[list[dict[str, Any]], str]:
     if not messages or messages[-1]["role"] != "assistant":
         raise ValueError("a training chat must end with the assistant turn")
     answer = "".join(item["text"] for item in messages[-1]["content"] if item.get("type") == "text")
@@ -264,7 +264,7 @@ def build_stage_b_samples(
     for i in order:
         row = records[i]
         scene = _path_scene(row, load_surround=True, load_front=False)
-        msgs, answer = _split_messages(
+        msgs, answer = split_messages(
             build_messages(scene, [], include_ego_status, task="surround", with_answer=True,
                            include_command=include_command)
         )
@@ -321,7 +321,7 @@ def build_stage_c_samples(
         ex_ids = [str(r["clip_id"]) for r in ex_rows]
         target = _path_scene(row, load_surround=False, load_front=True)
         exemplars = [_path_scene(r, load_surround=False, load_front=True) for r in ex_rows]
-        msgs, answer = _split_messages(
+        msgs, answer = split_messages(
             build_messages(target, exemplars, include_ego_status, task="front", with_answer=True,
                            include_command=include_command)
         )

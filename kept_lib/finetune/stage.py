@@ -13,7 +13,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from kept_lib.finetune.config import LoRAStageConfig, StageAConfig, StageBConfig, StageCConfig
+from kept_lib.finetune.config import LoRAStageConfig, PretrainConfig, StageAConfig, StageBConfig, StageCConfig
 from kept_lib.engine.context import ArtifactView, StageContext, StageInputError, stage
 
 if TYPE_CHECKING:
@@ -37,6 +37,39 @@ def _val_clips(clips_view: ArtifactView, limit: int) -> pd.DataFrame | None:
     if limit == 0 or not (clips_view.path / "val.parquet").is_file():
         return None
     return clips_view.read_parquet("val.parquet")
+
+
+# Only the tiny backbone is pretrained: a local checkpoint (real weights) arrives knowing numbers, so a
+# `vlm.model` path (e.g. in `kept ablate backbones`) skips the stage whatever `pretrain.enabled` says.
+@stage("pretrain", sections=("vlm", "pretrain"), enabled=lambda cfg: cfg.pretrain.enabled and cfg.vlm.model == "tiny",
+       description="the tiny backbone's number prior: a generated kinematics corpus (never the dataset)")
+def run_pretrain(ctx: StageContext) -> dict[str, Any]:
+    """Stage ``pretrain``: train the backbone on the generated kinematics corpus (``kept_lib.finetune.kinematics``).
+
+    Its only parent is the backbone: no scene of the dataset reaches it. The prompts follow ``vlm``'s input
+    protocol (ego status, command) so that they read as Stage C's; their frame slots hold generated noise
+    frames, written to ``frames/`` in the artifact.
+    """
+    from kept_lib.finetune.kinematics import kinematics_samples, write_noise_frames
+    from kept_lib.finetune.recipe import run_lora_stage
+    from kept_lib.finetune.start_model import vlm_config
+
+    cfg = _check_config(ctx, PretrainConfig)
+    vlm_cfg = vlm_config(ctx)
+    kw = dict(top_k=cfg.top_k, include_ego_status=vlm_cfg.include_ego_status, include_command=vlm_cfg.include_command,
+              reference_spread=cfg.reference_spread, change_probability=cfg.change_probability,
+              max_speed=cfg.max_speed, command_threshold_m=cfg.command_threshold_m)
+
+    def build(artifact_dir: Path):
+        # content-free frames in the image slots, so the number skills are learnt around image tokens
+        names = write_noise_frames(artifact_dir / "frames", cfg.noise_frames, vlm_cfg.image_size, cfg.seed)
+        kw["frame_paths"] = [f"frames/{n}" for n in names]
+        train = kinematics_samples(cfg.max_samples, seed=cfg.seed, id_prefix="train", **kw)
+        # validation draws from its own stream (seed + 1), so no validation sample is a training one
+        val = kinematics_samples(cfg.val_limit, seed=cfg.seed + 1, id_prefix="val", **kw) if cfg.val_limit else []
+        return train, val
+
+    return run_lora_stage(ctx, cfg, build, export_name="kept_pretrain")
 
 
 @stage("stage_a", sections=("vlm", "stage_a"), enabled=lambda cfg: cfg.stage_a.enabled,
@@ -116,4 +149,4 @@ def run_stage_c(ctx: StageContext) -> dict[str, Any]:
     return run_lora_stage(ctx, cfg, build, export_name="kept_stage_c")
 
 
-__all__ = ["run_stage_a", "run_stage_b", "run_stage_c"]
+__all__ = ["run_pretrain", "run_stage_a", "run_stage_b", "run_stage_c"]

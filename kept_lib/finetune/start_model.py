@@ -1,6 +1,6 @@
 """Where a LoRA stage starts: the parent model it fine-tunes and, when it keeps one adapter, the adapter.
 
-A stage starts from the ``model/`` of the first parent present among ``stage_b``, ``stage_a``, ``backbone``
+A stage starts from the ``model/`` of the first parent present among ``stage_b``, ``stage_a``, ``pretrain``, ``backbone``
 (so a disabled Stage A or B simply means the next stage gets the earlier parent). With
 ``merge_previous=True`` a fresh LoRA goes on the parent's merged weights; with ``False`` the parent's
 adapter is continued on the parent's own base, found through the parent's ``lineage.json``.
@@ -20,7 +20,7 @@ if TYPE_CHECKING:
     from kept_lib.vlm.config import VLMConfig
 
 #: Where a stage looks for the model it starts from, in order of preference.
-PARENT_MODEL_ORDER = ("stage_b", "stage_a", "backbone")
+PARENT_MODEL_ORDER = ("stage_b", "stage_a", "pretrain", "backbone")
 LINEAGE_FILE = "lineage.json"
 
 

@@ -56,11 +56,16 @@ def resolve_dtype(name: str, device) -> Any:
     return {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}[name]
 
 
-def cpu_threads_for(cfg: VLMConfig) -> int | None:
-    """Threads to use on CPU: ``cfg.cpu_threads``, else 1 for the tiny backbone, else None (torch default)."""
+def cpu_threads_for(cfg: VLMConfig, train_batch_size: int = 1) -> int | None:
+    """Threads to use on CPU: ``cfg.cpu_threads``, else 1 for the tiny backbone, else None (torch default).
+
+    Training the tiny backbone on micro-batches of several samples (``pretrain``: 8 x ~630 tokens) is the
+    exception: its matrix products are large enough for threads (measured 2.5x faster on 2 cores), so it
+    gets torch's default too.
+    """
     if cfg.cpu_threads is not None:
         return cfg.cpu_threads
-    return 1 if cfg.model == "tiny" else None
+    return 1 if cfg.model == "tiny" and train_batch_size == 1 else None
 
 
 # ----------------------------------------------------------------------------------------------- checkpoints

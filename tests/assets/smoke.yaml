@@ -28,6 +28,7 @@ retrieve:
 vlm:
   image_width: 56
   image_height: 56
+pretrain: {enabled: true, max_samples: 16, val_limit: 2, per_device_batch_size: 2, grad_accum: 2, checkpoint_every_steps: 0, noise_frames: 2}  # 2 x 2: splits over the 2-rank launch test
 stage_a: {max_samples: 6, epochs: 1, checkpoint_every_steps: 2, val_limit: 2}
 stage_b: {max_samples: 4, epochs: 1, checkpoint_every_steps: 2, val_limit: 2}
 stage_c: {max_samples: 4, epochs: 1, checkpoint_every_steps: 2, val_limit: 2, top_k: 1}

@@ -54,7 +54,7 @@ def test_only_the_fine_tuning_stages_are_data_parallel():
 
     d = load_definition("kept_lib.pipeline:KEPT")
     the_plan = plan(d.graph, load_config(d.config_model, [SMOKE]))
-    assert [s.name for s in the_plan.stages if is_data_parallel(s)] == ["stage_a", "stage_b", "stage_c"]
+    assert [s.name for s in the_plan.stages if is_data_parallel(s)] == ["pretrain", "stage_a", "stage_b", "stage_c"]
 
 
 def test_kept_run_refuses_to_start_under_a_launcher(monkeypatch, capsys):
@@ -105,14 +105,14 @@ def _smoke(overrides=()):
 def test_launch_names_every_fine_tuning_stage_whose_grad_accum_the_world_cannot_share():
     from flows.finetune_launch import world_size_problems
 
-    cfg, the_plan = _smoke(["stage_a.grad_accum=4", "stage_b.grad_accum=2", "stage_c.grad_accum=8"])
+    cfg, the_plan = _smoke(["pretrain.grad_accum=4", "stage_a.grad_accum=4", "stage_b.grad_accum=2", "stage_c.grad_accum=8"])
     assert world_size_problems(the_plan, cfg, 1) == {} and world_size_problems(the_plan, cfg, 2) == {}
     four = world_size_problems(the_plan, cfg, 4)
     assert list(four) == ["stage_b"]
     assert four["stage_b"].startswith("stage_b.grad_accum=2 cannot be split over 4 data-parallel ranks")
     assert "use 2 ranks (or one process)" in four["stage_b"] and "a multiple of 4" in four["stage_b"]
     three = world_size_problems(the_plan, cfg, 3)
-    assert list(three) == ["stage_a", "stage_b", "stage_c"]
+    assert list(three) == ["pretrain", "stage_a", "stage_b", "stage_c"]
     assert three["stage_c"].startswith("stage_c.grad_accum=8 cannot be split over 3")
     assert "use 2, 4 or 8 ranks" in three["stage_c"]
 
@@ -154,7 +154,7 @@ def test_launch_refuses_the_world_before_any_stage_unless_the_stage_is_stored():
 # ------------------------------------------------------------------------------------------ two ranks
 
 OVERRIDES = [  # config X: the same for the two ranks and the one process
-    "stage_a.enabled=false",  # stage_b starts from the backbone: no Stage A upstream to build
+    "pretrain.enabled=false", "stage_a.enabled=false",  # stage_b starts from the backbone: no model upstream to build
     f"stage_b.max_samples={N_TRAIN}", "stage_b.epochs=1.5", "stage_b.per_device_batch_size=1", "stage_b.lr=0.01",
     f"stage_b.grad_accum={ACCUM}", "stage_b.checkpoint_every_steps=1", "stage_b.val_limit=3",
     "stage_b.warmup_ratio=0.2",  # ceil(0.2 x 5) = 1 warm-up step

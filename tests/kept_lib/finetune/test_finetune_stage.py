@@ -86,7 +86,7 @@ def test_three_stages_chain_and_write_their_artifacts(store):
     model, proc = load_vlm(c / "model", device="cpu")  # the merged model loads like the backbone
     assert not any("lora" in n for n, _ in model.named_parameters())
     assert proc.tokenizer.convert_tokens_to_ids("<|im_end|>") is not None
-    assert sc["cpu_threads"] == 1  # the tiny backbone trains on one thread, like predict
+    assert sc["cpu_threads"] is None  # micro-batches of 2: torch's default threads (cpu_threads_for)
 
 
 @pytest.mark.slow

@@ -20,6 +20,14 @@ def test_select_device_cpu():
             backbone.select_device("cuda")
 
 
+def test_cpu_threads_one_for_tiny_micro_batches_of_one_else_torch_default():
+    tiny = VLMConfig()
+    assert backbone.cpu_threads_for(tiny) == 1 and backbone.cpu_threads_for(tiny, train_batch_size=1) == 1
+    assert backbone.cpu_threads_for(tiny, train_batch_size=8) is None  # pretrain's micro-batches of 8
+    assert backbone.cpu_threads_for(VLMConfig(cpu_threads=3), train_batch_size=8) == 3  # explicit wins
+    assert backbone.cpu_threads_for(VLMConfig(model="/models/x")) is None
+
+
 def test_every_parameter_gets_a_gradient(tiny_model_dir, tiny_cfg):
     import numpy as np
     from PIL import Image
