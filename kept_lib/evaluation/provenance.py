@@ -2,7 +2,7 @@
 
 The report (written inside the evaluate stage) and ``kept show evaluate`` (reading a stored artifact) both
 call ``evaluation_provenance`` with the evaluate artifact's key, its resolved config sections and its
-parents' manifests, so the two always say the same thing. A result of the tiny random-init demo backbone
+parents' manifests, so the two always say the same thing. A result of the tiny demo backbone (random weights)
 carries a banner: its numbers test the pipeline, they are not the paper's.
 """
 
@@ -39,7 +39,8 @@ def _backbone(manifest: dict[str, Any] | None) -> dict[str, Any]:
     if model is None:
         return {"kind": "unknown", "model": None, "text": "unknown (the predict artifact names no vlm config)"}
     if model == "tiny":
-        return {"kind": "tiny", "model": "tiny", "text": "tiny random-init Qwen2-VL (demo backbone, vlm.model=tiny)"}
+        return {"kind": "tiny", "model": "tiny", "text": ("tiny Qwen2-VL from random weights (demo backbone, vlm.model=tiny; first trained on a "
+                                                               "generated kinematics corpus when the pretrain stage is on, the default)")}
     return {"kind": "checkpoint", "model": model, "text": f"{Path(str(model)).name} (local checkpoint {model})"}
 
 

@@ -105,7 +105,7 @@ def test_show_evaluate_is_the_planned_artifact_with_its_table_and_provenance(lay
     assert first.startswith(f"evaluate/{key}: planned by config digest {layout['digest']}") and "overrides none" in first
     assert "Evaluation main" in out and "Evaluation variant" not in out  # not the latest run's variant
     # these hand-made artifacts have no provenance.json: show derives it from the manifests
-    assert "dataset    synthetic nuScenes-format world" in out and "tiny random-init Qwen2-VL" in out
+    assert "dataset    synthetic nuScenes-format world" in out and "tiny Qwen2-VL from random weights" in out
     assert "NOTE       Demo model" in out  # the demo-backbone banner
     assert f"report     {layout['root'] / 'evaluate' / key / 'report.html'}" in out
     assert '"metrics"' not in out  # the table, not the raw manifest
