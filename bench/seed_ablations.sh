@@ -3,7 +3,7 @@
 # results files with their spread over seeds 0, 1, 2. Run from a checkout whose ./artifacts holds (or will
 # hold) the default run; every run below reuses whatever its overrides do not reach.
 #
-#   bench/seed_ablations.sh            # ~45 min on a 2-core machine from an empty store
+#   bench/seed_ablations.sh            # ~50 min on a 2-core machine from an empty store (49 min, 2026-12-17)
 #
 # Writes docs/results.json (+ the README block), docs/ablation-top_k0.json, docs/ablation-stage_c_only.json.
 set -euo pipefail

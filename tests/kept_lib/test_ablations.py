@@ -118,7 +118,8 @@ RETRIEVE_AND_BELOW = {"retrieve", "stage_c", "predict", "baselines", "evaluate"}
         # the kb artifact (embeddings and every index) is shared by all four strategies
         ("retrieval", [(RETRIEVE_AND_BELOW, set())] * 4),
         ("encoder", [({"encoder", "kb"} | RETRIEVE_AND_BELOW, set())] * 2 + [(set(), set())]),
-        ("backbones", [({"backbone", "stage_a", "stage_b"} | LORA_AND_BELOW, set())] * 2),
+        # a local checkpoint is never pretrained: the variants switch the tiny backbone's pretrain off
+        ("backbones", [({"backbone", "stage_a", "stage_b"} | LORA_AND_BELOW, {"pretrain"})] * 2),
     ],
 )
 def test_each_variant_changes_exactly_the_keys_its_overrides_reach(frozen_code, name, expected):
