@@ -44,21 +44,21 @@ class SFTEncoder:
 
     def chat(self, sample: Mapping[str, Any]) -> list[dict[str, Any]]:
         """The sample's prompt with image paths replaced by loaded, resized PIL images."""
-        if self.dataroot is None and any(
-            it.get("type") == "image" for m in sample["messages"] if not isinstance(m["content"], str) for it in m["content"]
-        ):
-            raise StageInputError(f"sample {sample.get('id')!r} has images but the stage has no dataroot to read them from")
         out = []
         for m in sample["messages"]:
             content = m["content"]
             if not isinstance(content, str):
                 content = [
-                    {"type": "image", "image": self.images.get(self.dataroot / it["image"], self.image_size)}
-                    if it.get("type") == "image" else dict(it)
+                    {"type": "image", "image": self._image(sample, it["image"])} if it.get("type") == "image" else dict(it)
                     for it in content
                 ]
             out.append({"role": m["role"], "content": content})
         return out
+
+    def _image(self, sample: Mapping[str, Any], path: str):
+        if self.dataroot is None:
+            raise StageInputError(f"sample {sample.get('id')!r} has images but the stage has no dataroot to read them from")
+        return self.images.get(self.dataroot / path, self.image_size)
 
     def encode(self, sample: Mapping[str, Any]) -> dict[str, torch.Tensor]:
         """input_ids / labels / mm_token_type_ids (T,), pixel_values and image_grid_thw when images."""

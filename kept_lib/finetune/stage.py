@@ -56,14 +56,14 @@ def run_pretrain(ctx: StageContext) -> dict[str, Any]:
 
     cfg = _check_config(ctx, PretrainConfig)
     vlm_cfg = vlm_config(ctx)
-    kw = dict(top_k=cfg.top_k, include_ego_status=vlm_cfg.include_ego_status, include_command=vlm_cfg.include_command,
-              reference_spread=cfg.reference_spread, change_probability=cfg.change_probability,
-              max_speed=cfg.max_speed, command_threshold_m=cfg.command_threshold_m)
 
     def build(artifact_dir: Path):
         # content-free frames in the image slots, so the number skills are learnt around image tokens
         names = write_noise_frames(artifact_dir / "frames", cfg.noise_frames, vlm_cfg.image_size, cfg.seed)
-        kw["frame_paths"] = [f"frames/{n}" for n in names]
+        kw = dict(top_k=cfg.top_k, include_ego_status=vlm_cfg.include_ego_status,
+                  include_command=vlm_cfg.include_command, reference_spread=cfg.reference_spread,
+                  change_probability=cfg.change_probability, max_speed=cfg.max_speed,
+                  command_threshold_m=cfg.command_threshold_m, frame_paths=[f"frames/{n}" for n in names])
         train = kinematics_samples(cfg.max_samples, seed=cfg.seed, id_prefix="train", **kw)
         # validation draws from its own stream (seed + 1), so no validation sample is a training one
         val = kinematics_samples(cfg.val_limit, seed=cfg.seed + 1, id_prefix="val", **kw) if cfg.val_limit else []
