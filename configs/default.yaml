@@ -185,6 +185,7 @@ vlm:
   tiny_vision_mlp_ratio: 2
   tiny_patch_size: 14
   tiny_spatial_merge_size: 2
+  tiny_number_tokens: numbers
   tiny_vocab_size: 2048
   tiny_max_position_embeddings: 8192
 pretrain:
@@ -225,6 +226,7 @@ pretrain:
   val_limit: 32
   eval_every_steps: 0
   seed: 0
+  supervise: last_answer
   save_merged: true
   top_k: 2
   reference_spread: 1.0
@@ -270,6 +272,7 @@ stage_a:
   val_limit: 16
   eval_every_steps: 0
   seed: 0
+  supervise: last_answer
   save_merged: true
   tasks:
   - classify
@@ -316,6 +319,7 @@ stage_b:
   val_limit: 16
   eval_every_steps: 0
   seed: 0
+  supervise: last_answer
   save_merged: true
   clips_file: finetune.parquet
 stage_c:
@@ -356,6 +360,7 @@ stage_c:
   val_limit: 16
   eval_every_steps: 0
   seed: 0
+  supervise: last_answer
   save_merged: true
   top_k: 2
   clips_file: finetune.parquet

@@ -63,6 +63,7 @@ class LoRAStageConfig(BaseModel):
     val_limit: int = 64  # cap on validation samples taken from the val subset (0 = no validation)
     eval_every_steps: int = 0  # validation loss every N optimizer steps (0 = once per epoch and at the end)
     seed: int = 0  # seeds sample selection, templates, LoRA init and shuffling
+    supervise: Literal["last_answer", "every_answer"] = "last_answer"  # which assistant turns carry the loss: the last one (paper; LLaMA-Factory mask_history: true) or every one, the reference scenes' answers in the prompt too (mask_history: false)
     save_merged: bool = True  # also write model/ (the merged model, same layout as backbone/model)
 
     @field_validator("max_steps", "checkpoint_every_steps", "max_samples", "val_limit", "eval_every_steps")

@@ -3,7 +3,11 @@
 ``SFTEncoder`` turns a sample (``kept_lib.finetune.samples``) into model tensors at training time: it
 loads and resizes the images to the one ``VLMConfig.image_size``, encodes the prompt with
 ``add_generation_prompt=True`` -- exactly what inference sees -- and appends the answer tokens plus
-``<|im_end|>``; labels are ``-100`` on every prompt and image token.
+``<|im_end|>``; labels are ``-100`` on every prompt and image token (``supervise="last_answer"``, the
+paper's recipe, LLaMA-Factory's ``mask_history: true``). With ``supervise="every_answer"`` the answers of
+the earlier assistant turns inside the prompt (the reference scenes' futures) and their ``<|im_end|>``
+carry labels too, as they stand in the prompt (LLaMA-Factory's ``mask_history: false``): the same
+forward pass then teaches K + 1 answers, each from what precedes it.
 """
 
 from __future__ import annotations
@@ -26,9 +30,11 @@ class SFTEncoder:
         dataroot: root the samples' image paths are relative to (None: text-only samples, e.g. the
             generated kinematics corpus; an image item then raises).
         image_size: (width, height) every image is resized to (``VLMConfig.image_size``).
+        supervise: "last_answer" or "every_answer" (see the module docstring).
     """
 
-    def __init__(self, processor, dataroot: Path | None, image_size: tuple[int, int]) -> None:
+    def __init__(self, processor, dataroot: Path | None, image_size: tuple[int, int],
+                 supervise: str = "last_answer") -> None:
         from kept_lib.vlm.caches import ImageCache, PixelCache
 
         self.processor = processor
@@ -41,6 +47,11 @@ class SFTEncoder:
         if self.eos_id is None or self.eos_id == tok.unk_token_id:
             raise StageInputError("the tokenizer has no <|im_end|> token (not a Qwen chat tokenizer)")
         self.pad_id = tok.pad_token_id if tok.pad_token_id is not None else self.eos_id
+        if supervise not in ("last_answer", "every_answer"):
+            raise ValueError(f"supervise must be 'last_answer' or 'every_answer', got {supervise!r}")
+        self.supervise = supervise
+        self.im_start_id = tok.convert_tokens_to_ids("<|im_start|>")
+        self.assistant_header = list(tok("assistant\n", add_special_tokens=False)["input_ids"])
 
     def chat(self, sample: Mapping[str, Any]) -> list[dict[str, Any]]:
         """The sample's prompt with image paths replaced by loaded, resized PIL images."""
@@ -69,9 +80,12 @@ class SFTEncoder:
         prompt = feats["input_ids"][0]
         answer = self.processor.tokenizer(sample["answer"], add_special_tokens=False)["input_ids"]
         answer_t = torch.tensor(list(answer) + [self.eos_id], dtype=torch.long)
+        prompt_labels = torch.full_like(prompt, IGNORE_INDEX)
+        if self.supervise == "every_answer":
+            self._label_earlier_answers(sample, prompt, prompt_labels)
         item = {
             "input_ids": torch.cat([prompt, answer_t]),
-            "labels": torch.cat([torch.full_like(prompt, IGNORE_INDEX), answer_t]),
+            "labels": torch.cat([prompt_labels, answer_t]),
         }
         if "mm_token_type_ids" in feats:
             item["mm_token_type_ids"] = torch.cat([feats["mm_token_type_ids"][0].long(),
@@ -80,6 +94,25 @@ class SFTEncoder:
             item["pixel_values"] = feats["pixel_values"]
             item["image_grid_thw"] = feats["image_grid_thw"]
         return item
+
+
+    def _label_earlier_answers(self, sample: Mapping[str, Any], prompt: torch.Tensor, labels: torch.Tensor) -> None:
+        """Copy into ``labels`` (T,) the tokens of every assistant turn inside ``prompt`` (T,), content and
+        ``<|im_end|>``, located as ``<|im_start|>assistant\\n ... <|im_end|>``; checked against the messages."""
+        ids = prompt.tolist()
+        header = self.assistant_header
+        spans = []
+        for p, t in enumerate(ids):
+            start = p + 1 + len(header)
+            if t == self.im_start_id and ids[p + 1:start] == header and self.eos_id in ids[start:]:
+                spans.append((start, ids.index(self.eos_id, start)))
+        expected = [m["content"] for m in sample["messages"] if m["role"] == "assistant"]
+        decoded = [self.processor.tokenizer.decode(ids[a:b]) for a, b in spans]
+        if decoded != [c if isinstance(c, str) else "".join(it.get("text", "") for it in c) for c in expected]:
+            raise StageInputError(f"sample {sample.get('id')!r}: its assistant turns could not be located in the "
+                                  f"encoded prompt ({len(spans)} found, {len(expected)} in the messages)")
+        for a, b in spans:
+            labels[a:b + 1] = prompt[a:b + 1]
 
 
 class EncodedSFTDataset:

@@ -85,7 +85,8 @@ def run_lora_stage(
         write_jsonl(val_samples, data_dir / "val.jsonl")
         # generated media live in the artifact (relative paths); the temporary folder's name would go stale
         export_llamafactory(train_samples, data_dir / "llamafactory", export_name,
-                            media_dir=None if generated else dataroot)
+                            media_dir=None if generated else dataroot,
+                            mask_history=cfg.supervise == "last_answer")
     data_digest = digest({"train": train_samples, "val": val_samples})
     t_data = time.monotonic() - t0
 
@@ -98,7 +99,7 @@ def run_lora_stage(
         ctx.write_json("trainable.json", {"trainable": cfg.trainable, "target_modules": cfg.target_modules,
                                            "parameters": trainable, "counts": counts})
 
-    encoder = SFTEncoder(processor, dataroot, vlm_cfg.image_size)
+    encoder = SFTEncoder(processor, dataroot, vlm_cfg.image_size, supervise=cfg.supervise)
     train_set = EncodedSFTDataset(train_samples, encoder)
     val_set = EncodedSFTDataset(val_samples, encoder)
     stats = token_stats(train_set)

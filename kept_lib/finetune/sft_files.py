@@ -93,12 +93,13 @@ LLAMAFACTORY_ARGS: dict[str, Any] = {
 
 
 def export_llamafactory(samples: Sequence[Mapping[str, Any]], out_dir: Path, name: str,
-                        media_dir: Path | None = None) -> dict[str, Path]:
+                        media_dir: Path | None = None, mask_history: bool = True) -> dict[str, Path]:
     """Write ``<name>.json`` (sharegpt), ``dataset_info.json`` registering it and ``<name>_args.json``.
 
     Image paths stay relative to the nuScenes dataroot: LLaMA-Factory's ``media_dir`` (in the args file when
     ``media_dir`` is given) resolves them. The args file holds ``LLAMAFACTORY_ARGS`` plus ``dataset``,
-    ``dataset_dir`` and ``media_dir``; merge it into a LLaMA-Factory YAML (model path, epochs, output dir).
+    ``dataset_dir`` and ``media_dir`` (and ``mask_history``: False when the stage supervises every assistant
+    turn); merge it into a LLaMA-Factory YAML (model path, epochs, output dir).
 
     Raises:
         ValueError: a record LLaMA-Factory would drop (``sharegpt_problems``): a bug in a stage builder.
@@ -122,7 +123,7 @@ def export_llamafactory(samples: Sequence[Mapping[str, Any]], out_dir: Path, nam
     }
     info_path = out_dir / "dataset_info.json"
     info_path.write_text(json.dumps(info, indent=2), encoding="utf-8")
-    args = {**LLAMAFACTORY_ARGS, "dataset": name, "dataset_dir": str(out_dir),
+    args = {**LLAMAFACTORY_ARGS, "mask_history": mask_history, "dataset": name, "dataset_dir": str(out_dir),
             "media_dir": str(media_dir) if media_dir is not None else None}
     args_path = out_dir / f"{name}_args.json"
     args_path.write_text(json.dumps(args, indent=2), encoding="utf-8")

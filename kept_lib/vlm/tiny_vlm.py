@@ -102,7 +102,8 @@ def build_tiny_vlm(out_dir: Path, cfg: VLMConfig) -> Path:
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    tokenizer = build_tiny_tokenizer(prompt_corpus(cfg.seed), vocab_size=cfg.tiny_vocab_size)
+    tokenizer = build_tiny_tokenizer(prompt_corpus(cfg.seed), vocab_size=cfg.tiny_vocab_size,
+                                     pre_split=cfg.tiny_number_tokens)
     model_cfg = tiny_qwen2vl_config(cfg, tokenizer)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(cfg.seed)

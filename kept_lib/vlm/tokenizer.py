@@ -8,6 +8,10 @@ tokens and chat template. Two pre-tokenizations:
   one word, so BPE learns whole JSON literals (``' seconds": {"x": '``) and whole numbers (``'-0.1'``).
   A contract answer is ~50 tokens instead of ~180, and a K=2 prompt ~3x shorter: this is what keeps the
   CPU demo inside its time budget.
+- ``"number_parts"``: each number is cut into its sign, its integer part and its fraction (``-29.7`` ->
+  ``-`` ``29`` ``.7``), and every integer part up to ``NUMBER_PART_MAX`` is in the vocabulary, so a value
+  is always the same tokens wherever it appears (``"numbers"`` lets BPE merge a number's characters
+  however its corpus counts fall: ``-29.7`` -> ``-2`` ``9.7``, ``-20.0`` whole). ~2.5 tokens per number.
 - ``"qwen"``: Qwen2's own split regex (digits one by one, punctuation runs together), i.e. the token
   boundaries of the real Qwen tokenizer on our text; used to test the constrained decoder under them.
 """
@@ -65,6 +69,12 @@ QWEN2VL_CHAT_TEMPLATE = (
 
 #: Pre-tokenizer split of the default tiny tokenizer: signed decimal numbers are isolated words.
 NUMBER_SPLIT_PATTERN = r"-?\d+(?:\.\d+)?"
+#: Pre-tokenizer split of ``"number_parts"``: a minus sign, an integer part and a fraction are each a word.
+NUMBER_PARTS_SPLIT_PATTERN = r"-|\d+|\.\d+"
+#: ``"number_parts"`` puts every integer part 0..NUMBER_PART_MAX (and ``.0``-``.9``) in the vocabulary.
+NUMBER_PART_MAX = 199
+PRE_SPLITS = {"numbers": NUMBER_SPLIT_PATTERN, "number_parts": NUMBER_PARTS_SPLIT_PATTERN,
+              "qwen": QWEN2_SPLIT_PATTERN}
 
 
 def build_tiny_tokenizer(corpus: Iterable[str], vocab_size: int = 2048, pre_split: str = "numbers"):
@@ -73,7 +83,8 @@ def build_tiny_tokenizer(corpus: Iterable[str], vocab_size: int = 2048, pre_spli
     Args:
         corpus: training texts (our prompts and contract answers); the same corpus gives the same vocabulary.
         vocab_size: target vocabulary size including the 256 byte symbols and the special tokens.
-        pre_split: "numbers" (isolate numbers; default) or "qwen" (Qwen2's regex: single digits).
+        pre_split: "numbers" (isolate numbers; default), "number_parts" (sign, integer part, fraction) or
+            "qwen" (Qwen2's regex: single digits); see the module docstring.
 
     Returns:
         A transformers fast tokenizer (``PreTrainedTokenizerFast``) with eos ``<|im_end|>``, pad
@@ -83,9 +94,13 @@ def build_tiny_tokenizer(corpus: Iterable[str], vocab_size: int = 2048, pre_spli
     from transformers import PreTrainedTokenizerFast
 
     tok = Tokenizer(models.BPE(unk_token=None, byte_fallback=False))
-    if pre_split not in ("numbers", "qwen"):
-        raise ValueError(f"pre_split must be 'numbers' or 'qwen', got {pre_split!r}")
-    pattern = NUMBER_SPLIT_PATTERN if pre_split == "numbers" else QWEN2_SPLIT_PATTERN
+    if pre_split not in PRE_SPLITS:
+        raise ValueError(f"pre_split must be one of {sorted(PRE_SPLITS)}, got {pre_split!r}")
+    pattern = PRE_SPLITS[pre_split]
+    texts = list(corpus)
+    if pre_split == "number_parts":
+        # every part a word of its own, so BPE merges each one whole whatever the corpus's numbers were
+        texts.append(" ".join([str(i) for i in range(NUMBER_PART_MAX + 1)] + [f".{d}" for d in range(10)]))
     tok.pre_tokenizer = pre_tokenizers.Sequence(
         [
             pre_tokenizers.Split(Regex(pattern), behavior="isolated", invert=False),
@@ -99,7 +114,7 @@ def build_tiny_tokenizer(corpus: Iterable[str], vocab_size: int = 2048, pre_spli
         initial_alphabet=pre_tokenizers.ByteLevel.alphabet(),
         show_progress=False,
     )
-    tok.train_from_iterator(list(corpus), trainer)
+    tok.train_from_iterator(texts, trainer)
     fast = PreTrainedTokenizerFast(
         tokenizer_object=tok,
         eos_token=IM_END,

@@ -56,3 +56,45 @@ def test_labels_mask_everything_but_the_answer(world, processor, stage):
         assert not (labels == image_id).any()
         assert item["image_grid_thw"].shape == (n_img, 3)
         assert torch.equal(item["mm_token_type_ids"].bool(), ids == image_id)
+
+
+def test_every_answer_supervises_each_assistant_turn_as_it_stands_in_the_prompt(world, processor):
+    root, t = world
+    samples = build_stage_c_samples(t["finetune_sft"], t["retrieve_finetune"], t["kb"], top_k=2,
+                                    include_ego_status=True)[:2]
+    last = SFTEncoder(processor, root, (56, 56))
+    every = SFTEncoder(processor, root, (56, 56), supervise="every_answer")
+    tok = processor.tokenizer
+    for s in samples:
+        a, b = last.encode(s), every.encode(s)
+        assert torch.equal(a["input_ids"], b["input_ids"])  # the same sequence; only the labels differ
+        supervised = b["labels"] != IGNORE_INDEX
+        assert torch.equal(b["labels"][supervised], b["input_ids"][supervised])
+        assert torch.equal(b["labels"][a["labels"] != IGNORE_INDEX], a["labels"][a["labels"] != IGNORE_INDEX])
+        # the labelled runs, in order, are the assistant turns' contents, each closed by <|im_end|>
+        runs, cur = [], []
+        for i, on in enumerate(supervised.tolist()):
+            if on:
+                cur.append(int(b["input_ids"][i]))
+            elif cur:
+                runs.append(cur)
+                cur = []
+        runs.append(cur)
+        answers = [c if isinstance(c := m["content"], str) else "".join(it["text"] for it in c)
+                   for m in s["messages"] if m["role"] == "assistant"] + [s["answer"]]
+        assert [tok.decode(r) for r in runs] == [ans + "<|im_end|>" for ans in answers]
+        assert len(runs) == len(s["exemplar_ids"]) + 1
+        assert not (b["labels"] == processor.image_token_id).any()
+
+
+def test_every_answer_refuses_a_prompt_whose_turns_it_cannot_find(world, processor):
+    from kept_lib.engine.context import StageInputError
+
+    root, t = world
+    s = build_stage_c_samples(t["finetune_sft"], t["retrieve_finetune"], t["kb"], top_k=1, include_ego_status=True)[0]
+    enc = SFTEncoder(processor, root, (56, 56), supervise="every_answer")
+    enc.assistant_header = [processor.tokenizer.convert_tokens_to_ids("<|im_end|>")]  # a header no turn has
+    with pytest.raises(StageInputError, match="assistant turns could not be located"):
+        enc.encode(s)
+    with pytest.raises(ValueError, match="supervise"):
+        SFTEncoder(processor, root, (56, 56), supervise="all")

@@ -36,6 +36,9 @@ def test_jsonl_and_llamafactory_export_round_trip(world, tmp_path):
         assert text.count("<image>") == len(rec["images"]) == 14
         assert rec["messages"][-1] == {"role": "assistant", "content": s["answer"]}
         assert all((Path(args["media_dir"]) / p).is_file() for p in rec["images"])  # as LLaMA-Factory resolves them
+    # a stage that supervises every assistant turn exports LLaMA-Factory's equivalent
+    every = export_llamafactory(samples, tmp_path / "lf_every", "kept_stage_c", media_dir=root, mask_history=False)
+    assert json.loads(every["args"].read_text())["mask_history"] is False
 
 
 @pytest.mark.parametrize("stage", ["a", "b", "c0", "c2"])

@@ -70,7 +70,7 @@ def test_parser_fails_out_of_range_values():
     assert parse_trajectory(fast).reason is FailureReason.OUT_OF_RANGE
 
 
-@pytest.fixture(scope="module", params=["numbers", "qwen"])
+@pytest.fixture(scope="module", params=["numbers", "number_parts", "qwen"])
 def tokenizer(request):
     return build_tiny_tokenizer(prompt_corpus(0, 32), 2048, request.param)
 

@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 
 from kept_lib.vlm.contract import format_trajectory
 from kept_lib.vlm.prompts import prompt_corpus
@@ -45,3 +46,22 @@ def test_token_strings_match_decode():
             assert s is None
         elif s is not None:
             assert s == tok.decode([i])
+
+
+def test_number_parts_cuts_every_number_into_the_same_sign_integer_and_fraction_tokens():
+    corpus = prompt_corpus(0, 32)
+    tok = build_tiny_tokenizer(corpus, 2048, "number_parts")
+    for v in ("-29.7", "29.7", "-0.3", "0.3", "147.0", "3.9"):
+        sign, whole, frac = ("-" if v.startswith("-") else ""), v.lstrip("-").split(".")[0], "." + v.split(".")[1]
+        expected = ([tok.convert_tokens_to_ids("-")] if sign else []) + [tok.convert_tokens_to_ids(whole),
+                                                                        tok.convert_tokens_to_ids(frac)]
+        assert tok(v, add_special_tokens=False)["input_ids"] == expected, v
+        # ... wherever it stands in a text
+        text = f'{{"x": {v}, "y": 0.0}}'
+        ids = tok(text, add_special_tokens=False)["input_ids"]
+        assert any(ids[i:i + len(expected)] == expected for i in range(len(ids))), v
+        assert tok.decode(ids) == text
+    ans = format_trajectory([12.3, 2, 3, 4, 5, 6], [-0.4, 0, 0, 0, 0, 0], [5] * 6)
+    assert len(tok(ans)["input_ids"]) < 110  # more than "numbers" (~50), far fewer than digit by digit (~180)
+    with pytest.raises(ValueError, match="pre_split"):
+        build_tiny_tokenizer(corpus, 2048, "digits")
