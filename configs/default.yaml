@@ -186,6 +186,7 @@ vlm:
   tiny_patch_size: 14
   tiny_spatial_merge_size: 2
   tiny_number_tokens: numbers
+  tiny_number_embedding: random
   tiny_vocab_size: 2048
   tiny_max_position_embeddings: 8192
 pretrain:

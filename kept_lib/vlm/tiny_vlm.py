@@ -9,9 +9,16 @@ special tokens and chat template) and a ``Qwen2VLProcessor``; all three are writ
 
 from __future__ import annotations
 
+import re
+from collections.abc import Sequence
 from pathlib import Path
 
+import numpy as np
+
 from kept_lib.vlm.config import VLMConfig
+
+#: a token that is a number or a piece of one: ``-12.3``, ``12``, ``.3`` (a leading space allowed); not ``-``.
+_NUMBER_TOKEN = re.compile(r" ?(-?(?:\d+(?:\.\d+)?|\.\d+))")
 
 
 def _mrope_section(head_dim: int) -> list[int]:
@@ -61,6 +68,39 @@ def tiny_qwen2vl_config(cfg: VLMConfig, tokenizer):
     )
 
 
+def number_value_features(tokens: Sequence[str | None], dims: int, scale: float,
+                          periods: tuple[float, float] = (0.25, 400.0)) -> tuple[list[int], np.ndarray]:
+    """Fourier features of the value of every number token, for the ``fourier`` number embedding.
+
+    A random embedding makes ``12.3`` as far from ``12.4`` as from ``-40.0``; a real LM has learnt that
+    close values are close. Here each number token's value v gets [sin(2 pi v / P_k), cos(2 pi v / P_k)]
+    at ``dims // 2`` periods P_k spaced geometrically over ``periods`` (0.25 resolves one decimal, 400
+    spans every value of the contract), so that with the LM head tied to the embeddings the logits over
+    number tokens start as a smooth function of the value. A piece of a number (``-2`` of ``-2`` ``9.7``
+    under the ``numbers`` split, ``.7`` under ``number_parts``) gets its own value.
+
+    Args:
+        tokens: the text of each token id (``kept_lib.vlm.tokenizer.token_strings``; None = not text).
+        dims: how many embedding dimensions hold the features (even).
+        scale: multiplies the features (sin/cos have std 1/sqrt(2) over values).
+
+    Returns:
+        (ids, features): the number tokens' ids (n,) and their features (n, dims), float32.
+    """
+    if dims % 2:
+        raise ValueError(f"dims must be even, got {dims}")
+    ids, values = [], []
+    for i, text in enumerate(tokens):
+        m = _NUMBER_TOKEN.fullmatch(text) if text is not None else None
+        if m:
+            ids.append(i)
+            values.append(float(m.group(1)))
+    period = np.geomspace(periods[0], periods[1], dims // 2)  # (dims/2,)
+    angle = 2 * np.pi * np.asarray(values)[:, None] / period[None, :]  # (n, dims/2)
+    features = scale * np.concatenate([np.sin(angle), np.cos(angle)], axis=1)  # (n, dims)
+    return ids, features.astype(np.float32)
+
+
 def build_tiny_processor(cfg: VLMConfig, tokenizer):
     """A ``Qwen2VLProcessor`` whose image processor keeps ``cfg.image_size`` images as they are."""
     from transformers import Qwen2VLImageProcessor, Qwen2VLProcessor, Qwen2VLVideoProcessor
@@ -98,7 +138,7 @@ def build_tiny_vlm(out_dir: Path, cfg: VLMConfig) -> Path:
     from transformers import Qwen2VLForConditionalGeneration
 
     from kept_lib.vlm.prompts import prompt_corpus
-    from kept_lib.vlm.tokenizer import build_tiny_tokenizer
+    from kept_lib.vlm.tokenizer import build_tiny_tokenizer, token_strings
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -108,6 +148,14 @@ def build_tiny_vlm(out_dir: Path, cfg: VLMConfig) -> Path:
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(cfg.seed)
         model = Qwen2VLForConditionalGeneration(model_cfg)
+    if cfg.tiny_number_embedding == "fourier":
+        # the embedding is tied to the LM head: the value features shape both what a number reads as and
+        # which numbers an output state makes likely; the other half of each row stays random (identity)
+        embed = model.get_input_embeddings().weight  # (vocab, hidden)
+        ids, features = number_value_features(token_strings(tokenizer), cfg.tiny_hidden_size // 2,
+                                              scale=model_cfg.text_config.initializer_range * 2**0.5)
+        with torch.no_grad():
+            embed[ids, : features.shape[1]] = torch.from_numpy(features)
     model.generation_config.eos_token_id = model_cfg.text_config.eos_token_id
     model.generation_config.pad_token_id = model_cfg.text_config.pad_token_id
     model.generation_config.bos_token_id = model_cfg.text_config.bos_token_id
