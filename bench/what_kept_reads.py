@@ -1,0 +1,86 @@
+"""Does KEPT's answer follow its own inputs or its exemplars? (issue 17's lever diagnostic, docs/finetune.md)
+
+    .venv/bin/python bench/what_kept_reads.py --store artifacts --predict <key prefix> [--subset val]
+
+For each horizon it prints the correlation of KEPT's forward coordinate x with the truth, with constant
+velocity from the clip's current speed (`speed_mps x t`, a number the prompt shows) and with the mean of
+the first two retrieved exemplars' futures (the prompt's other numeric source), the least-squares weights
+of the prediction on those two sources, and the mean |error| of each; then how many answers go backwards
+somewhere and how rough the answers are (mean |second difference| of x over the six horizons). A low L2
+with correlations near 0 is a model that emits typical trajectories without reading its inputs.
+
+The predict artifact names the clips and retrieve artifacts it read (its manifest's parents), so only its
+key is needed. Failed answers (no parsed trajectory) are left out and counted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+HORIZONS_S = np.arange(1, 7) * 0.5  # (6,) the contract's horizons
+
+
+def _artifact(store: Path, stage: str, key_prefix: str) -> Path:
+    found = sorted(p for p in (store / stage).glob(f"{key_prefix}*") if (p / "manifest.json").is_file())
+    if len(found) != 1:
+        raise SystemExit(f"{store / stage}: {len(found)} artifacts match key {key_prefix!r} (need exactly 1)")
+    return found[0]
+
+
+def _parent(store: Path, manifest: dict, stage: str) -> Path:
+    if stage not in manifest["parents"]:
+        raise SystemExit(f"the predict manifest names no {stage} parent")
+    return _artifact(store, stage, manifest["parents"][stage])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--store", type=Path, default=Path("artifacts"))
+    ap.add_argument("--predict", required=True, help="the predict artifact's key (or a unique prefix)")
+    ap.add_argument("--subset", default=None, help="the clips subset it predicted (default: from its config)")
+    args = ap.parse_args()
+
+    pred_dir = _artifact(args.store, "predict", args.predict)
+    manifest = json.loads((pred_dir / "manifest.json").read_text())
+    subset = args.subset or manifest["config"]["predict"]["subset"]
+    pred = pd.read_parquet(pred_dir / "predictions.parquet")
+    failed = int((~pred.parsed).sum())
+    pred = pred[pred.parsed]
+    clips = pd.read_parquet(_parent(args.store, manifest, "clips") / f"{subset}.parquet").set_index("clip_id")
+    retrieved = pd.read_parquet(_parent(args.store, manifest, "retrieve") / f"{subset}.parquet").set_index("clip_id")
+
+    c, r = clips.loc[pred.clip_id], retrieved.loc[pred.clip_id]
+    kept_x = np.stack(pred.pred_x.values)  # (N, 6)
+    truth_x = np.stack(c.fut_x.values)  # (N, 6)
+    cv_x = c.speed_mps.to_numpy()[:, None] * HORIZONS_S  # (N, 6)
+    exemplar_x = np.stack([np.stack(v)[:2].mean(0) for v in r.neighbor_fut_x.values])  # (N, 6)
+
+    print(f"{pred_dir}: {len(pred)} parsed answers of {subset} ({failed} failed, left out)")
+    print("horizon | corr with truth / const. velocity / exemplar mean | weight on cv / exemplars | mean |error| of x: kept / cv / exemplars")
+    for h, t in enumerate(HORIZONS_S):
+        corr = [np.corrcoef(kept_x[:, h], src[:, h])[0, 1] for src in (truth_x, cv_x, exemplar_x)]
+        design = np.stack([cv_x[:, h], exemplar_x[:, h], np.ones(len(kept_x))], 1)  # (N, 3)
+        weight = np.linalg.lstsq(design, kept_x[:, h], rcond=None)[0]
+        err = [np.abs(src[:, h] - truth_x[:, h]).mean() for src in (kept_x, cv_x, exemplar_x)]
+        print(f"{t:.1f} s | {corr[0]:.2f} / {corr[1]:.2f} / {corr[2]:.2f} | {weight[0]:.2f} / {weight[1]:.2f} | "
+              f"{err[0]:.2f} / {err[1]:.2f} / {err[2]:.2f}")
+
+    def steps(x):  # (N, 6) positions -> (N, 6) displacement per half second, from t0's origin
+        return np.diff(np.concatenate([np.zeros((len(x), 1)), x], 1), axis=1)
+
+    backwards = int((steps(kept_x) < -0.05).any(1).sum())
+    rough = np.abs(np.diff(steps(kept_x), axis=1)).mean()
+    rough_truth = np.abs(np.diff(steps(truth_x), axis=1)).mean()
+    print(f"answers going backwards somewhere (an x step < -0.05 m): {backwards} of {len(kept_x)}")
+    print(f"mean |second difference| of x: kept {rough:.2f} m, truth {rough_truth:.2f} m")
+    print(f"x at 3 s: kept mean {kept_x[:, 5].mean():.1f} std {kept_x[:, 5].std():.2f}; "
+          f"truth mean {truth_x[:, 5].mean():.1f} std {truth_x[:, 5].std():.2f}")
+
+
+if __name__ == "__main__":
+    main()
