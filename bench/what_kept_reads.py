@@ -16,26 +16,21 @@ key is needed. Failed answers (no parsed trajectory) are left out and counted.
 from __future__ import annotations
 
 import argparse
-import json
+import sys
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
+from kept_lib.engine.store import ArtifactStore, StoreError
+
 HORIZONS_S = np.arange(1, 7) * 0.5  # (6,) the contract's horizons
 
 
-def _artifact(store: Path, stage: str, key_prefix: str) -> Path:
-    found = sorted(p for p in (store / stage).glob(f"{key_prefix}*") if (p / "manifest.json").is_file())
-    if len(found) != 1:
-        raise SystemExit(f"{store / stage}: {len(found)} artifacts match key {key_prefix!r} (need exactly 1)")
-    return found[0]
-
-
-def _parent(store: Path, manifest: dict, stage: str) -> Path:
+def _parent(store: ArtifactStore, manifest: dict, stage: str) -> Path:
     if stage not in manifest["parents"]:
         raise SystemExit(f"the predict manifest names no {stage} parent")
-    return _artifact(store, stage, manifest["parents"][stage])
+    return store.view(stage, manifest["parents"][stage]).path
 
 
 def main() -> None:
@@ -45,14 +40,19 @@ def main() -> None:
     ap.add_argument("--subset", default=None, help="the clips subset it predicted (default: from its config)")
     args = ap.parse_args()
 
-    pred_dir = _artifact(args.store, "predict", args.predict)
-    manifest = json.loads((pred_dir / "manifest.json").read_text())
+    store = ArtifactStore(args.store)
+    try:
+        predict = store.resolve(f"predict/{args.predict}")
+    except StoreError as e:
+        print(f"what_kept_reads: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
+    pred_dir, manifest = predict.path, predict.manifest
     subset = args.subset or manifest["config"]["predict"]["subset"]
     pred = pd.read_parquet(pred_dir / "predictions.parquet")
     failed = int((~pred.parsed).sum())
     pred = pred[pred.parsed]
-    clips = pd.read_parquet(_parent(args.store, manifest, "clips") / f"{subset}.parquet").set_index("clip_id")
-    retrieved = pd.read_parquet(_parent(args.store, manifest, "retrieve") / f"{subset}.parquet").set_index("clip_id")
+    clips = pd.read_parquet(_parent(store, manifest, "clips") / f"{subset}.parquet").set_index("clip_id")
+    retrieved = pd.read_parquet(_parent(store, manifest, "retrieve") / f"{subset}.parquet").set_index("clip_id")
 
     c, r = clips.loc[pred.clip_id], retrieved.loc[pred.clip_id]
     kept_x = np.stack(pred.pred_x.values)  # (N, 6)

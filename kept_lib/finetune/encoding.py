@@ -95,7 +95,6 @@ class SFTEncoder:
             item["image_grid_thw"] = feats["image_grid_thw"]
         return item
 
-
     def _label_earlier_answers(self, sample: Mapping[str, Any], prompt: torch.Tensor, labels: torch.Tensor) -> None:
         """Copy into ``labels`` (T,) the tokens of every assistant turn inside ``prompt`` (T,), content and
         ``<|im_end|>``, located as ``<|im_start|>assistant\\n ... <|im_end|>``; checked against the messages."""
