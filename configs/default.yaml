@@ -247,8 +247,8 @@ stage_a:
   warmup_ratio: 0.1
   scheduler: cosine
   max_grad_norm: 1.0
-  per_device_batch_size: 1
-  grad_accum: 2
+  per_device_batch_size: 2
+  grad_accum: 1
   lora_rank: 8
   lora_alpha: 16.0
   lora_dropout: 0.0
@@ -294,8 +294,8 @@ stage_b:
   warmup_ratio: 0.1
   scheduler: cosine
   max_grad_norm: 1.0
-  per_device_batch_size: 1
-  grad_accum: 2
+  per_device_batch_size: 2
+  grad_accum: 1
   lora_rank: 8
   lora_alpha: 16.0
   lora_dropout: 0.0
@@ -335,8 +335,8 @@ stage_c:
   warmup_ratio: 0.1
   scheduler: cosine
   max_grad_norm: 1.0
-  per_device_batch_size: 1
-  grad_accum: 2
+  per_device_batch_size: 2
+  grad_accum: 1
   lora_rank: 8
   lora_alpha: 16.0
   lora_dropout: 0.0
@@ -374,6 +374,7 @@ predict:
   do_sample: false
   temperature: 1.0
   top_p: 1.0
+  number_choice: token
   on_failure: constant_velocity_last_displacement
   bounds:
     max_abs_position_m: 180.0

@@ -210,18 +210,20 @@ def demo_stage_configs() -> dict[str, LoRAStageConfig]:
     """Stage configs sized for the embedded synthetic world and the tiny backbone on a 2-core CPU.
 
     The tiny backbone starts from random weights, so the demo (a) uses a higher learning rate than the
-    paper's 1e-4 (tuned for a pretrained 2B model) and a smaller effective batch (1 x 2: more, smaller
-    steps), (b) also trains the output head (``lm_head: full``; in the tiny model it is tied to the token
+    paper's 1e-4 (tuned for a pretrained 2B model) and a smaller effective batch (2: more, smaller steps),
+    as one micro-batch of 2 rather than 2 accumulated micro-batches of 1: the same loss and step (the loss
+    is normalised over the step's answer tokens either way), but matrix products large enough for both CPU
+    cores (``vlm.backbone.cpu_threads_for``; Stage C 243 s -> 132 s on the 2-core VM), (b) also trains the output head (``lm_head: full``; in the tiny model it is tied to the token
     embeddings): a frozen random head with std-0.02 weights behind a frozen final norm caps every logit
     near 2.5, so LoRA alone cannot make any token likely (measured: toy answer loss 4.6 -> 4.1 with LoRA
     only, 4.6 -> 1.5 with the head trained), (c) trains Stage C on the stride-1 ``finetune.parquet`` clips
     (252 on the default 40-scene world) instead of the paper's non-overlapping ``finetune_sft.parquet``
     (36 there: too few for a random model to learn the contract), with the inference K = 2 exemplars, and
-    (d) caps samples / epochs so that A + B + C take about 3 CPU minutes on one thread (docs/finetune.md
-    has the measured times, loss curves and L2 against the untrained model and the baselines).
+    (d) caps samples / epochs so that A + B + C take about 2.5 minutes on two cores (docs/finetune.md has the
+    measured times, loss curves and L2 against the untrained model and the baselines).
     """
     trainable = {"vision_tower": "frozen", "merger": "frozen", "language_model": "lora", "lm_head": "full"}
-    common = dict(lr=3e-3, per_device_batch_size=1, grad_accum=2, checkpoint_every_steps=20, val_limit=16,
+    common = dict(lr=3e-3, per_device_batch_size=2, grad_accum=1, checkpoint_every_steps=20, val_limit=16,
                   trainable=trainable)
     return {
         "pretrain": PretrainConfig(enabled=True, lr=3e-3, per_device_batch_size=8, grad_accum=1, warmup_ratio=0.05,

@@ -107,8 +107,8 @@ def run_lora_stage(
     ctx.log.info("%s: %d train / %d val samples, %d trainable parameters, from %s",
                  ctx.stage, len(train_set), len(val_set), counts["trainable"], start["base_dir"])
     # The tiny backbone trains micro-batches of 1 on 1 torch thread on CPU, like predict (vlm.cpu_threads;
-    # docs/vlm.md): its ops are too small to gain from threads, and OpenMP spin-waits cost a lot on a busy
-    # machine; larger micro-batches (pretrain) get torch's default threads.
+    # docs/vlm.md): their ops are too small to gain from threads, and OpenMP spin-waits cost a lot on a
+    # busy machine; larger micro-batches (the defaults: 2 in Stage A/B/C, 8 in pretrain) get torch's default.
     threads = cpu_threads_for(vlm_cfg, cfg.per_device_batch_size) if device.type == "cpu" else None
     with torch_threads(threads):
         result = train_lora(

@@ -59,9 +59,10 @@ def resolve_dtype(name: str, device) -> Any:
 def cpu_threads_for(cfg: VLMConfig, train_batch_size: int = 1) -> int | None:
     """Threads to use on CPU: ``cfg.cpu_threads``, else 1 for the tiny backbone, else None (torch default).
 
-    Training the tiny backbone on micro-batches of several samples (``pretrain``: 8 x ~630 tokens) is the
-    exception: its matrix products are large enough for threads (measured 2.5x faster on 2 cores), so it
-    gets torch's default too.
+    Training the tiny backbone on micro-batches of several samples is the exception: its matrix products
+    are large enough for threads, so it gets torch's default too (measured on 2 cores: ``pretrain``, 8 x
+    ~755 tokens, 2.5x faster; Stage A / B / C, 2 x ~760 tokens, 1.7-1.8x faster than 2 micro-batches of 1
+    on one thread).
     """
     if cfg.cpu_threads is not None:
         return cfg.cpu_threads

@@ -172,6 +172,7 @@ class PredictConfig(BaseModel):
     do_sample: bool = False  # False = greedy decoding (the default, deterministic)
     temperature: float = Field(1.0, gt=0)  # sampling temperature (only with do_sample)
     top_p: float = Field(1.0, gt=0, le=1)  # nucleus sampling mass (only with do_sample)
+    number_choice: Literal["token", "median", "mean"] = "token"  # how each number is chosen: "token" = by generate() (greedy: the most likely token, the paper's decoding); "median" / "mean" = our own variants: the median of the model's distribution over whole-number tokens, or the token nearest its mean (kept_lib.vlm.constrained; docs/vlm.md); they need constrained decoding, no sampling and one token per number (the tiny `numbers` split)
     on_failure: Literal["fail", "constant_velocity_last_displacement"] = "constant_velocity_last_displacement"  # a failed parse stays a failure (pred null) or gets the constant_velocity_last_displacement baseline's trajectory (past positions only, so it adds no input under any protocol); evaluate counts both as failures and scores them by its own failure_policy
     bounds: ValueBounds = Field(default_factory=ValueBounds)  # range of every generated number: the constrained grammar cannot leave it, the parser fails outside it
     limit: int | None = Field(None, ge=1)  # predict only the first N clips of the subset (None = all)
@@ -187,6 +188,13 @@ class PredictConfig(BaseModel):
                 "displacement repeated; the baseline of that name), to tell it from constant_velocity_current_speed"
             )
         return v
+
+    @model_validator(mode="after")
+    def _number_choice_needs_the_grammar(self) -> "PredictConfig":
+        if self.number_choice != "token" and (not self.constrained or self.do_sample):
+            raise ValueError(f"number_choice={self.number_choice!r} chooses every number itself: it needs "
+                             "constrained=true and do_sample=false")
+        return self
 
     @field_validator("top_k")
     @classmethod

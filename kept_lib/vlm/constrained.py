@@ -15,6 +15,19 @@ looks up tables: it masks disallowed tokens, and once the remaining budget gets 
 after which the contract could not be finished within ``max_new_tokens``; in the final state only the
 end token (``<|im_end|>``) is allowed. The tables depend only on the tokenizer and are cached per
 tokenizer; building them for Qwen2's 151k-token vocabulary takes about a second.
+
+Choosing each number (``number_choice``). ``"token"`` leaves the choice to ``generate()`` (greedy: the most
+likely allowed token, the paper's decoding). ``"median"`` and ``"mean"`` are our own variants: where a number
+starts, the processor reads the model's distribution over the tokens that spell one whole in-range number
+(``12.3``), renormalised over them, and forces one of them: the median value (the smallest whose cumulative
+probability reaches 0.5), or the one nearest to the mean. The median is the best point estimate of a
+distribution under absolute error and the mean under squared error (minimum Bayes risk decoding of numbers;
+Lukasik et al., "Regression-aware inference with LLMs", 2024), where the most likely token is neither: a
+model that spreads its mass over 9.8, 10.1 and 12.4 m gets its middle, not its mode. Every later token is
+conditioned on the numbers chosen, so the answer stays one trajectory. The mean is pulled by the small
+probabilities a tiny model leaves on every far value; the median is not (docs/vlm.md has both measured).
+Both need a vocabulary in which numbers are single tokens (the tiny tokenizer's ``numbers`` split); one that
+cuts them into pieces (Qwen2's digits, ``number_parts``) is refused. Multi-token spellings are left out.
 """
 
 from __future__ import annotations
@@ -28,6 +41,8 @@ from kept_lib.vlm.config import ValueBounds
 from kept_lib.vlm.contract import HORIZON_KEYS, MAX_ABS_VALUE
 
 _DIGITS = "0123456789"
+#: How each number of the contract is chosen (``TrajectoryJSONLogitsProcessor(number_choice=)``).
+NUMBER_CHOICES = ("token", "median", "mean")
 
 
 def bound_tenths(limit: float) -> int:
@@ -47,6 +62,8 @@ class TrajectoryGrammar:
         transitions: per state, {char: next state}.
         start: the initial state (0).
         final: the state after the closing brace (only the end token may follow).
+        numbers: per number of the contract, in reading order, (state where it starts, state right after
+            it), so a token read from the first to the second spells one whole number.
     """
 
     max_abs_position_m: float = 180.0
@@ -54,6 +71,7 @@ class TrajectoryGrammar:
     transitions: list[dict[str, int]] = field(default_factory=list)
     start: int = 0
     final: int = -1
+    numbers: list[tuple[int, int]] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         for name in ("max_abs_position_m", "max_velocity_kmh"):
@@ -71,6 +89,7 @@ class TrajectoryGrammar:
             pieces.append(("lit", "}"))
         pieces.append(("lit", "}"))
         self.transitions = []
+        self.numbers = []
         for kind, arg in pieces:
             if kind == "lit":
                 for ch in str(arg):
@@ -106,6 +125,7 @@ class TrajectoryGrammar:
         exit_state = dot_tight + 1
         for _ in range(exit_state - base):
             self._new()
+        self.numbers.append((start, exit_state))  # exit_state is the next piece's first state
         t = self.transitions
 
         def cmp(c: str, k: int, prev: str) -> str:
@@ -169,6 +189,9 @@ class ConstraintTables:
         next_state: per state, {token id: next state}.
         next_dist: per state, LongTensor aligned with ``allowed``: tokens still needed after taking it.
         dist: per state, fewest tokens (end token included) to finish; ``math.inf`` when impossible.
+        whole_numbers: per state where a number starts, (token ids, their values as float64), ascending by
+            value: the tokens that spell one whole in-range number there (``12.3``); empty for a vocabulary
+            that cuts numbers into pieces.
     """
 
     def __init__(self, tokenizer, grammar: TrajectoryGrammar, end_token_id: int) -> None:
@@ -217,6 +240,12 @@ class ConstraintTables:
             self.next_dist.append(torch.tensor(nd, dtype=torch.long))
         if dist[grammar.start] == math.inf:
             raise ValueError("this tokenizer cannot spell the trajectory contract (a required character has no token)")
+        self.whole_numbers: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
+        for start, after in grammar.numbers:
+            whole = sorted((float(strings[t]), t) for t, nxt in self.next_state[start].items() if nxt == after)
+            if whole:
+                self.whole_numbers[start] = (torch.tensor([t for _, t in whole], dtype=torch.long),
+                                             torch.tensor([v for v, _ in whole], dtype=torch.float64))
 
     @property
     def min_tokens(self) -> int:
@@ -265,12 +294,24 @@ class TrajectoryJSONLogitsProcessor(LogitsProcessor):
             finishes within it. Raises ValueError if the budget is below the shortest instance.
         bounds: the plausible range of every number (``PredictConfig.bounds``); None: ``ValueBounds()``
             (|x|, |y| <= 180 m, velocity 0..216 km/h).
+        number_choice: ``"token"`` (generate() picks every token), ``"median"`` or ``"mean"`` (each number is
+            the median of the model's distribution over whole-number tokens, or the token nearest its mean;
+            module docstring). Raises ValueError for ``"median"`` / ``"mean"`` with a vocabulary that cuts
+            numbers into pieces.
     """
 
     def __init__(self, tokenizer, end_token_id: int | None = None, max_new_tokens: int | None = None,
-                 bounds: ValueBounds | None = None) -> None:
+                 bounds: ValueBounds | None = None, number_choice: str = "token") -> None:
         self.end_token_id = end_token_id_of(tokenizer) if end_token_id is None else int(end_token_id)
         self.tables = get_constraint_tables(tokenizer, self.end_token_id, bounds)
+        if number_choice not in NUMBER_CHOICES:
+            raise ValueError(f"number_choice must be one of {NUMBER_CHOICES}, got {number_choice!r}")
+        if number_choice != "token" and len(self.tables.whole_numbers) < len(self.tables.grammar.numbers):
+            raise ValueError(
+                f"number_choice={number_choice!r} needs a vocabulary that spells every number of the contract as one "
+                "token; this tokenizer splits numbers into pieces (e.g. Qwen2's digits): use number_choice='token'"
+            )
+        self.number_choice = number_choice
         if max_new_tokens is not None and max_new_tokens < self.tables.min_tokens:
             raise ValueError(
                 f"max_new_tokens={max_new_tokens} is too small: the shortest contract instance needs "
@@ -314,5 +355,35 @@ class TrajectoryJSONLogitsProcessor(LogitsProcessor):
                     if not bool(keep.all()):
                         ids = ids[keep]
             ids = ids[ids < scores.shape[1]]
+            if self.number_choice != "token" and s in self.tables.whole_numbers:
+                ids = chosen_number_token(self.number_choice, scores[b], ids, *self.tables.whole_numbers[s])
             out[b, ids] = scores[b, ids]
         return out
+
+
+def chosen_number_token(rule: str, row_scores, allowed, whole_ids, whole_values):
+    """(1,) the whole-number token that ``rule`` (``"median"`` / ``"mean"``) picks under ``row_scores``.
+
+    Args:
+        rule: ``"median"``: the smallest value whose cumulative probability reaches 0.5; ``"mean"``: the value
+            nearest to the mean (the smaller one on a tie).
+        row_scores: (V,) one row's next-token logits.
+        allowed: (A,) token ids the grammar and the token budget allow here.
+        whole_ids, whole_values: (N,) the state's whole-number tokens and their values, ascending by value;
+            only those in ``allowed`` count, and the distribution is renormalised over them.
+
+    Returns ``allowed`` unchanged when none of the whole-number tokens is allowed.
+    """
+    import torch
+
+    usable = torch.isin(whole_ids, allowed) & (whole_ids < row_scores.shape[0])
+    if not bool(usable.any()):
+        return allowed
+    ids, values = whole_ids[usable], whole_values[usable]  # (n,), (n,) ascending by value
+    prob = torch.softmax(row_scores[ids].double(), dim=0)  # (n,)
+    if rule == "median":
+        pick = int(torch.searchsorted(torch.cumsum(prob, 0), torch.tensor(0.5, dtype=torch.float64)))
+        pick = min(pick, len(ids) - 1)  # rounding can leave the last cumulative sum a hair under 0.5
+    else:
+        pick = int(torch.argmin((values - (prob * values).sum()).abs()))  # first minimum: the smaller value
+    return ids[pick].reshape(1)

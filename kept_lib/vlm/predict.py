@@ -137,7 +137,7 @@ class Predictor:
         if self.cfg.constrained:
             gen_kwargs["logits_processor"] = LogitsProcessorList(
                 [TrajectoryJSONLogitsProcessor(self.processor.tokenizer, self.end_id, self.cfg.max_new_tokens,
-                                               self.cfg.bounds)]
+                                               self.cfg.bounds, number_choice=self.cfg.number_choice)]
             )
         return gen_kwargs
 

@@ -143,6 +143,7 @@ def run_predict_stage(ctx: StageContext) -> dict[str, Any]:
         constrained=cfg.constrained,
         on_failure=cfg.on_failure,
         decoding="sampling" if cfg.do_sample else "greedy",
+        number_choice=cfg.number_choice,
         batch_size=cfg.batch_size,
         kv_cache=cfg.kv_cache,
         device=str(device),

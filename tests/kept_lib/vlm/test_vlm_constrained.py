@@ -174,3 +174,107 @@ def test_fifty_of_fifty_generations_parse_with_random_weights(tiny_vlm, tmp_path
     assert len(on) == 50 and all(on_ok), [t for t, ok in zip(on, on_ok) if not ok][:3]
     assert len(set(on)) > 10  # sampling explored many different contract instances
     assert 0.0 <= failure_rate_off <= 1.0
+
+
+# ------------------------------------------------------------------------- number_choice: median / mean
+
+_WHOLE_NUMBER = r"-?(0|[1-9][0-9]{0,2})\.[0-9]"
+
+
+def _naive_number_token(rule, strings, scores, signed, bound):
+    """The rules written out: softmax over every whole in-range number token, then its median or mean."""
+    import re
+
+    cands = sorted((float(s), i) for i, s in enumerate(strings)
+                   if s and re.fullmatch(_WHOLE_NUMBER, s) and (signed or not s.startswith("-")) and abs(float(s)) <= bound)
+    prob = np.exp(np.array([float(scores[i]) for _, i in cands], dtype=np.float64))
+    prob /= prob.sum()
+    if rule == "median":
+        total = 0.0
+        for (v, i), p in zip(cands, prob):
+            total += p
+            if total >= 0.5:
+                return i
+        return cands[-1][1]
+    mean = sum(p * v for (v, _), p in zip(cands, prob))
+    return min(cands, key=lambda c: (abs(c[0] - mean), c[0]))[1]
+
+
+@pytest.fixture(scope="module")
+def numbers_tokenizer():
+    return build_tiny_tokenizer(prompt_corpus(0, 32), 2048, "numbers")
+
+
+@pytest.mark.parametrize("rule", ["median", "mean"])
+def test_number_choice_forces_the_naive_rules_token_at_every_number(numbers_tokenizer, rule):
+    """Random logits through the processor; wherever a number starts, the one token it leaves is the naive
+    rule's, and the text is a contract instance."""
+    from kept_lib.vlm.tokenizer import token_strings
+
+    tok = numbers_tokenizer
+    strings = token_strings(tok)
+    bounds = ValueBounds()
+    proc = TrajectoryJSONLogitsProcessor(tok, max_new_tokens=96, number_choice=rule)
+    g = torch.Generator().manual_seed(5)
+    ids = torch.zeros((1, 3), dtype=torch.long)
+    checked = 0
+    for _ in range(96):
+        scores = torch.randn((1, len(tok) + 7), generator=g) * 3  # model vocab may be padded
+        out = proc(ids, scores)
+        text = tok.decode(ids[0, 3:], skip_special_tokens=True)
+        at_number = [f != "velocity" for f in ("x", "y", "velocity") if text.endswith(f'"{f}": ')]
+        if at_number:
+            bound = bounds.max_abs_position_m if at_number[0] else bounds.max_velocity_kmh
+            want = _naive_number_token(rule, strings, scores[0], at_number[0], bound)
+            assert torch.isfinite(out[0]).nonzero().flatten().tolist() == [want]
+            checked += 1
+        nxt = out.argmax(dim=1)
+        ids = torch.cat([ids, nxt[:, None]], dim=1)
+        if int(nxt) == proc.end_token_id:
+            break
+    assert checked == 18  # x, y, velocity at six horizons
+    assert parse_trajectory(tok.decode(ids[0, 3:], skip_special_tokens=True)).ok
+
+
+def _first_number(tok, scores, rule):
+    """The number the processor writes first (the x at 0.5 s) when every step's logits are ``scores``."""
+    from kept_lib.vlm.tokenizer import token_strings
+
+    prefix = tok('{"0.5 seconds": {"x": ', add_special_tokens=False)["input_ids"]
+    ids = torch.tensor([[0] + prefix])
+    proc = TrajectoryJSONLogitsProcessor(tok, max_new_tokens=96, number_choice=rule)
+    out = None
+    for t in range(1, ids.shape[1] + 1):  # the prompt is the first token: the rest is "generated"
+        out = proc(ids[:, :t], scores)
+    return float(token_strings(tok)[int(out.argmax())])
+
+
+def test_median_and_mean_take_the_middle_where_the_most_likely_token_takes_a_side(numbers_tokenizer):
+    from kept_lib.vlm.tokenizer import token_strings
+
+    tok = numbers_tokenizer
+    strings = token_strings(tok)
+    scores = torch.full((1, len(tok)), -40.0)
+    three = [strings.index(s) for s in ("2.0", "3.0", "9.0")]
+    scores[0, three] = torch.log(torch.tensor([0.4, 0.35, 0.25]))  # mode 2.0, median 3.0, mean 4.1
+    assert _first_number(tok, scores, "token") == 2.0
+    assert _first_number(tok, scores, "median") == 3.0
+    assert abs(_first_number(tok, scores, "mean") - 4.1) <= 0.2  # to the nearest number token
+
+
+@pytest.mark.parametrize("split", ["number_parts", "qwen"])
+def test_number_choice_is_refused_when_numbers_are_several_tokens(split):
+    tok = build_tiny_tokenizer(prompt_corpus(0, 8), 2048, split)
+    for rule in ("median", "mean"):
+        with pytest.raises(ValueError, match="splits numbers into pieces"):
+            TrajectoryJSONLogitsProcessor(tok, max_new_tokens=400, number_choice=rule)
+    TrajectoryJSONLogitsProcessor(tok, max_new_tokens=400)  # the default rule works with any split
+
+
+def test_number_choice_needs_the_grammar_and_no_sampling():
+    from kept_lib.vlm.config import PredictConfig
+
+    assert PredictConfig(number_choice="median").number_choice == "median"
+    for bad in (dict(constrained=False), dict(do_sample=True)):
+        with pytest.raises(ValueError, match="needs constrained=true and do_sample=false"):
+            PredictConfig(number_choice="mean", **bad)
