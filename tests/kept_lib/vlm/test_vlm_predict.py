@@ -58,6 +58,16 @@ def test_predict_constrained_every_clip_parses(tmp_path, parents):
     assert summary["pixel_cache"]["hits"] > 0  # exemplar frames were reused across queries
 
 
+@pytest.mark.slow
+def test_predict_number_choice_reaches_the_decoder(tmp_path, parents):
+    """predict.number_choice=median changes the numbers (random weights spread their mass), never the parse."""
+    token, df_token = _run(tmp_path / "token", parents, top_k=1, batch_size=3)
+    median, df_median = _run(tmp_path / "median", parents, top_k=1, batch_size=3, number_choice="median")
+    assert (token["number_choice"], median["number_choice"]) == ("token", "median")
+    assert df_median["parsed"].all() and median["parse_rate"] == 1.0
+    assert (df_token["raw_text"] != df_median["raw_text"]).any()
+
+
 def test_predict_unconstrained_counts_failures_and_falls_back(tmp_path, parents):
     summary, df = _run(tmp_path, parents, top_k=1, batch_size=3, constrained=False, max_new_tokens=16,
                        on_failure="constant_velocity_last_displacement")
