@@ -213,12 +213,15 @@ def demo_stage_configs() -> dict[str, LoRAStageConfig]:
     paper's 1e-4 (tuned for a pretrained 2B model) and a smaller effective batch (2: more, smaller steps),
     as one micro-batch of 2 rather than 2 accumulated micro-batches of 1: the same loss and step (the loss
     is normalised over the step's answer tokens either way), but matrix products large enough for both CPU
-    cores (``vlm.backbone.cpu_threads_for``; Stage C 243 s -> 132 s on the 2-core VM), (b) also trains the output head (``lm_head: full``; in the tiny model it is tied to the token
-    embeddings): a frozen random head with std-0.02 weights behind a frozen final norm caps every logit
-    near 2.5, so LoRA alone cannot make any token likely (measured: toy answer loss 4.6 -> 4.1 with LoRA
-    only, 4.6 -> 1.5 with the head trained), (c) trains Stage C on the stride-1 ``finetune.parquet`` clips
-    (252 on the default 40-scene world) instead of the paper's non-overlapping ``finetune_sft.parquet``
-    (36 there: too few for a random model to learn the contract), with the inference K = 2 exemplars, and
+    cores (``vlm.backbone.cpu_threads_for``; Stage C 243 s -> 132 s on the 2-core VM), (b) also trains the
+    output head (``lm_head: full``; in the tiny model it is tied to the token embeddings): a frozen random
+    head with std-0.02 weights behind a frozen final norm caps every logit near 2.5, so LoRA alone cannot
+    make any token likely (measured: toy answer loss 4.6 -> 4.1 with LoRA only, 4.6 -> 1.5 with the head
+    trained); after ``pretrain`` the head is no longer random, and keeping it frozen measured better on val
+    and test (docs/finetune.md, lever (n); not yet the default), (c) trains Stage C on the stride-1
+    ``finetune.parquet`` clips (252 on the default 40-scene world) instead of the paper's non-overlapping
+    ``finetune_sft.parquet`` (36 there: too few for a random model to learn the contract), with the inference
+    K = 2 exemplars, and
     (d) caps samples / epochs so that A + B + C take about 2.5 minutes on two cores (docs/finetune.md has the
     measured times, loss curves and L2 against the untrained model and the baselines).
     """

@@ -25,7 +25,8 @@ distribution under absolute error and the mean under squared error (minimum Baye
 Lukasik et al., "Regression-aware inference with LLMs", 2024), where the most likely token is neither: a
 model that spreads its mass over 9.8, 10.1 and 12.4 m gets its middle, not its mode. Every later token is
 conditioned on the numbers chosen, so the answer stays one trajectory. The mean is pulled by the small
-probabilities a tiny model leaves on every far value; the median is not (docs/vlm.md has both measured).
+probabilities a poorly calibrated model leaves on every far value, the median is not; which one wins
+depends on the model (docs/vlm.md has both measured).
 Both need a vocabulary in which numbers are single tokens (the tiny tokenizer's ``numbers`` split); one that
 cuts them into pieces (Qwen2's digits, ``number_parts``) is refused. Multi-token spellings are left out.
 """
