@@ -23,8 +23,9 @@ import numpy as np
 import pandas as pd
 
 from kept_lib.engine.store import ArtifactStore, StoreError
+from kept_lib.vlm.contract import HORIZONS
 
-HORIZONS_S = np.arange(1, 7) * 0.5  # (6,) the contract's horizons
+HORIZONS_S = np.asarray(HORIZONS)  # (6,) the contract's horizons, s
 
 
 def _parent(store: ArtifactStore, manifest: dict, stage: str) -> Path:
@@ -73,8 +74,9 @@ def main() -> None:
     def steps(x):  # (N, 6) positions -> (N, 6) displacement per half second, from t0's origin
         return np.diff(np.concatenate([np.zeros((len(x), 1)), x], 1), axis=1)
 
-    backwards = int((steps(kept_x) < -0.05).any(1).sum())
-    rough = np.abs(np.diff(steps(kept_x), axis=1)).mean()
+    kept_steps = steps(kept_x)
+    backwards = int((kept_steps < -0.05).any(1).sum())
+    rough = np.abs(np.diff(kept_steps, axis=1)).mean()
     rough_truth = np.abs(np.diff(steps(truth_x), axis=1)).mean()
     print(f"answers going backwards somewhere (an x step < -0.05 m): {backwards} of {len(kept_x)}")
     print(f"mean |second difference| of x: kept {rough:.2f} m, truth {rough_truth:.2f} m")

@@ -35,15 +35,17 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import get_args
 
 from transformers import LogitsProcessor
 
-from kept_lib.vlm.config import ValueBounds
+from kept_lib.vlm.config import PredictConfig, ValueBounds
 from kept_lib.vlm.contract import HORIZON_KEYS, MAX_ABS_VALUE
 
 _DIGITS = "0123456789"
-#: How each number of the contract is chosen (``TrajectoryJSONLogitsProcessor(number_choice=)``).
-NUMBER_CHOICES = ("token", "median", "mean")
+#: How each number of the contract is chosen (``TrajectoryJSONLogitsProcessor(number_choice=)``): the values
+#: of ``PredictConfig.number_choice``, read from its type so that the two cannot drift apart.
+NUMBER_CHOICES: tuple[str, ...] = get_args(PredictConfig.model_fields["number_choice"].annotation)
 
 
 def bound_tenths(limit: float) -> int:
@@ -369,7 +371,7 @@ def chosen_number_token(rule: str, row_scores, allowed, whole_ids, whole_values)
         rule: ``"median"``: the smallest value whose cumulative probability reaches 0.5; ``"mean"``: the value
             nearest to the mean (the smaller one on a tie).
         row_scores: (V,) one row's next-token logits.
-        allowed: (A,) token ids the grammar and the token budget allow here.
+        allowed: (A,) token ids the grammar and the token budget allow here, all inside ``row_scores``.
         whole_ids, whole_values: (N,) the state's whole-number tokens and their values, ascending by value;
             only those in ``allowed`` count, and the distribution is renormalised over them.
 
@@ -377,7 +379,7 @@ def chosen_number_token(rule: str, row_scores, allowed, whole_ids, whole_values)
     """
     import torch
 
-    usable = torch.isin(whole_ids, allowed) & (whole_ids < row_scores.shape[0])
+    usable = torch.isin(whole_ids, allowed)  # (N,) bool: allowed is already cut to the model's vocabulary
     if not bool(usable.any()):
         return allowed
     ids, values = whole_ids[usable], whole_values[usable]  # (n,), (n,) ascending by value
