@@ -3,12 +3,12 @@
 # results files with their spread over seeds 0, 1, 2. Run from a checkout whose ./artifacts holds (or will
 # hold) the default run; every run below reuses whatever its overrides do not reach.
 #
-#   bench/seed_ablations.sh            # ~65 min on a 2-core machine from an empty store (2026-12-17)
+#   bench/seed_ablations.sh            # ~55 min on a 2-core machine from an empty store (2026-12-18)
 #
 # Writes docs/results.json (+ the README block), docs/ablation-top_k0.json, docs/ablation-stage_c_only.json,
-# docs/ablation-number_choice_median.json, docs/ablation-frozen_head_{token,median,mean}.json (lever (n) of
-# docs/finetune.md: Stages A-C as LoRA only, keeping pretrain's head; ~12 min more), and prints each seed's
-# unconstrained parse rate.
+# docs/ablation-number_choice_{token,median}.json (the paper's decoding and our other variant, the same models),
+# docs/ablation-head_trained.json (Stages A-C also training the tied output head, decoded by the most likely
+# token: the default before lever (n) of docs/finetune.md), and prints each seed's unconstrained parse rate.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 KEPT=${KEPT:-.venv/bin/kept}
@@ -19,26 +19,26 @@ seeds() {  # seed 0 = the default config (kb.seed is 42 there); else kept_lib.re
 }
 STAGE_C_ONLY="stage_a.enabled=false stage_b.enabled=false"   # Table 3: Stage C alone
 TOP_K0="predict.top_k=0"                                      # Table 4: no exemplar at inference (Stage C trained with K=2)
-MEDIAN="predict.number_choice=median"                         # our decoding variant (docs/vlm.md): the same models
-LORA_ONLY='{vision_tower: frozen, merger: frozen, language_model: lora, lm_head: frozen}'
-FROZEN_HEAD=("stage_a.trainable=$LORA_ONLY" "stage_b.trainable=$LORA_ONLY" "stage_c.trainable=$LORA_ONLY")
+TOKEN="predict.number_choice=token"                           # the paper's decoding: each number its most likely token
+MEDIAN="predict.number_choice=median"                         # our other decoding variant (docs/vlm.md)
+HEAD_FULL='{vision_tower: frozen, merger: frozen, language_model: lora, lm_head: full}'
+HEAD_TRAINED=("stage_a.trainable=$HEAD_FULL" "stage_b.trainable=$HEAD_FULL" "stage_c.trainable=$HEAD_FULL" "$TOKEN")
 for s in 0 1 2; do  # the whole pipeline per seed (the encoder trains on both cores: run these alone)
   $KEPT run $(seeds $s)
 done
-for s in 0 1 2; do  # the variants: predict + evaluate, or Stage C + predict + evaluate (one thread each)
+for s in 0 1 2; do  # the variants: predict + evaluate, or Stage(s) + predict + evaluate
   $KEPT run $(seeds $s) $TOP_K0
   $KEPT run $(seeds $s) $STAGE_C_ONLY
+  $KEPT run $(seeds $s) $TOKEN
   $KEPT run $(seeds $s) $MEDIAN
-  $KEPT run --until predict $(seeds $s) predict.constrained=false  # the grammar off: how often it had to repair
-  $KEPT show predict $(seeds $s) predict.constrained=false | grep -E "\"parse_rate\"|\"failures\""
-  for c in token median mean; do  # lever (n): A / B / C retrained once, then three number choices
-    $KEPT run $(seeds $s) "${FROZEN_HEAD[@]}" predict.number_choice=$c
-  done
+  $KEPT run $(seeds $s) "${HEAD_TRAINED[@]}"
+  # the grammar off (which needs the model's own tokens): how often it had to repair
+  $KEPT run --until predict $(seeds $s) predict.constrained=false $TOKEN
+  $KEPT show predict $(seeds $s) predict.constrained=false $TOKEN | grep -E "\"parse_rate\"|\"failures\""
 done
 $KEPT results --out docs/results.json --readme README.md --seeds 1,2
 $KEPT results --out docs/ablation-top_k0.json --seeds 1,2 $TOP_K0
 $KEPT results --out docs/ablation-stage_c_only.json --seeds 1,2 $STAGE_C_ONLY
+$KEPT results --out docs/ablation-number_choice_token.json --seeds 1,2 $TOKEN
 $KEPT results --out docs/ablation-number_choice_median.json --seeds 1,2 $MEDIAN
-for c in token median mean; do
-  $KEPT results --out docs/ablation-frozen_head_$c.json --seeds 1,2 "${FROZEN_HEAD[@]}" predict.number_choice=$c
-done
+$KEPT results --out docs/ablation-head_trained.json --seeds 1,2 "${HEAD_TRAINED[@]}"

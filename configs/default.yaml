@@ -264,7 +264,7 @@ stage_a:
     vision_tower: frozen
     merger: frozen
     language_model: lora
-    lm_head: full
+    lm_head: frozen
   gradient_checkpointing: false
   checkpoint_every_steps: 20
   keep_checkpoints: 2
@@ -311,7 +311,7 @@ stage_b:
     vision_tower: frozen
     merger: frozen
     language_model: lora
-    lm_head: full
+    lm_head: frozen
   gradient_checkpointing: false
   checkpoint_every_steps: 20
   keep_checkpoints: 2
@@ -325,7 +325,7 @@ stage_b:
   clips_file: finetune.parquet
 stage_c:
   enabled: true
-  epochs: 6.0
+  epochs: 3.0
   max_steps: 0
   lr: 0.003
   weight_decay: 0.0
@@ -352,7 +352,7 @@ stage_c:
     vision_tower: frozen
     merger: frozen
     language_model: lora
-    lm_head: full
+    lm_head: frozen
   gradient_checkpointing: false
   checkpoint_every_steps: 20
   keep_checkpoints: 2
@@ -374,7 +374,7 @@ predict:
   do_sample: false
   temperature: 1.0
   top_p: 1.0
-  number_choice: token
+  number_choice: mean
   on_failure: constant_velocity_last_displacement
   bounds:
     max_abs_position_m: 180.0

@@ -18,7 +18,7 @@ from kept_lib.evaluation.config import BaselinesConfig, EvaluateConfig
 from kept_lib.finetune.config import PretrainConfig, StageAConfig, StageBConfig, StageCConfig, demo_stage_configs
 from kept_lib.kb.config import KBConfig, RetrieveConfig
 from kept_lib.video_encoder.config import EncoderTrainConfig
-from kept_lib.vlm.config import PredictConfig, VLMConfig
+from kept_lib.vlm.config import PredictConfig, VLMConfig, demo_predict_config
 
 
 class PipelineConfig(BaseModel):
@@ -42,7 +42,9 @@ class PipelineConfig(BaseModel):
     stage_a: StageAConfig = Field(default_factory=lambda: demo_stage_configs()["stage_a"])  # spatial VQA LoRA
     stage_b: StageBConfig = Field(default_factory=lambda: demo_stage_configs()["stage_b"])  # surround-view LoRA
     stage_c: StageCConfig = Field(default_factory=lambda: demo_stage_configs()["stage_c"])  # front-view RAG LoRA
-    predict: PredictConfig = Field(default_factory=PredictConfig)  # RAG generation on the eval subset
+    # The demo decodes each number as the mean of the model's distribution (ours, named in every table); the
+    # class default and configs/nuscenes.yaml keep the paper's most likely token.
+    predict: PredictConfig = Field(default_factory=demo_predict_config)  # RAG generation on the eval subset
     baselines: BaselinesConfig = Field(default_factory=BaselinesConfig)  # non-VLM reference planners
     evaluate: EvaluateConfig = Field(default_factory=EvaluateConfig)  # metric protocols and report
     # What `kept ablate NAME` sweeps. No stage declares it, so it is in no artifact key: editing a list reruns nothing.
@@ -57,4 +59,25 @@ class PipelineConfig(BaseModel):
                 "clips.navigation is 'none'; set clips.navigation: command, or an input_protocol without "
                 "the command (ego_no_command, no_command)"
             )
+        return self
+
+    @model_validator(mode="after")
+    def _random_head_trains(self) -> PipelineConfig:
+        # Without `pretrain` the tiny backbone's tied head and embeddings are random until a stage trains them:
+        # LoRA on the LM behind a frozen random head cannot make any token likely (demo_stage_configs).
+        if self.vlm.model != "tiny" or self.pretrain.enabled:
+            return self
+        for name in ("stage_a", "stage_b", "stage_c"):  # the order a model passes through them
+            stage = getattr(self, name)
+            if not getattr(stage, "enabled", True):
+                continue
+            if {stage.trainable.get(c, "frozen") for c in ("lm_head", "embed_tokens")} != {"frozen"}:
+                return self  # this stage trains the head; the later ones start from it
+            if stage.trainable.get("language_model") != "full":
+                raise ValueError(
+                    f"{name}.trainable: with pretrain.enabled=false the tiny backbone's output head is random and "
+                    "a frozen random head cannot learn; set "
+                    f"{name}.trainable={{vision_tower: frozen, merger: frozen, language_model: lora, lm_head: full}} "
+                    "or keep pretrain on"
+                )
         return self

@@ -124,7 +124,8 @@ def build_results(store: ArtifactStore, key: str, *, config_digest: str, config_
         # the machine that computed the artifact (its manifest's environment); None where not recorded
         "machine": {f: env.get(f) for f in MACHINE_FIELDS},
         "provenance": {"dataset": prov["dataset"]["text"], "backbone": prov["backbone"]["text"],
-                       "demo_backbone": prov["demo_backbone"], "evaluate_config_digest": prov["config_digest"]},
+                       "decoding": prov["decoding"]["text"], "demo_backbone": prov["demo_backbone"],
+                       "evaluate_config_digest": prov["config_digest"]},
         "sample_set": {k: summary.get(k) for k in ("subset", "n_evaluated", "n_failed", "failure_policy", "parse_rate",
                                                     "n_fallback_used", "failures_by_reason")},
         # each row's input protocol (kept_lib/input_protocol.py): the block marks `*` ego status, `†` GT command
@@ -191,6 +192,8 @@ def render_block(results: dict[str, Any], protocols: tuple[str, ...] = ("uniad_n
     if results.get("input_protocols"):
         kept = results["input_protocols"].get("KEPT")
         lines += [f"KEPT input protocol: `{kept or '?'}`. {MARKS_LEGEND}; `?` = not stated.", ""]
+    if prov.get("decoding"):
+        lines += [f"KEPT decoding: {prov['decoding']}.", ""]
     lines += [f"Run-to-run spread: {spread['note']}.", END]
     return "\n".join(lines)
 

@@ -1,4 +1,4 @@
-"""What an evaluation result is: its artifact key, config digest, dataset and backbone, from manifests only.
+"""What an evaluation result is: its artifact key, config digest, dataset, backbone and decoding, from manifests only.
 
 The report (written inside the evaluate stage) and ``kept show evaluate`` (reading a stored artifact) both
 call ``evaluation_provenance`` with the evaluate artifact's key, its resolved config sections and its
@@ -44,6 +44,29 @@ def _backbone(manifest: dict[str, Any] | None) -> dict[str, Any]:
     return {"kind": "checkpoint", "model": model, "text": f"{Path(str(model)).name} (local checkpoint {model})"}
 
 
+#: How each number of the answer is chosen (``predict.number_choice``); "token" is the paper's decoding.
+NUMBER_CHOICE_TEXT = {
+    "token": "each number the model's most likely token (number_choice token, the paper's decoding)",
+    "median": ("each number the median of the model's distribution over whole-number tokens (number_choice median, "
+               "ours; the paper takes the most likely token)"),
+    "mean": ("each number the token nearest the mean of the model's distribution over whole-number tokens "
+             "(number_choice mean, ours; the paper takes the most likely token)"),
+}
+
+
+def _decoding(manifest: dict[str, Any] | None) -> dict[str, Any]:
+    predict = ((manifest or {}).get("config") or {}).get("predict")
+    if not isinstance(predict, dict):
+        return {"kind": "unknown", "text": "unknown (the predict artifact names no predict config)"}
+    # predict artifacts from before number_choice existed decoded every number with generate(): "token"
+    choice = predict.get("number_choice", "token")
+    how = "sampling" if predict.get("do_sample") else "greedy"
+    grammar = "JSON grammar on" if predict.get("constrained") else "JSON grammar off"
+    choice_text = NUMBER_CHOICE_TEXT.get(choice, f"number_choice {choice}")
+    return {"kind": how, "number_choice": choice, "constrained": bool(predict.get("constrained")),
+            "text": f"{how}, {grammar}, {choice_text}"}
+
+
 def evaluation_provenance(key: str, config: dict[str, Any], parents: dict[str, dict[str, Any] | None]) -> dict[str, Any]:
     """Describe one evaluate artifact.
 
@@ -54,7 +77,7 @@ def evaluation_provenance(key: str, config: dict[str, Any], parents: dict[str, d
 
     Returns:
         ``{"key", "config_digest", "predict_key", "dataset": {...,"text"}, "backbone": {...,"text"},
-        "demo_backbone": bool, "banner": str | None}``; ``config_digest`` is the 8-digit digest ``kept lineage``
+        "decoding": {...,"text"}, "demo_backbone": bool, "banner": str | None}``; ``config_digest`` is the 8-digit digest ``kept lineage``
         prints for the artifact (``kept config --digest`` finds it).
     """
     predict, dataset = parents.get("predict"), parents.get("dataset")
@@ -66,6 +89,7 @@ def evaluation_provenance(key: str, config: dict[str, Any], parents: dict[str, d
         "predict_key": (predict or {}).get("key"),
         "dataset": _dataset(dataset),
         "backbone": backbone,
+        "decoding": _decoding(predict),
         "demo_backbone": tiny,
         "banner": TINY_BANNER if tiny else None,
     }
@@ -78,6 +102,7 @@ def provenance_lines(p: dict[str, Any]) -> list[str]:
         f"config     digest {p['config_digest']} (the evaluate section; `kept config --digest {p['config_digest']}`)",
         f"dataset    {p['dataset']['text']}",
         f"backbone   {p['backbone']['text']}" + (f"  (predict/{p['predict_key'][:12]})" if p.get("predict_key") else ""),
+        f"decoding   {p['decoding']['text']}",
     ]
     if p.get("banner"):
         lines.append(f"NOTE       {p['banner']}")
@@ -88,7 +113,7 @@ def provenance_html(p: dict[str, Any]) -> str:
     """A block for the top of report.html: a banner for the demo backbone, then the provenance table."""
     rows = [("artifact", f"evaluate/{p['key'] or '(not in a store)'}"),
             ("config digest", f"{p['config_digest']} (evaluate section)"),
-            ("dataset", p["dataset"]["text"]), ("backbone", p["backbone"]["text"])]
+            ("dataset", p["dataset"]["text"]), ("backbone", p["backbone"]["text"]), ("decoding", p["decoding"]["text"])]
     if p.get("predict_key"):
         rows.append(("predictions", f"predict/{p['predict_key']}"))
     body = "".join(f"<tr><th>{html.escape(k)}</th><td>{html.escape(str(v))}</td></tr>" for k, v in rows)
@@ -101,5 +126,6 @@ def provenance_markdown(p: dict[str, Any]) -> str:
     """The same block in Markdown (report.md, table.md)."""
     out = [f"> **{p['banner']}**", ""] if p.get("banner") else []
     out += [f"- artifact: `evaluate/{p['key'] or '(not in a store)'}`", f"- config digest: `{p['config_digest']}` (evaluate section)",
-            f"- dataset: {p['dataset']['text']}", f"- backbone: {p['backbone']['text']}", ""]
+            f"- dataset: {p['dataset']['text']}", f"- backbone: {p['backbone']['text']}",
+            f"- decoding: {p['decoding']['text']}", ""]
     return "\n".join(out)

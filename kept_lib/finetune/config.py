@@ -177,8 +177,8 @@ class PretrainConfig(LoRAStageConfig):
     """Stage ``pretrain``: the tiny backbone's number prior, from a generated kinematics corpus (issue 17).
 
     The corpus (``kept_lib.finetune.kinematics``) is drawn from a seeded motion model, never from the
-    dataset: Stage C's prompt without images (``top_k`` references near the target's motion, then the
-    target), answered with the target's future. A real backbone arrives knowing numbers, so the class
+    dataset: Stage C's prompt with content-free noise frames in its frame slots (``top_k`` references near
+    the target's motion, then the target), answered with the target's future. A real backbone arrives knowing numbers, so the class
     default is off (the paper presets keep it off) and the pipeline runs it only for ``vlm.model: tiny``; the
     embedded demo turns it on (``demo_stage_configs``) with every weight of the tiny LM trained (LoRA on a
     random base adapts nothing).
@@ -209,23 +209,26 @@ class PretrainConfig(LoRAStageConfig):
 def demo_stage_configs() -> dict[str, LoRAStageConfig]:
     """Stage configs sized for the embedded synthetic world and the tiny backbone on a 2-core CPU.
 
-    The tiny backbone starts from random weights, so the demo (a) uses a higher learning rate than the
-    paper's 1e-4 (tuned for a pretrained 2B model) and a smaller effective batch (2: more, smaller steps),
-    as one micro-batch of 2 rather than 2 accumulated micro-batches of 1: the same loss and step (the loss
-    is normalised over the step's answer tokens either way), but matrix products large enough for both CPU
-    cores (``vlm.backbone.cpu_threads_for``; Stage C 243 s -> 132 s on the 2-core VM), (b) also trains the
-    output head (``lm_head: full``; in the tiny model it is tied to the token embeddings): a frozen random
-    head with std-0.02 weights behind a frozen final norm caps every logit near 2.5, so LoRA alone cannot
-    make any token likely (measured: toy answer loss 4.6 -> 4.1 with LoRA only, 4.6 -> 1.5 with the head
-    trained); after ``pretrain`` the head is no longer random, and keeping it frozen measured better on val
-    and test (docs/finetune.md, lever (n); not yet the default), (c) trains Stage C on the stride-1
+    The tiny backbone starts from random weights and ``pretrain`` gives it a number prior first, so the demo
+    (a) uses a higher learning rate than the paper's 1e-4 (tuned for a pretrained 2B model) and a smaller
+    effective batch (2: more, smaller steps), as one micro-batch of 2 rather than 2 accumulated micro-batches
+    of 1: the same loss and step (the loss is normalised over the step's answer tokens either way), but matrix
+    products large enough for both CPU cores (``vlm.backbone.cpu_threads_for``; Stage C 243 s -> 132 s on the
+    2-core VM), (b) trains LoRA adapters on the LM only, as the paper does, keeping the output head and
+    embeddings ``pretrain`` trained (``lm_head: frozen``; tied in the tiny model): trained on 252 clips the
+    head undoes the prior (every Stage C's val loss rose, 1.95 -> 2.16 for seed 0, while frozen it falls,
+    1.72 -> 1.37; docs/finetune.md, lever (n)). Without ``pretrain`` the head is random, and a frozen random
+    head with std-0.02 weights behind a frozen final norm caps every logit near 2.5, so LoRA alone cannot make
+    any token likely (toy answer loss 4.6 -> 4.1 with LoRA only, 4.6 -> 1.5 with the head trained):
+    ``PipelineConfig`` then refuses a frozen head, (c) trains Stage C on the stride-1
     ``finetune.parquet`` clips (252 on the default 40-scene world) instead of the paper's non-overlapping
-    ``finetune_sft.parquet`` (36 there: too few for a random model to learn the contract), with the inference
-    K = 2 exemplars, and
-    (d) caps samples / epochs so that A + B + C take about 2.5 minutes on two cores (docs/finetune.md has the
+    ``finetune_sft.parquet`` (36 there: too few for a small model to learn the contract), with the inference
+    K = 2 exemplars, for 3 epochs (with the head kept, its val loss stops falling after one or two; 3 beat
+    6 and 2 on val in 3 of 3 seeds, docs/finetune.md lever (o)), and
+    (d) caps samples / epochs so that A + B + C take about 1.5 minutes on two cores (docs/finetune.md has the
     measured times, loss curves and L2 against the untrained model and the baselines).
     """
-    trainable = {"vision_tower": "frozen", "merger": "frozen", "language_model": "lora", "lm_head": "full"}
+    trainable = {"vision_tower": "frozen", "merger": "frozen", "language_model": "lora", "lm_head": "frozen"}
     common = dict(lr=3e-3, per_device_batch_size=2, grad_accum=1, checkpoint_every_steps=20, val_limit=16,
                   trainable=trainable)
     return {
@@ -233,5 +236,5 @@ def demo_stage_configs() -> dict[str, LoRAStageConfig]:
                                    checkpoint_every_steps=100),
         "stage_a": StageAConfig(epochs=1.0, max_samples=320, **common),
         "stage_b": StageBConfig(epochs=2.0, max_samples=160, **common),
-        "stage_c": StageCConfig(epochs=6.0, max_samples=256, top_k=2, clips_file="finetune.parquet", **common),
+        "stage_c": StageCConfig(epochs=3.0, max_samples=256, top_k=2, clips_file="finetune.parquet", **common),
     }

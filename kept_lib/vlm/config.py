@@ -193,7 +193,8 @@ class PredictConfig(BaseModel):
     def _number_choice_needs_the_grammar(self) -> "PredictConfig":
         if self.number_choice != "token" and (not self.constrained or self.do_sample):
             raise ValueError(f"number_choice={self.number_choice!r} chooses every number itself: it needs "
-                             "constrained=true and do_sample=false")
+                             "constrained=true and do_sample=false (number_choice=token decodes without the "
+                             "grammar or by sampling)")
         return self
 
     @field_validator("top_k")
@@ -210,3 +211,15 @@ class PredictConfig(BaseModel):
             raise ValueError(f"max_new_tokens must be >= 16 (the contract needs dozens of tokens), got {v}")
         return v
 
+
+def demo_predict_config() -> PredictConfig:
+    """The embedded demo's decoding: the paper's constrained greedy answer, with each number chosen as the
+    token nearest the mean of the model's distribution over whole numbers (``number_choice: mean``, ours).
+
+    The tiny backbone's number tokens are coarse guesses one by one; on val, with Stages A-C as LoRA only, the
+    mean beat the most likely token in 3 of 3 seeds (3.26 vs 4.40 m L2 Avg; docs/finetune.md, lever (n)).
+    Every table that quotes it names it (``kept_lib.evaluation.provenance``). Real checkpoints spell numbers
+    digit by digit, so ``configs/nuscenes.yaml`` and ``configs/rehearsal.yaml`` keep the class default
+    ``token``, the paper's decoding.
+    """
+    return PredictConfig(number_choice="mean")

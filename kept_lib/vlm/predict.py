@@ -70,7 +70,8 @@ class Predictor:
     """
 
     def __init__(self, model, processor, vlm: VLMConfig, cfg: PredictConfig, dataroot: Path) -> None:
-        from kept_lib.vlm.constrained import end_token_id_of
+        from kept_lib.engine.context import StageInputError
+        from kept_lib.vlm.constrained import TrajectoryJSONLogitsProcessor, end_token_id_of
 
         self.model, self.processor, self.vlm, self.cfg = model, processor, vlm, cfg
         self.dataroot = Path(dataroot)
@@ -85,6 +86,11 @@ class Predictor:
         if tok.eos_token_id is not None:
             stop.add(int(tok.eos_token_id))
         self.stop_ids = sorted(stop)
+        if cfg.constrained:  # a number choice or a token budget this tokenizer cannot serve fails here, before any clip
+            try:
+                TrajectoryJSONLogitsProcessor(tok, self.end_id, cfg.max_new_tokens, cfg.bounds, number_choice=cfg.number_choice)
+            except ValueError as e:
+                raise StageInputError(f"predict config: {e}") from None
         self.gen_time_s = 0.0
         self.generated_tokens = 0
 

@@ -78,3 +78,11 @@ def test_block_marks_each_row_with_its_input_protocol():
     assert "| stay_still |" in block  # no_command: no mark
     numbers = _block_numbers(block)
     assert ("uniad_noavg", "KEPT", "L2_avg") in numbers
+
+
+def test_block_names_the_kept_decoding():
+    results = read_results(REPO / "docs" / "results.json")
+    results = {**results, "provenance": {**results["provenance"], "decoding": "greedy, JSON grammar on, X"}}
+    assert "KEPT decoding: greedy, JSON grammar on, X." in render_block(results)
+    results["provenance"].pop("decoding")
+    assert "KEPT decoding" not in render_block(results)  # a results file from before the decoding was recorded

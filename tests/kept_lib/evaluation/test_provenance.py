@@ -1,4 +1,4 @@
-"""The evaluation report and table name what they are: key, config digest, dataset, backbone, demo banner."""
+"""The evaluation report and table name what they are: key, config digest, dataset, backbone, decoding, demo banner."""
 
 import json
 
@@ -32,7 +32,8 @@ def _with_config(view: ArtifactView, config: dict) -> ArtifactView:
 
 def test_report_and_table_carry_the_provenance(tmp_path, parents):
     views = dict(parents)
-    views["predict"] = _with_config(views["predict"], {"vlm": {"model": "tiny"}})
+    views["predict"] = _with_config(views["predict"], {"vlm": {"model": "tiny"},
+                                                        "predict": {"constrained": True, "number_choice": "mean"}})
     views["dataset"] = _with_config(views["dataset"], WORLD)
     cfg = EvaluateConfig(n_report_clips=1)
     out = tmp_path / "evaluate"
@@ -46,6 +47,7 @@ def test_report_and_table_carry_the_provenance(tmp_path, parents):
     for text in (html, table):
         assert "evaluate/" + "ab12" * 8 in text and prov["config_digest"] in text
         assert "synthetic nuScenes-format world v1.0-synth (8 scenes, seed 3)" in text
+        assert "greedy, JSON grammar on, each number the token nearest the mean" in text and "(number_choice mean, ours" in text
     assert prov["demo_backbone"] and "class='banner'" in html and TINY_BANNER[:40] in table
     assert html.index("class='banner'") < html.index("<h2>")  # on top, before any figure
 
@@ -62,3 +64,17 @@ def test_nuscenes_and_unknown_parents_are_named_as_such():
                                                                            "dataroot": "/data/nuscenes"}}}})
     assert p["dataset"]["text"] == "nuScenes v1.0-mini at /data/nuscenes"
     assert p["backbone"]["kind"] == "unknown" and p["banner"] is None  # no predict manifest: never claimed tiny
+
+
+@pytest.mark.parametrize("predict, text", [
+    ({"constrained": True, "number_choice": "token"}, "greedy, JSON grammar on, each number the model's most likely token "
+                                                      "(number_choice token, the paper's decoding)"),
+    ({"constrained": False, "do_sample": True}, "sampling, JSON grammar off, each number the model's most likely token"),
+    ({"constrained": True, "number_choice": "median"}, "median of the model's distribution over whole-number tokens "
+                                                       "(number_choice median, ours"),
+])
+def test_the_decoding_is_named_from_the_predict_config(predict, text):
+    """A predict config from before ``number_choice`` existed decoded with generate(): it reads as ``token``."""
+    p = evaluation_provenance("k", {}, {"predict": {"key": "pk", "config": {"vlm": {"model": "tiny"}, "predict": predict}}})
+    assert text in p["decoding"]["text"]
+    assert evaluation_provenance("k", {}, {})["decoding"]["kind"] == "unknown"

@@ -42,10 +42,11 @@ def test_default_policy_trains_exactly_llm_lora(cfg_cls):
 
 
 @pytest.mark.parametrize("stage", ["stage_a", "stage_b", "stage_c"])
-def test_demo_configs_add_the_output_head(stage):
+def test_demo_configs_keep_the_pretrained_head(stage):
+    """After `pretrain` the demo's Stages A-C are LoRA on the LM only, as in the paper (docs/finetune.md lever (n))."""
     cfg = demo_stage_configs()[stage]
     names = set(trainable_parameter_names(apply_trainable(tiny_qwen2vl(), cfg)))
-    assert names == _llm_lora_names(2) | {"lm_head.weight"}  # helper model: untied head
+    assert names == _llm_lora_names(2)
 
 
 def test_policy_is_data_merger_full_and_subset_targets():
@@ -154,7 +155,7 @@ def test_tied_head_full_trains_the_shared_tensor_once():
     cfg_t.tie_word_embeddings = True
     tied = Qwen2VLForConditionalGeneration(cfg_t)
     assert tied.lm_head.weight is tied.model.language_model.embed_tokens.weight
-    cfg = demo_stage_configs()["stage_c"]
+    cfg = StageCConfig(trainable={"vision_tower": "frozen", "merger": "frozen", "language_model": "lora", "lm_head": "full"})
     model = apply_trainable(tied, cfg)
     names = set(trainable_parameter_names(model))
     assert names == _llm_lora_names(2) | {"model.language_model.embed_tokens.weight"}

@@ -150,18 +150,19 @@ def test_bad_inputs_raise_stage_input_errors(store):
         run(store, "stage_a", StageAConfig(enabled=False, **FAST), {**BASE, "backbone": ("backbone", "b0")}, "bad2")
 
 
-@pytest.mark.parametrize("preset", ["demo", "paper"])
+@pytest.mark.parametrize("preset", ["head_full", "lora_only"])
 def test_adapter_through_plain_peft_is_the_stage_model(store, preset):
     """What a stage ships loads with plain transformers + peft and is the model it trained: base +
-    adapter/ merged by peft equals model/ (demo: the tied head/embedding trained fully travels in the
-    adapter as a modules_to_save entry; paper: LoRA only)."""
+    adapter/ merged by peft equals model/ (head_full: the tied head/embedding trained fully travels in the
+    adapter as a modules_to_save entry, as without `pretrain`; lora_only: the paper's and the demo's policy)."""
     import torch
     from peft import PeftModel
     from transformers import Qwen2VLForConditionalGeneration
 
     from kept_lib.finetune.config import demo_stage_configs
 
-    trainable = demo_stage_configs()["stage_c"].trainable if preset == "demo" else StageCConfig().trainable
+    head_full = {"vision_tower": "frozen", "merger": "frozen", "language_model": "lora", "lm_head": "full"}
+    trainable = head_full if preset == "head_full" else demo_stage_configs()["stage_c"].trainable
     cfg = StageCConfig(max_samples=2, top_k=1, **{**FAST, "lr": 5e-2, "warmup_ratio": 0.0, "trainable": trainable})
     run(store, "stage_c", cfg, {**BASE, "backbone": ("backbone", "b0"), "retrieve": ("retrieve", "r0")}, f"c_{preset}")
     out = store / "stage_c" / f"c_{preset}"
@@ -176,5 +177,5 @@ def test_adapter_through_plain_peft_is_the_stage_model(store, preset):
     assert worst < 1e-5, worst
     head = "lm_head.weight"
     moved = float((shipped[head] - before[head]).abs().max())
-    assert (moved > 1e-3) == (preset == "demo")  # the head trained (demo) or stayed frozen (paper)
+    assert (moved > 1e-3) == (preset == "head_full")  # the head trained, or stayed frozen (LoRA only)
     assert max(float((shipped[k] - before[k]).abs().max()) for k in shipped if "layers.0.self_attn.q_proj" in k) > 0

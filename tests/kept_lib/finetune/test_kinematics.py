@@ -102,10 +102,25 @@ def test_pretrain_reads_only_the_backbone_and_feeds_stage_a():
     on = plan(KEPT.graph, PipelineConfig())
     assert list(on.get("pretrain").parents) == ["backbone"]  # no dataset: no scene reaches the corpus
     assert list(on.get("stage_a").parents)[0] == "pretrain"
-    off = plan(KEPT.graph, PipelineConfig(pretrain=PretrainConfig(enabled=False)))
+    head_full = {"vision_tower": "frozen", "merger": "frozen", "language_model": "lora", "lm_head": "full"}
+    off = plan(KEPT.graph, PipelineConfig(pretrain=PretrainConfig(enabled=False), stage_a={"trainable": head_full}))
     assert "pretrain" not in off and list(off.get("stage_a").parents)[0] == "backbone"
     real = plan(KEPT.graph, PipelineConfig(vlm={"model": "/models/Qwen2-VL-2B-Instruct"}))
     assert "pretrain" not in real and list(real.get("stage_a").parents)[0] == "backbone"  # real weights: never
+
+
+def test_a_frozen_random_head_is_refused_without_pretrain():
+    """Without `pretrain` the tiny head is random: LoRA behind it cannot learn, so the config says so."""
+    lora_only = {"vision_tower": "frozen", "merger": "frozen", "language_model": "lora", "lm_head": "frozen"}
+    head_full = {**lora_only, "lm_head": "full"}
+    with pytest.raises(ValueError, match=r"stage_a\.trainable: .*pretrain\.enabled=false"):
+        PipelineConfig(pretrain=PretrainConfig(enabled=False))
+    with pytest.raises(ValueError, match=r"stage_c\.trainable"):  # Stage C alone starts from the random backbone
+        PipelineConfig(pretrain=PretrainConfig(enabled=False), stage_a={"enabled": False}, stage_b={"enabled": False})
+    # a stage that trains the head fixes it for the later ones; pretrain on, or real weights, need nothing
+    PipelineConfig(pretrain=PretrainConfig(enabled=False), stage_a={"trainable": head_full})
+    PipelineConfig(stage_a={"trainable": lora_only})
+    PipelineConfig(pretrain=PretrainConfig(enabled=False), vlm={"model": "/models/Qwen2-VL-2B-Instruct"})
 
 
 @pytest.mark.parametrize("preset", ["configs/nuscenes.yaml", "configs/rehearsal.yaml"])

@@ -1,4 +1,5 @@
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -269,6 +270,22 @@ def test_number_choice_is_refused_when_numbers_are_several_tokens(split):
         with pytest.raises(ValueError, match="splits numbers into pieces"):
             TrajectoryJSONLogitsProcessor(tok, max_new_tokens=400, number_choice=rule)
     TrajectoryJSONLogitsProcessor(tok, max_new_tokens=400)  # the default rule works with any split
+
+
+def test_predictor_refuses_a_number_choice_its_tokenizer_cannot_serve_before_any_clip():
+    """The demo decodes with ``mean``; a real checkpoint's digit tokenizer is a one-line config error at model
+    load (``kept`` exits 2), not a crash in the first batch."""
+    from types import SimpleNamespace
+
+    from kept_lib.engine.context import StageInputError
+    from kept_lib.vlm.config import PredictConfig, VLMConfig
+    from kept_lib.vlm.predict import Predictor
+
+    tok = build_tiny_tokenizer(prompt_corpus(0, 8), 2048, "qwen")
+    processor = SimpleNamespace(tokenizer=tok)
+    with pytest.raises(StageInputError, match="predict config: number_choice='mean' .*use number_choice='token'"):
+        Predictor(None, processor, VLMConfig(), PredictConfig(number_choice="mean", max_new_tokens=400), Path("."))
+    Predictor(None, processor, VLMConfig(), PredictConfig(max_new_tokens=400), Path("."))  # token: fine
 
 
 def test_number_choice_needs_the_grammar_and_no_sampling():
