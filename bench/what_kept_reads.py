@@ -4,7 +4,8 @@
 
 For each horizon it prints the correlation of KEPT's forward coordinate x with the truth, with constant
 velocity from the clip's current speed (`speed_mps x t`, a number the prompt shows) and with the mean of
-the first two retrieved exemplars' futures (the prompt's other numeric source), the least-squares weights
+the futures of the exemplars its prompt showed (the predictions' `exemplar_ids`, looked up in the clips
+artifact's `kb.parquet`: the prompt's other numeric source), the least-squares weights
 of the prediction on those two sources, and the mean |error| of each; then how many answers go backwards
 somewhere and how rough the answers are (mean |second difference| of x over the six horizons). A low L2
 with correlations near 0 is a model that emits typical trajectories without reading its inputs.
@@ -53,13 +54,17 @@ def main() -> None:
     failed = int((~pred.parsed).sum())
     pred = pred[pred.parsed]
     clips = pd.read_parquet(_parent(store, manifest, "clips") / f"{subset}.parquet").set_index("clip_id")
-    retrieved = pd.read_parquet(_parent(store, manifest, "retrieve") / f"{subset}.parquet").set_index("clip_id")
+    kb_fut_x = pd.read_parquet(_parent(store, manifest, "clips") / "kb.parquet", columns=["clip_id", "fut_x"]
+                               ).set_index("clip_id").fut_x
+    if any(len(ids) == 0 for ids in pred.exemplar_ids):
+        raise SystemExit("what_kept_reads: some answers were given with no exemplar (top_k 0): nothing to compare")
 
-    c, r = clips.loc[pred.clip_id], retrieved.loc[pred.clip_id]
+    c = clips.loc[pred.clip_id]
     kept_x = np.stack(pred.pred_x.values)  # (N, 6)
     truth_x = np.stack(c.fut_x.values)  # (N, 6)
     cv_x = c.speed_mps.to_numpy()[:, None] * HORIZONS_S  # (N, 6)
-    exemplar_x = np.stack([np.stack(v)[:2].mean(0) for v in r.neighbor_fut_x.values])  # (N, 6)
+    # the exemplars each prompt showed, in its order (a neighbour with a non-finite future was skipped there)
+    exemplar_x = np.stack([np.stack(kb_fut_x.loc[list(ids)].to_numpy()).mean(0) for ids in pred.exemplar_ids])  # (N, 6)
 
     print(f"{pred_dir}: {len(pred)} parsed answers of {subset} ({failed} failed, left out)")
     print("horizon | corr with truth / const. velocity / exemplar mean | weight on cv / exemplars | mean |error| of x: kept / cv / exemplars")
