@@ -10,7 +10,7 @@ of the prediction on those two sources, and the mean |error| of each; then how m
 somewhere and how rough the answers are (mean |second difference| of x over the six horizons). A low L2
 with correlations near 0 is a model that emits typical trajectories without reading its inputs.
 
-The predict artifact names the clips and retrieve artifacts it read (its manifest's parents), so only its
+The predict artifact names the clips artifact it read (its manifest's parents), so only its
 key is needed. Failed answers (no parsed trajectory) are left out and counted.
 """
 
@@ -53,9 +53,9 @@ def main() -> None:
     pred = pd.read_parquet(pred_dir / "predictions.parquet")
     failed = int((~pred.parsed).sum())
     pred = pred[pred.parsed]
-    clips = pd.read_parquet(_parent(store, manifest, "clips") / f"{subset}.parquet").set_index("clip_id")
-    kb_fut_x = pd.read_parquet(_parent(store, manifest, "clips") / "kb.parquet", columns=["clip_id", "fut_x"]
-                               ).set_index("clip_id").fut_x
+    clips_dir = _parent(store, manifest, "clips")
+    clips = pd.read_parquet(clips_dir / f"{subset}.parquet").set_index("clip_id")
+    kb_fut_x = pd.read_parquet(clips_dir / "kb.parquet", columns=["clip_id", "fut_x"]).set_index("clip_id").fut_x
     if any(len(ids) == 0 for ids in pred.exemplar_ids):
         raise SystemExit("what_kept_reads: some answers were given with no exemplar (top_k 0): nothing to compare")
 

@@ -69,7 +69,7 @@ class PipelineConfig(BaseModel):
             return self
         for name in ("stage_a", "stage_b", "stage_c"):  # the order a model passes through them
             stage = getattr(self, name)
-            if not getattr(stage, "enabled", True):
+            if not stage.enabled:
                 continue
             if {stage.trainable.get(c, "frozen") for c in ("lm_head", "embed_tokens")} != {"frozen"}:
                 return self  # this stage trains the head; the later ones start from it

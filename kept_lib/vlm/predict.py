@@ -86,9 +86,13 @@ class Predictor:
         if tok.eos_token_id is not None:
             stop.add(int(tok.eos_token_id))
         self.stop_ids = sorted(stop)
-        if cfg.constrained:  # a number choice or a token budget this tokenizer cannot serve fails here, before any clip
+        # One grammar processor for every generate() call (reset before each); building it here also refuses a
+        # number choice or a token budget this tokenizer cannot serve, before any clip.
+        self.grammar: TrajectoryJSONLogitsProcessor | None = None
+        if cfg.constrained:
             try:
-                TrajectoryJSONLogitsProcessor(tok, self.end_id, cfg.max_new_tokens, cfg.bounds, number_choice=cfg.number_choice)
+                self.grammar = TrajectoryJSONLogitsProcessor(tok, self.end_id, cfg.max_new_tokens, cfg.bounds,
+                                                             number_choice=cfg.number_choice)
             except ValueError as e:
                 raise StageInputError(f"predict config: {e}") from None
         self.gen_time_s = 0.0
@@ -123,10 +127,8 @@ class Predictor:
         return batch
 
     def _generation_kwargs(self) -> dict[str, Any]:
-        """generate() settings of ``cfg`` (a fresh constrained-decoding processor for each call)."""
+        """generate() settings of ``cfg`` (the constrained-decoding processor reset for each call)."""
         from transformers import LogitsProcessorList
-
-        from kept_lib.vlm.constrained import TrajectoryJSONLogitsProcessor
 
         gen_kwargs: dict[str, Any] = dict(
             max_new_tokens=self.cfg.max_new_tokens,
@@ -140,11 +142,9 @@ class Predictor:
             gen_kwargs.update(temperature=None, top_p=None, top_k=None)
         if self.cfg.kv_cache == "static":
             gen_kwargs["cache_implementation"] = "static"
-        if self.cfg.constrained:
-            gen_kwargs["logits_processor"] = LogitsProcessorList(
-                [TrajectoryJSONLogitsProcessor(self.processor.tokenizer, self.end_id, self.cfg.max_new_tokens,
-                                               self.cfg.bounds, number_choice=self.cfg.number_choice)]
-            )
+        if self.grammar is not None:
+            self.grammar.reset()  # its state is the previous call's rows: a new batch starts at the grammar's start
+            gen_kwargs["logits_processor"] = LogitsProcessorList([self.grammar])
         return gen_kwargs
 
     def _generate(self, batch: dict[str, Any]) -> tuple[list[list[int]], list[int]]:
