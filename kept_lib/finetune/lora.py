@@ -125,7 +125,16 @@ def apply_trainable(
 
     Returns:
         A ``peft.PeftModel`` when some component is in ``"lora"`` mode, else ``model`` itself.
+
+    Raises:
+        ValueError: ``lm_head: lora`` on a model whose head is tied to its input embeddings (the tiny
+            backbone, Qwen2-VL-2B): merging the adapter would fold the head's delta into the shared tensor,
+            so the merged model's input embeddings would move too and it would no longer be the model that
+            trained (peft issue #2018). Use ``lm_head: full`` (one tied tensor trains) or ``frozen``.
     """
+    if cfg.trainable.get("lm_head") == "lora" and _has_tied_head(model):
+        raise ValueError("trainable.lm_head: lora on a head tied to the input embeddings: merging would move the "
+                         "embeddings too; use lm_head: full or frozen")
     for p in model.parameters():
         p.requires_grad_(False)
     wrapped: nn.Module = model

@@ -92,7 +92,10 @@ def run_lora_stage(
 
     start = resolve_start(ctx, cfg)
     model, processor = load_vlm(start["base_dir"], device="cpu", dtype=dtype, for_training=True)
-    model = apply_trainable(model, cfg, adapter_dir=start["adapter_dir"])
+    try:
+        model = apply_trainable(model, cfg, adapter_dir=start["adapter_dir"])
+    except ValueError as e:  # a freeze policy this model cannot serve: the stage's config, before any step
+        raise StageInputError(f"stage {ctx.stage!r}: {e}") from None
     trainable = trainable_parameter_names(model)
     counts = count_parameters(model)
     if main:

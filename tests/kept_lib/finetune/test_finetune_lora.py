@@ -162,6 +162,31 @@ def test_tied_head_full_trains_the_shared_tensor_once():
     assert names == set(expected_trainable_names(Qwen2VLForConditionalGeneration(cfg_t), cfg))
 
 
+def test_lora_on_a_tied_head_is_refused_and_on_an_untied_head_merges_without_moving_embeddings():
+    """Merging LoRA on a tied head would fold its delta into the input embeddings too (peft #2018)."""
+    from transformers import Qwen2VLForConditionalGeneration
+
+    cfg = StageCConfig(trainable={"vision_tower": "frozen", "merger": "frozen", "language_model": "frozen",
+                                  "lm_head": "lora"}, target_modules=["lm_head"])
+    base = tiny_qwen2vl()
+    tied_cfg = base.config
+    tied_cfg.tie_word_embeddings = True
+    with pytest.raises(ValueError, match="lm_head: lora"):
+        apply_trainable(Qwen2VLForConditionalGeneration(tied_cfg), cfg)
+
+    untied = tiny_qwen2vl()
+    assert untied.lm_head.weight is not untied.model.language_model.embed_tokens.weight
+    emb_before = untied.model.language_model.embed_tokens.weight.detach().clone()
+    head_before = untied.lm_head.weight.detach().clone()
+    model = apply_trainable(untied, cfg)
+    assert set(trainable_parameter_names(model)) == {"lm_head.lora_A.default.weight", "lm_head.lora_B.default.weight"}
+    with torch.no_grad():
+        model.base_model.model.lm_head.lora_B.default.weight.normal_()  # a trained (non-zero) delta
+    merged = merge_lora(model)
+    assert torch.equal(merged.model.language_model.embed_tokens.weight, emb_before)
+    assert not torch.allclose(merged.lm_head.weight, head_before)
+
+
 def test_full_component_cannot_be_carried_by_one_adapter():
     with pytest.raises(ValidationError, match="merge_previous"):
         StageCConfig(merge_previous=False, trainable={"language_model": "lora", "lm_head": "full"})

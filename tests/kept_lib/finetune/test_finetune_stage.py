@@ -148,6 +148,11 @@ def test_bad_inputs_raise_stage_input_errors(store):
             "bad1")
     with pytest.raises(StageInputError, match="disabled"):
         run(store, "stage_a", StageAConfig(enabled=False, **FAST), {**BASE, "backbone": ("backbone", "b0")}, "bad2")
+    # the tiny backbone ties its head to the embeddings: LoRA on that head cannot be merged faithfully
+    head_lora = {**FAST, "trainable": {"language_model": "lora", "lm_head": "lora"}, "target_modules": ["all"]}
+    with pytest.raises(StageInputError, match="stage 'stage_a': trainable.lm_head: lora on a head tied"):
+        run(store, "stage_a", StageAConfig(max_samples=2, **head_lora), {**BASE, "backbone": ("backbone", "b0")},
+            "bad3")
 
 
 @pytest.mark.parametrize("preset", ["head_full", "lora_only"])
