@@ -194,6 +194,7 @@ pretrain:
   epochs: 1.0
   max_steps: 0
   lr: 0.003
+  head_lr: null
   weight_decay: 0.0
   adam_betas:
   - 0.9
@@ -240,6 +241,7 @@ stage_a:
   epochs: 1.0
   max_steps: 0
   lr: 0.003
+  head_lr: null
   weight_decay: 0.0
   adam_betas:
   - 0.9
@@ -287,6 +289,7 @@ stage_b:
   epochs: 2.0
   max_steps: 0
   lr: 0.003
+  head_lr: null
   weight_decay: 0.0
   adam_betas:
   - 0.9
@@ -328,6 +331,7 @@ stage_c:
   epochs: 3.0
   max_steps: 0
   lr: 0.003
+  head_lr: null
   weight_decay: 0.0
   adam_betas:
   - 0.9

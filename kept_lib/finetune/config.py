@@ -43,6 +43,7 @@ class LoRAStageConfig(BaseModel):
     epochs: float = 5.0  # passes over the training set (paper: A 5, B 10, C 10); fractions allowed
     max_steps: int = 0  # hard cap on optimizer steps (0 = no cap, epochs decide)
     lr: float = Field(1e-4, gt=0)  # peak AdamW learning rate (reference yamls: 1e-4)
+    head_lr: float | None = Field(None, gt=0)  # peak learning rate of a "full" lm_head / embed_tokens (tied: one tensor); None = lr
     weight_decay: float = 0.0  # AdamW weight decay (LLaMA-Factory / HF default 0)
     adam_betas: tuple[float, float] = (0.9, 0.999)  # AdamW betas
     warmup_ratio: float = Field(0.1, ge=0, lt=1)  # fraction of optimizer steps with linear warm-up
@@ -115,6 +116,13 @@ class LoRAStageConfig(BaseModel):
                 "merge_previous=False carries only the LoRA adapter to the next stage; a 'full' component in "
                 "trainable would be lost -- use merge_previous=True"
             )
+        return self
+
+    @model_validator(mode="after")
+    def _head_lr_needs_a_trained_head(self) -> LoRAStageConfig:
+        if self.head_lr is not None and "full" not in (self.trainable.get("lm_head"), self.trainable.get("embed_tokens")):
+            raise ValueError("head_lr sets the learning rate of a trained lm_head / embed_tokens, but neither is "
+                             "'full' in trainable")
         return self
 
     @property

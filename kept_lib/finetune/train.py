@@ -266,6 +266,17 @@ def _default_accelerator(model: nn.Module, device: torch.device | str) -> Any:
     return Accelerator(cpu=dev.type == "cpu", kwargs_handlers=[ddp])
 
 
+def _param_groups(named: list[tuple[str, nn.Parameter]], cfg: LoRAStageConfig) -> list[dict[str, Any]]:
+    """AdamW's parameter groups: every trainable parameter at ``cfg.lr``, or, with ``cfg.head_lr``, the
+    output head / token embeddings (one tensor when tied) in a second group at that rate. The scheduler
+    scales each group's own peak rate."""
+    if cfg.head_lr is None:
+        return [{"params": [p for _, p in named]}]
+    head = [p for n, p in named if component_of(n) in ("lm_head", "embed_tokens")]
+    rest = [p for n, p in named if component_of(n) not in ("lm_head", "embed_tokens")]
+    return [g for g in ({"params": rest}, {"params": head, "lr": cfg.head_lr}) if g["params"]]
+
+
 def _prepare(model: nn.Module, train_set: SFTDataset, val_set: SFTDataset | None, cfg: LoRAStageConfig,
              accelerator: Any, dtype: torch.dtype, pad_token_id: int, data_digest: str | None) -> _Run:
     """Check the world size, put the model on the device in training mode, make the optimizer, plan the run.
@@ -293,7 +304,7 @@ def _prepare(model: nn.Module, train_set: SFTDataset, val_set: SFTDataset | None
     model.to(device)
     model.train()
     optimizer = torch.optim.AdamW(
-        [p for _, p in named], lr=cfg.lr, betas=tuple(cfg.adam_betas), weight_decay=cfg.weight_decay
+        _param_groups(named, cfg), lr=cfg.lr, betas=tuple(cfg.adam_betas), weight_decay=cfg.weight_decay
     )
     single = micro_batch_plan(len(train_set), cfg)  # the run's steps as one process takes them
     plan = micro_batch_plan(len(train_set), cfg, rank, world)  # this rank's share: `accum` per step

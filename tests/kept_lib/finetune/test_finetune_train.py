@@ -98,3 +98,44 @@ def test_gradient_checkpointing_gives_same_loss(tmp_path):
     b = train_lora(apply_trainable(tiny_qwen2vl(), cfg_gc), ToySFT(8), None, cfg_gc, pad_token_id=PAD,
                    checkpoint_dir=tmp_path / "b")
     assert a.train_losses == pytest.approx(b.train_losses, rel=1e-4)
+
+
+@pytest.mark.slow
+def test_head_lr_is_the_head_groups_rate_and_resumes_exactly(tmp_path, monkeypatch):
+    """``head_lr`` trains the head at its own rate (a near-zero rate leaves it in place while LoRA learns;
+    the rate of the rest is the same computation as no ``head_lr``), and a run with two parameter groups
+    resumes to the weights of an uninterrupted one."""
+    policy = {"language_model": "lora", "lm_head": "full"}
+    train, val = ToySFT(12, seed=1), ToySFT(4, seed=2)
+
+    def trained(cfg, ck, model=None):
+        model = model or apply_trainable(tiny_qwen2vl(), cfg)
+        train_lora(model, train, val, cfg, pad_token_id=PAD, checkpoint_dir=tmp_path / ck)
+        return _weights(model)
+
+    head = "base_model.model.lm_head.modules_to_save.default.weight"
+    start = _weights(apply_trainable(tiny_qwen2vl(), _cfg(trainable=policy)))[head]
+    still = trained(_cfg(trainable=policy, head_lr=1e-12), "still")
+    assert (still[head] - start).abs().max() < 1e-6
+    assert any(".lora_B." in n and w.abs().max() > 1e-4 for n, w in still.items())
+
+    one_group = trained(_cfg(trainable=policy), "one")
+    same_rate = trained(_cfg(trainable=policy, head_lr=5e-3), "same")
+    assert (one_group[head] - start).abs().max() > 1e-3
+    for n, w in one_group.items():
+        torch.testing.assert_close(same_rate[n], w, atol=1e-6, rtol=1e-5)
+
+    cfg = _cfg(trainable=policy, head_lr=5e-4)
+    ref = trained(cfg, "ref")
+    with monkeypatch.context() as m:
+        kill_after_checkpoint(m, train_mod, step=2)
+        with pytest.raises(SimulatedKill):
+            trained(cfg, "killed")
+    again = trained(cfg, "killed")
+    for n, w in ref.items():
+        torch.testing.assert_close(again[n], w, atol=1e-6, rtol=1e-5)
+
+
+def test_head_lr_without_a_trained_head_is_refused():
+    with pytest.raises(ValueError, match="head_lr"):
+        _cfg(head_lr=1e-4)  # the default policy trains LoRA only
