@@ -233,6 +233,7 @@ pretrain:
   top_k: 2
   reference_spread: 1.0
   change_probability: 0.5
+  stopped_fraction: 0.2
   max_speed: 14.0
   command_threshold_m: 2.0
   noise_frames: 16

@@ -197,6 +197,7 @@ class PretrainConfig(LoRAStageConfig):
     top_k: int = Field(2, ge=0, le=8)  # references per prompt, as Stage C and predict use them
     reference_spread: float = Field(1.0, ge=0)  # how far the references' motions lie from the target's (1 = the default scales)
     change_probability: float = Field(0.5, ge=0, le=1)  # chance that acceleration / yaw rate change at t0
+    stopped_fraction: float = Field(0.2, ge=0, le=1)  # share of (nearly) stopped cars, U(0, 1) m/s at t0
     max_speed: float = Field(14.0, gt=0)  # top of the uniform t0 speed range (m/s)
     command_threshold_m: float = Field(2.0, gt=0)  # lateral end offset of a turn command (clips.command_threshold_m)
     noise_frames: int = Field(16, ge=1)  # distinct content-free frames drawn into the 7 frame slots of every scene

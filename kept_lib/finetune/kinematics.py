@@ -50,13 +50,15 @@ class Motion:
     yaw_rate_future: float
 
 
-def draw_motion(rng: np.random.Generator, max_speed: float = 14.0, change_probability: float = 0.5) -> Motion:
-    """A random motion: a fifth of the cars (nearly) stopped, the rest at U(1, max_speed) m/s; 45 % turning.
+def draw_motion(rng: np.random.Generator, max_speed: float = 14.0, change_probability: float = 0.5,
+                stopped_fraction: float = 0.2) -> Motion:
+    """A random motion: ``stopped_fraction`` of the cars (nearly) stopped (U(0, 1) m/s), the rest at
+    U(1, max_speed) m/s; 45 % turning.
 
     With ``change_probability`` the acceleration and yaw rate change at t0 (braking, starting, entering or
     leaving a curve), so that the past alone does not always give the future.
     """
-    stopped = rng.random() < 0.2
+    stopped = rng.random() < stopped_fraction
     speed = float(rng.uniform(0.0, 1.0) if stopped else rng.uniform(1.0, max_speed))
     accel = float(np.clip(rng.normal(0.0, 0.8), -3.0, 2.5))
     yaw = float(np.clip(rng.normal(0.0, 0.2), -0.8, 0.8)) if rng.random() < 0.45 else 0.0
@@ -158,6 +160,7 @@ def kinematics_samples(
     seed: int,
     reference_spread: float = 1.0,
     change_probability: float = 0.5,
+    stopped_fraction: float = 0.2,
     max_speed: float = 14.0,
     command_threshold_m: float = 2.0,
     id_prefix: str = "k",
@@ -182,7 +185,8 @@ def kinematics_samples(
         return [frame_paths[j] for j in rng.integers(0, len(frame_paths), n_frames)] if frame_paths else None
 
     for i in range(n):
-        m = draw_motion(rng, max_speed=max_speed, change_probability=change_probability)
+        m = draw_motion(rng, max_speed=max_speed, change_probability=change_probability,
+                        stopped_fraction=stopped_fraction)
         target = motion_scene(m, f"{id_prefix}/{i}", command_threshold_m, frames())
         spreads = rng.uniform(0.25, 2.0, top_k) * reference_spread
         refs = [motion_scene(similar_motion(rng, m, float(s)), f"{id_prefix}/{i}/ref{j}", command_threshold_m, frames())

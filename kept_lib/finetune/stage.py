@@ -62,8 +62,8 @@ def run_pretrain(ctx: StageContext) -> dict[str, Any]:
         names = write_noise_frames(artifact_dir / "frames", cfg.noise_frames, vlm_cfg.image_size, cfg.seed)
         kw = dict(top_k=cfg.top_k, include_ego_status=vlm_cfg.include_ego_status,
                   include_command=vlm_cfg.include_command, reference_spread=cfg.reference_spread,
-                  change_probability=cfg.change_probability, max_speed=cfg.max_speed,
-                  command_threshold_m=cfg.command_threshold_m, frame_paths=[f"frames/{n}" for n in names])
+                  change_probability=cfg.change_probability, stopped_fraction=cfg.stopped_fraction,
+                  max_speed=cfg.max_speed, command_threshold_m=cfg.command_threshold_m, frame_paths=[f"frames/{n}" for n in names])
         train = kinematics_samples(cfg.max_samples, seed=cfg.seed, id_prefix="train", **kw)
         # validation draws from its own stream (seed + 1), so no validation sample is a training one
         val = kinematics_samples(cfg.val_limit, seed=cfg.seed + 1, id_prefix="val", **kw) if cfg.val_limit else []

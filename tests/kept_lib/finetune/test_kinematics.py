@@ -54,6 +54,20 @@ def test_a_braking_car_stops_and_stays():
     assert fx[-1] == pytest.approx(1.5, abs=1e-3)  # v^2 / 2a = 9 / 6
 
 
+def test_the_corpus_speed_mix_follows_its_knobs():
+    def speeds(**kw):
+        rng = np.random.default_rng(0)
+        return np.array([draw_motion(rng, **kw).speed for _ in range(4000)])
+
+    default = speeds()
+    assert abs((default < 1.0).mean() - 0.2) < 0.03 and default.max() <= 14.0
+    assert (speeds(stopped_fraction=0.0) >= 1.0).all()
+    assert abs((speeds(stopped_fraction=0.5) < 1.0).mean() - 0.5) < 0.03
+    rng = np.random.default_rng(0)
+    constant = [draw_motion(rng, change_probability=0.0) for _ in range(200)]
+    assert all(m.accel_future == m.accel_past and m.yaw_rate_future == m.yaw_rate_past for m in constant)
+
+
 def test_the_command_comes_from_the_future_end_point():
     left = motion_scene(Motion(8.0, 0.0, 0.0, 0.2, 0.2), command_threshold_m=2.0)
     right = motion_scene(Motion(8.0, 0.0, 0.0, -0.2, -0.2), command_threshold_m=2.0)
