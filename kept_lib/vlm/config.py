@@ -48,7 +48,7 @@ class VLMConfig(BaseModel):
     tiny_vision_mlp_ratio: int = Field(2, ge=1)  # vision MLP width / embed dim
     tiny_patch_size: int = Field(14, ge=1)  # vision patch side in pixels (Qwen2-VL: 14)
     tiny_spatial_merge_size: int = Field(2, ge=1)  # patches merged per side into one visual token (Qwen2-VL: 2)
-    tiny_number_tokens: Literal["numbers", "number_parts", "qwen"] = "numbers"  # how the tiny tokenizer cuts numbers (kept_lib/vlm/tokenizer.py): numbers = each number one BPE word (merged as its corpus counts fall), number_parts = sign, integer part and fraction, each always one token, qwen = Qwen2's digit by digit
+    tiny_number_tokens: Literal["numbers", "number_parts", "sign_apart", "qwen"] = "numbers"  # how the tiny tokenizer cuts numbers (kept_lib/vlm/tokenizer.py): numbers = each number one BPE word (merged as its corpus counts fall), number_parts = sign, integer part and fraction, each always one token, sign_apart = the minus sign a token of its own before the unsigned number, qwen = Qwen2's digit by digit
     tiny_number_embedding: Literal["random", "fourier"] = "random"  # how number tokens' embedding rows (tied to the LM head) start: random like every row, or fourier = their first half holds sin/cos of the token's value at periods 0.25..400 (kept_lib/vlm/tiny_vlm.py:number_value_features), so that close values start close: the number sense a real LM has learnt
     tiny_vocab_size: int = 2048  # target size of the byte-level BPE vocabulary trained on the prompt corpus (the result may be smaller)
     tiny_max_position_embeddings: int = Field(8192, ge=1)  # longest sequence the tiny model is configured for

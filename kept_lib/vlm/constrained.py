@@ -29,6 +29,9 @@ probabilities a poorly calibrated model leaves on every far value, the median is
 depends on the model (docs/vlm.md has both measured).
 Both need a vocabulary in which numbers are single tokens (the tiny tokenizer's ``numbers`` split); one that
 cuts them into pieces (Qwen2's digits, ``number_parts``) is refused. Multi-token spellings are left out.
+A vocabulary that spells the minus sign apart (``sign_apart``: ``-`` then ``29.7``) gets the sign first, as
+the more likely of "a minus" and "a whole non-negative number" where the number starts, then the magnitude by
+the rule over the whole unsigned numbers that may follow the sign.
 """
 
 from __future__ import annotations
@@ -194,7 +197,11 @@ class ConstraintTables:
         dist: per state, fewest tokens (end token included) to finish; ``math.inf`` when impossible.
         whole_numbers: per state where a number starts, (token ids, their values as float64), ascending by
             value: the tokens that spell one whole in-range number there (``12.3``); empty for a vocabulary
-            that cuts numbers into pieces.
+            that cuts numbers into pieces. With the sign spelt apart, also the state after a number's minus
+            sign, holding the unsigned magnitudes that finish the number there.
+        signs: per state where a signed number starts, when the vocabulary spells the sign apart (no whole
+            negative token there, a ``-`` token and whole magnitudes after it): (the ``-`` token id, the state
+            after it).
     """
 
     def __init__(self, tokenizer, grammar: TrajectoryGrammar, end_token_id: int) -> None:
@@ -244,11 +251,26 @@ class ConstraintTables:
         if dist[grammar.start] == math.inf:
             raise ValueError("this tokenizer cannot spell the trajectory contract (a required character has no token)")
         self.whole_numbers: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
+        self.signs: dict[int, tuple[int, int]] = {}
+
+        def whole_tokens(state: int, after: int) -> list[tuple[float, int]]:
+            return sorted((float(strings[t]), t) for t, nxt in self.next_state[state].items() if nxt == after)
+
+        def as_tensors(whole: list[tuple[float, int]]) -> tuple[torch.Tensor, torch.Tensor]:
+            return (torch.tensor([t for _, t in whole], dtype=torch.long),
+                    torch.tensor([v for v, _ in whole], dtype=torch.float64))
+
         for start, after in grammar.numbers:
-            whole = sorted((float(strings[t]), t) for t, nxt in self.next_state[start].items() if nxt == after)
+            whole = whole_tokens(start, after)
             if whole:
-                self.whole_numbers[start] = (torch.tensor([t for _, t in whole], dtype=torch.long),
-                                             torch.tensor([v for v, _ in whole], dtype=torch.float64))
+                self.whole_numbers[start] = as_tensors(whole)
+            if whole and whole[0][0] < 0:
+                continue  # negative numbers are whole tokens: the sign is not spelt apart
+            for tid, nxt in self.next_state[start].items():
+                magnitudes = whole_tokens(nxt, after) if strings[tid] == "-" else []
+                if magnitudes:
+                    self.signs[start] = (tid, nxt)
+                    self.whole_numbers[nxt] = as_tensors(magnitudes)
 
     @property
     def min_tokens(self) -> int:
@@ -309,7 +331,8 @@ class TrajectoryJSONLogitsProcessor(LogitsProcessor):
         self.tables = get_constraint_tables(tokenizer, self.end_token_id, bounds)
         if number_choice not in NUMBER_CHOICES:
             raise ValueError(f"number_choice must be one of {NUMBER_CHOICES}, got {number_choice!r}")
-        if number_choice != "token" and len(self.tables.whole_numbers) < len(self.tables.grammar.numbers):
+        if number_choice != "token" and any(start not in self.tables.whole_numbers
+                                            for start, _ in self.tables.grammar.numbers):
             raise ValueError(
                 f"number_choice={number_choice!r} needs a vocabulary that spells every number of the contract as one "
                 "token; this tokenizer splits numbers into pieces (e.g. Qwen2's digits): use number_choice='token'"
@@ -358,10 +381,35 @@ class TrajectoryJSONLogitsProcessor(LogitsProcessor):
                     if not bool(keep.all()):
                         ids = ids[keep]
             ids = ids[ids < scores.shape[1]]
-            if self.number_choice != "token" and s in self.tables.whole_numbers:
+            if self.number_choice != "token" and s in self.tables.signs:
+                ids = chosen_sign_or_number(self.number_choice, scores[b], ids, self.tables.signs[s][0],
+                                            *self.tables.whole_numbers[s])
+            elif self.number_choice != "token" and s in self.tables.whole_numbers:
                 ids = chosen_number_token(self.number_choice, scores[b], ids, *self.tables.whole_numbers[s])
             out[b, ids] = scores[b, ids]
         return out
+
+
+def chosen_sign_or_number(rule: str, row_scores, allowed, minus_id: int, whole_ids, whole_values):
+    """(1,) where a signed number starts and the sign is spelt apart: the ``-`` token if the model gives it more
+    probability than all allowed whole non-negative numbers together, else ``chosen_number_token`` over them.
+
+    Args:
+        rule: ``"median"`` / ``"mean"`` (``chosen_number_token``).
+        row_scores: (V,) one row's next-token logits.
+        allowed: (A,) token ids the grammar and the token budget allow here.
+        minus_id: the ``-`` token.
+        whole_ids, whole_values: (N,) the whole non-negative numbers that may start here, ascending by value.
+    """
+    import torch
+
+    usable = whole_ids[torch.isin(whole_ids, allowed)]  # (n,)
+    if not bool((allowed == minus_id).any()) or len(usable) == 0:
+        return chosen_number_token(rule, row_scores, allowed, whole_ids, whole_values)
+    prob_minus = torch.softmax(torch.cat([row_scores[minus_id].reshape(1), row_scores[usable]]).double(), 0)[0]
+    if float(prob_minus) > 0.5:
+        return torch.tensor([minus_id], dtype=allowed.dtype)
+    return chosen_number_token(rule, row_scores, allowed, whole_ids, whole_values)
 
 
 def chosen_number_token(rule: str, row_scores, allowed, whole_ids, whole_values):

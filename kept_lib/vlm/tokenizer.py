@@ -12,6 +12,10 @@ tokens and chat template. Two pre-tokenizations:
   ``-`` ``29`` ``.7``), and every integer part up to ``NUMBER_PART_MAX`` is in the vocabulary, so a value
   is always the same tokens wherever it appears (``"numbers"`` lets BPE merge a number's characters
   however its corpus counts fall: ``-29.7`` -> ``-2`` ``9.7``, ``-20.0`` whole). ~2.5 tokens per number.
+- ``"sign_apart"``: as ``"numbers"``, but a minus sign is a token of its own (``-29.7`` -> ``-`` ``29.7``), so
+  a value and its negation share the magnitude token: the past positions of the prompt (negative x) and the
+  future of the answer (positive x) spell the same distance with the same token, and mirroring the past
+  into the future (constant velocity) is copying a token. One more token per negative number.
 - ``"qwen"``: Qwen2's own split regex (digits one by one, punctuation runs together), i.e. the token
   boundaries of the real Qwen tokenizer on our text; used to test the constrained decoder under them.
 """
@@ -73,8 +77,10 @@ NUMBER_SPLIT_PATTERN = r"-?\d+(?:\.\d+)?"
 NUMBER_PARTS_SPLIT_PATTERN = r"-|\d+|\.\d+"
 #: ``"number_parts"`` puts every integer part 0..NUMBER_PART_MAX (and ``.0``-``.9``) in the vocabulary.
 NUMBER_PART_MAX = 199
+#: Pre-tokenizer split of ``"sign_apart"``: a minus sign and each unsigned decimal number are isolated words.
+SIGN_APART_SPLIT_PATTERN = r"-|\d+(?:\.\d+)?"
 PRE_SPLITS = {"numbers": NUMBER_SPLIT_PATTERN, "number_parts": NUMBER_PARTS_SPLIT_PATTERN,
-              "qwen": QWEN2_SPLIT_PATTERN}
+              "sign_apart": SIGN_APART_SPLIT_PATTERN, "qwen": QWEN2_SPLIT_PATTERN}
 
 
 def build_tiny_tokenizer(corpus: Iterable[str], vocab_size: int = 2048, pre_split: str = "numbers"):
@@ -83,8 +89,9 @@ def build_tiny_tokenizer(corpus: Iterable[str], vocab_size: int = 2048, pre_spli
     Args:
         corpus: training texts (our prompts and contract answers); the same corpus gives the same vocabulary.
         vocab_size: target vocabulary size including the 256 byte symbols and the special tokens.
-        pre_split: "numbers" (isolate numbers; default), "number_parts" (sign, integer part, fraction) or
-            "qwen" (Qwen2's regex: single digits); see the module docstring.
+        pre_split: "numbers" (isolate numbers; default), "number_parts" (sign, integer part, fraction),
+            "sign_apart" (minus sign, unsigned number) or "qwen" (Qwen2's regex: single digits); see the
+            module docstring.
 
     Returns:
         A transformers fast tokenizer (``PreTrainedTokenizerFast``) with eos ``<|im_end|>``, pad

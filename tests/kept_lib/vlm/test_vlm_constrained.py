@@ -71,7 +71,7 @@ def test_parser_fails_out_of_range_values():
     assert parse_trajectory(fast).reason is FailureReason.OUT_OF_RANGE
 
 
-@pytest.fixture(scope="module", params=["numbers", "number_parts", "qwen"])
+@pytest.fixture(scope="module", params=["numbers", "number_parts", "sign_apart", "qwen"])
 def tokenizer(request):
     return build_tiny_tokenizer(prompt_corpus(0, 32), 2048, request.param)
 
@@ -261,6 +261,77 @@ def test_median_and_mean_take_the_middle_where_the_most_likely_token_takes_a_sid
     assert _first_number(tok, scores, "token") == 2.0
     assert _first_number(tok, scores, "median") == 3.0
     assert abs(_first_number(tok, scores, "mean") - 4.1) <= 0.2  # to the nearest number token
+
+
+@pytest.fixture(scope="module")
+def sign_apart_tokenizer():
+    return build_tiny_tokenizer(prompt_corpus(0, 32), 2048, "sign_apart")
+
+
+def _first_value(tok, scores, rule):
+    """The first number (the x at 0.5 s) the processor writes, sign included, when every step's logits are
+    ``scores``."""
+    import re
+
+    prefix = tok('{"0.5 seconds": {"x": ', add_special_tokens=False)["input_ids"]
+    ids = torch.tensor([[0] + prefix])
+    proc = TrajectoryJSONLogitsProcessor(tok, max_new_tokens=96, number_choice=rule)
+    for t in range(1, ids.shape[1]):  # the prompt is the first token: the rest is "generated"
+        proc(ids[:, :t], scores)
+    for _ in range(3):
+        nxt = proc(ids, scores).argmax(dim=1)
+        ids = torch.cat([ids, nxt[:, None]], dim=1)
+    text = tok.decode(ids[0, 1 + len(prefix):], skip_special_tokens=True)
+    return float(re.match(r"-?\d+\.\d", text).group(0))
+
+
+def test_sign_apart_spells_a_value_and_its_negation_with_one_magnitude_token(sign_apart_tokenizer):
+    from kept_lib.vlm.tokenizer import token_strings
+
+    tok = sign_apart_tokenizer
+    pieces = tok.convert_ids_to_tokens(tok("(-12.3, 12.3)", add_special_tokens=False)["input_ids"])
+    assert pieces.count("12.3") == 2 and "-" in pieces
+    strings = token_strings(tok)
+    assert not any(s and s.startswith("-") and len(s) > 1 and s[1].isdigit() for s in strings)
+    tables = TrajectoryJSONLogitsProcessor(tok, max_new_tokens=96, number_choice="mean").tables
+    assert len(tables.signs) == 12  # x and y at six horizons; velocities have no sign
+
+
+@pytest.mark.parametrize("minus_prob, want_sign", [(0.7, -1.0), (0.3, 1.0)])
+def test_sign_apart_number_choice_takes_the_likelier_sign_then_the_rules_magnitude(sign_apart_tokenizer,
+                                                                                  minus_prob, want_sign):
+    from kept_lib.vlm.tokenizer import token_strings
+
+    tok = sign_apart_tokenizer
+    strings = token_strings(tok)
+    scores = torch.full((1, len(tok)), -40.0)
+    three = [strings.index(s) for s in ("2.0", "3.0", "9.0")]
+    # the same magnitudes may follow the sign or start the number: mode 2.0, median 3.0, mean 4.1
+    scores[0, three] = torch.log(torch.tensor([0.4, 0.35, 0.25]) * (1 - minus_prob))
+    scores[0, strings.index("-")] = float(np.log(minus_prob))
+    assert _first_value(tok, scores, "median") == want_sign * 3.0
+    assert abs(_first_value(tok, scores, "mean") - want_sign * 4.1) <= 0.2
+    # the paper's rule takes the single most likely token, here "-" in both cases (0.3 > 0.4 x 0.7)
+    assert _first_value(tok, scores, "token") == -2.0
+
+
+def test_sign_apart_number_choice_always_gives_the_contract(sign_apart_tokenizer):
+    tok = sign_apart_tokenizer
+    for rule in ("median", "mean"):
+        proc = TrajectoryJSONLogitsProcessor(tok, max_new_tokens=160, number_choice=rule)
+        g = torch.Generator().manual_seed(3)
+        ids = torch.zeros((4, 3), dtype=torch.long)
+        minus = tok.convert_tokens_to_ids("-")
+        for _ in range(160):
+            scores = torch.randn((4, len(tok)), generator=g) * 3
+            scores[:, minus] += 4.0  # often negative
+            nxt = proc(ids, scores).argmax(dim=1)
+            ids = torch.cat([ids, nxt[:, None]], dim=1)
+            if bool((ids == proc.end_token_id).any(dim=1).all()):
+                break
+        texts = [tok.decode(r[3:], skip_special_tokens=True) for r in ids]
+        assert all(parse_trajectory(t).ok for t in texts), texts
+        assert any("-" in t for t in texts)
 
 
 @pytest.mark.parametrize("split", ["number_parts", "qwen"])
