@@ -62,6 +62,14 @@ class PipelineConfig(BaseModel):
         return self
 
     @model_validator(mode="after")
+    def _stage_c_is_the_planner(self) -> PipelineConfig:
+        # Stage C trains the model that predict runs; the paper's stage ablation (Table 3) keeps it on
+        if not self.stage_c.enabled:
+            raise ValueError("stage_c.enabled=false: Stage C trains the planner that predict runs; the stage "
+                             "ablation (paper Table 3) switches off stage_a / stage_b only")
+        return self
+
+    @model_validator(mode="after")
     def _random_head_trains(self) -> PipelineConfig:
         # Without `pretrain` the tiny backbone's tied head and embeddings are random until a stage trains them:
         # LoRA on the LM behind a frozen random head cannot make any token likely (demo_stage_configs).

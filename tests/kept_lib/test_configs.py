@@ -53,3 +53,11 @@ def test_rehearsal_config_is_the_paper_recipe():
     assert cfg.stage_c.top_k == cfg.predict.top_k == 2 and cfg.predict.constrained
     nuscenes = load_config(PipelineConfig, [REPO / "configs" / "nuscenes.yaml"])
     assert cfg.predict.max_new_tokens >= 200 and nuscenes.predict.max_new_tokens >= 200
+
+
+def test_stage_c_cannot_be_switched_off_but_stages_a_and_b_can():
+    """predict runs Stage C's model: switching it off is a config error, not a failed run after the others."""
+    with pytest.raises(ConfigError, match=r"stage_c\.enabled=false: Stage C trains the planner"):
+        load_config(PipelineConfig, overrides=["stage_c.enabled=false"])
+    cfg = load_config(PipelineConfig, overrides=["stage_a.enabled=false", "stage_b.enabled=false"])
+    assert not cfg.stage_a.enabled and not cfg.stage_b.enabled and cfg.stage_c.enabled
