@@ -76,11 +76,11 @@ def tokenizer(request):
     return build_tiny_tokenizer(prompt_corpus(0, 32), 2048, request.param)
 
 
-def _simulate(tokenizer, n_rows, max_new, seed, bias=None, bounds=None):
+def _simulate(tokenizer, n_rows, max_new, seed, bias=None, bounds=None, number_choice="token"):
     """Decode with random logits (no model) through the processor: the worst case for a constraint.
 
     ``bias`` (V,) is added to every step's logits (a model that prefers some tokens)."""
-    proc = TrajectoryJSONLogitsProcessor(tokenizer, max_new_tokens=max_new, bounds=bounds)
+    proc = TrajectoryJSONLogitsProcessor(tokenizer, max_new_tokens=max_new, bounds=bounds, number_choice=number_choice)
     g = torch.Generator().manual_seed(seed)
     ids = torch.zeros((n_rows, 3), dtype=torch.long)
     done = torch.zeros(n_rows, dtype=torch.bool)
@@ -237,37 +237,6 @@ def test_number_choice_forces_the_naive_rules_token_at_every_number(numbers_toke
     assert parse_trajectory(tok.decode(ids[0, 3:], skip_special_tokens=True)).ok
 
 
-def _first_number(tok, scores, rule):
-    """The number the processor writes first (the x at 0.5 s) when every step's logits are ``scores``."""
-    from kept_lib.vlm.tokenizer import token_strings
-
-    prefix = tok('{"0.5 seconds": {"x": ', add_special_tokens=False)["input_ids"]
-    ids = torch.tensor([[0] + prefix])
-    proc = TrajectoryJSONLogitsProcessor(tok, max_new_tokens=96, number_choice=rule)
-    out = None
-    for t in range(1, ids.shape[1] + 1):  # the prompt is the first token: the rest is "generated"
-        out = proc(ids[:, :t], scores)
-    return float(token_strings(tok)[int(out.argmax())])
-
-
-def test_median_and_mean_take_the_middle_where_the_most_likely_token_takes_a_side(numbers_tokenizer):
-    from kept_lib.vlm.tokenizer import token_strings
-
-    tok = numbers_tokenizer
-    strings = token_strings(tok)
-    scores = torch.full((1, len(tok)), -40.0)
-    three = [strings.index(s) for s in ("2.0", "3.0", "9.0")]
-    scores[0, three] = torch.log(torch.tensor([0.4, 0.35, 0.25]))  # mode 2.0, median 3.0, mean 4.1
-    assert _first_number(tok, scores, "token") == 2.0
-    assert _first_number(tok, scores, "median") == 3.0
-    assert abs(_first_number(tok, scores, "mean") - 4.1) <= 0.2  # to the nearest number token
-
-
-@pytest.fixture(scope="module")
-def sign_apart_tokenizer():
-    return build_tiny_tokenizer(prompt_corpus(0, 32), 2048, "sign_apart")
-
-
 def _first_value(tok, scores, rule):
     """The first number (the x at 0.5 s) the processor writes, sign included, when every step's logits are
     ``scores``."""
@@ -283,6 +252,24 @@ def _first_value(tok, scores, rule):
         ids = torch.cat([ids, nxt[:, None]], dim=1)
     text = tok.decode(ids[0, 1 + len(prefix):], skip_special_tokens=True)
     return float(re.match(r"-?\d+\.\d", text).group(0))
+
+
+def test_median_and_mean_take_the_middle_where_the_most_likely_token_takes_a_side(numbers_tokenizer):
+    from kept_lib.vlm.tokenizer import token_strings
+
+    tok = numbers_tokenizer
+    strings = token_strings(tok)
+    scores = torch.full((1, len(tok)), -40.0)
+    three = [strings.index(s) for s in ("2.0", "3.0", "9.0")]
+    scores[0, three] = torch.log(torch.tensor([0.4, 0.35, 0.25]))  # mode 2.0, median 3.0, mean 4.1
+    assert _first_value(tok, scores, "token") == 2.0
+    assert _first_value(tok, scores, "median") == 3.0
+    assert abs(_first_value(tok, scores, "mean") - 4.1) <= 0.2  # to the nearest number token
+
+
+@pytest.fixture(scope="module")
+def sign_apart_tokenizer():
+    return build_tiny_tokenizer(prompt_corpus(0, 32), 2048, "sign_apart")
 
 
 def test_sign_apart_spells_a_value_and_its_negation_with_one_magnitude_token(sign_apart_tokenizer):
@@ -317,19 +304,10 @@ def test_sign_apart_number_choice_takes_the_likelier_sign_then_the_rules_magnitu
 
 def test_sign_apart_number_choice_always_gives_the_contract(sign_apart_tokenizer):
     tok = sign_apart_tokenizer
+    bias = torch.zeros(len(tok) + 7)
+    bias[tok.convert_tokens_to_ids("-")] = 4.0  # often negative
     for rule in ("median", "mean"):
-        proc = TrajectoryJSONLogitsProcessor(tok, max_new_tokens=160, number_choice=rule)
-        g = torch.Generator().manual_seed(3)
-        ids = torch.zeros((4, 3), dtype=torch.long)
-        minus = tok.convert_tokens_to_ids("-")
-        for _ in range(160):
-            scores = torch.randn((4, len(tok)), generator=g) * 3
-            scores[:, minus] += 4.0  # often negative
-            nxt = proc(ids, scores).argmax(dim=1)
-            ids = torch.cat([ids, nxt[:, None]], dim=1)
-            if bool((ids == proc.end_token_id).any(dim=1).all()):
-                break
-        texts = [tok.decode(r[3:], skip_special_tokens=True) for r in ids]
+        _, texts, _ = _simulate(tok, 4, 160, seed=3, bias=bias, number_choice=rule)
         assert all(parse_trajectory(t).ok for t in texts), texts
         assert any("-" in t for t in texts)
 
