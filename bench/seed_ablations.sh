@@ -5,7 +5,8 @@
 #
 #   bench/seed_ablations.sh            # ~55 min on a 2-core machine from an empty store (2026-12-18)
 #
-# Writes docs/results.json (+ the README block), docs/ablation-top_k0.json, docs/ablation-stage_c_only.json,
+# Writes docs/results.json (+ the README block), docs/ablation-top_k0.json, docs/ablation-top_k0_trained.json
+# (Stage C trained and run with K = 0: Table 4's K = 0 without the train / inference mismatch), docs/ablation-stage_c_only.json,
 # docs/ablation-number_choice_{token,median}.json (the paper's decoding and our other variant, the same models),
 # docs/ablation-head_trained.json (Stages A-C also training the tied output head, decoded by the most likely
 # token: the default before lever (n) of docs/finetune.md), and prints each seed's unconstrained parse rate.
@@ -19,6 +20,7 @@ seeds() {  # seed 0 = the default config (kb.seed is 42 there); else kept_lib.re
 }
 STAGE_C_ONLY="stage_a.enabled=false stage_b.enabled=false"   # Table 3: Stage C alone
 TOP_K0="predict.top_k=0"                                      # Table 4: no exemplar at inference (Stage C trained with K=2)
+TOP_K0_TRAINED="stage_c.top_k=0 predict.top_k=0"             # Table 4's K = 0 with a Stage C trained without exemplars too
 TOKEN="predict.number_choice=token"                           # the paper's decoding: each number its most likely token
 MEDIAN="predict.number_choice=median"                         # our other decoding variant (docs/vlm.md)
 HEAD_FULL='{vision_tower: frozen, merger: frozen, language_model: lora, lm_head: full}'
@@ -28,6 +30,7 @@ for s in 0 1 2; do  # the whole pipeline per seed (the encoder trains on both co
 done
 for s in 0 1 2; do  # the variants: predict + evaluate, or Stage(s) + predict + evaluate
   $KEPT run $(seeds $s) $TOP_K0
+  $KEPT run $(seeds $s) $TOP_K0_TRAINED
   $KEPT run $(seeds $s) $STAGE_C_ONLY
   $KEPT run $(seeds $s) $TOKEN
   $KEPT run $(seeds $s) $MEDIAN
@@ -38,6 +41,7 @@ for s in 0 1 2; do  # the variants: predict + evaluate, or Stage(s) + predict + 
 done
 $KEPT results --out docs/results.json --readme README.md --seeds 1,2
 $KEPT results --out docs/ablation-top_k0.json --seeds 1,2 $TOP_K0
+$KEPT results --out docs/ablation-top_k0_trained.json --seeds 1,2 $TOP_K0_TRAINED
 $KEPT results --out docs/ablation-stage_c_only.json --seeds 1,2 $STAGE_C_ONLY
 $KEPT results --out docs/ablation-number_choice_token.json --seeds 1,2 $TOKEN
 $KEPT results --out docs/ablation-number_choice_median.json --seeds 1,2 $MEDIAN
