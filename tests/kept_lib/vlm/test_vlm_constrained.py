@@ -1,4 +1,5 @@
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -184,8 +185,6 @@ _WHOLE_NUMBER = r"-?(0|[1-9][0-9]{0,2})\.[0-9]"
 
 def _naive_number_token(rule, strings, scores, signed, bound):
     """The rules written out: softmax over every whole in-range number token, then its median or mean."""
-    import re
-
     cands = sorted((float(s), i) for i, s in enumerate(strings)
                    if s and re.fullmatch(_WHOLE_NUMBER, s) and (signed or not s.startswith("-")) and abs(float(s)) <= bound)
     prob = np.exp(np.array([float(scores[i]) for _, i in cands], dtype=np.float64))
@@ -240,8 +239,6 @@ def test_number_choice_forces_the_naive_rules_token_at_every_number(numbers_toke
 def _first_value(tok, scores, rule):
     """The first number (the x at 0.5 s) the processor writes, sign included, when every step's logits are
     ``scores``."""
-    import re
-
     prefix = tok('{"0.5 seconds": {"x": ', add_special_tokens=False)["input_ids"]
     ids = torch.tensor([[0] + prefix])
     proc = TrajectoryJSONLogitsProcessor(tok, max_new_tokens=96, number_choice=rule)
