@@ -228,6 +228,7 @@ pretrain:
   val_limit: 32
   eval_every_steps: 0
   seed: 0
+  number_label_sigma: 0.0
   supervise: last_answer
   save_merged: true
   top_k: 2
@@ -276,6 +277,7 @@ stage_a:
   val_limit: 16
   eval_every_steps: 0
   seed: 0
+  number_label_sigma: 0.0
   supervise: last_answer
   save_merged: true
   tasks:
@@ -324,6 +326,7 @@ stage_b:
   val_limit: 16
   eval_every_steps: 0
   seed: 0
+  number_label_sigma: 0.0
   supervise: last_answer
   save_merged: true
   clips_file: finetune.parquet
@@ -366,6 +369,7 @@ stage_c:
   val_limit: 16
   eval_every_steps: 0
   seed: 0
+  number_label_sigma: 0.0
   supervise: last_answer
   save_merged: true
   top_k: 2

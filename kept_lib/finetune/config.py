@@ -64,6 +64,7 @@ class LoRAStageConfig(BaseModel):
     val_limit: int = 64  # cap on validation samples taken from the val subset (0 = no validation)
     eval_every_steps: int = 0  # validation loss every N optimizer steps (0 = once per epoch and at the end)
     seed: int = 0  # seeds sample selection, templates, LoRA init and shuffling
+    number_label_sigma: float = Field(0.0, ge=0)  # ours, not the paper's: > 0 trains each whole-number answer token on a Gaussian target over the vocabulary's number tokens by value, of this std in the contract's units (m, km/h; kept_lib.finetune.loss.NumberTargets); 0 = one-hot cross-entropy (the paper)
     supervise: Literal["last_answer", "every_answer"] = "last_answer"  # which assistant turns carry the loss: the last one (paper; LLaMA-Factory mask_history: true) or every one, the reference scenes' answers in the prompt too (mask_history: false)
     save_merged: bool = True  # also write model/ (the merged model, same layout as backbone/model)
 

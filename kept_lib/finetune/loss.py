@@ -1,7 +1,19 @@
-"""The answer-token loss: summed next-token cross-entropy on supervised positions, and its validation mean."""
+"""The answer-token loss: summed next-token cross-entropy on supervised positions, and its validation mean.
+
+A number of the contract (``12.3``) is one token of the vocabulary, and one-hot cross-entropy counts
+``12.4`` as wrong as ``50.0`` when the answer is ``12.3``: nothing in the loss says the tokens are ordered.
+``NumberTargets`` (our option, off by default and in the paper) replaces the one-hot target at a position
+whose label is a whole-number token by a Gaussian over the vocabulary's whole-number tokens by value,
+centred on the label's value (the "HL-Gauss" targets of Imani & White 2018, Farebrother et al. 2024): a
+model trained on it puts its mass on values near the answer, which is what the ``mean`` / ``median``
+number choice of the constrained decoder reads. The validation loss stays the one-hot cross-entropy, the
+log-likelihood of the true answer, so that runs with and without it are compared on one scale.
+"""
 
 from __future__ import annotations
 
+import re
+from dataclasses import dataclass
 from typing import Any
 
 import torch
@@ -10,12 +22,67 @@ from torch import nn
 from kept_lib.finetune.batches import IGNORE_INDEX, SFTDataset, collate, model_inputs, to_device
 
 
-def answer_token_loss(logits: torch.Tensor, labels: torch.Tensor) -> tuple[torch.Tensor, int]:
+#: A whole number as the contract writes it: an optional minus, digits, one decimal (``-12.3``).
+WHOLE_NUMBER = re.compile(r"-?[0-9]+\.[0-9]")
+
+
+@dataclass(frozen=True)
+class NumberTargets:
+    """The whole-number tokens of a vocabulary, their values, and the width of the value-smoothed targets.
+
+    Attributes:
+        token_ids: (N,) long, the ids of the tokens that spell one whole number (``WHOLE_NUMBER``).
+        values: (N,) float64, their values.
+        sigma: std of the Gaussian target over ``values`` (the contract's units: m, km/h), > 0.
+    """
+
+    token_ids: torch.Tensor
+    values: torch.Tensor
+    sigma: float
+
+    @classmethod
+    def of_tokenizer(cls, tokenizer, sigma: float) -> NumberTargets:
+        """The whole-number tokens of ``tokenizer`` (decoded by ``token_strings``) with targets of std ``sigma``.
+
+        Raises:
+            ValueError: ``sigma`` is not positive, or the vocabulary has no whole-number token.
+        """
+        from kept_lib.vlm.tokenizer import token_strings
+
+        if not sigma > 0:
+            raise ValueError(f"the value-smoothed targets need sigma > 0, got {sigma}")
+        pairs = [(i, float(s)) for i, s in enumerate(token_strings(tokenizer)) if s and WHOLE_NUMBER.fullmatch(s)]
+        if not pairs:
+            raise ValueError("the vocabulary has no whole-number token (e.g. '12.3') to smooth the targets over")
+        return cls(torch.tensor([i for i, _ in pairs], dtype=torch.long),
+                   torch.tensor([v for _, v in pairs], dtype=torch.float64), float(sigma))
+
+    def target_rows(self, label_ids: torch.Tensor) -> torch.Tensor:
+        """(n, N) the Gaussian targets over ``token_ids`` of labels ``label_ids`` (n,), all whole numbers.
+
+        Each row sums to 1 and peaks at the label's own token.
+        """
+        index = torch.searchsorted(self.token_ids, label_ids.cpu())  # token_ids ascend by construction
+        centre = self.values[index]  # (n,)
+        z = (self.values[None, :] - centre[:, None]) / self.sigma  # (n, N)
+        return torch.softmax(-0.5 * z * z, dim=1)
+
+    def is_number(self, label_ids: torch.Tensor) -> torch.Tensor:
+        """(…) bool: which of ``label_ids`` are whole-number tokens."""
+        return torch.isin(label_ids, self.token_ids.to(label_ids.device))
+
+
+def answer_token_loss(logits: torch.Tensor, labels: torch.Tensor,
+                      number_targets: NumberTargets | None = None) -> tuple[torch.Tensor, int]:
     """Summed next-token cross-entropy over supervised positions.
 
     Args:
         logits: (B, L, V) model output.
         labels: (B, L) with ``-100`` on masked positions (labels[t] is the token at t).
+        number_targets: None: one-hot targets everywhere (the paper). Else a supervised position whose label
+            is a whole-number token gets ``number_targets``' Gaussian target over the whole-number tokens
+            instead, ``-sum_j q_j log p_j`` (the log-probabilities over the whole vocabulary, so the mass
+            the model gives any other token is still paid for); every other position keeps its one-hot term.
 
     Returns:
         (sum of token losses as a scalar tensor, number of supervised tokens).
@@ -23,12 +90,19 @@ def answer_token_loss(logits: torch.Tensor, labels: torch.Tensor) -> tuple[torch
     shift_logits = logits[:, :-1, :].float()
     shift_labels = labels[:, 1:].to(shift_logits.device)
     n = int((shift_labels != IGNORE_INDEX).sum())
-    loss = nn.functional.cross_entropy(
-        shift_logits.reshape(-1, shift_logits.shape[-1]),
-        shift_labels.reshape(-1),
-        ignore_index=IGNORE_INDEX,
-        reduction="sum",
-    )
+    flat_logits = shift_logits.reshape(-1, shift_logits.shape[-1])  # (B*(L-1), V)
+    flat_labels = shift_labels.reshape(-1)  # (B*(L-1),)
+    if number_targets is None:
+        loss = nn.functional.cross_entropy(flat_logits, flat_labels, ignore_index=IGNORE_INDEX, reduction="sum")
+        return loss, n
+    number = number_targets.is_number(flat_labels)  # (B*(L-1),) bool; IGNORE_INDEX is no token
+    one_hot_labels = flat_labels.masked_fill(number, IGNORE_INDEX)
+    loss = nn.functional.cross_entropy(flat_logits, one_hot_labels, ignore_index=IGNORE_INDEX, reduction="sum")
+    if bool(number.any()):
+        log_p = torch.log_softmax(flat_logits[number], dim=-1)  # (m, V)
+        ids = number_targets.token_ids.to(log_p.device)
+        q = number_targets.target_rows(flat_labels[number]).to(log_p)  # (m, N)
+        loss = loss - (q * log_p[:, ids]).sum()
     return loss, n
 
 
@@ -63,4 +137,4 @@ def evaluate_loss(
     return float(total[0] / total[1]) if total[1] > 0 else float("nan")
 
 
-__all__ = ["answer_token_loss", "evaluate_loss"]
+__all__ = ["NumberTargets", "WHOLE_NUMBER", "answer_token_loss", "evaluate_loss"]

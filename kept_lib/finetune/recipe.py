@@ -34,6 +34,7 @@ from kept_lib.finetune.config import LoRAStageConfig
 from kept_lib.finetune.curves import save_curves
 from kept_lib.finetune.encoding import EncodedSFTDataset, SFTEncoder, token_stats
 from kept_lib.finetune.lora import apply_trainable, count_parameters, merge_lora, trainable_parameter_names
+from kept_lib.finetune.loss import NumberTargets
 from kept_lib.finetune.sft_files import export_llamafactory, write_jsonl
 from kept_lib.finetune.start_model import LINEAGE_FILE, resolve_start, vlm_config
 from kept_lib.finetune.train import train_lora
@@ -113,11 +114,13 @@ def run_lora_stage(
     # docs/vlm.md): their ops are too small to gain from threads, and OpenMP spin-waits cost a lot on a
     # busy machine; larger micro-batches (the defaults: 2 in Stage A/B/C, 8 in pretrain) get torch's default.
     threads = cpu_threads_for(vlm_cfg, cfg.per_device_batch_size) if device.type == "cpu" else None
+    number_targets = (NumberTargets.of_tokenizer(processor.tokenizer, cfg.number_label_sigma)
+                      if cfg.number_label_sigma > 0 else None)
     with torch_threads(threads):
         result = train_lora(
             model, train_set, val_set, cfg,
             pad_token_id=encoder.pad_id, checkpoint_dir=ckpt_dir, device=device, dtype=dtype,
-            progress=ctx.progress, log=ctx.log, data_digest=data_digest,
+            progress=ctx.progress, log=ctx.log, data_digest=data_digest, number_targets=number_targets,
         )
     t_train = time.monotonic() - t0 - t_data
 

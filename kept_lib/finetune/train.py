@@ -66,7 +66,7 @@ from kept_lib.finetune.batch_plan import build_scheduler, grad_accum_per_rank, m
 from kept_lib.finetune.batches import IGNORE_INDEX, SFTDataset, collate, model_inputs, to_device
 from kept_lib.finetune.config import LoRAStageConfig
 from kept_lib.finetune.lora import component_of
-from kept_lib.finetune.loss import answer_token_loss, evaluate_loss
+from kept_lib.finetune.loss import NumberTargets, answer_token_loss, evaluate_loss
 from kept_lib.finetune.ranks import (
     broadcast_checkpoint_choice,
     max_abs_diff_to_rank0,
@@ -153,6 +153,7 @@ class _Run:
     accum: int  # micro-batches this rank accumulates per optimizer step
     total_steps: int
     fingerprint: dict[str, Any]  # what a checkpoint must match to be resumed
+    number_targets: NumberTargets | None  # value-smoothed targets of whole-number tokens (None: one-hot)
 
     @property
     def device(self) -> torch.device:
@@ -195,6 +196,7 @@ def train_lora(
     log: logging.Logger | None = None,
     accelerator: Any = None,
     data_digest: str | None = None,
+    number_targets: NumberTargets | None = None,
 ) -> TrainResult:
     """Train ``model``'s trainable parameters (already chosen by ``apply_trainable``) in place.
 
@@ -214,6 +216,9 @@ def train_lora(
             under ``accelerate launch`` / ``torchrun``).
         data_digest: a digest of the training data; under data parallelism every rank must pass the same
             one (checked), so ranks that built different data fail instead of training on mixed sets.
+        number_targets: the whole-number tokens and the width of their value-smoothed training targets
+            (``cfg.number_label_sigma``; ``answer_token_loss``); None: one-hot targets. The validation loss is
+            the one-hot cross-entropy either way.
 
     Returns:
         The ``TrainResult`` with the loss curves of the whole run (restored ones included on resume).
@@ -225,7 +230,10 @@ def train_lora(
     t_start = time.monotonic()
     if accelerator is None:
         accelerator = _default_accelerator(model, device)
-    run = _prepare(model, train_set, val_set, cfg, accelerator, dtype, pad_token_id, data_digest)
+    if (number_targets is None) != (cfg.number_label_sigma == 0):
+        raise ValueError(f"number_label_sigma is {cfg.number_label_sigma} but number_targets is "
+                         f"{'missing' if number_targets is None else 'given'}")
+    run = _prepare(model, train_set, val_set, cfg, accelerator, dtype, pad_token_id, data_digest, number_targets)
     step, curves, resumed_from = _resume(run, checkpoint_dir, log)
     start_diff = max_abs_diff_to_rank0(accelerator, run.named) if run.world > 1 else 0.0
     if start_diff > 0:  # DDP overwrites them with rank 0's below; say so, it means unseeded init
@@ -278,7 +286,8 @@ def _param_groups(named: list[tuple[str, nn.Parameter]], cfg: LoRAStageConfig) -
 
 
 def _prepare(model: nn.Module, train_set: SFTDataset, val_set: SFTDataset | None, cfg: LoRAStageConfig,
-             accelerator: Any, dtype: torch.dtype, pad_token_id: int, data_digest: str | None) -> _Run:
+             accelerator: Any, dtype: torch.dtype, pad_token_id: int, data_digest: str | None,
+             number_targets: NumberTargets | None) -> _Run:
     """Check the world size, put the model on the device in training mode, make the optimizer, plan the run.
 
     Raises:
@@ -321,7 +330,7 @@ def _prepare(model: nn.Module, train_set: SFTDataset, val_set: SFTDataset | None
                      "names": [n for n, _ in named], "data": data_digest})
     return _Run(cfg=cfg, accelerator=accelerator, dtype=dtype, pad_token_id=pad_token_id, train_set=train_set,
                 val_set=val_set, named=named, optimizer=optimizer, scheduler=scheduler, single=single, plan=plan,
-                accum=accum, total_steps=total_steps, fingerprint=fingerprint)
+                accum=accum, total_steps=total_steps, fingerprint=fingerprint, number_targets=number_targets)
 
 
 def _resume(run: _Run, checkpoint_dir: Path, log: logging.Logger) -> tuple[int, list[dict[str, float]], int]:
@@ -369,7 +378,7 @@ def _train_step(run: _Run, ddp_model: nn.Module, s: int, counts: _Counts) -> dic
         with ctx, torch.random.fork_rng(devices=rng_devices):
             torch.manual_seed(_micro_batch_seed(cfg.seed, s * cfg.grad_accum + run.rank + world * j))
             logits = ddp_model(**model_inputs(batch)).logits
-            loss, _ = answer_token_loss(logits, batch["labels"])
+            loss, _ = answer_token_loss(logits, batch["labels"], run.number_targets)
             accelerator.backward((loss if w else loss * 0.0) / denom)
         loss_sum += float(loss.detach()) * w
         counts.micro_batches += 1

@@ -139,3 +139,20 @@ def test_head_lr_is_the_head_groups_rate_and_resumes_exactly(tmp_path, monkeypat
 def test_head_lr_without_a_trained_head_is_refused():
     with pytest.raises(ValueError, match="head_lr"):
         _cfg(head_lr=1e-4)  # the default policy trains LoRA only
+
+
+def test_number_label_sigma_and_number_targets_go_together(tmp_path):
+    from kept_lib.finetune.loss import NumberTargets
+
+    targets = NumberTargets(torch.arange(3, 8), torch.linspace(1.0, 1.4, 5, dtype=torch.float64), 0.1)
+    cfg = _cfg(epochs=1)
+    with pytest.raises(ValueError, match="number_targets is given"):
+        train_lora(apply_trainable(tiny_qwen2vl(), cfg), ToySFT(4), None, cfg, pad_token_id=PAD,
+                   checkpoint_dir=tmp_path / "a", number_targets=targets)
+    smoothed = _cfg(epochs=1, number_label_sigma=0.1)
+    with pytest.raises(ValueError, match="number_targets is missing"):
+        train_lora(apply_trainable(tiny_qwen2vl(), smoothed), ToySFT(4), None, smoothed, pad_token_id=PAD,
+                   checkpoint_dir=tmp_path / "b")
+    res = train_lora(apply_trainable(tiny_qwen2vl(), smoothed), ToySFT(4), ToySFT(2, seed=2), smoothed,
+                     pad_token_id=PAD, checkpoint_dir=tmp_path / "c", number_targets=targets)
+    assert res.steps_done == 1 and all(math.isfinite(x) for x in res.train_losses + res.val_losses)
