@@ -444,6 +444,7 @@ ablations:
   - 2
   - 3
   - 4
+  top_k_training: fixed
   encoder_variants:
   - spatial_only
   - frequency_only

@@ -16,7 +16,7 @@ import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
@@ -38,6 +38,7 @@ class AblationsConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     top_ks: list[int] = Field(default_factory=lambda: [0, 1, 2, 3, 4])  # predict.top_k per `top_k` variant (Table 4); each <= retrieve.top_k
+    top_k_training: Literal["fixed", "matched"] = "fixed"  # `top_k` variants: "fixed" keeps Stage C's training K (stage_c.top_k; the paper's Table 4) and varies predict.top_k only; "matched" trains Stage C at each K too (stage_c.top_k=K: Stage C, predict and evaluate recomputed per K)
     encoder_variants: list[EncoderVariant] = Field(
         default_factory=lambda: ["spatial_only", "frequency_only", "full"]
     )  # encoder.model.variant per `encoder` variant (Table 6)
@@ -110,8 +111,12 @@ def variants(name: str, settings: AblationsConfig | None = None) -> list[Variant
             Variant({"Stage A": off, "Stage B": off}, ("stage_a.enabled=false", "stage_b.enabled=false")),
         ]
     if name == "top_k":
-        # Inference-time K; Stage C keeps its training K (as in the paper's Table 4).
-        return [Variant({"Top-K": k}, (f"predict.top_k={k}",)) for k in _listed(s.top_ks, "top_ks")]
+        ks = _listed(s.top_ks, "top_ks")
+        if s.top_k_training == "matched":  # Stage C trained with the exemplars it is run with
+            return [Variant({"Top-K": k, "Stage C Top-K": k}, (f"stage_c.top_k={k}", f"predict.top_k={k}")) for k in ks]
+        # Inference-time K; Stage C keeps its training K (as in the paper's Table 4), which
+        # ablation_variants writes beside it
+        return [Variant({"Top-K": k}, (f"predict.top_k={k}",)) for k in ks]
     if name == "encoder":
         return [Variant({"Encoder": v}, (f"encoder.model.variant={v}",))
                 for v in _listed(s.encoder_variants, "encoder_variants")]
@@ -156,6 +161,8 @@ def ablation_variants(name: str, cfg: Any) -> list[Variant]:
         if too_many:
             raise ConfigError(f"ablations.top_ks {too_many} exceed retrieve.top_k={cfg.retrieve.top_k} "
                               "(the neighbours stored per clip)")
+        if cfg.ablations.top_k_training == "fixed":  # every row says which K its Stage C was trained with
+            found = [Variant({**v.labels, "Stage C Top-K": cfg.stage_c.top_k}, v.overrides) for v in found]
     return found
 
 

@@ -115,6 +115,8 @@ RETRIEVE_AND_BELOW = {"retrieve", "stage_c", "predict", "baselines", "evaluate"}
                     (LORA_AND_BELOW, {"stage_a", "stage_b"})]),
         # a variant equal to the base (the smoke config's predict.top_k=1, encoder variant full) reuses everything
         ("top_k", [({"predict", "evaluate"}, set())] + [(set(), set())] + [({"predict", "evaluate"}, set())] * 3),
+        # matched: Stage C retrained at each K but the base's (the smoke config trains and runs at K = 1)
+        ("top_k_matched", [(LORA_AND_BELOW, set())] + [(set(), set())] + [(LORA_AND_BELOW, set())] * 3),
         # the kb artifact (embeddings and every index) is shared by all four strategies
         ("retrieval", [(RETRIEVE_AND_BELOW, set())] * 4),
         ("encoder", [({"encoder", "kb"} | RETRIEVE_AND_BELOW, set())] * 2 + [(set(), set())]),
@@ -126,8 +128,19 @@ def test_each_variant_changes_exactly_the_keys_its_overrides_reach(frozen_code, 
     # the base: the smoke config, with the lists the variants need (its kb builds every strategy)
     base = ["kb.ablation_strategies=[exact, kmeans, hnsw, kmeans_hnsw]", "retrieve.bench=true",
             "ablations.backbones=[/m/Qwen2-VL-2B, /m/Qwen2.5-VL-3B]"]
+    if name == "top_k_matched":
+        name, base = "top_k", [*base, "ablations.top_k_training=matched"]
     cfg = load_config(PipelineConfig, [SMOKE], base)
     assert [_changed_keys(base, v) for v in ablation_variants(name, cfg)] == expected
+
+
+def test_top_k_rows_name_the_k_stage_c_was_trained_with():
+    fixed = ablation_variants("top_k", load_config(PipelineConfig, [SMOKE], ["ablations.top_ks=[0, 2]"]))
+    assert [v.labels for v in fixed] == [{"Top-K": 0, "Stage C Top-K": 1}, {"Top-K": 2, "Stage C Top-K": 1}]
+    matched = ablation_variants("top_k", load_config(PipelineConfig, [SMOKE], ["ablations.top_ks=[0, 2]",
+                                                                               "ablations.top_k_training=matched"]))
+    assert [v.labels for v in matched] == [{"Top-K": 0, "Stage C Top-K": 0}, {"Top-K": 2, "Stage C Top-K": 2}]
+    assert matched[1].overrides == ("stage_c.top_k=2", "predict.top_k=2")
 
 
 def test_ablation_variants_checks_the_rest_of_the_config():
