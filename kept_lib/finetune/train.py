@@ -280,8 +280,9 @@ def _param_groups(named: list[tuple[str, nn.Parameter]], cfg: LoRAStageConfig) -
     scales each group's own peak rate."""
     if cfg.head_lr is None:
         return [{"params": [p for _, p in named]}]
-    head = [p for n, p in named if component_of(n) in ("lm_head", "embed_tokens")]
-    rest = [p for n, p in named if component_of(n) not in ("lm_head", "embed_tokens")]
+    in_head = [component_of(n) in ("lm_head", "embed_tokens") for n, _ in named]
+    head = [p for (_, p), h in zip(named, in_head) if h]
+    rest = [p for (_, p), h in zip(named, in_head) if not h]
     return [g for g in ({"params": rest}, {"params": head, "lr": cfg.head_lr}) if g["params"]]
 
 

@@ -404,11 +404,10 @@ def chosen_sign_or_number(rule: str, row_scores, allowed, minus_id: int, whole_i
     import torch
 
     usable = whole_ids[torch.isin(whole_ids, allowed)]  # (n,)
-    if not bool((allowed == minus_id).any()) or len(usable) == 0:
-        return chosen_number_token(rule, row_scores, allowed, whole_ids, whole_values)
-    prob_minus = torch.softmax(torch.cat([row_scores[minus_id].reshape(1), row_scores[usable]]).double(), 0)[0]
-    if float(prob_minus) > 0.5:
-        return torch.tensor([minus_id], dtype=allowed.dtype)
+    if bool((allowed == minus_id).any()) and len(usable) > 0:
+        prob_minus = torch.softmax(torch.cat([row_scores[minus_id].reshape(1), row_scores[usable]]).double(), 0)[0]
+        if float(prob_minus) > 0.5:
+            return torch.tensor([minus_id], dtype=allowed.dtype)
     return chosen_number_token(rule, row_scores, allowed, whole_ids, whole_values)
 
 
