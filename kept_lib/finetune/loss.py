@@ -3,8 +3,9 @@
 A number of the contract (``12.3``) is one token of the vocabulary, and one-hot cross-entropy counts
 ``12.4`` as wrong as ``50.0`` when the answer is ``12.3``: nothing in the loss says the tokens are ordered.
 ``NumberTargets`` (our option, off by default and in the paper) replaces the one-hot target at a position
-whose label is a whole-number token by a Gaussian over the vocabulary's whole-number tokens by value,
-centred on the label's value (the "HL-Gauss" targets of Imani & White 2018, Farebrother et al. 2024): a
+whose label is a whole-number token written as a JSON value (right after a token that ends in ``:``, as
+``"x": 12.3``; not a key such as the horizon ``"1.0 seconds"``, which must be exact) by a Gaussian over the
+vocabulary's whole-number tokens by value, centred on the label's value (the "HL-Gauss" targets of Imani & White 2018, Farebrother et al. 2024): a
 model trained on it puts its mass on values near the answer, which is what the ``mean`` / ``median``
 number choice of the constrained decoder reads. The validation loss stays the one-hot cross-entropy, the
 log-likelihood of the true answer, so that runs with and without it are compared on one scale.
@@ -24,6 +25,8 @@ from kept_lib.finetune.batches import IGNORE_INDEX, SFTDataset, collate, model_i
 
 #: A whole number as the contract writes it: an optional minus, digits, one decimal (``-12.3``).
 WHOLE_NUMBER = re.compile(r"-?[0-9]+\.[0-9]")
+#: A token after which a JSON value starts: it ends in a colon, perhaps with spaces (``', "y": '``).
+BEFORE_VALUE = re.compile(r".*: *", re.DOTALL)
 
 
 @dataclass(frozen=True)
@@ -34,11 +37,14 @@ class NumberTargets:
         token_ids: (N,) long, the ids of the tokens that spell one whole number (``WHOLE_NUMBER``).
         values: (N,) float64, their values.
         sigma: std of the Gaussian target over ``values`` (the contract's units: m, km/h), > 0.
+        before_value_ids: (K,) long, the tokens after which a number is a JSON value (``BEFORE_VALUE``): only
+            there is its target smoothed.
     """
 
     token_ids: torch.Tensor
     values: torch.Tensor
     sigma: float
+    before_value_ids: torch.Tensor
 
     @classmethod
     def of_tokenizer(cls, tokenizer, sigma: float) -> NumberTargets:
@@ -51,11 +57,14 @@ class NumberTargets:
 
         if not sigma > 0:
             raise ValueError(f"the value-smoothed targets need sigma > 0, got {sigma}")
-        pairs = [(i, float(s)) for i, s in enumerate(token_strings(tokenizer)) if s and WHOLE_NUMBER.fullmatch(s)]
+        strings = token_strings(tokenizer)
+        pairs = [(i, float(s)) for i, s in enumerate(strings) if s and WHOLE_NUMBER.fullmatch(s)]
         if not pairs:
             raise ValueError("the vocabulary has no whole-number token (e.g. '12.3') to smooth the targets over")
+        before = [i for i, s in enumerate(strings) if s and BEFORE_VALUE.fullmatch(s)]
         return cls(torch.tensor([i for i, _ in pairs], dtype=torch.long),
-                   torch.tensor([v for _, v in pairs], dtype=torch.float64), float(sigma))
+                   torch.tensor([v for _, v in pairs], dtype=torch.float64), float(sigma),
+                   torch.tensor(before, dtype=torch.long))
 
     def target_rows(self, label_ids: torch.Tensor) -> torch.Tensor:
         """(n, N) the Gaussian targets over ``token_ids`` of labels ``label_ids`` (n,), all whole numbers.
@@ -67,9 +76,11 @@ class NumberTargets:
         z = (self.values[None, :] - centre[:, None]) / self.sigma  # (n, N)
         return torch.softmax(-0.5 * z * z, dim=1)
 
-    def is_number(self, label_ids: torch.Tensor) -> torch.Tensor:
-        """(…) bool: which of ``label_ids`` are whole-number tokens."""
-        return torch.isin(label_ids, self.token_ids.to(label_ids.device))
+    def is_value(self, label_ids: torch.Tensor, previous_ids: torch.Tensor) -> torch.Tensor:
+        """(…) bool: which of ``label_ids`` are whole-number tokens written as a JSON value, i.e. right after a
+        ``before_value_ids`` token (``previous_ids``, the same shape: the token before each label)."""
+        return (torch.isin(label_ids, self.token_ids.to(label_ids.device))
+                & torch.isin(previous_ids, self.before_value_ids.to(previous_ids.device)))
 
 
 def answer_token_loss(logits: torch.Tensor, labels: torch.Tensor,
@@ -80,8 +91,9 @@ def answer_token_loss(logits: torch.Tensor, labels: torch.Tensor,
         logits: (B, L, V) model output.
         labels: (B, L) with ``-100`` on masked positions (labels[t] is the token at t).
         number_targets: None: one-hot targets everywhere (the paper). Else a supervised position whose label
-            is a whole-number token gets ``number_targets``' Gaussian target over the whole-number tokens
-            instead, ``-sum_j q_j log p_j`` (the log-probabilities over the whole vocabulary, so the mass
+            is a whole-number token written as a JSON value (after a token ending in ``:``; its previous label,
+            so the answer's first token never is one) gets ``number_targets``' Gaussian target over the
+            whole-number tokens instead, ``-sum_j q_j log p_j`` (the log-probabilities over the whole vocabulary, so the mass
             the model gives any other token is still paid for); every other position keeps its one-hot term.
 
     Returns:
@@ -95,7 +107,8 @@ def answer_token_loss(logits: torch.Tensor, labels: torch.Tensor,
     if number_targets is None:
         loss = nn.functional.cross_entropy(flat_logits, flat_labels, ignore_index=IGNORE_INDEX, reduction="sum")
         return loss, n
-    number = number_targets.is_number(flat_labels)  # (B*(L-1),) bool; IGNORE_INDEX is no token
+    previous = labels[:, :-1].to(shift_logits.device).reshape(-1)  # (B*(L-1),) the token before each label
+    number = number_targets.is_value(flat_labels, previous)  # (B*(L-1),) bool; IGNORE_INDEX is no token
     one_hot_labels = flat_labels.masked_fill(number, IGNORE_INDEX)
     loss = nn.functional.cross_entropy(flat_logits, one_hot_labels, ignore_index=IGNORE_INDEX, reduction="sum")
     if bool(number.any()):

@@ -144,7 +144,7 @@ def test_head_lr_without_a_trained_head_is_refused():
 def test_number_label_sigma_and_number_targets_go_together(tmp_path):
     from kept_lib.finetune.loss import NumberTargets
 
-    targets = NumberTargets(torch.arange(3, 8), torch.linspace(1.0, 1.4, 5, dtype=torch.float64), 0.1)
+    targets = NumberTargets(torch.arange(3, 8), torch.linspace(1.0, 1.4, 5, dtype=torch.float64), 0.1, torch.tensor([2]))
     cfg = _cfg(epochs=1)
     with pytest.raises(ValueError, match="number_targets is given"):
         train_lora(apply_trainable(tiny_qwen2vl(), cfg), ToySFT(4), None, cfg, pad_token_id=PAD,
