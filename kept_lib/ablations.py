@@ -111,12 +111,11 @@ def variants(name: str, settings: AblationsConfig | None = None) -> list[Variant
             Variant({"Stage A": off, "Stage B": off}, ("stage_a.enabled=false", "stage_b.enabled=false")),
         ]
     if name == "top_k":
-        ks = _listed(s.top_ks, "top_ks")
-        if s.top_k_training == "matched":  # Stage C trained with the exemplars it is run with
-            return [Variant({"Top-K": k, "Stage C Top-K": k}, (f"stage_c.top_k={k}", f"predict.top_k={k}")) for k in ks]
-        # Inference-time K; Stage C keeps its training K (as in the paper's Table 4), which
-        # ablation_variants writes beside it
-        return [Variant({"Top-K": k}, (f"predict.top_k={k}",)) for k in ks]
+        # Inference-time K; Stage C keeps its training K (as in the paper's Table 4), or, matched, is trained
+        # with the exemplars it is run with. ablation_variants writes the training K beside each row.
+        matched = s.top_k_training == "matched"
+        return [Variant({"Top-K": k}, ((f"stage_c.top_k={k}",) if matched else ()) + (f"predict.top_k={k}",))
+                for k in _listed(s.top_ks, "top_ks")]
     if name == "encoder":
         return [Variant({"Encoder": v}, (f"encoder.model.variant={v}",))
                 for v in _listed(s.encoder_variants, "encoder_variants")]
@@ -161,8 +160,9 @@ def ablation_variants(name: str, cfg: Any) -> list[Variant]:
         if too_many:
             raise ConfigError(f"ablations.top_ks {too_many} exceed retrieve.top_k={cfg.retrieve.top_k} "
                               "(the neighbours stored per clip)")
-        if cfg.ablations.top_k_training == "fixed":  # every row says which K its Stage C was trained with
-            found = [Variant({**v.labels, "Stage C Top-K": cfg.stage_c.top_k}, v.overrides) for v in found]
+        matched = cfg.ablations.top_k_training == "matched"  # every row says which K its Stage C was trained with
+        found = [Variant({**v.labels, "Stage C Top-K": v.labels["Top-K"] if matched else cfg.stage_c.top_k}, v.overrides)
+                 for v in found]
     return found
 
 

@@ -5,9 +5,9 @@ A number of the contract (``12.3``) is one token of the vocabulary, and one-hot 
 ``NumberTargets`` (our option, off by default and in the paper) replaces the one-hot target at a position
 whose label is a whole-number token written as a JSON value (right after a token that ends in ``:``, as
 ``"x": 12.3``; not a key such as the horizon ``"1.0 seconds"``, which must be exact) by a Gaussian over the
-vocabulary's whole-number tokens by value, centred on the label's value (the "HL-Gauss" targets of Imani & White 2018, Farebrother et al. 2024): a
-model trained on it puts its mass on values near the answer, which is what the ``mean`` / ``median``
-number choice of the constrained decoder reads. The validation loss stays the one-hot cross-entropy, the
+vocabulary's whole-number tokens by value, centred on the label's value (the "HL-Gauss" targets of Imani &
+White 2018, Farebrother et al. 2024): a model trained on it puts its mass on values near the answer, which is
+what the ``mean`` / ``median`` number choice of the constrained decoder reads. The validation loss stays the one-hot cross-entropy, the
 log-likelihood of the true answer, so that runs with and without it are compared on one scale.
 """
 
@@ -93,8 +93,9 @@ def answer_token_loss(logits: torch.Tensor, labels: torch.Tensor,
         number_targets: None: one-hot targets everywhere (the paper). Else a supervised position whose label
             is a whole-number token written as a JSON value (after a token ending in ``:``; its previous label,
             so the answer's first token never is one) gets ``number_targets``' Gaussian target over the
-            whole-number tokens instead, ``-sum_j q_j log p_j`` (the log-probabilities over the whole vocabulary, so the mass
-            the model gives any other token is still paid for); every other position keeps its one-hot term.
+            whole-number tokens instead, ``-sum_j q_j log p_j`` (the log-probabilities over the whole vocabulary,
+            so the mass the model gives any other token is still paid for); every other position keeps its
+            one-hot term.
 
     Returns:
         (sum of token losses as a scalar tensor, number of supervised tokens).

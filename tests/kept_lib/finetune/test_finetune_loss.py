@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from kept_lib.finetune.batches import IGNORE_INDEX
-from kept_lib.finetune.loss import answer_token_loss
+from kept_lib.finetune.loss import NumberTargets, answer_token_loss
 
 
 def test_answer_token_loss_counts_only_supervised_tokens():
@@ -20,8 +20,6 @@ def test_answer_token_loss_counts_only_supervised_tokens():
 
 
 # ------------------------------------------------------------------ value-smoothed number targets (HL-Gauss)
-
-from kept_lib.finetune.loss import NumberTargets  # noqa: E402
 
 
 def _targets(sigma: float) -> NumberTargets:
