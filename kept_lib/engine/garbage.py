@@ -112,7 +112,11 @@ def _unless_locked(store: ArtifactStore, item: Garbage) -> Iterator[bool]:
     if not item.key or not lock.is_file():
         yield True
         return
-    fd = os.open(lock, os.O_RDWR)
+    try:
+        fd = os.open(lock, os.O_RDWR | os.O_NOFOLLOW | os.O_CLOEXEC)
+    except OSError:  # a symlink planted as a lock (ELOOP) is no build in progress
+        yield True
+        return
     try:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)

@@ -17,7 +17,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-from kept_lib.engine.store import ArtifactStore, StoreError, digest, write_json_atomic
+from kept_lib.engine.store import ArtifactStore, StoreError, digest, real_dir, write_json_atomic
 
 RUNS_DIR = "_runs"
 # Config sections that are in no artifact key and cannot change a result (where the store is, progress bars,
@@ -106,14 +106,17 @@ class RunRecord:
         if self.unwritable:
             return
         try:
-            write_json_atomic(self.path, self.to_json())
-            write_json_atomic(self.store.root / RUNS_DIR / "latest.json", self.to_json())
-        except OSError as e:
+            runs = real_dir(self.store.root, RUNS_DIR)  # never a symlink planted in the store
+            write_json_atomic(runs / f"{self.run_id}.json", self.to_json())
+            write_json_atomic(runs / "latest.json", self.to_json())
+        except (OSError, StoreError) as e:
             # A read-only store (a shared or mounted one) must still serve a fully cached run; a stage that
-            # has to compute fails on its own with the store's "not writable" error.
+            # has to compute fails on its own with the store's "not writable" error. A symlinked _runs/ is
+            # refused the same way (real_dir's StoreError), never written through.
             self.unwritable = True
-            log.warning("kept: the run record %s is not written: the store is not writable (%s)", self.path,
-                        e.strerror or e)
+            cause = e if isinstance(e, OSError) else e.__cause__
+            reason = f"the store is not writable ({cause.strerror or cause})" if isinstance(cause, OSError) else str(e)
+            log.warning("kept: the run record %s is not written: %s", self.path, reason)
 
     def add(self, stage: str, key: str, status: str, seconds: float) -> None:
         self.stages.append({"stage": stage, "key": key, "status": status, "seconds": round(seconds, 3)})

@@ -158,14 +158,56 @@ def _fsync_dir(path: Path) -> None:
 
 
 def write_json_atomic(path: Path, obj: Any) -> None:
-    """Write JSON to ``path`` through a temporary file and an atomic rename."""
+    """Write JSON to ``path`` through a temporary file and an atomic rename.
+
+    The temporary file is created exclusively and without following a link (a name planted in the folder
+    cannot redirect the write), and the rename replaces a link at ``path`` rather than writing through it.
+    """
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
-    with open(tmp, "w", encoding="utf-8") as f:
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | os.O_CLOEXEC, 0o644)
+    with os.fdopen(fd, "w", encoding="utf-8") as f:
         json.dump(obj, f, indent=2, sort_keys=True, default=str)
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
+
+
+def real_dir(root: Path, *parts: str) -> Path:
+    """``root/parts...``, each folder created if missing, refused if it is a symlink or not a folder.
+
+    The store's own folders (``<stage>/``, ``.locks/``, ``.tmp/``, ``.damaged/``, ``_checkpoints/…``,
+    ``_runs/``) are written through; a store may come from anyone, so a link planted in place of one of
+    them must not redirect a write outside it (``lstat``: a link is never taken for the folder it names).
+    """
+    path = Path(root)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        for part in parts:
+            path = path / part
+            with contextlib.suppress(FileExistsError):
+                os.mkdir(path)
+            if not stat.S_ISDIR(os.lstat(path).st_mode):
+                raise StoreError(f"{path} is a symlink or not a folder; kept does not write through it "
+                                 f"(remove it to let the store recreate it)")
+    except OSError as e:
+        raise _store_write_error(Path(root), e) from e
+    return path
+
+
+def open_store_file(path: Path) -> int:
+    """A read-write fd on the regular file ``path`` (created if missing), never through a symlink: a link
+    (dangling or not) or anything but a regular file there is refused with a StoreError."""
+    try:
+        fd = os.open(path, os.O_CREAT | os.O_RDWR | os.O_NOFOLLOW | os.O_CLOEXEC | os.O_NONBLOCK, 0o644)
+    except OSError as e:
+        if e.errno == errno.ELOOP:
+            raise StoreError(f"{path} is a symlink; kept does not write through it (remove it)") from e
+        raise
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        os.close(fd)
+        raise StoreError(f"{path} is not a regular file; kept does not write through it (remove it)")
+    return fd
 
 
 @dataclass(frozen=True)
@@ -174,6 +216,20 @@ class Damage:
 
 
 DAMAGED = ".damaged"  # <root>/<stage>/.damaged/<key>-<time>-<rand>/: damaged artifacts moved aside
+TMP = ".tmp"  # <root>/<stage>/.tmp/<key>-<rand>/: artifacts being written, old copies being removed
+LOCKS = ".locks"  # <root>/<stage>/.locks/<key>.lock: one flock per key
+CHECKPOINTS = "_checkpoints"  # <root>/_checkpoints/<stage>/<key>/: resumable training state
+
+
+def _symlinked_part(root: Path, *parts: str) -> Path | None:
+    """The first of ``root/parts[0]``, ``root/parts[0]/parts[1]``, … that is a symlink, or None."""
+    path = root
+    for part in parts:
+        path = path / part
+        with contextlib.suppress(OSError):
+            if stat.S_ISLNK(os.lstat(path).st_mode):
+                return path
+    return None
 
 
 def _load_manifest(path: Path) -> tuple[dict[str, Any] | None, str]:
@@ -247,7 +303,7 @@ class ArtifactStore:
         return self.root / stage / key
 
     def checkpoint_dir(self, stage: str, key: str) -> Path:
-        return self.root / "_checkpoints" / stage / key
+        return self.root / CHECKPOINTS / stage / key
 
     # ------------------------------------------------------------------ reading
     def read_manifest(self, stage: str, key: str) -> dict[str, Any] | None:
@@ -262,6 +318,9 @@ class ArtifactStore:
         per file once a file is verified); ``deep`` re-hashes every file regardless of the cache.
         """
         folder = self.path_for(stage, key)
+        linked = _symlinked_part(self.root, stage, key)
+        if linked:
+            return Damage(f"{linked} is a symlink; refused (an artifact must be a folder inside the store)")
         if not folder.is_dir():
             return Damage("missing")
         m, problem = _load_manifest(folder / MANIFEST)
@@ -317,11 +376,10 @@ class ArtifactStore:
 
     def _quarantine(self, stage: str, key: str, reason: str) -> None:
         folder = self.path_for(stage, key)
-        dest = self.root / stage / DAMAGED / f"{key}-{int(time.time())}-{uuid.uuid4().hex[:6]}"
+        dest = real_dir(self.root, stage, DAMAGED) / f"{key}-{int(time.time())}-{uuid.uuid4().hex[:6]}"
         log.warning("artifact %s/%s is damaged (%s); moving it to %s and recomputing", stage, key, reason, dest)
         try:
-            dest.parent.mkdir(parents=True, exist_ok=True)
-            os.rename(folder, dest)
+            os.rename(folder, dest)  # a symlinked artifact folder: the link itself moves, never its target
         except FileNotFoundError:
             pass  # another process already moved it
         except OSError as e:
@@ -400,10 +458,9 @@ class ArtifactStore:
     @contextlib.contextmanager
     def _lock(self, stage: str, key: str) -> Iterator[None]:
         """Hold the key's lock; while another process holds it, say so once and wait (interruptibly)."""
-        lock_path = self.root / stage / ".locks" / f"{key}.lock"
+        lock_path = real_dir(self.root, stage, LOCKS) / f"{key}.lock"
         try:
-            lock_path.parent.mkdir(parents=True, exist_ok=True)
-            fd = os.open(lock_path, os.O_CREAT | os.O_RDWR, 0o644)
+            fd = open_store_file(lock_path)
         except OSError as e:
             raise _store_write_error(self.root, e) from e
         try:
@@ -446,11 +503,10 @@ class ArtifactStore:
             self._remove_stale_tmp(stage, key)
             if damage is not None and damage.reason != "missing":
                 self._quarantine(stage, key, damage.reason)
-            tmp = self.root / stage / ".tmp" / f"{key}-{uuid.uuid4().hex[:8]}"
-            ckpt = self.checkpoint_dir(stage, key)
+            tmp = real_dir(self.root, stage, TMP) / f"{key}-{uuid.uuid4().hex[:8]}"
+            ckpt = real_dir(self.root, CHECKPOINTS, stage, key)
             try:
-                tmp.mkdir(parents=True)
-                ckpt.mkdir(parents=True, exist_ok=True)
+                tmp.mkdir()
             except OSError as e:
                 raise _store_write_error(self.root, e) from e
             started = time.perf_counter()
@@ -481,8 +537,8 @@ class ArtifactStore:
 
     def _remove_stale_tmp(self, stage: str, key: str) -> None:
         """Drop half-written folders of this key left by a killed process (we hold the key's lock)."""
-        tmp_root = self.root / stage / ".tmp"
-        if tmp_root.is_dir():
+        tmp_root = self.root / stage / TMP
+        if tmp_root.is_dir() and not tmp_root.is_symlink():
             for stale in tmp_root.glob(f"{key}-*"):
                 log.warning("removing %s, left half-written by an interrupted run", stale)
                 shutil.rmtree(stale, ignore_errors=True)
@@ -514,7 +570,7 @@ class ArtifactStore:
 
     def _commit(self, tmp: Path, final: Path, replace: bool) -> None:
         if replace and final.exists():
-            trash = final.parent / ".tmp" / f"{final.name}-old-{uuid.uuid4().hex[:8]}"
+            trash = real_dir(final.parent, TMP) / f"{final.name}-old-{uuid.uuid4().hex[:8]}"
             os.rename(final, trash)
             os.rename(tmp, final)
             shutil.rmtree(trash, ignore_errors=True)
@@ -534,7 +590,7 @@ class ArtifactStore:
     def delete(self, stage: str, key: str) -> None:
         folder = self.path_for(stage, key)
         if folder.exists():
-            trash = folder.parent / ".tmp" / f"{key}-deleted-{uuid.uuid4().hex[:8]}"
+            trash = real_dir(self.root, stage, TMP) / f"{key}-deleted-{uuid.uuid4().hex[:8]}"
             os.rename(folder, trash)
             shutil.rmtree(trash, ignore_errors=True)
 
