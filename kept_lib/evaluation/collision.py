@@ -24,11 +24,12 @@ Three variants:
    stp3       rear axle (ego frame)    forward (ego x)        left (ego y)                 floor
    ========== ======================== ====================== ============================ ============
 
-   Box vertices snap to ``round((u + 50) / 0.5)`` in the grid frame and polygons fill with OpenCV's
-   ``fillPoly`` (boundary included). The ego footprint is the legacy fixed block of cells (skimage
+   Box vertices snap to ``round((u + 50) / 0.5)`` in the grid frame and each polygon fills with its own
+   OpenCV ``fillPoly`` call (boundary included; overlapping boxes fill their union). The ego footprint is the legacy fixed block of cells (skimage
    ``polygon`` of the 4.084 m × 1.85 m box centred ``ego_box_center_ahead_m`` = 0.5 m ahead of the point:
-   8 forward × 4 lateral cells), shifted by whole cells ``floor`` of the displacement / 0.5 m along each
-   grid axis (VAD's backward rows make the forward shift a ``ceil``), indices clipped into the grid,
+   8 forward × 4 lateral cells), shifted by the displacement / 0.5 m along each grid axis, added to the
+   block's cell index and then truncated as the official code does (VAD's backward rows make the forward
+   shift a ``ceil``), indices clipped into the grid,
    never dropped. A step counts only if the GT footprint itself is collision-free there
    (``counted_hits``). The block is asymmetric (lateral −1.0 … +0.5 m along the column axis), so the
    column direction decides which side it leans to; with ST-P3's rear-axle grid the box is effectively
@@ -163,20 +164,30 @@ def rasterize_boxes(boxes: np.ndarray, protocol: EvalProtocol) -> np.ndarray:
 
     Returns:
         [n_cells, n_cells] bool ``occ[row, col]``: row index ``round((row_sign·(x − origin_x) + half) / res)``,
-        column ``round((col_sign·y + half) / res)`` at the vertices (numpy's round half to even, as the
-        official label code), polygons filled by ``cv2.fillPoly`` with their boundary.
+        column ``round((col_sign·y + half) / res)`` at the vertices (numpy's round half to even, in the
+        official label code's order of operations, ``_vertex_index``), each polygon filled by its own
+        ``cv2.fillPoly`` call with its boundary, so overlapping boxes fill their union.
     """
     n, res, half = protocol.n_cells, protocol.grid_resolution_m, protocol.grid_half_extent_m
     ax = GridAxes.of(protocol)
     occ = np.zeros((n, n), np.uint8)
     if len(boxes):
         corners = box_corners(boxes)  # [M, 4, 2] (x, y)
-        rows = np.round((ax.row_sign * (corners[..., 0] - ax.origin_x) + half) / res)
-        cols = np.round((ax.col_sign * corners[..., 1] + half) / res)
-        # OpenCV points are (x = column, y = row)
-        polys = [np.ascontiguousarray(p) for p in np.stack([cols, rows], -1).astype(np.int32)]
-        cv2.fillPoly(occ, polys, 1)
+        rows = _vertex_index(ax.row_sign * (corners[..., 0] - ax.origin_x), res, half)
+        cols = _vertex_index(ax.col_sign * corners[..., 1], res, half)
+        # OpenCV points are (x = column, y = row). One polygon per call, as the official label code: a
+        # single call with several polygons fills even-odd, leaving the overlap of two boxes empty.
+        for poly in np.stack([cols, rows], -1).astype(np.int32):
+            cv2.fillPoly(occ, [np.ascontiguousarray(poly)], 1)
     return occ.astype(bool)
+
+
+def _vertex_index(u: np.ndarray, res: float, half: float) -> np.ndarray:
+    """Grid index of a box vertex at coordinate ``u``: the official label code's ``round((u - start + res/2) / res)``
+    with ``start = -half + res/2`` the first cell's centre, in that order of operations (numpy's round half
+    to even), so a vertex within an ulp of a half-cell rounds as theirs does."""
+    start = -half + res / 2.0
+    return np.round((u - start + res / 2.0) / res)
 
 
 def occupancy(agent_steps: Sequence[np.ndarray], protocol: EvalProtocol) -> np.ndarray:
@@ -220,9 +231,10 @@ def _footprint_indices(traj: np.ndarray, protocol: EvalProtocol) -> tuple[np.nda
     """Row and column index of every footprint cell at every waypoint, clipped into the grid.
 
     The waypoint is a displacement from the grid origin (the LiDAR or rear-axle point moved with the ego).
-    Forward: cell ``centre + block + floor(x / res)``; on a backward row axis the official code takes
-    ``trunc(n - (centre + block + x / res))``, i.e. row ``n - (centre + block + ceil(x / res))`` (trunc and
-    floor agree once clipped). Lateral: ``centre + block + floor(col_sign · y / res)``. Each cell is clipped
+    Forward: cell ``trunc(x / res + (centre + block))``; on a backward row axis (VAD)
+    ``trunc(n - (x / res + (centre + block)))``, which is a ``ceil`` of the shift. Lateral:
+    ``trunc(col_sign · y / res + (centre + block))``. That is the official order of operations (add, then
+    truncate), which differs from flooring first only within an ulp of a cell boundary. Each cell is clipped
     into ``[0, n - 1]`` (legacy: an off-grid footprint lands on the border cells, it is never dropped).
 
     Args:
@@ -236,13 +248,15 @@ def _footprint_indices(traj: np.ndarray, protocol: EvalProtocol) -> tuple[np.nda
     c = n // 2
     fwd_lo, fwd_hi, lat_lo, lat_hi = footprint_block(protocol)
     fwd, lat = np.meshgrid(np.arange(fwd_lo, fwd_hi + 1), np.arange(lat_lo, lat_hi + 1), indexing="ij")
-    fwd, lat = fwd.ravel(), lat.ravel()  # [F·L]
-    if ax.row_sign > 0:
-        rows = c + fwd + np.floor(traj[..., 0] / res).astype(np.int64)[..., None]
-    else:
-        rows = n - (c + fwd + np.ceil(traj[..., 0] / res).astype(np.int64)[..., None])
-    cols = c + lat + np.floor(ax.col_sign * traj[..., 1] / res).astype(np.int64)[..., None]
-    return np.clip(rows, 0, n - 1), np.clip(cols, 0, n - 1)
+    fwd, lat = (c + fwd.ravel()).astype(np.float64), (c + lat.ravel()).astype(np.float64)  # [F·L] absolute cells
+    # The official order: the displacement in cells plus the block's cell index, then truncation
+    # (``astype(int)``). Flooring first and adding after decides a point 1 ulp below a boundary differently:
+    # 15.999999999999998 + 97 rounds to 113.0 before the truncation.
+    u = traj[..., 0][..., None] / res + fwd
+    rows = np.trunc(u) if ax.row_sign > 0 else np.trunc(n - u)
+    cols = np.trunc((ax.col_sign * traj[..., 1])[..., None] / res + lat)
+    # Clipping in float first keeps far-off points out of int64 overflow; values are whole numbers by then.
+    return np.clip(rows, 0, n - 1).astype(np.int64), np.clip(cols, 0, n - 1).astype(np.int64)
 
 
 def footprint_collides(occ: np.ndarray, traj: np.ndarray, protocol: EvalProtocol) -> np.ndarray:

@@ -15,6 +15,7 @@ non-vehicle classes, and (UniAD) partial futures with boxes at the missing steps
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 from oracles import stp3 as stp3_oracle
@@ -22,7 +23,7 @@ from oracles import uniad as uniad_oracle
 from oracles import vad as vad_oracle
 from oracles.skimage_polygon import polygon
 
-from kept_lib.evaluation.collision import ClipAgents, counted_hits, footprint_block, grid_collisions
+from kept_lib.evaluation.collision import ClipAgents, counted_hits, footprint_block, footprint_cells, grid_collisions
 from kept_lib.evaluation.config import get_protocol
 from kept_lib.evaluation.metrics import l2_per_step, per_step_mean, sample_filter_mask, score_protocol
 
@@ -240,3 +241,65 @@ def test_all_protocols_equal_official_on_3000_scenes():
     check_uniad_noavg(full, min_hits=150)
     check_vad_temavg(full, min_hits=150)
     check_stp3_temavg(full, min_hits=150)
+
+
+# ------------------------------------------------------------------- adversarial: union fill, cell boundaries
+
+CHECKS = {"uniad_noavg": check_uniad_noavg, "vad_temavg": check_vad_temavg, "stp3_temavg": check_stp3_temavg}
+
+
+def _two_trucks_scene():
+    """Two 10 m x 4 m trucks at x = 8.0 and 8.5 m (overlapping); the first clip's waypoint is at (6, 0), inside
+    both, at every step, the other two clips plan far from them."""
+    trucks = np.array([[8.0, 0.0, 0.0, 10.0, 4.0], [8.5, 0.0, 0.0, 10.0, 4.0]])
+    pred = np.concatenate([np.tile([6.0, 0.0], (1, T, 1)), np.tile([-30.0, -30.0], (2, T, 1))])
+    gt = np.tile([-30.0, 30.0], (3, T, 1))  # far from both: the GT is collision-free
+    agents = [ClipAgents(tuple(trucks.copy() for _ in range(T)), tuple(np.array(["vehicle.truck"] * 2, object)
+                                                                       for _ in range(T)))] * 3
+    return pred, gt, np.ones((3, T), bool), agents
+
+
+@pytest.mark.parametrize("name", list(CHECKS))
+def test_overlapping_boxes_fill_their_union_as_the_official_code(name):
+    pred, gt, valid, agents = _two_trucks_scene()
+    hit, _ = ours(pred, gt, valid, agents, get_protocol(name))
+    assert hit[0].all() and not hit[1:].any()  # the official codes (one fillPoly call per box): a hit at every step
+    CHECKS[name]((pred, gt, valid, agents), min_hits=T - 1)
+    # the scene separates the two fill rules: one call with both polygons (even-odd) leaves the waypoint's
+    # cells empty, which is what the single-call version reported
+    occ = np.zeros((200, 200), np.uint8)
+    polys = [np.round((uniad_oracle.box_corners(to_lidar_boxes(agents[0].boxes[0], 0.985793)) + 50) / 0.5)
+             .astype(np.int32)[k] for k in range(2)]
+    cv2.fillPoly(occ, polys, 1)
+    assert not occ[100 + 12 - 2:100 + 12 + 2, 100].any()  # rows around y_lidar = 6 - 0.986 m, x_lidar = 0
+
+
+def _boundary_scenes(n: int, seed: int):
+    """Random scenes whose waypoints sit on 0.5 m cell boundaries, exactly or 1 ulp either side."""
+    pred, gt, valid, agents = _scenes(n, seed)
+    rng = np.random.default_rng(seed + 1)
+
+    def snap(p):
+        q = np.round(p * 2.0) / 2.0
+        side = rng.integers(-1, 2, q.shape)  # -1: 1 ulp below, 0: on it, +1: 1 ulp above
+        return np.where(side < 0, np.nextafter(q, -np.inf), np.where(side > 0, np.nextafter(q, np.inf), q))
+
+    return snap(pred), np.where(valid[..., None], snap(np.nan_to_num(gt)), np.nan), valid, agents
+
+
+def test_footprint_of_a_point_one_ulp_below_a_boundary_is_the_official_one():
+    """x = 7.999999999999999: the official code adds the block's row to x / 0.5 first (112.99999999999999
+    rounds to 113.0) and truncates after; flooring first would give rows 112..119."""
+    rows, _ = footprint_cells([7.999999999999999, 0.0], get_protocol("uniad_noavg"))
+    assert (rows.min(), rows.max()) == (113, 120)
+    rows_on, _ = footprint_cells([8.0, 0.0], get_protocol("uniad_noavg"))
+    assert (rows_on.min(), rows_on.max()) == (113, 120)
+
+
+@pytest.mark.parametrize("name", list(CHECKS))
+def test_points_one_ulp_off_cell_boundaries_equal_official_every_sample_step(name):
+    scenes = _boundary_scenes(300, seed=34)
+    pred = scenes[0]
+    on_boundary = np.abs(pred * 2.0 - np.round(pred * 2.0)) > 0  # the 1-ulp-off coordinates
+    assert on_boundary.mean() > 0.5
+    CHECKS[name](scenes, min_hits=10)
