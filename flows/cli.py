@@ -25,6 +25,7 @@
 from __future__ import annotations
 
 import argparse
+import difflib
 import json
 import logging
 import os
@@ -63,15 +64,17 @@ def _kept_version() -> str:
 def _accept_store_after_subcommand(sub: argparse._SubParsersAction) -> None:
     """``kept show evaluate --store DIR`` as well as ``kept --store DIR show evaluate``.
 
-    SUPPRESS as the default: a subcommand that is not given ``--store`` leaves the top-level value alone.
+    SUPPRESS as the default: a subcommand that is not given ``--store`` leaves the top-level value alone. Both
+    places append to lists of their own, so ``parse_cli`` can refuse two stores instead of keeping the last.
     """
     for p in sub.choices.values():
-        p.add_argument("--store", metavar="DIR", default=argparse.SUPPRESS, help=STORE_HELP)
+        p.add_argument("--store", dest="store_after", action="append", metavar="DIR", default=argparse.SUPPRESS,
+                       help=STORE_HELP)
 
 
 def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="kept", description="KEPT trajectory-prediction pipeline")
-    ap.add_argument("--store", metavar="DIR", help=STORE_HELP)
+    ap.add_argument("--store", action="append", metavar="DIR", help=STORE_HELP)
     ap.add_argument("-v", "--verbose", action="store_true")
     ap.add_argument("--version", action="version", version=f"kept {_kept_version()}")
     sub = ap.add_subparsers(dest="command", required=True)
@@ -234,10 +237,15 @@ def _plan_run(args, definition, cfg):
     from kept_lib.engine.dag import plan
     from kept_lib.engine.store import ArtifactStore
 
+    if args.stage and args.until:
+        raise UsageError(f"--stage {args.stage} and --until {args.until} contradict each other: --stage runs that one "
+                         "stage (and any missing parent), --until every stage up to one; give one of them")
     names = definition.graph.names
     for flag, name in [("--stage", args.stage), ("--until", args.until), *(("--force", f) for f in args.force)]:
         if name and name not in names:
-            raise UsageError(f"{flag} names unknown stage {name!r}; stages: {', '.join(names)}")
+            close = difflib.get_close_matches(name, names, n=1, cutoff=0.6)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            raise UsageError(f"{flag} names unknown stage {name!r}{hint}; stages: {', '.join(names)}")
     target = args.stage or args.until
     if target and not definition.graph.spec(target).enabled(cfg):
         raise UsageError(f"{'--stage' if args.stage else '--until'} {target}: the stage is switched off in this "
@@ -260,13 +268,22 @@ def cmd_run(args) -> int:
     _preflight(cfg, the_plan)
     _export_store_root(cfg)
     started = time.perf_counter()
+    from flows.cached_run import api_down_message, configured_prefect_api, prefect_api_answers, run_if_all_cached
+
+    api = configured_prefect_api()  # a server of the user's that is down: Prefect would fail in a long traceback
+    api_down = api is not None and not prefect_api_answers(api[0])
+    if api_down and args.prefect:
+        raise UsageError(f"--prefect: {api_down_message(*api)}")
     say(f"kept: {len(the_plan.stages)} stages planned ({', '.join(the_plan.names)})")
     result = None
     if not args.prefect:  # (_plan_run already refused a switched-off --stage / --until)
-        from flows.cached_run import run_if_all_cached
-
         command = f"stage {args.stage}" if args.stage else "kept-pipeline"
-        result = run_if_all_cached(the_plan, cfg, command, force=args.force)
+        result = run_if_all_cached(the_plan, cfg, command, force=args.force, record_on_server=api is not None and not api_down)
+    if api_down:
+        if result is None:  # something to compute (or --force): that needs Prefect, and so its server
+            raise UsageError(api_down_message(*api))
+        say(f"kept: the Prefect server at {api[0]} does not answer; every stage is stored, so this run is "
+            f"recorded in the store's _runs/ only")
     if result is None:
         result = _run_flow(args, cfg, files, overrides)
     _print_outcome(result, time.perf_counter() - started)
@@ -324,6 +341,10 @@ def cmd_ablate(args) -> int:
         # the stages it runs (each variant's flow plans its keys; hashing the code here would cost ~1 s each)
         _preflight(variant_cfg, [s.name for s in definition.graph.stages if s.enabled(variant_cfg)])
     _export_store_root(cfg)
+    from flows.cached_run import api_down_message, configured_prefect_api, prefect_api_answers
+
+    if (api := configured_prefect_api()) is not None and not prefect_api_answers(api[0]):
+        raise UsageError(api_down_message(*api))  # an ablation always runs through Prefect
     from flows.ablations import ablation_flow
 
     set_console_level(args.verbose)
@@ -506,6 +527,8 @@ def cmd_show(args) -> int:
         print(json.dumps(manifest, indent=2, sort_keys=True, default=str))
         return 0
     print(f"{t.stage}/{t.key}: {t.origin}")
+    if problem := t.store.trust_problem(t.stage, t.key):  # before any number: it may not be what it claims
+        print(f"WARNING    do not trust these numbers: {problem} (`kept verify {t.stage}/{t.key[:12]}`)")
     if t.stage == "evaluate":
         return _show_evaluate(t, manifest)
     print(describe_artifact(t.store, t.stage, t.key))
@@ -736,6 +759,10 @@ def parse_cli(argv: list[str] | None = None) -> argparse.Namespace:
     """
     parser = _parser()
     args, extra = parser.parse_known_args(argv)
+    stores = [*(args.store or []), *vars(args).pop("store_after", [])]
+    if len(stores) > 1:  # argparse would keep the last one silently
+        parser.error(f"--store is given {len(stores)} times ({', '.join(stores)}); give the store once")
+    args.store = stores[0] if stores else None
     if extra:
         unknown = [t for t in extra if not (hasattr(args, "overrides") and _OVERRIDE.match(t))]
         if unknown:
@@ -772,6 +799,11 @@ def main(argv: list[str] | None = None) -> int:
     rc = 1
     try:
         rc = COMMANDS[args.command](args)
+        sys.stdout.flush()  # a reader gone early (`kept config | head`) shows here, not at exit
+        return rc
+    except BrokenPipeError:
+        _discard_closed_pipe_output()
+        rc = 0  # like a Unix tool under `| head`: the reader has what it wanted; no traceback
         return rc
     except (ConfigError, StoreError, StageInputError, UsageError) as e:
         print(f"kept: {e}", file=sys.stderr)
@@ -789,6 +821,18 @@ def main(argv: list[str] | None = None) -> int:
             from flows.shutdown import EXIT_GRACE_S, exit_within
 
             exit_within(EXIT_GRACE_S, rc)
+
+
+def _discard_closed_pipe_output() -> None:
+    """Point stdout and stderr at /dev/null: what is still buffered for a closed pipe would otherwise raise
+    again when the interpreter flushes it at exit ("Exception ignored ... BrokenPipeError", exit 120)."""
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            os.dup2(devnull, stream.fileno())
+        except (OSError, ValueError):  # a stream without a file descriptor (an in-process caller's buffer)
+            pass
+    os.close(devnull)
 
 
 def _interrupting_signal(e: BaseException) -> int | None:

@@ -12,5 +12,7 @@ os.environ.setdefault("DO_NOT_TRACK", "1")
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 # The store's verified-hash cache (kept_lib.engine.hashcache) of this test session, not the user's ~/.cache/kept.
 os.environ.setdefault("KEPT_HASH_CACHE", os.path.join(tempfile.mkdtemp(prefix="kept-test-hashes-"), "verified.sqlite"))
+# the suite signs its manifests with a key of its own (inherited by every kept subprocess), not the user's
+os.environ.setdefault("KEPT_SIGNING_KEY", os.path.join(tempfile.mkdtemp(prefix="kept-test-key-"), "signing.key"))
 if str(ASSETS) not in sys.path:
     sys.path.insert(0, str(ASSETS))

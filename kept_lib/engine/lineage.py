@@ -17,7 +17,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-from kept_lib.engine.store import ArtifactStore, StoreError, digest, real_dir, write_json_atomic
+from kept_lib.engine.store import ArtifactStore, StoreError, digest, files_digest, key_problem, real_dir, write_json_atomic
 
 RUNS_DIR = "_runs"
 # Config sections that are in no artifact key and cannot change a result (where the store is, progress bars,
@@ -119,7 +119,11 @@ class RunRecord:
             log.warning("kept: the run record %s is not written: %s", self.path, reason)
 
     def add(self, stage: str, key: str, status: str, seconds: float) -> None:
-        self.stages.append({"stage": stage, "key": key, "status": status, "seconds": round(seconds, 3)})
+        entry = {"stage": stage, "key": key, "status": status, "seconds": round(seconds, 3)}
+        m = self.store.read_manifest(stage, key)
+        if m is not None and isinstance(m.get("files"), dict):  # what the run saw: a later edit breaks it
+            entry["files_digest"] = m.get("files_digest") or files_digest(m["files"])
+        self.stages.append(entry)
         self.save()
 
     def finish(self, status: str = "completed") -> None:
@@ -187,9 +191,10 @@ def lineage_tree(store: ArtifactStore, stage: str, key: str, statuses: dict[tupl
         if m is None:
             return f"{st} {k[:12]}  (missing from the store)"
         status = statuses.get((st, k))
+        forged = "  (EDITED: its key is not the hash of what it records; `kept verify`)" if key_problem(m, st, k) else ""
         return (
             f"{st} {k[:12]}  config {artifact_config_digest(m)}  code {str(m.get('code_version', '?'))[:8]}  "
-            f"created {str(m.get('created', '?'))[:19]}  {'last run: ' + status if status else 'not in last run'}"
+            f"created {str(m.get('created', '?'))[:19]}  {'last run: ' + status if status else 'not in last run'}{forged}"
         )
 
     expanded: set[tuple[str, str]] = set()  # a DAG, printed as a tree: each subtree is drawn once

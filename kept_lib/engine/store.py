@@ -43,6 +43,7 @@ from pydantic import BaseModel
 
 from kept_lib.engine.hashcache import folder_signature, sha256_file, shared_cache, stamp_of
 from kept_lib.engine.context import ArtifactView
+from kept_lib.engine.signing import SIGNATURE, sign, signature_problem
 
 log = logging.getLogger("kept.store")
 
@@ -265,6 +266,35 @@ def manifest_problem(m: dict[str, Any], stage: str, key: str, where: Path | str 
     return ""
 
 
+def key_problem(m: dict[str, Any], stage: str, key: str) -> str:
+    """Why ``key`` is not the hash of the stage, code version, config and parents manifest ``m`` records
+    ("" if it is, or if ``m`` records no code version and config): a manifest that names another stage's
+    parent, or another config, is not the computation its folder's key names."""
+    if "code_version" not in m or "config" not in m:
+        return ""
+    expected = artifact_key(stage, m["code_version"], m["config"], m.get("parents", {}))
+    if expected == key:
+        return ""
+    return (f"key {key[:12]} is not the hash of the recorded stage, code version, config and parents "
+            f"({expected[:12]}): the manifest was edited")
+
+
+def inputs_problem(m: dict[str, Any], expected: dict[str, Any]) -> str:
+    """Why manifest ``m`` does not record the inputs ``expected`` (the caller's parents, config and code
+    version) that its key stands for ("" if it does): reuse then never serves an artifact whose manifest
+    claims other parents or another config than the computation the caller asks for."""
+    for name in ("parents", "config", "code_version"):
+        if name in expected and canonical_json(m.get(name)) != canonical_json(expected[name]):
+            return f"its manifest records other {name} than the computation its key names: the manifest was edited"
+    return ""
+
+
+def files_digest(files: dict[str, Any]) -> str:
+    """The content digest of a manifest's file table ({path: {size, sha256}}): what a child records of each
+    parent (``parent_files``) and the run record of each stage, so an edit upstream breaks a recorded digest."""
+    return digest({rel: [info.get("size"), info.get("sha256")] for rel, info in files.items()})
+
+
 def configured_root(cfg: Any) -> str | None:
     """The ``store.root`` a pipeline config sets, or None (configs without a store section included)."""
     return getattr(getattr(cfg, "store", None), "root", None) or None
@@ -310,12 +340,14 @@ class ArtifactStore:
         """The parsed manifest, or None if it is missing, unreadable, not JSON or not a JSON object."""
         return _load_manifest(self.path_for(stage, key) / MANIFEST)[0]
 
-    def check(self, stage: str, key: str, deep: bool = False) -> Damage | None:
+    def check(self, stage: str, key: str, deep: bool = False, expected: dict[str, Any] | None = None) -> Damage | None:
         """Return why the artifact is not whole, or None if it is.
 
         Whole means: the manifest is a JSON object naming this stage and key, and every file it lists is
         there with its recorded size and sha256. The hash is checked through the per-user hash cache (a stat
         per file once a file is verified); ``deep`` re-hashes every file regardless of the cache.
+        ``expected``: the parents / config / code version the caller computes this key from; a manifest that
+        records others is damaged (what ``verify``'s key check finds, checked at every reuse).
         """
         folder = self.path_for(stage, key)
         linked = _symlinked_part(self.root, stage, key)
@@ -326,7 +358,7 @@ class ArtifactStore:
         m, problem = _load_manifest(folder / MANIFEST)
         if m is None:
             return Damage(problem)
-        problem = manifest_problem(m, stage, key, folder / MANIFEST)
+        problem = manifest_problem(m, stage, key, folder / MANIFEST) or (inputs_problem(m, expected) if expected else "")
         if problem:
             return Damage(problem)
         cache = shared_cache()
@@ -343,6 +375,8 @@ class ArtifactStore:
             if st.st_size != info["size"]:
                 return Damage(f"file {rel} has {st.st_size} bytes, manifest says {info['size']}")
             entries.append((rel, stamp_of(st), info["sha256"]))
+        if "files_digest" in m and m["files_digest"] != files_digest(m["files"]):
+            return Damage(f"{folder / MANIFEST}: its files_digest does not match its file table: the manifest was edited")
         manifest_stamp = stamp_of((folder / MANIFEST).stat())
         signature, newest = folder_signature([*entries, (MANIFEST, manifest_stamp, "")])
         if not deep and cache.folder_verified(str(resolved), signature, newest):
@@ -411,8 +445,11 @@ class ArtifactStore:
         """Walk the artifact folders (all, one stage's, or one) and yield (folder, problems) for each.
 
         Every file is re-hashed. Problems: the manifest is missing, not a JSON object, names another
-        stage/key, lists a missing or changed file, names a parent folder that is not in the store, or its
-        key is not the hash of the stage, code version, config and parents it records.
+        stage/key, lists a missing or changed file, names a parent folder that is not in the store, its key is
+        not the hash of the stage, code version, config and parents it records, a parent's file table is not
+        the one it recorded when it was made (``parent_files``), or it is not signed with this user's key
+        (``kept_lib.engine.signing``): so an edit anywhere upstream breaks a recorded digest, and an edit of a
+        leaf by anyone without the key breaks its signature.
         """
         folders = [(stage, key)] if stage and key else list(self.artifact_folders(stage))
         for st, k in folders:
@@ -421,6 +458,7 @@ class ArtifactStore:
             problems = [] if damage is None else [damage.reason]
             m = self.read_manifest(st, k)
             if m is not None and not manifest_problem(m, st, k):
+                recorded = m.get("parent_files") if isinstance(m.get("parent_files"), dict) else {}
                 for pst, pk in m.get("parents", {}).items():
                     pstage = pst.split("#")[0]  # "evaluate#2": the third evaluate parent (ablations)
                     try:
@@ -428,16 +466,27 @@ class ArtifactStore:
                     except StoreError as e:
                         problems.append(f"parent {pst}: {e}")
                         continue
-                    if not (parent / MANIFEST).is_file():
+                    pm = self.read_manifest(pstage, pk)
+                    if pm is None:
                         problems.append(f"parent {pst}/{pk[:12]} is not in the store")
-                if all(f in m for f in ("code_version", "config")):
-                    expected = artifact_key(st, m["code_version"], m["config"], m.get("parents", {}))
-                    if expected != k:
-                        problems.append(
-                            f"key {k[:12]} is not the hash of the recorded stage, code version, config and parents "
-                            f"({expected[:12]}): the manifest was edited"
-                        )
+                    elif pst in recorded and isinstance(pm.get("files"), dict) and (
+                            pm.get("files_digest") or files_digest(pm["files"])) != recorded[pst]:
+                        problems.append(f"parent {pst}/{pk[:12]}'s files are not the ones this artifact was made "
+                                        "from (its file table changed: edited, or recomputed to other bytes)")
+                if problem := key_problem(m, st, k):
+                    problems.append(problem)
+                if problem := signature_problem(m):
+                    problems.append(problem)
             yield folder, problems
+
+    def trust_problem(self, stage: str, key: str) -> str:
+        """Why the artifact's numbers should not be believed as this user's ("" if nothing is wrong): damage,
+        or a manifest not signed by this user's key (``kept show`` prints it above the numbers)."""
+        damage = self.check(stage, key)
+        if damage is not None:
+            return damage.reason
+        m = self.read_manifest(stage, key)
+        return signature_problem(m) if m is not None else "the manifest is missing"
 
     def resolve(self, address: str) -> ArtifactView:
         """Find an artifact by ``stage/key``, ``stage/key-prefix`` or a bare key prefix."""
@@ -493,10 +542,10 @@ class ArtifactStore:
         Returns:
             (view, status) with status ``"reused"``, ``"computed"``, ``"forced"`` or ``"repaired"``.
         """
-        if not force and self.check(stage, key) is None:
+        if not force and self.check(stage, key, expected=manifest_fields) is None:
             return self.view(stage, key), "reused"  # no lock needed to read: a read-only store still serves hits
         with self._lock(stage, key):
-            damage = self.check(stage, key)
+            damage = self.check(stage, key, expected=manifest_fields)
             if damage is None and not force:
                 return self.view(stage, key), "reused"
             status = "forced" if damage is None else ("computed" if damage.reason == "missing" else "repaired")
@@ -519,11 +568,14 @@ class ArtifactStore:
                     "key": key,
                     **manifest_fields,
                     "files": files,
+                    "files_digest": files_digest(files),
+                    "parent_files": self._parent_files(manifest_fields.get("parents", {})),
                     "created": _utcnow(),
                     "seconds": round(time.perf_counter() - started, 3),
                     "summary": summary or {},
                     "environment": _environment(),
                 }
+                manifest[SIGNATURE] = sign(manifest)
                 write_json_atomic(tmp / MANIFEST, manifest)
                 self._commit(tmp, self.path_for(stage, key), replace=(status == "forced"))
             except BaseException as exc:
@@ -534,6 +586,15 @@ class ArtifactStore:
             shutil.rmtree(ckpt, ignore_errors=True)  # resumable state is no longer needed
             self._remember_hashes(self.path_for(stage, key), stamps)
             return self.view(stage, key), status
+
+    def _parent_files(self, parents: dict[str, str]) -> dict[str, str]:
+        """Each parent's ``files_digest`` as it is now (when its child is built from it)."""
+        out = {}
+        for name, pkey in parents.items():
+            m = self.read_manifest(name.split("#")[0], pkey)
+            if m is not None and isinstance(m.get("files"), dict):
+                out[name] = m.get("files_digest") or files_digest(m["files"])
+        return out
 
     def _remove_stale_tmp(self, stage: str, key: str) -> None:
         """Drop half-written folders of this key left by a killed process (we hold the key's lock)."""
