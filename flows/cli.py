@@ -792,8 +792,10 @@ def main(argv: list[str] | None = None) -> int:
 
     program = argv is None and args.command in ("run", "ablate")  # a program, not an in-process call
     if program:
+        from flows.reaper import start_reaper
         from flows.shutdown import exit_on_sigterm
 
+        start_reaper()  # no child (Prefect's server, pool workers) outlives this process, even a kill -9
         exit_on_sigterm()  # SIGTERM raises Terminated in the main thread ...
     interrupt_lock_waits_on_signals()  # ... after ending any wait for another process's store lock
     rc = 1

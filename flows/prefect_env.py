@@ -12,6 +12,7 @@ bars and warnings are off, and ``flows.console`` prints one line per stage. ``ke
 
 from __future__ import annotations
 
+import importlib
 import logging
 import os
 import sys
@@ -45,8 +46,8 @@ def configure_prefect_env(home: Path | None = None, verbose: bool = False) -> No
         os.environ.setdefault("TRANSFORMERS_VERBOSITY", "error")
         # The variables above are read at import: libraries already imported (a second call in one
         # process, as in the tests) are told directly.
-        if "huggingface_hub" in sys.modules:
-            sys.modules["huggingface_hub"].utils.disable_progress_bars()
+        if "huggingface_hub" in sys.modules:  # its submodules load lazily (2.x): ask for utils by name
+            importlib.import_module("huggingface_hub.utils").disable_progress_bars()
         if "transformers" in sys.modules:
             sys.modules["transformers"].utils.logging.disable_progress_bar()
             sys.modules["transformers"].utils.logging.set_verbosity_error()

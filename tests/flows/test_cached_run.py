@@ -63,8 +63,9 @@ def test_anything_to_compute_or_a_configured_server_goes_through_prefect(toy, ca
         extra = ["double.factor=3"]  # a new key for double and total
     elif change == "damaged":
         (store / "double" / keys["double"] / "values.json").write_text("[]")  # wrong size
-    elif change == "server":
-        monkeypatch.setenv("PREFECT_API_URL", "http://127.0.0.1:9/api")  # the Prefect run must be recorded there
+    elif change == "server":  # a server that answers: the Prefect run must be recorded there
+        monkeypatch.setattr("flows.cached_run.prefect_api_answers", lambda url, timeout=0: True)
+        monkeypatch.setenv("PREFECT_API_URL", "http://127.0.0.1:9/api")
     else:
         extra = ["--prefect"]
     with pytest.raises(FlowStarted):
