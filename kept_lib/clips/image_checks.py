@@ -10,6 +10,7 @@ import numpy as np
 import pandas as pd
 
 from kept_lib.clips.config import ClipsConfig
+from kept_lib.dataset.paths import RootedPaths
 from kept_lib.engine.context import StageInputError
 
 _JPEG_SOI, _JPEG_EOI = b"\xff\xd8\xff", b"\xff\xd9"
@@ -95,11 +96,14 @@ def find_bad_images(dataroot: Path | None, paths: np.ndarray, cfg: ClipsConfig) 
         (missing relative paths, relative path -> problem for the existing but corrupt ones).
 
     Raises:
-        StageInputError: no dataroot; or an image is missing or corrupt under ``on_missing_image="fail"``
+        StageInputError: no dataroot; a path leaves the dataroot ('..', absolute, a symlink out of it,
+            kept_lib.dataset.paths); or an image is missing or corrupt under ``on_missing_image="fail"``
             (the message names the first such path and the counts).
     """
     if dataroot is None:
         raise StageInputError("extract_clips needs the dataroot to check images (or on_missing_image='ignore')")
+    # before any stat or read: a filename of the dataroot's tables that leads out of it stops the stage
+    RootedPaths(dataroot).check_all(paths.reshape(-1), f"{dataroot}: sample_data.json, field filename")
     missing = missing_paths(Path(dataroot), paths)
     n_missing = len(missing)
     if missing and cfg.on_missing_image == "fail":

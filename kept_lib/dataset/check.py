@@ -6,6 +6,7 @@ from pathlib import Path
 from typing import Any
 
 from kept_lib.dataset.dataroot import check_nuscenes_paths, get_official_splits, load_devkit
+from kept_lib.dataset.paths import RootedPaths
 from kept_lib.engine.context import StageInputError
 
 
@@ -22,7 +23,7 @@ def check_dataroot(dataroot: Path, version: str, spot_check_files: int) -> Any:
 
     Raises:
         StageInputError: naming the missing folder, the missing or damaged (not valid JSON) table file,
-            the map mask or the sample_data file.
+            the map mask, the sample_data file, or a sample_data filename that leaves the dataroot.
     """
     check_nuscenes_paths(dataroot, version)  # every missing folder / table at once
     nusc = load_devkit(dataroot, version)
@@ -30,7 +31,10 @@ def check_dataroot(dataroot: Path, version: str, spot_check_files: int) -> Any:
     if spot_check_files and records:
         step = max(1, len(records) // spot_check_files)
         checked = records[::step][:spot_check_files]
-        missing = [r for r in checked if not (dataroot / r["filename"]).is_file()]
+        rooted = RootedPaths(dataroot)
+        where = f"{dataroot / version / 'sample_data.json'}"
+        missing = [r for r in checked
+                   if not rooted.join(r["filename"], f"{where}, token {r['token']!r}, field filename").is_file()]
         if missing:
             shown = ", ".join(f"{r['filename']} (token {r['token']})" for r in missing[:5])
             raise StageInputError(

@@ -22,6 +22,7 @@ import pandas as pd  # noqa: E402
 from matplotlib.patches import Polygon  # noqa: E402
 
 from kept_lib.dataset import get_dataroot
+from kept_lib.dataset.paths import path_inside
 from kept_lib.evaluation.collision import ClipAgents, box_corners  # noqa: E402
 from kept_lib.engine.context import StageInputError  # noqa: E402
 
@@ -284,7 +285,7 @@ def render_report(
         slug = cid.replace("/", "_")
         if dataroot is not None and "front_paths" in clips.columns:
             fname = clips.loc[i, "front_paths"][-1]
-            img = Path(dataroot) / fname
+            img = path_inside(dataroot, fname, f"clips table, clip {cid!r}, field front_paths")
             if fname in calibs and img.is_file():
                 png = render_camera(img, calibs[fname], gt, preds[kept_label][i], kept_label)
                 (fig_dir / f"cam_{slug}.png").write_bytes(png)

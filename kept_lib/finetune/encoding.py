@@ -19,6 +19,7 @@ from typing import Any
 import torch
 
 from kept_lib.finetune.batches import IGNORE_INDEX
+from kept_lib.dataset.paths import RootedPaths
 from kept_lib.engine.context import StageInputError
 
 
@@ -39,6 +40,7 @@ class SFTEncoder:
 
         self.processor = processor
         self.dataroot = Path(dataroot) if dataroot is not None else None
+        self.rooted = RootedPaths(dataroot) if dataroot is not None else None
         self.image_size = tuple(image_size)
         self.images = ImageCache(max_items=2048)
         self.pixels = PixelCache(max_items=2048)
@@ -67,9 +69,9 @@ class SFTEncoder:
         return out
 
     def _image(self, sample: Mapping[str, Any], path: str):
-        if self.dataroot is None:
+        if self.rooted is None:
             raise StageInputError(f"sample {sample.get('id')!r} has images but the stage has no dataroot to read them from")
-        return self.images.get(self.dataroot / path, self.image_size)
+        return self.images.get(self.rooted.join(path, f"sample {sample.get('id')!r}, an image item"), self.image_size)
 
     def encode(self, sample: Mapping[str, Any]) -> dict[str, torch.Tensor]:
         """input_ids / labels / mm_token_type_ids (T,), pixel_values and image_grid_thw when images."""

@@ -30,12 +30,13 @@ from pathlib import Path
 from typing import Any
 
 from kept_lib.dataset import get_dataroot
+from kept_lib.dataset.paths import RootedPaths
 from kept_lib.finetune.config import LoRAStageConfig
 from kept_lib.finetune.curves import save_curves
 from kept_lib.finetune.encoding import EncodedSFTDataset, SFTEncoder, token_stats
 from kept_lib.finetune.lora import apply_trainable, count_parameters, merge_lora, trainable_parameter_names
 from kept_lib.finetune.loss import NumberTargets
-from kept_lib.finetune.sft_files import export_llamafactory, write_jsonl
+from kept_lib.finetune.sft_files import export_llamafactory, sample_images, write_jsonl
 from kept_lib.finetune.start_model import LINEAGE_FILE, resolve_start, vlm_config
 from kept_lib.finetune.train import train_lora
 from kept_lib.engine.context import StageContext, StageInputError
@@ -80,6 +81,10 @@ def run_lora_stage(
     train_samples, val_samples = build_sets(dataroot)
     if not train_samples:
         raise StageInputError(f"stage {ctx.stage!r}: the training set is empty (check the clips / VQA tables)")
+    rooted = RootedPaths(dataroot)  # every image a sample names stays inside the dataroot, checked before training
+    for sample in (*train_samples, *val_samples):
+        rooted.check_all(sample_images(sample), f"stage {ctx.stage!r}, sample {sample.get('id')!r} "
+                                                "(image paths from the clips artifact's front_paths / surround_paths)")
     if main:
         data_dir = ctx.out_dir / "data"
         write_jsonl(train_samples, data_dir / "train.jsonl")

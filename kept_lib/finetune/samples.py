@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from kept_lib.dataset.paths import RootedPaths
 from kept_lib.engine.context import StageInputError
 
 # ------------------------------------------------------------------------------------------ Stage A: VQA
@@ -169,11 +170,12 @@ def build_stage_a_samples(
     rows = rows[pd.to_numeric(rows["distance"], errors="coerce") <= max_distance_m]
     rows = rows.sort_values(["clip_id", "distance"], kind="stable").reset_index(drop=True)
     sizes: dict[Path, tuple[int, int]] = {}
+    rooted = RootedPaths(dataroot)
     samples: list[dict[str, Any]] = []
     n_q = min(questions_per_object, len(tasks))
     for i, row in enumerate(rows.to_dict("records")):
         image = t0_image[str(row["clip_id"])]
-        w, h = _image_size_of(Path(dataroot) / image, sizes)
+        w, h = _image_size_of(rooted.join(image, f"clip {row['clip_id']!r}, field front_paths"), sizes)
         box = _box_1000(row, w, h)
         cx = (box[0] + box[2]) / 2
         fields = {

@@ -97,6 +97,14 @@ def _read_kb_clips(ctx: StageContext) -> dict[str, pd.DataFrame]:
     return {s: kb_clips if s == "kb" else read_clips(clips_view, s, EMBED_COLUMNS) for s in SUBSETS}
 
 
+def _check_frame_paths(dataroot, tables: dict[str, pd.DataFrame]) -> None:
+    """Every frame the encoder will open stays inside the dataroot, checked before the first is opened."""
+    from kept_lib.dataset.paths import check_table_paths
+
+    for subset, table in tables.items():
+        check_table_paths(dataroot, table, f"the clips artifact's {subset}.parquet", columns=("front_paths",))
+
+
 def _embed_subsets(ctx: StageContext, cfg: KBConfig, tables: dict[str, pd.DataFrame], embed_fn: EmbedFn | None,
                    summary: dict[str, Any]) -> tuple[dict[str, np.ndarray], int | None]:
     """Embed every subset (sharded over ``ctx.map`` when it has workers and no ``embed_fn`` is given) and
@@ -118,12 +126,14 @@ def _embed_subsets(ctx: StageContext, cfg: KBConfig, tables: dict[str, pd.DataFr
         t0 = time.perf_counter()
         encoder_dir = str(ctx.parent("encoder").path)
         dataroot = str(get_dataroot(ctx.parent("dataset"))[0])
+        _check_frame_paths(dataroot, tables)
         sharded, shard_seconds, summary["embed_shards"] = embed_sharded(ctx.map, encoder_dir, dataroot, tables,
                                                                         cfg.embed_batch_size, parallelism)
         summary["embed_wall_seconds"] = round(time.perf_counter() - t0, 3)
     elif embed_fn is None:  # in process, with the parent encoder artifact
         encoder_dir = ctx.parent("encoder").path
         dataroot, _version = get_dataroot(ctx.parent("dataset"))
+        _check_frame_paths(dataroot, tables)
         embed_fn = encoder_embedder(encoder_dir, dataroot, cfg.embed_batch_size, ctx.progress)
     embeddings: dict[str, np.ndarray] = {}
     dim: int | None = None

@@ -13,6 +13,8 @@ import numpy as np
 from PIL import Image, ImageDraw
 from pyquaternion import Quaternion
 
+from kept_lib.dataset.paths import path_inside
+
 PANEL_HEIGHT = 216  # px of each panel in the sheet
 BEV_RANGE_M = 40.0  # the BEV shows +-BEV_RANGE_M around the ego
 _CATEGORY_COLOURS = {
@@ -104,7 +106,9 @@ def render_scene_preview(dataroot: Path, version: str, scene_name: str, out_path
     frames = []
     for k in range(0, len(samples), every):
         sample = samples[k]
-        cam_path = nusc.get_sample_data_path(sample["data"]["CAM_FRONT"])
+        cam_record = nusc.get("sample_data", sample["data"]["CAM_FRONT"])
+        cam_path = path_inside(dataroot, cam_record["filename"],
+                               f"{version}/sample_data.json, token {cam_record['token']!r}, field filename")
         try:
             with Image.open(cam_path) as im:
                 cam = im.convert("RGB")

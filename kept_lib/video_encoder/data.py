@@ -21,6 +21,7 @@ import torch
 import torchvision.transforms.v2.functional as TF
 from PIL import Image
 
+from kept_lib.dataset.paths import RootedPaths
 from kept_lib.engine.context import StageInputError
 from kept_lib.video_encoder.config import AugmentConfig
 from kept_lib.video_encoder.model import IMAGENET_MEAN, IMAGENET_STD
@@ -74,6 +75,7 @@ class FrameCache:
 
     def __init__(self, dataroot: Path, size: tuple[int, int]):
         self.dataroot = Path(dataroot)
+        self.rooted = RootedPaths(dataroot)
         self.size = size
         self._frames: dict[str, torch.Tensor] = {}
 
@@ -81,7 +83,7 @@ class FrameCache:
         """uint8 (3, H, W) of the frame ``rel`` (relative to the dataroot)."""
         frame = self._frames.get(rel)
         if frame is None:
-            frame = self._frames[rel] = load_frame(self.dataroot / rel, self.size)
+            frame = self._frames[rel] = load_frame(self.rooted.join(rel, "clip field front_paths"), self.size)
         return frame
 
     def clip(self, paths: Sequence[str]) -> torch.Tensor:

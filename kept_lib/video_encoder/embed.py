@@ -20,6 +20,7 @@ import numpy as np
 import pandas as pd
 import torch
 
+from kept_lib.dataset.paths import RootedPaths
 from kept_lib.video_encoder.artifact import load_encoder
 from kept_lib.video_encoder.data import check_clips, preprocess_frame
 from kept_lib.video_encoder.model import TFSFEncoder
@@ -31,12 +32,13 @@ def embed_frames(model: TFSFEncoder, paths: list[str], dataroot: Path, batch_siz
     """Per-frame features h_t (N, C') of the frames ``paths`` (relative to ``dataroot``), eval mode."""
     model.eval()
     size = tuple(model.image_size)
+    rooted = RootedPaths(dataroot)
     chunks = [paths[i:i + batch_size] for i in range(0, len(paths), batch_size)]
     if progress is not None:
         chunks = progress(chunks, total=len(chunks), desc="embed frames")
     out = []
     for chunk in chunks:
-        x = torch.stack([preprocess_frame(Path(dataroot) / p, size) for p in chunk])  # (n, 3, H, W)
+        x = torch.stack([preprocess_frame(rooted.join(p, "clip field front_paths"), size) for p in chunk])  # (n, 3, H, W)
         out.append(model.forward_frames(x))  # (n, C')
     return torch.cat(out) if out else torch.empty(0, model.num_features)
 

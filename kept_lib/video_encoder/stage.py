@@ -28,6 +28,7 @@ def run_encoder_stage(ctx: StageContext) -> dict:
         newest compatible checkpoint in ``ctx.checkpoint_dir``).
     """
     from kept_lib.dataset import get_dataroot
+    from kept_lib.dataset.paths import check_table_paths
     from kept_lib.engine.parallel import torch_threads
     from kept_lib.video_encoder import train
     from kept_lib.video_encoder.artifact import save_encoder
@@ -43,6 +44,9 @@ def run_encoder_stage(ctx: StageContext) -> dict:
     val_clips = clips_view.read_parquet("val.parquet") if cfg.val_source == "val_subset" else None
     train_clips, val = split_train_val(encoder_clips, val_clips, cfg)
     retrieval_db = clips_view.read_parquet("kb.parquet") if cfg.retrieval_database == "kb" else None
+    for name, table in (("encoder.parquet", encoder_clips), ("val.parquet", val_clips), ("kb.parquet", retrieval_db)):
+        if table is not None:  # every frame path stays inside the dataroot before one is opened
+            check_table_paths(dataroot, table, f"clips/{clips_view.key}/{name}", columns=("front_paths",))
     with torch_threads(cfg.torch_threads):
         result = train.train_encoder(cfg, train_clips, val, dataroot, progress=ctx.progress,
                                      checkpoint_dir=ctx.checkpoint_dir, retrieval_db=retrieval_db)

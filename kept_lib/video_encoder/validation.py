@@ -22,6 +22,7 @@ import numpy as np
 import pandas as pd
 import torch
 
+from kept_lib.dataset.paths import RootedPaths
 from kept_lib.engine.context import StageInputError
 from kept_lib.video_encoder.config import EncoderTrainConfig
 from kept_lib.video_encoder.data import ClipViews, load_frame, normalize
@@ -80,7 +81,9 @@ class RetrievalProbe:
         unique, index = frame_index(pd.concat([queries[["front_paths"]], database[["front_paths"]]],
                                               ignore_index=True))
         size = tuple(image_size)
-        self.frames = torch.stack([load_frame(Path(dataroot) / p, size) for p in unique])  # (F, 3, H, W) uint8
+        rooted = RootedPaths(dataroot)
+        self.frames = torch.stack([load_frame(rooted.join(p, "clip field front_paths"), size)
+                                   for p in unique])  # (F, 3, H, W) uint8
         self.query_index, self.db_index = index[:len(queries)], index[len(queries):]
         self.query_fut = futures(queries["fut_x"], queries["fut_y"])  # (Nq, 6, 2)
         self.db_fut = futures(database["fut_x"], database["fut_y"])  # (Nd, 6, 2)

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
+from kept_lib.dataset.paths import RootedPaths
 from kept_lib.engine.context import StageInputError
 from kept_lib.vlm.caches import ImageCache
 from kept_lib.vlm.images import load_image
@@ -120,10 +121,10 @@ def scene_from_clip_row(
     Raises:
         StageInputError: a field is missing or malformed, or an image file is missing (message names it).
     """
-    dataroot = Path(dataroot)
+    rooted = RootedPaths(dataroot)
 
-    def _load(rel: str) -> Image.Image:
-        p = dataroot / str(rel)
+    def _load(rel: str, field: str) -> Image.Image:
+        p = rooted.join(rel, f"clip {row.get('clip_id')!r}, field {field}")
         return image_cache.get(p, image_size) if image_cache is not None else load_image(p, image_size)
 
     def _images(field: str, expected: int) -> list[Image.Image]:
@@ -132,7 +133,7 @@ def scene_from_clip_row(
         paths = list(row[field])
         if len(paths) != expected:
             raise StageInputError(f"clip row field '{field}' must have {expected} paths, got {len(paths)}")
-        return [_load(p) for p in paths]
+        return [_load(p, field) for p in paths]
 
     front = _images("front_paths", len(FRAME_OFFSETS_S)) if load_front else None
     surround = _images("surround_paths", len(SURROUND_CAMERAS)) if load_surround else None

@@ -93,6 +93,18 @@ def _read_queries_and_exemplars(ctx: StageContext, cfg: PredictConfig):
     return queries.to_dict("records"), choice.rows, choice.skipped_invalid_future
 
 
+def _check_image_paths(cfg: PredictConfig, dataroot, rows, exemplars) -> None:
+    """Every frame a query or exemplar row names stays inside the dataroot, checked before the model loads."""
+    import pandas as pd
+
+    from kept_lib.dataset.paths import check_table_paths
+
+    check_table_paths(dataroot, pd.DataFrame(rows), f"the clips artifact's {cfg.subset}.parquet", columns=("front_paths",))
+    shown = [r for chosen in exemplars for r in chosen]
+    if shown:
+        check_table_paths(dataroot, pd.DataFrame(shown), "the clips artifact's kb.parquet", columns=("front_paths",))
+
+
 @stage("predict", sections=("vlm", "predict"), description="RAG generation on the evaluation subset, parsed to trajectories")
 def run_predict_stage(ctx: StageContext) -> dict[str, Any]:
     """Stage ``predict``: parents stage_c (its ``model/``), dataset, clips, retrieve.
@@ -116,6 +128,7 @@ def run_predict_stage(ctx: StageContext) -> dict[str, Any]:
     model_dir = ctx.parent("stage_c").file("model")
     dataroot, _version = get_dataroot(ctx.parent("dataset"))
     rows, exemplars, skipped = _read_queries_and_exemplars(ctx, cfg)
+    _check_image_paths(cfg, dataroot, rows, exemplars)
     device, dtype, threads = inference_device(vlm)
     # Sampling draws from one seeded stream over all batches, so only greedy decoding is sharded.
     n_batches = -(-len(rows) // cfg.batch_size)
