@@ -1,6 +1,8 @@
 """The VLM backbone: device choice, checking and loading a local checkpoint (the tiny one or real weights).
 
-``vlm.model: tiny`` is built by ``kept_lib.vlm.tiny_vlm`` into the backbone artifact's ``model/``;
+``vlm.model: tiny`` is built by ``kept_lib.vlm.tiny_vlm`` into the backbone artifact's ``model/``, and
+``vlm.model: smollm2-135m`` (or a ``*.gguf`` path) by ``kept_lib.vlm.graft`` (a pretrained LM grafted on a
+Qwen2-VL);
 ``vlm.model: /path/to/Qwen2-VL-2B-Instruct`` (or 7B, Qwen2.5-VL-3B/7B) is used in place: the backbone
 artifact records the path and its parameter counts but does not copy the weights. Both load through
 ``load_vlm`` with the Auto classes. Nothing is ever fetched from a hub (``local_files_only=True``).
@@ -14,7 +16,8 @@ from pathlib import Path
 from typing import Any
 
 from kept_lib.engine.context import ArtifactView, StageInputError
-from kept_lib.vlm.config import VLMConfig
+from kept_lib.vlm.config import VLMConfig, names_a_graft
+from kept_lib.vlm.graft import check_gguf_lm, graft_gguf_path
 
 #: Model types this package knows how to prompt (both use Qwen2VLProcessor-style inputs).
 SUPPORTED_MODEL_TYPES = ("qwen2_vl", "qwen2_5_vl")
@@ -93,9 +96,17 @@ def read_model_type(path: Path) -> str:
 def require_supported_model(path: Path) -> str:
     """``model_type`` of a local checkpoint, which must be one the pipeline can fine-tune and prompt.
 
+    A ``vlm.model`` that names a graft (``smollm2-135m``, a ``*.gguf`` path) is checked as the GGUF it
+    reads and is the ``qwen2_vl`` the backbone stage will build from it.
+
     Raises:
-        StageInputError: the folder or config.json is missing or unreadable, or the type is unsupported.
+        StageInputError: the folder or config.json is missing or unreadable, or the type is unsupported;
+        for a graft, the GGUF file is missing, unreadable or not a Llama LM.
     """
+    gguf_file = graft_gguf_path(str(path))
+    if gguf_file is not None:
+        check_gguf_lm(gguf_file)
+        return "qwen2_vl"
     model_type = read_model_type(path)
     if model_type not in SUPPORTED_MODEL_TYPES:
         raise StageInputError(
@@ -151,16 +162,18 @@ def load_vlm(path: Path, device=None, dtype=None, for_training: bool = False):
 
 
 def resolve_model_source(cfg: VLMConfig, backbone_view: ArtifactView) -> Path:
-    """Where the backbone's weights are: ``<artifact>/model`` for tiny, the checkpoint folder otherwise.
+    """Where the backbone's weights are: ``<artifact>/model`` for tiny and a graft, the checkpoint folder otherwise.
 
     Raises:
         StageInputError: the artifact does not match ``cfg.model``, or the folder is gone.
     """
     record = backbone_view.read_json(MODEL_SOURCE_FILE)
-    if cfg.model == "tiny":
-        if record.get("kind") != "tiny":
+    if cfg.model == "tiny" or names_a_graft(cfg.model):
+        kind = "tiny" if cfg.model == "tiny" else "graft"
+        if record.get("kind") != kind:
             raise StageInputError(
-                f"vlm.model is 'tiny' but backbone artifact {backbone_view.key} was built from {record.get('path')!r}"
+                f"vlm.model is {cfg.model!r} but backbone artifact {backbone_view.key} is a {record.get('kind')!r} "
+                f"backbone from {record.get('source', record.get('path'))!r}"
             )
         return backbone_view.file("model")
     path = Path(cfg.model).expanduser().resolve()

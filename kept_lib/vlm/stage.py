@@ -28,12 +28,13 @@ _CLIP_COLUMNS = ("clip_id", "scene_name", "front_paths", "hist_x", "hist_y", "hi
 # ----------------------------------------------------------------------------------------------- backbone
 
 
-@stage("backbone", sections=("vlm",), description="the Qwen2-VL backbone: tiny (built here) or local weights")
+@stage("backbone", sections=("vlm",), description="the Qwen2-VL backbone: tiny or a grafted GGUF LM (built here), or local weights")
 def run_backbone_stage(ctx: StageContext) -> dict[str, Any]:
-    """Stage ``backbone``: build (tiny) or validate (local checkpoint) the VLM.
+    """Stage ``backbone``: build (tiny, a graft) or validate (local checkpoint) the VLM.
 
-    Writes ``model/`` (tiny only: the save_pretrained folder) and ``model_source.json``
-    ({"kind": "tiny"|"local", "path": "model" or the absolute checkpoint folder, "model_type"}).
+    Writes ``model/`` (tiny and graft: the save_pretrained folder) and ``model_source.json``
+    ({"kind": "tiny"|"graft"|"local", "path": "model" or the absolute checkpoint folder, "model_type"; a
+    graft adds "source", the GGUF file, with its "source_sha256" and "source_bytes").
     A local checkpoint is not copied (multi-GB): its config, processor and tokenizer are loaded and its
     parameters counted from the safetensors headers.
 
@@ -41,6 +42,7 @@ def run_backbone_stage(ctx: StageContext) -> dict[str, Any]:
         summary: source, model_type, parameter counts, vocab size, hidden size, tokens per image.
     """
     from kept_lib.vlm.backbone import MODEL_SOURCE_FILE, checkpoint_summary, require_supported_model
+    from kept_lib.vlm.graft import build_grafted_vlm, graft_gguf_path, graft_source_record
     from kept_lib.vlm.tiny_vlm import build_tiny_vlm
 
     cfg = ctx.sections.get("vlm", ctx.config)
@@ -49,6 +51,9 @@ def run_backbone_stage(ctx: StageContext) -> dict[str, Any]:
     if cfg.model == "tiny":
         model_dir = build_tiny_vlm(ctx.out_dir / "model", cfg)
         record = {"kind": "tiny", "path": "model"}
+    elif (gguf_file := graft_gguf_path(cfg.model)) is not None:
+        model_dir = build_grafted_vlm(ctx.out_dir / "model", cfg, gguf_file)
+        record = {"kind": "graft", "path": "model", **graft_source_record(gguf_file)}
     else:
         model_dir = Path(cfg.model).expanduser().resolve()
         record = {"kind": "local", "path": str(model_dir)}
