@@ -99,6 +99,7 @@ def _parser() -> argparse.ArgumentParser:
     _add_config_args(ab)
 
     pl = sub.add_parser("plan", help="show every stage's key and whether the store has it")
+    pl.add_argument("--json", action="store_true", help="print the plan as JSON")
     _add_config_args(pl)
 
     cf = sub.add_parser("config", help="print the resolved config as YAML")
@@ -109,10 +110,12 @@ def _parser() -> argparse.ArgumentParser:
                    "outside the pipeline (ablation: its newest artifact)")
     li = sub.add_parser("lineage", help="print the parent tree of the artifact the config plans for a stage")
     li.add_argument("target", metavar="STAGE_OR_ARTIFACT", help=target_help)
+    li.add_argument("--json", action="store_true", help="print the artifact and its ancestors as JSON")
     _add_config_args(li)
 
     ar = sub.add_parser("artifacts", help="list the artifacts in the store")
     ar.add_argument("--stage")
+    ar.add_argument("--json", action="store_true", help="print the list as JSON")
 
     sh = sub.add_parser("show", help="describe the artifact the config plans for a stage (evaluate: its table)")
     sh.add_argument("artifact", metavar="STAGE_OR_ARTIFACT", help=target_help)
@@ -136,6 +139,7 @@ def _parser() -> argparse.ArgumentParser:
 
     ve = sub.add_parser("verify", help="check every artifact folder: manifest, parents, key, file hashes")
     ve.add_argument("artifact", nargs="?", metavar="STAGE_OR_ARTIFACT", help="a stage (all its folders) or STAGE/KEY-prefix")
+    ve.add_argument("--json", action="store_true", help="print each folder's verdict as JSON")
 
     gc = sub.add_parser("gc", help="list (with --yes: remove) build leftovers, damaged copies and unreferenced artifacts")
     _add_config_args(gc)
@@ -364,19 +368,45 @@ def cmd_plan(args) -> int:
     definition, _, _, cfg = _load(args)
     store = ArtifactStore.for_config(cfg)
     the_plan = plan(definition.graph, cfg)
-    rows = []
+    stages = []
     for s in the_plan.stages:
         damage = store.check(s.name, s.key)
         state = "stored" if damage is None else ("to compute" if damage.reason == "missing" else f"damaged: {damage.reason}")
-        rows.append([s.name, s.key[:12], s.code_version[:8], state, ", ".join(s.parents) or "-"])
-    print(_table(["stage", "key", "code", "in store", "parents"], rows))
+        stages.append({"stage": s.name, "key": s.key, "code_version": s.code_version, "state": state,
+                       "parents": list(s.parents)})
     skipped = [n for n in definition.graph.names if n not in the_plan]
+    digest12, new_store = config_digest(cfg.model_dump(mode="json")), _new_store_note(store, cfg)
+    if args.json:
+        _print_json({"config_digest": digest12, "config_files": list(args.config), "overrides": list(args.overrides),
+                     "store": str(store.root), "store_is_new": new_store is not None, "stages": stages,
+                     "switched_off": skipped})
+        return 0
+    print(_table(["stage", "key", "code", "in store", "parents"],
+                 [[r["stage"], r["key"][:12], r["code_version"][:8], r["state"], ", ".join(r["parents"]) or "-"]
+                  for r in stages]))
     if skipped:
         print(f"(switched off: {', '.join(skipped)})")
-    print(f"config digest {config_digest(cfg.model_dump(mode='json'))}{_overrides_note(args)}; store {store.root}\n"
+    print(f"config digest {digest12}{_overrides_note(args)}; store {store.root}\n"
           "in store: 'stored' = a whole artifact with this key exists (a run reuses it), 'to compute' = it does "
           "not, 'damaged' = it exists but is not whole (a run recomputes it)")
+    if new_store:
+        say(f"kept: {new_store}")
     return 0
+
+
+def _new_store_note(store, cfg) -> str | None:
+    """A line for a store with no artifact yet (``kept plan`` in another folder plans against a new
+    ./artifacts there): where it is and why that one; None for a store that holds artifacts."""
+    if store.root.is_dir() and next(iter(store.artifact_folders()), None) is not None:
+        return None
+    state = "does not exist yet" if not store.root.exists() else "holds no artifact yet"
+    return (f"the store {store.root} {state}, so every stage is 'to compute' ({_effective_store_note(cfg)}); "
+            "give --store DIR or set KEPT_ARTIFACTS to plan against an existing store")
+
+
+def _print_json(obj: Any) -> None:
+    """``--json`` output: one document on stdout, keys sorted (stable for diffs and scripts)."""
+    print(json.dumps(obj, indent=2, sort_keys=True, default=str))
 
 
 def _table(header: list[str], rows: list[list[str]]) -> str:
@@ -491,6 +521,11 @@ def cmd_lineage(args) -> int:
     from kept_lib.engine.lineage import latest_run, lineage_tree, status_legend
 
     t = _resolve_planned(args, args.target)
+    if args.json:
+        from kept_lib.engine.lineage import lineage_nodes
+
+        _print_json({"artifact": f"{t.stage}/{t.key}", "origin": t.origin, "nodes": lineage_nodes(t.store, t.stage, t.key)})
+        return 0
     print(lineage_tree(t.store, t.stage, t.key))
     print(f"\n{t.stage}/{t.key[:12]}: {t.origin}\ncolumns: stage, key, config digest of the artifact's own config "
           f"sections (`kept config --digest D`), code version, created, last-run status\n"
@@ -505,6 +540,13 @@ def cmd_artifacts(args) -> int:
     run = latest_run(store)
     statuses = run_statuses(run)
     rows = [m for m in store.iter_manifests() if not args.stage or m["stage"] == args.stage]
+    if args.json:
+        _print_json({"store": str(store.root), "last_run": (run or {}).get("run_id"), "artifacts": [
+            {"stage": m["stage"], "key": m["key"], "created": m.get("created"),
+             "bytes": sum(f.get("size", 0) for f in m.get("files", {}).values() if isinstance(f, dict)),
+             "seconds": m.get("seconds"), "last_run": statuses.get((m["stage"], m["key"]))}
+            for m in sorted(rows, key=lambda m: (m["stage"], str(m.get("created", ""))))]})
+        return 0
     if not rows:
         print(f"(no artifacts in {store.root})")
         return 0
@@ -599,15 +641,24 @@ def cmd_results(args) -> int:
                                 command=" ".join(["kept results", *sys.argv[2:]]) if sys.argv[1:2] == ["results"] else "kept results")
         print(write_results(args.out, results))
         report = main_target.store.path_for("evaluate", main_target.key) / "report.html"
-        print(f"report of the quoted run: {report} (docs/images/report.png: "
-              f"python bench/screenshot_report.py --report {report})")
+        print(f"report of the quoted run: {report} ({_screenshot_hint(args.out, report)})")
+    source = str(args.from_file or args.out)  # the block names the file it comes from, as the user named it
     if args.readme:
-        block = render_block(results)
+        block = render_block(results, source=source)
         args.readme.write_text(replace_block(args.readme.read_text(encoding="utf-8"), block, str(args.readme)), encoding="utf-8")
-        print(f"{args.readme}: results block rewritten from {args.from_file or args.out}")
+        print(f"{args.readme}: results block rewritten from {source}")
     elif args.from_file:
-        print(render_block(results))
+        print(render_block(results, source=source))
     return 0
+
+
+def _screenshot_hint(results_file: Path, report: Path) -> str:
+    """The screenshot command for a results file: the docs' own picture only when the file is the docs'
+    (docs/results.json of this checkout); any other results file gets a report.png beside it."""
+    script = Path(__file__).resolve().parents[1] / "bench" / "screenshot_report.py"
+    docs = script.parents[1] / "docs"
+    picture = docs / "images" / "report.png" if results_file.resolve().parent == docs else results_file.resolve().with_name("report.png")
+    return f"a screenshot: python {script} --report {report} --out {picture}"
 
 
 def _seed_list(text: str | None) -> list[int]:
@@ -626,10 +677,15 @@ def cmd_verify(args) -> int:
     store.require_folder()
     folders = _verify_folders(store, args.artifact)
     bad = 0
+    verdicts = []
     for st, k in folders:
         for folder, problems in store.verify(st, k):
-            print(f"{folder}  {'ok' if not problems else 'DAMAGED: ' + '; '.join(problems)}")
+            verdicts.append({"folder": str(folder), "stage": st, "key": k, "ok": not problems, "problems": list(problems)})
+            if not args.json:
+                print(f"{folder}  {'ok' if not problems else 'DAMAGED: ' + '; '.join(problems)}")
             bad += bool(problems)
+    if args.json:
+        _print_json({"store": str(store.root), "checked": len(folders), "damaged": bad, "folders": verdicts})
     print(f"{len(folders)} artifact folder(s) checked, {bad} damaged" if folders else f"(no artifacts in {store.root})",
           file=sys.stderr)
     return 1 if bad else 0

@@ -140,13 +140,41 @@ def did_you_mean(model: type[BaseModel], loc: Sequence[Any]) -> str:
     return f" (did you mean {'.'.join([*map(str, loc[:-1]), close[0]])!r}?)" if close else ""
 
 
-def format_validation_error(err: ValidationError, source: str = "", model: type[BaseModel] | None = None) -> str:
-    lines = []
+def _leaf_paths(tree: Any, prefix: tuple[str, ...] = ()) -> list[tuple[str, ...]]:
+    """Dotted paths of a config tree's values (a mapping's path when it is empty)."""
+    if not isinstance(tree, dict) or not tree:
+        return [prefix]
+    return [leaf for k, v in tree.items() for leaf in _leaf_paths(v, (*prefix, str(k)))]
+
+
+def _origin_of(origins: Sequence[tuple[tuple[str, ...], str]], loc: Sequence[Any]) -> str:
+    """Which input set the field at ``loc``: the last override or file whose path is on ``loc``'s branch
+    (``predict.topk=2`` for ``predict.topk``, and for a check of the whole ``predict`` section), else ""."""
+    loc = tuple(str(p) for p in loc)
+    for path, origin in reversed(origins):
+        n = min(len(path), len(loc))
+        if path[:n] == loc[:n]:
+            return origin
+    return ""
+
+
+def format_validation_error(err: ValidationError, source: str = "", model: type[BaseModel] | None = None,
+                            origins: Sequence[tuple[tuple[str, ...], str]] = ()) -> str:
+    """One line per invalid field. With ``origins`` (path -> "override k=v" or a file, in the order applied)
+    each line names the input that set the field, not every file that was read."""
+    lines, blamed = [], []
     for e in err.errors():
         loc = ".".join(str(p) for p in e["loc"]) or "<root>"
-        got = f" (got {e['input']!r})" if "input" in e and not isinstance(e["input"], dict) else ""
+        shown = "input" in e and not isinstance(e["input"], dict) and f"got {e['input']}" not in e["msg"]
+        got = f" (got {e['input']!r})" if shown else ""
         hint = did_you_mean(model, e["loc"]) if model is not None and e["type"] == "extra_forbidden" else ""
         lines.append(f"{loc}: {e['msg']}{got}{hint}")
+        blamed.append(_origin_of(origins, e["loc"]) if origins else "")
+    if origins:
+        if len(lines) == 1:
+            return f"invalid {blamed[0] or 'config (defaults)'}: {lines[0]}"
+        lines = [f"{line} ({origin})" if origin else line for line, origin in zip(lines, blamed)]
+        return f"invalid config ({len(lines)} fields):\n  " + "\n  ".join(lines)
     where = f" in {source}" if source else ""
     if len(lines) == 1:  # the usual case: one line naming the field
         return f"invalid config{where}: {lines[0]}"
@@ -197,19 +225,26 @@ def load_config(
     """
     tree: dict[str, Any] = {}
     sources = []
+    origins: list[tuple[tuple[str, ...], str]] = []  # what set each path, in the order applied (errors blame it)
     for f in files:
-        tree = deep_merge(tree, read_yaml(f))
+        data = read_yaml(f)
+        tree = deep_merge(tree, data)
         sources.append(str(f))
+        origins.extend((leaf, f"config in {f}") for leaf in _leaf_paths(data))
     for o in overrides:
         path, value = parse_override(o)
         _set_path(tree, path, value)
         sources.append("overrides")
-    if bad := _booleans_for_numbers(model, tree):
-        raise ConfigError(f"invalid config in {', '.join(dict.fromkeys(sources)) or 'defaults'}: " + "; ".join(bad))
+        origins.append((tuple(path), f"override {o}"))
+    if bad := _booleans_for_numbers(model, tree):  # each "dotted.field: expected a number, got true"
+        blamed = [_origin_of(origins, b.partition(":")[0].split(".")) or "config" for b in bad]
+        if len(bad) == 1:
+            raise ConfigError(f"invalid {blamed[0]}: {bad[0]}")
+        raise ConfigError("invalid config: " + "; ".join(f"{b} ({o})" for b, o in zip(bad, blamed)))
     try:
         return model.model_validate(tree)
     except ValidationError as e:
-        raise ConfigError(format_validation_error(e, ", ".join(dict.fromkeys(sources)), model)) from None
+        raise ConfigError(format_validation_error(e, ", ".join(dict.fromkeys(sources)), model, origins)) from None
 
 
 def dump_yaml(cfg: BaseModel) -> str:

@@ -218,6 +218,32 @@ def lineage_tree(store: ArtifactStore, stage: str, key: str, statuses: dict[tupl
     return "\n".join(lines)
 
 
+def lineage_nodes(store: ArtifactStore, stage: str, key: str,
+                  statuses: dict[tuple[str, str], str] | None = None) -> list[dict[str, Any]]:
+    """The artifact and its ancestors once each, parents after children (``kept lineage --json``): what
+    ``lineage_tree`` prints, as data. A missing ancestor is a node with ``"missing": true``."""
+    statuses = statuses if statuses is not None else run_statuses(latest_run(store))
+    nodes: list[dict[str, Any]] = []
+    seen: set[tuple[str, str]] = set()
+    todo = [(stage, key)]
+    while todo:
+        st, k = todo.pop(0)
+        if (st, k) in seen:
+            continue
+        seen.add((st, k))
+        m = store.read_manifest(st, k)
+        if m is None:
+            nodes.append({"stage": st, "key": k, "missing": True})
+            continue
+        parents = {p: pk for p, pk in (m.get("parents") if isinstance(m.get("parents"), dict) else {}).items()
+                   if isinstance(pk, str)}
+        nodes.append({"stage": st, "key": k, "missing": False, "config_digest": artifact_config_digest(m),
+                      "code_version": m.get("code_version"), "created": m.get("created"),
+                      "last_run": statuses.get((st, k)), "edited": bool(key_problem(m, st, k)), "parents": parents})
+        todo.extend((p.split("#")[0], pk) for p, pk in parents.items())
+    return nodes
+
+
 def describe_artifact(store: ArtifactStore, stage: str, key: str) -> str:
     m = store.read_manifest(stage, key)
     if m is None:
