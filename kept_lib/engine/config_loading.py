@@ -4,12 +4,18 @@ Every value is validated by the pydantic model before any stage runs; an error n
 and the reason (``ConfigError: encoder.epochs: Input should be greater than 0 (got -1)``). Stricter than
 pydantic's defaults: a key given twice in one YAML mapping, a boolean for a number field (``epochs: true``
 would be 1) and an override with an empty key segment (``encoder..epochs=3``) are errors.
+
+A config file may come from anyone (docs/contracts.md, "Security"), so parsing is bounded: the file's size,
+its encoding (UTF-8), how deep it nests and how many values it holds once every alias is expanded (a
+"billion laughs" document is refused while it is still a few hundred nodes), and how much of any value
+an error message echoes.
 """
 
 from __future__ import annotations
 
 import copy
 import difflib
+import reprlib
 import types
 import typing
 from collections.abc import Iterable, Sequence
@@ -47,6 +53,96 @@ class ConfigError(ValueError):
     """A config file or override is invalid; the message names the field and the reason."""
 
 
+#: Largest config file read (the shipped configs are a few kB).
+MAX_CONFIG_BYTES = 1_000_000
+#: Deepest nesting of a config document, aliases included (the config tree is 4 levels deep).
+MAX_YAML_DEPTH = 64
+#: Most values (scalars, lists, mappings) a config document may expand to through its aliases.
+MAX_YAML_NODES = 100_000
+#: Longest line of a config error, and how a value is echoed in it (bounded, never the whole input).
+MAX_ERROR_LINE = 400
+_ECHO = reprlib.Repr()
+_ECHO.maxlevel, _ECHO.maxlist, _ECHO.maxtuple, _ECHO.maxdict, _ECHO.maxset = 3, 6, 6, 6, 6
+_ECHO.maxstring = _ECHO.maxother = _ECHO.maxlong = 120
+
+
+def shown(value: Any) -> str:
+    """``repr(value)`` cut short (nesting, items, characters), for values echoed in an error message."""
+    return _ECHO.repr(value)
+
+
+def _one_line(text: str, limit: int = MAX_ERROR_LINE) -> str:
+    text = " ".join(str(text).split())
+    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
+
+
+class _Unbounded(yaml.YAMLError):
+    """A document over one of the parsing bounds (nesting, alias expansion)."""
+
+
+def _expanded_size(node: yaml.Node, depth: int, memo: dict[int, tuple[int, int]]) -> tuple[int, int]:
+    """(values, height) of ``node`` with every alias expanded; each distinct node is visited once, so a
+    document that expands to billions of values costs no more than its own size to refuse."""
+    if depth > MAX_YAML_DEPTH:
+        raise _Unbounded(f"nests deeper than {MAX_YAML_DEPTH} levels (aliases included)")
+    known = memo.get(id(node))
+    if known is not None:
+        if depth + known[1] > MAX_YAML_DEPTH:
+            raise _Unbounded(f"nests deeper than {MAX_YAML_DEPTH} levels (aliases included)")
+        return known
+    if isinstance(node, yaml.MappingNode):
+        children = [n for pair in node.value for n in pair]
+    elif isinstance(node, yaml.SequenceNode):
+        children = node.value
+    else:
+        children = []
+    size, height = 1, 0
+    for child in children:
+        child_size, child_height = _expanded_size(child, depth + 1, memo)
+        size, height = size + child_size, max(height, child_height + 1)
+        if size > MAX_YAML_NODES:
+            raise _Unbounded(f"expands to more than {MAX_YAML_NODES:,} values through its aliases "
+                             "(a 'billion laughs' document?)")
+    memo[id(node)] = (size, height)
+    return size, height
+
+
+class _BoundedLoader(yaml.SafeLoader):
+    """SafeLoader that refuses a document nesting deeper than MAX_YAML_DEPTH (while composing, before
+    Python's recursion limit) or expanding to more than MAX_YAML_NODES values through aliases."""
+
+    def __init__(self, stream):
+        super().__init__(stream)
+        self._depth = 0
+
+    def compose_node(self, parent, index):
+        self._depth += 1
+        try:
+            if self._depth > MAX_YAML_DEPTH:
+                mark = self.peek_event().start_mark
+                raise _Unbounded(f"nests deeper than {MAX_YAML_DEPTH} levels (line {mark.line + 1}, "
+                                 f"column {mark.column + 1})")
+            return super().compose_node(parent, index)
+        finally:
+            self._depth -= 1
+
+    def get_single_node(self):
+        node = super().get_single_node()
+        if node is not None:
+            _expanded_size(node, 1, {})
+        return node
+
+
+def _yaml_problem(e: yaml.YAMLError) -> str:
+    """One line for a YAML error: what is wrong and where (PyYAML's own text spans several lines)."""
+    if isinstance(e, yaml.MarkedYAMLError) and e.problem:
+        mark = e.problem_mark
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        context = f"{e.context}, " if e.context else ""
+        return _one_line(f"{context}{e.problem}{where}")
+    return _one_line(str(e))
+
+
 def parse_override(text: str) -> tuple[list[str], Any]:
     """``"encoder.epochs=3"`` → (["encoder", "epochs"], 3). Values are YAML (``true``, ``[1, 2]``, ``null``)."""
     if "=" not in text:
@@ -58,9 +154,10 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     if not all(path):
         raise ConfigError(f"override {text!r}: the key {key.strip()!r} has an empty segment (e.g. encoder.epochs=3)")
     try:
-        value = yaml.safe_load(raw) if raw.strip() else ""
-    except yaml.YAMLError as e:
-        raise ConfigError(f"override {text!r}: the value is not valid YAML ({e})") from None
+        value = yaml.load(raw, Loader=_BoundedLoader) if raw.strip() else ""
+    except (yaml.YAMLError, RecursionError) as e:
+        problem = _yaml_problem(e) if isinstance(e, yaml.YAMLError) else "it nests too deep"
+        raise ConfigError(f"override {_one_line(repr(text), 120)}: the value is not valid YAML ({problem})") from None
     return path, value
 
 
@@ -89,7 +186,7 @@ class _DuplicateKey(yaml.YAMLError):
     pass
 
 
-class _UniqueKeyLoader(yaml.SafeLoader):
+class _UniqueKeyLoader(_BoundedLoader):
     """SafeLoader that refuses a key given twice in one mapping (plain YAML keeps the last one silently)."""
 
     def construct_mapping(self, node, deep=False):
@@ -104,15 +201,37 @@ class _UniqueKeyLoader(yaml.SafeLoader):
 
 
 def read_yaml(path: Path | str) -> dict[str, Any]:
+    """A YAML config file's mapping of sections, parsed within the bounds of the module docstring.
+
+    Raises:
+        ConfigError: the file is missing, not a regular file, over MAX_CONFIG_BYTES, not UTF-8, not valid
+            YAML, over a nesting or alias-expansion bound, gives a key twice, or is not a mapping.
+    """
     path = Path(path)
-    if not path.is_file():
+    if not path.exists():
         raise ConfigError(f"config file {path} does not exist")
+    if not path.is_file():
+        raise ConfigError(f"config file {path} is not a regular file")
     try:
-        data = yaml.load(path.read_text(encoding="utf-8"), Loader=_UniqueKeyLoader) or {}
+        with open(path, "rb") as f:
+            raw = f.read(MAX_CONFIG_BYTES + 1)
+    except OSError as e:
+        raise ConfigError(f"config file {path} cannot be read ({e.strerror})") from None
+    if len(raw) > MAX_CONFIG_BYTES:
+        raise ConfigError(f"config file {path} is larger than {MAX_CONFIG_BYTES:,} bytes; a config is a few kB")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"config file {path} is not UTF-8 text (byte 0x{raw[e.start]:02x} at offset {e.start}); "
+                          "save it as UTF-8") from None
+    try:
+        data = yaml.load(text, Loader=_UniqueKeyLoader) or {}
     except _DuplicateKey as e:
-        raise ConfigError(f"config file {path}: {e}") from None
+        raise ConfigError(f"config file {path}: {_one_line(e)}") from None
+    except _Unbounded as e:
+        raise ConfigError(f"config file {path} {e}") from None
     except yaml.YAMLError as e:
-        raise ConfigError(f"config file {path} is not valid YAML: {e}") from None
+        raise ConfigError(f"config file {path} is not valid YAML: {_yaml_problem(e)}") from None
     if not isinstance(data, dict):
         raise ConfigError(f"config file {path} must hold a mapping of sections, got {type(data).__name__}")
     return data
@@ -165,10 +284,10 @@ def format_validation_error(err: ValidationError, source: str = "", model: type[
     lines, blamed = [], []
     for e in err.errors():
         loc = ".".join(str(p) for p in e["loc"]) or "<root>"
-        shown = "input" in e and not isinstance(e["input"], dict) and f"got {e['input']}" not in e["msg"]
-        got = f" (got {e['input']!r})" if shown else ""
+        echo = "input" in e and not isinstance(e["input"], dict) and "got " not in e["msg"]
+        got = f" (got {shown(e['input'])})" if echo else ""
         hint = did_you_mean(model, e["loc"]) if model is not None and e["type"] == "extra_forbidden" else ""
-        lines.append(f"{loc}: {e['msg']}{got}{hint}")
+        lines.append(_one_line(f"{loc}: {e['msg']}{got}{hint}"))
         blamed.append(_origin_of(origins, e["loc"]) if origins else "")
     if origins:
         if len(lines) == 1:
