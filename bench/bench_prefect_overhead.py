@@ -31,7 +31,8 @@ def main() -> None:
     pkg.mkdir()
     (pkg / "__init__.py").write_text("")
     stage_fns = "\n".join(
-        f'@stage("s{i}", sections=("noop",))\ndef run_s{i}(ctx):\n    ctx.write_json("x.json", {{"stage": ctx.stage}})\n    return {{}}\n\n'
+        f'@stage("s{i}", sections=("noop",))\ndef run_s{i}(ctx{", s" + str(i - 1) if i else ""}):\n'
+        f'    ctx.write_json("x.json", {{"stage": ctx.stage}})\n    return {{}}\n\n'
         for i in range(args.stages)
     )
     (pkg / "stage.py").write_text("from kept_lib.engine.context import stage\n\n\n" + stage_fns)

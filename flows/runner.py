@@ -1,6 +1,6 @@
 """Flow-side machinery shared by every flow: plan once, run stage tasks, record and publish.
 
-``PipelineRun.stage(spec, *parents)`` is the ``stage`` a pipeline's DAG function is called with: one call
+``PipelineRun.stage(spec, *parents, **roles)`` is the ``stage`` a pipeline's DAG function is called with: one call
 per stage. It skips stages that the plan does not contain (disabled by an ablation switch, or beyond ``until``), forces the stages named in
 ``force``, prints one console line per stage (flows/console.py) and appends the outcome to the run
 record and to Prefect artifacts (summary markdown per stage, a lineage table per run).
@@ -102,7 +102,7 @@ class PipelineRun:
             "task_runner": getattr(getattr(self.config, "run", None), "task_runner", "sequential"),
         }
 
-    def stage(self, spec: StageSpec, *parents: ArtifactRef | Skipped) -> ArtifactRef | Skipped:
+    def stage(self, spec: StageSpec, *parents: ArtifactRef | Skipped, **roles: ArtifactRef | Skipped) -> ArtifactRef | Skipped:
         """Run one stage (or skip it if the plan leaves it out); returns its artifact reference.
 
         This is the ``stage`` a pipeline's DAG function is called with (``definition.graph.dag(run.stage)``).
@@ -113,7 +113,7 @@ class PipelineRun:
         planned = self.plan.get(spec.name)
         if planned is None:
             return Skipped(spec.name)
-        parent_refs = [p for p in parents if isinstance(p, ArtifactRef)]
+        parent_refs = [p for p in (*parents, *roles.values()) if isinstance(p, ArtifactRef)]
         started = time.perf_counter()
         state = self._run_task(task_for(spec.name), planned, parent_refs)
         ref = ArtifactRef.model_validate(state.result())

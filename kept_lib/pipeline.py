@@ -1,8 +1,11 @@
 """The KEPT pipeline: its DAG, top to bottom (docs/contracts.md has the files each stage writes).
 
-``kept_dag`` is the only place a stage's parents are written. Parents that depend on the config
-implement the paper's Table 3 ablations: with Stage A off, Stage B starts from the backbone; with Stage B
-off, Stage C starts from Stage A (or the backbone); only the affected artifacts' keys change. The tiny demo
+``kept_dag`` is the only place a stage's parents are written. A parent passed positionally is the input
+of its name (``run_kb_stage(ctx, dataset, clips, encoder)``); one passed by keyword plays the role the
+keyword names: ``start``, the model a LoRA stage fine-tunes, and ``model``, the one predict runs. The
+``start`` parents depend on the config and implement the paper's Table 3 ablations: with Stage A off,
+Stage B starts from the backbone; with Stage B off, Stage C starts from Stage A (or the backbone); only the
+affected artifacts' keys change. The tiny demo
 backbone is first pretrained on a generated kinematics corpus (``pretrain``, off for real weights); "the
 backbone" of the sentence above is then the pretrained one.
 """
@@ -31,11 +34,11 @@ def kept_dag(stage):
     kb = stage(run_kb_stage, dataset, clips, encoder)
     retrieve = stage(run_retrieve_stage, kb, clips)
     backbone = stage(run_backbone_stage)
-    base = stage(run_pretrain, backbone) or backbone
-    stage_a = stage(run_stage_a, base, dataset, clips)
-    stage_b = stage(run_stage_b, stage_a or base, dataset, clips)
-    stage_c = stage(run_stage_c, stage_b or stage_a or base, dataset, clips, retrieve)
-    predict = stage(run_predict_stage, stage_c, dataset, clips, retrieve)
+    base = stage(run_pretrain, start=backbone) or backbone
+    stage_a = stage(run_stage_a, dataset, clips, start=base)
+    stage_b = stage(run_stage_b, dataset, clips, start=stage_a or base)
+    stage_c = stage(run_stage_c, dataset, clips, retrieve, start=stage_b or stage_a or base)
+    predict = stage(run_predict_stage, dataset, clips, retrieve, model=stage_c)
     baselines = stage(run_baselines_stage, clips, retrieve)
     stage(run_evaluate_stage, predict, baselines, clips, dataset)
 

@@ -14,11 +14,11 @@ import time
 # library, the stage API and the package config at module level; the numpy/pandas/devkit modules that do
 # the work are imported inside the adapters.
 from kept_lib.clips.config import ClipsConfig, SplitConfig
-from kept_lib.engine.context import StageContext, StageInputError, stage
+from kept_lib.engine.context import ArtifactView, StageContext, StageInputError, stage
 
 
 @stage("split", sections=("split",), description="scene-level encoder / finetune / kb / val / test subsets with a leak check")
-def run_split_stage(ctx: StageContext) -> dict:
+def run_split_stage(ctx: StageContext, dataset: ArtifactView) -> dict:
     """Stage ``split``: parent ``dataset``; writes ``split.json``.
 
     Returns:
@@ -30,7 +30,7 @@ def run_split_stage(ctx: StageContext) -> dict:
     cfg = ctx.config
     if not isinstance(cfg, SplitConfig):
         raise StageInputError(f"split stage needs a SplitConfig, got {type(cfg).__name__}")
-    dataroot, version = get_dataroot(ctx.parent("dataset"))
+    dataroot, version = get_dataroot(dataset)
     official = get_official_splits(dataroot, version)
     split = make_split(read_scene_samples(dataroot, version), official, cfg)
     ctx.write_json("split.json", split)
@@ -51,7 +51,7 @@ def run_split_stage(ctx: StageContext) -> dict:
 
 
 @stage("clips", sections=("clips",), description="7-frame clips, ego trajectories and status, eval agents, VQA rows (Parquet)")
-def run_clips_stage(ctx: StageContext) -> dict:
+def run_clips_stage(ctx: StageContext, dataset: ArtifactView, split: ArtifactView) -> dict:
     """Stage ``clips``: parents ``dataset`` and ``split``; writes the clip, eval and VQA Parquet files.
 
     Returns:
@@ -67,8 +67,7 @@ def run_clips_stage(ctx: StageContext) -> dict:
     cfg = ctx.config
     if not isinstance(cfg, ClipsConfig):
         raise StageInputError(f"clips stage needs a ClipsConfig, got {type(cfg).__name__}")
-    subsets = read_split(ctx.parent("split").file("split.json"))
-    dataset = ctx.parent("dataset")
+    subsets = read_split(split.file("split.json"))
     dataroot, _version = get_dataroot(dataset)
     n_shards = shard_count(sum(len(v) for v in subsets.values()), map_parallelism(ctx.map))
     t0 = time.perf_counter()

@@ -1,21 +1,26 @@
 """The contract between a stage's library code and the artifact store, and how a stage is declared.
 
-Every stage is one function ``run_<stage>_stage(ctx: StageContext) -> dict`` in its package's
+Every stage is one function ``run_<stage>_stage(ctx: StageContext, <inputs>) -> dict`` in its package's
 ``stage.py``, declared with :func:`stage` (its name and the config sections of its key); the function
-only adapts the context to the package's pure functions. It reads its parents through ``ctx.parents``, writes every file
-it produces under ``ctx.out_dir`` (a private temporary folder that the store renames into place
-atomically once the function returns), and returns a small JSON-serialisable dict of summary
-metrics that goes into the artifact's manifest. It never writes anywhere else, never imports
-prefect, and never fakes a result: if an input is missing it raises a ``StageInputError`` naming
-the file or field.
+only adapts the context to the package's pure functions. Its parameters after ``ctx`` are its inputs:
+each is a parent artifact (an :class:`ArtifactView`), bound by name when the DAG is traced
+(``def run_kb_stage(ctx, dataset, clips, encoder)``, or a role such as ``start`` that the DAG names), so
+the signature says what the stage reads. Keyword-only parameters (after ``*``) are options a caller may
+pass (tests, benches), never parents. The function writes every file it produces under ``ctx.out_dir``
+(a private temporary folder that the store renames into place atomically once the function returns),
+and returns a small JSON-serialisable dict of summary metrics that goes into the artifact's manifest. It
+never writes anywhere else, never imports prefect, and never fakes a result: if an input is missing it
+raises a ``StageInputError`` naming the file or field.
 """
 
 from __future__ import annotations
 
+import inspect
 import json
 import logging
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -86,6 +91,23 @@ class ArtifactView:
             return json.load(f)
 
 
+class MissingParent:
+    """Stands for an input that a direct call of a stage (a test, a bench) gives no parent for.
+
+    A planned run always binds every input (the DAG is checked at plan time). Called directly, a stage may
+    not need every input for what it is asked (the kb stage with an ``embed_fn`` reads no encoder), so
+    the absence is reported when the stage first reads the input, as a missing file would be."""
+
+    def __init__(self, stage: str, name: str, parents: Sequence[str]):
+        self._message = f"stage {stage!r} needs parent artifact {name!r}; has {sorted(parents)}"
+
+    def __getattr__(self, attr: str) -> Any:
+        raise StageInputError(self._message)
+
+    def __repr__(self) -> str:
+        return f"MissingParent({self._message!r})"
+
+
 @dataclass
 class StageContext:
     """What a stage function receives.
@@ -95,7 +117,8 @@ class StageContext:
         config: the stage's own resolved, typed config section (a pydantic model).
         sections: every config section in this stage's key by name, e.g. ``{"vlm": VLMConfig, "stage_a":
             LoRAStageConfig}`` for stage_a (``sections[stage] is config``).
-        parents: parent artifacts by stage name (``ctx.parents["clips"].file("val.parquet")``).
+        parents: every parent artifact by stage name, for what concerns them all (the provenance a report
+            prints); the stage reads its inputs through its parameters.
         out_dir: the temporary folder to write this artifact's files into.
         checkpoint_dir: a stable folder for resumable state (training checkpoints) keyed like the artifact,
             outside ``out_dir`` so it survives a crash; the store deletes it once the artifact is committed.
@@ -121,14 +144,6 @@ class StageContext:
     key: str = ""  # the artifact's key (planned before it is computed); "" outside the store (tests, demos)
     processes: int = 1
 
-    def parent(self, name: str) -> ArtifactView:
-        try:
-            return self.parents[name]
-        except KeyError:
-            raise StageInputError(
-                f"stage {self.stage!r} needs parent artifact {name!r}; has {sorted(self.parents)}"
-            ) from None
-
     def progress(self, iterable: Iterable[T], total: int | None = None, desc: str | None = None) -> Iterator[T]:
         """Wrap a long loop so the user sees progress (tqdm on a terminal, periodic log lines otherwise)."""
         from kept_lib.engine.progress import track
@@ -149,20 +164,69 @@ class StageSpec:
 
     Attributes:
         name: stage name, also the artifact folder name.
-        run: the stage function ``run(ctx: StageContext) -> summary dict``.
+        run: the stage function ``run(ctx: StageContext, *inputs) -> summary dict``.
         sections: config sections that go into its key; ``sections[-1]`` is the stage's own config.
         enabled: a function of the pipeline config; a disabled stage is skipped (an ablation switch).
         description: one line for ``kept plan`` and the docs.
     """
 
     name: str
-    run: Callable[[StageContext], dict[str, Any] | None]
+    run: Callable[..., dict[str, Any] | None]
     sections: tuple[str, ...]
     enabled: Callable[[Any], bool] = field(default=lambda cfg: True)
     description: str = ""
 
-    def __call__(self, ctx: StageContext, **options: Any) -> dict[str, Any] | None:
-        return self.run(ctx, **options)
+    @cached_property
+    def _input_parameters(self) -> tuple[inspect.Parameter, ...]:
+        return tuple(p for p in list(inspect.signature(self.run).parameters.values())[1:]
+                     if p.kind is inspect.Parameter.POSITIONAL_OR_KEYWORD)
+
+    @property
+    def inputs(self) -> tuple[str, ...]:
+        """The stage's inputs: the names of its parameters after ``ctx`` (keyword-only options excluded)."""
+        return tuple(p.name for p in self._input_parameters)
+
+    @property
+    def optional_inputs(self) -> frozenset[str]:
+        """The inputs with a default (``dataset=None``): the DAG may leave them out."""
+        return frozenset(p.name for p in self._input_parameters if p.default is not inspect.Parameter.empty)
+
+    @property
+    def signature(self) -> str:
+        """``run_kb_stage(ctx, dataset, clips, encoder)``: the inputs as an error message names them."""
+        shown = [p.name if p.default is inspect.Parameter.empty else f"{p.name}={p.default!r}"
+                 for p in self._input_parameters]
+        return f"{self.run.__name__}({', '.join(['ctx', *shown])})"
+
+    def binding_problem(self, given: dict[str, str]) -> str:
+        """Why the DAG's ``given`` (input parameter -> parent stage) does not fit the signature ("" if it does).
+
+        Every input without a default needs a parent, and every parent needs an input of that name."""
+        unknown = [p for p in given if p not in self.inputs]
+        missing = [p for p in self.inputs if p not in given and p not in self.optional_inputs]
+        if not unknown and not missing:
+            return ""
+        shown = ", ".join(stage if param == stage else f"{param}={stage}" for param, stage in given.items())
+        why = [f"{', '.join(unknown)} is not a parameter of it" if unknown else "",
+               f"no parent for {', '.join(missing)}" if missing else ""]
+        return (f"stage {self.name!r}: the DAG gives it ({shown or 'no parents'}) but its function is "
+                f"{self.signature}: {'; '.join(w for w in why if w)}")
+
+    def __call__(self, ctx: StageContext, **given: Any) -> dict[str, Any] | None:
+        """Run the stage on ``ctx`` with ``given`` inputs and options (a planned run gives every input).
+
+        An input that ``given`` lacks is the parent of its name in ``ctx.parents``; one that is absent there
+        too takes its default, or a :class:`MissingParent` that raises StageInputError when it is read
+        (tests and benches call stages this way, with a context holding the parents they need)."""
+        bound = dict(given)
+        for p in self._input_parameters:
+            if p.name in bound:
+                continue
+            if p.name in ctx.parents:
+                bound[p.name] = ctx.parents[p.name]
+            elif p.default is inspect.Parameter.empty:
+                bound[p.name] = MissingParent(ctx.stage, p.name, list(ctx.parents))
+        return self.run(ctx, **bound)
 
     @property
     def entry(self) -> str:
@@ -174,24 +238,43 @@ class StageSpec:
         return self.run.__module__
 
 
+def _check_stage_signature(name: str, fn: Callable[..., Any]) -> None:
+    """A stage function is ``fn(ctx, <inputs>, *, <options with defaults>)``: no ``*args`` / ``**kwargs``."""
+    params = list(inspect.signature(fn).parameters.values())
+    if not params or params[0].kind is not inspect.Parameter.POSITIONAL_OR_KEYWORD:
+        raise TypeError(f"stage {name!r}: {fn.__name__} must take the StageContext as its first parameter")
+    for p in params[1:]:
+        if p.kind in (inspect.Parameter.VAR_POSITIONAL, inspect.Parameter.VAR_KEYWORD, inspect.Parameter.POSITIONAL_ONLY):
+            raise TypeError(f"stage {name!r}: {fn.__name__} takes {p}; a stage's inputs are named parameters "
+                            "(each bound to a parent by the DAG) and its options keyword-only")
+        if p.kind is inspect.Parameter.KEYWORD_ONLY and p.default is inspect.Parameter.empty:
+            raise TypeError(f"stage {name!r}: option {p.name!r} of {fn.__name__} needs a default (a run passes none)")
+
+
 def stage(
     name: str,
     *,
     sections: Sequence[str],
     enabled: Callable[[Any], bool] | None = None,
     description: str = "",
-) -> Callable[[Callable[[StageContext], dict[str, Any] | None]], StageSpec]:
+) -> Callable[[Callable[..., dict[str, Any] | None]], StageSpec]:
     """Declare the function below as a stage; a pipeline's DAG calls it with its parents.
 
         @stage("kb", sections=("kb",), description="k-means + per-cluster HNSW knowledge base")
-        def run_kb_stage(ctx: StageContext) -> dict: ...
+        def run_kb_stage(ctx: StageContext, dataset: ArtifactView, clips: ArtifactView,
+                         encoder: ArtifactView) -> dict: ...
 
-    The result is still callable with a ``StageContext`` (tests call stages directly).
+    The parameters after ``ctx`` are the stage's inputs (see the module docstring). The result is still
+    callable with a ``StageContext`` (tests call stages directly, see :meth:`StageSpec.__call__`).
+
+    Raises:
+        TypeError: the function's signature is not a stage's.
     """
     if not sections:
         raise ValueError(f"stage {name!r}: give the config sections of its key (the last is its own)")
 
-    def declare(fn: Callable[[StageContext], dict[str, Any] | None]) -> StageSpec:
+    def declare(fn: Callable[..., dict[str, Any] | None]) -> StageSpec:
+        _check_stage_signature(name, fn)
         return StageSpec(name, fn, tuple(sections), enabled or (lambda cfg: True), description)
 
     return declare

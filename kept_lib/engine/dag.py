@@ -1,17 +1,21 @@
 """Stage declarations, the DAG, planning (every artifact key is known before anything runs) and running one stage.
 
 A stage is declared once, next to its code, with :func:`stage`: its name, the config sections that go
-into its key, an optional ``enabled`` switch. A pipeline's DAG is one plain function that calls each
-stage with its parents, top to bottom (kept_lib/pipeline.py has KEPT's)::
+into its key, an optional ``enabled`` switch; its function's parameters after ``ctx`` are its inputs. A
+pipeline's DAG is one plain function that calls each stage with its parents, top to bottom
+(kept_lib/pipeline.py has KEPT's)::
 
     def dag(stage):
         source = stage(run_source)
         stage(run_total, stage(run_double, source))
 
-The DAG is the only place parents are written. :func:`trace` runs it with a recording ``stage`` to get
-the stage list and, for a configuration, each stage's parents (a stage switched off comes back falsy, so
-``stage_b or stage_a or backbone`` picks the last enabled model); the Prefect flow runs the same function
-with a ``stage`` that submits tasks. ``plan`` derives each key from the stage's code version, its resolved
+A parent passed positionally is bound to the input of its own name (``run_double(ctx, source)``); one
+passed by keyword to the input that keyword names, a role (``stage(run_stage_c, start=stage_b or
+stage_a or base, ...)``). The DAG is the only place parents are written. :func:`trace` runs it with a
+recording ``stage`` to get the stage list and, for a configuration, each stage's parents and their
+binding, checked against the function's signature (a mismatch is an error naming both sides); a stage
+switched off comes back falsy, so ``stage_b or stage_a or backbone`` picks the last enabled model. The
+Prefect flow runs the same function with a ``stage`` that submits tasks. ``plan`` derives each key from the stage's code version, its resolved
 config sections and its parents' keys, so a change anywhere recomputes exactly that stage and its
 descendants. ``run_planned_stage`` is what a Prefect task calls; it needs no Prefect.
 """
@@ -22,7 +26,7 @@ import importlib
 import json
 import logging
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cached_property
 from typing import Any
 
@@ -31,7 +35,8 @@ from pydantic import BaseModel
 from kept_lib.engine.codeversion import code_version
 from kept_lib.engine.config_loading import load_config
 from kept_lib.engine.context import ArtifactView, StageContext, StageInputError, StageSpec, sequential_map
-from kept_lib.engine.store import ArtifactStore, artifact_key
+from kept_lib.engine.store import ArtifactStore, artifact_key, digest
+
 
 @dataclass(frozen=True)
 class Skipped:
@@ -47,7 +52,7 @@ class Skipped:
 
 
 Handle = Any  # what a DAG's ``stage`` call returns: a PlannedStage, an ArtifactRef, a stage name; or Skipped
-Compose = Callable[..., Handle]  # ``stage(spec, *parents) -> handle``: the one argument of a DAG function
+Compose = Callable[..., Handle]  # ``stage(spec, *parents, **roles) -> handle``: the one argument of a DAG function
 Dag = Callable[[Compose], Any]
 
 
@@ -64,39 +69,53 @@ def handle_name(handle: Handle) -> str:
 
 @dataclass(frozen=True)
 class TracedStage:
-    """One stage as a DAG function wires it for one configuration: its declaration and its parents."""
+    """One stage as a DAG function wires it for one configuration: its declaration, its parents (stage
+    names, in the order of its function's parameters) and ``inputs``: which parent each parameter gets."""
 
     spec: StageSpec
     parents: tuple[str, ...]
+    inputs: dict[str, str] = field(default_factory=dict)
+
+
+class DagError(ValueError):
+    """A DAG line does not fit its stage: an unknown, disabled or later parent, or a mismatch between the
+    parents it gives and the inputs the stage function takes."""
 
 
 def trace(dag: Dag, cfg: Any = None) -> list[TracedStage]:
     """Run ``dag`` with a recording ``stage``: the stages it calls, in call order, with their parents.
 
     ``cfg`` None records every stage (the static graph); otherwise stages whose ``enabled(cfg)`` is false
-    come back as :class:`Skipped` and are not recorded.
+    come back as :class:`Skipped` and are not recorded. A positional parent is bound to the input of its
+    stage's name, a keyword one (a role) to the input the keyword names.
 
     Raises:
-        ValueError: a stage declared twice, or given a parent that is disabled (or not a stage of the DAG).
+        DagError: a stage declared twice, given a parent that is disabled (or not a stage of the DAG), an
+            input given twice, or parents that do not fit its function's inputs (both sides named).
     """
     traced: dict[str, TracedStage] = {}
 
-    def record(spec: StageSpec, *parents: Handle) -> Handle:
+    def record(spec: StageSpec, *parents: Handle, **roles: Handle) -> Handle:
         if not isinstance(spec, StageSpec):
             raise TypeError(f"the DAG called stage() with {spec!r}, not a function declared with @stage")
         if spec.name in traced:
-            raise ValueError(f"stage {spec.name!r} declared twice")
+            raise DagError(f"stage {spec.name!r} declared twice")
         if cfg is not None and not spec.enabled(cfg):
             return Skipped(spec.name)
-        names = []
-        for p in parents:
+        inputs: dict[str, str] = {}  # input parameter -> parent stage
+        for role, p in [*((None, p) for p in parents), *roles.items()]:
             if isinstance(p, Skipped):
-                raise ValueError(f"stage {spec.name!r} needs {p.name!r}, which is disabled in this configuration")
+                raise DagError(f"stage {spec.name!r} needs {p.name!r}, which is disabled in this configuration")
             name = handle_name(p)
             if name not in traced:
-                raise ValueError(f"stage {spec.name!r} is given {name!r}, which the DAG has not called before it")
-            names.append(name)
-        traced[spec.name] = TracedStage(spec, tuple(names))
+                raise DagError(f"stage {spec.name!r} is given {name!r}, which the DAG has not called before it")
+            if (role or name) in inputs:
+                raise DagError(f"stage {spec.name!r}: the DAG gives its input {role or name!r} twice")
+            inputs[role or name] = name
+        if problem := spec.binding_problem(inputs):
+            raise DagError(problem)
+        inputs = {param: inputs[param] for param in spec.inputs if param in inputs}  # the signature's order
+        traced[spec.name] = TracedStage(spec, tuple(dict.fromkeys(inputs.values())), inputs)
         return spec.name
 
     dag(record)
@@ -110,8 +129,9 @@ class PlannedStage(BaseModel):
     key: str
     entry: str
     parents: dict[str, str]  # parent stage -> parent key
+    inputs: dict[str, str] = {}  # input parameter of the stage function -> parent stage (the DAG's binding)
     config: dict[str, Any]  # resolved config sections in the key
-    code_version: str
+    code_version: str  # the stage code's version, with the DAG's role bindings folded in when it has roles
     code_modules: list[str]
 
 
@@ -191,7 +211,7 @@ def plan(graph: StageGraph, cfg: BaseModel, until: str | Iterable[str] | None = 
     """Resolve keys for the enabled stages (all, or those needed for ``until``), in graph order.
 
     Raises:
-        ValueError: an enabled stage depends on a disabled one.
+        DagError: an enabled stage depends on a disabled one, or a DAG line does not fit its stage's inputs.
     """
     wiring = graph.wiring(cfg)
     if until is None:
@@ -207,11 +227,15 @@ def plan(graph: StageGraph, cfg: BaseModel, until: str | Iterable[str] | None = 
         parents = {p: planned[p].key for p in traced.parents}
         config = {s: section_dump(cfg, s) for s in spec.sections}
         version, modules = code_version(spec.entry)
+        roles = {param: parent for param, parent in traced.inputs.items() if param != parent}
+        if roles:  # which parent plays which role is the DAG's, not the function's: part of what the key names
+            version = digest({"code": version, "roles": roles}, len(version))
         planned[spec.name] = PlannedStage(
             name=spec.name,
             key=artifact_key(spec.name, version, config, parents),
             entry=spec.entry,
             parents=parents,
+            inputs=traced.inputs,
             config=config,
             code_version=version,
             code_modules=modules,
@@ -264,7 +288,7 @@ def load_definition(ref: str) -> PipelineDefinition:
     return d
 
 
-def load_entry(entry: str) -> Callable[[StageContext], dict[str, Any]]:
+def load_entry(entry: str) -> Callable[..., dict[str, Any]]:
     module, _, func = entry.partition(":")
     return getattr(importlib.import_module(module), func)
 
@@ -285,6 +309,9 @@ def run_planned_stage(
         (the artifact, "reused" | "computed" | "forced" | "repaired").
     """
     log = log or logging.getLogger(f"kept.{stage.name}")
+    unknown = sorted(set(stage.inputs.values()) - set(stage.parents))
+    if unknown:
+        raise StageInputError(f"stage {stage.name!r}: inputs bound to {unknown}, which are not among its parents")
     parents: dict[str, ArtifactView] = {}
     for name, key in stage.parents.items():
         view = store.get(name, key)
@@ -313,7 +340,7 @@ def run_planned_stage(
             key=stage.key,
             processes=processes,
         )
-        summary = fn(ctx)
+        summary = fn(ctx, **{param: parents[parent] for param, parent in stage.inputs.items()})
         if summary is None:
             summary = {}
         if not isinstance(summary, dict):
@@ -323,6 +350,7 @@ def run_planned_stage(
 
     manifest_fields = {
         "parents": stage.parents,
+        "inputs": stage.inputs,
         "config": stage.config,
         "code_version": stage.code_version,
         "code_modules": stage.code_modules,

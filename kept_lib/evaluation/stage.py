@@ -29,17 +29,17 @@ from __future__ import annotations
 from typing import Any
 
 from kept_lib.evaluation.config import BaselinesConfig, EvaluateConfig, get_protocol
-from kept_lib.engine.context import StageContext, StageInputError, stage
+from kept_lib.engine.context import ArtifactView, StageContext, StageInputError, stage
 
 # ---------------------------------------------------------------------------------------------- baselines
 
 
 @stage("baselines", sections=("baselines",), description="stay-still, constant velocity (+yaw rate), ego MLP, retrieval-only")
-def run_baselines_stage(ctx: StageContext) -> dict:
+def run_baselines_stage(ctx: StageContext, clips: ArtifactView, retrieve: ArtifactView) -> dict:
     """Predict every configured baseline for the configured subsets.
 
-    Reads ``clips/{subset}.parquet`` (and ``clips/{mlp.train_subset}.parquet`` for the MLPs) and
-    ``retrieve/{subset}.parquet``. Writes ``predictions/<method>.parquet`` (clip_id, subset, pred_x, pred_y),
+    Reads ``clips/{subset}.parquet`` (and ``clips/{mlp.train_subset}.parquet`` for the MLPs) and, for the
+    retrieval baselines, ``retrieve/{subset}.parquet``. Writes ``predictions/<method>.parquet`` (clip_id, subset, pred_x, pred_y),
     ``mlp/<method>.safetensors``, ``mlp/curves.parquet`` and ``baselines.json``.
 
     Returns:
@@ -56,7 +56,7 @@ def run_baselines_stage(ctx: StageContext) -> dict:
     from kept_lib.evaluation.mlp_baseline import MLP_METHODS
 
     cfg: BaselinesConfig = ctx.config  # type: ignore[assignment]
-    clips_view = ctx.parent("clips")
+    clips_view = clips
     subsets = {s: D.load_clips(clips_view, s) for s in cfg.subsets}
     summary: dict = {"methods": list(cfg.methods), "n_clips": {s: len(df) for s, df in subsets.items()},
                      "uses_ego_status": {m: USES_EGO_STATUS[m] for m in cfg.methods},
@@ -65,14 +65,14 @@ def run_baselines_stage(ctx: StageContext) -> dict:
 
     mlp_methods = [m for m in cfg.methods if m in MLP_METHODS]
     if mlp_methods:
-        for method, by_subset in _train_mlp_baselines(ctx, cfg, mlp_methods, subsets, summary).items():
+        for method, by_subset in _train_mlp_baselines(ctx, clips_view, cfg, mlp_methods, subsets, summary).items():
             preds[method] = by_subset
 
     for s, df in ctx.progress(list(subsets.items()), desc="baselines"):
         for method, p in analytic_predictions(df, preds, cfg.yaw_rate_eps, f"clips/{clips_view.key}/{s}.parquet").items():
             preds[method][s] = p
         if set(RETRIEVAL_METHODS) & set(preds):
-            nx, ny = D.neighbour_futures(ctx.parent("retrieve"), s, df["clip_id"].tolist())
+            nx, ny = D.neighbour_futures(retrieve, s, df["clip_id"].tolist())
             summary.setdefault("retrieval_k_available", {})[s] = int(nx.shape[1])
             retrieved, k = retrieval_predictions(nx, ny, preds, cfg.retrieval_mean_k)
             if k is not None:
@@ -89,8 +89,8 @@ def run_baselines_stage(ctx: StageContext) -> dict:
     return summary
 
 
-def _train_mlp_baselines(ctx: StageContext, cfg: BaselinesConfig, methods: list[str], subsets: dict,
-                         summary: dict) -> dict[str, dict]:
+def _train_mlp_baselines(ctx: StageContext, clips_view: ArtifactView, cfg: BaselinesConfig, methods: list[str],
+                         subsets: dict, summary: dict) -> dict[str, dict]:
     """Train each MLP baseline on ``mlp.train_subset``, save it under ``mlp/``, and predict every subset.
 
     Adds ``<method>_train_l1_m`` / ``_train_s`` / ``_n_train`` to ``summary``; returns method -> subset ->
@@ -101,7 +101,6 @@ def _train_mlp_baselines(ctx: StageContext, cfg: BaselinesConfig, methods: list[
     from kept_lib.evaluation import data as D
     from kept_lib.evaluation.mlp_baseline import mlp_features, predict_mlp, save_mlp, train_mlp
 
-    clips_view = ctx.parent("clips")
     train = D.load_clips(clips_view, cfg.mlp.train_subset)
     where = f"clips/{clips_view.key}/{cfg.mlp.train_subset}.parquet"
     Y, mask = D.gt_arrays(train, where)
@@ -125,7 +124,8 @@ def _train_mlp_baselines(ctx: StageContext, cfg: BaselinesConfig, methods: list[
 
 
 @stage("evaluate", sections=("evaluate",), description="L2 / collision tables (NoAvg and TemAvg) and the HTML report")
-def run_evaluate_stage(ctx: StageContext) -> dict:
+def run_evaluate_stage(ctx: StageContext, predict: ArtifactView, baselines: ArtifactView, clips: ArtifactView,
+                       dataset: ArtifactView) -> dict:
     """Score KEPT and the baselines on the evaluated subset; write the tables and the report.
 
     Returns:
@@ -144,32 +144,36 @@ def run_evaluate_stage(ctx: StageContext) -> dict:
 
     cfg: EvaluateConfig = ctx.config  # type: ignore[assignment]
     protocols = [get_protocol(p) for p in cfg.protocols]
-    clips_view = ctx.parent("clips")
+    clips_view = clips
     clips_where = f"clips/{clips_view.key}/{cfg.subset}.parquet"
 
     # 1. the sample set: KEPT's predictions of the subset, failures scored as the policy says
     subset_clips = D.load_clips(clips_view, cfg.subset)
-    clips, kept_raw, reasons, fallback, kinfo = load_kept_predictions(ctx.parent("predict"), cfg, subset_clips)
+    clips, kept_raw, reasons, fallback, kinfo = load_kept_predictions(predict, cfg, subset_clips)
     samples = apply_sample_set(cfg, clips, kept_raw, reasons, fallback, clips_where)
     if samples.clips.empty:
-        raise StageInputError(f"predict/{ctx.parent('predict').key}: every prediction failed; nothing to score under failure_policy='exclude'")
+        raise StageInputError(f"predict/{predict.key}: every prediction failed; nothing to score under failure_policy='exclude'")
     ids = samples.ids
 
     # 2. every method scored under every protocol
-    baselines, base_inputs = load_baseline_predictions(ctx.parent("baselines"), cfg, ids)
+    baselines, base_inputs = load_baseline_predictions(baselines, cfg, ids)
     preds = {cfg.kept_label: samples.kept, **baselines}
     inputs = {cfg.kept_label: kinfo["input_protocol"], **base_inputs}
     agents = D.load_agents(clips_view, ids)
+    lidar = D.load_lidar_frames(clips_view, cfg.subset, ids, samples.valid) if any(
+        p.trajectory_point == "future_lidar_origin" for p in protocols) else None
     scores = score_methods(preds, samples.gt, samples.valid, agents, protocols, cfg.include_pedestrians,
-                           cfg.exact_collision, lambda it: ctx.progress(it, desc="evaluate: collisions"))
+                           cfg.exact_collision, lambda it: ctx.progress(it, desc="evaluate: collisions"), lidar)
 
     # 3. the tables
     table = metric_table(scores["rows"], inputs, cfg.kept_label, samples.counts, cfg.failure_policy)
     table.to_parquet(ctx.out_dir / "table.parquet", index=False)
     per_step = per_step_frame(scores, samples.valid, protocols, list(preds))
     per_step.to_parquet(ctx.out_dir / "per_step.parquet", index=False)
-    per_sample_frame(scores, ids, samples.valid, protocols[0].name, list(preds)).to_parquet(
-        ctx.out_dir / "per_sample.parquet", index=False)
+    grid_protocols = [p.name for p in protocols if p.collision_metric == "grid"]
+    if grid_protocols:
+        per_sample_frame(scores, ids, samples.valid, grid_protocols[0], list(preds)).to_parquet(
+            ctx.out_dir / "per_sample.parquet", index=False)
     obj = None
     if cfg.object_level_ratio:
         obj = object_level_frame(preds, agents, samples.valid, cfg.object_level_categories, cfg.object_level_inflate_m)
@@ -199,7 +203,7 @@ def run_evaluate_stage(ctx: StageContext) -> dict:
         report_clip_ids=report_ids,
         overlay_methods=[m for m in cfg.report_overlay_methods if m in preds],
         kept_label=cfg.kept_label,
-        dataset_view=ctx.parents.get("dataset"),
+        dataset_view=dataset,
         kept_info=kinfo,
         provenance=provenance,
     )

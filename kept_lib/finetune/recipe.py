@@ -2,7 +2,7 @@
 
 ``run_lora_stage`` (called by ``kept_lib.finetune.stage.run_stage_a / b / c`` with the stage's set builder):
 
-1. finds its starting model (``kept_lib.finetune.start_model``);
+1. resolves the model it starts from, the stage's ``start`` input (``kept_lib.finetune.start_model``);
 2. builds its SFT set from the clips (and, for Stage C, the retrieval) and writes it under ``data/``
    (``train.jsonl``, ``val.jsonl``, and the LLaMA-Factory sharegpt export with its ``dataset_info.json``);
 3. applies its freeze policy (``trainable`` map) -- a fresh LoRA on the parent's merged weights
@@ -39,7 +39,7 @@ from kept_lib.finetune.loss import NumberTargets
 from kept_lib.finetune.sft_files import export_llamafactory, sample_images, write_jsonl
 from kept_lib.finetune.start_model import LINEAGE_FILE, resolve_start, vlm_config
 from kept_lib.finetune.train import train_lora
-from kept_lib.engine.context import StageContext, StageInputError
+from kept_lib.engine.context import ArtifactView, StageContext, StageInputError
 
 
 def run_lora_stage(
@@ -47,6 +47,8 @@ def run_lora_stage(
     cfg: LoRAStageConfig,
     build_sets: Callable[[Path], tuple[list[dict[str, Any]], list[dict[str, Any]]]],
     *,
+    start_from: ArtifactView,
+    dataset: ArtifactView | None,
     export_name: str,
 ) -> dict[str, Any]:
     """Everything the three stages share (see the module docstring).
@@ -55,7 +57,9 @@ def run_lora_stage(
         ctx: the stage context.
         cfg: the stage's config.
         build_sets: ``media root -> (train samples, val samples)``: the dataset's dataroot, or, for a stage
-            without a dataset parent (generated samples), the artifact folder ``ctx.out_dir``.
+            given no dataset (generated samples), the artifact folder ``ctx.out_dir``.
+        start_from: the model artifact training starts from (the stage's ``start`` input).
+        dataset: the dataset artifact whose images the samples name; None for generated samples.
         export_name: dataset name in the LLaMA-Factory export (``kept_stage_a`` ...).
 
     Returns:
@@ -74,10 +78,10 @@ def run_lora_stage(
     device, dtype = select_device(vlm_cfg.device)
     dtype = resolve_dtype(vlm_cfg.dtype, device) if vlm_cfg.dtype != "auto" else dtype
     main = PartialState(cpu=device.type == "cpu").is_main_process  # True without a launcher
-    # A stage whose samples are generated (pretrain) has no dataset parent: its media root is its own
+    # A stage whose samples are generated (pretrain) is given no dataset: its media root is its own
     # artifact folder, where the set builder writes the frames it generates.
-    generated = "dataset" not in ctx.parents
-    dataroot, version = (ctx.out_dir, None) if generated else get_dataroot(ctx.parent("dataset"))
+    generated = dataset is None
+    dataroot, version = (ctx.out_dir, None) if generated else get_dataroot(dataset)
     train_samples, val_samples = build_sets(dataroot)
     if not train_samples:
         raise StageInputError(f"stage {ctx.stage!r}: the training set is empty (check the clips / VQA tables)")
@@ -96,7 +100,7 @@ def run_lora_stage(
     data_digest = digest({"train": train_samples, "val": val_samples})
     t_data = time.monotonic() - t0
 
-    start = resolve_start(ctx, cfg)
+    start = resolve_start(start_from, cfg, vlm_cfg)
     model, processor = load_vlm(start["base_dir"], device="cpu", dtype=dtype, for_training=True)
     try:
         model = apply_trainable(model, cfg, adapter_dir=start["adapter_dir"])

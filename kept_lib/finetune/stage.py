@@ -1,7 +1,8 @@
 """Stage functions ``stage_a``, ``stage_b``, ``stage_c``: read the clips (and retrieval), run the LoRA recipe.
 
 Each adapter checks its config, reads its parents' tables and hands ``kept_lib.finetune.recipe.run_lora_stage``
-the function that builds its SFT set (``kept_lib.finetune.samples``); the recipe finds the start model,
+the function that builds its SFT set (``kept_lib.finetune.samples``) and ``start``, the model it fine-tunes
+(which stage that is, when Stage A or B is switched off, is the DAG's: kept_lib/pipeline.py); the recipe
 trains and writes ``data/``, ``adapter/``, ``model/``, the curves, ``lineage.json`` and ``trainable.json``.
 """
 
@@ -43,10 +44,10 @@ def _val_clips(clips_view: ArtifactView, limit: int) -> pd.DataFrame | None:
 # `vlm.model` path (e.g. in `kept ablate backbones`) skips the stage whatever `pretrain.enabled` says.
 @stage("pretrain", sections=("vlm", "pretrain"), enabled=lambda cfg: cfg.pretrain.enabled and cfg.vlm.model == "tiny",
        description="the tiny backbone's number prior: a generated kinematics corpus (never the dataset)")
-def run_pretrain(ctx: StageContext) -> dict[str, Any]:
+def run_pretrain(ctx: StageContext, start: ArtifactView) -> dict[str, Any]:
     """Stage ``pretrain``: train the backbone on the generated kinematics corpus (``kept_lib.finetune.kinematics``).
 
-    Its only parent is the backbone: no scene of the dataset reaches it. The prompts follow ``vlm``'s input
+    Its only parent is the backbone (``start``): no scene of the dataset reaches it. The prompts follow ``vlm``'s input
     protocol (ego status, command) so that they read as Stage C's; their frame slots hold generated noise
     frames, written to ``frames/`` in the artifact.
     """
@@ -69,18 +70,18 @@ def run_pretrain(ctx: StageContext) -> dict[str, Any]:
         val = kinematics_samples(cfg.val_limit, seed=cfg.seed + 1, id_prefix="val", **kw) if cfg.val_limit else []
         return train, val
 
-    return run_lora_stage(ctx, cfg, build, export_name="kept_pretrain")
+    return run_lora_stage(ctx, cfg, build, start_from=start, dataset=None, export_name="kept_pretrain")
 
 
 @stage("stage_a", sections=("vlm", "stage_a"), enabled=lambda cfg: cfg.stage_a.enabled,
        description="LoRA stage A: spatial VQA (class, size, distance)")
-def run_stage_a(ctx: StageContext) -> dict[str, Any]:
+def run_stage_a(ctx: StageContext, start: ArtifactView, dataset: ArtifactView, clips: ArtifactView) -> dict[str, Any]:
     """Stage A: spatial VQA (class, size, distance) on the CAM_FRONT t0 image of the finetune clips."""
     from kept_lib.finetune.recipe import run_lora_stage
     from kept_lib.finetune.samples import build_stage_a_samples
 
     cfg = _check_config(ctx, StageAConfig)
-    clips_view = ctx.parent("clips")
+    clips_view = clips
     vqa = clips_view.read_parquet("vqa_objects.parquet")
 
     def build(dataroot: Path):
@@ -93,12 +94,12 @@ def run_stage_a(ctx: StageContext) -> dict[str, Any]:
                                                                  max_samples=cfg.val_limit, **kw)
         return train, val
 
-    return run_lora_stage(ctx, cfg, build, export_name="kept_stage_a")
+    return run_lora_stage(ctx, cfg, build, start_from=start, dataset=dataset, export_name="kept_stage_a")
 
 
 @stage("stage_b", sections=("vlm", "stage_b"), enabled=lambda cfg: cfg.stage_b.enabled,
        description="LoRA stage B: surround-view trajectory prediction")
-def run_stage_b(ctx: StageContext) -> dict[str, Any]:
+def run_stage_b(ctx: StageContext, start: ArtifactView, dataset: ArtifactView, clips: ArtifactView) -> dict[str, Any]:
     """Stage B: surround-view (6 cameras at t0) trajectory SFT on the finetune clips."""
     from kept_lib.finetune.recipe import run_lora_stage
     from kept_lib.finetune.samples import build_stage_b_samples
@@ -106,7 +107,7 @@ def run_stage_b(ctx: StageContext) -> dict[str, Any]:
 
     cfg = _check_config(ctx, StageBConfig)
     vlm_cfg = vlm_config(ctx)
-    clips_view = ctx.parent("clips")
+    clips_view = clips
 
     def build(dataroot: Path):
         kw = dict(include_ego_status=vlm_cfg.include_ego_status, include_command=vlm_cfg.include_command, seed=cfg.seed)
@@ -115,20 +116,22 @@ def run_stage_b(ctx: StageContext) -> dict[str, Any]:
         val = [] if val_clips is None else build_stage_b_samples(val_clips, max_samples=cfg.val_limit, **kw)
         return train, val
 
-    return run_lora_stage(ctx, cfg, build, export_name="kept_stage_b")
+    return run_lora_stage(ctx, cfg, build, start_from=start, dataset=dataset, export_name="kept_stage_b")
 
 
 @stage("stage_c", sections=("vlm", "stage_c"), description="LoRA stage C: 7 front frames with retrieved exemplars")
-def run_stage_c(ctx: StageContext) -> dict[str, Any]:
-    """Stage C: front-view 7-frame trajectory SFT with top-K retrieved exemplars, as at inference."""
+def run_stage_c(ctx: StageContext, start: ArtifactView, dataset: ArtifactView, clips: ArtifactView,
+                retrieve: ArtifactView) -> dict[str, Any]:
+    """Stage C: front-view 7-frame trajectory SFT with top-K retrieved exemplars, as at inference (``retrieve``
+    is read only when ``top_k > 0``)."""
     from kept_lib.finetune.recipe import run_lora_stage
     from kept_lib.finetune.samples import build_stage_c_samples
     from kept_lib.finetune.start_model import vlm_config
 
     cfg = _check_config(ctx, StageCConfig)
     vlm_cfg = vlm_config(ctx)
-    clips_view = ctx.parent("clips")
-    retrieve = ctx.parent("retrieve") if cfg.top_k > 0 else None
+    clips_view = clips
+    retrieve = retrieve if cfg.top_k > 0 else None
 
     def build(dataroot: Path):
         kb = clips_view.read_parquet("kb.parquet") if cfg.top_k > 0 else None
@@ -146,7 +149,7 @@ def run_stage_c(ctx: StageContext) -> dict[str, Any]:
                                         kb, max_samples=cfg.val_limit, **kw)
         return train, val
 
-    return run_lora_stage(ctx, cfg, build, export_name="kept_stage_c")
+    return run_lora_stage(ctx, cfg, build, start_from=start, dataset=dataset, export_name="kept_stage_c")
 
 
 __all__ = ["run_pretrain", "run_stage_a", "run_stage_b", "run_stage_c"]

@@ -1,7 +1,8 @@
 """Where a LoRA stage starts: the parent model it fine-tunes and, when it keeps one adapter, the adapter.
 
-A stage starts from the ``model/`` of the first parent present among ``stage_b``, ``stage_a``, ``pretrain``, ``backbone``
-(so a disabled Stage A or B simply means the next stage gets the earlier parent). With
+A stage starts from the ``model/`` of its ``start`` input: the DAG (kept_lib/pipeline.py) gives it the last
+enabled model before it (``start=stage_b or stage_a or base``), so a disabled Stage A or B simply means the
+next stage starts from the earlier one. With
 ``merge_previous=True`` a fresh LoRA goes on the parent's merged weights; with ``False`` the parent's
 adapter is continued on the parent's own base, found through the parent's ``lineage.json``.
 """
@@ -9,7 +10,6 @@ adapter is continued on the parent's own base, found through the parent's ``line
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -19,8 +19,6 @@ from kept_lib.engine.context import ArtifactView, StageContext, StageInputError
 if TYPE_CHECKING:
     from kept_lib.vlm.config import VLMConfig
 
-#: Where a stage looks for the model it starts from, in order of preference.
-PARENT_MODEL_ORDER = ("stage_b", "stage_a", "pretrain", "backbone")
 LINEAGE_FILE = "lineage.json"
 
 
@@ -46,20 +44,6 @@ def _model_dir_of(view: ArtifactView, vlm_cfg) -> Path:
     return view.file("model")
 
 
-def find_parent_model(ctx: StageContext, order: Sequence[str] = PARENT_MODEL_ORDER) -> tuple[ArtifactView, Path]:
-    """(parent artifact, its model folder): the first of ``order`` present in ``ctx.parents``.
-
-    Raises:
-        StageInputError: none of them is a parent.
-    """
-    vlm_cfg = vlm_config(ctx)
-    for name in order:
-        if name in ctx.parents:
-            view = ctx.parents[name]
-            return view, _model_dir_of(view, vlm_cfg)
-    raise StageInputError(f"stage {ctx.stage!r} needs one of the parents {list(order)}; has {sorted(ctx.parents)}")
-
-
 def _sibling(view: ArtifactView, stage: str, key: str) -> ArtifactView:
     """Another artifact of the same store (``<root>/<stage>/<key>``), for walking lineage."""
     path = view.path.parent.parent / stage / key
@@ -71,20 +55,25 @@ def _sibling(view: ArtifactView, stage: str, key: str) -> ArtifactView:
     return ArtifactView(stage=stage, key=key, path=path, manifest=manifest)
 
 
-def resolve_start(ctx: StageContext, cfg: LoRAStageConfig) -> dict[str, Any]:
+def resolve_start(parent: ArtifactView, cfg: LoRAStageConfig, vlm_cfg: VLMConfig) -> dict[str, Any]:
     """Where training starts: the base model folder and (keep-one-adapter mode) the adapter to continue.
+
+    Args:
+        parent: the model artifact the stage starts from (its ``start`` input).
+        cfg: the stage's config (``merge_previous``).
+        vlm_cfg: the ``vlm`` section (where a local backbone's weights are).
 
     Returns:
         {"parent": view, "base_view": view, "base_dir": Path, "adapter_dir": Path | None}
     """
-    parent, parent_dir = find_parent_model(ctx)
+    parent_dir = _model_dir_of(parent, vlm_cfg)
     if cfg.merge_previous or not (parent.path / LINEAGE_FILE).is_file():
         return {"parent": parent, "base_view": parent, "base_dir": parent_dir, "adapter_dir": None}
     lineage = parent.read_json(LINEAGE_FILE)
     base = lineage["adapter_base"]
     base_view = _sibling(parent, base["stage"], base["key"])
-    return {"parent": parent, "base_view": base_view, "base_dir": _model_dir_of(base_view, vlm_config(ctx)),
+    return {"parent": parent, "base_view": base_view, "base_dir": _model_dir_of(base_view, vlm_cfg),
             "adapter_dir": parent.file("adapter")}
 
 
-__all__ = ["LINEAGE_FILE", "PARENT_MODEL_ORDER", "find_parent_model", "resolve_start", "vlm_config"]
+__all__ = ["LINEAGE_FILE", "resolve_start", "vlm_config"]

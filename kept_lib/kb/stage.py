@@ -23,7 +23,7 @@ import time
 from typing import TYPE_CHECKING, Any
 
 from kept_lib.kb.config import SUBSETS, KBConfig, RetrieveConfig
-from kept_lib.engine.context import StageContext, StageInputError, stage
+from kept_lib.engine.context import ArtifactView, StageContext, StageInputError, stage
 
 if TYPE_CHECKING:
     import numpy as np
@@ -35,11 +35,14 @@ if TYPE_CHECKING:
 
 
 @stage("kb", sections=("kb",), description="clip embeddings and the k-means + per-cluster HNSW knowledge base")
-def run_kb_stage(ctx: StageContext, *, embed_fn: EmbedFn | None = None) -> dict[str, Any]:
+def run_kb_stage(ctx: StageContext, dataset: ArtifactView, clips: ArtifactView, encoder: ArtifactView, *,
+                 embed_fn: EmbedFn | None = None) -> dict[str, Any]:
     """Embed the kb/finetune/val/test clips and build the knowledge-base index over the kb clips.
 
     Args:
-        ctx: config ``KBConfig``; parents ``clips`` (and ``encoder``, ``dataset`` for the default embedder).
+        ctx: config ``KBConfig``.
+        dataset, encoder: the dataroot and the encoder artifact of the default embedder (unread with ``embed_fn``).
+        clips: the clips artifact, every subset's table.
         embed_fn: clips table -> (N, D) embeddings; defaults to the encoder artifact's ``embed_clips``.
 
     Returns:
@@ -54,9 +57,9 @@ def run_kb_stage(ctx: StageContext, *, embed_fn: EmbedFn | None = None) -> dict[
     from kept_lib.kb.index import ITEM_COLUMNS, save_index
 
     cfg: KBConfig = ctx.config  # type: ignore[assignment]
-    tables = _read_kb_clips(ctx)
+    tables = _read_kb_clips(clips)
     summary: dict[str, Any] = {"counts": {}, "embed_seconds": {}, "embed_shards": 1}
-    embeddings, dim = _embed_subsets(ctx, cfg, tables, embed_fn, summary)
+    embeddings, dim = _embed_subsets(ctx, cfg, tables, embed_fn, summary, dataset=dataset, clips=clips, encoder=encoder)
 
     x = embeddings["kb"]
     items = tables["kb"][list(ITEM_COLUMNS)]
@@ -84,13 +87,12 @@ def run_kb_stage(ctx: StageContext, *, embed_fn: EmbedFn | None = None) -> dict[
     return summary
 
 
-def _read_kb_clips(ctx: StageContext) -> dict[str, pd.DataFrame]:
+def _read_kb_clips(clips_view: ArtifactView) -> dict[str, pd.DataFrame]:
     """Every subset's clips table (the kb subset with the index's item columns; it must not be empty)."""
     from kept_lib.kb.embedding import EMBED_COLUMNS
     from kept_lib.kb.index import ITEM_COLUMNS
     from kept_lib.kb.tables import read_clips
 
-    clips_view = ctx.parent("clips")
     kb_clips = read_clips(clips_view, "kb", ITEM_COLUMNS + ("front_paths",))
     if len(kb_clips) == 0:
         raise StageInputError(f"{clips_view.file('kb.parquet')} has no clips: cannot build a knowledge base")
@@ -106,7 +108,8 @@ def _check_frame_paths(dataroot, tables: dict[str, pd.DataFrame]) -> None:
 
 
 def _embed_subsets(ctx: StageContext, cfg: KBConfig, tables: dict[str, pd.DataFrame], embed_fn: EmbedFn | None,
-                   summary: dict[str, Any]) -> tuple[dict[str, np.ndarray], int | None]:
+                   summary: dict[str, Any], *, dataset: ArtifactView, clips: ArtifactView, encoder: ArtifactView
+                   ) -> tuple[dict[str, np.ndarray], int | None]:
     """Embed every subset (sharded over ``ctx.map`` when it has workers and no ``embed_fn`` is given) and
     write ``embeddings/<subset>.parquet``; fills the summary's counts, seconds and shard count.
 
@@ -124,15 +127,15 @@ def _embed_subsets(ctx: StageContext, cfg: KBConfig, tables: dict[str, pd.DataFr
     sharded: dict[str, np.ndarray | None] = {}
     if embed_fn is None and parallelism > 1:  # chunks of every subset fan out over ctx.map
         t0 = time.perf_counter()
-        encoder_dir = str(ctx.parent("encoder").path)
-        dataroot = str(get_dataroot(ctx.parent("dataset"))[0])
+        encoder_dir = str(encoder.path)
+        dataroot = str(get_dataroot(dataset)[0])
         _check_frame_paths(dataroot, tables)
         sharded, shard_seconds, summary["embed_shards"] = embed_sharded(ctx.map, encoder_dir, dataroot, tables,
                                                                         cfg.embed_batch_size, parallelism)
         summary["embed_wall_seconds"] = round(time.perf_counter() - t0, 3)
     elif embed_fn is None:  # in process, with the parent encoder artifact
-        encoder_dir = ctx.parent("encoder").path
-        dataroot, _version = get_dataroot(ctx.parent("dataset"))
+        encoder_dir = encoder.path
+        dataroot, _version = get_dataroot(dataset)
         _check_frame_paths(dataroot, tables)
         embed_fn = encoder_embedder(encoder_dir, dataroot, cfg.embed_batch_size, ctx.progress)
     embeddings: dict[str, np.ndarray] = {}
@@ -159,11 +162,13 @@ def _embed_subsets(ctx: StageContext, cfg: KBConfig, tables: dict[str, pd.DataFr
 
 
 @stage("retrieve", sections=("retrieve",), description="top-K neighbours (other scenes only) for every finetune / val / test clip")
-def run_retrieve_stage(ctx: StageContext) -> dict[str, Any]:
+def run_retrieve_stage(ctx: StageContext, kb: ArtifactView, clips: ArtifactView) -> dict[str, Any]:
     """Top-K kb neighbours of every finetune/val/test clip (never from its own scene), plus the benchmark.
 
     Args:
-        ctx: config ``RetrieveConfig``; parents ``kb`` and ``clips``.
+        ctx: config ``RetrieveConfig``.
+        kb: the kb artifact (index and embeddings).
+        clips: the clips artifact (each query's scene).
 
     Returns:
         Summary: the strategy that answered and its folder in the kb artifact; per subset the clip count,
@@ -189,7 +194,7 @@ def run_retrieve_stage(ctx: StageContext) -> dict[str, Any]:
     from kept_lib.kb.tables import neighbours_table, read_clips, read_embeddings
 
     cfg: RetrieveConfig = ctx.config  # type: ignore[assignment]
-    kb_view, clips_view = ctx.parent("kb"), ctx.parent("clips")
+    kb_view, clips_view = kb, clips  # `kb` is the loaded index from here on
     kb, index_dir = load_answering_index(kb_view, cfg)
     k = cfg.top_k
     summary: dict[str, Any] = {"top_k": k, "strategy": kb.strategy,

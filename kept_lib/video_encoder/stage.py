@@ -10,12 +10,12 @@ from ``ctx.checkpoint_dir`` is ``checkpoint``'s (docs/encoder.md, "Resume").
 
 from __future__ import annotations
 
-from kept_lib.engine.context import StageContext, StageInputError, stage
+from kept_lib.engine.context import ArtifactView, StageContext, StageInputError, stage
 from kept_lib.video_encoder.config import EncoderTrainConfig
 
 
 @stage("encoder", sections=("encoder",), description="TFSF video encoder, self-supervised with hard negatives")
-def run_encoder_stage(ctx: StageContext) -> dict:
+def run_encoder_stage(ctx: StageContext, dataset: ArtifactView, clips: ArtifactView) -> dict:
     """Stage ``encoder``: train the TFSF encoder on clips/encoder.parquet; save the best-validation checkpoint.
 
     Parents: ``dataset`` (the dataroot), ``clips`` (encoder.parquet, val.parquet; kb.parquet as the database of
@@ -38,8 +38,8 @@ def run_encoder_stage(ctx: StageContext) -> dict:
     cfg = ctx.config
     if not isinstance(cfg, EncoderTrainConfig):
         raise StageInputError(f"encoder stage needs an EncoderTrainConfig, got {type(cfg).__name__}")
-    dataroot, _version = get_dataroot(ctx.parent("dataset"))
-    clips_view = ctx.parent("clips")
+    dataroot, _version = get_dataroot(dataset)
+    clips_view = clips
     encoder_clips = clips_view.read_parquet("encoder.parquet")
     val_clips = clips_view.read_parquet("val.parquet") if cfg.val_source == "val_subset" else None
     train_clips, val = split_train_val(encoder_clips, val_clips, cfg)

@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from kept_lib.engine.context import StageContext, StageInputError, stage
+from kept_lib.engine.context import ArtifactView, StageContext, StageInputError, stage
 from kept_lib.vlm.config import PredictConfig, VLMConfig
 
 #: Columns of the clips tables the predict stage reads (kb rows add fut_x / fut_y / fut_speed).
@@ -79,19 +79,18 @@ def _predict_sections(ctx: StageContext) -> tuple[PredictConfig, VLMConfig]:
     return cfg, vlm
 
 
-def _read_queries_and_exemplars(ctx: StageContext, cfg: PredictConfig):
+def _read_queries_and_exemplars(ctx: StageContext, cfg: PredictConfig, clips: ArtifactView, retrieve: ArtifactView):
     """(query rows, their exemplar kb rows, exemplars skipped for a non-finite future) of ``cfg.subset``."""
     from kept_lib.clips.schema import require_clips
     from kept_lib.vlm.exemplars import choose_exemplars
 
-    clips = ctx.parent("clips")
     queries = clips.read_parquet(f"{cfg.subset}.parquet", _CLIP_COLUMNS)
     require_clips(queries, clips, f"{cfg.subset}.parquet", ctx.stage)
     if cfg.limit is not None:
         queries = queries.iloc[: cfg.limit]
     neighbors = kb = None
     if cfg.top_k > 0:
-        neighbors = ctx.parent("retrieve").read_parquet(f"{cfg.subset}.parquet", ("clip_id", "neighbor_ids"))
+        neighbors = retrieve.read_parquet(f"{cfg.subset}.parquet", ("clip_id", "neighbor_ids"))
         kb = clips.read_parquet("kb.parquet", (*_CLIP_COLUMNS, "fut_x", "fut_y", "fut_speed"))
     # the one exemplar rule Stage C trains with (skip non-finite futures, own scene = leak error)
     choice = choose_exemplars(queries.to_dict("records"), neighbors, kb, cfg.top_k, f"retrieve/{cfg.subset}.parquet")
@@ -111,8 +110,10 @@ def _check_image_paths(cfg: PredictConfig, dataroot, rows, exemplars) -> None:
 
 
 @stage("predict", sections=("vlm", "predict"), description="RAG generation on the evaluation subset, parsed to trajectories")
-def run_predict_stage(ctx: StageContext) -> dict[str, Any]:
-    """Stage ``predict``: parents stage_c (its ``model/``), dataset, clips, retrieve.
+def run_predict_stage(ctx: StageContext, model: ArtifactView, dataset: ArtifactView, clips: ArtifactView,
+                      retrieve: ArtifactView) -> dict[str, Any]:
+    """Stage ``predict``: runs ``model``'s ``model/`` (Stage C in the DAG) on the clips, with ``retrieve``'s
+    neighbours when ``top_k > 0``; images from ``dataset``.
 
     Writes ``predictions.parquet`` (schema: ``predictions_schema()``).
 
@@ -130,9 +131,9 @@ def run_predict_stage(ctx: StageContext) -> dict[str, Any]:
     from kept_lib.vlm.prediction_table import PREDICTIONS_FILE, summarize_predictions, write_predictions
 
     cfg, vlm = _predict_sections(ctx)
-    model_dir = ctx.parent("stage_c").file("model")
-    dataroot, _version = get_dataroot(ctx.parent("dataset"))
-    rows, exemplars, skipped = _read_queries_and_exemplars(ctx, cfg)
+    model_dir = model.file("model")
+    dataroot, _version = get_dataroot(dataset)
+    rows, exemplars, skipped = _read_queries_and_exemplars(ctx, cfg, clips, retrieve)
     _check_image_paths(cfg, dataroot, rows, exemplars)
     device, dtype, threads = inference_device(vlm)
     # Sampling draws from one seeded stream over all batches, so only greedy decoding is sharded.

@@ -121,8 +121,8 @@ SQUARE = '''from kept_lib.engine.context import stage
 
 
 @stage("square", sections=("double",), description="every doubled number squared")
-def run_square(ctx):
-    values = ctx.parent("double").read_json("values.json")
+def run_square(ctx, double):
+    values = double.read_json("values.json")
     ctx.write_json("values.json", [v * v for v in values])
     return {"n": len(values)}
 '''

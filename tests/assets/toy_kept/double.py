@@ -5,8 +5,8 @@ from toy_kept.helpers import scale
 
 
 @stage("double", sections=("double",), description="every number times the factor")
-def run_double(ctx):
+def run_double(ctx, source):
     time.sleep(ctx.config.delay_s)
-    values = ctx.parent("source").read_json("values.json")
+    values = source.read_json("values.json")
     ctx.write_json("values.json", scale(values, ctx.config.factor))
     return {"n": len(values)}

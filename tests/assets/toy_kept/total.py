@@ -4,8 +4,8 @@ from kept_lib.engine.context import stage
 
 
 @stage("total", sections=("total",), description="the sum")
-def run_total(ctx):
+def run_total(ctx, double):
     time.sleep(ctx.config.delay_s)
-    values = ctx.parent("double").read_json("values.json")
+    values = double.read_json("values.json")
     ctx.write_json("total.json", {"total": sum(values)})
     return {"total": sum(values)}

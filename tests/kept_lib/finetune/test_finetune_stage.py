@@ -49,6 +49,10 @@ def run(root, stage, cfg, parents, key, ckpt=None, **kw):
     if ckpt is not None:
         ctx.checkpoint_dir = ckpt  # what the store provides (falls back to out_dir without it)
     fn = {"stage_a": stage_mod.run_stage_a, "stage_b": stage_mod.run_stage_b, "stage_c": stage_mod.run_stage_c}[stage]
+    # the model it starts from is the parent that is neither data nor retrieval (in a run, the DAG's `start=`)
+    models = [p for p in parents if p not in ("dataset", "clips", "retrieve")]
+    if models:
+        kw["start"] = ctx.parents[models[0]]
     return fn(ctx, **kw), out
 
 
@@ -141,7 +145,7 @@ def test_interrupted_stage_resumes_from_its_checkpoint(store, tmp_path, monkeypa
 
 
 def test_bad_inputs_raise_stage_input_errors(store):
-    with pytest.raises(StageInputError, match="needs one of the parents"):
+    with pytest.raises(StageInputError, match="needs parent artifact 'start'"):
         run(store, "stage_b", StageBConfig(max_samples=2, **FAST), dict(BASE), "bad0")
     with pytest.raises(StageInputError, match="retrieve"):
         run(store, "stage_c", StageCConfig(max_samples=2, top_k=1, **FAST), {**BASE, "backbone": ("backbone", "b0")},

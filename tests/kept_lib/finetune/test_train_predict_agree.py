@@ -58,7 +58,7 @@ def train_memorised(root, **overrides):
     mp = pytest.MonkeyPatch()
     mp.setattr(recipe, "get_dataroot", lambda view: (view.path / "nuscenes", "v1.0-synthetic"))
     try:
-        summary = stage_mod.run_stage_c(ctx)
+        summary = stage_mod.run_stage_c(ctx, start=ctx.parents["backbone"])
     finally:
         mp.undo()
     return tables, summary
@@ -83,7 +83,7 @@ def _predict_finetune(root, monkeypatch) -> pd.DataFrame:
                "retrieve": ("retrieve", "r0")}
     ctx = StageContext(stage="predict", config=cfg, parents={p: _view(root, *v) for p, v in parents.items()},
                        out_dir=out, sections={"vlm": VLMConfig(), "predict": cfg}, show_progress=False)
-    vlm_stage.run_predict_stage(ctx)
+    vlm_stage.run_predict_stage(ctx, model=ctx.parents["stage_c"])
     return pd.read_parquet(out / PREDICTIONS_FILE)
 
 

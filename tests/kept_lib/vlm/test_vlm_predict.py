@@ -39,7 +39,7 @@ def _run(tmp_path, parents, **kw):
     out.mkdir(parents=True)
     ctx = StageContext(stage="predict", config=cfg, parents=parents, out_dir=out, sections={"vlm": vlm, "predict": cfg},
                        log=logging.getLogger("test"), show_progress=False)
-    summary = run_predict_stage(ctx)
+    summary = run_predict_stage(ctx, model=parents["stage_c"])
     json.dumps(summary)
     table = pq.read_table(out / "predictions.parquet")
     assert table.schema.equals(predictions_schema())

@@ -53,7 +53,7 @@ def test_predict_sharded_equals_sequential(tmp_path, tiny_model_dir):
                            sections={"vlm": vlm, "predict": cfg}, log=logging.getLogger("test"), show_progress=False)
         if map_fn is not None:
             ctx.map = map_fn
-        summary = run_predict_stage(ctx)
+        summary = run_predict_stage(ctx, model=stage_c)
         return summary, pq.read_table(out / "predictions.parquet").to_pandas()
 
     s_seq, seq = run("seq")
