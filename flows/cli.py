@@ -705,10 +705,10 @@ def cmd_gc(args) -> int:
     busy = [] if args.yes else [g for g in garbage if in_use(store, g)]  # a build in progress in another process
     for item in garbage:
         if args.yes:
-            done = remove(store, item)
+            verb = remove(store, item)  # "removed" only once nothing is left at the path
+            done = verb == "removed"
             removed += done
             freed += item.bytes if done else 0
-            verb = "removed" if done else "in use, kept"
         else:
             verb = "in use, kept" if item in busy else "would remove"
         print(f"{verb}  {item.path}  ({item.reason}, {item.bytes / 1e6:.2f} MB)")
@@ -754,7 +754,7 @@ def _evaluate_artifact(args, target: str):
         args.overrides, target = [target, *args.overrides], "evaluate"
     t = _resolve_planned(args, target)
     if t.stage != "evaluate":
-        raise SystemExit(f"kept: {target!r} is a {t.stage} artifact; name an evaluate artifact")
+        raise UsageError(f"{target!r} is a {t.stage} artifact; name an evaluate artifact")
     view = t.store.view(t.stage, t.key)
     return view, evaluate_parents(t.store, view)
 

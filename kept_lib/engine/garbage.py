@@ -12,7 +12,9 @@ Three kinds of garbage (docs/contracts.md, "Garbage collection"):
   the pipeline (ablation tables, kept always); a root needs itself and, through the manifests' ``parents``,
   all its ancestors.
 
-Nothing is removed while its key lock is held by another process (a build in progress).
+Nothing is removed while its key lock is held by another process (a build in progress). A symlink found
+as garbage is removed itself, never what it points to, and an item is reported removed only once nothing
+is left at its path.
 """
 
 from __future__ import annotations
@@ -41,6 +43,8 @@ class Garbage:
 
 
 def _size(path: Path) -> int:
+    if path.is_symlink():  # never walked: a planted link to / would make gc size the whole disk
+        return 0
     if path.is_file():
         return path.stat().st_size
     return sum(p.stat().st_size for p in path.rglob("*") if p.is_file() and not p.is_symlink())
@@ -98,7 +102,11 @@ def find_garbage(
 
 
 def _remove_now(store: ArtifactStore, item: Garbage) -> None:
-    if item.reason == "unreferenced artifact":
+    if os.path.islink(item.path) or not item.path.is_dir():
+        # a planted link (or a stray file): the link goes, its target is not the store's to delete;
+        # rmtree refuses links, and its ignore_errors would leave it while gc said "removed"
+        os.unlink(item.path)
+    elif item.reason == "unreferenced artifact":
         store.delete(item.stage, item.key)  # renamed away first: a reader never sees half a folder
     else:
         shutil.rmtree(item.path, ignore_errors=True)
@@ -138,10 +146,18 @@ def in_use(store: ArtifactStore, item: Garbage) -> bool:
         return not free
 
 
-def remove(store: ArtifactStore, item: Garbage) -> bool:
-    """Remove one piece of garbage under its key's lock; False (left alone) if another process holds the lock
-    (is building that key right now)."""
+def remove(store: ArtifactStore, item: Garbage) -> str:
+    """Remove one piece of garbage under its key's lock.
+
+    Returns:
+        ``"removed"`` (nothing is left at its path), ``"in use, kept"`` (another process holds the lock:
+        it is building that key right now) or ``"could not remove (<why>)"`` (e.g. a read-only store).
+    """
     with _unless_locked(store, item) as free:
-        if free:
+        if not free:
+            return "in use, kept"
+        try:
             _remove_now(store, item)
-        return free
+        except OSError as e:
+            return f"could not remove ({e.strerror})"
+        return "could not remove (still there)" if os.path.lexists(item.path) else "removed"

@@ -250,15 +250,35 @@ def write_prediction_file(obj: Mapping[str, Any], path: Path) -> Path:
     return path
 
 
+#: Largest predictions file ``kept score`` reads. nuScenes val (6,019 samples) is ~1.5 MB as JSON, all of
+#: trainval's keyframes ~9 MB; JSON parses to ~16x its size in memory, so this bounds memory at ~1 GB.
+MAX_PREDICTION_FILE_BYTES = 64 * 2**20
+
+
 def read_prediction_file(path: Path) -> dict[str, Any]:
     """A ``{sample_token: [[x, y] x 6]}`` JSON file (or Parquet with ``sample_token``, ``pred_x``, ``pred_y``).
 
     Entries are returned as read; ``score_predictions`` checks each (a bad entry is a failure with a reason).
+    The file may come from anyone: it is refused above ``MAX_PREDICTION_FILE_BYTES``, JSON nesting past
+    Python's recursion limit is an error, and an integer is read as a float (a 5,000-digit integer is then
+    a non-finite entry, counted as a failure, not a crash in Python's int parser).
 
     Raises:
-        StageInputError: unreadable, not JSON / Parquet, not an object of sample tokens, or empty.
+        StageInputError: missing, too large, unreadable, not JSON / Parquet, nested too deep, not an object
+            of sample tokens, or empty.
     """
     path = Path(path)
+    try:
+        size = path.stat().st_size
+    except FileNotFoundError:
+        raise StageInputError(f"{path}: no such file") from None
+    except OSError as e:
+        raise StageInputError(f"{path}: cannot be read ({e.strerror})") from None
+    if not path.is_file():
+        raise StageInputError(f"{path}: not a regular file")
+    if size > MAX_PREDICTION_FILE_BYTES:
+        raise StageInputError(f"{path}: {size / 2**20:.0f} MiB is larger than the {MAX_PREDICTION_FILE_BYTES // 2**20} "
+                              "MiB a predictions file may be (nuScenes val is ~1.5 MB); is it the right file?")
     if path.suffix == ".parquet":
         try:
             df = pd.read_parquet(path)
@@ -269,17 +289,29 @@ def read_prediction_file(path: Path) -> dict[str, Any]:
             raise StageInputError(f"{path}: missing columns {missing}")
         return {str(t): (x, y) for t, x, y in zip(df["sample_token"], df["pred_x"], df["pred_y"])}
     try:
-        with open(path, encoding="utf-8") as f:
-            obj = json.load(f)
+        with open(path, "rb") as f:
+            raw = f.read(MAX_PREDICTION_FILE_BYTES + 1)
+        if len(raw) > MAX_PREDICTION_FILE_BYTES:  # grew since the stat
+            raise StageInputError(f"{path}: larger than {MAX_PREDICTION_FILE_BYTES // 2**20} MiB")
+        obj = json.loads(raw.decode("utf-8"), parse_int=float)
     except FileNotFoundError:
         raise StageInputError(f"{path}: no such file") from None
+    except RecursionError:
+        raise StageInputError(f"{path}: the JSON nests too deep to be a predictions file") from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise StageInputError(f"{path}: not a JSON file ({e})") from None
+        raise StageInputError(f"{path}: not a JSON file ({_short(e)})") from None
+    except ValueError as e:  # what json raises beyond JSONDecodeError (numbers it cannot hold)
+        raise StageInputError(f"{path}: not a predictions JSON file ({_short(e)})") from None
     if not isinstance(obj, dict):
         raise StageInputError(f"{path}: expected a JSON object {{sample_token: [[x, y] x 6]}}, got {type(obj).__name__}")
     if not obj:
         raise StageInputError(f"{path}: holds no predictions")
     return obj
+
+
+def _short(error: Exception, limit: int = 300) -> str:
+    text = " ".join(str(error).split())
+    return text if len(text) <= limit else f"{text[:limit]}..."
 
 
 def check_entry(entry: Any, max_abs_position_m: float) -> tuple[np.ndarray | None, str | None]:
@@ -292,7 +324,7 @@ def check_entry(entry: Any, max_abs_position_m: float) -> tuple[np.ndarray | Non
         return None, "missing"
     try:
         a = np.asarray(entry, dtype=np.float64)
-    except (TypeError, ValueError):  # strings, objects, ragged pairs
+    except (TypeError, ValueError, OverflowError, RecursionError):  # strings, objects, ragged pairs, huge ints, deep lists
         return None, "bad_type"
     if a.shape != (N_STEPS, 2):
         return None, "wrong_length"
@@ -364,8 +396,10 @@ def score_predictions(
     scored_ids = [c for c, k in zip(ids, keep) if k]
     agents = D.load_agents(clips_view, scored_ids)
     protocols = [get_protocol(p) for p in cfg.protocols]
+    lidar = D.load_lidar_frames(clips_view, cfg.subset, scored_ids, valid[keep]) if any(
+        p.trajectory_point == "future_lidar_origin" for p in protocols) else None
     scores = score_methods({label: pred[keep]}, gt[keep], valid[keep], agents, protocols,
-                           cfg.include_pedestrians, cfg.exact_collision)
+                           cfg.include_pedestrians, cfg.exact_collision, lidar=lidar)
     table = pd.DataFrame(scores["rows"])
     table.insert(3, "ego_status", None)
     counts = failure_counts(reasons)
