@@ -1,0 +1,222 @@
+"""A stage's inputs are its function's parameters: the DAG binds them by name when it is traced, checks
+them at plan time, and a new stage on the real pipeline is its module plus one DAG line."""
+
+import inspect
+import json
+import shutil
+import sys
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from kept_lib.engine import codeversion
+from kept_lib.engine.config_loading import load_config
+from kept_lib.engine.context import ArtifactView, StageContext, StageInputError, stage
+from kept_lib.engine.dag import DagError, PipelineDefinition, plan, run_planned_stage
+from kept_lib.engine.store import ArtifactStore
+
+ASSETS = Path(__file__).parents[1] / "assets"
+
+
+@pytest.fixture
+def importable(tmp_path, monkeypatch):
+    """``tmp_path`` on sys.path with a private copy of the toy pipeline; the test's modules are forgotten after."""
+    shutil.copytree(ASSETS / "toy_kept", tmp_path / "toy_kept")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    before = set(sys.modules)
+    for name in [m for m in sys.modules if m.startswith("toy_kept")]:
+        monkeypatch.delitem(sys.modules, name)
+    codeversion._package_dir.cache_clear()
+    yield tmp_path
+    for name in set(sys.modules) - before:
+        del sys.modules[name]
+    codeversion._package_dir.cache_clear()
+
+
+def _toy_graph(tmp_path: Path, old: str, new: str) -> PipelineDefinition:
+    graph = tmp_path / "toy_kept" / "graph.py"
+    text = graph.read_text()
+    assert old in text
+    graph.write_text(text.replace(old, new))
+    from toy_kept.graph import TOY
+
+    return TOY
+
+
+@pytest.mark.parametrize("line, names", [
+    ("stage(run_total, source)", ["(source)", "run_total(ctx, double)", "source is not a parameter", "no parent for double"]),
+    ("stage(run_total, dbl=double)", ["(dbl=double)", "run_total(ctx, double)", "dbl is not a parameter"]),
+    ("stage(run_total)", ["(no parents)", "run_total(ctx, double)", "no parent for double"]),
+    ("stage(run_total, double, source)", ["(double, source)", "run_total(ctx, double)", "source is not a parameter"]),
+])
+def test_a_dag_line_that_does_not_fit_its_stage_fails_at_plan_time_naming_both_sides(importable, line, names):
+    toy = _toy_graph(importable, "stage(run_total, double)", line)
+    with pytest.raises(DagError) as info:
+        plan(toy.graph, load_config(toy.config_model))
+    message = str(info.value)
+    assert message.startswith("stage 'total': the DAG gives it ")
+    assert all(n in message for n in names), message
+
+
+def test_the_real_dag_checks_the_role_of_a_lora_stage(importable):
+    """KEPT's DAG with Stage C's start model passed positionally (bound by its own name, stage_b) fails at plan
+    time, naming what the DAG gives and what run_stage_c takes."""
+    from kept_lib import pipeline
+
+    source = inspect.getsource(pipeline)
+    line = "stage(run_stage_c, dataset, clips, retrieve, start=stage_b or stage_a or base)"
+    assert line in source
+    (importable / "kept_wrong.py").write_text(source.replace(line, "stage(run_stage_c, stage_b, dataset, clips, retrieve)"))
+    from kept_wrong import KEPT as wrong
+
+    with pytest.raises(DagError) as info:
+        plan(wrong.graph, pipeline.KEPT.load_config())
+    assert str(info.value) == (
+        "stage 'stage_c': the DAG gives it (stage_b, dataset, clips, retrieve) but its function is "
+        "run_stage_c(ctx, start, dataset, clips, retrieve): stage_b is not a parameter of it; no parent for start")
+
+
+def test_the_start_role_follows_the_ablation_switches():
+    """`start=stage_b or stage_a or base` in the DAG is the one place the fallback is written."""
+    from kept_lib.pipeline import KEPT
+
+    def starts(*overrides):
+        p = plan(KEPT.graph, KEPT.load_config(overrides=list(overrides)))
+        return {s.name: s.inputs["start"] for s in p.stages if "start" in s.inputs}
+
+    assert starts() == {"pretrain": "backbone", "stage_a": "pretrain", "stage_b": "stage_a", "stage_c": "stage_b"}
+    assert starts("stage_a.enabled=false") == {"pretrain": "backbone", "stage_b": "pretrain", "stage_c": "stage_b"}
+    assert starts("stage_b.enabled=false") == {"pretrain": "backbone", "stage_a": "pretrain", "stage_c": "stage_a"}
+    assert starts("stage_a.enabled=false", "stage_b.enabled=false") == {"pretrain": "backbone", "stage_c": "pretrain"}
+    assert starts("vlm.model=/weights") == {"stage_a": "backbone", "stage_b": "stage_a", "stage_c": "stage_b"}
+    inputs = plan(KEPT.graph, KEPT.load_config()).get("predict").inputs
+    assert inputs == {"model": "stage_c", "dataset": "dataset", "clips": "clips", "retrieve": "retrieve"}
+
+
+PAIR = '''from kept_lib.engine.context import stage
+
+
+@stage("difference", sections=("total",), description="left minus right, number by number")
+def run_difference(ctx, left, right):
+    a, b = left.read_json("values.json"), right.read_json("values.json")
+    ctx.write_json("values.json", [x - y for x, y in zip(a, b)])
+    return {}
+'''
+
+
+def test_which_parent_plays_which_role_is_part_of_the_key(importable):
+    """Two roles over the same two parents: swapping them is another computation, so another key."""
+    (importable / "toy_kept" / "pair.py").write_text(PAIR)
+    graph = importable / "toy_kept" / "graph.py"
+    base = graph.read_text().replace("from toy_kept.total import run_total\n",
+                                     "from toy_kept.pair import run_difference\nfrom toy_kept.total import run_total\n")
+
+    def keys(line):
+        graph.write_text(base.replace("    stage(run_total, double)\n", f"    stage(run_total, double)\n    {line}\n"))
+        for name in [m for m in sys.modules if m.startswith("toy_kept")]:
+            del sys.modules[name]
+        from toy_kept.graph import TOY
+
+        return {s.name: s.key for s in plan(TOY.graph, load_config(TOY.config_model)).stages}
+
+    forward = keys("stage(run_difference, left=double, right=source)")
+    again = keys("stage(run_difference, left=double, right=source)")
+    swapped = keys("stage(run_difference, left=source, right=double)")
+    assert forward == again
+    assert forward["difference"] != swapped["difference"]
+    assert {s: k for s, k in forward.items() if s != "difference"} == {s: k for s, k in swapped.items() if s != "difference"}
+
+
+def test_a_direct_call_binds_inputs_from_the_context_and_names_a_missing_one(tmp_path):
+    """Tests and benches call a stage with a StageContext: inputs come from ``ctx.parents`` by name, an
+    explicit keyword wins, and an absent input fails when it is read, naming it."""
+    seen = {}
+
+    @stage("probe", sections=("probe",))
+    def run_probe(ctx, clips, start, retrieve=None, *, option=0):
+        seen.update(clips=clips, start=start, retrieve=retrieve, option=option)
+        return {"start": start.key}
+
+    clips, model = ArtifactView("clips", "c", tmp_path), ArtifactView("stage_b", "b", tmp_path)
+    ctx = StageContext("probe", None, {"clips": clips, "stage_b": model}, tmp_path)
+    assert run_probe(ctx, start=model, option=3) == {"start": "b"}
+    assert seen == {"clips": clips, "start": model, "retrieve": None, "option": 3}
+    with pytest.raises(StageInputError, match=r"stage 'probe' needs parent artifact 'start'; has \['clips', 'stage_b'\]"):
+        run_probe(ctx)
+    assert run_probe.inputs == ("clips", "start", "retrieve") and run_probe.optional_inputs == {"retrieve"}
+
+
+def test_a_stage_function_must_have_named_inputs():
+    with pytest.raises(TypeError, match=r"a stage's inputs are named parameters"):
+        stage("bad", sections=("x",))(lambda ctx, *parents: {})
+    with pytest.raises(TypeError, match="needs a default"):
+        @stage("bad", sections=("x",))
+        def run_bad(ctx, *, option):
+            return {}
+
+
+COUNT_STAGE = '''from kept_lib.engine.context import ArtifactView, StageContext, stage
+
+
+@stage("neighbour_count", sections=("retrieve",), description="how many neighbours each test clip was given")
+def run_neighbour_count(ctx: StageContext, clips: ArtifactView, retrieve: ArtifactView) -> dict:
+    queries = clips.read_parquet("test.parquet", ("clip_id",))
+    rows = retrieve.read_parquet("test.parquet", ("clip_id", "neighbor_ids"))
+    given = {cid: len(ids) for cid, ids in zip(rows["clip_id"], rows["neighbor_ids"])}
+    ctx.write_json("counts.json", {cid: given.get(cid, 0) for cid in queries["clip_id"]})
+    return {"n_queries": len(queries)}
+'''
+
+
+def _put(store: ArtifactStore, planned, files: dict[str, pd.DataFrame]) -> None:
+    """An artifact at ``planned``'s key with its planned manifest fields and the given Parquet files."""
+
+    def build(out, ckpt):
+        for name, df in files.items():
+            df.to_parquet(out / name, index=False)
+        return {}
+
+    fields = {"parents": planned.parents, "inputs": planned.inputs, "config": planned.config,
+              "code_version": planned.code_version, "code_modules": planned.code_modules, "entry": planned.entry}
+    store.compute(planned.name, planned.key, build, fields)
+
+
+def test_adding_a_stage_to_the_real_pipeline_is_its_module_plus_one_dag_line(importable):
+    """A newcomer's stage on KEPT itself: write its module, add one line to kept_dag. It is planned with the
+    inputs its signature names, runs on those parents, and every existing stage keeps its key."""
+    from kept_lib import pipeline
+
+    (importable / "newcomer").mkdir()
+    (importable / "newcomer" / "__init__.py").write_text("")
+    (importable / "newcomer" / "stage.py").write_text(COUNT_STAGE)
+    source = inspect.getsource(pipeline)
+    anchor = "    baselines = stage(run_baselines_stage, clips, retrieve)\n"
+    assert source.count(anchor) == 1
+    # the stage's import and its one DAG line are the only edits of the pipeline module
+    plus = source.replace(anchor, anchor + "    stage(run_neighbour_count, clips, retrieve)\n").replace(
+        "\nfrom kept_lib.clips.stage import", "\nfrom newcomer.stage import run_neighbour_count\nfrom kept_lib.clips.stage import")
+    (importable / "kept_plus.py").write_text(plus)
+    from kept_plus import KEPT as kept_plus
+
+    cfg = pipeline.KEPT.load_config()
+    before = {s.name: s.key for s in plan(pipeline.KEPT.graph, cfg).stages}
+    after = plan(kept_plus.graph, cfg)
+    assert {s.name: s.key for s in after.stages if s.name != "neighbour_count"} == before
+    new = after.get("neighbour_count")
+    assert new.inputs == {"clips": "clips", "retrieve": "retrieve"}
+    assert new.parents == {"clips": before["clips"], "retrieve": before["retrieve"]}
+
+    store = ArtifactStore(importable / "store")
+    test = pd.DataFrame({"clip_id": ["a", "b", "c"], "scene_name": ["s1", "s1", "s2"]})
+    neighbours = pd.DataFrame({"clip_id": ["a", "c"], "neighbor_ids": [["x", "y"], ["z"]]})
+    for s in after.stages:
+        if s.name in ("dataset", "split", "clips", "encoder", "kb", "retrieve"):  # the new stage's ancestors
+            _put(store, s, {"clips": {"test.parquet": test}, "retrieve": {"test.parquet": neighbours}}.get(s.name, {}))
+    view, status = run_planned_stage(store, new, cfg, show_progress=False)
+    assert status == "computed"
+    counts = json.loads((view.path / "counts.json").read_text())
+    rows = dict(zip(neighbours["clip_id"], neighbours["neighbor_ids"]))
+    assert counts == {cid: len(rows.get(cid, [])) for cid in test["clip_id"]}
+    assert view.manifest["inputs"] == {"clips": "clips", "retrieve": "retrieve"}
+    assert run_planned_stage(store, new, cfg, show_progress=False)[1] == "reused"
