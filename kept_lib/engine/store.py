@@ -42,7 +42,7 @@ from typing import Any
 from pydantic import BaseModel
 
 from kept_lib.engine.hashcache import folder_signature, sha256_file, shared_cache, stamp_of
-from kept_lib.engine.context import ArtifactView
+from kept_lib.engine.context import ArtifactView, StageInputError
 from kept_lib.engine.signing import SIGNATURE, sign, signature_problem
 
 log = logging.getLogger("kept.store")
@@ -582,6 +582,9 @@ class ArtifactStore:
                 shutil.rmtree(tmp, ignore_errors=True)
                 if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EROFS, errno.EACCES, errno.EDQUOT):
                     raise _store_write_error(self.root, exc) from exc
+                if (isinstance(exc, Exception) and not isinstance(exc, StageInputError)
+                        and (full := disk_full_error(self.root, exc)) is not None):
+                    raise full from exc
                 raise
             shutil.rmtree(ckpt, ignore_errors=True)  # resumable state is no longer needed
             self._remember_hashes(self.path_for(stage, key), stamps)
@@ -764,6 +767,40 @@ def _wait_for_lock(fd: int, what: str) -> None:
             return
         except BlockingIOError:
             continue
+
+
+#: What libraries that do their own I/O say when the disk is full: tokenizers and safetensors (Rust) raise a
+#: plain Exception carrying the OS message ("No space left on device (os error 28)", "StorageFull").
+_NO_SPACE_WORDS = ("no space left on device", "os error 28", "storagefull", "disk quota exceeded", "os error 122")
+#: Below this much free space on the store's disk, a stage's failure is taken for a full disk (torch.save
+#: says "unexpected pos 576 vs 534" or "file write failed"; pyarrow and others have their own wording);
+#: the message keeps the library's own words.
+FULL_DISK_FREE_BYTES = 64 * 2**20
+
+
+def disk_full_error(root: Path, exc: BaseException) -> StoreError | None:
+    """The store's one-line "full" error if ``exc`` (or an exception it came from) is the disk filling up,
+    else None: an OSError with ENOSPC / EDQUOT anywhere in its chain, a message in ``_NO_SPACE_WORDS``, or
+    any failure while the store's disk has under ``FULL_DISK_FREE_BYTES`` free."""
+    seen: set[int] = set()
+    chain: BaseException | None = exc
+    while chain is not None and id(chain) not in seen:
+        seen.add(id(chain))
+        if isinstance(chain, OSError) and chain.errno in (errno.ENOSPC, errno.EDQUOT):
+            return _store_write_error(root, chain)
+        text = str(chain).lower()
+        if any(w in text for w in _NO_SPACE_WORDS):
+            return StoreError(f"the artifact store {root} is full (a stage could not write: {type(chain).__name__}: "
+                              f"{' '.join(str(chain).split())[:200]}); free space or set KEPT_ARTIFACTS")
+        chain = chain.__cause__ or chain.__context__
+    try:
+        free = shutil.disk_usage(root).free
+    except OSError:
+        return None
+    if free < FULL_DISK_FREE_BYTES:
+        return StoreError(f"the artifact store {root} is full ({free / 2**20:.1f} MiB free; a stage failed with "
+                          f"{type(exc).__name__}: {' '.join(str(exc).split())[:200]}); free space or set KEPT_ARTIFACTS")
+    return None
 
 
 def _store_write_error(root: Path, e: OSError) -> StoreError:

@@ -1,0 +1,104 @@
+"""A disk that fills up during a stage ends in the store's one-line "full" error (issue 36, point 5).
+
+Libraries that do their own I/O do not raise OSError(ENOSPC): tokenizers raises a plain
+``Exception("No space left on device (os error 28)")`` and torch.save a ``RuntimeError`` about stream
+positions; the store recognises them by their message or by the free space left on its disk.
+"""
+
+from __future__ import annotations
+
+import errno
+import shutil
+import subprocess
+import sys
+import textwrap
+from collections import namedtuple
+from pathlib import Path
+
+import pytest
+
+from kept_lib.engine import store as store_mod
+from kept_lib.engine.context import StageInputError
+from kept_lib.engine.store import ArtifactStore, StoreError
+
+FIELDS = {"parents": {}, "config": {}, "code_version": "v"}
+Usage = namedtuple("Usage", "total used free")
+
+
+def _raising(exc: BaseException):
+    def build(out: Path, ckpt: Path):
+        (out / "part.bin").write_bytes(b"x" * 10)
+        raise exc
+    return build
+
+
+@pytest.mark.parametrize("exc", [
+    Exception("No space left on device (os error 28)"),  # tokenizers' Tokenizer.save
+    Exception("Error while serializing: IoError(Os { code: 28, kind: StorageFull, message: \"No space left\" })"),
+    OSError(errno.ENOSPC, "No space left on device"),
+    RuntimeError("saving failed"),  # wrapping an ENOSPC OSError (set as its cause below)
+])
+def test_a_full_disk_in_any_library_wording_is_the_stores_full_error(tmp_path, exc):
+    if isinstance(exc, RuntimeError):
+        exc.__cause__ = OSError(errno.ENOSPC, "No space left on device")
+    store = ArtifactStore(tmp_path / "store")
+    with pytest.raises(StoreError, match=r"the artifact store .* is full .*free space or set KEPT_ARTIFACTS") as e:
+        store.compute("s", "k", _raising(exc), FIELDS)
+    assert "\n" not in str(e.value)
+    assert store.get("s", "k") is None and not list((tmp_path / "store" / "s" / ".tmp").iterdir())
+
+
+def test_an_unworded_failure_is_full_only_when_the_disk_is_nearly_full(tmp_path, monkeypatch):
+    store = ArtifactStore(tmp_path / "store")
+    torch_words = RuntimeError("[enforce fail at inline_container.cc:672] . unexpected pos 576 vs 534")
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: Usage(10**9, 10**9, 10**9))  # plenty free: a real bug
+    with pytest.raises(RuntimeError, match="unexpected pos"):
+        store.compute("s", "k", _raising(torch_words), FIELDS)
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: Usage(10**9, 10**9, 4096))
+    with pytest.raises(StoreError, match=r"is full \(0.0 MiB free; a stage failed with RuntimeError: \[enforce"):
+        store.compute("s", "k", _raising(torch_words), FIELDS)
+    with pytest.raises(StageInputError, match="bad clip"):  # the user's data problem is never masked
+        store.compute("s", "k", _raising(StageInputError("bad clip")), FIELDS)
+
+
+def _tmpfs_available() -> bool:
+    if shutil.which("unshare") is None:
+        return False
+    probe = subprocess.run(["unshare", "-m", "sh", "-c", "mount -t tmpfs -o size=64k tmpfs /mnt"], capture_output=True)
+    return probe.returncode == 0
+
+
+@pytest.mark.slow
+def test_a_really_full_disk_under_tokenizers_and_torch_is_one_store_error(tmp_path):
+    """A store on a 512 kB tmpfs (a private mount namespace) filled by the libraries the stages save with."""
+    if not _tmpfs_available():
+        pytest.skip("needs unshare -m and mount (root in a mount namespace) for a small tmpfs")
+    mnt = tmp_path / "small"
+    mnt.mkdir()
+    script = textwrap.dedent(f"""
+        import sys
+        import torch
+        from tokenizers import Tokenizer, models
+        from kept_lib.engine.store import ArtifactStore, StoreError
+
+        def tokenizer(out, ckpt):
+            Tokenizer(models.WordLevel({{f"t{{i}}": i for i in range(60000)}}, unk_token="t0")).save(str(out / "t.json"))
+
+        def weights(out, ckpt):
+            torch.save(torch.zeros(200000), out / "w.pt")
+
+        store = ArtifactStore({str(mnt)!r} + "/store")
+        for name, build in (("tokenizer", tokenizer), ("weights", weights)):
+            try:
+                store.compute(name, "k", build, {{"parents": {{}}, "config": {{}}, "code_version": "v"}})
+                print(name, "fit")
+            except StoreError as e:
+                print(name, "StoreError", e)
+    """)
+    proc = subprocess.run(["unshare", "-m", "sh", "-c", f'mount -t tmpfs -o size=512k tmpfs "{mnt}" && exec "$@"',
+                           "sh", sys.executable, "-c", script], capture_output=True, text=True, timeout=300,
+                          cwd=Path(__file__).parents[2])
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    lines = proc.stdout.strip().splitlines()
+    assert len(lines) == 2 and all(" StoreError the artifact store " in ln and " is full " in ln for ln in lines), \
+        proc.stdout
