@@ -158,6 +158,26 @@ def _fsync_dir(path: Path) -> None:
             os.close(fd)
 
 
+def store_relative(value: Any, root: Path, built_in: Path, final: Path) -> Any:
+    """``value`` (a summary: nested dicts, lists, strings) with every path inside the store written relative
+    to its root, so a copied or moved store's manifests still name their own files: ``<root>/_checkpoints/
+    stage_a/<key>`` becomes ``_checkpoints/stage_a/<key>``, and a path inside the temporary build folder
+    ``built_in`` the one its file has once the artifact is ``final``. Other strings stay as they are."""
+    if isinstance(value, dict):
+        return {k: store_relative(v, root, built_in, final) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [store_relative(v, root, built_in, final) for v in value]
+    if not isinstance(value, str) or not value.startswith(os.sep):
+        return value
+    path = Path(value)
+    for base, becomes in ((built_in, final), (root, root)):
+        try:
+            return str((becomes / path.relative_to(base)).relative_to(root))
+        except ValueError:
+            continue
+    return value
+
+
 def write_json_atomic(path: Path, obj: Any) -> None:
     """Write JSON to ``path`` through a temporary file and an atomic rename.
 
@@ -572,7 +592,7 @@ class ArtifactStore:
                     "parent_files": self._parent_files(manifest_fields.get("parents", {})),
                     "created": _utcnow(),
                     "seconds": round(time.perf_counter() - started, 3),
-                    "summary": summary or {},
+                    "summary": store_relative(summary or {}, self.root, tmp, self.path_for(stage, key)),
                     "environment": _environment(),
                 }
                 manifest[SIGNATURE] = sign(manifest)

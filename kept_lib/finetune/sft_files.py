@@ -123,7 +123,9 @@ def export_llamafactory(samples: Sequence[Mapping[str, Any]], out_dir: Path, nam
     }
     info_path = out_dir / "dataset_info.json"
     info_path.write_text(json.dumps(info, indent=2), encoding="utf-8")
-    args = {**LLAMAFACTORY_ARGS, "mask_history": mask_history, "dataset": name, "dataset_dir": str(out_dir),
+    # dataset_dir "." : the folder of this args file (run llamafactory-cli there); out_dir is a temporary
+    # build folder of the store, renamed once the artifact is whole, so its absolute path would be stale.
+    args = {**LLAMAFACTORY_ARGS, "mask_history": mask_history, "dataset": name, "dataset_dir": ".",
             "media_dir": str(media_dir) if media_dir is not None else None}
     args_path = out_dir / f"{name}_args.json"
     args_path.write_text(json.dumps(args, indent=2), encoding="utf-8")

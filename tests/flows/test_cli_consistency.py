@@ -116,3 +116,19 @@ def test_a_results_block_names_the_file_it_comes_from():
     results = read_results(REPO / "docs" / "results.json")
     assert "from `/tmp/x/mine.json`:" in render_block(results, source="/tmp/x/mine.json")
     assert "docs/results.json" not in render_block(results, source="/tmp/x/mine.json")
+
+
+def test_a_copied_toy_store_runs_verifies_and_shows_from_the_copy(toy, capfd, monkeypatch, tmp_path):
+    import shutil
+
+    store, keys = toy
+    copy = tmp_path / "moved" / "store"
+    shutil.copytree(store, copy)
+    shutil.rmtree(store)  # the folder it was made in is gone
+    monkeypatch.setenv("KEPT_ARTIFACTS", str(copy))
+    rc, out, err = kept_main(capfd, "run", "--pipeline", TOY, *NO_DELAY)  # fully cached: no Prefect
+    assert rc == 0 and out.strip() == str(copy / "total" / keys["total"]), err
+    rc, out, err = kept_main(capfd, "verify")
+    assert rc == 0 and out.count(" ok") == 3 and str(store) not in out, out + err
+    rc, out, _ = kept_main(capfd, "show", "total", "--pipeline", TOY, *NO_DELAY)
+    assert rc == 0 and f"path       {copy / 'total' / keys['total']}" in out and str(store) + "/" not in out
