@@ -19,6 +19,8 @@ import sys
 import warnings
 from pathlib import Path
 
+from flows.server import running_server_url
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -38,6 +40,8 @@ def configure_prefect_env(home: Path | None = None, verbose: bool = False) -> No
     os.environ.setdefault("PREFECT_SERVER_API_HOST", "127.0.0.1")
     os.environ.setdefault("HF_HUB_OFFLINE", "1")  # never reach a model hub at run time
     os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
+    if not os.environ.get("PREFECT_API_URL") and (url := running_server_url()):
+        os.environ["PREFECT_API_URL"] = url  # `kept server start`: no temporary server start-up per process
     if not os.environ.get("PREFECT_API_URL"):
         os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_ENABLED", "true")
     if not verbose:

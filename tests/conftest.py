@@ -12,6 +12,8 @@ os.environ.setdefault("DO_NOT_TRACK", "1")
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 # The store's verified-hash cache (kept_lib.engine.hashcache) of this test session, not the user's ~/.cache/kept.
 os.environ.setdefault("KEPT_HASH_CACHE", os.path.join(tempfile.mkdtemp(prefix="kept-test-hashes-"), "verified.sqlite"))
+# a `kept server` the developer started is not the suite's: its processes never find one
+os.environ.setdefault("KEPT_SERVER_HOME", tempfile.mkdtemp(prefix="kept-test-server-"))
 # the suite signs its manifests with a key of its own (inherited by every kept subprocess), not the user's
 os.environ.setdefault("KEPT_SIGNING_KEY", os.path.join(tempfile.mkdtemp(prefix="kept-test-key-"), "signing.key"))
 if str(ASSETS) not in sys.path:

@@ -489,7 +489,9 @@ class ArtifactStore:
                     pm = self.read_manifest(pstage, pk)
                     if pm is None:
                         problems.append(f"parent {pst}/{pk[:12]} is not in the store")
-                    elif pst in recorded and isinstance(pm.get("files"), dict) and (
+                        continue
+                    pm = self.read_manifest(pstage, pk)  # a damaged parent is reported at its own folder
+                    if pm is not None and pst in recorded and isinstance(pm.get("files"), dict) and (
                             pm.get("files_digest") or files_digest(pm["files"])) != recorded[pst]:
                         problems.append(f"parent {pst}/{pk[:12]}'s files are not the ones this artifact was made "
                                         "from (its file table changed: edited, or recomputed to other bytes)")
