@@ -24,9 +24,9 @@ import numpy as np
 import pandas as pd
 
 from kept_lib.engine.store import ArtifactStore, StoreError
-from kept_lib.vlm.contract import HORIZONS
+from kept_lib.dataset.constants import FUTURE_TIMES_S
 
-HORIZONS_S = np.asarray(HORIZONS)  # (6,) the contract's horizons, s
+HORIZONS_S = np.asarray(FUTURE_TIMES_S)  # (6,) the contract's horizons, s
 
 
 def _parent(store: ArtifactStore, manifest: dict, stage: str) -> Path:

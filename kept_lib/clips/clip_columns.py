@@ -12,9 +12,9 @@ import numpy as np
 
 from kept_lib.clips.config import ClipsConfig
 from kept_lib.clips.geometry import to_frame
-from kept_lib.clips.schema import SURROUND_CHANNELS
 from kept_lib.clips.split import SplitLeakError
 from kept_lib.clips.tables import Keyframes
+from kept_lib.dataset.constants import SURROUND_CAMERAS
 
 COMMANDS = ("TURN LEFT", "TURN RIGHT", "KEEP FORWARD")
 
@@ -80,9 +80,9 @@ def clip_columns(kf: Keyframes, kin: dict[str, np.ndarray], g: np.ndarray, subse
         "sample_token": sample_token,
         "t0_timestamp": kf.timestamp[g],
         "front_paths": kf.filename["CAM_FRONT"][win[:, : h + 1]],
-        "surround_paths": np.stack([kf.filename[ch][g] for ch in SURROUND_CHANNELS], axis=1)
+        "surround_paths": np.stack([kf.filename[ch][g] for ch in SURROUND_CAMERAS], axis=1)
         if m
-        else np.zeros((0, len(SURROUND_CHANNELS)), dtype=object),
+        else np.zeros((0, len(SURROUND_CAMERAS)), dtype=object),
         "hist_x": local[:, : h + 1, 0],
         "hist_y": local[:, : h + 1, 1],
         "hist_speed": speed[:, : h + 1],

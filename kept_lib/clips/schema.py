@@ -21,21 +21,13 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from kept_lib.dataset.constants import FUTURE_TIMES_S, SURROUND_CAMERAS
 from kept_lib.engine.context import StageInputError
 
 #: Bump on any change of column names, types or meaning.
 SCHEMA_VERSION = "1"
 N_FRONT = 7  # CAM_FRONT frames per clip, t0-3.0 ... t0
-N_FUTURE = 6  # future waypoints, +0.5 ... +3.0 s
-#: Surround cameras at t0, in the contract's order.
-SURROUND_CHANNELS: tuple[str, ...] = (
-    "CAM_FRONT",
-    "CAM_FRONT_RIGHT",
-    "CAM_FRONT_LEFT",
-    "CAM_BACK",
-    "CAM_BACK_LEFT",
-    "CAM_BACK_RIGHT",
-)
+N_FUTURE = len(FUTURE_TIMES_S)  # future waypoints, +0.5 ... +3.0 s
 
 _F64 = pa.float64()
 
@@ -48,7 +40,7 @@ CLIPS_SCHEMA = pa.schema(
         pa.field("sample_token", pa.string(), nullable=False),
         pa.field("t0_timestamp", pa.int64(), nullable=False),
         pa.field("front_paths", pa.list_(pa.string(), N_FRONT), nullable=False),
-        pa.field("surround_paths", pa.list_(pa.string(), len(SURROUND_CHANNELS)), nullable=False),
+        pa.field("surround_paths", pa.list_(pa.string(), len(SURROUND_CAMERAS)), nullable=False),
         pa.field("hist_x", pa.list_(_F64, N_FRONT), nullable=False),
         pa.field("hist_y", pa.list_(_F64, N_FRONT), nullable=False),
         pa.field("hist_speed", pa.list_(_F64, N_FRONT), nullable=False),

@@ -17,16 +17,9 @@ import numpy as np
 import pandas as pd
 
 from kept_lib.clips.geometry import quaternion_to_matrix, yaw_of
-from kept_lib.clips.schema import SURROUND_CHANNELS
+from kept_lib.dataset.constants import NUSCENES_CATEGORIES, SURROUND_CAMERAS
 from kept_lib.engine.context import StageInputError
-from kept_lib.synthetic.tables import CATEGORIES
 
-#: Every category name of the nuScenes taxonomy: the 23 annotated classes of v1.0 plus the 9 that
-#: the lidarseg release added to category.json (never used by a box, but legal in the table).
-NUSCENES_CATEGORIES: frozenset[str] = frozenset(CATEGORIES) | {
-    "noise", "flat.driveable_surface", "flat.other", "flat.sidewalk", "flat.terrain", "static.manmade",
-    "static.other", "static.vegetation", "vehicle.ego",
-}
 UNKNOWN_CATEGORY = "unknown"
 
 
@@ -224,7 +217,7 @@ def index_keyframes(source: Any, pose_channel: str = "LIDAR_TOP") -> Keyframes:
             f"time order puts {expected_prev[i]!r} before it (sample.prev chain and timestamps disagree)"
         )
 
-    channels = set(SURROUND_CHANNELS) | {pose_channel}
+    channels = set(SURROUND_CAMERAS) | {pose_channel}
     sd = _sample_data_keyframes(source, channels)
     filename: dict[str, np.ndarray] = {}
     rows: dict[str, np.ndarray] = {}
@@ -389,7 +382,7 @@ def index_annotations(source: Any, keyframes: Keyframes, needed: np.ndarray | No
 def _check_categories(category: np.ndarray, inst_tok: np.ndarray, policy: str) -> tuple[np.ndarray, int]:
     """Apply the unknown-category policy (``ClipsConfig.on_unknown_category``).
 
-    A name outside :data:`NUSCENES_CATEGORIES` would otherwise drop silently out of the collision
+    A name outside :data:`kept_lib.dataset.constants.NUSCENES_CATEGORIES` would otherwise drop silently out of the collision
     grid (selected by the ``vehicle`` / ``human`` prefixes) and become a made-up Stage A label.
 
     Returns:

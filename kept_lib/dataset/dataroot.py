@@ -70,7 +70,7 @@ def missing_nuscenes_paths(dataroot: Path, version: str) -> list[Path]:
     Returns:
         The missing paths ([] if all are there); a missing folder stands for everything under it.
     """
-    from kept_lib.synthetic.tables import TABLE_NAMES
+    from kept_lib.dataset.constants import TABLE_NAMES
 
     dataroot = Path(dataroot)
     if not dataroot.is_dir():

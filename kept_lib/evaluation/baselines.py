@@ -23,9 +23,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from kept_lib.dataset.constants import FUTURE_TIMES_S
 from kept_lib.input_protocol import INPUT_PROTOCOLS
 
-TIMES_S = 0.5 * np.arange(1, 7)  # [6] waypoint times
+TIMES_S = np.asarray(FUTURE_TIMES_S)  # [6] waypoint times, s
 BASELINE_INPUTS = {
     "stay_still": "no_command",  # reads nothing
     "constant_velocity_current_speed": "ego_no_command",  # t0 speed

@@ -37,10 +37,10 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from kept_lib.dataset.constants import LIDAR_CHANNEL
 from kept_lib.engine.context import ArtifactView, StageInputError
 
 FRAMES = ("ego", "lidar")
-LIDAR_CHANNEL = "LIDAR_TOP"
 #: Chords shorter than this (m per 0.5 s, i.e. below 2 m/s) keep the previous heading: at the contract's
 #: 0.1 m precision a shorter chord's direction is noise.
 HEADING_MIN_CHORD_M = 1.0

@@ -25,10 +25,9 @@ from typing import Any
 import numpy as np
 
 from kept_lib.clips.clip_columns import COMMANDS
+from kept_lib.dataset.constants import FUTURE_TIMES_S
 from kept_lib.vlm.scene_inputs import FRAME_OFFSETS_S, SceneInputs
 
-#: Future sample times (s after t0) of the contract.
-FUTURE_TIMES_S: tuple[float, ...] = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0)
 #: Integration step of the motion model (s): 10 ms keeps the sampled poses exact to ~1 mm.
 _DT = 0.01
 
@@ -200,5 +199,5 @@ def kinematics_samples(
     return out
 
 
-__all__ = ["FUTURE_TIMES_S", "Motion", "draw_motion", "kinematics_samples", "motion_scene", "similar_motion",
+__all__ = ["Motion", "draw_motion", "kinematics_samples", "motion_scene", "similar_motion",
            "write_noise_frames"]

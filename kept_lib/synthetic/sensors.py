@@ -12,6 +12,8 @@ from dataclasses import dataclass
 import numpy as np
 from pyquaternion import Quaternion
 
+from kept_lib.dataset.constants import LIDAR_CHANNEL
+
 NUSCENES_WIDTH, NUSCENES_HEIGHT = 1600, 900
 
 # channel -> (focal length px @1600x900, principal point (cx, cy) px, translation in ego frame m, yaw deg)
@@ -24,7 +26,6 @@ _CAMERAS: dict[str, tuple[float, tuple[float, float], tuple[float, float, float]
     "CAM_BACK_RIGHT": (1259.5, (807.3, 501.2), (1.05, -0.487, 1.57), -110.0),
 }
 CAMERA_CHANNELS = tuple(_CAMERAS)
-LIDAR_CHANNEL = "LIDAR_TOP"
 LIDAR_TRANSLATION = (0.943, 0.0, 1.841)  # m, ego frame
 LIDAR_YAW_DEG = -90.0  # the nuScenes LIDAR_TOP x axis points to the ego's right
 LIDAR_ELEVATION_DEG = (-20.0, 3.0)  # lowest and highest ring

@@ -1,5 +1,5 @@
-"""The nuScenes schema pieces that do not depend on a scene: tokens, categories, attributes, visibility,
-sensors, and the writer of the 13 table files."""
+"""The nuScenes schema pieces that do not depend on a scene: tokens, attributes, visibility, sensors, and
+the writer of the 13 table files (their names and the categories are ``kept_lib.dataset.constants``')."""
 
 from __future__ import annotations
 
@@ -8,37 +8,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-TABLE_NAMES = (
-    "attribute", "calibrated_sensor", "category", "ego_pose", "instance", "log", "map", "sample",
-    "sample_annotation", "sample_data", "scene", "sensor", "visibility",
-)
-
-# The 23 nuScenes detection categories (names as in v1.0; short descriptions).
-CATEGORIES = {
-    "human.pedestrian.adult": "Adult subcategory.",
-    "human.pedestrian.child": "Child subcategory.",
-    "human.pedestrian.wheelchair": "Wheelchairs.",
-    "human.pedestrian.stroller": "Strollers.",
-    "human.pedestrian.personal_mobility": "Personal mobility devices.",
-    "human.pedestrian.police_officer": "Police officer.",
-    "human.pedestrian.construction_worker": "Construction worker.",
-    "animal": "All animals.",
-    "vehicle.car": "Vehicle designed primarily for personal use.",
-    "vehicle.motorcycle": "Gasoline or electric powered 2-wheeled vehicle.",
-    "vehicle.bicycle": "Human or electric powered 2-wheeled vehicle.",
-    "vehicle.bus.bendy": "Bendy bus subcategory.",
-    "vehicle.bus.rigid": "Rigid bus subcategory.",
-    "vehicle.truck": "Vehicles primarily designed to haul cargo.",
-    "vehicle.construction": "Vehicles primarily designed for construction.",
-    "vehicle.emergency.ambulance": "All types of ambulances.",
-    "vehicle.emergency.police": "All types of police vehicles.",
-    "vehicle.trailer": "Any vehicle trailer.",
-    "movable_object.barrier": "Temporary road barrier placed in the scene.",
-    "movable_object.trafficcone": "All types of traffic cone.",
-    "movable_object.pushable_pullable": "Objects that a pedestrian may push or pull.",
-    "movable_object.debris": "Movable object that is left on the driveable surface.",
-    "static_object.bicycle_rack": "Area or device intended to park or secure the bicycles in a row.",
-}
+from kept_lib.dataset.constants import CATEGORIES, TABLE_NAMES
 
 ATTRIBUTES = {
     "vehicle.moving": "Vehicle is moving.",

@@ -23,12 +23,11 @@ from enum import Enum
 
 import numpy as np
 
+from kept_lib.dataset.constants import FUTURE_TIMES_S
 from kept_lib.vlm.config import CONTRACT_MAX_ABS, ValueBounds
 
-#: Future horizons in seconds, one pose each.
-HORIZONS: tuple[float, ...] = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0)
-#: The JSON keys, in order.
-HORIZON_KEYS: tuple[str, ...] = tuple(f"{h:.1f} seconds" for h in HORIZONS)
+#: The JSON keys, in order: one pose per future time (``FUTURE_TIMES_S``).
+HORIZON_KEYS: tuple[str, ...] = tuple(f"{h:.1f} seconds" for h in FUTURE_TIMES_S)
 #: Fields of one pose, in order.
 POSE_FIELDS: tuple[str, ...] = ("x", "y", "velocity")
 #: Largest magnitude a number may have: 3 integer digits (the constrained decoder's bound).
@@ -81,7 +80,7 @@ def format_trajectory(x: Sequence[float], y: Sequence[float], speed_mps: Sequenc
     """The contract text of one future trajectory.
 
     Args:
-        x, y: (6,) positions in metres at HORIZONS, t0 ego frame (x forward, y left).
+        x, y: (6,) positions in metres at FUTURE_TIMES_S, t0 ego frame (x forward, y left).
         speed_mps: (6,) speeds in m/s; written in km/h.
 
     Returns:
@@ -91,8 +90,8 @@ def format_trajectory(x: Sequence[float], y: Sequence[float], speed_mps: Sequenc
         ValueError: wrong lengths or non-finite values.
     """
     x, y, s = (np.asarray(a, dtype=np.float64).reshape(-1) for a in (x, y, speed_mps))
-    if not (len(x) == len(y) == len(s) == len(HORIZONS)):
-        raise ValueError(f"x, y, speed_mps must each have {len(HORIZONS)} values, got {len(x)}, {len(y)}, {len(s)}")
+    if not (len(x) == len(y) == len(s) == len(FUTURE_TIMES_S)):
+        raise ValueError(f"x, y, speed_mps must each have {len(FUTURE_TIMES_S)} values, got {len(x)}, {len(y)}, {len(s)}")
     parts = []
     for key, xi, yi, si in zip(HORIZON_KEYS, x, y, s):
         parts.append(f'"{key}": {{"x": {_fmt(xi)}, "y": {_fmt(yi)}, "velocity": {_fmt(si * KMH_PER_MPS, lo=0.0)}}}')
@@ -168,7 +167,7 @@ def _horizon_of(key: object) -> float | None:
 def _poses_from(obj: object) -> tuple[list[object] | None, ParseResult | None]:
     """The 6 pose objects in horizon order, or a failure."""
     if isinstance(obj, list):
-        if len(obj) != len(HORIZONS):
+        if len(obj) != len(FUTURE_TIMES_S):
             return None, ParseResult(False, reason=FailureReason.WRONG_COUNT, detail=f"list of {len(obj)} poses")
         return list(obj), None
     if not isinstance(obj, dict):
@@ -183,13 +182,13 @@ def _poses_from(obj: object) -> tuple[list[object] | None, ParseResult | None]:
             by_h[round(h, 3)] = v
     if not by_h and len(obj) == 1:  # one wrapper level, e.g. {"trajectory": {...}}
         return _poses_from(next(iter(obj.values())))
-    missing = [h for h in HORIZONS if round(h, 3) not in by_h]
-    extra = sorted(set(by_h) - {round(h, 3) for h in HORIZONS})
+    missing = [h for h in FUTURE_TIMES_S if round(h, 3) not in by_h]
+    extra = sorted(set(by_h) - {round(h, 3) for h in FUTURE_TIMES_S})
     if extra:
         return None, ParseResult(False, reason=FailureReason.WRONG_COUNT, detail=f"unexpected horizons {extra}")
     if missing:
         return None, ParseResult(False, reason=FailureReason.MISSING_KEY, detail=f"missing horizons {missing}")
-    return [by_h[round(h, 3)] for h in HORIZONS], None
+    return [by_h[round(h, 3)] for h in FUTURE_TIMES_S], None
 
 
 def parse_trajectory(text: str | None, bounds: ValueBounds | None = None) -> ParseResult:
@@ -237,7 +236,7 @@ def _parse(text: str | None, bounds: ValueBounds) -> ParseResult:
     poses, fail = _poses_from(obj)
     if fail is not None:
         return fail
-    vals = np.zeros((len(HORIZONS), 3))
+    vals = np.zeros((len(FUTURE_TIMES_S), 3))
     for i, pose in enumerate(poses):
         if not isinstance(pose, dict):
             return ParseResult(False, reason=FailureReason.BAD_JSON, detail=f"pose {HORIZON_KEYS[i]} is not an object")

@@ -26,7 +26,8 @@ import numpy as np
 from kept_lib.vlm.caches import ImageCache, PixelCache, VisionFeatureCache
 from kept_lib.vlm.chat_encoding import encode_batch
 from kept_lib.vlm.config import PredictConfig, VLMConfig
-from kept_lib.vlm.contract import HORIZONS, ParseResult, parse_trajectory
+from kept_lib.dataset.constants import FUTURE_TIMES_S
+from kept_lib.vlm.contract import ParseResult, parse_trajectory
 from kept_lib.vlm.images import IMAGE_KEY
 from kept_lib.vlm.prediction_table import PredictionRow
 from kept_lib.vlm.prompts import build_messages, collect_images
@@ -42,13 +43,13 @@ def last_displacement_fallback(hist_x: np.ndarray, hist_y: np.ndarray) -> tuple[
         hist_x, hist_y: (7,) past poses t0-3.0 ... t0 in the t0 frame (last = 0, 0).
 
     Returns:
-        (x, y, speed) each (6,) at HORIZONS; m and m/s (the speed of the repeated displacement).
+        (x, y, speed) each (6,) at FUTURE_TIMES_S; m and m/s (the speed of the repeated displacement).
     """
     from kept_lib.evaluation.baselines import constant_velocity_last_displacement
 
     xy = constant_velocity_last_displacement(hist_x, hist_y)  # (6, 2)
-    step = HORIZONS[1] - HORIZONS[0]
-    return xy[:, 0], xy[:, 1], np.full(len(HORIZONS), math.hypot(*xy[0]) / step)
+    step = FUTURE_TIMES_S[1] - FUTURE_TIMES_S[0]
+    return xy[:, 0], xy[:, 1], np.full(len(FUTURE_TIMES_S), math.hypot(*xy[0]) / step)
 
 
 def prediction_messages(target: SceneInputs, exemplars: Sequence[SceneInputs], vlm: VLMConfig) -> list[dict[str, Any]]:

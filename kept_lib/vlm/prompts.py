@@ -31,8 +31,9 @@ from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
+from kept_lib.dataset.constants import SURROUND_CAMERAS
 from kept_lib.vlm.contract import KMH_PER_MPS, format_trajectory
-from kept_lib.vlm.scene_inputs import FRAME_OFFSETS_S, SURROUND_CAMERAS, SceneInputs
+from kept_lib.vlm.scene_inputs import FRAME_OFFSETS_S, SceneInputs
 
 if TYPE_CHECKING:
     from PIL import Image

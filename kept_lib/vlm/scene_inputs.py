@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
+from kept_lib.dataset.constants import SURROUND_CAMERAS
 from kept_lib.dataset.paths import RootedPaths
 from kept_lib.engine.context import StageInputError
 from kept_lib.vlm.caches import ImageCache
@@ -23,15 +24,6 @@ from kept_lib.vlm.images import load_image
 
 #: Time offsets of the 7 front frames / history poses, oldest first.
 FRAME_OFFSETS_S: tuple[float, ...] = (-3.0, -2.5, -2.0, -1.5, -1.0, -0.5, 0.0)
-#: Camera order of ``surround_paths`` (docs/contracts.md).
-SURROUND_CAMERAS: tuple[str, ...] = (
-    "CAM_FRONT",
-    "CAM_FRONT_RIGHT",
-    "CAM_FRONT_LEFT",
-    "CAM_BACK",
-    "CAM_BACK_LEFT",
-    "CAM_BACK_RIGHT",
-)
 
 
 @dataclass

@@ -8,8 +8,8 @@ import pytest
 from kept_lib.config import PipelineConfig
 from kept_lib.engine.dag import plan
 from kept_lib.finetune.config import PretrainConfig
+from kept_lib.dataset.constants import FUTURE_TIMES_S
 from kept_lib.finetune.kinematics import (
-    FUTURE_TIMES_S,
     Motion,
     draw_motion,
     kinematics_samples,

@@ -12,9 +12,9 @@ from nuscenes.utils.data_classes import LidarPointCloud
 from nuscenes.utils.geometry_utils import BoxVisibility, points_in_box, transform_matrix
 from pyquaternion import Quaternion
 
+from kept_lib.dataset.constants import TABLE_NAMES
 from kept_lib.synthetic import SyntheticWorldConfig, generate_world
 from kept_lib.synthetic.sensors import CAMERA_CHANNELS
-from kept_lib.synthetic.tables import TABLE_NAMES
 
 
 def _digest(root: Path) -> dict[str, str]:

@@ -10,7 +10,7 @@ import pytest
 from _vlm_helpers import make_clip_rows, make_dataset_view, make_retrieve, view
 from kept_lib.engine.context import StageContext, StageInputError
 from kept_lib.vlm.config import PredictConfig, VLMConfig
-from kept_lib.vlm.contract import HORIZONS
+from kept_lib.dataset.constants import FUTURE_TIMES_S
 from kept_lib.evaluation.baselines import constant_velocity_last_displacement
 from kept_lib.vlm.predict import last_displacement_fallback
 from kept_lib.vlm.prediction_table import predictions_schema
@@ -98,8 +98,8 @@ def test_predict_bad_inputs_name_the_problem(tmp_path, parents):
 def test_fallback_is_the_last_displacement_baseline():
     t = np.arange(-6, 1) * 0.5
     x, y, s = last_displacement_fallback(5.0 * t, 1.0 * t)
-    np.testing.assert_allclose(x, 5.0 * np.asarray(HORIZONS))
-    np.testing.assert_allclose(y, 1.0 * np.asarray(HORIZONS))
+    np.testing.assert_allclose(x, 5.0 * np.asarray(FUTURE_TIMES_S))
+    np.testing.assert_allclose(y, 1.0 * np.asarray(FUTURE_TIMES_S))
     np.testing.assert_allclose(s, np.hypot(5, 1))
     hx, hy = np.cumsum(np.linspace(1, 2, 7)) - 10.5, np.linspace(-1, 0, 7) ** 2
     np.testing.assert_array_equal(np.stack(last_displacement_fallback(hx, hy)[:2], -1),
