@@ -59,14 +59,41 @@ def configure_prefect_env(home: Path | None = None, verbose: bool = False) -> No
             warnings.filterwarnings("ignore", module=OWN_MODULES)
 
 
+#: Prefect's loggers of flow and task runs. Their ERROR records ("Task run failed with exception ...",
+#: "Finished in state Failed", "Crash detected!" after a SIGTERM, each with its traceback) tell of a
+#: failure that `kept` reports itself: one `kept: ...` line for a user-caused one, the exception's
+#: traceback for a bug. The quiet console leaves them out; Prefect's API and UI, and `kept -v`, keep them.
+RUN_LOGGERS = ("prefect.flow_runs", "prefect.task_runs", "prefect.engine")
+#: What Prefect's background services (EventsWorker, APILogWorker) say while draining their queues at exit.
+DRAINING = "Still processing items"
+
+
+class RunFailureFilter(logging.Filter):
+    """Drops from a console handler the ERROR records of Prefect's run loggers (``RUN_LOGGERS``) and its
+    services' queue-draining warnings at exit (``DRAINING``): noise after `kept`'s own last line."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.levelno >= logging.ERROR and record.name.startswith(RUN_LOGGERS):
+            return False
+        return not (record.name.endswith("Worker") and str(record.msg).startswith(DRAINING))
+
+
+_RUN_FAILURE_FILTER = RunFailureFilter()
+
+
 def set_console_level(verbose: bool = False) -> None:
     """Console handlers on the root logger (``kept``'s own, or Prefect's when it configured the root) show
-    warnings and errors only, unless ``verbose``. Records still reach every other handler, Prefect's API
-    handler included. Call it again after importing Prefect: Prefect reads
-    ``PREFECT_LOGGING_HANDLERS_CONSOLE_LEVEL`` once, at import, which a second call in one process misses."""
+    warnings and errors only, unless ``verbose``, and never Prefect's account of a failed run (which `kept`
+    reports itself, see ``RUN_LOGGERS``). Records still reach every other handler, Prefect's API handler
+    included. Call it again after importing Prefect: Prefect reads ``PREFECT_LOGGING_HANDLERS_CONSOLE_LEVEL``
+    once, at import, which a second call in one process misses."""
     level = logging.NOTSET if verbose else logging.WARNING
     consoles = (sys.stderr, sys.stdout, sys.__stderr__, sys.__stdout__)
     for name in ("", "uvicorn", "fastapi"):
         for handler in logging.getLogger(name).handlers:
             if isinstance(handler, logging.StreamHandler) and handler.stream in consoles:
                 handler.setLevel(level)
+                if verbose:
+                    handler.removeFilter(_RUN_FAILURE_FILTER)
+                else:
+                    handler.addFilter(_RUN_FAILURE_FILTER)
