@@ -20,7 +20,8 @@ from prefect import flow, get_run_logger
 from prefect.artifacts import create_markdown_artifact
 
 from flows.console import say, stage_lines_off, status_counts
-from flows.pipeline import KEPT, kept_pipeline
+from flows.pipeline import kept_pipeline
+from kept_lib import KEPT_PIPELINE
 from kept_lib.ablations import ablation_variants, write_ablation
 from kept_lib.engine.dag import load_definition
 from kept_lib.engine.store import ArtifactStore
@@ -29,7 +30,7 @@ from kept_lib.engine.store import ArtifactStore
 @flow(name="kept-ablation", log_prints=True, persist_result=False)
 def ablation_flow(ablation: str, config_files: list[str] | None = None, overrides: list[str] | None = None) -> dict:
     """Run every variant of ``ablation`` (lists from the config's ``ablations`` section) and store the table."""
-    base = load_definition(KEPT).load_config(config_files or [], overrides or [])
+    base = load_definition(KEPT_PIPELINE).load_config(config_files or [], overrides or [])
     runs, store_root = [], None
     for variant in ablation_variants(ablation, base):
         get_run_logger().info("ablation %s: variant %s", ablation, variant.labels)

@@ -39,13 +39,12 @@ from typing import Any
 
 from flows.console import say
 from flows.prefect_env import configure_prefect_env, set_console_level
-
-KEPT_DEFINITION = "kept_lib.pipeline:KEPT"
+from kept_lib import KEPT_PIPELINE
 
 
 def _add_config_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", "-c", action="append", default=[], metavar="FILE", help="YAML config (repeatable; later wins)")
-    p.add_argument("--pipeline", default=KEPT_DEFINITION, metavar="MODULE:ATTR", help=argparse.SUPPRESS)
+    p.add_argument("--pipeline", default=KEPT_PIPELINE, metavar="MODULE:ATTR", help=argparse.SUPPRESS)
     p.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides, e.g. encoder.epochs=3")
 
 
@@ -299,7 +298,7 @@ def _run_flow(args, cfg, files: list[str], overrides: list[str]) -> dict:
     from flows.runner import with_task_runner
 
     set_console_level(args.verbose)
-    if args.stage and args.pipeline == KEPT_DEFINITION:
+    if args.stage and args.pipeline == KEPT_PIPELINE:
         from flows.single_stage import STAGE_FLOWS
 
         return with_task_runner(STAGE_FLOWS[args.stage], cfg)(files, overrides, force=args.stage in args.force, upstream=args.upstream)
@@ -844,6 +843,7 @@ def main(argv: list[str] | None = None) -> int:
     configure_prefect_env(verbose=args.verbose)
     from kept_lib.engine.config_loading import ConfigError
     from kept_lib.engine.context import StageInputError
+    from kept_lib.engine.dag import DagError
     from kept_lib.engine.store import StoreError, interrupt_lock_waits_on_signals
 
     program = argv is None and args.command in ("run", "ablate")  # a program, not an in-process call
@@ -863,7 +863,7 @@ def main(argv: list[str] | None = None) -> int:
         _discard_closed_pipe_output()
         rc = 0  # like a Unix tool under `| head`: the reader has what it wanted; no traceback
         return rc
-    except (ConfigError, StoreError, StageInputError, UsageError) as e:
+    except (ConfigError, DagError, StoreError, StageInputError, UsageError) as e:
         print(f"kept: {e}", file=sys.stderr)
         rc = 2
         return rc

@@ -57,8 +57,8 @@ from typing import Any
 from kept_lib.engine.dag import PlannedStage, load_definition, plan, run_planned_stage
 from kept_lib.engine.context import ArtifactView
 from kept_lib.engine.store import ArtifactStore
+from kept_lib import KEPT_PIPELINE
 
-KEPT_DEFINITION = "kept_lib.pipeline:KEPT"
 #: Stages whose entry lives here are trained by every rank; all others are built by rank 0 alone.
 DATA_PARALLEL_MODULE = "kept_lib.finetune.stage"
 
@@ -345,7 +345,7 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--timeout-min", type=float, default=30.0, help="timeout of the training collectives (minutes)")
     ap.add_argument("--wait-timeout-min", type=float, default=24 * 60.0,
                     help="how long the other ranks wait for rank 0 to build a stage alone (minutes)")
-    ap.add_argument("--pipeline", default=KEPT_DEFINITION, metavar="MODULE:ATTR", help=argparse.SUPPRESS)
+    ap.add_argument("--pipeline", default=KEPT_PIPELINE, metavar="MODULE:ATTR", help=argparse.SUPPRESS)
     ap.add_argument("-v", "--verbose", action="store_true")
     ap.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides, e.g. stage_c.grad_accum=2")
     return ap

@@ -16,8 +16,7 @@ from __future__ import annotations
 from prefect import flow
 
 from flows.runner import PipelineRun
-
-KEPT = "kept_lib.pipeline:KEPT"
+from kept_lib import KEPT_PIPELINE
 
 
 @flow(name="kept-pipeline", log_prints=True, persist_result=False)
@@ -26,7 +25,7 @@ def kept_pipeline(
     overrides: list[str] | None = None,
     force: list[str] | None = None,
     until: str | None = None,
-    pipeline: str = KEPT,
+    pipeline: str = KEPT_PIPELINE,
 ) -> dict:
     """Run (or reuse) every stage of the pipeline (KEPT unless ``pipeline`` names another), or those needed for ``until``."""
     run = PipelineRun.start(pipeline, config_files or [], overrides or [], force or [], until, command="kept-pipeline")

@@ -14,7 +14,7 @@ from typing import Literal
 
 from prefect import Flow, flow
 
-from flows.pipeline import KEPT
+from kept_lib import KEPT_PIPELINE
 from flows.runner import PipelineRun
 from kept_lib.engine.dag import load_definition
 
@@ -48,7 +48,7 @@ def _stage_flow(stage: str) -> Flow:
         force: bool = False,
         upstream: Literal["reuse", "compute"] = "compute",
     ) -> dict:
-        return run_single_stage(KEPT, stage, config_files, overrides, force, upstream)
+        return run_single_stage(KEPT_PIPELINE, stage, config_files, overrides, force, upstream)
 
     rerun_stage.__doc__ = f"Rerun the {stage} stage on its cached parents (computing missing ones unless upstream='reuse')."
     rerun_stage.__name__ = f"{stage}_flow"
@@ -58,5 +58,5 @@ def _stage_flow(stage: str) -> Flow:
 
 # One flow per stage, derived from the DAG; prefect.yaml names them flows/single_stage.py:<stage>_flow
 # (tests/flows/test_deployments.py checks the two agree).
-STAGE_FLOWS: dict[str, Flow] = {name: _stage_flow(name) for name in load_definition(KEPT).graph.names}
+STAGE_FLOWS: dict[str, Flow] = {name: _stage_flow(name) for name in load_definition(KEPT_PIPELINE).graph.names}
 globals().update({f"{name}_flow": f for name, f in STAGE_FLOWS.items()})

@@ -19,7 +19,8 @@ import pytest
 import yaml
 from _smoke import SMOKE
 
-from flows.cli import KEPT_DEFINITION, main
+from flows.cli import main
+from kept_lib import KEPT_PIPELINE
 from kept_lib.engine.lineage import RunRecord, artifact_config_digest, config_digest
 from kept_lib.engine.dag import load_definition, plan
 from kept_lib.results import BEGIN, END, read_block, seed_overrides
@@ -55,7 +56,7 @@ def _put(store: ArtifactStore, planned, label: str = "", l2: float = 5.0) -> Non
 def layout(tmp_path_factory):
     """The smoke plan stored whole, then a variant run (VARIANT) that is the store's latest run."""
     root = tmp_path_factory.mktemp("inspect-store")
-    definition = load_definition(KEPT_DEFINITION)
+    definition = load_definition(KEPT_PIPELINE)
     cfg = definition.load_config([str(SMOKE)], [])
     main_plan = plan(definition.graph, cfg)
     variant_cfg = definition.load_config([str(SMOKE)], [VARIANT])
@@ -186,7 +187,7 @@ def test_config_prints_the_effective_store_root_and_stays_a_valid_config(kept_cl
     assert rc == 0
     root_line = next(line for line in out.splitlines() if line.startswith("  root:"))
     assert root_line == f"  root: null  # effective root: {tmp_path / 'elsewhere'} (from $KEPT_ARTIFACTS)"
-    definition = load_definition(KEPT_DEFINITION)
+    definition = load_definition(KEPT_PIPELINE)
     assert yaml.safe_load(out) == definition.load_config([str(SMOKE)], []).model_dump(mode="json")
 
 

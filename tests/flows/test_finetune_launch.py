@@ -21,6 +21,7 @@ from types import SimpleNamespace
 import pytest
 import torch
 
+from kept_lib import KEPT_PIPELINE
 from kept_lib.finetune.config import StageBConfig
 from kept_lib.finetune.batch_plan import micro_batch_plan
 
@@ -52,7 +53,7 @@ def test_only_the_fine_tuning_stages_are_data_parallel():
     from flows.finetune_launch import is_data_parallel
     from kept_lib.engine.dag import load_definition, plan
 
-    d = load_definition("kept_lib.pipeline:KEPT")
+    d = load_definition(KEPT_PIPELINE)
     the_plan = plan(d.graph, load_config(d.config_model, [SMOKE]))
     assert [s.name for s in the_plan.stages if is_data_parallel(s)] == ["pretrain", "stage_a", "stage_b", "stage_c"]
 
@@ -97,7 +98,7 @@ def _smoke(overrides=()):
     from kept_lib.engine.config_loading import load_config
     from kept_lib.engine.dag import load_definition, plan
 
-    d = load_definition("kept_lib.pipeline:KEPT")
+    d = load_definition(KEPT_PIPELINE)
     cfg = load_config(d.config_model, [SMOKE], list(overrides))
     return cfg, plan(d.graph, cfg, until="stage_c")
 
@@ -183,7 +184,7 @@ def _planned(store: Path, extra: tuple[str, ...] = ()):
     from kept_lib.engine.config_loading import load_config
     from kept_lib.engine.dag import load_definition, plan
 
-    d = load_definition("kept_lib.pipeline:KEPT")
+    d = load_definition(KEPT_PIPELINE)
     cfg = load_config(d.config_model, [SMOKE], [*OVERRIDES, *extra, f"store.root={store}"])
     return cfg, plan(d.graph, cfg, until="stage_b")
 
@@ -249,7 +250,7 @@ def test_two_cpu_ranks_train_the_artifact_one_process_trains_from_the_same_confi
 
     # 2. one process, the same config X (the world-1 launch path): the same key, so it reuses the 2-rank
     # artifact -- then, forced, trains it again, and must reproduce it
-    args = ("kept_lib.pipeline:KEPT", "stage_b", [str(SMOKE)], [*OVERRIDES, f"store.root={store_root}"])
+    args = (KEPT_PIPELINE, "stage_b", [str(SMOKE)], [*OVERRIDES, f"store.root={store_root}"])
     statuses = run_stages(*args)
     assert statuses["stage_b"] == (key, "reused") and statuses["clips"][1] == "reused"
     statuses = run_stages(*args, force=["stage_b"])

@@ -220,3 +220,17 @@ def test_adding_a_stage_to_the_real_pipeline_is_its_module_plus_one_dag_line(imp
     assert counts == {cid: len(rows.get(cid, [])) for cid in test["clip_id"]}
     assert view.manifest["inputs"] == {"clips": "clips", "retrieve": "retrieve"}
     assert run_planned_stage(store, new, cfg, show_progress=False)[1] == "reused"
+
+
+def test_the_kept_reference_is_written_once_and_names_the_definition():
+    """`kept_lib.KEPT_PIPELINE` is how the CLI, flows and ranks name KEPT: it loads kept_lib/pipeline.py's KEPT,
+    and no other module spells the reference out."""
+    from kept_lib import KEPT_PIPELINE
+    from kept_lib.engine.dag import load_definition
+    from kept_lib.pipeline import KEPT
+
+    assert load_definition(KEPT_PIPELINE) is KEPT
+    repo = Path(__file__).parents[2]
+    spelled = [str(p.relative_to(repo)) for top in ("kept_lib", "flows", "tasks", "tests") for p in (repo / top).rglob("*.py")
+               if f'"{KEPT_PIPELINE}"' in p.read_text(encoding="utf-8")]
+    assert spelled == ["kept_lib/__init__.py"]
