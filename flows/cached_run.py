@@ -88,13 +88,15 @@ def api_down_message(url: str, where: str) -> str:
 
 
 def run_if_all_cached(the_plan: Plan, cfg: Any, command: str, force: list[str] | tuple[str, ...] = (),
-                      record_on_server: bool | None = None) -> dict | None:
+                      record_on_server: bool | None = None, config_files: list[str] | tuple[str, ...] = (),
+                      overrides: list[str] | tuple[str, ...] = ()) -> dict | None:
     """Record a run of ``the_plan`` if every stage is whole in the store; else None (the caller runs Prefect).
 
     Args:
         record_on_server: the run must reach the Prefect server (so None is returned); None: whether one is
             configured. The caller passes False for a configured server that does not answer: a run with
             nothing to compute needs no server.
+        config_files, overrides: what the config was made of, for the run record (``kept runs``).
 
     Returns:
         the flows' result dict (``run_id``, ``store_root``, ``stages``: name -> ArtifactRef dump), or None.
@@ -110,7 +112,8 @@ def run_if_all_cached(the_plan: Plan, cfg: Any, command: str, force: list[str] |
         if store.check(planned.name, planned.key) is not None:
             return None  # something to compute or repair: that is the flow's job
         checked.append((planned.name, planned.key, time.perf_counter() - started))
-    record = RunRecord(store=store, command=command, config_digest=config_digest(cfg.model_dump(mode="json")))
+    record = RunRecord(store=store, command=command, config_digest=config_digest(cfg.model_dump(mode="json")),
+                       config_files=[str(f) for f in config_files], overrides=list(overrides))
     refs: dict[str, dict] = {}
     for name, key, seconds in checked:
         record.stages.append({"stage": name, "key": key, "status": "reused", "seconds": round(seconds, 3)})

@@ -136,6 +136,14 @@ def _parser() -> argparse.ArgumentParser:
                      help="rewrite the <!-- results:begin/end --> block of this Markdown file from the results")
     _add_config_args(re_)
 
+    rn = sub.add_parser("runs", help="the run history of the store, newest first (id, date, config digest, overrides, what it did)")
+    rn.add_argument("--limit", type=int, default=20, metavar="N", help="show the newest N runs (0: all; default 20)")
+    rn.add_argument("--json", action="store_true", help="print the run records as JSON")
+
+    df = sub.add_parser("diff", help="two evaluate results side by side: their tables, the differences, the config diff")
+    df.add_argument("a", metavar="A", help="an evaluate artifact (evaluate/KEY, a key prefix) or a run id (its evaluate)")
+    df.add_argument("b", metavar="B", help="the other one")
+
     ve = sub.add_parser("verify", help="check every artifact folder: manifest, parents, key, file hashes")
     ve.add_argument("artifact", nargs="?", metavar="STAGE_OR_ARTIFACT", help="a stage (all its folders) or STAGE/KEY-prefix")
     ve.add_argument("--json", action="store_true", help="print each folder's verdict as JSON")
@@ -281,7 +289,8 @@ def cmd_run(args) -> int:
     result = None
     if not args.prefect:  # (_plan_run already refused a switched-off --stage / --until)
         command = f"stage {args.stage}" if args.stage else "kept-pipeline"
-        result = run_if_all_cached(the_plan, cfg, command, force=args.force, record_on_server=api is not None and not api_down)
+        result = run_if_all_cached(the_plan, cfg, command, force=args.force, record_on_server=api is not None and not api_down,
+                                   config_files=files, overrides=overrides)
     if api_down:
         if result is None:  # something to compute (or --force): that needs Prefect, and so its server
             raise UsageError(api_down_message(*api))
@@ -560,7 +569,7 @@ def cmd_artifacts(args) -> int:
 
 
 def cmd_show(args) -> int:
-    from kept_lib.engine.lineage import describe_artifact
+    from kept_lib.engine.lineage import describe_artifact, provenance_facts, provenance_lines
 
     t = _resolve_planned(args, args.artifact)
     manifest = t.store.read_manifest(t.stage, t.key)
@@ -570,8 +579,10 @@ def cmd_show(args) -> int:
     print(f"{t.stage}/{t.key}: {t.origin}")
     if problem := t.store.trust_problem(t.stage, t.key):  # before any number: it may not be what it claims
         print(f"WARNING    do not trust these numbers: {problem} (`kept verify {t.stage}/{t.key[:12]}`)")
+    made_by = provenance_lines(provenance_facts(t.store, t.stage, t.key))  # made by, date, code, machine
     if t.stage == "evaluate":
-        return _show_evaluate(t, manifest)
+        return _show_evaluate(t, manifest, made_by)
+    print("\n".join(line for line in made_by if line.startswith(("made by", "machine"))))  # describe has the rest
     print(describe_artifact(t.store, t.stage, t.key))
     return 0
 
@@ -591,12 +602,14 @@ def _verify_folders(store, target: str | None) -> list[tuple[str, str]]:
     if not matches:
         raise StoreError(f"no artifact folder matches {target!r} in {store.root}")
     return matches
-def _show_evaluate(t: _Target, manifest: dict) -> int:
-    """``kept show evaluate``: what the result is, where its report is, and its table (``--json``: the manifest)."""
+def _show_evaluate(t: _Target, manifest: dict, made_by: list[str]) -> int:
+    """``kept show evaluate``: what the result is, which run made it (config digest, overrides, date, code,
+    machine), where its report is, and its table (``--json``: the manifest)."""
     from kept_lib.evaluation.provenance import evaluation_provenance, provenance_lines
 
     folder = t.store.path_for(t.stage, t.key)
-    print(f"report     {folder / 'report.html'}\ncreated    {manifest.get('created')}")
+    print(f"report     {folder / 'report.html'}")
+    print("\n".join(made_by))
     if not (folder / "provenance.json").is_file():  # an artifact from before table.md named what it is
         parents = {p: t.store.read_manifest(p.split("#")[0], k) for p, k in (manifest.get("parents") or {}).items()}
         for line in provenance_lines(evaluation_provenance(t.key, manifest.get("config", {}), parents)):
@@ -669,6 +682,102 @@ def _seed_list(text: str | None) -> list[int]:
         return [int(t) for t in text.split(",") if t.strip()]
     except ValueError:
         raise ConfigError(f"--seeds takes comma-separated integers, e.g. 1,2,3 (got {text!r})") from None
+
+
+def cmd_runs(args) -> int:
+    """``kept runs``: the store's run records (``_runs/``), newest first."""
+    from kept_lib.engine.lineage import machine_text, run_did, runs_newest_first
+
+    store = _store(args)
+    runs = runs_newest_first(store)
+    shown = runs[: args.limit] if args.limit > 0 else runs
+    if args.json:
+        _print_json({"store": str(store.root), "n_runs": len(runs), "runs": shown})
+        return 0
+    if not runs:
+        print(f"(no run recorded in {store.root / '_runs'})")
+        return 0
+    print(_table(["run", "started (UTC)", "config digest", "overrides", "what it did"],
+                 [[r["run_id"], str(r.get("started", ""))[:19].replace("T", " "), r.get("config_digest") or "?",
+                   " ".join(r.get("overrides") or []) or ("none" if "overrides" in r else "(not recorded)"), run_did(r)]
+                  for r in shown]))
+    machines = {machine_text(r.get("machine")) for r in shown if r.get("machine")}
+    print(f"\n{len(shown)} of {len(runs)} runs in {store.root / '_runs'}"
+          + (f"; machine: {machines.pop()}" if len(machines) == 1 else "")
+          + "; `kept show STAGE/KEY` says which run made an artifact, `kept runs --json` has every stage of each")
+    return 0
+
+
+def _diff_target(store, text: str) -> tuple[str, dict]:
+    """An evaluate artifact named by address, key prefix or run id: (key, its manifest)."""
+    from kept_lib.engine.lineage import run_stages, runs_newest_first
+    from kept_lib.engine.store import StoreError
+
+    for run in runs_newest_first(store):
+        if run["run_id"] == text:
+            evaluates = [s for s in run_stages(run) if s["stage"] == "evaluate"]
+            if not evaluates:
+                raise StoreError(f"run {text} has no evaluate stage (it did {run.get('command')!r}); name an evaluate artifact")
+            text = f"evaluate/{evaluates[-1]['key']}"
+            break
+    view = store.resolve(text if "/" in text else f"evaluate/{text}")
+    if view.stage != "evaluate":
+        raise StoreError(f"{text}: {view.stage}/{view.key[:12]} is not an evaluate artifact")
+    return view.key, view.manifest
+
+
+def cmd_diff(args) -> int:
+    """``kept diff A B``: two evaluate results side by side, what differs in them, and the config diff."""
+    import pandas as pd
+
+    from kept_lib.engine.lineage import config_differences, lineage_config, provenance_facts, provenance_lines
+    from kept_lib.engine.store import StoreError
+
+    store = _store(args)
+    store.require_folder()
+    sides = [_diff_target(store, args.a), _diff_target(store, args.b)]
+    for name, (key, _) in zip("AB", sides):
+        print(f"{name}: evaluate/{key}")
+        for line in provenance_lines(provenance_facts(store, "evaluate", key)):
+            print(f"   {line}")
+    tables = []
+    for key, _ in sides:
+        path = store.path_for("evaluate", key) / "table.parquet"
+        if not path.is_file():
+            raise StoreError(f"evaluate/{key[:12]} has no table.parquet (an artifact from an older kept); rerun its evaluate")
+        tables.append(pd.read_parquet(path))
+    columns = ["L2_1s", "L2_2s", "L2_3s", "L2_avg", "Col_avg"]
+    for protocol in dict.fromkeys([*tables[0]["protocol"], *tables[1]["protocol"]]):
+        rows_a, rows_b = (t[t["protocol"] == protocol].set_index("method") for t in tables)
+        print(f"\n{protocol}: A -> B (B - A); L2 in m, collision in %")
+        rows = []
+        for method in dict.fromkeys([*rows_a.index, *rows_b.index]):
+            cells = [method]
+            for c in columns:
+                va = rows_a[c].get(method) if c in rows_a else None
+                vb = rows_b[c].get(method) if c in rows_b else None
+                cells.append(_diff_cell(va, vb))
+            n = [int(r["n_samples"].get(method)) if method in r.index else "-" for r in (rows_a, rows_b)]
+            cells.append(f"{n[0]}" if n[0] == n[1] else f"{n[0]} -> {n[1]}")
+            rows.append(cells)
+        print(_table(["method", *columns, "n_samples"], rows))
+    differences = config_differences(lineage_config(store, "evaluate", sides[0][0]), lineage_config(store, "evaluate", sides[1][0]))
+    print(f"\nconfig diff (every section the two results were made with; {len(differences)} field(s) differ):")
+    for field, va, vb in differences:
+        print(f"  {field}: {json.dumps(va, default=str)} -> {json.dumps(vb, default=str)}")
+    if not differences:
+        print("  (none: the same config; the results differ only if the code or the machine did)")
+    return 0
+
+
+def _diff_cell(a, b) -> str:
+    """``5.00 -> 4.20 (-0.80)``; one side missing: ``- -> 4.20``; equal: ``5.00 (=)``."""
+    a, b = (None if v is None or v != v else float(v) for v in (a, b))  # NaN != NaN: a metric not computed
+    if a is None and b is None:
+        return "-"
+    if a is None or b is None:
+        return f"{'-' if a is None else f'{a:.2f}'} -> {'-' if b is None else f'{b:.2f}'}"
+    return f"{a:.2f} (=)" if a == b else f"{a:.2f} -> {b:.2f} ({b - a:+.2f})"
 
 
 def cmd_verify(args) -> int:
@@ -799,6 +908,8 @@ COMMANDS = {
     "export-predictions": cmd_export_predictions,
     "score": cmd_score,
     "results": cmd_results,
+    "runs": cmd_runs,
+    "diff": cmd_diff,
 }
 
 

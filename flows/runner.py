@@ -72,7 +72,8 @@ class PipelineRun:
         if unknown:
             raise ValueError(f"--force names unknown stage(s) {sorted(unknown)}; stages: {definition.graph.names}")
         store = ArtifactStore.for_config(cfg)
-        record = RunRecord(store=store, command=command, config_digest=config_digest(cfg.model_dump(mode="json")))
+        record = RunRecord(store=store, command=command, config_digest=config_digest(cfg.model_dump(mode="json")),
+                           config_files=[str(f) for f in config_files], overrides=list(overrides))
         try:
             record.flow_run_id = str(get_run_context().flow_run.id)  # type: ignore[union-attr]
         except Exception:

@@ -128,6 +128,7 @@ class StageContext:
             prediction shards). Sequential by default; under ``run.task_runner=dask`` it fans the items out
             over the Dask cluster. ``fn`` must be a module-level function and items/results picklable.
         key: the key the artifact will have, for files that name what they are (the evaluation report).
+        run: the run computing it (``kept_lib.engine.lineage.run_config_facts``), for the same files.
         processes: worker processes the stage may start for independent CPU work on this machine
             (``run.local_processes``; 1 under Dask and outside a run). The artifact must not depend on it.
     """
@@ -142,6 +143,9 @@ class StageContext:
     show_progress: bool = True
     map: Callable[[Callable[[Any], Any], Sequence[Any]], list[Any]] = sequential_map
     key: str = ""  # the artifact's key (planned before it is computed); "" outside the store (tests, demos)
+    # The run computing it (lineage.run_config_facts: config digest, differences from the defaults, code
+    # version, machine), for files that say what made them (the evaluation report); {} outside a run.
+    run: dict[str, Any] = field(default_factory=dict)
     processes: int = 1
 
     def progress(self, iterable: Iterable[T], total: int | None = None, desc: str | None = None) -> Iterator[T]:

@@ -35,6 +35,7 @@ from pydantic import BaseModel
 from kept_lib.engine.codeversion import code_version
 from kept_lib.engine.config_loading import load_config
 from kept_lib.engine.context import ArtifactView, StageContext, StageInputError, StageSpec, sequential_map
+from kept_lib.engine.lineage import run_config_facts
 from kept_lib.engine.store import ArtifactStore, artifact_key, digest
 
 
@@ -339,6 +340,7 @@ def run_planned_stage(
             map=parallel_map or sequential_map,
             key=stage.key,
             processes=processes,
+            run=run_config_facts(cfg, stage.code_version),
         )
         summary = fn(ctx, **{param: parents[parent] for param, parent in stage.inputs.items()})
         if summary is None:

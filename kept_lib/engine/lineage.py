@@ -11,6 +11,10 @@ from __future__ import annotations
 
 import json
 import logging
+import os
+import platform
+import socket
+import sys
 import uuid
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
@@ -70,6 +74,35 @@ def find_config_digest(store: ArtifactStore, prefix: str) -> tuple[list[dict[str
 
 log = logging.getLogger("kept.lineage")
 
+# Environment variables that decide how floating-point work is split and which kernels run: a run record
+# names them beside the machine, so two runs' numbers that differ in the last digits can be told apart.
+NUMERIC_ENV = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_CBWR", "ATEN_CPU_CAPABILITY",
+               "CUBLAS_WORKSPACE_CONFIG")
+
+
+def machine_facts() -> dict[str, Any]:
+    """The machine a run ran on: host name, platform, CPUs, Python, and the numeric environment variables."""
+    return {"host": socket.gethostname(), "platform": platform.platform(), "cpu_count": os.cpu_count(),
+            "python": ".".join(map(str, sys.version_info[:3])),
+            "numeric_env": {name: os.environ.get(name) for name in NUMERIC_ENV}}
+
+
+def machine_text(machine: dict[str, Any] | None) -> str:
+    """``host (Linux-6.1-x86_64, 2 CPUs, Python 3.11.7; OMP_NUM_THREADS=1)``: a machine record in one line."""
+    if not isinstance(machine, dict) or not machine:
+        return "not recorded"
+    numeric = machine.get("numeric_env") if isinstance(machine.get("numeric_env"), dict) else {}
+    set_vars = "; " + " ".join(f"{k}={v}" for k, v in numeric.items() if v is not None) if any(
+        v is not None for v in numeric.values()) else ""
+    return (f"{machine.get('host', '?')} ({machine.get('platform', '?')}, {machine.get('cpu_count', '?')} CPUs, "
+            f"Python {machine.get('python', '?')}{set_vars})")
+
+
+def result_overrides(overrides: list[str] | tuple[str, ...]) -> list[str]:
+    """The overrides that can change a result: ``store.*`` and ``run.*`` ones (where the store is, progress
+    bars) are left out, as they are of the config digest."""
+    return [o for o in overrides if o.partition("=")[0].strip().split(".")[0] not in NON_RESULT_SECTIONS]
+
 
 @dataclass
 class RunRecord:
@@ -80,6 +113,9 @@ class RunRecord:
     flow_run_id: str | None = None
     command: str = ""
     config_digest: str = ""
+    config_files: list[str] = field(default_factory=list)
+    overrides: list[str] = field(default_factory=list)  # as given, less store.* / run.* (result_overrides)
+    machine: dict[str, Any] = field(default_factory=machine_facts)
     stages: list[dict[str, Any]] = field(default_factory=list)
     started: str = field(default_factory=lambda: datetime.now(timezone.utc).isoformat())
     finished: str | None = None
@@ -96,6 +132,9 @@ class RunRecord:
             "flow_run_id": self.flow_run_id,
             "command": self.command,
             "config_digest": self.config_digest,
+            "config_files": self.config_files,
+            "overrides": result_overrides(self.overrides),
+            "machine": self.machine,
             "started": self.started,
             "finished": self.finished,
             "status": self.status,
@@ -242,6 +281,127 @@ def lineage_nodes(store: ArtifactStore, stage: str, key: str,
                       "last_run": statuses.get((st, k)), "edited": bool(key_problem(m, st, k)), "parents": parents})
         todo.extend((p.split("#")[0], pk) for p, pk in parents.items())
     return nodes
+
+
+# Statuses of a run-record stage entry that mean the run wrote the artifact (not "reused").
+MADE = ("computed", "forced", "repaired")
+
+
+def runs_newest_first(store: ArtifactStore) -> list[dict[str, Any]]:
+    """Every readable run record, newest first (by start time, then id)."""
+    folder = store.root / RUNS_DIR
+    paths = sorted(folder.glob("*.json")) if folder.is_dir() else []
+    runs = [r for p in paths if p.name != "latest.json" and (r := read_run(p)) is not None and r.get("run_id")]
+    return sorted(runs, key=lambda r: (str(r.get("started", "")), str(r.get("run_id"))), reverse=True)
+
+
+def run_did(run: dict[str, Any]) -> str:
+    """What a run did, in words: ``kept-pipeline: 2 computed, 12 reused`` (``status`` when not completed)."""
+    counts: dict[str, int] = {}
+    for s in run_stages(run):
+        counts[str(s.get("status"))] = counts.get(str(s.get("status")), 0) + 1
+    made = ", ".join(f"{n} {status}" for status, n in counts.items()) or "no stage"
+    status = run.get("status")
+    return f"{run.get('command') or '?'}: {made}" + ("" if status == "completed" else f" ({status})")
+
+
+def making_run(store: ArtifactStore, stage: str, key: str) -> dict[str, Any] | None:
+    """The newest run record that wrote ``stage/key`` (computed, forced or repaired it), or None."""
+    for run in runs_newest_first(store):
+        if any(s["stage"] == stage and s["key"] == key and s.get("status") in MADE for s in run_stages(run)):
+            return run
+    return None
+
+
+def provenance_facts(store: ArtifactStore, stage: str, key: str) -> dict[str, Any]:
+    """What tells one result from another: the run that made it (its config digest, config files, overrides,
+    date, machine) and the artifact's own code version, created time and environment (``kept show``)."""
+    m = store.read_manifest(stage, key) or {}
+    run = making_run(store, stage, key)
+    env = m.get("environment") if isinstance(m.get("environment"), dict) else {}
+    return {
+        "run_id": (run or {}).get("run_id"),
+        "run_config_digest": (run or {}).get("config_digest"),
+        "config_files": (run or {}).get("config_files"),
+        "overrides": (run or {}).get("overrides"),
+        "run_started": (run or {}).get("started"),
+        "machine": (run or {}).get("machine"),
+        "created": m.get("created"),
+        "code_version": m.get("code_version"),
+        "environment": env,
+    }
+
+
+def provenance_lines(facts: dict[str, Any]) -> list[str]:
+    """``provenance_facts`` as the aligned lines ``kept show`` prints."""
+    env = facts.get("environment") or {}
+    libraries = ", ".join(f"{k} {env[k]}" for k in ("torch", "transformers", "numpy") if k in env)
+    if not facts.get("run_id"):
+        made = "no run record in _runs/ names it computed (made by an ablation, another store, or an older kept)"
+    elif facts.get("overrides") is None:  # a record from before runs kept their overrides
+        made = f"run {facts['run_id']}, config digest {facts.get('run_config_digest')} (files and overrides not recorded)"
+    else:
+        overrides = " ".join(facts["overrides"]) or "none"
+        files = ", ".join(Path(f).name for f in facts.get("config_files") or []) or "class defaults"
+        made = f"run {facts['run_id']}, config digest {facts.get('run_config_digest')} ({files}; overrides {overrides})"
+    machine = (machine_text(facts["machine"]) if facts.get("machine")
+               else f"{env.get('platform', 'not recorded')}, {env.get('cpu_count', '?')} CPUs")
+    return [
+        f"made by    {made}",
+        f"date       {str(facts.get('created') or '?')[:19].replace('T', ' ')} UTC",
+        f"code       {facts.get('code_version')}",
+        f"machine    {machine}" + (f"; {libraries}" if libraries else ""),
+    ]
+
+
+def flatten_config(tree: Any, prefix: str = "") -> dict[str, Any]:
+    """``{"predict": {"top_k": 2}}`` -> ``{"predict.top_k": 2}`` (lists are values)."""
+    if not isinstance(tree, dict):
+        return {prefix: tree}
+    out: dict[str, Any] = {}
+    for k, v in tree.items():
+        out.update(flatten_config(v, f"{prefix}.{k}" if prefix else str(k)))
+    return out
+
+
+def lineage_config(store: ArtifactStore, stage: str, key: str) -> dict[str, Any]:
+    """Every config section the artifact and its ancestors were made with (``section -> values``): the part of
+    a run's config its result depends on. A section two ancestors record differently keeps the nearest one."""
+    sections: dict[str, Any] = {}
+    for node in lineage_nodes(store, stage, key, statuses={}):
+        m = store.read_manifest(node["stage"], node["key"]) or {}
+        for name, values in (m.get("config") if isinstance(m.get("config"), dict) else {}).items():
+            sections.setdefault(name, values)
+    return sections
+
+
+def config_differences(a: dict[str, Any], b: dict[str, Any]) -> list[tuple[str, Any, Any]]:
+    """(dotted field, value in a, value in b) for every field that differs; a field one side lacks is
+    ``"(absent)"`` there. Sorted by field."""
+    fa, fb = flatten_config(a), flatten_config(b)
+    absent = "(absent)"
+    return [(k, fa.get(k, absent), fb.get(k, absent)) for k in sorted(set(fa) | set(fb)) if fa.get(k, absent) != fb.get(k, absent)]
+
+
+def run_config_facts(cfg: Any, code_version: str) -> dict[str, Any]:
+    """What a stage computing under ``cfg`` can say about its run, from the config alone (so it is the same in
+    every process of the run): the whole-config digest (as ``kept plan`` prints it), every field that differs
+    from the config class's defaults (``configs/default.yaml`` equals them) as ``key=value`` overrides would
+    set it, the stage's code version, and the machine."""
+    dump = cfg.model_dump(mode="json")
+    try:
+        defaults = type(cfg)().model_dump(mode="json")
+    except Exception:  # noqa: BLE001 - a config class whose fields have no defaults: no differences to name
+        defaults = {}
+    result_part = {k: v for k, v in dump.items() if k not in NON_RESULT_SECTIONS}
+    default_part = {k: v for k, v in defaults.items() if k not in NON_RESULT_SECTIONS}
+    return {
+        "config_digest": config_digest(dump),
+        "differences_from_defaults": [f"{field}={json.dumps(value)}" for field, _, value in
+                                      config_differences(default_part, result_part) if value != "(absent)"],
+        "code_version": code_version,
+        "machine": machine_facts(),
+    }
 
 
 def describe_artifact(store: ArtifactStore, stage: str, key: str) -> str:

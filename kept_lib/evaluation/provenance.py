@@ -9,9 +9,11 @@ carries a banner: its numbers test the pipeline, they are not the paper's.
 from __future__ import annotations
 
 import html
+from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
+from kept_lib.engine.lineage import machine_text
 from kept_lib.engine.store import digest
 
 TINY_BANNER = ("Demo model: the tiny randomly initialised Qwen2-VL built by the backbone stage (vlm.model=tiny), "
@@ -67,13 +69,20 @@ def _decoding(manifest: dict[str, Any] | None) -> dict[str, Any]:
             "text": f"{how}, {grammar}, {choice_text}"}
 
 
-def evaluation_provenance(key: str, config: dict[str, Any], parents: dict[str, dict[str, Any] | None]) -> dict[str, Any]:
+#: How many of a run's differences from the defaults the report lists in full (provenance.json has them all).
+SHOWN_DIFFERENCES = 12
+
+
+def evaluation_provenance(key: str, config: dict[str, Any], parents: dict[str, dict[str, Any] | None],
+                          run: dict[str, Any] | None = None) -> dict[str, Any]:
     """Describe one evaluate artifact.
 
     Args:
         key: the evaluate artifact's key ("" when evaluated outside the store).
         config: its resolved config sections (the manifest's ``config``: ``{"evaluate": {...}}``).
         parents: parent stage -> that parent's manifest (``predict`` and ``dataset`` are read; None if absent).
+        run: the run computing it (``StageContext.run``: whole-config digest, differences from the defaults,
+            code version, machine); the date is added here. None or {}: evaluated outside a run.
 
     Returns:
         ``{"key", "config_digest", "predict_key", "dataset": {...,"text"}, "backbone": {...,"text"},
@@ -92,7 +101,22 @@ def evaluation_provenance(key: str, config: dict[str, Any], parents: dict[str, d
         "decoding": _decoding(predict),
         "demo_backbone": tiny,
         "banner": TINY_BANNER if tiny else None,
+        "run": {**run, "evaluated": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC")} if run else None,
     }
+
+
+def _run_rows(p: dict[str, Any]) -> list[tuple[str, str]]:
+    """What tells this result's run from another's: run config digest, overrides, date, code, machine."""
+    run = p.get("run")
+    if not run:
+        return [("run", "no run config recorded (evaluated outside a pipeline run, or by an older kept)")]
+    differences = run.get("differences_from_defaults") or []
+    shown = " ".join(differences[:SHOWN_DIFFERENCES]) or "none (the defaults, configs/default.yaml)"
+    if len(differences) > SHOWN_DIFFERENCES:
+        shown += f" ... and {len(differences) - SHOWN_DIFFERENCES} more (provenance.json lists them all)"
+    return [("run config digest", f"{run.get('config_digest')} (the whole config, as `kept plan` prints it)"),
+            ("overrides", f"{shown}"), ("date", str(run.get("evaluated"))),
+            ("code version", f"{run.get('code_version')} (the evaluate stage)"), ("machine", machine_text(run.get("machine")))]
 
 
 def provenance_lines(p: dict[str, Any]) -> list[str]:
@@ -103,6 +127,7 @@ def provenance_lines(p: dict[str, Any]) -> list[str]:
         f"dataset    {p['dataset']['text']}",
         f"backbone   {p['backbone']['text']}" + (f"  (predict/{p['predict_key'][:12]})" if p.get("predict_key") else ""),
         f"decoding   {p['decoding']['text']}",
+        *(f"{name.split()[0] if name != 'run config digest' else 'run':<10} {value}" for name, value in _run_rows(p)),
     ]
     if p.get("banner"):
         lines.append(f"NOTE       {p['banner']}")
@@ -116,6 +141,7 @@ def provenance_html(p: dict[str, Any]) -> str:
             ("dataset", p["dataset"]["text"]), ("backbone", p["backbone"]["text"]), ("decoding", p["decoding"]["text"])]
     if p.get("predict_key"):
         rows.append(("predictions", f"predict/{p['predict_key']}"))
+    rows += _run_rows(p)
     body = "".join(f"<tr><th>{html.escape(k)}</th><td>{html.escape(str(v))}</td></tr>" for k, v in rows)
     banner = (f"<div class='banner' style='background:#fff3cd;border:2px solid #d39e00;padding:10px 14px;"
               f"font-weight:600;margin:10px 0'>{html.escape(p['banner'])}</div>" if p.get("banner") else "")
@@ -127,5 +153,5 @@ def provenance_markdown(p: dict[str, Any]) -> str:
     out = [f"> **{p['banner']}**", ""] if p.get("banner") else []
     out += [f"- artifact: `evaluate/{p['key'] or '(not in a store)'}`", f"- config digest: `{p['config_digest']}` (evaluate section)",
             f"- dataset: {p['dataset']['text']}", f"- backbone: {p['backbone']['text']}",
-            f"- decoding: {p['decoding']['text']}", ""]
+            f"- decoding: {p['decoding']['text']}", *(f"- {name}: {value}" for name, value in _run_rows(p)), ""]
     return "\n".join(out)

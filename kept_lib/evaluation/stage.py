@@ -213,4 +213,5 @@ def _provenance(ctx: StageContext, cfg: EvaluateConfig) -> dict[str, Any]:
 
     sections = {name: section.model_dump(mode="json") for name, section in ctx.sections.items()} or {
         "evaluate": cfg.model_dump(mode="json")}  # the manifest's `config`, as planned
-    return evaluation_provenance(ctx.key, sections, {name: view.manifest for name, view in ctx.parents.items()})
+    return evaluation_provenance(ctx.key, sections, {name: view.manifest for name, view in ctx.parents.items()},
+                                 run=ctx.run)

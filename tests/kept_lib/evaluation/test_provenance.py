@@ -78,3 +78,40 @@ def test_the_decoding_is_named_from_the_predict_config(predict, text):
     p = evaluation_provenance("k", {}, {"predict": {"key": "pk", "config": {"vlm": {"model": "tiny"}, "predict": predict}}})
     assert text in p["decoding"]["text"]
     assert evaluation_provenance("k", {}, {})["decoding"]["kind"] == "unknown"
+
+
+def _run_facts(overrides: list[str]):
+    """The run facts the engine gives a stage computing under the default pipeline config plus ``overrides``."""
+    from kept_lib.engine.lineage import run_config_facts
+    from kept_lib.pipeline import KEPT
+
+    return run_config_facts(KEPT.load_config([], overrides), "c0de" * 4)
+
+
+def test_two_runs_reports_differ_in_their_run_config_digest_overrides_code_and_machine(tmp_path, parents):
+    """Issue 37.1: the report of predict.top_k=1 named only the evaluate section's digest, the default's too."""
+    texts = {}
+    for name, overrides in (("default", []), ("top_k", ["predict.top_k=1", "store.root=/elsewhere"])):
+        cfg = EvaluateConfig(n_report_clips=1)
+        out = tmp_path / name
+        out.mkdir()
+        run = _run_facts(overrides)
+        run_evaluate_stage(StageContext("evaluate", cfg, dict(parents), out, show_progress=False, key="cd34" * 8,
+                                        sections={"evaluate": cfg}, run=run))
+        texts[name] = ((out / "report.html").read_text(), (out / "table.md").read_text(), run)
+    for html, table, run in texts.values():
+        for text in (html, table):
+            assert run["config_digest"] in text and "c0dec0dec0dec0de" in text
+            assert run["machine"]["host"] in text and " UTC" in text
+    assert texts["default"][2]["config_digest"] != texts["top_k"][2]["config_digest"]
+    assert "predict.top_k=1" in texts["top_k"][0] and "predict.top_k=1" not in texts["default"][0]
+    assert "store.root" not in texts["top_k"][1]  # where the store is changes no result
+
+
+def test_run_differences_from_the_defaults_are_the_overrides_given():
+    # configs/default.yaml equals the class defaults (test_configs), so the default run differs in nothing;
+    # measured against that run, not assumed, so the property holds on any checkout
+    base = set(_run_facts([])["differences_from_defaults"])
+    facts = _run_facts(["predict.top_k=1", "kb.n_clusters=7", "encoder.epochs=2"])
+    assert set(facts["differences_from_defaults"]) - base == {"encoder.epochs=2", "kb.n_clusters=7", "predict.top_k=1"}
+    assert set(_run_facts(["predict.top_k=2"])["differences_from_defaults"]) == base  # the default value
