@@ -44,9 +44,15 @@ def _model_dir_of(view: ArtifactView, vlm_cfg) -> Path:
     return view.file("model")
 
 
-def _sibling(view: ArtifactView, stage: str, key: str) -> ArtifactView:
-    """Another artifact of the same store (``<root>/<stage>/<key>``), for walking lineage."""
-    path = view.path.parent.parent / stage / key
+def _sibling(view: ArtifactView, stage: Any, key: Any) -> ArtifactView:
+    """Another artifact of the same store (``<root>/<stage>/<key>``), for walking lineage; the names come from
+    the artifact's lineage file, so they must name a folder inside the store (kept_lib.dataset.paths)."""
+    from kept_lib.dataset.paths import RootedPaths
+
+    where = f"{view.stage}/{view.key}/{LINEAGE_FILE}, field adapter_base"
+    if not isinstance(stage, str) or not isinstance(key, str) or "/" in stage or "/" in key:
+        raise StageInputError(f"{where}: stage and key must be plain names, got {stage!r:.80} / {key!r:.80}")
+    path = RootedPaths(view.path.parent.parent, "the artifact store").join(f"{stage}/{key}", where)
     if not path.is_dir():
         raise StageInputError(f"lineage names artifact {stage}/{key[:12]}, which is not in the store at {path}")
     manifest = {}
@@ -70,8 +76,10 @@ def resolve_start(parent: ArtifactView, cfg: LoRAStageConfig, vlm_cfg: VLMConfig
     if cfg.merge_previous or not (parent.path / LINEAGE_FILE).is_file():
         return {"parent": parent, "base_view": parent, "base_dir": parent_dir, "adapter_dir": None}
     lineage = parent.read_json(LINEAGE_FILE)
-    base = lineage["adapter_base"]
-    base_view = _sibling(parent, base["stage"], base["key"])
+    base = lineage.get("adapter_base") if isinstance(lineage, dict) else None
+    if not isinstance(base, dict):
+        raise StageInputError(f"{parent.stage}/{parent.key}/{LINEAGE_FILE} has no 'adapter_base' object")
+    base_view = _sibling(parent, base.get("stage"), base.get("key"))
     return {"parent": parent, "base_view": base_view, "base_dir": _model_dir_of(base_view, vlm_cfg),
             "adapter_dir": parent.file("adapter")}
 

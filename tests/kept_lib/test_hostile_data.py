@@ -195,3 +195,27 @@ def test_the_clips_stage_refuses_a_sample_data_filename_out_of_the_dataroot(tmp_
     with pytest.raises(StageInputError, match=r"sample_data.json, field filename: path 'samples/out.jpg' resolves "
                                               r"to .*secret, outside the dataroot"):
         find_bad_images(root, paths, ClipsConfig())
+
+
+@pytest.mark.parametrize("base, why", [
+    ({"stage": "..", "key": "outside"}, "outside the artifact store"),
+    ({"stage": "../../etc", "key": "x"}, "must be plain names"),
+    ({"stage": "stage_a", "key": 5}, "must be plain names"),
+    ("not an object", "has no 'adapter_base' object"),
+])
+def test_a_lineage_file_cannot_name_a_base_model_outside_the_store(tmp_path, base, why):
+    """keep-one-adapter mode walks lineage.json's adapter_base to the base model; the names are data."""
+    from kept_lib.finetune.config import StageBConfig
+    from kept_lib.finetune.start_model import LINEAGE_FILE, resolve_start
+    from kept_lib.vlm.config import VLMConfig
+
+    parent = tmp_path / "store" / "stage_a" / "k1"
+    (parent / "model").mkdir(parents=True)
+    (parent / "adapter").mkdir()
+    (parent / LINEAGE_FILE).write_text(json.dumps({"adapter_base": base}))
+    (tmp_path / "outside").mkdir()  # <store>/.. /outside: a folder that exists, outside the store
+    (tmp_path / "outside" / "model").mkdir()
+    cfg = StageBConfig(merge_previous=False, trainable={"language_model": "lora"})
+    with pytest.raises(StageInputError, match=why) as e:
+        resolve_start(ArtifactView("stage_a", "k1", parent, {}), cfg, VLMConfig())
+    assert "\n" not in str(e.value)
