@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from kept_lib.clips.config import ClipsConfig
-from kept_lib.clips.geometry import to_frame
+from kept_lib.clips.geometry import to_frame, to_sensor_frame, wrap_angle, yaw_of
 from kept_lib.clips.split import SplitLeakError
 from kept_lib.clips.tables import Keyframes
 from kept_lib.dataset.constants import SURROUND_CAMERAS
@@ -68,6 +68,7 @@ def clip_columns(kf: Keyframes, kin: dict[str, np.ndarray], g: np.ndarray, subse
     fut_speed = np.where(fut_valid, speed[:, h + 1:], np.nan)
     m = len(g)
     nav_command, nav_x, nav_y = _navigation(kf, g, local, fut_valid, cfg)
+    fut_yaw, fut_lidar = _protocol_points(kf, g, win[:, h + 1:])
 
     scene_name = kf.scene_name[g]
     sample_token = kf.sample_token[g]
@@ -98,8 +99,36 @@ def clip_columns(kf: Keyframes, kin: dict[str, np.ndarray], g: np.ndarray, subse
         "nav_command": nav_command,
         "nav_x": nav_x,
         "nav_y": nav_y,
+        "fut_yaw": np.where(fut_valid, fut_yaw, np.nan),
+        "fut_lidar_x": np.where(fut_valid, fut_lidar[..., 0], np.nan),
+        "fut_lidar_y": np.where(fut_valid, fut_lidar[..., 1], np.nan),
+        "lidar_translation": kf.lidar["sensor_translation"][g],
+        "lidar_rotation": kf.lidar["sensor_quaternion"][g],
     }
     return cols, win
+
+
+def _protocol_points(kf: Keyframes, g: np.ndarray, fut: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Future ego headings in the t0 ego frame and future LIDAR_TOP origins in the t0 LIDAR_TOP frame.
+
+    The LiDAR origins are what UniAD (``get_sdc_planning_label``), VAD (``vad_nuscenes_converter``) and ST-P3
+    (``get_gt_trajectory``) score as the ego position: each future sample's sensor origin
+    ``R_e,k t_l,k + t_e,k`` (its own LIDAR_TOP ego pose and calibration) carried into the t0 sensor frame
+    through the t0 ego pose and calibration, in 3-D, as their converters do.
+
+    Args:
+        kf: the keyframe index. g: ``(M,)`` t0 keyframes. fut: ``(M, 6)`` future keyframes (clamped).
+
+    Returns:
+        ``(M, 6)`` heading (rad, wrapped) and ``(M, 6, 2)`` LiDAR-frame (x right, y forward) points.
+    """
+    rel = np.einsum("mji,mtjk->mtik", kf.rotation[g], kf.rotation[fut])  # future body axes in the t0 frame
+    fut_yaw = wrap_angle(yaw_of(rel))
+    lid = kf.lidar
+    origin = np.einsum("mtij,mtj->mti", lid["ego_rotation"][fut], lid["sensor_translation"][fut]) + lid["ego_translation"][fut]
+    points = to_sensor_frame(origin, lid["ego_translation"][g], lid["ego_rotation"][g], lid["sensor_translation"][g],
+                             lid["sensor_rotation"][g])
+    return fut_yaw, points[..., :2]
 
 
 def _navigation(kf: Keyframes, g: np.ndarray, local: np.ndarray, fut_valid: np.ndarray,

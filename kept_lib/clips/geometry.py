@@ -62,6 +62,30 @@ def to_frame(points: np.ndarray, origin: np.ndarray, rot: np.ndarray) -> np.ndar
     return np.einsum("mji,mtj->mti", rot, d)
 
 
+def yaw_rotation(yaw: np.ndarray) -> np.ndarray:
+    """Rotations about z by ``yaw``: ``(...,) -> (..., 3, 3)`` (a pose's heading without its pitch and roll)."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    r = np.zeros(np.shape(yaw) + (3, 3))
+    r[..., 0, 0], r[..., 0, 1], r[..., 1, 0], r[..., 1, 1], r[..., 2, 2] = c, -s, s, c, 1.0
+    return r
+
+
+def to_sensor_frame(points: np.ndarray, ego_origin: np.ndarray, ego_rot: np.ndarray, sensor_t: np.ndarray,
+                    sensor_rot: np.ndarray) -> np.ndarray:
+    """Express global points in a sensor frame: ``R_s^T (R_e^T (p - t_e) - t_s)`` (the nuScenes converters' chain).
+
+    Args:
+        points: ``(M, T, 3)`` global points.
+        ego_origin, ego_rot: ``(M, 3)``, ``(M, 3, 3)`` the ego pose (body to global).
+        sensor_t, sensor_rot: ``(M, 3)``, ``(M, 3, 3)`` the sensor's calibration (sensor to ego).
+
+    Returns:
+        ``(M, T, 3)``.
+    """
+    ego = to_frame(points, ego_origin, ego_rot)
+    return to_frame(ego, sensor_t, sensor_rot)
+
+
 def ego_kinematics(
     xy: np.ndarray,
     yaw: np.ndarray,

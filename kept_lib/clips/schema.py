@@ -25,7 +25,7 @@ from kept_lib.dataset.constants import FUTURE_TIMES_S, SURROUND_CAMERAS
 from kept_lib.engine.context import StageInputError
 
 #: Bump on any change of column names, types or meaning.
-SCHEMA_VERSION = "1"
+SCHEMA_VERSION = "2"
 N_FRONT = 7  # CAM_FRONT frames per clip, t0-3.0 ... t0
 N_FUTURE = len(FUTURE_TIMES_S)  # future waypoints, +0.5 ... +3.0 s
 
@@ -56,6 +56,15 @@ CLIPS_SCHEMA = pa.schema(
         pa.field("nav_command", pa.string(), nullable=True),  # null when navigation is "none"
         pa.field("nav_x", _F64, nullable=True),  # null unless navigation is "waypoint"
         pa.field("nav_y", _F64, nullable=True),
+        # The points and frame the nuScenes planning protocols score in (docs/evaluation.md): the future
+        # ego heading in the t0 ego frame, the future LIDAR_TOP origins in the t0 LIDAR_TOP frame (x right,
+        # y forward; NaN where fut_valid is False) from the true future poses and each sample's own
+        # calibration, and that t0 calibration (sensor -> ego) to carry a planner's rear-axle output there.
+        pa.field("fut_yaw", pa.list_(_F64, N_FUTURE), nullable=False),  # rad, NaN where fut_valid is False
+        pa.field("fut_lidar_x", pa.list_(_F64, N_FUTURE), nullable=False),
+        pa.field("fut_lidar_y", pa.list_(_F64, N_FUTURE), nullable=False),
+        pa.field("lidar_translation", pa.list_(_F64, 3), nullable=False),  # m, LIDAR_TOP in the t0 ego frame
+        pa.field("lidar_rotation", pa.list_(_F64, 4), nullable=False),  # quaternion (w, x, y, z), sensor -> ego
     ]
 )
 
@@ -70,6 +79,18 @@ EVAL_AGENTS_SCHEMA = pa.schema(
         pa.field("width", _F64, nullable=False),
         pa.field("length", _F64, nullable=False),
         pa.field("yaw", _F64, nullable=False),  # heading of the box's length axis in the t0 frame, rad
+        pa.field("z", _F64, nullable=False),  # box centre height in the t0 ego frame, m
+        pa.field("height", _F64, nullable=False),  # box height, m
+        # The same box in the frames the official protocols draw their grids in: the t0 LIDAR_TOP frame
+        # (UniAD, VAD: x right, y forward; the devkit's yaw_pitch_roll[0] there) and the t0 ego frame turned
+        # by the ego yaw only (ST-P3's label frame).
+        pa.field("lidar_x", _F64, nullable=False),
+        pa.field("lidar_y", _F64, nullable=False),
+        pa.field("lidar_yaw", _F64, nullable=False),
+        pa.field("level_x", _F64, nullable=False),
+        pa.field("level_y", _F64, nullable=False),
+        pa.field("level_yaw", _F64, nullable=False),
+        pa.field("yaw_diff", _F64, nullable=False),  # global box heading minus t0 ego heading (the KEPT authors' box yaw)
     ]
 )
 

@@ -17,7 +17,7 @@ import numpy as np
 import pandas as pd
 
 from kept_lib.clips.geometry import quaternion_to_matrix, yaw_of
-from kept_lib.dataset.constants import NUSCENES_CATEGORIES, SURROUND_CAMERAS
+from kept_lib.dataset.constants import LIDAR_CHANNEL, NUSCENES_CATEGORIES, SURROUND_CAMERAS
 from kept_lib.engine.context import StageInputError
 
 UNKNOWN_CATEGORY = "unknown"
@@ -120,6 +120,10 @@ class Keyframes:
         cam_front: CAM_FRONT calibration and ego pose per keyframe (``ego_translation (N,3)``,
             ``ego_rotation (N,3,3)``, ``sensor_translation``, ``sensor_rotation``, ``intrinsic (N,3,3)``,
             ``calib_index (N,)`` into the calibrated_sensor table, ``width``, ``height``).
+        lidar: LIDAR_TOP ego pose and calibration per keyframe, whatever ``pose_channel`` is (the frames the
+            nuScenes planning protocols score in): ``ego_translation (N,3)``, ``ego_rotation (N,3,3)``,
+            ``sensor_translation (N,3)``, ``sensor_rotation (N,3,3)``, ``sensor_quaternion (N,4)`` (w, x, y, z;
+            sensor → ego, the sample's own ``calibrated_sensor``).
         scene_names: every scene name in the table (for "scene not found" checks), by token.
     """
 
@@ -136,6 +140,7 @@ class Keyframes:
     filename: dict[str, np.ndarray]
     cam_front: dict[str, np.ndarray]
     scene_names: dict[str, str]
+    lidar: dict[str, np.ndarray]
 
     def __len__(self) -> int:
         return len(self.sample_token)
@@ -217,7 +222,7 @@ def index_keyframes(source: Any, pose_channel: str = "LIDAR_TOP") -> Keyframes:
             f"time order puts {expected_prev[i]!r} before it (sample.prev chain and timestamps disagree)"
         )
 
-    channels = set(SURROUND_CAMERAS) | {pose_channel}
+    channels = set(SURROUND_CAMERAS) | {pose_channel, LIDAR_CHANNEL}
     sd = _sample_data_keyframes(source, channels)
     filename: dict[str, np.ndarray] = {}
     rows: dict[str, np.ndarray] = {}
@@ -280,7 +285,23 @@ def index_keyframes(source: Any, pose_channel: str = "LIDAR_TOP") -> Keyframes:
         "width": sd["width"][cam_rows],
         "height": sd["height"][cam_rows],
     }
+    lidar_rows = rows[LIDAR_CHANNEL]
+    lp = _lookup(ego_index, sd["ego_pose_token"][lidar_rows], "ego_pose_token", "ego_pose")
+    lidar_t, lidar_q = _floats(ego, lp, "translation", 3, "ego_pose"), _floats(ego, lp, "rotation", 4, "ego_pose")
+    _check_finite(np.concatenate([lidar_t, _nonzero_norm(lidar_q)], axis=1), sd["ego_pose_token"][lidar_rows],
+                  "ego_pose", _pose_where(keyframe_rows, LIDAR_CHANNEL))
+    lc = _lookup(cs_index, sd["calibrated_sensor_token"][lidar_rows], "calibrated_sensor_token", "calibrated_sensor")
+    _check_finite(np.concatenate([cs_t[lc], _nonzero_norm(cs_q[lc])], axis=1), sd["calibrated_sensor_token"][lidar_rows],
+                  "calibrated_sensor", _pose_where(keyframe_rows, LIDAR_CHANNEL))
+    lidar = {
+        "ego_translation": lidar_t,
+        "ego_rotation": quaternion_to_matrix(lidar_q),
+        "sensor_translation": cs_t[lc],
+        "sensor_rotation": quaternion_to_matrix(cs_q[lc]),
+        "sensor_quaternion": cs_q[lc] / np.linalg.norm(cs_q[lc], axis=1, keepdims=True),
+    }
     return Keyframes(
+        lidar=lidar,
         sample_token=tokens,
         scene_token=scene_tok[order],
         scene_name=sample_scene,

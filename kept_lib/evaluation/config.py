@@ -45,7 +45,9 @@ class EvalProtocol(BaseModel):
     name: str  # file stem under protocols/, e.g. "uniad_noavg"
     description: str  # one sentence saying what the protocol reproduces
     horizon_mode: Literal["noavg", "temavg"]  # noavg: value at step 2k; temavg: mean of steps 1..2k
-    sample_filter: Literal["all_masked", "complete_future"]  # all clips + masks (UniAD) or complete futures only
+    sample_filter: Literal["all_masked", "complete_future", "valid_steps"]  # all clips + masks (UniAD), complete futures only (VAD, ST-P3), or all clips with each step averaged over the clips that have it (KEPT authors' eval_L2.py)
+    trajectory_point: Literal["future_lidar_origin", "rear_axle"]  # the scored point: each future LIDAR_TOP origin in the t0 LiDAR frame (UniAD, VAD, ST-P3 official) or the rear-axle waypoint (the *_rear_axle variants, the KEPT authors)
+    collision_metric: Literal["grid", "object_level"] = "grid"  # grid: per-sample BEV footprint hits; object_level: the KEPT authors' eval_collision.py (cumulative colliding / annotated boxes)
     vehicle_categories: tuple[str, ...] = Field(min_length=1)  # nuScenes category-name prefixes of the vehicles in the grid
     include_pedestrians: bool  # occupancy grid: also every ``human.*`` box (ST-P3, VAD) or not (UniAD)
     any_collision_so_far: bool  # BEV-Planner: Col@k = share of samples with any hit at steps <= 2k
@@ -58,6 +60,10 @@ class EvalProtocol(BaseModel):
     ego_length_m: float = Field(gt=0)  # ego footprint length, 4.084 m (nuScenes Renault Zoe)
     ego_width_m: float = Field(gt=0)  # ego footprint width, 1.85 m
     ego_box_center_ahead_m: float  # footprint centre ahead of the trajectory point in the grid, 0.5 m in the legacy code
+    object_level_categories: tuple[str, ...] = ("vehicle", "human", "animal", "movable_object")  # object_level: category-name prefixes counted
+    object_level_inflate_m: float = Field(default=0.1, ge=0)  # object_level: grown on every side of the ego and each box (--inflate)
+    object_level_height_overlap: bool = False  # object_level: a box counts only if it also overlaps the ego in height (the script's default; its README runs --ignore-z, i.e. False)
+    ego_height_m: float = Field(default=1.5, gt=0)  # object_level height test: ego box this tall, centred at the t0 ego pose's height
 
     @property
     def forward_rounding(self) -> str:
@@ -170,7 +176,7 @@ class EvaluateConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     subset: str = "test"  # evaluated clips subset (test = official val split, held out)
-    protocols: list[str] = Field(default_factory=lambda: ["uniad_noavg", "stp3_temavg"])  # frozen protocol names
+    protocols: list[str] = Field(default_factory=lambda: ["uniad_noavg", "stp3_temavg", "kept_authors"])  # frozen protocol names
     include_pedestrians: bool | None = None  # override the protocols' occupancy classes; None: each protocol's own
     failure_policy: FailurePolicy = "stay_still"  # what every KEPT failure (not parsed from the model's own text, predict's fallback included) is scored as; "exclude" drops it from every method's sample set and reports it
     max_abs_position_m: float = Field(default=180.0, gt=0)  # a KEPT (or scored file's) waypoint with |x| or |y| above this is a failure ("out_of_range"); 3 s at 60 m/s, like predict.bounds

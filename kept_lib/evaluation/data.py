@@ -18,7 +18,10 @@ from kept_lib.engine.context import ArtifactView, StageInputError
 N_STEPS = 6
 CLIP_COLUMNS = ("clip_id", "hist_x", "hist_y", "hist_speed", "fut_x", "fut_y", "fut_valid",
                 "speed_mps", "accel_forward", "accel_left", "yaw_rate")
-AGENT_COLUMNS = ("clip_id", "step", "instance_token", "category", "x", "y", "width", "length", "yaw")
+AGENT_COLUMNS = ("clip_id", "step", "instance_token", "category", "x", "y", "width", "length", "yaw", "z", "height",
+                 "lidar_x", "lidar_y", "lidar_yaw", "level_x", "level_y", "level_yaw", "yaw_diff")
+#: The clips columns of the points and frame the named protocols score in (docs/evaluation.md).
+LIDAR_COLUMNS = ("clip_id", "fut_lidar_x", "fut_lidar_y", "lidar_translation", "lidar_rotation")
 PREDICTION_COLUMNS = ("clip_id", "pred_x", "pred_y")
 RETRIEVE_COLUMNS = ("clip_id", "neighbor_ids", "neighbor_fut_x", "neighbor_fut_y")
 
@@ -77,14 +80,61 @@ def load_agents(view: ArtifactView, clip_ids: Sequence[str], n_steps: int = N_ST
     wanted = set(clip_ids)
     df = df[df["clip_id"].isin(wanted)]
     by_clip: dict[str, ClipAgents] = {}
+    numeric = [c for c in AGENT_COLUMNS if c not in ("clip_id", "step", "instance_token", "category")]
+    if len(df):
+        values = df[numeric].to_numpy(np.float64)
+        if not np.isfinite(values).all():
+            r, c = np.argwhere(~np.isfinite(values))[0]
+            raise StageInputError(f"{view.stage}/{view.key}/eval_agents.parquet: field {numeric[c]!r} is not finite "
+                                  f"(clip {df['clip_id'].iloc[r]!r})")
     for cid, g in df.groupby("clip_id", sort=False):
-        boxes, cats = [], []
+        boxes, lidar, level, heights, cats = [], [], [], [], []
         for t in range(1, n_steps + 1):
             s = g[g["step"] == t]
             boxes.append(s[["x", "y", "yaw", "length", "width"]].to_numpy(np.float64))
+            lidar.append(s[["lidar_x", "lidar_y", "lidar_yaw", "length", "width"]].to_numpy(np.float64))
+            level.append(s[["level_x", "level_y", "level_yaw", "length", "width"]].to_numpy(np.float64))
+            heights.append(s[["z", "height", "yaw_diff"]].to_numpy(np.float64))
             cats.append(s["category"].to_numpy(object))
-        by_clip[str(cid)] = ClipAgents(tuple(boxes), tuple(cats))
+        by_clip[str(cid)] = ClipAgents(tuple(boxes), tuple(cats), tuple(lidar), tuple(level), tuple(heights))
     return [by_clip.get(c, ClipAgents.empty(n_steps)) for c in clip_ids]
+
+
+def load_lidar_frames(view: ArtifactView, subset: str, clip_ids: Sequence[str], valid: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The named protocols' points and frames of ``clip_ids`` from ``{subset}.parquet`` (``LIDAR_COLUMNS``).
+
+    Args:
+        view: the clips artifact. subset: the file stem. clip_ids: N clips, in this order.
+        valid: [N, 6] GT validity (the GT LiDAR points must be finite where it is True).
+
+    Returns:
+        (t0 LIDAR_TOP translation [N, 3] and rotation matrix [N, 3, 3], sensor → ego; GT future LiDAR origins
+        [N, 6, 2] in the t0 LiDAR frame, NaN where not valid).
+
+    Raises:
+        StageInputError: a clip is missing, a field has the wrong shape, a value is not finite or a quaternion
+            is zero (naming the file, field and clip).
+    """
+    from kept_lib.clips.geometry import quaternion_to_matrix
+
+    where = f"clips/{view.key}/{subset}.parquet"
+    df = read_table(view, f"{subset}.parquet", LIDAR_COLUMNS).set_index("clip_id")
+    missing = [c for c in clip_ids if c not in df.index]
+    if missing:
+        raise StageInputError(f"{where}: no row for {len(missing)} clips, e.g. {missing[0]!r}")
+    df = df.loc[list(clip_ids)].reset_index()
+    translation = list_column(df, "lidar_translation", 3, where)
+    quat = list_column(df, "lidar_rotation", 4, where)
+    gt = trajectory(df, "fut_lidar_x", "fut_lidar_y", where)
+    valid = np.asarray(valid, bool)
+    for name, bad in (("lidar_translation", ~np.isfinite(translation).all(1)),
+                      ("lidar_rotation", ~np.isfinite(quat).all(1) | (np.linalg.norm(np.nan_to_num(quat), axis=1) == 0)),
+                      ("fut_lidar_x/fut_lidar_y", (~np.isfinite(gt).all(-1) & valid).any(1))):
+        if bad.any():
+            raise StageInputError(f"{where}: field {name!r} is not finite (or a zero quaternion) for clip "
+                                  f"{clip_ids[int(np.flatnonzero(bad)[0])]!r}")
+    return translation, quaternion_to_matrix(quat), np.where(valid[..., None], gt, np.nan)
 
 
 def front_calibrations(dataroot: Path, version: str, filenames: Sequence[str]) -> dict[str, dict]:

@@ -77,6 +77,25 @@ def per_step_mean(values: np.ndarray, valid: np.ndarray) -> np.ndarray:
     return np.where(valid, values, 0.0).sum(axis=0) / n
 
 
+def per_step_valid_mean(values: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Mean over samples per waypoint of the valid steps only (the KEPT authors' ``eval_L2.py``: a step
+    without a future sample is skipped, in the numerator and the denominator).
+
+    Args:
+        values: [num_samples, horizon]; valid: [num_samples, horizon] bool.
+
+    Returns:
+        [horizon] float64; NaN at a step no sample has.
+    """
+    values = np.asarray(values, dtype=np.float64)
+    valid = np.asarray(valid, bool)
+    if values.shape != valid.shape:
+        raise ValueError(f"values {values.shape} and valid {valid.shape} differ in shape")
+    n = valid.sum(axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(n > 0, np.where(valid, values, 0.0).sum(axis=0) / np.maximum(n, 1), np.nan)
+
+
 def reduce_horizons(per_step: np.ndarray, mode: str) -> dict[str, float]:
     """Reduce a per-step vector to the 1 s / 2 s / 3 s / Avg columns.
 
@@ -106,17 +125,25 @@ def sample_filter_mask(valid: np.ndarray, sample_filter: str) -> np.ndarray:
 
     Args:
         valid: [num_samples, horizon] GT-valid mask.
-        sample_filter: ``"all_masked"`` (every sample, UniAD) or ``"complete_future"`` (all steps valid, VAD/ST-P3).
+        sample_filter: ``"all_masked"`` (every sample, UniAD), ``"complete_future"`` (all steps valid,
+            VAD/ST-P3) or ``"valid_steps"`` (every sample; each step is averaged over its valid ones).
 
     Returns:
         [num_samples] bool.
     """
     valid = np.asarray(valid, bool)
-    if sample_filter == "all_masked":
+    if sample_filter in ("all_masked", "valid_steps"):
         return np.ones(valid.shape[0], bool)
     if sample_filter == "complete_future":
         return valid.all(axis=1)
-    raise ValueError(f"sample_filter: expected 'all_masked' or 'complete_future', got {sample_filter!r}")
+    raise ValueError(f"sample_filter: expected 'all_masked', 'complete_future' or 'valid_steps', got {sample_filter!r}")
+
+
+def protocol_step_means(err: np.ndarray, valid: np.ndarray, protocol: EvalProtocol) -> np.ndarray:
+    """The per-step L2 means [horizon] a protocol reduces, on its sample set with its denominator."""
+    keep = sample_filter_mask(valid, protocol.sample_filter)
+    err, valid = np.asarray(err, np.float64)[keep], np.asarray(valid, bool)[keep]
+    return per_step_valid_mean(err, valid) if protocol.sample_filter == "valid_steps" else per_step_mean(err, valid)
 
 
 def score_protocol(
@@ -124,26 +151,32 @@ def score_protocol(
     valid: np.ndarray,
     protocol: EvalProtocol,
     hit: np.ndarray | None = None,
+    col_per_step: np.ndarray | None = None,
 ) -> dict[str, float]:
     """Score one method under one protocol.
 
     Args:
-        err: [num_samples, horizon] L2 errors (``l2_per_step``).
+        err: [num_samples, horizon] L2 errors (``l2_per_step``) on the protocol's points.
         valid: [num_samples, horizon] GT-valid mask.
         protocol: the frozen protocol (horizon_mode, sample_filter, any_collision_so_far).
         hit: [num_samples, horizon] bool, collisions already net of GT collisions
             (``collision.counted_hits``); None skips the collision columns.
+        col_per_step: [horizon] fractions that replace the grid hits (an ``object_level`` protocol's
+            cumulative ratio, ``collision.authors_object_level``), reduced by the protocol's horizon mode.
 
     Returns:
         ``L2_1s, L2_2s, L2_3s, L2_avg`` (m), ``Col_1s … Col_avg`` (%, when ``hit`` is given),
         ``n_samples`` (the protocol's sample count).
     """
     keep = sample_filter_mask(valid, protocol.sample_filter)
-    err, valid = np.asarray(err, np.float64)[keep], np.asarray(valid, bool)[keep]
     out: dict[str, float] = {"n_samples": int(keep.sum())}
-    for k, v in reduce_horizons(per_step_mean(err, valid), protocol.horizon_mode).items():
+    for k, v in reduce_horizons(protocol_step_means(err, valid, protocol), protocol.horizon_mode).items():
         out[f"L2_{k}"] = v
-    if hit is not None:
+    valid = np.asarray(valid, bool)[keep]
+    if col_per_step is not None:
+        for k, v in reduce_horizons(col_per_step, protocol.horizon_mode).items():
+            out[f"Col_{k}"] = 100.0 * v
+    elif hit is not None:
         hit = np.asarray(hit, bool)[keep] & valid
         if protocol.any_collision_so_far:
             n = max(len(hit), 1)

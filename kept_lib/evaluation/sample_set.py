@@ -64,7 +64,8 @@ def sample_set_record(cfg: EvaluateConfig, samples: SampleSet, protocols: list[E
         table: the metric table (its per-protocol sample counts). scores: ``scoring.score_methods`` output.
     """
     counts, valid = samples.counts, samples.valid
-    gt_col = {p.name: int(scores["grid"][(p.name, cfg.kept_label)][1].any(1).sum()) for p in protocols}
+    gt_col = {p.name: int(scores["grid"][(p.name, cfg.kept_label)][1].any(1).sum()) for p in protocols
+              if (p.name, cfg.kept_label) in scores["grid"]}  # grid protocols only: object-level has no GT test
     return {
         "subset": cfg.subset,
         "sample_set": cfg.sample_set,

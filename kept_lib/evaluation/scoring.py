@@ -8,14 +8,35 @@ import numpy as np
 import pandas as pd
 
 from kept_lib.evaluation.collision import (
+    authors_object_level,
     counted_hits,
+    cumulative_ratio,
     grid_collisions,
     grid_signature,
     obb_collisions,
     object_level_ratio,
+    point_frame,
 )
 from kept_lib.evaluation.config import EvalProtocol
 from kept_lib.evaluation.metrics import HORIZONS_S, l2_per_step, score_protocol
+
+EXACT_KEYS = ("1s", "2s", "3s", "avg")
+
+
+def lidar_points(preds: dict[str, np.ndarray], translation: np.ndarray, rotation: np.ndarray) -> dict[str, np.ndarray]:
+    """Every method's rear-axle waypoints as future LIDAR_TOP origins in each clip's t0 LiDAR frame.
+
+    Args:
+        preds: method -> [N, 6, 2] (t0 ego frame). translation: [N, 3], rotation: [N, 3, 3] each clip's t0
+            LIDAR_TOP calibration (sensor → ego).
+
+    Returns:
+        method -> [N, 6, 2] (x right, y forward), by ``export.ego_to_lidar`` (heading from the chords).
+    """
+    from kept_lib.evaluation.export import ego_to_lidar
+
+    return {m: np.stack([ego_to_lidar(p[i], translation[i], rotation[i]) for i in range(len(p))]) if len(p)
+            else np.zeros((0, 6, 2)) for m, p in preds.items()}
 
 
 def score_methods(
@@ -27,48 +48,73 @@ def score_methods(
     include_pedestrians: bool | None = None,
     exact: bool = True,
     progress=None,
+    lidar: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
 ) -> dict[str, Any]:
     """Score every method under every protocol on one sample set.
 
+    Each protocol scores its own points (``collision.point_frame``): the named UniAD / VAD / ST-P3 protocols
+    the future LIDAR_TOP origins in the t0 LiDAR frame (the GT's from the clips, a method's through
+    ``lidar_points``), the ``*_rear_axle`` variants and ``kept_authors`` the rear-axle waypoints.
+
     Args:
-        preds: method -> [N, 6, 2] (failures already replaced).
-        gt: [N, 6, 2]. valid: [N, 6]. agents: N ``ClipAgents``.
+        preds: method -> [N, 6, 2] (failures already replaced), rear-axle waypoints in the t0 ego frame.
+        gt: [N, 6, 2] rear-axle GT. valid: [N, 6]. agents: N ``ClipAgents``.
         protocols: frozen protocols to score under.
         include_pedestrians: occupancy override (None: each protocol's own classes).
         exact: also compute ``kept_obb``, KEPT's own oriented-box polygon variant (``ColOBB_*``).
+        lidar: (t0 LIDAR_TOP translation [N, 3], rotation [N, 3, 3], GT future LiDAR origins [N, 6, 2])
+            (``data.load_lidar_frames``); needed by the LiDAR-origin protocols.
 
     Returns:
-        ``{"err": method -> [N,6], "grid": (protocol, method) -> (raw hits, gt hits), "exact": ..., "rows": [...]}``
+        ``{"err": method -> [N,6] rear-axle L2, "err_by": (protocol, method) -> [N,6] L2 on the protocol's
+        points, "grid": (protocol, method) -> (raw hits, gt hits) for grid protocols, "object_level":
+        (protocol, method) -> (colliding, annotated) box counts [N,6], "exact": ..., "rows": [...]}``
     """
     err = {m: l2_per_step(p, gt, valid) for m, p in preds.items()}
+    points: dict[str, tuple[dict[str, np.ndarray], np.ndarray, dict[str, np.ndarray]]] = {"ego": (preds, gt, err)}
+    if any(point_frame(p) == "lidar" for p in protocols):
+        if lidar is None:
+            raise ValueError("score_methods: the LiDAR-origin protocols need lidar=(translation, rotation, gt points)")
+        lp = lidar_points(preds, lidar[0], lidar[1])
+        points["lidar"] = (lp, lidar[2], {m: l2_per_step(p, lidar[2], valid) for m, p in lp.items()})
     grid_cache: dict[tuple, tuple] = {}
     exact_cache: dict[tuple, tuple] = {}
-    rows, grid_hits, exact_hits = [], {}, {}
+    rows, grid_hits, exact_hits, err_by, object_level = [], {}, {}, {}, {}
     for proto in protocols:
         peds = proto.include_pedestrians if include_pedestrians is None else include_pedestrians
-        gkey = grid_signature(proto, include_pedestrians)
-        if gkey not in grid_cache:
-            grid_cache[gkey] = grid_collisions(preds, gt, agents, proto, peds, progress)
-        raw, gt_hit = grid_cache[gkey]
-        ex_raw = ex_gt = None
-        if exact:
-            ekey = (gkey[-1], proto.lidar_ahead_m, proto.ego_box_center_ahead_m, proto.ego_length_m, proto.ego_width_m)
-            if ekey not in exact_cache:
-                exact_cache[ekey] = obb_collisions(preds, gt, agents, proto, peds, progress)
-            ex_raw, ex_gt = exact_cache[ekey]
+        p_preds, p_gt, p_err = points[point_frame(proto)]
+        raw = gt_hit = ex_raw = ex_gt = None
+        if proto.collision_metric == "grid":
+            gkey = grid_signature(proto, include_pedestrians)
+            if gkey not in grid_cache:
+                grid_cache[gkey] = grid_collisions(p_preds, p_gt, agents, proto, peds, progress)
+            raw, gt_hit = grid_cache[gkey]
+            if exact:
+                ekey = (gkey[-1], proto.lidar_ahead_m, proto.ego_box_center_ahead_m, proto.ego_length_m, proto.ego_width_m)
+                if ekey not in exact_cache:
+                    exact_cache[ekey] = obb_collisions(preds, gt, agents, proto, peds, progress)
+                ex_raw, ex_gt = exact_cache[ekey]
         for m in preds:
-            hit = counted_hits(raw[m], gt_hit, valid)
-            s = score_protocol(err[m], valid, proto, hit)
+            err_by[(proto.name, m)] = p_err[m]
+            if proto.collision_metric == "object_level":
+                counts = authors_object_level(p_preds[m], agents, valid, proto)
+                object_level[(proto.name, m)] = counts
+                s = score_protocol(p_err[m], valid, proto, col_per_step=cumulative_ratio(*counts))
+            else:
+                s = score_protocol(p_err[m], valid, proto, counted_hits(raw[m], gt_hit, valid))
+                grid_hits[(proto.name, m)] = (raw[m], gt_hit)
             row = {"protocol": proto.name, "horizon_mode": proto.horizon_mode, "method": m,
                    "include_pedestrians": bool(peds), **s}
             if exact:
-                se = score_protocol(err[m], valid, proto, counted_hits(ex_raw[m], ex_gt, valid))
-                row.update({f"ColOBB_{k}": se[f"Col_{k}"] for k in ("1s", "2s", "3s", "avg")})
+                if ex_raw is None:  # kept_obb is a grid protocols' companion; the authors' protocol has none
+                    row.update({f"ColOBB_{k}": float("nan") for k in EXACT_KEYS})
+                else:
+                    se = score_protocol(err[m], valid, proto, counted_hits(ex_raw[m], ex_gt, valid))
+                    row.update({f"ColOBB_{k}": se[f"Col_{k}"] for k in EXACT_KEYS})
+                    exact_hits[(proto.name, m)] = (ex_raw[m], ex_gt)
             rows.append(row)
-            grid_hits[(proto.name, m)] = (raw[m], gt_hit)
-            if exact:
-                exact_hits[(proto.name, m)] = (ex_raw[m], ex_gt)
-    return {"err": err, "grid": grid_hits, "exact": exact_hits, "rows": rows}
+    return {"err": err, "err_by": err_by, "grid": grid_hits, "object_level": object_level, "exact": exact_hits,
+            "rows": rows}
 
 
 def object_level_frame(preds: dict[str, np.ndarray], agents: list, valid: np.ndarray, categories,

@@ -160,16 +160,20 @@ def run_evaluate_stage(ctx: StageContext, predict: ArtifactView, baselines: Arti
     preds = {cfg.kept_label: samples.kept, **baselines}
     inputs = {cfg.kept_label: kinfo["input_protocol"], **base_inputs}
     agents = D.load_agents(clips_view, ids)
+    lidar = D.load_lidar_frames(clips_view, cfg.subset, ids, samples.valid) if any(
+        p.trajectory_point == "future_lidar_origin" for p in protocols) else None
     scores = score_methods(preds, samples.gt, samples.valid, agents, protocols, cfg.include_pedestrians,
-                           cfg.exact_collision, lambda it: ctx.progress(it, desc="evaluate: collisions"))
+                           cfg.exact_collision, lambda it: ctx.progress(it, desc="evaluate: collisions"), lidar)
 
     # 3. the tables
     table = metric_table(scores["rows"], inputs, cfg.kept_label, samples.counts, cfg.failure_policy)
     table.to_parquet(ctx.out_dir / "table.parquet", index=False)
     per_step = per_step_frame(scores, samples.valid, protocols, list(preds))
     per_step.to_parquet(ctx.out_dir / "per_step.parquet", index=False)
-    per_sample_frame(scores, ids, samples.valid, protocols[0].name, list(preds)).to_parquet(
-        ctx.out_dir / "per_sample.parquet", index=False)
+    grid_protocols = [p.name for p in protocols if p.collision_metric == "grid"]
+    if grid_protocols:
+        per_sample_frame(scores, ids, samples.valid, grid_protocols[0], list(preds)).to_parquet(
+            ctx.out_dir / "per_sample.parquet", index=False)
     obj = None
     if cfg.object_level_ratio:
         obj = object_level_frame(preds, agents, samples.valid, cfg.object_level_categories, cfg.object_level_inflate_m)

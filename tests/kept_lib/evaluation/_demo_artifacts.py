@@ -44,6 +44,19 @@ def _view(root: Path, stage: str, config: dict | None = None) -> ArtifactView:
     return ArtifactView(stage, f"demo-{stage}", path, {"stage": stage, "config": config or {}})
 
 
+def _lidar_calibration() -> tuple[np.ndarray, np.ndarray]:
+    """``LIDAR_TOP_CALIB`` as (translation (3,), rotation (3, 3)), sensor -> ego."""
+    from pyquaternion import Quaternion
+
+    return np.asarray(LIDAR_TOP_CALIB["translation"]), Quaternion(LIDAR_TOP_CALIB["rotation"]).rotation_matrix
+
+
+def _to_lidar(xyz: np.ndarray) -> np.ndarray:
+    """t0 ego-frame points [..., 3] -> the t0 LIDAR_TOP frame (the demo world is flat: the ego never tilts)."""
+    t, r = _lidar_calibration()
+    return (np.asarray(xyz, np.float64) - t) @ r
+
+
 def _clip_rows(rng: np.random.RandomState, subset: str, n: int, scene_prefix: str) -> list[dict]:
     rows = []
     for i in range(n):
@@ -57,6 +70,12 @@ def _clip_rows(rng: np.random.RandomState, subset: str, n: int, scene_prefix: st
         t_hist = -0.5 * np.arange(6, -1, -1)  # -3.0 … 0
         hist_x = v * t_hist  # constant speed in the past, straight along x
         hist_y = np.zeros(7)
+        fut_yaw = w * t_fut
+        lever, _ = _lidar_calibration()
+        origin = np.stack([fut[:, 0] + np.cos(fut_yaw) * lever[0] - np.sin(fut_yaw) * lever[1],
+                           fut[:, 1] + np.sin(fut_yaw) * lever[0] + np.cos(fut_yaw) * lever[1],
+                           np.full(6, lever[2])], -1)  # each future LIDAR_TOP origin, t0 ego frame
+        fut_lidar = _to_lidar(origin)
         scene = f"{scene_prefix}-{i // 3:04d}"
         cid = f"{scene}/{subset}{i:03d}"
         rows.append({
@@ -68,6 +87,8 @@ def _clip_rows(rng: np.random.RandomState, subset: str, n: int, scene_prefix: st
             "fut_speed": [v + a * t for t in t_fut], "fut_valid": [True] * 6,
             "speed_mps": v, "speed_kmh": 3.6 * v, "accel_forward": a, "accel_left": v * w, "yaw_rate": w,
             "nav_command": "forward", "nav_x": None, "nav_y": None,
+            "fut_yaw": list(fut_yaw), "fut_lidar_x": list(fut_lidar[:, 0]), "fut_lidar_y": list(fut_lidar[:, 1]),
+            "lidar_translation": list(LIDAR_TOP_CALIB["translation"]), "lidar_rotation": list(LIDAR_TOP_CALIB["rotation"]),
         })
     return rows
 
@@ -114,7 +135,14 @@ def build_demo_artifacts(root: Path, n_test: int = 8, n_finetune: int = 60, k: i
                            "x": 4.0 + 8.0 * t, "y": 3.5, "width": 2.5, "length": 8.0, "yaw": 0.0})
             agents.append({"clip_id": r.clip_id, "step": step, "instance_token": "ped", "category": "human.pedestrian.adult",
                            "x": 15.0, "y": -5.0 + 0.6 * t, "width": 0.6, "length": 0.6, "yaw": 1.57})
-    pd.DataFrame(agents).to_parquet(clips.path / "eval_agents.parquet", index=False)
+    agents = pd.DataFrame(agents)
+    agents["z"], agents["height"] = 0.8, 1.6
+    centre = _to_lidar(agents[["x", "y", "z"]].to_numpy())
+    axis = np.stack([np.cos(agents["yaw"]), np.sin(agents["yaw"]), np.zeros(len(agents))], -1) @ _lidar_calibration()[1]
+    agents["lidar_x"], agents["lidar_y"], agents["lidar_yaw"] = centre[:, 0], centre[:, 1], np.arctan2(axis[:, 1], axis[:, 0])
+    agents["level_x"], agents["level_y"], agents["level_yaw"] = agents["x"], agents["y"], agents["yaw"]  # flat world
+    agents["yaw_diff"] = agents["yaw"]
+    agents.to_parquet(clips.path / "eval_agents.parquet", index=False)
 
     retrieve = _view(root, "retrieve")
     rrows = []

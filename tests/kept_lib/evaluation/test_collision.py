@@ -18,8 +18,8 @@ from kept_lib.evaluation.collision import (
 from kept_lib.evaluation.config import get_protocol
 from kept_lib.evaluation.metrics import l2_per_step, score_protocol
 
-UNIAD = get_protocol("uniad_noavg")
-STP3 = get_protocol("stp3_temavg")  # grid centred on the rear axle, rows forward
+UNIAD = get_protocol("uniad_noavg_rear_axle")  # waypoints as ego-frame displacements
+STP3 = get_protocol("stp3_temavg_rear_axle")  # grid centred on the rear axle, rows forward
 STP3_BACKWARD_ROWS = STP3.model_copy(update={"grid_rows": "backward"})  # VAD's image rows on ST-P3's grid
 
 
@@ -33,7 +33,7 @@ def straight(speed):
 
 
 def test_legacy_footprint_is_32_cells():
-    for proto in (UNIAD, STP3, get_protocol("vad_temavg")):
+    for proto in (UNIAD, STP3, get_protocol("vad_temavg_rear_axle")):
         assert footprint_block(proto) == (-3, 4, -2, 1)
     rows, cols = footprint_cells((0.0, 0.0), STP3)
     assert len(rows) * len(cols) == 32
@@ -161,7 +161,7 @@ def test_off_grid_footprint_is_clipped_onto_the_border():
     border_box = same_boxes([50.5, 0.0, 0.0, 2.0, 2.0])
     traj = np.full((1, 6, 2), [60.0, 0.0])
     gt = np.zeros((1, 6, 2))
-    for proto in (UNIAD, STP3, get_protocol("vad_temavg")):
+    for proto in (UNIAD, STP3, get_protocol("vad_temavg_rear_axle")):
         raw, g = grid_collisions({"m": traj}, gt, [border_box], proto)
         assert raw["m"].all() and not g.any(), proto.name
 

@@ -124,14 +124,14 @@ def test_footprint_block_is_skimage_polygon_of_the_legacy_box():
                     [4.084 / 2 + 0.5, -1.85 / 2], [-4.084 / 2 + 0.5, -1.85 / 2]])
     idx = (ego + 49.75) / 0.5
     rr, cc = polygon(idx[:, 0], idx[:, 1])
-    lo_f, hi_f, lo_l, hi_l = footprint_block(get_protocol("uniad_noavg"))
+    lo_f, hi_f, lo_l, hi_l = footprint_block(get_protocol("uniad_noavg_rear_axle"))
     assert len(rr) == 32
     assert (rr.min() - 100, rr.max() - 100, cc.min() - 100, cc.max() - 100) == (lo_f, hi_f, lo_l, hi_l)
 
 
 def check_uniad_noavg(scenes, min_hits: int) -> None:
     pred, gt, valid, agents = scenes
-    proto = get_protocol("uniad_noavg")
+    proto = get_protocol("uniad_noavg_rear_axle")
     hit, s = ours(pred, gt, valid, agents, proto)
 
     metric = uniad_oracle.PlanningMetric(n_future=T)
@@ -158,7 +158,7 @@ def check_uniad_noavg(scenes, min_hits: int) -> None:
 
 def check_vad_temavg(scenes, min_hits: int) -> None:
     pred, gt, valid, agents = scenes
-    proto = get_protocol("vad_temavg")
+    proto = get_protocol("vad_temavg_rear_axle")
     hit, s = ours(pred, gt, valid, agents, proto)
     keep = sample_filter_mask(valid, proto.sample_filter)
 
@@ -187,7 +187,7 @@ def check_vad_temavg(scenes, min_hits: int) -> None:
 
 def check_stp3_temavg(scenes, min_hits: int) -> None:
     pred, gt, valid, agents = scenes
-    proto = get_protocol("stp3_temavg")
+    proto = get_protocol("stp3_temavg_rear_axle")
     hit, s = ours(pred, gt, valid, agents, proto)
     keep = sample_filter_mask(valid, proto.sample_filter)
 
@@ -216,7 +216,7 @@ def test_protocols_disagree_where_their_conventions_differ(scenes):
     """The three grids are not interchangeable on these scenes: lateral axis, origin and rounding matter."""
     pred, gt, valid, agents = scenes
     keep = valid.all(1)
-    hits = {name: ours(pred, gt, valid, agents, get_protocol(name))[0][keep]
+    hits = {name: ours(pred, gt, valid, agents, get_protocol(name + "_rear_axle"))[0][keep]
             for name in ("uniad_noavg", "vad_temavg", "stp3_temavg")}
     assert (hits["uniad_noavg"] != hits["stp3_temavg"]).sum() > 10
     assert (hits["uniad_noavg"] != hits["vad_temavg"]).sum() > 5
@@ -245,7 +245,7 @@ def test_all_protocols_equal_official_on_3000_scenes():
 
 # ------------------------------------------------------------------- adversarial: union fill, cell boundaries
 
-CHECKS = {"uniad_noavg": check_uniad_noavg, "vad_temavg": check_vad_temavg, "stp3_temavg": check_stp3_temavg}
+CHECKS = {"uniad_noavg": check_uniad_noavg, "vad_temavg": check_vad_temavg, "stp3_temavg": check_stp3_temavg}  # rear-axle variants
 
 
 def _two_trucks_scene():
@@ -262,7 +262,7 @@ def _two_trucks_scene():
 @pytest.mark.parametrize("name", list(CHECKS))
 def test_overlapping_boxes_fill_their_union_as_the_official_code(name):
     pred, gt, valid, agents = _two_trucks_scene()
-    hit, _ = ours(pred, gt, valid, agents, get_protocol(name))
+    hit, _ = ours(pred, gt, valid, agents, get_protocol(name + "_rear_axle"))
     assert hit[0].all() and not hit[1:].any()  # the official codes (one fillPoly call per box): a hit at every step
     CHECKS[name]((pred, gt, valid, agents), min_hits=T - 1)
     # the scene separates the two fill rules: one call with both polygons (even-odd) leaves the waypoint's
@@ -290,9 +290,9 @@ def _boundary_scenes(n: int, seed: int):
 def test_footprint_of_a_point_one_ulp_below_a_boundary_is_the_official_one():
     """x = 7.999999999999999: the official code adds the block's row to x / 0.5 first (112.99999999999999
     rounds to 113.0) and truncates after; flooring first would give rows 112..119."""
-    rows, _ = footprint_cells([7.999999999999999, 0.0], get_protocol("uniad_noavg"))
+    rows, _ = footprint_cells([7.999999999999999, 0.0], get_protocol("uniad_noavg_rear_axle"))
     assert (rows.min(), rows.max()) == (113, 120)
-    rows_on, _ = footprint_cells([8.0, 0.0], get_protocol("uniad_noavg"))
+    rows_on, _ = footprint_cells([8.0, 0.0], get_protocol("uniad_noavg_rear_axle"))
     assert (rows_on.min(), rows_on.max()) == (113, 120)
 
 

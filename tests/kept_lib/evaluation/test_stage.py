@@ -37,8 +37,8 @@ def test_evaluate_stage(tmp_path, parents):
     summary, out = _run(tmp_path, parents, n_report_clips=2)
     json.dumps(summary, allow_nan=False)  # strict JSON
     table = pd.read_parquet(out / "table.parquet")
-    assert set(table.protocol) == {"uniad_noavg", "stp3_temavg"}
-    assert table.groupby("protocol").size().tolist() == [9, 9]  # KEPT + 8 baselines
+    assert set(table.protocol) == {"uniad_noavg", "stp3_temavg", "kept_authors"}
+    assert table.groupby("protocol").size().tolist() == [9, 9, 9]  # KEPT + 8 baselines
     kept = table[(table.method == "KEPT") & (table.protocol == "uniad_noavg")].iloc[0]
     assert kept.n_failed == 1 and kept.ego_status == False  # noqa: E712  (from the predict config)
     assert kept.input_protocol == "paper_no_ego" and kept.gt_command == True  # noqa: E712
@@ -49,11 +49,15 @@ def test_evaluate_stage(tmp_path, parents):
     md = (out / "table.md").read_text()
     assert "| KEPT† | paper_no_ego |" in md and "| ego_mlp* | ego_no_command |" in md and "| traj_mlp | no_command |" in md
     assert "KEPT input protocol: `paper_no_ego`" in md
-    # stay-still L2 at 3 s = mean GT distance at step 6 (hand check from the clips file)
+    # stay-still L2 at 3 s = mean GT distance at step 6 (hand check from the clips file): the rear-axle point
+    # under kept_authors, the future LiDAR origin (stay-still maps to the t0 LiDAR origin) under uniad_noavg
     clips = pd.read_parquet(parents["clips"].path / "test.parquet")
     d6 = np.hypot(np.stack(clips.fut_x)[:, 5], np.stack(clips.fut_y)[:, 5]).mean()
-    ss = table[(table.method == "stay_still") & (table.protocol == "uniad_noavg")].iloc[0]
+    ss = table[(table.method == "stay_still") & (table.protocol == "kept_authors")].iloc[0]
     assert ss.L2_3s == pytest.approx(d6)
+    d6_lidar = np.hypot(np.stack(clips.fut_lidar_x)[:, 5], np.stack(clips.fut_lidar_y)[:, 5]).mean()
+    ss = table[(table.method == "stay_still") & (table.protocol == "uniad_noavg")].iloc[0]
+    assert ss.L2_3s == pytest.approx(d6_lidar)
     # KEPT's failed clip is scored as stay-still: its step errors equal the stay-still baseline's
     per_sample = pd.read_parquet(out / "per_sample.parquet")
     failed = json.loads((out / "sample_set.json").read_text())["failures"]
@@ -64,7 +68,7 @@ def test_evaluate_stage(tmp_path, parents):
     assert summary["kept_uniad_noavg_L2_avg"] == pytest.approx(kept.L2_avg)
     html = (out / "report.html").read_text()
     assert "KEPT input protocol: paper_no_ego" in html and "KEPT†" in html and "reads the future" in html
-    assert html.count("data:image/png;base64,") == 2 + 2 * 2  # horizon charts + (camera, BEV) per clip
+    assert html.count("data:image/png;base64,") == 3 + 2 * 2  # a horizon chart per protocol + (camera, BEV) per clip
     assert "src=\"http" not in html and (out / "report.md").is_file() and (out / "table.md").is_file()
     assert (out / "object_level.parquet").is_file()
 
@@ -185,7 +189,7 @@ def test_export_then_score_gives_the_evaluate_numbers(tmp_path, parents, frame, 
     for _, row in table.iterrows():
         ref = ours.loc[(row.protocol, method)]
         for col in ("L2_1s", "L2_2s", "L2_3s", "L2_avg", "Col_1s", "Col_2s", "Col_3s", "Col_avg", "ColOBB_avg"):
-            assert row[col] == pytest.approx(ref[col], rel=1e-9, abs=1e-9), (row.protocol, col)
+            assert row[col] == pytest.approx(ref[col], rel=1e-9, abs=1e-9, nan_ok=True), (row.protocol, col)
         assert row.n_samples == ref.n_samples
     if method == "KEPT" and policy == "stay_still":  # the failure left out of the file is the same failure
         assert sinfo["n_failed"] == 1 and sinfo["failures_by_reason"] == {"not_predicted": 1}
@@ -204,7 +208,7 @@ def test_score_counts_bad_entries_and_refuses_bad_files(tmp_path, parents):
                "someone-elses-token": good}
     table, info = score_predictions(evaluate, parents, entries, label="other")
     assert info["failures_by_reason"] == {"not_finite": 1, "not_predicted": 1, "out_of_range": 1, "wrong_length": 1}
-    assert info["n_ignored_tokens"] == 1 and table.n_failed.tolist() == [4, 4]
+    assert info["n_ignored_tokens"] == 1 and table.n_failed.tolist() == [4] * len(EvaluateConfig().protocols)
     with pytest.raises(StageInputError, match="none of its 1 sample tokens"):
         score_predictions(evaluate, parents, {"nope": good})
     pq_path = tmp_path / "other.parquet"  # the same entries as Parquet: the same failures
