@@ -5,6 +5,12 @@
 Builds a chain of N no-op stages (the toy graph's `source` stage with delay 0, repeated), runs it once
 through `kept run --prefect` (every stage computed), once more (every stage reused from the store, through
 its Prefect task), and reports the per-stage wall time of each, next to a direct call of the same kept_lib code.
+
+    .venv/bin/python bench/bench_prefect_overhead.py --recompute [--repeats 3]
+
+The overhead of a one-stage recompute (`kept run --stage s1 --force s1`, what a researcher does after editing
+one stage): the process's wall time minus the stage's own seconds, with no server (every process starts
+Prefect's temporary server) and with a persistent `kept server start` (targets: <= 10 s and <= 2 s).
 """
 
 from __future__ import annotations
@@ -25,7 +31,11 @@ REPO = Path(__file__).resolve().parents[1]
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--stages", type=int, default=20)
+    ap.add_argument("--recompute", action="store_true", help="measure a one-stage recompute with and without a server")
+    ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args()
+    if args.recompute:
+        args.stages = 2
     tmp = Path(tempfile.mkdtemp(prefix="kept-bench-"))
     pkg = tmp / "chain_kept"
     pkg.mkdir()
@@ -58,6 +68,8 @@ def main() -> None:
            "PREFECT_HOME": str(tmp / "prefect")}
     # --prefect: a cached rerun would otherwise skip Prefect altogether (flows/cached_run.py)
     cmd = [sys.executable, "-m", "flows.cli", "run", "--prefect", "--pipeline", "chain_kept.graph:CHAIN"]
+    if args.recompute:
+        return recompute_overhead(tmp, env, cmd, args.repeats)
     rows = []
     for label in ("first run (computed)", "second run (cached)"):
         t0 = time.perf_counter()
@@ -84,6 +96,49 @@ def main() -> None:
     for label, wall, per in rows:
         print(f"| {label} | {wall:.1f} | {per:.3f} |")
     print(f"| direct kept_lib call, no Prefect | - | {direct:.4f} |")
+
+
+def recompute_overhead(tmp: Path, env: dict[str, str], cmd: list[str], repeats: int) -> None:
+    import socket
+    import statistics
+
+    env = {k: v for k, v in env.items() if k != "PREFECT_API_URL"}
+    env["KEPT_SERVER_HOME"] = str(tmp / "server-home")
+    subprocess.run(cmd[:4] + cmd[5:], env=env, check=True, capture_output=True)  # build s0, s1 once (no Prefect)
+    recompute = cmd[:4] + cmd[5:] + ["--stage", "s1", "--force", "s1"]
+
+    def overheads() -> list[float]:
+        out = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            subprocess.run(recompute, env=env, check=True, capture_output=True)
+            wall = time.perf_counter() - t0
+            run = json.loads((tmp / "store" / "_runs" / "latest.json").read_text())
+            out.append(wall - sum(s["seconds"] for s in run["stages"]))
+        return out
+
+    without = overheads()
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    server = [sys.executable, "-m", "flows.cli", "server"]
+    t0 = time.perf_counter()
+    subprocess.run([*server, "start", "--port", str(port)], env=env, check=True, capture_output=True)
+    started = time.perf_counter() - t0
+    try:
+        with_server = overheads()
+    finally:
+        subprocess.run([*server, "stop"], env=env, check=True, capture_output=True)
+    load = os.getloadavg()[0]
+    print(f"one-stage recompute overhead (`kept run --stage s1 --force s1`, wall - stage seconds), {repeats} runs each; "
+          f"machine: {os.cpu_count()} CPUs, 1-min load {load:.1f}")
+    print("| mode | median (s) | min-max (s) | target |")
+    print("| --- | --- | --- | --- |")
+    print(f"| no server (a temporary Prefect server per process) | {statistics.median(without):.2f} | "
+          f"{min(without):.2f}-{max(without):.2f} | <= 10 s |")
+    print(f"| `kept server start` running | {statistics.median(with_server):.2f} | "
+          f"{min(with_server):.2f}-{max(with_server):.2f} | <= 2 s |")
+    print(f"(`kept server start` itself took {started:.1f} s, once)")
 
 
 if __name__ == "__main__":

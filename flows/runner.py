@@ -8,17 +8,15 @@ record and to Prefect artifacts (summary markdown per stage, a lineage table per
 
 from __future__ import annotations
 
-import json
 import logging
-import socket
 import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any
 
-from prefect import Task, get_run_logger
-from prefect.artifacts import create_link_artifact, create_markdown_artifact, create_table_artifact
+from prefect import Task, get_run_logger, tags
+from prefect.artifacts import create_table_artifact
 from prefect.context import get_run_context
 
 from flows.console import report_stage
@@ -29,16 +27,6 @@ from kept_lib.engine.dag import Plan, PipelineDefinition, Skipped, load_definiti
 from kept_lib.engine.store import ArtifactRef, ArtifactStore
 
 log = logging.getLogger("kept.flows")
-
-# Top-level Parquet files of an artifact that are published as Prefect table artifacts.
-TABLE_FILES = {"latency.parquet", "table.parquet"}
-
-
-def artifact_key_for(text: str) -> str:
-    """A Prefect artifact key: lowercase letters, digits and dashes only, so ``kept-stage_c`` becomes
-    ``kept-stage-c`` (README, "Prefect UI", documents the keys in this form)."""
-    return "".join(c if c.isalnum() else "-" for c in text.lower()).strip("-")
-
 
 @dataclass
 class PipelineRun:
@@ -79,6 +67,8 @@ class PipelineRun:
         except Exception:
             pass
         record.save()
+        if record.flow_run_id:
+            _name_flow_run(record, the_plan.names)
         run_cfg = getattr(cfg, "run", None)
         return cls(
             definition_ref=definition_ref,
@@ -101,6 +91,7 @@ class PipelineRun:
             "force": sorted(self.force),
             "show_progress": self.show_progress,
             "task_runner": getattr(getattr(self.config, "run", None), "task_runner", "sequential"),
+            "publish": self.publish,  # each stage's Prefect artifacts are made in its task run (they hang on it)
         }
 
     def stage(self, spec: StageSpec, *parents: ArtifactRef | Skipped, **roles: ArtifactRef | Skipped) -> ArtifactRef | Skipped:
@@ -123,13 +114,13 @@ class PipelineRun:
         self.record.add(planned.name, planned.key, ref.status, seconds)
         get_run_logger().info("%-9s %s  %s in %.2f s", planned.name, planned.key[:12], ref.status, seconds)
         report_stage(planned.name, planned.key, ref.status, seconds)
-        if self.publish:
-            self._publish_stage(planned.name, planned.key, ref.status)
         return ref
 
     def run_dag(self) -> None:
-        """Run the pipeline's DAG function with this run's ``stage``: every planned stage, in DAG order."""
-        self.definition.graph.dag(self.stage)
+        """Run the pipeline's DAG function with this run's ``stage``: every planned stage, in DAG order.
+        Every task run is tagged with the run's config digest (and, by its task, its stage's name)."""
+        with tags(f"kept-config:{self.record.config_digest[:12]}"):
+            self.definition.graph.dag(self.stage)
 
     def _run_task(self, task: Task, planned: Any, parent_refs: list[ArtifactRef]):
         """The task's final state. Sequential runs call it in this (the main) thread, so a SIGTERM or
@@ -142,37 +133,6 @@ class PipelineRun:
             future.wait()
             return future.state
         return task(*args, return_state=True)
-
-    def _publish_stage(self, stage: str, key: str, status: str) -> None:
-        view = self.store.view(stage, key)
-        summary = view.summary
-        rows = "\n".join(f"| {k} | {_fmt(v)} |" for k, v in summary.items() if not isinstance(v, (dict, list)))
-        md = f"### {stage} `{key[:12]}` ({status})\n\n| metric | value |\n| --- | --- |\n{rows}\n"
-        for name in view.manifest.get("files", {}):
-            if name.endswith(".md") and "/" not in name:
-                md += "\n" + (view.path / name).read_text(encoding="utf-8")
-        create_markdown_artifact(key=artifact_key_for(f"kept-{stage}"), markdown=md, description=f"{stage} summary")
-        for name in view.manifest.get("files", {}):
-            if name in TABLE_FILES:
-                import pandas as pd
-
-                rows = pd.read_parquet(view.path / name).head(200)
-                create_table_artifact(
-                    key=artifact_key_for(f"kept-{stage}-{name.removesuffix('.parquet')}"),
-                    table=json.loads(rows.to_json(orient="records")),
-                    description=f"{stage} {name} ({key[:12]})",
-                )
-            if name.endswith(".html") and "/" not in name:
-                # A file:// link opens only on the machine that ran the stage (the table itself is
-                # published above); the description says which machine that is.
-                host = socket.gethostname()
-                create_link_artifact(
-                    key=artifact_key_for(f"kept-{stage}-report"),
-                    link=(view.path / name).as_uri(),
-                    link_text=f"{stage} report ({key[:12]}, on {host})",
-                    description=f"file:// path on {host}, valid only on that machine; the metric table is "
-                                f"the {artifact_key_for(f'kept-{stage}-table')} artifact",
-                )
 
     @contextmanager
     def failing_marks_record(self) -> Iterator["PipelineRun"]:
@@ -198,6 +158,22 @@ class PipelineRun:
         }
 
 
+def _name_flow_run(record: RunRecord, stages: Sequence[str]) -> None:
+    """Name the Prefect flow run by the kept run id (``kept-<run id>``, what `kept runs` lists) instead of a
+    random ``denim-otter``, and tag it with the config digest and the planned stages, so the UI tells runs apart."""
+    from uuid import UUID
+
+    from prefect.client.orchestration import get_client
+
+    current = get_run_context().flow_run  # type: ignore[union-attr]
+    wanted = {*current.tags, "kept", f"kept-config:{record.config_digest[:12]}", *(f"kept-stage:{s}" for s in stages)}
+    try:
+        with get_client(sync_client=True) as client:
+            client.update_flow_run(UUID(record.flow_run_id), name=f"kept-{record.run_id}", tags=sorted(wanted))
+    except Exception as e:  # a name is a convenience: never fail a run for it
+        log.warning("kept: could not name the Prefect flow run %s: %s", record.flow_run_id, e)
+
+
 def with_task_runner(flow_obj, cfg: Any):
     """The flow with the task runner the config asks for (``run.task_runner``: sequential or dask)."""
     run_cfg = getattr(cfg, "run", None)
@@ -212,9 +188,3 @@ def with_task_runner(flow_obj, cfg: Any):
     else:
         runner = DaskTaskRunner(cluster_kwargs=local_cluster_kwargs(run_cfg.dask_workers))
     return flow_obj.with_options(task_runner=runner)
-
-
-def _fmt(v: Any) -> str:
-    if isinstance(v, float):
-        return f"{v:.4g}"
-    return str(v)

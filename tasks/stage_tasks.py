@@ -16,6 +16,7 @@ from typing import Any
 from prefect import Task, get_run_logger, task
 from prefect.cache_policies import NO_CACHE
 
+from tasks.publish import publish_stage
 from kept_lib.pipeline import KEPT
 from kept_lib.engine.dag import PlannedStage, load_definition, run_planned_stage
 from kept_lib.engine.parallel import local_process_count
@@ -44,6 +45,8 @@ def _run_stage(stage: PlannedStage, run: dict[str, Any], parents: list[ArtifactR
             processes=local_process_count(getattr(getattr(cfg, "run", None), "local_processes", None),
                                           run.get("task_runner", "sequential")),
         )
+    if run.get("publish", True):
+        publish_stage(view, status)
     return ArtifactRef(stage=view.stage, key=view.key, status=status)
 
 
@@ -164,6 +167,7 @@ def stage_task(name: str) -> Task:
         _run_stage,
         name=name,
         task_run_name=f"{name}",
+        tags={f"kept-stage:{name}"},
         cache_policy=NO_CACHE,
         persist_result=False,
         cache_result_in_memory=True,

@@ -154,3 +154,30 @@ def test_adding_a_stage_is_its_module_plus_one_line_of_the_dag(toy):
     assert {s: r["status"] for s, r in latest(toy.root).items()} == {"source": "reused", "double": "reused", "square": "forced"}
     lines = toy("lineage", "square")[1].strip().splitlines()
     assert lines[0].startswith("square ") and "double" in lines[1] and "source" in lines[2]
+
+
+def test_the_prefect_run_is_named_tagged_and_stage_artifacts_hang_on_their_task_runs(toy):
+    from uuid import UUID
+
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.filters import ArtifactFilter, ArtifactFilterFlowRunId, FlowRunFilter, FlowRunFilterId
+    from prefect.settings import PREFECT_API_URL, temporary_settings
+
+    toy("run", "source.delay_s=0", "double.delay_s=0", "total.delay_s=0", "--force", "double")
+    record = json.loads((toy.root / "store" / "_runs" / "latest.json").read_text())
+    digest_tag = f"kept-config:{record['config_digest'][:12]}"
+    with temporary_settings({PREFECT_API_URL: SHARED_SERVER.url()}), get_client(sync_client=True) as client:
+        flow_run = client.read_flow_run(UUID(record["flow_run_id"]))
+        task_runs = client.read_task_runs(flow_run_filter=FlowRunFilter(id=FlowRunFilterId(any_=[flow_run.id])))
+        artifacts = client.read_artifacts(artifact_filter=ArtifactFilter(
+            flow_run_id=ArtifactFilterFlowRunId(any_=[flow_run.id])))
+    assert flow_run.name == f"kept-{record['run_id']}"  # not a random "denim-otter"
+    assert {"kept", digest_tag, "kept-stage:source", "kept-stage:double", "kept-stage:total"} <= set(flow_run.tags)
+    by_name = {t.name: t for t in task_runs}
+    assert set(by_name) == {"source", "double", "total"}
+    for name, task_run in by_name.items():
+        assert {f"kept-stage:{name}", digest_tag} <= set(task_run.tags)
+    stage_artifacts = {a.key: a for a in artifacts if a.key in ("kept-source", "kept-double", "kept-total")}
+    assert set(stage_artifacts) == {"kept-source", "kept-double", "kept-total"}
+    for key, artifact in stage_artifacts.items():
+        assert artifact.task_run_id == by_name[key.removeprefix("kept-")].id  # on its task run, not null
