@@ -582,6 +582,7 @@ class ArtifactStore:
                 raise _store_write_error(self.root, e) from e
             started = time.perf_counter()
             try:
+                require_free_space(tmp, 0, f"stage {stage!r}")  # a full disk stops it before any work, not after
                 summary = build(tmp, ckpt)
                 files, stamps = self._hash_files(tmp)
                 manifest = {
@@ -601,11 +602,13 @@ class ArtifactStore:
                 write_json_atomic(tmp / MANIFEST, manifest)
                 self._commit(tmp, self.path_for(stage, key), replace=(status == "forced"))
             except BaseException as exc:
+                full = None  # judged before the cleanup below frees the space the failed build took
+                if isinstance(exc, Exception) and not isinstance(exc, (StageInputError, StoreError)):
+                    full = disk_full_error(self.root, exc)
                 shutil.rmtree(tmp, ignore_errors=True)
                 if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EROFS, errno.EACCES, errno.EDQUOT):
                     raise _store_write_error(self.root, exc) from exc
-                if (isinstance(exc, Exception) and not isinstance(exc, StageInputError)
-                        and (full := disk_full_error(self.root, exc)) is not None):
+                if full is not None:
                     raise full from exc
                 raise
             shutil.rmtree(ckpt, ignore_errors=True)  # resumable state is no longer needed
@@ -798,6 +801,25 @@ _NO_SPACE_WORDS = ("no space left on device", "os error 28", "storagefull", "dis
 #: says "unexpected pos 576 vs 534" or "file write failed"; pyarrow and others have their own wording);
 #: the message keeps the library's own words.
 FULL_DISK_FREE_BYTES = 64 * 2**20
+
+
+def require_free_space(folder: Path, needed_bytes: int, what: str) -> None:
+    """Raise the store's "full" StoreError unless ``folder``'s disk has ``needed_bytes`` plus
+    ``FULL_DISK_FREE_BYTES`` free: a stage that knows what it will write checks before the work, not after.
+
+    Args:
+        folder: where the files go (a stage's ``ctx.out_dir``).
+        needed_bytes: what it will write (0: only the margin every build needs).
+        what: what is written, for the message ("stage 'stage_a''s merged model").
+    """
+    try:
+        free = shutil.disk_usage(folder).free
+    except OSError:
+        return  # no answer: the write itself will tell
+    if free < needed_bytes + FULL_DISK_FREE_BYTES:
+        need = f"{what} needs {needed_bytes / 2**20:,.0f} MiB + {FULL_DISK_FREE_BYTES // 2**20} MiB to spare"
+        raise StoreError(f"the artifact store's disk ({folder}) is full: {free / 2**20:,.1f} MiB free, {need}; "
+                         "free space or set KEPT_ARTIFACTS")
 
 
 def disk_full_error(root: Path, exc: BaseException) -> StoreError | None:

@@ -68,7 +68,7 @@ def run_lora_stage(
     from accelerate import PartialState
 
     from kept_lib.engine.parallel import torch_threads
-    from kept_lib.engine.store import digest
+    from kept_lib.engine.store import digest, require_free_space
     from kept_lib.vlm.backbone import cpu_threads_for, load_vlm, resolve_dtype, select_device
 
     if not cfg.enabled:
@@ -108,6 +108,11 @@ def run_lora_stage(
         raise StageInputError(f"stage {ctx.stage!r}: {e}") from None
     trainable = trainable_parameter_names(model)
     counts = count_parameters(model)
+    if main:  # what it will write is known now (the merged model's weights): refuse a too-full disk before training
+        adapter = sum(p.numel() * p.element_size() for p in model.parameters() if p.requires_grad)
+        merged = sum(p.numel() * p.element_size() for p in model.parameters()) if cfg.save_merged else 0
+        require_free_space(ctx.out_dir, adapter + merged,
+                           f"stage {ctx.stage!r}'s adapter{' and merged model' if cfg.save_merged else ''}")
     if main:
         ctx.write_json("trainable.json", {"trainable": cfg.trainable, "target_modules": cfg.target_modules,
                                            "parameters": trainable, "counts": counts})

@@ -54,11 +54,19 @@ def test_an_unworded_failure_is_full_only_when_the_disk_is_nearly_full(tmp_path,
     monkeypatch.setattr(shutil, "disk_usage", lambda p: Usage(10**9, 10**9, 10**9))  # plenty free: a real bug
     with pytest.raises(RuntimeError, match="unexpected pos"):
         store.compute("s", "k", _raising(torch_words), FIELDS)
-    monkeypatch.setattr(shutil, "disk_usage", lambda p: Usage(10**9, 10**9, 4096))
+    def fill_then_fail(out, ckpt):  # the disk fills during the build
+        monkeypatch.setattr(shutil, "disk_usage", lambda p: Usage(10**9, 10**9, 4096))
+        raise torch_words
+
     with pytest.raises(StoreError, match=r"is full \(0.0 MiB free; a stage failed with RuntimeError: \[enforce"):
-        store.compute("s", "k", _raising(torch_words), FIELDS)
+        store.compute("s", "k", fill_then_fail, FIELDS)
+    def fill_then_refuse(out, ckpt):
+        monkeypatch.setattr(shutil, "disk_usage", lambda p: Usage(10**9, 10**9, 4096))
+        raise StageInputError("bad clip")
+
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: Usage(10**9, 10**9, 10**9))
     with pytest.raises(StageInputError, match="bad clip"):  # the user's data problem is never masked
-        store.compute("s", "k", _raising(StageInputError("bad clip")), FIELDS)
+        store.compute("s", "k", fill_then_refuse, FIELDS)
 
 
 def _tmpfs_available() -> bool:
@@ -79,7 +87,10 @@ def test_a_really_full_disk_under_tokenizers_and_torch_is_one_store_error(tmp_pa
         import sys
         import torch
         from tokenizers import Tokenizer, models
+        from kept_lib.engine import store as store_mod
         from kept_lib.engine.store import ArtifactStore, StoreError
+
+        store_mod.FULL_DISK_FREE_BYTES = 64 * 1024  # the margin, scaled to a 512 kB disk
 
         def tokenizer(out, ckpt):
             Tokenizer(models.WordLevel({{f"t{{i}}": i for i in range(60000)}}, unk_token="t0")).save(str(out / "t.json"))
@@ -102,3 +113,21 @@ def test_a_really_full_disk_under_tokenizers_and_torch_is_one_store_error(tmp_pa
     lines = proc.stdout.strip().splitlines()
     assert len(lines) == 2 and all(" StoreError the artifact store " in ln and " is full " in ln for ln in lines), \
         proc.stdout
+
+
+def test_a_build_on_a_nearly_full_disk_stops_before_any_work(tmp_path, monkeypatch):
+    store = ArtifactStore(tmp_path / "store")
+    ran = []
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: Usage(10**9, 10**9, 10 * 2**20))  # 10 MiB free
+    with pytest.raises(StoreError, match=r"is full: 10.0 MiB free, stage 's' needs 0 MiB \+ 64 MiB to spare"):
+        store.compute("s", "k", lambda out, ckpt: ran.append(1) or {}, FIELDS)
+    assert not ran
+
+
+def test_require_free_space_counts_what_the_stage_will_write(tmp_path, monkeypatch):
+    from kept_lib.engine.store import FULL_DISK_FREE_BYTES, require_free_space
+
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: Usage(10**12, 0, FULL_DISK_FREE_BYTES + 5 * 2**30))
+    require_free_space(tmp_path, 5 * 2**30, "a 5 GiB model")  # fits exactly
+    with pytest.raises(StoreError, match="a 5 GiB model needs 5,121 MiB"):
+        require_free_space(tmp_path, 5 * 2**30 + 2**20, "a 5 GiB model")

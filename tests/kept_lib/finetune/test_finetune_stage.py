@@ -188,3 +188,18 @@ def test_adapter_through_plain_peft_is_the_stage_model(store, preset):
     moved = float((shipped[head] - before[head]).abs().max())
     assert (moved > 1e-3) == (preset == "head_full")  # the head trained, or stayed frozen (LoRA only)
     assert max(float((shipped[k] - before[k]).abs().max()) for k in shipped if "layers.0.self_attn.q_proj" in k) > 0
+
+
+def test_a_disk_without_room_for_the_merged_model_stops_the_stage_before_training(store, monkeypatch):
+    """The stage knows what it will write once the model is loaded (its weights, ~3 MB for the tiny one):
+    a disk with less free than that (plus the margin) stops it before the first step (issue 36.5)."""
+    import collections
+
+    from kept_lib.engine import store as store_mod
+
+    usage = collections.namedtuple("usage", "total used free")
+    monkeypatch.setattr(store_mod.shutil, "disk_usage",
+                        lambda p: usage(10**12, 0, store_mod.FULL_DISK_FREE_BYTES + 2**20))  # 1 MiB to spare
+    monkeypatch.setattr(recipe, "train_lora", lambda *a, **kw: pytest.fail("trained on a full disk"))
+    with pytest.raises(store_mod.StoreError, match=r"is full: .* stage 'stage_b''s adapter and merged model needs [1-9]"):
+        run(store, "stage_b", StageBConfig(max_samples=2, **FAST), {**BASE, "backbone": ("backbone", "b0")}, "full")
