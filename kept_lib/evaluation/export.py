@@ -380,6 +380,7 @@ def score_predictions(
         if traj is not None:
             arr[i] = traj
         reasons.append(why)  # the range is checked in the ego frame below
+    given_lidar = arr.copy()  # the file's own points (the LiDAR frame's are what the named protocols score)
     if frame == "lidar":
         good = [i for i, r in enumerate(reasons) if r is None]
         calib = _calibrations(parents, [toks[i] for i in good])
@@ -398,8 +399,19 @@ def score_predictions(
     protocols = [get_protocol(p) for p in cfg.protocols]
     lidar = D.load_lidar_frames(clips_view, cfg.subset, scored_ids, valid[keep]) if any(
         p.trajectory_point == "future_lidar_origin" for p in protocols) else None
+    lidar_preds = None
+    if frame == "lidar" and lidar is not None:
+        # A LiDAR-frame file is scored on its own points (not round-tripped through lidar_to_ego, which has no
+        # exact inverse for a plan whose chords no rear-axle path makes); failures as the policy replaced them.
+        converted = {label: pred[keep]}
+        from kept_lib.evaluation.scoring import lidar_points
+
+        lp = lidar_points(converted, lidar[0], lidar[1])[label]
+        own = ~failed[keep]
+        lp[own] = given_lidar[keep][own]
+        lidar_preds = {label: lp}
     scores = score_methods({label: pred[keep]}, gt[keep], valid[keep], agents, protocols,
-                           cfg.include_pedestrians, cfg.exact_collision, lidar=lidar)
+                           cfg.include_pedestrians, cfg.exact_collision, lidar=lidar, lidar_preds=lidar_preds)
     table = pd.DataFrame(scores["rows"])
     table.insert(3, "ego_status", None)
     counts = failure_counts(reasons)

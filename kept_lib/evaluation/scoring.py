@@ -49,6 +49,7 @@ def score_methods(
     exact: bool = True,
     progress=None,
     lidar: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    lidar_preds: dict[str, np.ndarray] | None = None,
 ) -> dict[str, Any]:
     """Score every method under every protocol on one sample set.
 
@@ -64,6 +65,8 @@ def score_methods(
         exact: also compute ``kept_obb``, KEPT's own oriented-box polygon variant (``ColOBB_*``).
         lidar: (t0 LIDAR_TOP translation [N, 3], rotation [N, 3, 3], GT future LiDAR origins [N, 6, 2])
             (``data.load_lidar_frames``); needed by the LiDAR-origin protocols.
+        lidar_preds: method -> [N, 6, 2] LiDAR-frame points to score instead of converting ``preds`` (a
+            planner's own LiDAR-frame output, ``kept score --frame lidar``).
 
     Returns:
         ``{"err": method -> [N,6] rear-axle L2, "err_by": (protocol, method) -> [N,6] L2 on the protocol's
@@ -75,7 +78,8 @@ def score_methods(
     if any(point_frame(p) == "lidar" for p in protocols):
         if lidar is None:
             raise ValueError("score_methods: the LiDAR-origin protocols need lidar=(translation, rotation, gt points)")
-        lp = lidar_points(preds, lidar[0], lidar[1])
+        lp = lidar_points({m: p for m, p in preds.items() if m not in (lidar_preds or {})}, lidar[0], lidar[1])
+        lp.update({m: np.asarray(lidar_preds[m], np.float64) for m in preds if m in (lidar_preds or {})})
         points["lidar"] = (lp, lidar[2], {m: l2_per_step(p, lidar[2], valid) for m, p in lp.items()})
     grid_cache: dict[tuple, tuple] = {}
     exact_cache: dict[tuple, tuple] = {}
