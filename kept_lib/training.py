@@ -55,6 +55,29 @@ def lr_scheduler(optimizer: torch.optim.Optimizer, schedule: Schedule, warmup_st
 # ------------------------------------------------------------------------------------------ checkpoints
 
 
+def save_safetensors(tensors: Mapping[str, torch.Tensor], path: Path | str,
+                     metadata: Mapping[str, str] | None = None) -> None:
+    """``safetensors.torch.save_file`` whose bytes depend only on the tensors and metadata.
+
+    safetensors writes the header's ``__metadata__`` from a Rust ``HashMap``, so with two or more entries
+    their order (and the file's sha256) changes from process to process; a recomputed artifact must be
+    byte-identical. The header is re-serialised with the metadata sorted: the same entries in another
+    order, so its length and every tensor offset stay as safetensors wrote them.
+    """
+    from safetensors.torch import save
+
+    blob = save(dict(tensors), metadata=dict(metadata) if metadata else None)
+    size = int.from_bytes(blob[:8], "little")
+    header = json.loads(blob[8 : 8 + size])
+    if "__metadata__" in header:
+        header = {"__metadata__": dict(sorted(header.pop("__metadata__").items())), **header}
+    text = json.dumps(header, separators=(",", ":"), ensure_ascii=False).encode("utf-8")
+    if len(text) > size:  # cannot happen for a reordering; never write a file safetensors cannot read
+        raise RuntimeError(f"re-serialised safetensors header grew from {size} to {len(text)} bytes")
+    with open(path, "wb") as f:
+        f.write(blob[:8] + text.ljust(size, b" ") + blob[8 + size :])
+
+
 def checkpoint_path(checkpoint_dir: Path, step: int) -> Path:
     """The folder of the checkpoint taken after optimizer step ``step``."""
     return Path(checkpoint_dir) / f"{_PREFIX}{step:08d}"

@@ -10,12 +10,13 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file
 from torch import nn
 
 from kept_lib.evaluation import data as D
 from kept_lib.evaluation.config import EgoMLPConfig
 from kept_lib.engine.context import StageInputError
+from kept_lib.training import save_safetensors
 
 MLP_METHODS = ("ego_mlp", "traj_mlp")  # the baselines this module trains; ego_mlp reads the ego status
 
@@ -126,7 +127,7 @@ def save_mlp(model: EgoMLP, path, cfg: EgoMLPConfig, use_ego_status: bool) -> No
     """Save weights and normalisers as safetensors (config in the metadata)."""
     meta = {"config": cfg.model_dump_json(), "use_ego_status": json.dumps(use_ego_status),
             "in_dim": str(model.x_mean.numel())}
-    save_file({k: v.contiguous() for k, v in model.state_dict().items()}, str(path), metadata=meta)
+    save_safetensors({k: v.contiguous() for k, v in model.state_dict().items()}, path, metadata=meta)
 
 
 def load_mlp(path) -> tuple[EgoMLP, bool]:

@@ -164,6 +164,11 @@ def apply_trainable(
                 ensure_weight_tying=bool(saved) and _has_tied_head(model),
             )
             wrapped = get_peft_model(model, lcfg)
+        for adapter_cfg in wrapped.peft_config.values():
+            # peft keeps target_modules as a set and writes adapter_config.json in its hash order, which
+            # changes with each process's string-hash seed; a sorted list writes the same bytes every time
+            if isinstance(adapter_cfg.target_modules, set):
+                adapter_cfg.target_modules = sorted(adapter_cfg.target_modules)
         return wrapped  # peft sets requires_grad on the LoRA weights and the modules_to_save copies only
     # no LoRA: plain model, full components train in place
     # remove_duplicate=False: a tied lm_head / embed_tokens tensor is reached under both names

@@ -39,7 +39,7 @@ class KBConfig(BaseModel):
     n_probe: int = Field(2, ge=1)  # most clusters searched per query (reference: 1); 2 recovers neighbours across cell borders
     probe_margin: float | None = 0.1  # probe a further cell only if its centroid cosine is within this of the best
     # (border queries search both sides, interior ones one cell); None = always probe n_probe cells
-    num_threads: int = -1  # hnswlib threads for add_items and batched knn_query; -1 = all cores (KMeans: sklearn's pool)
+    num_threads: int = -1  # hnswlib threads for batched knn_query; -1 = all cores (builds insert on one thread: same bytes every time)
     embed_batch_size: int = Field(16, ge=1)  # clips per encoder forward pass when embedding
 
     @field_validator("M")

@@ -8,9 +8,9 @@ kb artifact:
 
 retrieve artifact (answered by the index ``retrieve.strategy`` selects: index/ or ablation/<strategy>/):
     {finetune,val,test}.parquet   clip_id, scene_name, neighbor_ids, neighbor_scenes, neighbor_scores,
-                                  neighbor_fut_x / _y / _speed, latency_us (the single-query call, scene
-                                  filter included)
-    latency.parquet, latency.md   the strategy x Top-k latency / recall table on this kb
+                                  neighbor_fut_x / _y / _speed
+    timings (per-subset query latency, the strategy x Top-k latency / recall table) are measurements, not
+    content: they go to the manifest's summary, so a recompute of the key writes the same bytes
 """
 
 # Only the standard library, typing, stage_api and this package's config at module level: `kept plan` imports
@@ -19,6 +19,7 @@ retrieve artifact (answered by the index ``retrieve.strategy`` selects: index/ o
 
 from __future__ import annotations
 
+import json
 import time
 from typing import TYPE_CHECKING, Any
 
@@ -173,7 +174,7 @@ def run_retrieve_stage(ctx: StageContext, kb: ArtifactView, clips: ArtifactView)
     Returns:
         Summary: the strategy that answered and its folder in the kb artifact; per subset the clip count,
         latency mean/p50/p99 (µs), mean top-1 score, own-scene neighbours (always 0); the index parameters
-        used; headline benchmark figures per strategy.
+        used; headline benchmark figures per strategy (``latency``) and the whole table (``latency_table`` rows).
 
     Raises:
         StageInputError: missing/corrupt index or embeddings, a ``retrieve.strategy`` the kb artifact did
@@ -209,16 +210,15 @@ def run_retrieve_stage(ctx: StageContext, kb: ArtifactView, clips: ArtifactView)
         if len(clip_ids) and emb.shape[1] != kb.dim:
             raise StageInputError(f"embeddings/{subset}.parquet has dimension {emb.shape[1]}, the index {kb.dim}")
         ids, sims, lat = retrieve_subset(kb, emb, clip_ids, scenes, k, subset, ctx.progress)
-        pq.write_table(neighbours_table(clip_ids, scenes, kb, ids, sims, lat), ctx.out_dir / f"{subset}.parquet")
+        pq.write_table(neighbours_table(clip_ids, scenes, kb, ids, sims), ctx.out_dir / f"{subset}.parquet")
         summary["subsets"][subset] = subset_summary(sims, lat)
         bench_queries.append(emb)
 
     if cfg.bench:
         table, n_queries = benchmark_kb(kb_view, kb, index_dir, bench_queries, cfg, ctx.log)
-        table.to_parquet(ctx.out_dir / "latency.parquet", index=False)
-        (ctx.out_dir / "latency.md").write_text(
-            render_latency_markdown(table, f"Retrieval latency on this kb ({kb.count} clips, {n_queries} queries)"),
-            encoding="utf-8",
-        )
+        ctx.log.info("%s", render_latency_markdown(
+            table, f"Retrieval latency on this kb ({kb.count} clips, {n_queries} queries)"))
         summary["latency"] = latency_summary(table)
+        # the whole table, in the summary rather than a file: timings differ on every recompute of the key
+        summary["latency_table"] = json.loads(table.to_json(orient="records"))
     return summary

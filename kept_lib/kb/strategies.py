@@ -124,12 +124,15 @@ class _HNSW:
 
     @classmethod
     def build(cls, x: np.ndarray, ids: np.ndarray, *, M: int, ef_construction: int, ef_search: int,
-              seed: int, num_threads: int) -> _HNSW:
+              seed: int) -> _HNSW:
+        """Insert the rows one at a time in id order: with several threads, hnswlib's insertion order (and so
+        the graph's links and saved bytes) depends on thread timing, and a key must name one set of bytes
+        (``random_seed`` then fixes every node's level). Queries still use ``num_threads``."""
         import hnswlib
 
         index = hnswlib.Index(space="cosine", dim=x.shape[1])
         index.init_index(max_elements=len(x), ef_construction=ef_construction, M=M, random_seed=seed)
-        index.add_items(x, ids, num_threads=num_threads)
+        index.add_items(x, ids, num_threads=1)
         return cls(index, ef_search)
 
     def _set_ef(self, ef: int) -> None:
@@ -263,12 +266,12 @@ class _HNSWCells:
 
     @classmethod
     def build(cls, x: np.ndarray, labels: np.ndarray, n_cells: int, *, M: int, ef_construction: int,
-              ef_search: int, seed: int, num_threads: int) -> _HNSWCells:
+              ef_search: int, seed: int) -> _HNSWCells:
         graphs = []
         for c in range(n_cells):
             members = np.nonzero(labels == c)[0].astype(np.int64)
             graphs.append(_HNSW.build(x[members], members, M=M, ef_construction=ef_construction,
-                                      ef_search=ef_search, seed=seed, num_threads=num_threads))
+                                      ef_search=ef_search, seed=seed))
         return cls(graphs)
 
     def search_one(self, c: int, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -516,7 +519,7 @@ def build_searcher(
     if strategy == "exact":
         return ExactSearcher(x)
     if strategy == "hnsw":
-        graph = _HNSW.build(x, np.arange(len(x), dtype=np.int64), num_threads=num_threads, **hnsw_params)
+        graph = _HNSW.build(x, np.arange(len(x), dtype=np.int64), **hnsw_params)
         return HNSWSearcher(graph, hnsw_params, num_threads)
     if strategy in ("kmeans", "kmeans_hnsw"):
         if partition is None:
@@ -526,7 +529,7 @@ def build_searcher(
             cells: _ExactCells | _HNSWCells = _ExactCells(x, partition.labels, n_cells)
             params: dict[str, Any] = dict(seed=seed, n_init=n_init, max_iter=max_iter)
         else:
-            cells = _HNSWCells.build(x, partition.labels, n_cells, num_threads=num_threads, **hnsw_params)
+            cells = _HNSWCells.build(x, partition.labels, n_cells, **hnsw_params)
             params = dict(hnsw_params, n_init=n_init, max_iter=max_iter)
         params["n_clusters_requested"] = n_clusters
         return ClusteredSearcher(strategy, partition, cells, n_probe=n_probe, build_params=params,

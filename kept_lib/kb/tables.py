@@ -59,12 +59,15 @@ def read_clips(view: ArtifactView, subset: str, columns: tuple[str, ...]) -> pd.
 
 
 def neighbours_table(clip_ids: list[str], scenes: list[str], kb: KnowledgeBase, ids: np.ndarray,
-                     sims: np.ndarray, latency_us: np.ndarray) -> pa.Table:
-    """The retrieve artifact's ``{subset}.parquet``: each query clip's neighbours, their futures, the latency.
+                     sims: np.ndarray) -> pa.Table:
+    """The retrieve artifact's ``{subset}.parquet``: each query clip's neighbours and their futures.
+
+    No timing column: a recompute of a key must write the same bytes, so query latencies go to the
+    manifest's summary (``subset_summary``) instead.
 
     Args:
         clip_ids, scenes: the N query clips and their scenes. kb: the index that answered.
-        ids, sims: (N, K) neighbour rows of ``kb`` and their cosine similarities. latency_us: (N,).
+        ids, sims: (N, K) neighbour rows of ``kb`` and their cosine similarities.
     """
     nb = kb.lookup(ids, sims)
     f64_traj = pa.list_(pa.list_(pa.float64()))
@@ -77,5 +80,4 @@ def neighbours_table(clip_ids: list[str], scenes: list[str], kb: KnowledgeBase, 
         "neighbor_fut_x": pa.array(nb.fut_x.tolist(), type=f64_traj),
         "neighbor_fut_y": pa.array(nb.fut_y.tolist(), type=f64_traj),
         "neighbor_fut_speed": pa.array(nb.fut_speed.tolist(), type=f64_traj),
-        "latency_us": pa.array(latency_us, type=pa.float64()),
     })

@@ -23,11 +23,11 @@ CONFIG_FORMAT = 1
 
 def save_encoder(model: TFSFEncoder, out_dir: Path) -> None:
     """Write ``model.safetensors`` and ``encoder_config.json`` (everything :func:`load_encoder` needs)."""
-    from safetensors.torch import save_file
+    from kept_lib.training import save_safetensors
 
     out_dir.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
-    save_file(state, str(out_dir / WEIGHTS_FILE), metadata={"format": "kept-tfsf", "version": str(CONFIG_FORMAT)})
+    save_safetensors(state, out_dir / WEIGHTS_FILE, metadata={"format": "kept-tfsf", "version": str(CONFIG_FORMAT)})
     # pretrained Swin weights are already inside model.safetensors; rebuilding must not need the file
     cfg = model.cfg.model_copy(update={"pretrained_swin_path": None})
     with open(out_dir / CONFIG_FILE, "w", encoding="utf-8") as f:

@@ -36,7 +36,6 @@ def predictions_schema():
             pa.field("fallback_used", pa.bool_(), nullable=False),
             pa.field("prompt_tokens", pa.int64(), nullable=False),
             pa.field("generated_tokens", pa.int64(), nullable=False),
-            pa.field("latency_s", pa.float64(), nullable=False),  # amortised: batch wall time / batch size
             pa.field("exemplar_ids", pa.list_(pa.string()), nullable=False),  # the K kb clips in the prompt
         ]
     )
@@ -44,7 +43,7 @@ def predictions_schema():
 
 @dataclass
 class PredictionRow:
-    """One row of predictions.parquet (the fields of ``predictions_schema``, in its order)."""
+    """One row of predictions.parquet (the fields of ``predictions_schema``, in its order, plus ``latency_s``)."""
 
     clip_id: str
     raw_text: str
@@ -56,7 +55,7 @@ class PredictionRow:
     fallback_used: bool
     prompt_tokens: int
     generated_tokens: int
-    latency_s: float
+    latency_s: float  # amortised batch wall time / batch size: summarised, never written (a timing is no content)
     exemplar_ids: list[str]
 
 

@@ -99,3 +99,27 @@ def test_pruning_incomplete_folders_and_fingerprints(tmp_path, caplog):
     assert newest_checkpoint(tmp_path / "missing", "a", log) is None
     with pytest.raises(ValueError, match="keep"):
         save_checkpoint(tmp_path, 4, tensors={}, optimizer=opt, scheduler=None, state={}, keep=0)
+
+
+def test_save_safetensors_bytes_depend_only_on_content(tmp_path):
+    # safetensors' own writer orders the metadata by a per-map random hash (about 15 distinct files in 20
+    # saves of 4 entries); ours must write one file whatever the insertion order, and read back as saved
+    from safetensors import safe_open
+
+    from kept_lib.training import save_safetensors
+
+    gen = torch.Generator().manual_seed(0)
+    tensors = {"w": torch.randn(3, 5, generator=gen), "b": torch.randn(5, generator=gen),
+               "ids": torch.arange(7, dtype=torch.int64)}
+    entries = [("format", "kept-tfsf"), ("version", "1"), ("config", '{"a": "é"}'), ("in_dim", "23")]
+    blobs = set()
+    for i in range(12):
+        order = entries[i % 4:] + entries[: i % 4]
+        save_safetensors(tensors, tmp_path / f"{i}.safetensors", metadata=dict(order if i % 2 else order[::-1]))
+        blobs.add((tmp_path / f"{i}.safetensors").read_bytes())
+    assert len(blobs) == 1
+    with safe_open(str(tmp_path / "0.safetensors"), "pt") as f:
+        assert f.metadata() == dict(entries)
+        assert set(f.keys()) == set(tensors)
+        for k, v in tensors.items():
+            assert torch.equal(f.get_tensor(k), v)

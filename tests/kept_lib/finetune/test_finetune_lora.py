@@ -190,3 +190,16 @@ def test_lora_on_a_tied_head_is_refused_and_on_an_untied_head_merges_without_mov
 def test_full_component_cannot_be_carried_by_one_adapter():
     with pytest.raises(ValidationError, match="merge_previous"):
         StageCConfig(merge_previous=False, trainable={"language_model": "lora", "lm_head": "full"})
+
+
+def test_adapter_config_lists_targets_in_one_order(tmp_path):
+    # peft writes its target set in string-hash order (random per process); a recompute must write the same bytes
+    import json
+
+    fresh = apply_trainable(tiny_qwen2vl(), StageCConfig())
+    fresh.save_pretrained(tmp_path / "fresh")
+    targets = json.loads((tmp_path / "fresh" / "adapter_config.json").read_text())["target_modules"]
+    assert len(targets) == 2 * len(PROJ) and targets == sorted(targets)
+    continued = apply_trainable(tiny_qwen2vl(), StageCConfig(merge_previous=False), adapter_dir=tmp_path / "fresh")
+    continued.save_pretrained(tmp_path / "continued")
+    assert json.loads((tmp_path / "continued" / "adapter_config.json").read_text())["target_modules"] == targets

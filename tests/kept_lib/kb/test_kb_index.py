@@ -201,3 +201,17 @@ def test_metadata_cannot_point_outside_the_folder(saved, tmp_path):
     (d / "metadata.json").write_text(json.dumps(meta))
     with pytest.raises(IndexIntegrityError, match="outside the index folder"):
         load_index(d)
+
+
+@pytest.mark.parametrize("strategy", ["hnsw", "kmeans_hnsw"])
+def test_rebuilding_with_every_core_writes_the_same_bytes(corpus, tmp_path, strategy):
+    # kb.num_threads=-1 (the default) must not reach the graph build: multi-threaded hnswlib inserts in
+    # thread-timing order, so each rebuild of one key would write other graph bytes
+    x, _, items = corpus
+    digests = []
+    for attempt in range(3):
+        folder = tmp_path / str(attempt)
+        save_index(build_knowledge_base(x, items, small_config(num_threads=-1), strategy=strategy), folder)
+        digests.append({p.name: sha256_file(p) for p in sorted(folder.iterdir())})
+    assert digests[0] == digests[1] == digests[2]
+    assert any(name.startswith("hnsw_") for name in digests[0])  # the graphs themselves are compared

@@ -66,17 +66,18 @@ def test_retrieve_stage_outputs_and_latency_table(tmp_path):
         assert len(df) == n and summary["subsets"][subset]["clips"] == n
         assert df.neighbor_ids.map(len).eq(3).all() and df.neighbor_fut_x.map(len).eq(3).all()
         assert all(len(t) == 6 for row in df.neighbor_fut_speed for t in row)
-        assert (df.latency_us > 0).all()
+        assert not any("latency" in c for c in df.columns)  # timings are no content (the summary's)
+        assert summary["subsets"][subset]["latency_us_p50"] > 0
         assert all(np.all(np.diff(s) <= 1e-6) for s in df.neighbor_scores)
         assert not any(s in set(nb) for s, nb in zip(df.scene_name, df.neighbor_scenes))
         # the future of a neighbour is the kb clip's own future
         kb_clips = _tables()["kb"].set_index("clip_id")
         r = df.iloc[0]
         np.testing.assert_allclose(r.neighbor_fut_x[0], kb_clips.loc[r.neighbor_ids[0], "fut_x"])
-    lat = pd.read_parquet(tmp_path / "ret" / "latency.parquet")
+    assert sorted(p.name for p in (tmp_path / "ret").iterdir()) == ["finetune.parquet", "test.parquet", "val.parquet"]
+    lat = pd.DataFrame(summary["latency_table"])
     assert set(lat.strategy) == {"exact", "kmeans", "hnsw", "kmeans_hnsw"} and set(lat.k) == {1, 2}
-    assert (lat[lat.strategy == "exact"].recall_at_k == 1.0).all()
-    assert "k-means & HNSW" in (tmp_path / "ret" / "latency.md").read_text()
+    assert (lat[lat.strategy == "exact"].recall_at_k == 1.0).all() and (lat.p50_us > 0).all()
     assert set(summary["latency"]) == set(lat.strategy)
 
 

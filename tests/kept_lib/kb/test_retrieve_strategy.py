@@ -81,7 +81,7 @@ def test_the_benchmark_still_covers_every_index_when_an_ablation_one_answers(ful
                         bench_max_queries=10, bench_warmup=0)
     assert summary["strategy"] == "hnsw"
     assert list(summary["latency"]) == list(STRATEGIES)  # index/ (kmeans_hnsw) included, in Table 5 order
-    lat = pd.read_parquet(tmp_path / "ret" / "latency.parquet")
+    lat = pd.DataFrame(summary["latency_table"])
     assert set(lat.strategy) == set(STRATEGIES) and (lat[lat.strategy == "exact"].recall_at_k == 1.0).all()
 
 

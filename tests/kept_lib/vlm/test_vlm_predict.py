@@ -53,7 +53,8 @@ def test_predict_constrained_every_clip_parses(tmp_path, parents):
     assert df["parsed"].all() and df["failure_reason"].isna().all() and not df["fallback_used"].any()
     assert summary["parse_rate"] == 1.0 and summary["failures_by_reason"] == {} and summary["fallbacks"] == 0
     assert all(len(v) == 6 for v in df["pred_x"]) and all(len(e) == 2 for e in df["exemplar_ids"])
-    assert (df["prompt_tokens"] > 21 * 4).all() and (df["generated_tokens"] > 10).all() and (df["latency_s"] > 0).all()
+    assert (df["prompt_tokens"] > 21 * 4).all() and (df["generated_tokens"] > 10).all()
+    assert "latency_s" not in df.columns and summary["latency_s_mean"] > 0  # timings: the summary, not content
     assert summary["samples_per_s"] > 0 and summary["generated_tokens_per_s"] > 0
     assert summary["pixel_cache"]["hits"] > 0  # exemplar frames were reused across queries
 

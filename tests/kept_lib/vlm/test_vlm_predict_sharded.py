@@ -60,6 +60,5 @@ def test_predict_sharded_equals_sequential(tmp_path, tiny_model_dir):
     fake = ReversingMap()
     s_shd, shd = run("shd", fake)
     assert s_seq["shards"] == 1 and s_shd["shards"] == fake.calls[0] == 3  # 5 queries, batches of 2
-    timing = ["latency_s"]
-    pd.testing.assert_frame_equal(seq.drop(columns=timing), shd.drop(columns=timing), check_exact=True)
+    pd.testing.assert_frame_equal(seq, shd, check_exact=True)  # no timing column: every byte is content
     assert s_seq["parsed"] == s_shd["parsed"] and s_seq["n_clips"] == s_shd["n_clips"] == 5
