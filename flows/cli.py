@@ -945,8 +945,13 @@ def main(argv: list[str] | None = None) -> int:
               "would run one pipeline per rank; train data-parallel with `torchrun --nproc_per_node N -m "
               "flows.finetune_launch --stage NAME ...` (docs/finetune.md, Multi-GPU)", file=sys.stderr)
         return 2
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    # INFO, -v or not: -v shows kept's and Prefect's INFO lines, never a library's DEBUG chatter (websockets,
+    # graphviz, filelock: 260 lines for a 3-epoch smoke encoder)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     set_console_level(args.verbose)  # quiet unless -v: flows/console.py prints the run's own lines
+    from kept_lib.engine.progress import set_console_lines
+
+    set_console_lines(not args.verbose)  # the quiet console still shows a long stage's progress lines
     for noisy in ("httpx", "httpcore", "urllib3"):
         logging.getLogger(noisy).setLevel(logging.WARNING)
     if args.store:

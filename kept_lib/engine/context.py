@@ -148,11 +148,14 @@ class StageContext:
     run: dict[str, Any] = field(default_factory=dict)
     processes: int = 1
 
-    def progress(self, iterable: Iterable[T], total: int | None = None, desc: str | None = None) -> Iterator[T]:
-        """Wrap a long loop so the user sees progress (tqdm on a terminal, periodic log lines otherwise)."""
+    def progress(self, iterable: Iterable[T], total: int | None = None, desc: str | None = None,
+                 status: Callable[[], str] | None = None) -> Iterator[T]:
+        """Wrap a long loop so the user sees progress (tqdm on a terminal, periodic lines otherwise);
+        ``status()`` adds the loop's own state to each line (``"loss 1.96"``)."""
         from kept_lib.engine.progress import track
 
-        return track(iterable, total=total, desc=desc or self.stage, enabled=self.show_progress, log=self.log)
+        return track(iterable, total=total, desc=desc or self.stage, enabled=self.show_progress, log=self.log,
+                     status=status)
 
     def write_json(self, relative: str, obj: Any) -> Path:
         p = self.out_dir / relative

@@ -246,7 +246,8 @@ def train_lora(
     counts = _Counts(visits=torch.zeros(run.single[-1][0] + 1, len(train_set), dtype=torch.int32))
     steps_iter: Iterable[int] = range(step, run.total_steps)
     if progress is not None:
-        steps_iter = progress(steps_iter, total=run.total_steps - step, desc="lora steps")
+        steps_iter = progress(steps_iter, total=run.total_steps - step, desc="lora steps",
+                              status=lambda: f"loss {curves[-1]['train_loss']:.4f}" if len(curves) > 1 else "")
     for s in steps_iter:
         row = _train_step(run, ddp_model, s, counts)
         done = s + 1

@@ -42,7 +42,7 @@ from kept_lib.video_encoder.validation import RetrievalProbe, validate
 
 log = logging.getLogger(__name__)
 
-Progress = Callable  # progress(iterable, total=, desc=) -> iterable, e.g. ctx.progress
+Progress = Callable  # progress(iterable, total=, desc=, status=) -> iterable, e.g. ctx.progress
 
 
 @dataclass
@@ -114,7 +114,7 @@ def train_encoder(cfg: EncoderTrainConfig, train_clips: pd.DataFrame, val_clips:
         The best-validation model and the curves.
     """
     _check_inputs(cfg, train_clips, val_clips)
-    progress = progress or (lambda it, total=None, desc=None: it)
+    progress = progress or (lambda it, total=None, desc=None, status=None: it)
     start = time.monotonic()
 
     train_data = ClipViews(train_clips, dataroot, cfg.model.image_size, cfg.augment, seed=cfg.seed)
@@ -223,8 +223,9 @@ def _train_epoch(parts: TrainParts, data: ClipViews, cfg: EncoderTrainConfig, st
                            with_index=True)
     batches = itertools.islice(batches, skip, None)
     lr_encoder = math.nan
-    for b, (v1, v2, idx) in enumerate(progress(batches, total=n_batches - skip,
-                                               desc=f"encoder epoch {epoch}/{cfg.epochs}"), start=skip + 1):
+    shown = progress(batches, total=n_batches - skip, desc=f"encoder epoch {epoch}/{cfg.epochs}",
+                     status=lambda: f"loss {losses[-1]:.4f}" if losses else "")
+    for b, (v1, v2, idx) in enumerate(shown, start=skip + 1):
         out = loss_fn(model(v1), model(v2), groups=data.scene_codes[idx], times=data.times[idx])  # z1, z2: (B, m)
         optimizer.zero_grad(set_to_none=True)
         out["loss"].backward()
