@@ -2,12 +2,14 @@
 
 Frame and conventions (docs/evaluation.md §Conventions):
 
-- Every trajectory and box given to this module is in the t0 ego frame: x forward, y left, metres, origin
-  at the ego pose of the current keyframe. In nuScenes the ego pose is the **rear axle on the ground**;
-  the legacy protocols' trajectory point is the LIDAR_TOP origin, ``protocol.lidar_ahead_m`` (0.985793 m)
-  further forward, and their grid lives in a protocol-specific frame (below).
-- A waypoint is used as a displacement: the LiDAR origin moves by the same vector as the rear axle
-  (exact without yaw change; in turns they differ by d·(cos Δψ − 1, sin Δψ), as for L2).
+- The named grid protocols (UniAD, VAD, ST-P3) score what their official code scores: each future LIDAR_TOP
+  origin in the t0 LiDAR frame (x right, y forward; ``point_frame`` ``lidar``), against boxes in the frame
+  their label code draws in (``grid_box_frame``: the t0 LiDAR frame of the sample's own calibration for
+  UniAD and VAD, the yaw-only t0 ego frame for ST-P3); ``ClipAgents`` carries each box in those frames.
+- The ``*_rear_axle`` variants, ``kept_obb`` and the object-level ratios take rear-axle waypoints and boxes
+  in the t0 ego frame (x forward, y left, origin at the nuScenes ego pose, the rear axle on the ground). The
+  variants use a waypoint as a displacement of the LiDAR origin placed ``protocol.lidar_ahead_m``
+  (0.985793 m) ahead (exact without yaw change; in turns off by d·(cos Δψ − 1, sin Δψ)).
 
 Three variants:
 
@@ -38,8 +40,10 @@ Three variants:
    centred ``lidar_ahead_m + ego_box_center_ahead_m`` = 1.486 m ahead of the rear axle, oriented along the
    trajectory heading (consecutive waypoints), shapely area overlap (touching is not a collision) with
    the oriented agent boxes; the same GT exclusion.
-3. ``object-level cumulative ratio`` (the KEPT reference code, comparison only): colliding boxes over
-   annotated boxes, accumulated over steps 1..t, ego box centred on the point, 0.1 m inflation.
+3. ``object-level cumulative ratio`` (the KEPT reference code): colliding boxes over annotated boxes,
+   accumulated over steps 1..t, ego box centred on the point, 0.1 m inflation; ``authors_object_level`` is
+   their ``eval_collision.py`` rule for rule (the ``kept_authors`` protocols), ``object_level_ratio`` the
+   earlier approximation kept for ``object_level.parquet``.
 
 Pure numpy (plus OpenCV's ``fillPoly`` for rasterisation and shapely for polygons, both brought by the
 nuscenes-devkit). Shapes: N samples, T = 6 steps, M agents.
