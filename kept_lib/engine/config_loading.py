@@ -61,6 +61,8 @@ MAX_YAML_DEPTH = 64
 MAX_YAML_NODES = 100_000
 #: Longest line of a config error, and how a value is echoed in it (bounded, never the whole input).
 MAX_ERROR_LINE = 400
+#: Most invalid fields a config error lists (one line each); the rest are counted.
+MAX_ERROR_FIELDS = 10
 _ECHO = reprlib.Repr()
 _ECHO.maxlevel, _ECHO.maxlist, _ECHO.maxtuple, _ECHO.maxdict, _ECHO.maxset = 3, 6, 6, 6, 6
 _ECHO.maxstring = _ECHO.maxother = _ECHO.maxlong = 120
@@ -289,15 +291,19 @@ def format_validation_error(err: ValidationError, source: str = "", model: type[
         hint = did_you_mean(model, e["loc"]) if model is not None and e["type"] == "extra_forbidden" else ""
         lines.append(_one_line(f"{loc}: {e['msg']}{got}{hint}"))
         blamed.append(_origin_of(origins, e["loc"]) if origins else "")
+    total = len(lines)
+    if total > MAX_ERROR_FIELDS:  # a hostile file with thousands of bad keys: the first few, then a count
+        lines, blamed = lines[:MAX_ERROR_FIELDS], blamed[:MAX_ERROR_FIELDS]
+        lines[-1] += f"; ... and {total - MAX_ERROR_FIELDS} more"
     if origins:
         if len(lines) == 1:
             return f"invalid {blamed[0] or 'config (defaults)'}: {lines[0]}"
         lines = [f"{line} ({origin})" if origin else line for line, origin in zip(lines, blamed)]
-        return f"invalid config ({len(lines)} fields):\n  " + "\n  ".join(lines)
+        return f"invalid config ({total} fields):\n  " + "\n  ".join(lines)
     where = f" in {source}" if source else ""
     if len(lines) == 1:  # the usual case: one line naming the field
         return f"invalid config{where}: {lines[0]}"
-    return f"invalid config{where} ({len(lines)} fields):\n  " + "\n  ".join(lines)
+    return f"invalid config{where} ({total} fields):\n  " + "\n  ".join(lines)
 
 
 def _accepts(annotation: Any, kinds: tuple[type, ...]) -> bool:

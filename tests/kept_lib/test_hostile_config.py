@@ -117,3 +117,13 @@ def test_the_expansion_bound_counts_what_a_naive_walk_of_the_document_counts(mon
             assert yaml.load(text, Loader=C._BoundedLoader) == yaml.safe_load(text)
             accepted += 1
     assert refused > 10 and accepted > 10, (refused, accepted)
+
+
+def test_thousands_of_invalid_fields_list_the_first_few_and_count_the_rest(tmp_path):
+    path = tmp_path / "many.yaml"
+    path.write_text("encoder:\n" + "".join(f"  bad{i}: 1\n" for i in range(5_000)))
+    with pytest.raises(ConfigError) as e:
+        KEPT.load_config([path])
+    lines = str(e.value).splitlines()
+    assert lines[0] == "invalid config (5000 fields):" and len(lines) == 1 + C.MAX_ERROR_FIELDS
+    assert lines[-1].startswith("  encoder.bad9: ") and "; ... and 4990 more" in lines[-1]
