@@ -29,3 +29,17 @@ def test_config_validation_names_the_field():
         BaselinesConfig(subsets=["finetune"])
     with pytest.raises(ValidationError, match="methods"):
         BaselinesConfig(methods=[])
+
+
+def test_named_protocols_score_the_lidar_origin_and_their_variants_keep_their_own_names():
+    for name in ("uniad_noavg", "vad_temavg", "stp3_temavg"):
+        named, variant = get_protocol(name), get_protocol(name + "_rear_axle")
+        assert named.trajectory_point == "future_lidar_origin" and variant.trajectory_point == "rear_axle"
+        # everything else (reduction, samples, classes, axes, footprint) is the same protocol
+        same = {k: v for k, v in named.model_dump().items() if k not in ("name", "description", "trajectory_point")}
+        assert same == {k: v for k, v in variant.model_dump().items() if k not in ("name", "description", "trajectory_point")}
+    authors, with_z = get_protocol("kept_authors"), get_protocol("kept_authors_z")
+    assert (authors.collision_metric, authors.sample_filter, authors.trajectory_point) == ("object_level", "valid_steps", "rear_axle")
+    assert not authors.object_level_height_overlap and with_z.object_level_height_overlap
+    assert authors.object_level_inflate_m == 0.1 and authors.ego_height_m == 1.5
+    assert "kept_authors" in EvaluateConfig().protocols  # its own table next to UniAD and ST-P3

@@ -120,3 +120,20 @@ def test_collision_at_missing_gt_step_never_counts_and_sample_stays_in_denominat
     assert (u["Col_1s"], u["Col_2s"], u["Col_3s"]) == pytest.approx((0.0, 0.0, 50.0))
     so_far = score_protocol(err, valid, UNIAD.model_copy(update={"any_collision_so_far": True}), hit)
     assert (so_far["Col_1s"], so_far["Col_2s"], so_far["Col_3s"]) == pytest.approx((0.0, 0.0, 50.0))
+
+
+def test_valid_steps_mean_skips_missing_steps_like_eval_L2():
+    """kept_authors: a step without a future sample leaves numerator and denominator (a naive loop as reference)."""
+    rng = np.random.default_rng(3)
+    err = rng.uniform(0, 3, (50, 6))
+    valid = rng.random((50, 6)) < 0.7
+    valid[:, 0] = True
+    ref = [np.mean([err[i, t] for i in range(50) if valid[i, t]]) for t in range(6)]
+    out = score_protocol(np.where(valid, err, np.nan), valid, get_protocol("kept_authors"),
+                         col_per_step=np.linspace(0.01, 0.06, 6))
+    assert out["n_samples"] == 50
+    for k in (1, 2, 3):
+        assert out[f"L2_{k}s"] == pytest.approx(ref[2 * k - 1], rel=1e-12)
+        assert out[f"Col_{k}s"] == pytest.approx(100 * np.linspace(0.01, 0.06, 6)[2 * k - 1], rel=1e-12)
+    # UniAD's masking on the same numbers divides by every sample instead
+    assert score_protocol(np.where(valid, err, np.nan), valid, UNIAD)["L2_3s"] < out["L2_3s"]
