@@ -404,6 +404,29 @@ def run_config_facts(cfg: Any, code_version: str) -> dict[str, Any]:
     }
 
 
+def training_curves(store: ArtifactStore, stage: str, key: str) -> list[tuple[str, str, Path]]:
+    """(stage, key, path) of every ``curves.png`` (the loss curves every training stage stores) in the
+    artifact and its ancestors, the artifact first, then in the order the lineage tree prints them."""
+    found: list[tuple[str, str, Path]] = []
+    seen: set[tuple[str, str]] = set()
+
+    def walk(st: str, k: str) -> None:
+        if (st, k) in seen:
+            return
+        seen.add((st, k))
+        m = store.read_manifest(st, k)
+        if m is None:
+            return
+        if isinstance(m.get("files"), dict) and "curves.png" in m["files"]:
+            found.append((st, k, store.path_for(st, k) / "curves.png"))
+        for pst, pk in (m.get("parents") if isinstance(m.get("parents"), dict) else {}).items():
+            if isinstance(pk, str):
+                walk(pst.split("#")[0], pk)
+
+    walk(stage, key)
+    return found
+
+
 def describe_artifact(store: ArtifactStore, stage: str, key: str) -> str:
     m = store.read_manifest(stage, key)
     if m is None:

@@ -84,12 +84,15 @@ def render_camera(image_path: Path, calib: dict, gt: np.ndarray, pred: np.ndarra
     h, w = img.shape[:2]
     fig, ax = plt.subplots(figsize=(6.4, 6.4 * h / w))
     ax.imshow(img)
-    for traj, color, name in ((gt, GT_COLOR, "GT"), (pred, PRED_COLOR, label)):
+    # The prediction first and wide, the GT on top, dashed with a white edge: where they coincide (a good
+    # prediction) both stay visible instead of the GT vanishing under the prediction's line.
+    for traj, color, name, style in ((pred, PRED_COLOR, label, dict(ls="-", lw=3.5, ms=5, zorder=2)),
+                                     (gt, GT_COLOR, "GT", dict(ls="--", lw=2.0, ms=4, zorder=3, mec="white"))):
         pts = _with_origin(traj)
         uv, front = project_to_image(np.c_[pts, np.zeros(len(pts))], calib)
         uv = uv[front]
         if len(uv):
-            ax.plot(uv[:, 0], uv[:, 1], "-o", color=color, lw=2.5, ms=4, label=name)
+            ax.plot(uv[:, 0], uv[:, 1], marker="o", color=color, label=name, **style)
     ax.set_xlim(0, w)
     ax.set_ylim(h, 0)
     ax.axis("off")
@@ -109,15 +112,17 @@ def render_bev(agents: ClipAgents, gt: np.ndarray, preds: dict[str, np.ndarray],
             ax.add_patch(Polygon(np.c_[-corners[:, 1], corners[:, 0]], closed=True, fc=color, ec="k", alpha=alpha, lw=0.5))
     ego = box_corners(np.array([[ego_center_ahead, 0.0, 0.0, ego_length, ego_width]]))[0]
     ax.add_patch(Polygon(np.c_[-ego[:, 1], ego[:, 0]], closed=True, fc="#9ecae1", ec="#08519c", lw=1))
-    lines = [(gt, GT_COLOR, "GT", 2.5)]
-    lines.append((preds[kept_label], PRED_COLOR, kept_label, 2.0))
-    for (m, p), c in zip(((m, p) for m, p in preds.items() if m != kept_label), OVERLAY_COLORS):
-        lines.append((p, c, m, 1.2))
+    # Overlays first, then the prediction, then the GT on top (dashed, white-edged markers): a GT that a
+    # good prediction covers stays visible.
+    lines = [(p, c, m, dict(ls="-", lw=1.2, zorder=2))
+             for (m, p), c in zip(((m, p) for m, p in preds.items() if m != kept_label), OVERLAY_COLORS)]
+    lines.append((preds[kept_label], PRED_COLOR, kept_label, dict(ls="-", lw=3.0, zorder=3)))
+    lines.append((gt, GT_COLOR, "GT", dict(ls="--", lw=1.8, zorder=4, mec="white")))
     pts_all = [np.zeros((1, 2))]
-    for traj, color, name, lw in lines:
+    for traj, color, name, style in lines:
         pts = _with_origin(traj)
         pts_all.append(pts)
-        ax.plot(-pts[:, 1], pts[:, 0], "-o", color=color, lw=lw, ms=3, label=name)
+        ax.plot(-pts[:, 1], pts[:, 0], marker="o", color=color, ms=3, label=name, **style)
     pts_all = np.concatenate(pts_all)
     span = max(20.0, float(np.nanmax(np.abs(pts_all))) + 8.0)
     ax.set_xlim(-span / 2, span / 2)
@@ -131,21 +136,67 @@ def render_bev(agents: ClipAgents, gt: np.ndarray, preds: dict[str, np.ndarray],
     return _png(fig)
 
 
-def render_horizon_charts(per_step: pd.DataFrame, protocol: str) -> bytes:
-    """Per-step L2 (m) and collision (%) of every method under one protocol's masking. Returns PNG bytes."""
-    d = per_step[per_step["protocol"] == protocol]
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
-    first = d["method"].iloc[0] if len(d) else None  # KEPT comes first: drawn bold
-    for m, g in d.groupby("method", sort=False):
-        lw = 2.8 if m == first else 1.2
-        axes[0].plot(g["time_s"], g["L2"], "-o", ms=3, lw=lw, label=m, zorder=3 if m == first else 2)
-        axes[1].plot(g["time_s"], g["Col"], "-o", ms=3, lw=lw, label=m, zorder=3 if m == first else 2)
-    axes[0].set_title("L2 per step (m)")
-    axes[1].set_title(f"collision per step (%), {protocol} grid")
-    for ax in axes:
-        ax.set_xlabel("horizon (s)")
-        ax.grid(alpha=0.3)
-    axes[1].legend(fontsize=7, bbox_to_anchor=(1.02, 1), loc="upper left")
+def _upper_limit(curves: dict[str, np.ndarray], keep: str | None = None, floor: float = 1.0) -> tuple[float, list[str]]:
+    """A y-axis top that keeps most curves readable: a method whose peak is over twice every other method's
+    (stay still's 25 m beside 1-5 m) is left off the scale, unless it is ``keep`` (KEPT, the method the
+    report is about, is always on it). The top is at least ``floor``. Returns (top, the methods left off)."""
+    peaks = {m: float(np.nanmax(v)) for m, v in curves.items() if np.isfinite(v).any()}
+    if not peaks:
+        return floor, []
+    ordered = sorted(peaks.values())
+    off = [m for m, v in peaks.items()
+           if m != keep and len(ordered) > 2 and v > 2 * ordered[-2] and v == ordered[-1]]
+    top = max(v for m, v in peaks.items() if m not in off)
+    return max(top * 1.15, floor), off
+
+
+def _draw_per_step(ax, frame: pd.DataFrame, column: str, title: str, first: str | None) -> None:
+    curves = {m: g[column].to_numpy(float) for m, g in frame.groupby("method", sort=False)}
+    top, off = _upper_limit(curves, keep=first)
+    for m, g in frame.groupby("method", sort=False):
+        ax.plot(g["time_s"], g[column], "-o", ms=3, lw=2.8 if m == first else 1.2, label=m,
+                zorder=3 if m == first else 2)
+    ax.set_ylim(0, top)
+    notes = ", ".join(f"{m} up to {np.nanmax(curves[m]):.1f}" for m in off)
+    ax.set_title(title + (f"\n(off scale: {notes})" if notes else ""), fontsize=10)
+    ax.set_xlabel("horizon (s)")
+    ax.grid(alpha=0.3)
+
+
+def horizon_panels(per_step: pd.DataFrame) -> list[tuple[str, str, pd.DataFrame]]:
+    """The panels of the per-horizon figure as (column, title, rows): an L2 panel per distinct set of scored
+    points (protocols that score the same points give the same L2 curves: drawn once, their names in the
+    title), then a collision panel per protocol."""
+    protocols = list(dict.fromkeys(per_step["protocol"]))
+    l2_groups: list[tuple[list[str], pd.DataFrame]] = []
+    for proto in protocols:
+        d = per_step[per_step["protocol"] == proto]
+        for names, frame in l2_groups:
+            if len(frame) == len(d) and np.allclose(frame["L2"].to_numpy(float), d["L2"].to_numpy(float), equal_nan=True):
+                names.append(proto)
+                break
+        else:
+            l2_groups.append(([proto], d))
+    panels = [("L2", f"L2 per step (m): {', '.join(names)}", frame) for names, frame in l2_groups]
+    return panels + [("Col", f"collision per step (%): {proto} grid", per_step[per_step["protocol"] == proto])
+                     for proto in protocols]
+
+
+def render_horizon_charts(per_step: pd.DataFrame) -> bytes:
+    """Per-step L2 (m) and collision (%) of every method as one PNG (panels: ``horizon_panels``). A method
+    far above all others is left off the scale (its peak in the legend), so the methods compared stay readable."""
+    panels = horizon_panels(per_step)
+    first = per_step["method"].iloc[0] if len(per_step) else None  # KEPT comes first: drawn bold
+    cols = min(3, len(panels))
+    rows = -(-len(panels) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.6 * cols, 3.4 * rows), squeeze=False)
+    for ax, (column, title, frame) in zip(axes.flat, panels):
+        _draw_per_step(ax, frame, column, title, first)
+    for ax in list(axes.flat)[len(panels):]:
+        ax.axis("off")
+    handles, labels = axes.flat[0].get_legend_handles_labels()
+    fig.legend(handles, labels, fontsize=8, loc="lower center", ncol=min(5, len(labels)), bbox_to_anchor=(0.5, -0.02 * rows - 0.06))
+    fig.tight_layout()
     return _png(fig)
 
 
@@ -159,16 +210,48 @@ th,td{border:1px solid #ccc;padding:3px 7px;text-align:right}th{background:#f3f3
 td:first-child,td:nth-child(2){text-align:left}
 .clip{display:flex;gap:12px;align-items:flex-start;flex-wrap:wrap;margin-bottom:16px}
 .clip img{border:1px solid #ddd}.note{color:#666;font-size:12px}
+.tablewrap{max-width:100%;overflow-x:auto}img.wide{max-width:100%;height:auto}
 """
 
 
-def _img_tag(png: bytes, alt: str, width: int | None = None) -> str:
+def _img_tag(png: bytes, alt: str, width: int | None = None, css_class: str | None = None) -> str:
     w = f' width="{width}"' if width else ""
-    return f'<img alt="{html.escape(alt)}"{w} src="data:image/png;base64,{base64.b64encode(png).decode()}">'
+    c = f' class="{css_class}"' if css_class else ""
+    return f'<img alt="{html.escape(alt)}"{w}{c} src="data:image/png;base64,{base64.b64encode(png).decode()}">'
+
+
+COUNT_COLUMNS = ("n_samples", "n_failed", "n_fallback_used")  # whole numbers: never printed as 0.00
+BOOKKEEPING_COLUMNS = ("input_protocol", "ego_status", "gt_command", "n_samples", "n_failed", "parse_rate",
+                       "n_fallback_used", "failure_policy")
+
+
+def report_tables(table: pd.DataFrame) -> tuple[pd.DataFrame, pd.DataFrame | None]:
+    """The report's two tables, not one 20 columns wide that runs off a laptop's page: the numbers a reader
+    compares (protocol, method with its marks, L2 and collision per horizon), then how each row was made and
+    scored (input protocol, sample counts, failures; None if the table has none of those columns)."""
+    from kept_lib.evaluation.tables import METRIC_COLUMNS, marked_name
+
+    metrics = table[["protocol", "method", *METRIC_COLUMNS, *[c for c in ("ColOBB_avg",) if c in table.columns]]].copy()
+    metrics["method"] = [marked_name(r) for _, r in table.iterrows()]
+    columns = [c for c in BOOKKEEPING_COLUMNS if c in table.columns]
+    if not columns:
+        return metrics, None
+    rows = table[["protocol", "method", *columns]].copy()
+    rows["method"] = metrics["method"]
+    per_method = rows.drop(columns="protocol").astype(str).drop_duplicates()
+    if len(per_method) == rows["method"].nunique():  # the same under every protocol: once per method
+        return metrics, rows.drop(columns="protocol").loc[per_method.index]
+    return metrics, rows
 
 
 def _html_table(df: pd.DataFrame) -> str:
-    return df.to_html(index=False, float_format=lambda v: f"{v:.2f}", na_rep="–", border=0, escape=True)
+    """A table that scrolls sideways inside the page rather than running off it (``.tablewrap``)."""
+    df = df.copy()
+    for c in COUNT_COLUMNS:
+        if c in df.columns:
+            df[c] = [("–" if pd.isna(v) else str(int(v))) for v in df[c]]
+    body = df.to_html(index=False, float_format=lambda v: f"{v:.2f}", na_rep="–", border=0, escape=True)
+    return f"<div class='tablewrap'>{body}</div>"
 
 
 def render_report(
@@ -202,7 +285,7 @@ def render_report(
     Returns:
         ``{"html": path, "md": path}``.
     """
-    from kept_lib.evaluation.tables import METRIC_COLUMNS, input_protocol_line, marked_name, table_markdown
+    from kept_lib.evaluation.tables import input_protocol_line, table_markdown
     from kept_lib.input_protocol import MARKS_LEGEND
 
     out_dir = Path(out_dir)
@@ -234,12 +317,11 @@ def render_report(
         h.append(f"<p>{kept_label} mean generation latency: {kept_info['latency_s_mean']:.3f} s per clip.</p>")
 
     h.append("<h2>Metrics (L2 in m, collision in %)</h2>")
-    show = table[["protocol", "method", *[c for c in ("input_protocol", "ego_status", "gt_command") if c in table.columns],
-                  *METRIC_COLUMNS,
-                  *[c for c in ("ColOBB_avg", "n_samples", "n_failed", "parse_rate", "n_fallback_used", "failure_policy")
-                    if c in table.columns]]].copy()
-    show["method"] = [marked_name(r) for _, r in table.iterrows()]
-    h.append(_html_table(show))
+    metrics, bookkeeping = report_tables(table)
+    h.append(_html_table(metrics))
+    if bookkeeping is not None:
+        h.append("<h3>How each row was made and scored</h3>")
+        h.append(_html_table(bookkeeping))
     h.append(f"<p class='note'>{html.escape(MARKS_LEGEND).replace('`', '')}.</p>")
     h.append("<p class='note'>NoAvg (UniAD): value at the horizon. TemAvg (ST-P3/VAD): mean of the 0.5 s steps up "
              "to the horizon. Collision: per sample and step on a 200×200 BEV grid at 0.5 m, steps where the GT "
@@ -256,11 +338,10 @@ def render_report(
 
     h.append("<h2>Per-horizon charts</h2>")
     md += ["## Per-horizon charts", ""]
-    for proto in table["protocol"].unique():
-        png = render_horizon_charts(per_step, proto)
-        (fig_dir / f"horizons_{proto}.png").write_bytes(png)
-        h.append(_img_tag(png, f"per-horizon {proto}", 900))
-        md += [f"![per-horizon {proto}](figures/horizons_{proto}.png)", ""]
+    png = render_horizon_charts(per_step[per_step["protocol"].isin(table["protocol"].unique())])
+    (fig_dir / "horizons.png").write_bytes(png)
+    h.append(_img_tag(png, "per-horizon L2 and collision", None, css_class="wide"))
+    md += ["![per-horizon L2 and collision](figures/horizons.png)", ""]
 
     h.append("<h2>Clips</h2>")
     md += ["## Clips", ""]

@@ -1,6 +1,11 @@
 """The evaluate stage end to end on the tiny demo artifacts, and export / score against its numbers."""
 
+import html
 import json
+import re
+import shutil
+import subprocess
+import tempfile
 
 import numpy as np
 import pandas as pd
@@ -68,7 +73,7 @@ def test_evaluate_stage(tmp_path, parents):
     assert summary["kept_uniad_noavg_L2_avg"] == pytest.approx(kept.L2_avg)
     html = (out / "report.html").read_text()
     assert "KEPT input protocol: paper_no_ego" in html and "KEPT†" in html and "reads the future" in html
-    assert html.count("data:image/png;base64,") == 3 + 2 * 2  # a horizon chart per protocol + (camera, BEV) per clip
+    assert html.count("data:image/png;base64,") == 1 + 2 * 2  # one per-horizon figure (all protocols) + (camera, BEV) per clip
     assert "src=\"http" not in html and (out / "report.md").is_file() and (out / "table.md").is_file()
     assert (out / "object_level.parquet").is_file()
 
@@ -220,3 +225,26 @@ def test_score_counts_bad_entries_and_refuses_bad_files(tmp_path, parents):
         (tmp_path / "bad.json").write_text(text)
         with pytest.raises(StageInputError, match=match):
             read_prediction_file(tmp_path / "bad.json")
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not shutil.which("chromium"), reason="needs Debian's chromium (apt-get install -y chromium)")
+def test_the_report_fits_a_laptop_page_in_a_real_browser(tmp_path, parents):
+    """Headless Chromium at 1366 px: no table is wider than the column it sits in, the page does not scroll
+    sideways (the metric table used to run off the page at parse_rate, n_fallback_used, failure_policy)."""
+    _, out = _run(tmp_path, parents, n_report_clips=1)
+    probe = out / "probe.html"
+    measure = ("<script>document.title = JSON.stringify({page: document.documentElement.scrollWidth, "
+               "view: window.innerWidth, tables: [...document.querySelectorAll('table')].map("
+               "t => [t.scrollWidth, t.parentElement.clientWidth])})</script></body>")
+    probe.write_text((out / "report.html").read_text().replace("</body>", measure), encoding="utf-8")
+    with tempfile.TemporaryDirectory() as profile:
+        dom = subprocess.run([shutil.which("chromium"), "--headless", "--no-sandbox", "--disable-gpu",
+                              "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                              "--no-first-run", f"--user-data-dir={profile}", "--window-size=1366,900",
+                              "--dump-dom", probe.as_uri()], capture_output=True, text=True, timeout=180).stdout
+    layout = json.loads(html.unescape(re.search(r"<title>(.*?)</title>", dom, re.S).group(1)))
+    assert layout["view"] == 1366 and layout["tables"], layout
+    assert layout["page"] <= layout["view"], layout
+    for width, room in layout["tables"]:
+        assert width <= room, layout
