@@ -175,11 +175,15 @@ def _add_export_score_parsers(sub) -> None:
     ex.add_argument("--method", metavar="NAME", help="KEPT (default: the evaluate label) or a baseline name")
     _add_config_args(ex)
 
-    sc = sub.add_parser("score", help="score a {sample_token: [[x, y] x 6]} JSON (or Parquet) like evaluate")
-    sc.add_argument("file", metavar="FILE")
+    sc = sub.add_parser("score", help="score a {sample_token: [[x, y] x 6]} JSON (or Parquet, another planner's "
+                        "file) like evaluate")
+    sc.add_argument("file", metavar="FILE", help="our JSON / Parquet, the KEPT authors' records, FSDrive-style "
+                    "strings, or a {token: array (6, 2)} pickle (Agent-Driver, OpenDriveVLA; numpy and builtins only)")
     sc.add_argument("--against", default="evaluate", metavar="EVALUATE",
                     help="the evaluate artifact whose protocols and sample set to use (default: the one the config plans)")
-    sc.add_argument("--frame", choices=["ego", "lidar"], default="ego", help="the file's frame (see export-predictions)")
+    sc.add_argument("--frame", choices=["ego", "lidar"], default=None,
+                    help="the file's frame (see export-predictions); default ego, refused if the file looks like lidar")
+    sc.add_argument("--strict", action="store_true", help="fail (exit 2) if a sample-set token has no entry in the file")
     sc.add_argument("--label", default=None, metavar="NAME", help="row name in the table (default: the file name)")
     _add_config_args(sc)
 
@@ -880,17 +884,48 @@ def cmd_export_predictions(args) -> int:
     return 0
 
 
+#: What `kept score` says under a LiDAR-frame table: why its collision can differ from evaluate's.
+LIDAR_SCORE_NOTE = ("LiDAR frame: the file's points are converted with each sample's LIDAR_TOP calibration and a "
+                    "heading from its chords (docs/evaluation.md, Frames). L2 of an exported-then-scored KEPT "
+                    "file equals evaluate's to rounding; a grid collision rate can differ by a few tenths of a "
+                    "point, because KEPT writes one decimal, so many waypoints sit exactly on a 0.5 m cell "
+                    "boundary, where the conversion's 1e-15 m rounding moves them into the neighbouring cell.")
+
+SCORE_FORMATS = {"kept": "{token: [[x, y] x 6]} JSON", "parquet": "Parquet", "kept_authors": "the KEPT authors' "
+                 "predict_traj records", "fsdrive": "FSDrive-style strings", "pickle": "a {token: array} pickle"}
+
+
 def cmd_score(args) -> int:
-    from kept_lib.evaluation.export import read_prediction_file, score_predictions
+    import numpy as np
+
+    from kept_lib.evaluation.export import check_entry, read_planner_predictions, score_predictions
+    from kept_lib.evaluation.planner_files import guess_frame
     from kept_lib.evaluation.tables import table_markdown
 
-    predictions = read_prediction_file(Path(args.file))  # a malformed file fails before the store is read
+    predictions, fmt = read_planner_predictions(Path(args.file))  # a malformed file fails before the store is read
     view, parents = _evaluate_artifact(args, args.against)
+    frame = args.frame or "ego"
+    well_formed = [t for t in (check_entry(e, np.inf)[0] for e in predictions.values()) if t is not None]
+    looks, ax, ay = guess_frame(np.asarray(well_formed).reshape(-1, 6, 2))
+    axes = f"median |x| {ax:.1f} m, |y| {ay:.1f} m at 3 s"
+    if looks is not None and looks != frame:
+        described = "the LiDAR frame (x right, y forward)" if looks == "lidar" else "the ego frame (x forward, y left)"
+        if args.frame is None:  # the default, not the user's choice: do not score it silently in the wrong frame
+            raise UsageError(f"{args.file} looks like {described}: {axes}; give --frame {looks} to score it so, "
+                             f"or --frame {frame} to score it as the {frame} frame anyway")
+        say(f"kept: warning: {args.file} looks like {described} ({axes}), scored as --frame {frame} as asked")
     label = args.label or Path(args.file).stem
-    table, info = score_predictions(view, parents, predictions, frame=args.frame, label=label, where=args.file)
-    print(f"Scored {args.file} ({args.frame} frame) against {info['evaluate']}: {info['n_evaluated']} of "
-          f"{info['n_sample_set']} sample-set clips; {info['n_ignored_tokens']} tokens outside the sample set ignored.\n")
+    table, info = score_predictions(view, parents, predictions, frame=frame, label=label, where=args.file)
+    missing = [f["sample_token"] for f in info["failures"] if f["reason"] == "not_predicted"]
+    if args.strict and missing:
+        raise UsageError(f"--strict: {len(missing)} of the {info['n_sample_set']} sample-set tokens have no entry in "
+                         f"{args.file} (first: {missing[0]}); without --strict they are scored as failures")
+    print(f"Scored {args.file} ({SCORE_FORMATS.get(fmt, fmt)}, {frame} frame) against {info['evaluate']}: "
+          f"{info['n_evaluated']} of {info['n_sample_set']} sample-set clips; {info['n_ignored_tokens']} tokens outside "
+          f"the sample set ignored.\n")
     print(table_markdown(table), end="")  # its lines under the table say how many failed and how they were scored
+    if frame == "lidar":
+        print(f"\n{LIDAR_SCORE_NOTE}")
     return 0
 
 

@@ -256,17 +256,33 @@ MAX_PREDICTION_FILE_BYTES = 64 * 2**20
 
 
 def read_prediction_file(path: Path) -> dict[str, Any]:
-    """A ``{sample_token: [[x, y] x 6]}`` JSON file (or Parquet with ``sample_token``, ``pred_x``, ``pred_y``).
+    """``read_planner_predictions`` without the format name."""
+    return read_planner_predictions(path)[0]
+
+
+#: Suffixes read as pickles (through ``planner_files.restricted_load`` only).
+PICKLE_SUFFIXES = (".pkl", ".pickle")
+
+
+def read_planner_predictions(path: Path) -> tuple[dict[str, Any], str]:
+    """A ``{sample_token: [[x, y] x 6]}`` JSON file (or Parquet with ``sample_token``, ``pred_x``, ``pred_y``),
+    or another planner's file as it is (``kept_lib.evaluation.planner_files``: the KEPT authors' records,
+    FSDrive-style strings, ``{token: ndarray (6, 2)}`` pickles through a restricted unpickler).
 
     Entries are returned as read; ``score_predictions`` checks each (a bad entry is a failure with a reason).
     The file may come from anyone: it is refused above ``MAX_PREDICTION_FILE_BYTES``, JSON nesting past
     Python's recursion limit is an error, and an integer is read as a float (a 5,000-digit integer is then
     a non-finite entry, counted as a failure, not a crash in Python's int parser).
 
+    Returns:
+        (``{sample_token: entry}``, the format read: ``kept``, ``parquet``, ``kept_authors``, ``fsdrive``, ``pickle``).
+
     Raises:
-        StageInputError: missing, too large, unreadable, not JSON / Parquet, nested too deep, not an object
-            of sample tokens, or empty.
+        StageInputError: missing, too large, unreadable, not JSON / Parquet / an admitted pickle, nested too
+            deep, not a mapping of sample tokens, or empty.
     """
+    from kept_lib.evaluation.planner_files import normalise_json_predictions, read_pickle_predictions
+
     path = Path(path)
     try:
         size = path.stat().st_size
@@ -287,7 +303,19 @@ def read_prediction_file(path: Path) -> dict[str, Any]:
         missing = [c for c in ("sample_token", "pred_x", "pred_y") if c not in df.columns]
         if missing:
             raise StageInputError(f"{path}: missing columns {missing}")
-        return {str(t): (x, y) for t, x, y in zip(df["sample_token"], df["pred_x"], df["pred_y"])}
+        return {str(t): (x, y) for t, x, y in zip(df["sample_token"], df["pred_x"], df["pred_y"])}, "parquet"
+    if path.suffix in PICKLE_SUFFIXES:
+        try:
+            with open(path, "rb") as f:
+                raw = f.read(MAX_PREDICTION_FILE_BYTES + 1)
+        except OSError as e:
+            raise StageInputError(f"{path}: cannot be read ({e.strerror})") from None
+        if len(raw) > MAX_PREDICTION_FILE_BYTES:  # grew since the stat
+            raise StageInputError(f"{path}: larger than {MAX_PREDICTION_FILE_BYTES // 2**20} MiB")
+        obj = read_pickle_predictions(path, raw)
+        if not obj:
+            raise StageInputError(f"{path}: holds no predictions")
+        return obj, "pickle"
     try:
         with open(path, "rb") as f:
             raw = f.read(MAX_PREDICTION_FILE_BYTES + 1)
@@ -302,11 +330,10 @@ def read_prediction_file(path: Path) -> dict[str, Any]:
         raise StageInputError(f"{path}: not a JSON file ({_short(e)})") from None
     except ValueError as e:  # what json raises beyond JSONDecodeError (numbers it cannot hold)
         raise StageInputError(f"{path}: not a predictions JSON file ({_short(e)})") from None
-    if not isinstance(obj, dict):
-        raise StageInputError(f"{path}: expected a JSON object {{sample_token: [[x, y] x 6]}}, got {type(obj).__name__}")
+    obj, fmt = normalise_json_predictions(obj, path)
     if not obj:
         raise StageInputError(f"{path}: holds no predictions")
-    return obj
+    return obj, fmt
 
 
 def _short(error: Exception, limit: int = 300) -> str:
