@@ -17,7 +17,8 @@ binding, checked against the function's signature (a mismatch is an error naming
 switched off comes back falsy, so ``stage_b or stage_a or backbone`` picks the last enabled model. The
 Prefect flow runs the same function with a ``stage`` that submits tasks. ``plan`` derives each key from
 the stage's code version, its resolved config sections and its parents' keys, so a change anywhere
-recomputes exactly that stage and its descendants. ``run_planned_stage`` is what a Prefect task calls; it needs no Prefect.
+recomputes exactly that stage and its descendants. ``run_planned_stage`` is what a Prefect task calls; it
+needs no Prefect.
 """
 
 from __future__ import annotations
