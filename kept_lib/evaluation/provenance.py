@@ -115,7 +115,8 @@ def _run_rows(p: dict[str, Any]) -> list[tuple[str, str]]:
     if len(differences) > SHOWN_DIFFERENCES:
         shown += f" ... and {len(differences) - SHOWN_DIFFERENCES} more (provenance.json lists them all)"
     return [("run config digest", f"{run.get('config_digest')} (the whole config, as `kept plan` prints it)"),
-            ("overrides", f"{shown}"), ("date", str(run.get("evaluated"))),
+            ("changes", f"{shown} (every field that differs from the defaults: the run's config files and overrides)"),
+            ("date", str(run.get("evaluated"))),
             ("code version", f"{run.get('code_version')} (the evaluate stage)"), ("machine", machine_text(run.get("machine")))]
 
 
