@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import re
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from kept_lib.synthetic.config import SyntheticWorldConfig
 
@@ -24,6 +25,14 @@ class DatasetConfig(BaseModel):
     version: str | None = None  # table folder: "v1.0-mini" / "v1.0-trainval"; synthetic: defaults to synthetic.version
     synthetic: SyntheticWorldConfig = Field(default_factory=SyntheticWorldConfig)  # the world (source=synthetic)
     spot_check_files: int = Field(200, ge=0)  # nuscenes: sample_data files checked for existence (0 = none)
+
+    @field_validator("version")
+    @classmethod
+    def _version(cls, v: str | None) -> str | None:
+        # the tables are read from <dataroot>/<version>/: a folder name, never a path leading elsewhere
+        if v is not None and not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*", v):
+            raise ValueError(f"version must be a plain folder name like 'v1.0-mini', got {v[:200]!r}")
+        return v
 
     @model_validator(mode="after")
     def _source_fields(self) -> DatasetConfig:

@@ -31,8 +31,9 @@ def get_dataroot(view: ArtifactView) -> tuple[Path, str]:
 
     Raises:
         StageInputError: dataroot.json is missing, lacks a field, or is inconsistent: a relative
-            dataroot that resolves outside the artifact folder (path traversal, e.g. ``"../../etc"``), or
-            a non-relative dataroot that is not an absolute path.
+            dataroot that resolves outside the artifact folder (path traversal, e.g. ``"../../etc"``),
+            a non-relative dataroot that is not an absolute path, or a version that is not a plain folder
+            name (its tables are read from ``<dataroot>/<version>/``).
     """
     where = view.path / DATAROOT_JSON
     record = view.read_json(DATAROOT_JSON)
@@ -43,7 +44,11 @@ def get_dataroot(view: ArtifactView) -> tuple[Path, str]:
             raise StageInputError(f"{where} has no field {key!r}")
     raw = str(record["dataroot"])
     if not raw or "\x00" in raw:
-        raise StageInputError(f"{where}: field 'dataroot' is empty or invalid ({raw!r})")
+        raise StageInputError(f"{where}: field 'dataroot' is empty or invalid ({raw!r:.200})")
+    version = record["version"]
+    # the table folder is <dataroot>/<version>: a name, never a path that leads elsewhere ("../../x")
+    if not isinstance(version, str) or version in ("", ".", "..") or any(c in version for c in "/\\\x00"):
+        raise StageInputError(f"{where}: field 'version' must be a folder name such as 'v1.0-mini', got {version!r:.200}")
     root = Path(raw)
     if record.get("relative", not root.is_absolute()):
         if root.is_absolute():
@@ -55,10 +60,10 @@ def get_dataroot(view: ArtifactView) -> tuple[Path, str]:
                 f"{where}: relative dataroot {raw!r} resolves to {root}, outside the artifact folder {base} "
                 "(a relative dataroot must stay inside its artifact)"
             )
-        return root, str(record["version"])
+        return root, version
     if not root.is_absolute():
         raise StageInputError(f"{where}: 'relative' is false but dataroot {raw!r} is not an absolute path")
-    return root.resolve(), str(record["version"])
+    return root.resolve(), version
 
 
 def missing_nuscenes_paths(dataroot: Path, version: str) -> list[Path]:

@@ -219,3 +219,24 @@ def test_a_lineage_file_cannot_name_a_base_model_outside_the_store(tmp_path, bas
     with pytest.raises(StageInputError, match=why) as e:
         resolve_start(ArtifactView("stage_a", "k1", parent, {}), cfg, VLMConfig())
     assert "\n" not in str(e.value)
+
+
+@pytest.mark.parametrize("version", ["../../etc", "v1.0/../../x", "..", "", 3])
+def test_a_dataset_artifact_cannot_move_its_table_folder_out_of_the_dataroot(tmp_path, version):
+    """<dataroot>/<version>/ is where every table is read: dataroot.json's version is a folder name."""
+    from kept_lib.dataset import get_dataroot
+
+    (tmp_path / "art" / "nuscenes").mkdir(parents=True)
+    (tmp_path / "art" / "dataroot.json").write_text(json.dumps({"dataroot": "nuscenes", "version": version}))
+    with pytest.raises(StageInputError, match="field 'version' must be a folder name"):
+        get_dataroot(ArtifactView("dataset", "k", tmp_path / "art", {}))
+
+
+def test_the_dataset_config_takes_only_a_folder_name_as_version():
+    from pydantic import ValidationError
+
+    from kept_lib.dataset.config import DatasetConfig
+
+    assert DatasetConfig(source="nuscenes", dataroot="/data", version="v1.0-trainval").version == "v1.0-trainval"
+    with pytest.raises(ValidationError, match="plain folder name"):
+        DatasetConfig(source="nuscenes", dataroot="/data", version="../../etc")
