@@ -17,6 +17,10 @@ from kept_lib.clips.tables import Keyframes
 from kept_lib.dataset.constants import SURROUND_CAMERAS
 
 COMMANDS = ("TURN LEFT", "TURN RIGHT", "KEEP FORWARD")
+#: UniAD's GT point (``trajectory_api.get_sdc_planning_label``): the bottom centre of its pseudo ego box, 1.56 m
+#: tall and centred on the LIDAR_TOP origin (mmdet3d moves a (0.5, 0.5, 0.5)-origin box to its bottom), i.e.
+#: this far along the future sensor's z axis.
+UNIAD_SDC_BOTTOM_M = -0.78
 
 
 def check_clip_leaks(windows: np.ndarray, clip_subset: str, row_subset: np.ndarray, row_scene: np.ndarray,
@@ -68,7 +72,7 @@ def clip_columns(kf: Keyframes, kin: dict[str, np.ndarray], g: np.ndarray, subse
     fut_speed = np.where(fut_valid, speed[:, h + 1:], np.nan)
     m = len(g)
     nav_command, nav_x, nav_y = _navigation(kf, g, local, fut_valid, cfg)
-    fut_yaw, fut_lidar = _protocol_points(kf, g, win[:, h + 1:])
+    fut_yaw, fut_lidar, fut_sdc = _protocol_points(kf, g, win[:, h + 1:])
 
     scene_name = kf.scene_name[g]
     sample_token = kf.sample_token[g]
@@ -102,14 +106,16 @@ def clip_columns(kf: Keyframes, kin: dict[str, np.ndarray], g: np.ndarray, subse
         "fut_yaw": np.where(fut_valid, fut_yaw, np.nan),
         "fut_lidar_x": np.where(fut_valid, fut_lidar[..., 0], np.nan),
         "fut_lidar_y": np.where(fut_valid, fut_lidar[..., 1], np.nan),
+        "fut_sdc_x": np.where(fut_valid, fut_sdc[..., 0], np.nan),
+        "fut_sdc_y": np.where(fut_valid, fut_sdc[..., 1], np.nan),
         "lidar_translation": kf.lidar["sensor_translation"][g],
         "lidar_rotation": kf.lidar["sensor_quaternion"][g],
     }
     return cols, win
 
 
-def _protocol_points(kf: Keyframes, g: np.ndarray, fut: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Future ego headings in the t0 ego frame and future LIDAR_TOP origins in the t0 LIDAR_TOP frame.
+def _protocol_points(kf: Keyframes, g: np.ndarray, fut: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Future ego headings in the t0 ego frame, future LIDAR_TOP origins and UniAD's points in the t0 LIDAR_TOP frame.
 
     The LiDAR origins are what UniAD (``get_sdc_planning_label``), VAD (``vad_nuscenes_converter``) and ST-P3
     (``get_gt_trajectory``) score as the ego position: each future sample's sensor origin
@@ -119,16 +125,25 @@ def _protocol_points(kf: Keyframes, g: np.ndarray, fut: np.ndarray) -> tuple[np.
     Args:
         kf: the keyframe index. g: ``(M,)`` t0 keyframes. fut: ``(M, 6)`` future keyframes (clamped).
 
+    UniAD's own point is its pseudo ego box's bottom centre, ``UNIAD_SDC_BOTTOM_M`` along each future sensor's z
+    axis: it differs from the origin by that times the tilt between the two sensor frames (a few mm).
+
     Returns:
-        ``(M, 6)`` heading (rad, wrapped) and ``(M, 6, 2)`` LiDAR-frame (x right, y forward) points.
+        ``(M, 6)`` heading (rad, wrapped), ``(M, 6, 2)`` LiDAR-frame (x right, y forward) origins and
+        ``(M, 6, 2)`` UniAD points.
     """
     rel = np.einsum("mji,mtjk->mtik", kf.rotation[g], kf.rotation[fut])  # future body axes in the t0 frame
     fut_yaw = wrap_angle(yaw_of(rel))
     lid = kf.lidar
-    origin = np.einsum("mtij,mtj->mti", lid["ego_rotation"][fut], lid["sensor_translation"][fut]) + lid["ego_translation"][fut]
-    points = to_sensor_frame(origin, lid["ego_translation"][g], lid["ego_rotation"][g], lid["sensor_translation"][g],
-                             lid["sensor_rotation"][g])
-    return fut_yaw, points[..., :2]
+    bottom = np.array([0.0, 0.0, UNIAD_SDC_BOTTOM_M])
+    in_ego = {"origin": lid["sensor_translation"][fut],
+              "sdc": np.einsum("mtij,j->mti", lid["sensor_rotation"][fut], bottom) + lid["sensor_translation"][fut]}
+    out = {}
+    for name, p in in_ego.items():
+        world = np.einsum("mtij,mtj->mti", lid["ego_rotation"][fut], p) + lid["ego_translation"][fut]
+        out[name] = to_sensor_frame(world, lid["ego_translation"][g], lid["ego_rotation"][g],
+                                    lid["sensor_translation"][g], lid["sensor_rotation"][g])[..., :2]
+    return fut_yaw, out["origin"], out["sdc"]
 
 
 def _navigation(kf: Keyframes, g: np.ndarray, local: np.ndarray, fut_valid: np.ndarray,

@@ -63,6 +63,8 @@ CLIPS_SCHEMA = pa.schema(
         pa.field("fut_yaw", pa.list_(_F64, N_FUTURE), nullable=False),  # rad, NaN where fut_valid is False
         pa.field("fut_lidar_x", pa.list_(_F64, N_FUTURE), nullable=False),
         pa.field("fut_lidar_y", pa.list_(_F64, N_FUTURE), nullable=False),
+        pa.field("fut_sdc_x", pa.list_(_F64, N_FUTURE), nullable=False),  # UniAD's point: its pseudo ego box's bottom centre
+        pa.field("fut_sdc_y", pa.list_(_F64, N_FUTURE), nullable=False),
         pa.field("lidar_translation", pa.list_(_F64, 3), nullable=False),  # m, LIDAR_TOP in the t0 ego frame
         pa.field("lidar_rotation", pa.list_(_F64, 4), nullable=False),  # quaternion (w, x, y, z), sensor -> ego
     ]

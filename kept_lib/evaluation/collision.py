@@ -394,9 +394,10 @@ def grid_collisions(
 
 
 def point_frame(protocol: EvalProtocol) -> str:
-    """The frame of the points a protocol scores (L2 and grid): ``lidar`` (each future LIDAR_TOP origin in the
-    t0 LiDAR frame, x right, y forward: UniAD, VAD, ST-P3) or ``ego`` (the rear-axle waypoint, t0 ego frame)."""
-    return "lidar" if protocol.trajectory_point == "future_lidar_origin" else "ego"
+    """The frame of the points a protocol scores (L2 and grid): ``lidar`` (each future LIDAR_TOP origin, or UniAD's
+    point just below it, in the t0 LiDAR frame, x right, y forward: UniAD, VAD, ST-P3) or ``ego`` (the rear-axle
+    waypoint, t0 ego frame)."""
+    return "ego" if protocol.trajectory_point == "rear_axle" else "lidar"
 
 
 # ----------------------------------------------------------------------------------------------- exact

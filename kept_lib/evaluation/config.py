@@ -46,7 +46,7 @@ class EvalProtocol(BaseModel):
     description: str  # one sentence saying what the protocol reproduces
     horizon_mode: Literal["noavg", "temavg"]  # noavg: value at step 2k; temavg: mean of steps 1..2k
     sample_filter: Literal["all_masked", "complete_future", "valid_steps"]  # all clips + masks (UniAD), complete futures only (VAD, ST-P3), or all clips with each step averaged over the clips that have it (KEPT authors' eval_L2.py)
-    trajectory_point: Literal["future_lidar_origin", "rear_axle"]  # the scored point: each future LIDAR_TOP origin in the t0 LiDAR frame (UniAD, VAD, ST-P3 official) or the rear-axle waypoint (the *_rear_axle variants, the KEPT authors)
+    trajectory_point: Literal["future_lidar_origin", "uniad_sdc_box", "rear_axle"]  # the scored point: each future LIDAR_TOP origin in the t0 LiDAR frame (VAD, ST-P3), UniAD's pseudo ego box bottom centre there (0.78 m down the future sensor's z axis), or the rear-axle waypoint (the *_rear_axle variants, the KEPT authors)
     collision_metric: Literal["grid", "object_level"] = "grid"  # grid: per-sample BEV footprint hits; object_level: the KEPT authors' eval_collision.py (cumulative colliding / annotated boxes)
     vehicle_categories: tuple[str, ...] = Field(min_length=1)  # nuScenes category-name prefixes of the vehicles in the grid
     include_pedestrians: bool  # occupancy grid: also every ``human.*`` box (ST-P3, VAD) or not (UniAD)

@@ -21,7 +21,7 @@ CLIP_COLUMNS = ("clip_id", "hist_x", "hist_y", "hist_speed", "fut_x", "fut_y", "
 AGENT_COLUMNS = ("clip_id", "step", "instance_token", "category", "x", "y", "width", "length", "yaw", "z", "height",
                  "lidar_x", "lidar_y", "lidar_yaw", "level_x", "level_y", "level_yaw", "yaw_diff")
 #: The clips columns of the points and frame the named protocols score in (docs/evaluation.md).
-LIDAR_COLUMNS = ("clip_id", "fut_lidar_x", "fut_lidar_y", "lidar_translation", "lidar_rotation")
+LIDAR_COLUMNS = ("clip_id", "fut_lidar_x", "fut_lidar_y", "fut_sdc_x", "fut_sdc_y", "lidar_translation", "lidar_rotation")
 PREDICTION_COLUMNS = ("clip_id", "pred_x", "pred_y")
 RETRIEVE_COLUMNS = ("clip_id", "neighbor_ids", "neighbor_fut_x", "neighbor_fut_y")
 
@@ -101,7 +101,7 @@ def load_agents(view: ArtifactView, clip_ids: Sequence[str], n_steps: int = N_ST
 
 
 def load_lidar_frames(view: ArtifactView, subset: str, clip_ids: Sequence[str], valid: np.ndarray
-                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                      ) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
     """The named protocols' points and frames of ``clip_ids`` from ``{subset}.parquet`` (``LIDAR_COLUMNS``).
 
     Args:
@@ -109,8 +109,9 @@ def load_lidar_frames(view: ArtifactView, subset: str, clip_ids: Sequence[str], 
         valid: [N, 6] GT validity (the GT LiDAR points must be finite where it is True).
 
     Returns:
-        (t0 LIDAR_TOP translation [N, 3] and rotation matrix [N, 3, 3], sensor → ego; GT future LiDAR origins
-        [N, 6, 2] in the t0 LiDAR frame, NaN where not valid).
+        (t0 LIDAR_TOP translation [N, 3] and rotation matrix [N, 3, 3], sensor → ego; the GT points by
+        ``trajectory_point``: ``future_lidar_origin`` and ``uniad_sdc_box``, each [N, 6, 2] in the t0 LiDAR
+        frame, NaN where not valid).
 
     Raises:
         StageInputError: a clip is missing, a field has the wrong shape, a value is not finite or a quaternion
@@ -126,15 +127,17 @@ def load_lidar_frames(view: ArtifactView, subset: str, clip_ids: Sequence[str], 
     df = df.loc[list(clip_ids)].reset_index()
     translation = list_column(df, "lidar_translation", 3, where)
     quat = list_column(df, "lidar_rotation", 4, where)
-    gt = trajectory(df, "fut_lidar_x", "fut_lidar_y", where)
+    gt = {"future_lidar_origin": trajectory(df, "fut_lidar_x", "fut_lidar_y", where),
+          "uniad_sdc_box": trajectory(df, "fut_sdc_x", "fut_sdc_y", where)}
     valid = np.asarray(valid, bool)
     for name, bad in (("lidar_translation", ~np.isfinite(translation).all(1)),
                       ("lidar_rotation", ~np.isfinite(quat).all(1) | (np.linalg.norm(np.nan_to_num(quat), axis=1) == 0)),
-                      ("fut_lidar_x/fut_lidar_y", (~np.isfinite(gt).all(-1) & valid).any(1))):
+                      ("fut_lidar_x/fut_lidar_y", (~np.isfinite(gt["future_lidar_origin"]).all(-1) & valid).any(1)),
+                      ("fut_sdc_x/fut_sdc_y", (~np.isfinite(gt["uniad_sdc_box"]).all(-1) & valid).any(1))):
         if bad.any():
             raise StageInputError(f"{where}: field {name!r} is not finite (or a zero quaternion) for clip "
                                   f"{clip_ids[int(np.flatnonzero(bad)[0])]!r}")
-    return translation, quaternion_to_matrix(quat), np.where(valid[..., None], gt, np.nan)
+    return translation, quaternion_to_matrix(quat), {k: np.where(valid[..., None], v, np.nan) for k, v in gt.items()}
 
 
 def front_calibrations(dataroot: Path, version: str, filenames: Sequence[str]) -> dict[str, dict]:

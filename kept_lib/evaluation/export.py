@@ -425,7 +425,7 @@ def score_predictions(
     agents = D.load_agents(clips_view, scored_ids)
     protocols = [get_protocol(p) for p in cfg.protocols]
     lidar = D.load_lidar_frames(clips_view, cfg.subset, scored_ids, valid[keep]) if any(
-        p.trajectory_point == "future_lidar_origin" for p in protocols) else None
+        p.trajectory_point != "rear_axle" for p in protocols) else None
     lidar_preds = None
     if frame == "lidar" and lidar is not None:
         # A LiDAR-frame file is scored on its own points (not round-tripped through lidar_to_ego, which has no

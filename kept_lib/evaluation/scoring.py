@@ -48,7 +48,7 @@ def score_methods(
     include_pedestrians: bool | None = None,
     exact: bool = True,
     progress=None,
-    lidar: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    lidar: tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]] | None = None,
     lidar_preds: dict[str, np.ndarray] | None = None,
 ) -> dict[str, Any]:
     """Score every method under every protocol on one sample set.
@@ -63,8 +63,8 @@ def score_methods(
         protocols: frozen protocols to score under.
         include_pedestrians: occupancy override (None: each protocol's own classes).
         exact: also compute ``kept_obb``, KEPT's own oriented-box polygon variant (``ColOBB_*``).
-        lidar: (t0 LIDAR_TOP translation [N, 3], rotation [N, 3, 3], GT future LiDAR origins [N, 6, 2])
-            (``data.load_lidar_frames``); needed by the LiDAR-origin protocols.
+        lidar: (t0 LIDAR_TOP translation [N, 3], rotation [N, 3, 3], trajectory_point -> GT points [N, 6, 2])
+            (``data.load_lidar_frames``); needed by the LiDAR-frame protocols.
         lidar_preds: method -> [N, 6, 2] LiDAR-frame points to score instead of converting ``preds`` (a
             planner's own LiDAR-frame output, ``kept score --frame lidar``).
 
@@ -74,19 +74,22 @@ def score_methods(
         (protocol, method) -> (colliding, annotated) box counts [N,6], "exact": ..., "rows": [...]}``
     """
     err = {m: l2_per_step(p, gt, valid) for m, p in preds.items()}
-    points: dict[str, tuple[dict[str, np.ndarray], np.ndarray, dict[str, np.ndarray]]] = {"ego": (preds, gt, err)}
+    # trajectory_point -> (method points, GT points, method L2 on them); a method's LiDAR-frame point is one for
+    # both LiDAR kinds (a planner outputs one point), only the GT differs (UniAD's sits 0.78 m lower)
+    points: dict[str, tuple[dict[str, np.ndarray], np.ndarray, dict[str, np.ndarray]]] = {"rear_axle": (preds, gt, err)}
     if any(point_frame(p) == "lidar" for p in protocols):
         if lidar is None:
-            raise ValueError("score_methods: the LiDAR-origin protocols need lidar=(translation, rotation, gt points)")
+            raise ValueError("score_methods: the LiDAR-frame protocols need lidar=(translation, rotation, gt points)")
         lp = lidar_points({m: p for m, p in preds.items() if m not in (lidar_preds or {})}, lidar[0], lidar[1])
         lp.update({m: np.asarray(lidar_preds[m], np.float64) for m in preds if m in (lidar_preds or {})})
-        points["lidar"] = (lp, lidar[2], {m: l2_per_step(p, lidar[2], valid) for m, p in lp.items()})
+        for kind in {p.trajectory_point for p in protocols if point_frame(p) == "lidar"}:
+            points[kind] = (lp, lidar[2][kind], {m: l2_per_step(p, lidar[2][kind], valid) for m, p in lp.items()})
     grid_cache: dict[tuple, tuple] = {}
     exact_cache: dict[tuple, tuple] = {}
     rows, grid_hits, exact_hits, err_by, object_level = [], {}, {}, {}, {}
     for proto in protocols:
         peds = proto.include_pedestrians if include_pedestrians is None else include_pedestrians
-        p_preds, p_gt, p_err = points[point_frame(proto)]
+        p_preds, p_gt, p_err = points[proto.trajectory_point]
         raw = gt_hit = ex_raw = ex_gt = None
         if proto.collision_metric == "grid":
             gkey = grid_signature(proto, include_pedestrians)

@@ -161,7 +161,7 @@ def run_evaluate_stage(ctx: StageContext, predict: ArtifactView, baselines: Arti
     inputs = {cfg.kept_label: kinfo["input_protocol"], **base_inputs}
     agents = D.load_agents(clips_view, ids)
     lidar = D.load_lidar_frames(clips_view, cfg.subset, ids, samples.valid) if any(
-        p.trajectory_point == "future_lidar_origin" for p in protocols) else None
+        p.trajectory_point != "rear_axle" for p in protocols) else None
     scores = score_methods(preds, samples.gt, samples.valid, agents, protocols, cfg.include_pedestrians,
                            cfg.exact_collision, lambda it: ctx.progress(it, desc="evaluate: collisions"), lidar)
 

@@ -34,6 +34,7 @@ def _clip_columns(n, rng):
         "nav_command": np.array(["TURN LEFT", None, "KEEP FORWARD", "TURN RIGHT", None][:n], dtype=object),
         "nav_x": np.array([1.0, np.nan, 2.0, 3.0, np.nan][:n]), "nav_y": np.array([1.0, np.nan, 2.0, 3.0, np.nan][:n]),
         "fut_yaw": rng.normal(size=(n, 6)), "fut_lidar_x": rng.normal(size=(n, 6)), "fut_lidar_y": rng.normal(size=(n, 6)),
+        "fut_sdc_x": rng.normal(size=(n, 6)), "fut_sdc_y": rng.normal(size=(n, 6)),
         "lidar_translation": rng.normal(size=(n, 3)), "lidar_rotation": rng.normal(size=(n, 4)),
     }
 

@@ -43,7 +43,7 @@ from kept_lib.vlm.images import IMAGE_KEY
 from kept_lib.vlm.predict import prediction_messages
 from kept_lib.vlm.scene_inputs import scene_from_clip_row
 
-LABEL_COLUMNS = {"fut_x", "fut_y", "fut_speed", "fut_valid", "fut_yaw", "fut_lidar_x", "fut_lidar_y"}
+LABEL_COLUMNS = {"fut_x", "fut_y", "fut_speed", "fut_valid", "fut_yaw", "fut_lidar_x", "fut_lidar_y", "fut_sdc_x", "fut_sdc_y"}
 GT_NAVIGATION_COLUMNS = {"nav_command", "nav_x", "nav_y"}  # derived from the GT endpoint by definition
 INPUT_COLUMNS = [c for c in CLIPS_SCHEMA.names if c not in LABEL_COLUMNS | GT_NAVIGATION_COLUMNS]
 SUBSETS = {"encoder": ["scene-line"], "finetune": ["scene-circle"], "kb": ["scene-accel"], "val": [], "test": []}

@@ -76,6 +76,11 @@ def _clip_rows(rng: np.random.RandomState, subset: str, n: int, scene_prefix: st
                            fut[:, 1] + np.sin(fut_yaw) * lever[0] + np.cos(fut_yaw) * lever[1],
                            np.full(6, lever[2])], -1)  # each future LIDAR_TOP origin, t0 ego frame
         fut_lidar = _to_lidar(origin)
+        # UniAD's point: 0.78 m down each future sensor's z axis (the sensor turns with the ego by fut_yaw)
+        t_l, r_l = _lidar_calibration()
+        down = np.stack([np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]]) @ r_l @ [0, 0, -0.78]
+                         for a in fut_yaw])
+        fut_sdc = _to_lidar(origin + down)
         scene = f"{scene_prefix}-{i // 3:04d}"
         cid = f"{scene}/{subset}{i:03d}"
         rows.append({
@@ -88,6 +93,7 @@ def _clip_rows(rng: np.random.RandomState, subset: str, n: int, scene_prefix: st
             "speed_mps": v, "speed_kmh": 3.6 * v, "accel_forward": a, "accel_left": v * w, "yaw_rate": w,
             "nav_command": "forward", "nav_x": None, "nav_y": None,
             "fut_yaw": list(fut_yaw), "fut_lidar_x": list(fut_lidar[:, 0]), "fut_lidar_y": list(fut_lidar[:, 1]),
+            "fut_sdc_x": list(fut_sdc[:, 0]), "fut_sdc_y": list(fut_sdc[:, 1]),
             "lidar_translation": list(LIDAR_TOP_CALIB["translation"]), "lidar_rotation": list(LIDAR_TOP_CALIB["rotation"]),
         })
     return rows

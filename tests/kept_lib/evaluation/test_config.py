@@ -34,7 +34,8 @@ def test_config_validation_names_the_field():
 def test_named_protocols_score_the_lidar_origin_and_their_variants_keep_their_own_names():
     for name in ("uniad_noavg", "vad_temavg", "stp3_temavg"):
         named, variant = get_protocol(name), get_protocol(name + "_rear_axle")
-        assert named.trajectory_point == "future_lidar_origin" and variant.trajectory_point == "rear_axle"
+        assert named.trajectory_point == ("uniad_sdc_box" if name == "uniad_noavg" else "future_lidar_origin")
+        assert variant.trajectory_point == "rear_axle"
         # everything else (reduction, samples, classes, axes, footprint) is the same protocol
         same = {k: v for k, v in named.model_dump().items() if k not in ("name", "description", "trajectory_point")}
         assert same == {k: v for k, v in variant.model_dump().items() if k not in ("name", "description", "trajectory_point")}

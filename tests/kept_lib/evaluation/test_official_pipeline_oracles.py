@@ -73,6 +73,22 @@ class Official:
         inv = np.linalg.inv(self.sensor_pose(sample_token))
         return np.array([(inv @ self.sensor_pose(t))[:2, 3] for t in self.future(sample_token)])
 
+    def gt_uniad(self, sample_token: str) -> np.ndarray:
+        """[6, 2] UniAD's sdc_planning (x, y): its pseudo ego box (4.08 x 1.73 x 1.56, centred on the future
+        sensor origin, turned to its bottom centre as mmdet3d does for a (0.5, 0.5, 0.5) origin) rotated and
+        translated future sensor -> future ego -> world -> t0 ego -> t0 sensor."""
+        ep0, cs0 = self.lidar_records(sample_token)
+        bottom = np.array([0.0, 0.0, 0.0 - 1.56 / 2])
+        out = []
+        for t in self.future(sample_token):
+            ep, cs = self.lidar_records(t)
+            p = Quaternion(cs["rotation"]).rotation_matrix @ bottom + cs["translation"]
+            p = Quaternion(ep["rotation"]).rotation_matrix @ p + ep["translation"]
+            p = np.linalg.inv(Quaternion(ep0["rotation"]).rotation_matrix) @ (p - ep0["translation"])
+            p = np.linalg.inv(Quaternion(cs0["rotation"]).rotation_matrix) @ (p - cs0["translation"])
+            out.append(p[:2])
+        return np.array(out)
+
     def gt_rear_axle(self, sample_token: str) -> np.ndarray:
         """[6, 2] eval_L2.py's GT: the future LIDAR_TOP ego pose in the t0 ego frame (R_g2e(t0)·(t_i − t0))."""
         ep0, _ = self.lidar_records(sample_token)
@@ -165,7 +181,10 @@ def test_clip_columns_carry_the_official_points(world):
     official, view, ids, tokens, gt, valid = world
     lidar = D.load_lidar_frames(view, "test", ids, valid)
     ref = np.stack([official.gt_lidar(t) for t in tokens])
-    np.testing.assert_allclose(lidar[2], ref, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(lidar[2]["future_lidar_origin"], ref, rtol=0, atol=1e-9)
+    uniad = np.stack([official.gt_uniad(t) for t in tokens])
+    np.testing.assert_allclose(lidar[2]["uniad_sdc_box"], uniad, rtol=0, atol=1e-9)
+    assert np.abs(uniad - ref).max() > 1e-3  # the tilt between the sensor frames moves UniAD's point off the origin
     np.testing.assert_allclose(gt, np.stack([official.gt_rear_axle(t) for t in tokens]), rtol=0, atol=1e-9)
     # the future LiDAR origin is not the rear-axle waypoint used as a displacement (the rear-axle variants'
     # point): in these turns and with these calibrations they differ by up to d·|(cos ψ − 1, sin ψ)|
@@ -198,7 +217,7 @@ def test_uniad_noavg_equals_official_on_lidar_origin_points(world, scored):
         boxes, cats = zip(*[official.boxes(tok, f, "lidar") for f in fut])
         seg = uniad_oracle.occupancy_label(list(boxes), list(cats))
         mask = np.ones((1, T, 2))
-        hits[i] = metric.update(pred_lidar[i][None], official.gt_lidar(tok)[None], mask, seg[None]) > 0
+        hits[i] = metric.update(pred_lidar[i][None], official.gt_uniad(tok)[None], mask, seg[None]) > 0
     ours = _ours_hits(scores, "uniad_noavg", valid)
     mismatch = np.argwhere(ours != hits)
     assert not len(mismatch), f"{len(mismatch)} sample-steps differ, first {mismatch[:5].tolist()}"
