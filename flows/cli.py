@@ -1015,7 +1015,7 @@ def main(argv: list[str] | None = None) -> int:
         rc = 0  # like a Unix tool under `| head`: the reader has what it wanted; no traceback
         return rc
     except (ConfigError, DagError, StoreError, StageInputError, UsageError) as e:
-        print(f"kept: {e}", file=sys.stderr)
+        print(f"kept: {bounded_message(e)}", file=sys.stderr)
         rc = 2
         return rc
     except BaseException as e:
@@ -1042,6 +1042,21 @@ def _discard_closed_pipe_output() -> None:
         except (OSError, ValueError):  # a stream without a file descriptor (an in-process caller's buffer)
             pass
     os.close(devnull)
+
+
+#: The most an error message prints, whatever a hostile input put in it: lines, and characters per line.
+MAX_MESSAGE_LINES, MAX_MESSAGE_LINE_CHARS = 12, 2_000
+
+
+def bounded_message(e: BaseException) -> str:
+    """``str(e)`` cut to ``MAX_MESSAGE_LINES`` lines of ``MAX_MESSAGE_LINE_CHARS`` characters (a message that
+    quotes a value from a store, a dataroot or a config never prints it whole)."""
+    lines = str(e).splitlines() or [""]
+    cut = [ln if len(ln) <= MAX_MESSAGE_LINE_CHARS else f"{ln[:MAX_MESSAGE_LINE_CHARS]}... ({len(ln)} characters)"
+           for ln in lines[:MAX_MESSAGE_LINES]]
+    if len(lines) > MAX_MESSAGE_LINES:
+        cut.append(f"  ... and {len(lines) - MAX_MESSAGE_LINES} more lines")
+    return "\n".join(cut)
 
 
 def _interrupting_signal(e: BaseException) -> int | None:

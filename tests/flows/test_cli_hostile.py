@@ -142,3 +142,19 @@ def test_a_hostile_yaml_value_in_the_store_root_config_is_not_echoed_whole(env, 
     path.write_text(json.dumps({"encoder": {"epochs": "x" * 900_000}}))
     line = _one_kept_line(*kept_main(capfd, "plan", "--config", str(path)))
     assert "encoder.epochs" in line
+
+
+def test_any_error_message_is_bounded_whatever_it_quotes(env, capfd, monkeypatch):
+    """The CLI's last line of defence: a StageInputError quoting a megabyte of data prints 2,000 characters."""
+    from flows import cli
+    from kept_lib.engine.context import StageInputError
+
+    def quoting(args):
+        raise StageInputError("clip " + "x" * 1_000_000 + " is bad\n" * 50)  # 50 lines, the first 1 MB long
+
+    monkeypatch.setitem(cli.COMMANDS, "plan", quoting)
+    rc, out, err = kept_main(capfd, "plan")
+    lines = err.splitlines()
+    assert rc == 2 and lines[0].startswith("kept: clip xxx") and len(lines) == cli.MAX_MESSAGE_LINES + 1
+    assert all(len(ln) < cli.MAX_MESSAGE_LINE_CHARS + 100 for ln in lines) and "characters)" in lines[0]
+    assert lines[-1] == f"  ... and {50 - cli.MAX_MESSAGE_LINES} more lines"
