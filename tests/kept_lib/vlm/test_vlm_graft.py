@@ -159,3 +159,28 @@ def test_graft_names_and_refusals(tmp_path, monkeypatch):
     (tmp_path / "art" / "model_source.json").write_text(json.dumps({"kind": "tiny", "path": "model"}))
     with pytest.raises(StageInputError, match="'tiny' backbone"):
         backbone.resolve_model_source(VLMConfig(model="smollm2-135m"), ArtifactView("backbone", "k", tmp_path / "art", {}))
+
+
+def test_pretrained_lm_preset_is_the_paper_recipe_on_the_graft():
+    """configs/pretrained_lm.yaml: the demo world, the SmolLM2 graft, no pretrain, the paper's LoRA on the LM,
+    K = 2, the paper's decoding with a budget for digit-by-digit answers (~190 tokens)."""
+    from pathlib import Path
+
+    from kept_lib.config import PipelineConfig
+    from kept_lib.engine.config_loading import load_config
+    from kept_lib.finetune.config import StageCConfig
+
+    repo = Path(__file__).parents[3]
+    cfg = load_config(PipelineConfig, [repo / "configs" / "pretrained_lm.yaml"])
+    default = PipelineConfig()
+    assert cfg.vlm.model == "smollm2-135m" and names_a_graft(cfg.vlm.model) and not cfg.pretrain.enabled
+    assert (cfg.dataset, cfg.split, cfg.clips, cfg.encoder, cfg.kb) == (default.dataset, default.split, default.clips,
+                                                                        default.encoder, default.kb)  # the demo world
+    paper = StageCConfig()
+    for stage in (cfg.stage_a, cfg.stage_b, cfg.stage_c):
+        assert stage.enabled and stage.trainable["language_model"] == "lora" and stage.trainable["vision_tower"] == "frozen"
+        assert stage.trainable["lm_head"] == stage.trainable["embed_tokens"] == "frozen"
+        assert (stage.lora_rank, stage.lora_alpha, stage.target_modules) == (8, 16.0, paper.target_modules)
+        assert stage.per_device_batch_size == 1  # unpadded: no attention mask kept for the backward pass
+    assert cfg.stage_c.top_k == cfg.predict.top_k == 2 and cfg.predict.constrained and not cfg.predict.do_sample
+    assert cfg.predict.number_choice == "token" and cfg.predict.max_new_tokens >= 200
