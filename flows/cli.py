@@ -746,10 +746,15 @@ def cmd_diff(args) -> int:
             print(f"   {line}")
     tables = []
     for key, _ in sides:
+        if (damage := store.check("evaluate", key)) is not None:  # never read numbers from a folder that is not whole
+            raise StoreError(f"evaluate/{key[:12]} is not whole ({damage.reason}); `kept verify evaluate/{key[:12]}`")
         path = store.path_for("evaluate", key) / "table.parquet"
         if not path.is_file():
             raise StoreError(f"evaluate/{key[:12]} has no table.parquet (an artifact from an older kept); rerun its evaluate")
-        tables.append(pd.read_parquet(path))
+        try:
+            tables.append(pd.read_parquet(path))
+        except Exception as e:  # noqa: BLE001 - pyarrow raises several types for a corrupt file
+            raise StoreError(f"evaluate/{key[:12]}/table.parquet is unreadable ({type(e).__name__})") from None
     columns = ["L2_1s", "L2_2s", "L2_3s", "L2_avg", "Col_avg"]
     for protocol in dict.fromkeys([*tables[0]["protocol"], *tables[1]["protocol"]]):
         rows_a, rows_b = (t[t["protocol"] == protocol].set_index("method") for t in tables)

@@ -109,3 +109,11 @@ def test_show_names_the_run_that_made_the_artifact(toy, capfd):
     assert f"made by    run {record.run_id}, config digest eeeeeeeeeeee (smoke.yaml; overrides predict.top_k=2)" in out
     assert "code       e1" in out and "date       " in out and f"{record.machine['host']}" in out
     assert "kb.seed=9" not in out
+
+
+def test_diff_of_a_damaged_result_is_one_line_not_its_numbers(toy, capfd):
+    store = ArtifactStore(toy)
+    a, b = _evaluate(store, 2, 5.0), _evaluate(store, 1, 4.2)
+    (toy / "evaluate" / b / "table.parquet").write_bytes(b"not parquet at all")  # edited after it was made
+    rc, out, err = kept_main(capfd, "diff", a[:8], b[:8])
+    assert rc == 2 and err.startswith("kept: ") and f"evaluate/{b[:12]} is not whole" in err and "Traceback" not in err
