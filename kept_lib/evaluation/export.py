@@ -253,6 +253,8 @@ def write_prediction_file(obj: Mapping[str, Any], path: Path) -> Path:
 #: Largest predictions file ``kept score`` reads. nuScenes val (6,019 samples) is ~1.5 MB as JSON, all of
 #: trainval's keyframes ~9 MB; JSON parses to ~16x its size in memory, so this bounds memory at ~1 GB.
 MAX_PREDICTION_FILE_BYTES = 64 * 2**20
+#: Most samples a Parquet predictions file may hold (all of nuScenes has ~40k keyframes).
+MAX_PREDICTION_ROWS = 1_000_000
 
 
 def read_prediction_file(path: Path) -> dict[str, Any]:
@@ -296,13 +298,24 @@ def read_planner_predictions(path: Path) -> tuple[dict[str, Any], str]:
         raise StageInputError(f"{path}: {size / 2**20:.0f} MiB is larger than the {MAX_PREDICTION_FILE_BYTES // 2**20} "
                               "MiB a predictions file may be (nuScenes val is ~1.5 MB); is it the right file?")
     if path.suffix == ".parquet":
-        try:
-            df = pd.read_parquet(path)
+        import pyarrow.parquet as pq
+
+        columns = ["sample_token", "pred_x", "pred_y"]
+        try:  # the footer first: a kB of run-length-encoded Parquet can hold billions of values
+            meta = pq.read_metadata(path)
+            values = sum(meta.row_group(i).column(j).num_values
+                         for i in range(meta.num_row_groups) for j in range(meta.num_columns))
+            missing = [c for c in columns if c not in meta.schema.to_arrow_schema().names]
+            if missing:
+                raise StageInputError(f"{path}: missing columns {missing}")
+            if meta.num_rows > MAX_PREDICTION_ROWS or values > 16 * MAX_PREDICTION_ROWS:
+                raise StageInputError(f"{path}: {meta.num_rows:,} rows, {values:,} values: more than a predictions "
+                                      f"file may hold ({MAX_PREDICTION_ROWS:,} samples of 6 waypoints)")
+            df = pd.read_parquet(path, columns=columns)
+        except StageInputError:
+            raise
         except Exception as e:  # noqa: BLE001 - pyarrow raises several types for a corrupt file
-            raise StageInputError(f"{path}: unreadable parquet ({e})") from None
-        missing = [c for c in ("sample_token", "pred_x", "pred_y") if c not in df.columns]
-        if missing:
-            raise StageInputError(f"{path}: missing columns {missing}")
+            raise StageInputError(f"{path}: unreadable parquet ({_short(e)})") from None
         return {str(t): (x, y) for t, x, y in zip(df["sample_token"], df["pred_x"], df["pred_y"])}, "parquet"
     if path.suffix in PICKLE_SUFFIXES:
         try:

@@ -158,3 +158,23 @@ def test_any_error_message_is_bounded_whatever_it_quotes(env, capfd, monkeypatch
     assert rc == 2 and lines[0].startswith("kept: clip xxx") and len(lines) == cli.MAX_MESSAGE_LINES + 1
     assert all(len(ln) < cli.MAX_MESSAGE_LINE_CHARS + 100 for ln in lines) and "characters)" in lines[0]
     assert lines[-1] == f"  ... and {50 - cli.MAX_MESSAGE_LINES} more lines"
+
+
+def test_kept_score_refuses_a_parquet_that_unpacks_past_the_limit(env, capfd, monkeypatch):
+    """A Parquet of repeated values encodes ~1000x: its footer's row and value counts are checked before reading."""
+    import pandas as pd
+
+    from kept_lib.evaluation import export
+
+    monkeypatch.setattr(export, "MAX_PREDICTION_ROWS", 1_000)  # so the test file stays small
+    rows = env / "rows.parquet"
+    pd.DataFrame({"sample_token": ["t"] * 1_001, "pred_x": [[0.0] * 6] * 1_001,
+                  "pred_y": [[0.0] * 6] * 1_001}).to_parquet(rows)
+    assert "1,001 rows, 13,013 values: more than a predictions file may hold" in _one_kept_line(
+        *kept_main(capfd, "score", str(rows)))
+    values = env / "values.parquet"  # one row whose lists hold 10,000 values each: 4 kB on disk
+    pd.DataFrame({"sample_token": ["t"], "pred_x": [[0.0] * 10_000], "pred_y": [[0.0] * 10_000]}).to_parquet(values)
+    assert values.stat().st_size < 10_000
+    assert "1 rows, 20,001 values" in _one_kept_line(*kept_main(capfd, "score", str(values)))
+    pd.DataFrame({"sample_token": ["t"], "x": [1.0]}).to_parquet(env / "cols.parquet")
+    assert "missing columns ['pred_x', 'pred_y']" in _one_kept_line(*kept_main(capfd, "score", str(env / "cols.parquet")))
