@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from kept_lib.dataset.paths import RootedPaths
 from kept_lib.kb.benchmark import benchmark_searchers
 from kept_lib.kb.build import index_folder_name
 from kept_lib.kb.config import STRATEGIES, RetrieveConfig
@@ -43,7 +44,9 @@ def select_index_folder(kb_view: ArtifactView, strategy: str | None) -> Path:
     main_strategy = kb_view.summary.get("strategy")  # the kb stage's kb.strategy: what index/ holds
     if strategy is None or strategy == main_strategy:
         return kb_view.file("index")
-    folder = kb_view.path.resolve() / index_folder_name(strategy, main_strategy)
+    # a folder inside the artifact, not one a planted symlink leads to (kept_lib/dataset/paths.py)
+    folder = RootedPaths(kb_view.path, f"kb artifact {kb_view.key}").join(
+        index_folder_name(strategy, main_strategy), f"kb/{kb_view.key}, the index of retrieve.strategy={strategy!r}")
     if folder.is_dir():
         return folder
     held = kb_view.summary.get("strategies_built") or [f.name for f in _index_folders(kb_view)]

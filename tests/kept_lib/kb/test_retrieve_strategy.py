@@ -98,3 +98,13 @@ def test_an_ablation_folder_holding_another_strategy_is_refused(tmp_path):
     shutil.copytree(kb_view.path / "ablation" / "hnsw", kb_view.path / "ablation" / "exact")  # a mislabelled folder
     with pytest.raises(StageInputError, match="holds a hnsw index, not the exact"):
         _retrieve(clips, kb_view, tmp_path / "ret", strategy="exact")
+
+
+def test_an_ablation_folder_that_is_a_symlink_out_of_the_artifact_is_refused(tmp_path):
+    """An index a planted link leads to (outside the kb artifact, in no manifest) is never loaded (issue 36.3)."""
+    clips, kb_view = _build_kb(tmp_path, ablation_strategies=["hnsw"])
+    elsewhere = tmp_path / "elsewhere"
+    shutil.copytree(kb_view.path / "ablation" / "hnsw", elsewhere)
+    (kb_view.path / "ablation" / "exact").symlink_to(elsewhere)
+    with pytest.raises(StageInputError, match=r"path 'ablation/exact' resolves to .*elsewhere, outside kb artifact kb0"):
+        _retrieve(clips, kb_view, tmp_path / "ret", strategy="exact")
