@@ -184,3 +184,32 @@ def test_pretrained_lm_preset_is_the_paper_recipe_on_the_graft():
         assert stage.per_device_batch_size == 1  # unpadded: no attention mask kept for the backward pass
     assert cfg.stage_c.top_k == cfg.predict.top_k == 2 and cfg.predict.constrained and not cfg.predict.do_sample
     assert cfg.predict.number_choice == "token" and cfg.predict.max_new_tokens >= 200
+
+
+def test_a_damaged_gguf_is_refused_in_one_line(tmp_path):
+    """A GGUF may come from anyone: truncated, byte-flipped or with a forged count, the check either accepts
+    it or raises StageInputError (a one-line ``kept:`` error), never another exception."""
+    import random
+    import struct
+
+    write_llama_gguf(tmp_path / "ok.gguf", layers=1)
+    data = (tmp_path / "ok.gguf").read_bytes()
+    rng = random.Random(0)
+    refused = 0
+    for i in range(60):
+        b = bytearray(data)
+        if i % 3 == 0:
+            b = b[: rng.randrange(4, len(b))]
+        elif i % 3 == 1:
+            for _ in range(8):
+                b[rng.randrange(4, 2000)] = rng.randrange(256)
+        else:  # the tensor or key-value count
+            pos = rng.choice([8, 16])
+            b[pos:pos + 8] = struct.pack("<Q", rng.choice([2**40, 2**63, 10**6]))
+        (tmp_path / "bad.gguf").write_bytes(bytes(b))
+        try:
+            graft.check_gguf_lm(tmp_path / "bad.gguf")
+        except StageInputError as e:
+            refused += 1
+            assert "\n" not in str(e)
+    assert refused >= 40  # truncations and forged counts at least
