@@ -8,8 +8,9 @@ it came from instead of reading outside the root (docs/contracts.md, "Security")
 
 "Inside" is decided on the real path (``os.path.realpath``: ``..`` and every symlink followed): the root
 itself may be a symlink (a dataroot on another disk), but nothing under it may lead out. Parent folders
-are resolved once per folder, and each file costs one ``lstat`` unless it is itself a symlink, so
-checking every clip image of nuScenes trainval stays a fraction of a second per 100k paths.
+are resolved once per folder, and each file costs one ``lstat`` (a ``realpath`` more if it is itself a
+symlink): 210,000 distinct clip-image paths, about nuScenes trainval's, took 7.6 s on a 2-core machine
+at load 12, the same order as the existence check the clips stage already makes of each.
 """
 
 from __future__ import annotations
