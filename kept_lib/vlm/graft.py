@@ -24,7 +24,9 @@ it in seconds rather than dequantising again. Nothing is downloaded.
 from __future__ import annotations
 
 import importlib.metadata
+import io
 import os
+from contextlib import nullcontext, redirect_stderr
 from pathlib import Path
 
 from kept_lib.engine.context import StageInputError
@@ -97,13 +99,18 @@ def load_gguf_lm(path: Path):
     """
     import torch
     from transformers import AutoTokenizer, LlamaForCausalLM
+    from transformers.utils import logging as hf_logging
 
     check_gguf_lm(path)
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     folder, name = str(path.parent), path.name
+    # transformers' GGUF reader draws a plain tqdm bar that its own progress-bar switch does not reach: hide it
+    # when that switch is off (`kept run` without -v turns it off, as it hides every library's bars)
+    quiet = nullcontext() if hf_logging.is_progress_bar_enabled() else redirect_stderr(io.StringIO())
     try:
-        tokenizer = AutoTokenizer.from_pretrained(folder, gguf_file=name, local_files_only=True)
-        lm = LlamaForCausalLM.from_pretrained(folder, gguf_file=name, local_files_only=True, dtype=torch.float32)
+        with quiet:
+            tokenizer = AutoTokenizer.from_pretrained(folder, gguf_file=name, local_files_only=True)
+            lm = LlamaForCausalLM.from_pretrained(folder, gguf_file=name, local_files_only=True, dtype=torch.float32)
     except (OSError, ValueError, KeyError) as e:
         raise StageInputError(f"cannot read the LM of {path}: {e}") from None
     c = lm.config
