@@ -213,3 +213,26 @@ def test_a_damaged_gguf_is_refused_in_one_line(tmp_path):
             refused += 1
             assert "\n" not in str(e)
     assert refused >= 40  # truncations and forged counts at least
+
+
+def test_predict_drives_the_graft_through_the_one_code_path(tmp_path, grafted):
+    """predict's batched, cached, constrained generation runs on the graft as on any Qwen2-VL: K = 2 prompts
+    with 21 frames, numbers spelt digit by digit (the test vocabulary's only number pieces are ' 1' and '23', as
+    SmolLM2 has none), every answer parses."""
+    from _vlm_helpers import make_clip_rows, make_dataset_view, make_retrieve
+
+    from kept_lib.vlm.config import PredictConfig
+    from kept_lib.vlm.exemplars import choose_exemplars
+    from kept_lib.vlm.predict import predict_rows
+
+    *_, model_dir = grafted
+    _ds, dataroot = make_dataset_view(tmp_path)
+    queries, kb = make_clip_rows(dataroot, 3, "test", seed=1), make_clip_rows(dataroot, 3, "kb", seed=2)
+    neighbors = make_retrieve(queries, kb, k=2, seed=0)
+    choice = choose_exemplars(queries.to_dict("records"), neighbors, kb, 2, "retrieve/test.parquet")
+    vlm = VLMConfig(model=str(model_dir.parent.parent / "lm.gguf"), **_VISION)
+    cfg = PredictConfig(top_k=2, batch_size=3, max_new_tokens=400, number_choice="token")
+    preds, _wall, _gen_s, caches = predict_rows(model_dir, dataroot, vlm, cfg, queries.to_dict("records"), choice.rows)
+    assert [p.clip_id for p in preds] == queries["clip_id"].tolist()
+    assert all(p.parsed and len(p.pred_x) == 6 for p in preds), [p.raw_text for p in preds]
+    assert all(p.prompt_tokens > 21 * 4 for p in preds) and caches["pixel_cache"]["hits"] > 0
