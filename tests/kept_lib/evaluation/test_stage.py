@@ -55,14 +55,18 @@ def test_evaluate_stage(tmp_path, parents):
     assert "| KEPT† | paper_no_ego |" in md and "| ego_mlp* | ego_no_command |" in md and "| traj_mlp | no_command |" in md
     assert "KEPT input protocol: `paper_no_ego`" in md
     # stay-still L2 at 3 s = mean GT distance at step 6 (hand check from the clips file): the rear-axle point
-    # under kept_authors, the future LiDAR origin (stay-still maps to the t0 LiDAR origin) under uniad_noavg
+    # under kept_authors, UniAD's point (stay-still maps to the t0 LiDAR origin) under uniad_noavg, the future
+    # LiDAR origin under stp3_temavg (its TemAvg at 3 s: the mean over the 6 steps)
     clips = pd.read_parquet(parents["clips"].path / "test.parquet")
     d6 = np.hypot(np.stack(clips.fut_x)[:, 5], np.stack(clips.fut_y)[:, 5]).mean()
     ss = table[(table.method == "stay_still") & (table.protocol == "kept_authors")].iloc[0]
     assert ss.L2_3s == pytest.approx(d6)
-    d6_lidar = np.hypot(np.stack(clips.fut_lidar_x)[:, 5], np.stack(clips.fut_lidar_y)[:, 5]).mean()
+    d6_sdc = np.hypot(np.stack(clips.fut_sdc_x)[:, 5], np.stack(clips.fut_sdc_y)[:, 5]).mean()
     ss = table[(table.method == "stay_still") & (table.protocol == "uniad_noavg")].iloc[0]
-    assert ss.L2_3s == pytest.approx(d6_lidar)
+    assert ss.L2_3s == pytest.approx(d6_sdc)
+    ade_lidar = np.hypot(np.stack(clips.fut_lidar_x), np.stack(clips.fut_lidar_y)).mean()
+    ss = table[(table.method == "stay_still") & (table.protocol == "stp3_temavg")].iloc[0]
+    assert ss.L2_3s == pytest.approx(ade_lidar)
     # KEPT's failed clip is scored as stay-still: its step errors equal the stay-still baseline's
     per_sample = pd.read_parquet(out / "per_sample.parquet")
     failed = json.loads((out / "sample_set.json").read_text())["failures"]
