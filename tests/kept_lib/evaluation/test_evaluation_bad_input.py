@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from kept_lib.evaluation.report import render_camera
+from kept_lib.evaluation.report_figures import render_camera
 from kept_lib.engine.context import StageInputError
 
 CALIB = {"translation": [1.5, 0.0, 1.5], "rotation": [0.5, -0.5, 0.5, -0.5],

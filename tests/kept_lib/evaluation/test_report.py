@@ -2,7 +2,7 @@ import pytest
 import numpy as np
 from pyquaternion import Quaternion
 
-from kept_lib.evaluation.report import project_to_image
+from kept_lib.evaluation.report_figures import project_to_image
 
 
 def test_project_to_image_hand_calibration():
@@ -21,8 +21,9 @@ def test_project_to_image_hand_calibration():
 
 import pandas as pd  # noqa: E402
 
-from kept_lib.evaluation.report import (  # noqa: E402
-    _html_table, _upper_limit, horizon_panels, render_horizon_charts, report_tables)
+from kept_lib.evaluation.report import _html_table, report_tables  # noqa: E402
+from kept_lib.evaluation.report_figures import (  # noqa: E402
+    _upper_limit, horizon_panels, render_horizon_charts)
 from kept_lib.evaluation.tables import METRIC_COLUMNS  # noqa: E402
 
 
