@@ -21,16 +21,17 @@ ASSETS = Path(__file__).parents[1] / "assets"
 
 @pytest.fixture
 def importable(tmp_path, monkeypatch):
-    """``tmp_path`` on sys.path with a private copy of the toy pipeline; the test's modules are forgotten after."""
+    """``tmp_path`` on sys.path with a private copy of the toy pipeline; the modules imported from it are
+    forgotten after (only those: a library module imported meanwhile stays, as re-importing it may not be safe)."""
     shutil.copytree(ASSETS / "toy_kept", tmp_path / "toy_kept")
     monkeypatch.syspath_prepend(str(tmp_path))
-    before = set(sys.modules)
     for name in [m for m in sys.modules if m.startswith("toy_kept")]:
         monkeypatch.delitem(sys.modules, name)
     codeversion._package_dir.cache_clear()
     yield tmp_path
-    for name in set(sys.modules) - before:
-        del sys.modules[name]
+    for name, module in list(sys.modules.items()):
+        if str(getattr(module, "__file__", None) or "").startswith(str(tmp_path)):
+            del sys.modules[name]
     codeversion._package_dir.cache_clear()
 
 
