@@ -486,8 +486,7 @@ class ArtifactStore:
                     except StoreError as e:
                         problems.append(f"parent {pst}: {e}")
                         continue
-                    pm = self.read_manifest(pstage, pk)
-                    if pm is None:
+                    if not (parent / MANIFEST).is_file():
                         problems.append(f"parent {pst}/{pk[:12]} is not in the store")
                         continue
                     pm = self.read_manifest(pstage, pk)  # a damaged parent is reported at its own folder
