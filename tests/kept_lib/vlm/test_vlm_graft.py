@@ -215,6 +215,7 @@ def test_a_damaged_gguf_is_refused_in_one_line(tmp_path):
     assert refused >= 40  # truncations and forged counts at least
 
 
+@pytest.mark.slow  # ~3 s idle, 10 s on a loaded machine: generation over 3 K = 2 prompts
 def test_predict_drives_the_graft_through_the_one_code_path(tmp_path, grafted):
     """predict's batched, cached, constrained generation runs on the graft as on any Qwen2-VL: K = 2 prompts
     with 21 frames, numbers spelt digit by digit (the test vocabulary's only number pieces are ' 1' and '23', as
