@@ -114,7 +114,11 @@ def recompute_overhead(tmp: Path, env: dict[str, str], cmd: list[str], repeats: 
             subprocess.run(recompute, env=env, check=True, capture_output=True)
             wall = time.perf_counter() - t0
             run = json.loads((tmp / "store" / "_runs" / "latest.json").read_text())
-            out.append(wall - sum(s["seconds"] for s in run["stages"]))
+            # the stage's own work is its build time in the manifest; everything else (interpreter, Prefect's
+            # flow and task runs, reusing s0, exit) is overhead
+            built = [json.loads((tmp / "store" / s["stage"] / s["key"] / "manifest.json").read_text())["seconds"]
+                     for s in run["stages"] if s["status"] in ("computed", "forced")]
+            out.append(wall - sum(built))
         return out
 
     without = overheads()
@@ -130,7 +134,7 @@ def recompute_overhead(tmp: Path, env: dict[str, str], cmd: list[str], repeats: 
     finally:
         subprocess.run([*server, "stop"], env=env, check=True, capture_output=True)
     load = os.getloadavg()[0]
-    print(f"one-stage recompute overhead (`kept run --stage s1 --force s1`, wall - stage seconds), {repeats} runs each; "
+    print(f"one-stage recompute overhead (`kept run --stage s1 --force s1`: wall time minus the forced stage's build seconds), {repeats} runs each; "
           f"machine: {os.cpu_count()} CPUs, 1-min load {load:.1f}")
     print("| mode | median (s) | min-max (s) | target |")
     print("| --- | --- | --- | --- |")
