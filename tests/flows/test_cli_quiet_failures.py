@@ -75,7 +75,12 @@ def test_sigterm_during_a_stage_prints_no_crash_lines_before_the_kept_line(tmp_p
             time.sleep(0.1)
         time.sleep(2.0)
         proc.send_signal(signal.SIGTERM)
-        _out, err = proc.communicate(timeout=120)
+        try:
+            _out, err = proc.communicate(timeout=120)
+        except subprocess.TimeoutExpired:  # say where it hung (the shutdown is bounded by EXIT_GRACE_S)
+            proc.kill()
+            out, err = proc.communicate()
+            pytest.fail(f"kept run did not exit 120 s after SIGTERM; stderr:\n{err[-3000:]}\nstdout:\n{out[-2000:]}")
     finally:
         if proc.poll() is None:
             proc.kill()
