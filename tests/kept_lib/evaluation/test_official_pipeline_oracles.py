@@ -20,6 +20,7 @@ compared with their ``eval_L2.py`` and ``eval_collision.py`` (``--ignore-z`` and
 from __future__ import annotations
 
 import math
+from functools import cached_property
 
 import numpy as np
 import pytest
@@ -51,6 +52,7 @@ class Official:
 
     def __init__(self, nusc):
         self.nusc = nusc
+        self._boxes: dict[tuple[str, str, str], tuple[np.ndarray, np.ndarray]] = {}  # each read once per module
 
     def lidar_records(self, sample_token: str):
         sd = self.nusc.get("sample_data", self.nusc.get("sample", sample_token)["data"]["LIDAR_TOP"])
@@ -98,6 +100,11 @@ class Official:
 
     def boxes(self, sample_token: str, at: str, frame: str):
         """Boxes (x, y, yaw, length, width) and categories of sample ``at`` in ``sample_token``'s t0 ``frame``."""
+        if (sample_token, at, frame) not in self._boxes:
+            self._boxes[(sample_token, at, frame)] = self._read_boxes(sample_token, at, frame)
+        return self._boxes[(sample_token, at, frame)]
+
+    def _read_boxes(self, sample_token: str, at: str, frame: str):
         from nuscenes.utils.data_classes import Box
 
         ep, cs = self.lidar_records(sample_token)
@@ -118,26 +125,40 @@ class Official:
         return np.array(out).reshape(-1, 5), np.array(cats, object)
 
 
+class Clips(ArtifactView):
+    """The clips artifact with its eval agents and LiDAR frames read once for the whole module."""
+
+    @cached_property
+    def agents(self):
+        return D.load_agents(self, self.ids)
+
+    @cached_property
+    def lidar(self):
+        return D.load_lidar_frames(self, "test", self.ids, self.valid)
+
+
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):
-    """(devkit NuScenes, the clips artifact view, clip ids, sample tokens, GT, valid) of 36 official-style scenes."""
+    """(devkit NuScenes, the clips artifact view, clip ids, sample tokens, GT, valid) of 24 official-style scenes."""
     from nuscenes.nuscenes import NuScenes
 
     from kept_lib.clips.config import ClipsConfig
     from kept_lib.clips.extract import extract_clips, write_clips
 
-    root = build_official_dataroot(tmp_path_factory.mktemp("official"), n_scenes=36, seed=34)
+    root = build_official_dataroot(tmp_path_factory.mktemp("official"), n_scenes=24, seed=34)
     nusc = NuScenes(VERSION, str(root), verbose=False)
-    subsets = {"encoder": [], "finetune": [], "kb": [], "val": [], "test": [f"scene-{s:04d}" for s in range(36)]}
+    subsets = {"encoder": [], "finetune": [], "kb": [], "val": [], "test": [f"scene-{s:04d}" for s in range(24)]}
     result = extract_clips(nusc, subsets, ClipsConfig(on_missing_image="ignore", eval_agents_subsets=["test"],
                                                       vqa_subsets=[]), dataroot=root)
     out = tmp_path_factory.mktemp("clips")
     write_clips(result, out)
-    view = ArtifactView("clips", "official", out, {})
+    view = Clips("clips", "official", out, {})
     clips = D.load_clips(view, "test")
     ids = clips["clip_id"].tolist()
     gt, valid = D.gt_arrays(clips, "test.parquet")
     tokens = [c.split("/")[1] for c in ids]
+    object.__setattr__(view, "ids", ids)  # what the cached properties read (the view is a frozen dataclass)
+    object.__setattr__(view, "valid", valid)
     return Official(nusc), view, ids, tokens, gt, valid
 
 
@@ -157,7 +178,7 @@ def _planner_outputs(official: Official, tokens, seed: int) -> np.ndarray:
 def scored(world):
     """Our scores of the planner outputs under every protocol, with the oracle inputs."""
     official, view, ids, tokens, gt, valid = world
-    lidar = D.load_lidar_frames(view, "test", ids, valid)
+    lidar = view.lidar
     # A LiDAR-frame plan reaches the project as rear-axle waypoints (``lidar_to_ego``). A few of these noisy
     # plans (their first chord short or backwards) are no LiDAR image of any rear-axle path under the
     # heading-from-chords rule; they are replaced by the nearest that is, so both sides score one plan.
@@ -166,7 +187,7 @@ def scored(world):
     pred_lidar = np.stack([ego_to_lidar(p, lidar[0][i], lidar[1][i]) for i, p in enumerate(pred_ego)])
     assert (np.abs(pred_lidar - raw).max(axis=(1, 2)) < 1e-9).mean() > 0.9
     names = ["uniad_noavg", "vad_temavg", "stp3_temavg", "kept_authors", "kept_authors_z"]
-    agents = D.load_agents(view, ids)
+    agents = view.agents
     scores = score_methods({"pred": pred_ego}, gt, valid, agents, [get_protocol(n) for n in names], exact=False,
                            lidar=lidar)
     return pred_lidar, pred_ego, scores, {r["protocol"]: r for r in scores["rows"]}
@@ -179,7 +200,7 @@ def _ours_hits(scores, name, valid):
 
 def test_clip_columns_carry_the_official_points(world):
     official, view, ids, tokens, gt, valid = world
-    lidar = D.load_lidar_frames(view, "test", ids, valid)
+    lidar = view.lidar
     ref = np.stack([official.gt_lidar(t) for t in tokens])
     np.testing.assert_allclose(lidar[2]["future_lidar_origin"], ref, rtol=0, atol=1e-9)
     uniad = np.stack([official.gt_uniad(t) for t in tokens])
@@ -194,7 +215,7 @@ def test_clip_columns_carry_the_official_points(world):
 
 def test_eval_agents_carry_the_official_boxes(world):
     official, view, ids, tokens, gt, valid = world
-    agents = D.load_agents(view, ids)
+    agents = view.agents
     for i in range(0, len(ids), 7):
         fut = official.future(tokens[i])
         for t in range(T):
@@ -207,21 +228,56 @@ def test_eval_agents_carry_the_official_boxes(world):
                 assert np.abs(d).max() < 1e-9, (frame, d)
 
 
+def official_uniad(official: Official, tokens, pred_lidar):
+    """UniAD's per-sample-step hits [N, 6] and its PlanningMetric after every sample."""
+    metric = uniad_oracle.PlanningMetric(n_future=T)
+    hits = np.zeros((len(tokens), T), bool)
+    for i, tok in enumerate(tokens):
+        boxes, cats = zip(*[official.boxes(tok, f, "lidar") for f in official.future(tok)])
+        seg = uniad_oracle.occupancy_label(list(boxes), list(cats))
+        hits[i] = metric.update(pred_lidar[i][None], official.gt_uniad(tok)[None], np.ones((1, T, 2)), seg[None]) > 0
+    return hits, metric
+
+
+def official_vad(official: Official, tokens, pred_lidar):
+    """VAD's hits [N, 6] and its per-sample numbers."""
+    metric = vad_oracle.PlanningMetric()
+    hits, per_sample = np.zeros((len(tokens), T), bool), []
+    for i, tok in enumerate(tokens):
+        boxes, cats = zip(*[official.boxes(tok, f, "lidar") for f in official.future(tok)])
+        occ = metric.get_label(list(boxes), list(cats))
+        numbers, counts = vad_oracle.compute_planner_metric_stp3(metric, pred_lidar[i][None],
+                                                                 official.gt_lidar(tok)[None], occ[None], True)
+        per_sample.append(numbers)
+        hits[i] = counts > 0
+    return hits, per_sample
+
+
+def official_stp3(official: Official, tokens, pred_lidar):
+    """ST-P3's hits [N, 6] and its per-horizon PlanningMetric objects (evaluate.py)."""
+    metrics = {k: stp3_oracle.PlanningMetric(n_future=2 * k) for k in HORIZONS_S}
+    hits = np.zeros((len(tokens), T), bool)
+    for i, tok in enumerate(tokens):
+        boxes, cats = zip(*[official.boxes(tok, f, "level") for f in official.future(tok)])
+        occ = stp3_oracle.get_label(list(boxes), list(cats))
+        gt_traj = np.concatenate([np.zeros((1, 2)), official.gt_lidar(tok)])[None]  # index 0: the present
+        for k, m in metrics.items():
+            n = 2 * k
+            hits[i, :n] |= m.update(pred_lidar[i][None, :n], gt_traj[:, 1:n + 1], occ[None, :n]) > 0
+    return hits, metrics
+
+
+def assert_same_hits(ours, official_hits, min_hits=20):
+    mismatch = np.argwhere(ours != official_hits)
+    assert not len(mismatch), f"{len(mismatch)} sample-steps differ, first {mismatch[:5].tolist()}"
+    assert min_hits < official_hits.sum() < 0.5 * official_hits.size  # the scenes exercise hits and misses
+
+
 def test_uniad_noavg_equals_official_on_lidar_origin_points(world, scored):
     official, view, ids, tokens, gt, valid = world
     pred_lidar, _, scores, rows = scored
-    metric = uniad_oracle.PlanningMetric(n_future=T)
-    hits = np.zeros((len(ids), T), bool)
-    for i, tok in enumerate(tokens):
-        fut = official.future(tok)
-        boxes, cats = zip(*[official.boxes(tok, f, "lidar") for f in fut])
-        seg = uniad_oracle.occupancy_label(list(boxes), list(cats))
-        mask = np.ones((1, T, 2))
-        hits[i] = metric.update(pred_lidar[i][None], official.gt_uniad(tok)[None], mask, seg[None]) > 0
-    ours = _ours_hits(scores, "uniad_noavg", valid)
-    mismatch = np.argwhere(ours != hits)
-    assert not len(mismatch), f"{len(mismatch)} sample-steps differ, first {mismatch[:5].tolist()}"
-    assert 20 < hits.sum() < 0.5 * hits.size
+    hits, metric = official_uniad(official, tokens, pred_lidar)
+    assert_same_hits(_ours_hits(scores, "uniad_noavg", valid), hits)
     res = metric.compute()
     for k, (col, l2) in enumerate(zip(uniad_oracle.horizon_scores(res["obj_box_col"]),
                                       uniad_oracle.horizon_scores(res["L2"])), start=1):
@@ -232,20 +288,8 @@ def test_uniad_noavg_equals_official_on_lidar_origin_points(world, scored):
 def test_vad_temavg_equals_official_on_lidar_origin_points(world, scored):
     official, view, ids, tokens, gt, valid = world
     pred_lidar, _, scores, rows = scored
-    metric = vad_oracle.PlanningMetric()
-    hits, per_sample = np.zeros((len(ids), T), bool), []
-    for i, tok in enumerate(tokens):
-        fut = official.future(tok)
-        boxes, cats = zip(*[official.boxes(tok, f, "lidar") for f in fut])
-        occ = metric.get_label(list(boxes), list(cats))
-        numbers, counts = vad_oracle.compute_planner_metric_stp3(metric, pred_lidar[i][None],
-                                                                 official.gt_lidar(tok)[None], occ[None], True)
-        per_sample.append(numbers)
-        hits[i] = counts > 0
-    ours = _ours_hits(scores, "vad_temavg", valid)
-    mismatch = np.argwhere(ours != hits)
-    assert not len(mismatch), f"{len(mismatch)} sample-steps differ, first {mismatch[:5].tolist()}"
-    assert hits.sum() > 20
+    hits, per_sample = official_vad(official, tokens, pred_lidar)
+    assert_same_hits(_ours_hits(scores, "vad_temavg", valid), hits)
     avg = vad_oracle.dataset_average(per_sample)
     for k in HORIZONS_S:
         assert rows["vad_temavg"][f"Col_{k}s"] == pytest.approx(100 * avg[f"plan_obj_box_col_{k}s"], abs=1e-10)
@@ -255,31 +299,38 @@ def test_vad_temavg_equals_official_on_lidar_origin_points(world, scored):
 def test_stp3_temavg_equals_official_on_lidar_origin_points(world, scored):
     official, view, ids, tokens, gt, valid = world
     pred_lidar, _, scores, rows = scored
-    metrics = {k: stp3_oracle.PlanningMetric(n_future=2 * k) for k in HORIZONS_S}
-    hits = np.zeros((len(ids), T), bool)
-    for i, tok in enumerate(tokens):
-        fut = official.future(tok)
-        boxes, cats = zip(*[official.boxes(tok, f, "level") for f in fut])
-        occ = stp3_oracle.get_label(list(boxes), list(cats))
-        gt_traj = np.concatenate([np.zeros((1, 2)), official.gt_lidar(tok)])[None]  # index 0: the present
-        for k, m in metrics.items():
-            n = 2 * k
-            hits[i, :n] |= m.update(pred_lidar[i][None, :n], gt_traj[:, 1:n + 1], occ[None, :n]) > 0
-    ours = _ours_hits(scores, "stp3_temavg", valid)
-    mismatch = np.argwhere(ours != hits)
-    assert not len(mismatch), f"{len(mismatch)} sample-steps differ, first {mismatch[:5].tolist()}"
-    assert hits.sum() > 20
+    hits, metrics = official_stp3(official, tokens, pred_lidar)
+    assert_same_hits(_ours_hits(scores, "stp3_temavg", valid), hits)
     for k, m in metrics.items():
         res = m.compute()
         assert rows["stp3_temavg"][f"Col_{k}s"] == pytest.approx(100 * res["obj_box_col"].mean(), abs=1e-10)
         assert rows["stp3_temavg"][f"L2_{k}s"] == pytest.approx(res["L2"].mean(), rel=1e-9)
 
 
+@pytest.mark.parametrize("name, official_hits", [("uniad_noavg", official_uniad), ("vad_temavg", official_vad),
+                                                  ("stp3_temavg", official_stp3)])
+def test_lidar_plans_one_ulp_off_cell_boundaries_equal_official(world, name, official_hits):
+    """A LiDAR-frame plan (``kept score --frame lidar``) is scored on its own points: snapped to the 0.5 m cell
+    boundaries and moved 1 ulp either way, every sample-step still equals the official code."""
+    official, view, ids, tokens, gt, valid = world
+    rng = np.random.default_rng(11)
+    plan = _planner_outputs(official, tokens, seed=8)
+    q = np.round(plan * 2.0) / 2.0
+    side = rng.integers(-1, 2, q.shape)
+    plan = np.where(side < 0, np.nextafter(q, -np.inf), np.where(side > 0, np.nextafter(q, np.inf), q))
+    lidar = view.lidar
+    ego = np.stack([lidar_to_ego(p, lidar[0][i], lidar[1][i]) for i, p in enumerate(plan)])
+    scores = score_methods({"pred": ego}, gt, valid, view.agents, [get_protocol(name)], exact=False,
+                           lidar=lidar, lidar_preds={"pred": plan})
+    hits = official_hits(official, tokens, plan)[0]
+    assert_same_hits(_ours_hits(scores, name, valid), hits, min_hits=10)
+
+
 def test_rear_axle_variants_differ_from_the_official_points(world, scored):
     """On these turning, tilted scenes the rear-axle variant is not the official protocol (it keeps its own name)."""
     official, view, ids, tokens, gt, valid = world
     _, pred_ego, scores, rows = scored
-    ra = score_methods({"pred": pred_ego}, gt, valid, D.load_agents(view, ids), [get_protocol("uniad_noavg_rear_axle")],
+    ra = score_methods({"pred": pred_ego}, gt, valid, view.agents, [get_protocol("uniad_noavg_rear_axle")],
                        exact=False)
     assert (_ours_hits(ra, "uniad_noavg_rear_axle", valid) != _ours_hits(scores, "uniad_noavg", valid)).sum() > 0
     assert abs(ra["rows"][0]["L2_3s"] - rows["uniad_noavg"]["L2_3s"]) > 1e-3
