@@ -94,8 +94,9 @@ def load_gguf_lm(path: Path):
         (``LlamaForCausalLM`` in eval mode, its tokenizer)
 
     Raises:
-        StageInputError: see ``check_gguf_lm``; or the LM uses what a Qwen2 decoder cannot carry
-        (biases on o_proj or the MLP, a head_dim other than hidden / heads, scaled RoPE).
+        StageInputError: see ``check_gguf_lm``; the file lacks a tensor of its LM; or the LM uses what a
+        Qwen2 decoder cannot carry (biases on o_proj or the MLP, a head_dim other than hidden / heads,
+        scaled RoPE).
     """
     import torch
     from transformers import AutoTokenizer, LlamaForCausalLM
@@ -110,9 +111,15 @@ def load_gguf_lm(path: Path):
     try:
         with quiet:
             tokenizer = AutoTokenizer.from_pretrained(folder, gguf_file=name, local_files_only=True)
-            lm = LlamaForCausalLM.from_pretrained(folder, gguf_file=name, local_files_only=True, dtype=torch.float32)
+            lm, loading = LlamaForCausalLM.from_pretrained(folder, gguf_file=name, local_files_only=True,
+                                                           dtype=torch.float32, output_loading_info=True)
     except (OSError, ValueError, KeyError) as e:
         raise StageInputError(f"cannot read the LM of {path}: {e}") from None
+    # transformers starts a tensor the file lacks from a random init with a warning: that is no graft
+    unread = sorted(str(k) for k in (*loading["missing_keys"], *loading["mismatched_keys"]))
+    if unread:
+        raise StageInputError(f"{path} lacks {len(unread)} tensor(s) of its LM, which would start random: "
+                              f"{', '.join(unread[:4])}{' ...' if len(unread) > 4 else ''}")
     c = lm.config
     rope = dict(c.rope_parameters or {})
     problems = [f"{flag}" for flag in ("attention_bias", "mlp_bias") if getattr(c, flag, False)]

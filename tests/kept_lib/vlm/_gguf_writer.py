@@ -60,8 +60,9 @@ def _permute(w: np.ndarray, n_head: int) -> np.ndarray:
     return w.reshape(n_head, 2, w.shape[0] // n_head // 2, *w.shape[1:]).swapaxes(1, 2).reshape(w.shape)
 
 
-def write_llama_gguf(path: Path, seed: int = 0, architecture: str = "llama", **dims):
-    """Write a tiny Llama (``tiny_llama(seed, **dims)``, its vocabulary ``tiny_bpe``) to ``path`` as GGUF.
+def write_llama_gguf(path: Path, seed: int = 0, architecture: str = "llama", leave_out: tuple[str, ...] = (), **dims):
+    """Write a tiny Llama (``tiny_llama(seed, **dims)``, its vocabulary ``tiny_bpe``) to ``path`` as GGUF,
+    without the GGUF tensors named in ``leave_out`` (a damaged file).
 
     Returns:
         (the ``LlamaForCausalLM`` written, the tokens in id order)
@@ -94,6 +95,8 @@ def write_llama_gguf(path: Path, seed: int = 0, architecture: str = "llama", **d
     w.add_pad_token_id(2)
     w.add_add_bos_token(False)
     sd = {k: v.detach().numpy().astype(np.float32) for k, v in model.state_dict().items()}
+    add_tensor = w.add_tensor
+    w.add_tensor = lambda name, data: None if name in leave_out else add_tensor(name, data)
     w.add_tensor("token_embd.weight", sd["model.embed_tokens.weight"])
     for i in range(c.num_hidden_layers):
         p = f"model.layers.{i}."

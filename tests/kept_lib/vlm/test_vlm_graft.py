@@ -154,6 +154,9 @@ def test_graft_names_and_refusals(tmp_path, monkeypatch):
         backbone.require_supported_model(tmp_path / "qwen2.gguf")
     write_llama_gguf(tmp_path / "ok.gguf", layers=1)
     assert backbone.require_supported_model(tmp_path / "ok.gguf") == "qwen2_vl"
+    write_llama_gguf(tmp_path / "holed.gguf", layers=1, leave_out=("blk.0.ffn_up.weight",))
+    with pytest.raises(StageInputError, match=r"lacks 1 tensor\(s\) of its LM, which would start random: model\.layers\.0\.mlp\.up_proj"):
+        graft.load_gguf_lm(tmp_path / "holed.gguf")
     # a graft's stages read the artifact's model/, and only from a graft backbone
     (tmp_path / "art").mkdir()
     (tmp_path / "art" / "model_source.json").write_text(json.dumps({"kind": "tiny", "path": "model"}))
