@@ -122,7 +122,7 @@ def load_gguf_lm(path: Path):
                               f"{', '.join(unread[:4])}{' ...' if len(unread) > 4 else ''}")
     c = lm.config
     rope = dict(c.rope_parameters or {})
-    problems = [f"{flag}" for flag in ("attention_bias", "mlp_bias") if getattr(c, flag, False)]
+    problems = [flag for flag in ("attention_bias", "mlp_bias") if getattr(c, flag, False)]
     if getattr(c, "head_dim", None) not in (None, c.hidden_size // c.num_attention_heads):
         problems.append(f"head_dim {c.head_dim} != hidden_size / heads")
     if rope.get("rope_type", "default") != "default":
