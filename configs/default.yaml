@@ -419,6 +419,7 @@ evaluate:
   protocols:
   - uniad_noavg
   - stp3_temavg
+  - kept_authors
   include_pedestrians: null
   failure_policy: stay_still
   max_abs_position_m: 180.0
