@@ -13,6 +13,7 @@ run:
   task_runner: sequential
   dask_address: null
   dask_workers: 2
+  numerics: native
   local_processes: null
 dataset:
   source: synthetic

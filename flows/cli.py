@@ -277,8 +277,20 @@ def _plan_run(args, definition, cfg):
     return the_plan
 
 
+def _apply_numerics(cfg) -> None:
+    """``run.numerics`` before any stage loads torch or numpy (kept_lib/engine/numerics.py); inherited by every
+    process the run starts (Prefect's server, Dask and pool workers)."""
+    from kept_lib.engine.numerics import apply_numerics
+
+    mode = getattr(getattr(cfg, "run", None), "numerics", "native")
+    if loaded := apply_numerics(mode):  # only an in-process call (tests) gets here with them loaded
+        say(f"kept: run.numerics={mode}: {', '.join(loaded)} loaded before it was set, so this process keeps "
+            "the kernels they chose")
+
+
 def cmd_run(args) -> int:
     definition, files, overrides, cfg = _load(args)
+    _apply_numerics(cfg)
     the_plan = _plan_run(args, definition, cfg)
     _preflight(cfg, the_plan)
     _export_store_root(cfg)
@@ -352,6 +364,7 @@ def cmd_ablate(args) -> int:
     if args.strategy:
         args.overrides.append(f"ablations.retrieval_strategies={json.dumps(args.strategy)}")
     definition, files, overrides, cfg = _load(args)
+    _apply_numerics(cfg)
     for variant in ablation_variants(args.ablation, cfg):  # every variant validates, and its inputs exist, up front
         variant_cfg = definition.load_config(files, [*overrides, *variant.overrides])
         # the stages it runs (each variant's flow plans its keys; hashing the code here would cost ~1 s each)
@@ -584,11 +597,27 @@ def cmd_show(args) -> int:
     if problem := t.store.trust_problem(t.stage, t.key):  # before any number: it may not be what it claims
         print(f"WARNING    do not trust these numbers: {problem} (`kept verify {t.stage}/{t.key[:12]}`)")
     made_by = provenance_lines(provenance_facts(t.store, t.stage, t.key))  # made by, date, code, machine
+    made_by += _numerics_lines(manifest)
     if t.stage == "evaluate":
         return _show_evaluate(t, manifest, made_by)
-    print("\n".join(line for line in made_by if line.startswith(("made by", "machine"))))  # describe has the rest
+    print("\n".join(line for line in made_by if line.startswith(("made by", "machine", "numerics", "NOTE"))))  # describe has the rest
     print(describe_artifact(t.store, t.stage, t.key))
     return 0
+
+
+def _numerics_lines(manifest: dict | None) -> list[str]:
+    """The artifact's numeric environment, and a NOTE when it is not the one of the run the docs quote
+    (docs/results.json of this checkout)."""
+    from kept_lib.engine.numerics import numerics_lines
+
+    quoted, docs = None, Path(__file__).resolve().parents[1] / "docs" / "results.json"
+    try:
+        if docs.is_file() and docs.stat().st_size < 4_000_000:  # the checkout's own file, read bounded anyway
+            quoted = json.loads(docs.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        quoted = None
+    env = (manifest or {}).get("environment")
+    return numerics_lines(env.get("numerics") if isinstance(env, dict) else None, quoted)
 
 
 def _verify_folders(store, target: str | None) -> list[tuple[str, str]]:

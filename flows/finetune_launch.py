@@ -56,6 +56,7 @@ from typing import Any
 
 from kept_lib.engine.dag import PlannedStage, load_definition, plan, run_planned_stage
 from kept_lib.engine.context import ArtifactView
+from kept_lib.engine.numerics import apply_numerics
 from kept_lib.engine.store import ArtifactStore
 from kept_lib import KEPT_PIPELINE
 
@@ -224,6 +225,8 @@ def run_stages(
     if unknown:
         raise LaunchError(f"--force names unknown stage(s) {unknown}; stages: {', '.join(definition.graph.names)}")
     cfg = definition.load_config(config_files, overrides)
+    # every rank, before torch loads: the ranks' floats then depend on neither their CPU nor its threads
+    apply_numerics(getattr(getattr(cfg, "run", None), "numerics", "native"))
     try:
         the_plan = plan(definition.graph, cfg, until=target)
     except ValueError as e:  # an enabled stage needs a disabled one

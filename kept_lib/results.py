@@ -123,6 +123,9 @@ def build_results(store: ArtifactStore, key: str, *, config_digest: str, config_
                 "config_files": list(config_files), "overrides": list(overrides), **_run_of(store, key)},
         # the machine that computed the artifact (its manifest's environment); None where not recorded
         "machine": {f: env.get(f) for f in MACHINE_FIELDS},
+        # the numeric environment it computed under (mode, CPU, kernel level, threads, MKL / oneDNN, GPU): `kept
+        # show` compares every artifact's with it and says when they differ (docs/reproducibility.md)
+        "numerics": env.get("numerics"),
         "provenance": {"dataset": prov["dataset"]["text"], "backbone": prov["backbone"]["text"],
                        "decoding": prov["decoding"]["text"], "demo_backbone": prov["demo_backbone"],
                        "evaluate_config_digest": prov["config_digest"]},
@@ -176,6 +179,10 @@ def render_block(results: dict[str, Any], protocols: tuple[str, ...] = ("uniad_n
              f"{results['sample_set'].get('n_evaluated')} clips of `{results['sample_set'].get('subset')}`, "
              f"{results['sample_set'].get('n_failed')} KEPT failures scored as "
              f"`{results['sample_set'].get('failure_policy')}`{_parse_text(results['sample_set'])}.", ""]
+    if isinstance(results.get("numerics"), dict):  # results files from before issue 33 have none
+        from kept_lib.engine.numerics import describe_numerics
+
+        lines += [f"Numerics: {describe_numerics(results['numerics'])} (docs/reproducibility.md).", ""]
     if prov.get("demo_backbone"):
         lines += ["**Demo backbone: these numbers test the pipeline, they are not the paper's.**", ""]
     n_runs = spread["n_runs"]

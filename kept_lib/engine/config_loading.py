@@ -37,7 +37,8 @@ class StoreConfig(BaseModel):
 
 
 class RunConfig(BaseModel):
-    """How the pipeline is executed. Not part of any artifact key (it cannot change results)."""
+    """How the pipeline is executed. Not part of any artifact key: it cannot change what a stage computes,
+    only (``numerics``) which CPU kernels compute it, so the last digits of its floats (docs/reproducibility.md)."""
 
     model_config = ConfigDict(extra="forbid")
 
@@ -46,6 +47,9 @@ class RunConfig(BaseModel):
     task_runner: Literal["sequential", "dask"] = "sequential"  # dask: fan clips/embedding/predict work out
     dask_address: str | None = None  # tcp://scheduler:8786 of an existing cluster; None = local cluster
     dask_workers: int = Field(2, ge=1)  # workers of the local Dask cluster when dask_address is None
+    # native: each library's fastest kernels for this CPU (one machine repeats its numbers); reproducible: baseline
+    # kernels on 1 thread, deterministic algorithms, set before torch / numpy load (the same numbers on any x86-64)
+    numerics: Literal["native", "reproducible"] = "native"
     local_processes: int | None = Field(None, ge=1)  # processes a sequential-runner stage may start for independent work (the synthetic world's scenes); None = this machine's cores, at most 4
 
 

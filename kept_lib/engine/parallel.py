@@ -73,13 +73,18 @@ def local_cluster_kwargs(n_workers: int) -> dict[str, Any]:
 
 @contextmanager
 def torch_threads(n: int | None) -> Iterator[None]:
-    """Run the block with ``n`` torch intra-op threads (None: leave torch's setting), then restore it.
+    """Run the block with ``n`` torch intra-op threads (None: leave torch's setting), then restore it; in the
+    reproducible numeric mode always ``REPRODUCIBLE_THREADS``.
 
     Why: torch sizes its pool to the cores it sees; on a machine shared with another CPU-heavy process
     those threads contend and a 2-core box ran the encoder 9x slower on 2 threads than on 1.
     """
     import torch
 
+    from kept_lib.engine.numerics import REPRODUCIBLE_THREADS, current_mode
+
+    if current_mode() == "reproducible":  # its thread count is part of the numbers: nothing may change it
+        n = REPRODUCIBLE_THREADS
     if n is None:
         yield
         return

@@ -92,10 +92,12 @@ def _utcnow() -> str:
     return datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
 
 
-def _environment() -> dict[str, str]:
+def _environment() -> dict[str, Any]:
     from importlib import metadata
 
     import platform
+
+    from kept_lib.engine.numerics import numeric_environment
 
     # the machine too: results quoted from an artifact (`kept results`) name where they were measured
     env = {"python": ".".join(map(str, __import__("sys").version_info[:3])), "platform": platform.platform(),
@@ -105,6 +107,9 @@ def _environment() -> dict[str, str]:
             env[dist] = metadata.version(dist)
         except metadata.PackageNotFoundError:
             pass
+    # what the floats depend on (mode, CPU, kernel level, threads, MKL / oneDNN / BLAS builds, GPU): two
+    # artifacts of one key agree to the last digit only where these agree (docs/reproducibility.md)
+    env["numerics"] = numeric_environment()
     return env
 
 

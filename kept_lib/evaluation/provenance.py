@@ -9,11 +9,9 @@ carries a banner: its numbers test the pipeline, they are not the paper's.
 from __future__ import annotations
 
 import html
-from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-from kept_lib.engine.lineage import machine_text
 from kept_lib.engine.store import digest
 
 TINY_BANNER = ("Demo model: the tiny randomly initialised Qwen2-VL built by the backbone stage (vlm.model=tiny), "
@@ -82,7 +80,9 @@ def evaluation_provenance(key: str, config: dict[str, Any], parents: dict[str, d
         config: its resolved config sections (the manifest's ``config``: ``{"evaluate": {...}}``).
         parents: parent stage -> that parent's manifest (``predict`` and ``dataset`` are read; None if absent).
         run: the run computing it (``StageContext.run``: whole-config digest, differences from the defaults,
-            code version, machine); the date is added here. None or {}: evaluated outside a run.
+            code version, machine); its machine is left out, as is the date: the report is a content file,
+            and a key names one set of bytes on any machine at any time (docs/reproducibility.md); the
+            manifest has both. None or {}: evaluated outside a run.
 
     Returns:
         ``{"key", "config_digest", "predict_key", "dataset": {...,"text"}, "backbone": {...,"text"},
@@ -101,7 +101,7 @@ def evaluation_provenance(key: str, config: dict[str, Any], parents: dict[str, d
         "decoding": _decoding(predict),
         "demo_backbone": tiny,
         "banner": TINY_BANNER if tiny else None,
-        "run": {**run, "evaluated": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC")} if run else None,
+        "run": {k: v for k, v in run.items() if k != "machine"} if run else None,
     }
 
 
@@ -116,8 +116,8 @@ def _run_rows(p: dict[str, Any]) -> list[tuple[str, str]]:
         shown += f" ... and {len(differences) - SHOWN_DIFFERENCES} more (provenance.json lists them all)"
     return [("run config digest", f"{run.get('config_digest')} (the whole config, as `kept plan` prints it)"),
             ("changes", f"{shown} (every field that differs from the defaults: the run's config files and overrides)"),
-            ("date", str(run.get("evaluated"))),
-            ("code version", f"{run.get('code_version')} (the evaluate stage)"), ("machine", machine_text(run.get("machine")))]
+            ("code version", f"{run.get('code_version')} (the evaluate stage)"),
+            ("made", "date, machine and numeric environment: the artifact's manifest (`kept show evaluate`)")]
 
 
 def provenance_lines(p: dict[str, Any]) -> list[str]:

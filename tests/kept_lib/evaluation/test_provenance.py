@@ -88,7 +88,7 @@ def _run_facts(overrides: list[str]):
     return run_config_facts(KEPT.load_config([], overrides), "c0de" * 4)
 
 
-def test_two_runs_reports_differ_in_their_run_config_digest_overrides_code_and_machine(tmp_path, parents):
+def test_two_runs_reports_differ_in_their_run_config_digest_overrides_and_code(tmp_path, parents):
     """Issue 37.1: the report of predict.top_k=1 named only the evaluate section's digest, the default's too."""
     texts = {}
     for name, overrides in (("default", []), ("top_k", ["predict.top_k=1", "store.root=/elsewhere"])):
@@ -102,7 +102,9 @@ def test_two_runs_reports_differ_in_their_run_config_digest_overrides_code_and_m
     for html, table, run in texts.values():
         for text in (html, table):
             assert run["config_digest"] in text and "c0dec0dec0dec0de" in text
-            assert run["machine"]["host"] in text and " UTC" in text
+            # issue 33.1: a content file names no host and no date (they are the manifest's), so a recompute of
+            # the key, here or on another machine, writes the same bytes
+            assert run["machine"]["platform"] not in text and " UTC" not in text and "kept show evaluate" in text
     assert texts["default"][2]["config_digest"] != texts["top_k"][2]["config_digest"]
     assert "predict.top_k=1" in texts["top_k"][0] and "predict.top_k=1" not in texts["default"][0]
     assert "store.root" not in texts["top_k"][1]  # where the store is changes no result
