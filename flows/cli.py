@@ -586,7 +586,8 @@ def cmd_artifacts(args) -> int:
 
 
 def cmd_show(args) -> int:
-    from kept_lib.engine.lineage import describe_artifact, provenance_facts, provenance_lines
+    from kept_lib.engine.lineage import describe_artifact
+    from kept_lib.engine.run_history import provenance_facts, provenance_lines
 
     t = _resolve_planned(args, args.artifact)
     manifest = t.store.read_manifest(t.stage, t.key)
@@ -719,7 +720,8 @@ def _seed_list(text: str | None) -> list[int]:
 
 def cmd_runs(args) -> int:
     """``kept runs``: the store's run records (``_runs/``), newest first."""
-    from kept_lib.engine.lineage import machine_text, run_did, runs_newest_first
+    from kept_lib.engine.lineage import machine_text
+    from kept_lib.engine.run_history import run_did, runs_newest_first
 
     store = _store(args)
     runs = runs_newest_first(store)
@@ -743,7 +745,8 @@ def cmd_runs(args) -> int:
 
 def _diff_target(store, text: str) -> tuple[str, dict]:
     """An evaluate artifact named by address, key prefix or run id: (key, its manifest)."""
-    from kept_lib.engine.lineage import run_stages, runs_newest_first
+    from kept_lib.engine.lineage import run_stages
+    from kept_lib.engine.run_history import runs_newest_first
     from kept_lib.engine.store import StoreError
 
     for run in runs_newest_first(store):
@@ -763,7 +766,7 @@ def cmd_diff(args) -> int:
     """``kept diff A B``: two evaluate results side by side, what differs in them, and the config diff."""
     import pandas as pd
 
-    from kept_lib.engine.lineage import config_differences, lineage_config, provenance_facts, provenance_lines
+    from kept_lib.engine.run_history import config_differences, lineage_config, provenance_facts, provenance_lines
     from kept_lib.engine.store import StoreError
 
     store = _store(args)

@@ -36,7 +36,7 @@ from pydantic import BaseModel
 from kept_lib.engine.codeversion import code_version
 from kept_lib.engine.config_loading import load_config
 from kept_lib.engine.context import ArtifactView, StageContext, StageInputError, StageSpec, sequential_map
-from kept_lib.engine.lineage import run_config_facts
+from kept_lib.engine.run_history import run_config_facts
 from kept_lib.engine.store import ArtifactStore, artifact_key, digest
 
 

@@ -6,8 +6,9 @@ from __future__ import annotations
 import itertools
 import random
 
-from kept_lib.engine.lineage import (RunRecord, config_differences, flatten_config, making_run, provenance_facts,
-                                     provenance_lines, run_did, runs_newest_first)
+from kept_lib.engine.lineage import RunRecord
+from kept_lib.engine.run_history import (config_differences, flatten_config, making_run, provenance_facts,
+                                         provenance_lines, run_did, runs_newest_first)
 from kept_lib.engine.store import ArtifactStore, artifact_key
 
 

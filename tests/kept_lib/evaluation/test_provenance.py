@@ -82,7 +82,7 @@ def test_the_decoding_is_named_from_the_predict_config(predict, text):
 
 def _run_facts(overrides: list[str]):
     """The run facts the engine gives a stage computing under the default pipeline config plus ``overrides``."""
-    from kept_lib.engine.lineage import run_config_facts
+    from kept_lib.engine.run_history import run_config_facts
     from kept_lib.pipeline import KEPT
 
     return run_config_facts(KEPT.load_config([], overrides), "c0de" * 4)
