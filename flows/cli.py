@@ -1097,16 +1097,22 @@ def bounded_message(e: BaseException) -> str:
 
 
 def _interrupting_signal(e: BaseException) -> int | None:
-    """The signal behind ``e``: Ctrl-C, a SIGTERM (flows/shutdown.py), or Prefect's TerminationSignal."""
-    from flows.shutdown import Terminated
+    """The signal behind ``e``: Ctrl-C, a SIGTERM (flows/shutdown.py), or Prefect's TerminationSignal, found
+    anywhere in its chain: a signal that lands inside an import reaches us wrapped (a SIGTERM during
+    ``import torch`` is torch's ``RuntimeError: Error calling __set_name__``, caused by ``Terminated``)."""
+    from flows.shutdown import Terminated, received_signals
 
-    if isinstance(e, KeyboardInterrupt):
-        return signal.SIGINT
-    if isinstance(e, Terminated):
-        return e.signum
-    if type(e).__name__ == "TerminationSignal":  # prefect.exceptions, not imported on the cached path
-        return int(getattr(e, "signal", signal.SIGTERM))
-    return None
+    seen: set[int] = set()
+    while e is not None and id(e) not in seen:
+        seen.add(id(e))
+        if isinstance(e, KeyboardInterrupt):
+            return signal.SIGINT
+        if isinstance(e, Terminated):
+            return e.signum
+        if type(e).__name__ == "TerminationSignal":  # prefect.exceptions, not imported on the cached path
+            return int(getattr(e, "signal", signal.SIGTERM))
+        e = e.__cause__ or e.__context__
+    return received_signals[-1] if received_signals else None  # the handler ran, its exception was swallowed
 
 
 if __name__ == "__main__":

@@ -33,7 +33,13 @@ class Terminated(BaseException):
         self.signum = signum
 
 
+#: Every SIGTERM ``raise_terminated`` received: the command's failure is then the interruption, however a
+#: library wrapped or replaced the ``Terminated`` it raised (flows/cli.py, ``_interrupting_signal``).
+received_signals: list[int] = []
+
+
 def raise_terminated(signum: int, frame: object) -> None:
+    received_signals.append(signum)
     raise Terminated(signum)
 
 

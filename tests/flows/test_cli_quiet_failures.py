@@ -114,3 +114,31 @@ def test_a_read_only_store_that_must_compute_prints_the_kept_line_and_no_traceba
     assert proc.returncode == 2, proc.stderr[-3000:]
     lines = _only_kept_lines(proc.stderr)
     assert lines[-1].startswith(f"kept: the artifact store {store} is not writable"), proc.stderr
+
+
+def test_a_sigterm_wrapped_by_a_library_is_still_the_one_interrupted_line(tmp_path, monkeypatch, capfd):
+    """A SIGTERM landing in ``import torch`` surfaced as torch's ``RuntimeError: Error calling __set_name__``
+    (caused by Terminated): a traceback and exit 1 instead of the interrupted line and 143."""
+    from _inprocess import isolate_env, kept_main
+
+    from flows import cli, shutdown
+
+    isolate_env(monkeypatch, tmp_path / "store", tmp_path / "prefect")
+    monkeypatch.setattr(shutdown, "received_signals", [])
+
+    class RaisesInSetName:
+        def __set_name__(self, owner, name):
+            shutdown.raise_terminated(signal.SIGTERM, None)
+
+    def importing_torch(args):
+        type("OpOverload", (), {"_namespace": RaisesInSetName()})  # what torch/_ops.py's class creation does
+
+    monkeypatch.setitem(cli.COMMANDS, "plan", importing_torch)
+    rc, out, err = kept_main(capfd, "plan")
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert rc == 128 + signal.SIGTERM and len(lines) == 1, err
+    assert lines[0].startswith("kept: plan interrupted by SIGTERM") and "Traceback" not in err
+    monkeypatch.setattr(shutdown, "received_signals", [])  # no signal: a RuntimeError is a bug, raised as such
+    monkeypatch.setitem(cli.COMMANDS, "plan", lambda args: (_ for _ in ()).throw(RuntimeError("a bug")))
+    with pytest.raises(RuntimeError, match="a bug"):
+        kept_main(capfd, "plan")
