@@ -21,7 +21,8 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-from kept_lib.engine.store import ArtifactStore, StoreError, digest, files_digest, key_problem, real_dir, write_json_atomic
+from kept_lib.engine.store import (ArtifactStore, StoreError, digest, files_digest, key_problem, read_store_json, real_dir,
+                                   write_json_atomic)
 
 RUNS_DIR = "_runs"
 # Config sections that are in no artifact key and cannot change a result (where the store is, progress bars,
@@ -54,10 +55,8 @@ def iter_runs(store: ArtifactStore) -> list[dict[str, Any]]:
     for p in sorted((store.root / RUNS_DIR).glob("*.json")):
         if p.name == "latest.json":
             continue
-        try:
-            runs.append(json.loads(p.read_text(encoding="utf-8")))
-        except (OSError, json.JSONDecodeError):
-            continue
+        if (run := read_run(p)) is not None:
+            runs.append(run)
     return runs
 
 
@@ -174,8 +173,8 @@ class RunRecord:
 def read_run(path: Path) -> dict[str, Any] | None:
     """A run record, or None if it is unreadable or not a record (a damaged record is never fatal)."""
     try:
-        run = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        run = read_store_json(path)  # no link, no FIFO, bounded: a store may come from anyone
+    except (OSError, ValueError):
         return None
     return run if isinstance(run, dict) else None
 

@@ -258,15 +258,41 @@ def _symlinked_part(root: Path, *parts: str) -> Path | None:
     return None
 
 
-def _load_manifest(path: Path) -> tuple[dict[str, Any] | None, str]:
-    """(manifest, "") or (None, why it is not usable): missing, unreadable, not JSON, not a JSON object."""
+MAX_STORE_JSON_BYTES = 64 * 2**20  # a manifest of 100k files is ~12 MB; anything larger is not one of ours
+
+
+def read_store_json(path: Path, max_bytes: int = MAX_STORE_JSON_BYTES) -> Any:
+    """A JSON file of the store (a manifest, a run record), read the careful way: never through a symlink,
+    only a regular file (a FIFO or a device planted there would hang the reader), at most ``max_bytes``.
+    Raises OSError (missing, unreadable, a link, too large) or ValueError (not UTF-8 JSON, nested too deep)."""
+    fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC)
+    with os.fdopen(fd, "rb") as f:
+        st = os.fstat(f.fileno())
+        if not stat.S_ISREG(st.st_mode):
+            raise OSError(errno.EINVAL, "not a regular file", str(path))
+        if st.st_size > max_bytes:
+            raise OSError(errno.EFBIG, f"{st.st_size} bytes, over the {max_bytes // 2**20} MiB a store file may have",
+                          str(path))
+        raw = f.read(max_bytes + 1)
     try:
-        with open(path, encoding="utf-8") as f:
-            m = json.load(f)
+        return json.loads(raw.decode("utf-8"))
+    except RecursionError:
+        raise ValueError("JSON nested too deep") from None
+
+
+def _load_manifest(path: Path) -> tuple[dict[str, Any] | None, str]:
+    """(manifest, "") or (None, why it is not usable): missing, unreadable, a link or not a regular file,
+    too large, not JSON, not a JSON object."""
+    try:
+        m = read_store_json(path)
     except FileNotFoundError:
         return None, f"{path} is missing"
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        return None, f"{path} is unreadable or not valid JSON ({e})"
+    except OSError as e:
+        if e.errno == errno.ELOOP:
+            return None, f"{path} is a symlink; refused (a manifest must be a file inside its artifact)"
+        return None, f"{path} is unreadable ({e.strerror or e})"
+    except ValueError as e:  # UnicodeDecodeError and json.JSONDecodeError are ValueErrors
+        return None, f"{path} is not valid JSON ({str(e)[:200]})"
     if not isinstance(m, dict):
         return None, f"{path} is a JSON {type(m).__name__}, not an object"
     return m, ""

@@ -1,5 +1,6 @@
 import json
 import multiprocessing as mp
+import os
 import time
 from pathlib import Path
 
@@ -187,7 +188,14 @@ def test_read_only_store_still_serves_hits(tmp_path, monkeypatch):
     def no_writes(*a, **k):
         raise OSError(errno_mod.EROFS, "Read-only file system")
 
-    monkeypatch.setattr("os.open", no_writes)
+    real_open = os.open
+
+    def read_only_open(path, flags, *a, **k):  # a read-only filesystem: reading works, opening to write does not
+        if flags & (os.O_WRONLY | os.O_RDWR | os.O_CREAT):
+            no_writes()
+        return real_open(path, flags, *a, **k)
+
+    monkeypatch.setattr("os.open", read_only_open)
     monkeypatch.setattr(Path, "mkdir", no_writes)
     view, status = store.compute("s", "k", lambda o, c: pytest.fail("must not rebuild"), FIELDS)
     assert status == "reused"

@@ -133,3 +133,29 @@ def test_write_json_atomic_replaces_a_link_instead_of_writing_through_it(tmp_pat
     write_json_atomic(link, {"a": 1})
     assert victim.read_text() == VICTIM_TEXT
     assert not link.is_symlink() and '"a": 1' in link.read_text()
+
+
+@pytest.mark.parametrize("plant", ["symlink", "fifo", "huge", "deep"])
+def test_a_hostile_manifest_or_run_record_never_hangs_or_crashes_the_reader(tmp_path, victim, plant):
+    """A manifest or run record that is a link, a FIFO (opening it for reading would block forever), too large or
+    nested past the recursion limit is damage (the manifest) or skipped (the record), never a hang or a traceback."""
+    from kept_lib.engine.lineage import read_run
+    from kept_lib.engine.store import MAX_STORE_JSON_BYTES
+
+    store = _store(tmp_path)
+    view, _ = store.compute("s", "k", _build, FIELDS)
+    targets = [view.path / "manifest.json", store.root / RUNS_DIR / "r.json"]
+    targets[1].parent.mkdir(exist_ok=True)
+    for path in targets:
+        path.unlink(missing_ok=True)
+        if plant == "symlink":
+            path.symlink_to(victim)
+        elif plant == "fifo":
+            os.mkfifo(path)
+        elif plant == "huge":
+            path.write_text('{"a": "' + "x" * MAX_STORE_JSON_BYTES + '"}')  # valid JSON, one byte too many
+        else:
+            path.write_text("[" * 100_000 + "]" * 100_000)
+    damage = store.check("s", "k")
+    assert damage is not None and "manifest.json" in damage.reason
+    assert read_run(targets[1]) is None
