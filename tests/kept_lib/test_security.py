@@ -23,8 +23,15 @@ FORBIDDEN = {
 #: Calls that are safe only with a keyword argument (checked on the whole, possibly multi-line, call).
 GUARDED_CALLS = {r"\btorch\.load\s*\(": "weights_only=True", r"\bnp\.load\s*\(": "allow_pickle=False",
                  r"\bnumpy\.load\s*\(": "allow_pickle=False"}
-#: (relative path, pattern) -> written justification. Empty: nothing needs an exception today.
-ALLOWLIST: dict[tuple[str, str], str] = {}
+#: (relative path, pattern) -> written justification.
+_RESTRICTED = ("kept score reads other planners' {token: ndarray (6, 2)} pickles (Agent-Driver, OpenDriveVLA; "
+               "issue 37.5) only through _RestrictedUnpickler, whose find_class admits numpy's array/scalar "
+               "reconstruction and nothing else (tests/kept_lib/evaluation/test_planner_files.py refuses os.system, "
+               "eval, custom classes)")
+ALLOWLIST: dict[tuple[str, str], str] = {
+    ("kept_lib/evaluation/planner_files.py", r"^\s*(import|from)\s+(pickle|cPickle|_pickle|dill|joblib|cloudpickle)\b"): _RESTRICTED,
+    ("kept_lib/evaluation/planner_files.py", r"\b(pickle|cloudpickle|dill|joblib)\.(load|loads|Unpickler)\b"): _RESTRICTED,
+}
 
 
 def _sources():
