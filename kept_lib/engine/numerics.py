@@ -235,8 +235,9 @@ def describe_numerics(env: dict[str, Any]) -> str:
     cuda = env.get("cuda")
     gpu = (f"GPU {cuda.get('device')} (driver {cuda.get('driver')}, CUDA {cuda.get('cuda')})" if isinstance(cuda, dict)
            else "no GPU")
+    threads = env.get("torch_threads", "?")
     return (f"{env.get('mode', '?')} mode; {env.get('cpu_model') or '?'}, torch {env.get('torch_cpu_capability', '?')} "
-            f"kernels on {env.get('torch_threads', '?')} threads; torch {env.get('torch')}, numpy {env.get('numpy')}, "
+            f"kernels on {threads} thread{'' if threads == 1 else 's'}; torch {env.get('torch')}, numpy {env.get('numpy')}, "
             f"MKL {env.get('mkl')}, oneDNN {env.get('onednn')}, transformers {env.get('transformers')}, "
             f"hnswlib {env.get('hnswlib')}; {gpu}")
 

@@ -33,3 +33,23 @@ def test_forcing_every_stage_rewrites_the_same_bytes(store_copy, prefect_home):
     assert not changed
     assert all(after[k].keys() == before[k].keys() for k in before)
     assert sum(len(files) for files in after.values()) > 100  # every stage's files, not an empty listing
+
+
+def test_reproducible_mode_writes_the_same_bytes_whatever_the_outer_environment(tmp_path, prefect_home, monkeypatch):
+    # two fresh stores at one path (the LLaMA-Factory args name the dataroot inside it), run one after the other
+    # under outer environments that would pick other kernels and thread counts in the native mode
+    store, first = tmp_path / "store", tmp_path / "first"
+    outer = [{"ATEN_CPU_CAPABILITY": "avx512", "OMP_NUM_THREADS": "2", "MKL_CBWR": "AVX512"},
+             {"ATEN_CPU_CAPABILITY": "avx2", "OMP_NUM_THREADS": "1", "OPENBLAS_CORETYPE": "Haswell"}]
+    hashes = []
+    for env in outer:
+        for name, value in env.items():
+            monkeypatch.setenv(name, value)
+        kept(store, prefect_home, "run", "run.numerics=reproducible")
+        hashes.append({f"{stage}/{path}": sha for (stage, _), files in _content_files(store).items()
+                       for path, sha in files.items()})
+        manifest = json.loads(next(store.glob("encoder/*/manifest.json")).read_text())
+        assert manifest["environment"]["numerics"]["torch_cpu_capability"] == "DEFAULT"
+        assert manifest["environment"]["numerics"]["torch_threads"] == 1
+        store.rename(first if not first.exists() else tmp_path / "second")
+    assert hashes[0] == hashes[1] and len(hashes[0]) > 100
