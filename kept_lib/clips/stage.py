@@ -17,7 +17,7 @@ from kept_lib.clips.config import ClipsConfig, SplitConfig
 from kept_lib.engine.context import ArtifactView, StageContext, StageInputError, stage
 
 
-@stage("split", sections=("split",), description="scene-level encoder / finetune / kb / val / test subsets with a leak check")
+@stage("split", sections=("split",), outputs=("split.json",), description="scene-level encoder / finetune / kb / val / test subsets with a leak check")
 def run_split_stage(ctx: StageContext, dataset: ArtifactView) -> dict:
     """Stage ``split``: parent ``dataset``; writes ``split.json``.
 
@@ -50,7 +50,7 @@ def run_split_stage(ctx: StageContext, dataset: ArtifactView) -> dict:
     }
 
 
-@stage("clips", sections=("clips",), description="7-frame clips, ego trajectories and status, eval agents, VQA rows (Parquet)")
+@stage("clips", sections=("clips",), outputs=("eval_agents.parquet", "vqa_objects.parquet"), description="7-frame clips, ego trajectories and status, eval agents, VQA rows (Parquet)")
 def run_clips_stage(ctx: StageContext, dataset: ArtifactView, split: ArtifactView) -> dict:
     """Stage ``clips``: parents ``dataset`` and ``split``; writes the clip, eval and VQA Parquet files.
 

@@ -22,7 +22,7 @@ from kept_lib.engine.context import StageContext, stage
 SYNTHETIC_SUBDIR = "nuscenes"
 
 
-@stage("dataset", sections=("dataset",), description="synthetic nuScenes-format world, or a checked nuScenes dataroot")
+@stage("dataset", sections=("dataset",), outputs=("dataroot.json",), description="synthetic nuScenes-format world, or a checked nuScenes dataroot")
 def run_dataset_stage(ctx: StageContext) -> dict[str, Any]:
     """Produce the dataset artifact.
 

@@ -175,6 +175,9 @@ class StageSpec:
         sections: config sections that go into its key; ``sections[-1]`` is the stage's own config.
         enabled: a function of the pipeline config; a disabled stage is skipped (an ablation switch).
         description: one line for ``kept plan`` and the docs.
+        outputs: the files every artifact of the stage has, as paths relative to its folder (``fnmatch``
+            patterns: ``index/*``): checked when it is built (a stage that does not write one is a bug) and
+            when it is reused (an artifact without one is damaged and recomputed); docs/contracts.md names them.
     """
 
     name: str
@@ -182,6 +185,7 @@ class StageSpec:
     sections: tuple[str, ...]
     enabled: Callable[[Any], bool] = field(default=lambda cfg: True)
     description: str = ""
+    outputs: tuple[str, ...] = ()
 
     @cached_property
     def _input_parameters(self) -> tuple[inspect.Parameter, ...]:
@@ -264,6 +268,7 @@ def stage(
     sections: Sequence[str],
     enabled: Callable[[Any], bool] | None = None,
     description: str = "",
+    outputs: Sequence[str] = (),
 ) -> Callable[[Callable[..., dict[str, Any] | None]], StageSpec]:
     """Declare the function below as a stage; a pipeline's DAG calls it with its parents.
 
@@ -282,6 +287,6 @@ def stage(
 
     def declare(fn: Callable[..., dict[str, Any] | None]) -> StageSpec:
         _check_stage_signature(name, fn)
-        return StageSpec(name, fn, tuple(sections), enabled or (lambda cfg: True), description)
+        return StageSpec(name, fn, tuple(sections), enabled or (lambda cfg: True), description, tuple(outputs))
 
     return declare

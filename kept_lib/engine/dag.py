@@ -37,7 +37,7 @@ from kept_lib.engine.codeversion import code_version
 from kept_lib.engine.config_loading import load_config
 from kept_lib.engine.context import ArtifactView, StageContext, StageInputError, StageSpec, sequential_map
 from kept_lib.engine.run_history import run_config_facts
-from kept_lib.engine.store import ArtifactStore, artifact_key, digest
+from kept_lib.engine.store import ArtifactStore, artifact_key, missing_outputs, digest
 
 
 @dataclass(frozen=True)
@@ -135,6 +135,7 @@ class PlannedStage(BaseModel):
     config: dict[str, Any]  # resolved config sections in the key
     code_version: str  # the stage code's version, with the DAG's role bindings folded in when it has roles
     code_modules: list[str]
+    outputs: list[str] = []  # the files the stage declares (``@stage(outputs=...)``): every artifact has them
 
 
 class Plan(BaseModel):
@@ -149,6 +150,11 @@ class Plan(BaseModel):
     @property
     def names(self) -> list[str]:
         return [s.name for s in self.stages]
+
+    def outputs_markdown(self) -> str:
+        """The table of every stage's declared outputs (``@stage(outputs=...)``) that docs/contracts.md shows."""
+        rows = [f"| {s.name} | {', '.join(f'`{o}`' for o in s.outputs) or '-'} |" for s in self.stages]
+        return "\n".join(["| stage | files every artifact has (declared with `@stage(outputs=...)`) |", "| --- | --- |", *rows])
 
     def missing_ancestors(self, store: ArtifactStore, stage: str) -> str:
         """``stage/key`` of every planned stage but ``stage`` that ``store`` lacks whole, comma-joined ("" if none):
@@ -181,6 +187,11 @@ class StageGraph:
     @property
     def names(self) -> list[str]:
         return [s.name for s in self.stages]
+
+    def outputs_markdown(self) -> str:
+        """The table of every stage's declared outputs (``@stage(outputs=...)``) that docs/contracts.md shows."""
+        rows = [f"| {s.name} | {', '.join(f'`{o}`' for o in s.outputs) or '-'} |" for s in self.stages]
+        return "\n".join(["| stage | files every artifact has (declared with `@stage(outputs=...)`) |", "| --- | --- |", *rows])
 
     def wiring(self, cfg: Any) -> list[TracedStage]:
         """The enabled stages of ``cfg`` with their parents, in DAG order."""
@@ -241,6 +252,7 @@ def plan(graph: StageGraph, cfg: BaseModel, until: str | Iterable[str] | None = 
             config=config,
             code_version=version,
             code_modules=modules,
+            outputs=list(spec.outputs),
         )
     return Plan(stages=list(planned.values()))
 
@@ -293,6 +305,10 @@ def load_definition(ref: str) -> PipelineDefinition:
 def load_entry(entry: str) -> Callable[..., dict[str, Any]]:
     module, _, func = entry.partition(":")
     return getattr(importlib.import_module(module), func)
+
+
+class StageContractError(RuntimeError):
+    """A stage's code did not write a file its ``@stage(outputs=...)`` declares: a bug, not bad input."""
 
 
 def run_planned_stage(
@@ -349,6 +365,10 @@ def run_planned_stage(
         if not isinstance(summary, dict):
             raise TypeError(f"{stage.entry} returned {type(summary).__name__}, expected a summary dict")
         json.dumps(summary, default=str)  # a summary must be JSON
+        written = [p.relative_to(out_dir).as_posix() for p in out_dir.rglob("*") if p.is_file()]
+        if missing := missing_outputs(stage.outputs, written):
+            raise StageContractError(f"stage {stage.name!r} declares output(s) {', '.join(missing)} but wrote none "
+                                     f"(its entry {stage.entry} or its @stage(outputs=...) is wrong)")
         return summary
 
     manifest_fields = {
@@ -358,5 +378,6 @@ def run_planned_stage(
         "code_version": stage.code_version,
         "code_modules": stage.code_modules,
         "entry": stage.entry,
+        "outputs": stage.outputs,
     }
     return store.compute(stage.name, stage.key, build, manifest_fields, force=force)

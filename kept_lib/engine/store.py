@@ -22,6 +22,7 @@ from __future__ import annotations
 import contextlib
 import errno
 import fcntl
+import fnmatch
 import hashlib
 import json
 import logging
@@ -330,6 +331,12 @@ def key_problem(m: dict[str, Any], stage: str, key: str) -> str:
             f"({expected[:12]}): the manifest was edited")
 
 
+def missing_outputs(patterns: list[str] | tuple[str, ...], files: Any) -> list[str]:
+    """The declared output patterns (``fnmatch``, relative to the artifact) that no file of ``files`` matches."""
+    names = list(files)
+    return [p for p in patterns if not any(fnmatch.fnmatchcase(f, p) for f in names)]
+
+
 def inputs_problem(m: dict[str, Any], expected: dict[str, Any]) -> str:
     """Why manifest ``m`` does not record the inputs ``expected`` (the caller's parents, config and code
     version) that its key stands for ("" if it does): reuse then never serves an artifact whose manifest
@@ -337,6 +344,8 @@ def inputs_problem(m: dict[str, Any], expected: dict[str, Any]) -> str:
     for name in ("parents", "config", "code_version"):
         if name in expected and canonical_json(m.get(name)) != canonical_json(expected[name]):
             return f"its manifest records other {name} than the computation its key names: the manifest was edited"
+    if missing := missing_outputs(expected.get("outputs") or (), m.get("files") or {}):
+        return f"it lacks the declared output(s) {', '.join(missing)}"
     return ""
 
 

@@ -34,7 +34,7 @@ from kept_lib.engine.context import ArtifactView, StageContext, StageInputError,
 # ---------------------------------------------------------------------------------------------- baselines
 
 
-@stage("baselines", sections=("baselines",), description="stay-still, constant velocity (+yaw rate), ego MLP, retrieval-only")
+@stage("baselines", sections=("baselines",), outputs=("baselines.json", "predictions/*.parquet"), description="stay-still, constant velocity (+yaw rate), ego MLP, retrieval-only")
 def run_baselines_stage(ctx: StageContext, clips: ArtifactView, retrieve: ArtifactView) -> dict:
     """Predict every configured baseline for the configured subsets.
 
@@ -123,7 +123,9 @@ def _train_mlp_baselines(ctx: StageContext, clips_view: ArtifactView, cfg: Basel
 # ----------------------------------------------------------------------------------------------- evaluate
 
 
-@stage("evaluate", sections=("evaluate",), description="L2 / collision tables (NoAvg and TemAvg) and the HTML report")
+@stage("evaluate", sections=("evaluate",),
+       outputs=("table.parquet", "table.md", "per_step.parquet", "sample_set.json", "provenance.json", "report.html",
+                "report.md"), description="L2 / collision tables (NoAvg and TemAvg) and the HTML report")
 def run_evaluate_stage(ctx: StageContext, predict: ArtifactView, baselines: ArtifactView, clips: ArtifactView,
                        dataset: ArtifactView) -> dict:
     """Score KEPT and the baselines on the evaluated subset; write the tables and the report.

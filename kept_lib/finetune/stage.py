@@ -40,9 +40,15 @@ def _val_clips(clips_view: ArtifactView, limit: int) -> pd.DataFrame | None:
     return clips_view.read_parquet("val.parquet")
 
 
+# What every artifact of the recipe has (the adapter and merged model depend on the trainable map and
+# save_merged; data/ on the stage): kept_lib/finetune/recipe.py writes them.
+LORA_OUTPUTS = ("lineage.json", "trainable.json", "curves.parquet", "curves.png")
+
+
 # Only the tiny backbone is pretrained: a local checkpoint (real weights) arrives knowing numbers, so a
 # `vlm.model` path (e.g. in `kept ablate backbones`) skips the stage whatever `pretrain.enabled` says.
-@stage("pretrain", sections=("vlm", "pretrain"), enabled=lambda cfg: cfg.pretrain.enabled and cfg.vlm.model == "tiny",
+@stage("pretrain", sections=("vlm", "pretrain"), outputs=LORA_OUTPUTS,
+       enabled=lambda cfg: cfg.pretrain.enabled and cfg.vlm.model == "tiny",
        description="the tiny backbone's number prior: a generated kinematics corpus (never the dataset)")
 def run_pretrain(ctx: StageContext, start: ArtifactView) -> dict[str, Any]:
     """Stage ``pretrain``: train the backbone on the generated kinematics corpus (``kept_lib.finetune.kinematics``).
@@ -73,7 +79,7 @@ def run_pretrain(ctx: StageContext, start: ArtifactView) -> dict[str, Any]:
     return run_lora_stage(ctx, cfg, build, start_from=start, dataset=None, export_name="kept_pretrain")
 
 
-@stage("stage_a", sections=("vlm", "stage_a"), enabled=lambda cfg: cfg.stage_a.enabled,
+@stage("stage_a", sections=("vlm", "stage_a"), outputs=LORA_OUTPUTS, enabled=lambda cfg: cfg.stage_a.enabled,
        description="LoRA stage A: spatial VQA (class, size, distance)")
 def run_stage_a(ctx: StageContext, start: ArtifactView, dataset: ArtifactView, clips: ArtifactView) -> dict[str, Any]:
     """Stage A: spatial VQA (class, size, distance) on the CAM_FRONT t0 image of the finetune clips."""
@@ -97,7 +103,7 @@ def run_stage_a(ctx: StageContext, start: ArtifactView, dataset: ArtifactView, c
     return run_lora_stage(ctx, cfg, build, start_from=start, dataset=dataset, export_name="kept_stage_a")
 
 
-@stage("stage_b", sections=("vlm", "stage_b"), enabled=lambda cfg: cfg.stage_b.enabled,
+@stage("stage_b", sections=("vlm", "stage_b"), outputs=LORA_OUTPUTS, enabled=lambda cfg: cfg.stage_b.enabled,
        description="LoRA stage B: surround-view trajectory prediction")
 def run_stage_b(ctx: StageContext, start: ArtifactView, dataset: ArtifactView, clips: ArtifactView) -> dict[str, Any]:
     """Stage B: surround-view (6 cameras at t0) trajectory SFT on the finetune clips."""
@@ -119,7 +125,7 @@ def run_stage_b(ctx: StageContext, start: ArtifactView, dataset: ArtifactView, c
     return run_lora_stage(ctx, cfg, build, start_from=start, dataset=dataset, export_name="kept_stage_b")
 
 
-@stage("stage_c", sections=("vlm", "stage_c"), description="LoRA stage C: 7 front frames with retrieved exemplars")
+@stage("stage_c", sections=("vlm", "stage_c"), outputs=LORA_OUTPUTS, description="LoRA stage C: 7 front frames with retrieved exemplars")
 def run_stage_c(ctx: StageContext, start: ArtifactView, dataset: ArtifactView, clips: ArtifactView,
                 retrieve: ArtifactView) -> dict[str, Any]:
     """Stage C: front-view 7-frame trajectory SFT with top-K retrieved exemplars, as at inference (``retrieve``

@@ -35,7 +35,7 @@ if TYPE_CHECKING:
 # ------------------------------------------------------------------------------------------------ kb stage
 
 
-@stage("kb", sections=("kb",), description="clip embeddings and the k-means + per-cluster HNSW knowledge base")
+@stage("kb", sections=("kb",), outputs=("embeddings/kb.parquet", "index/metadata.json"), description="clip embeddings and the k-means + per-cluster HNSW knowledge base")
 def run_kb_stage(ctx: StageContext, dataset: ArtifactView, clips: ArtifactView, encoder: ArtifactView, *,
                  embed_fn: EmbedFn | None = None) -> dict[str, Any]:
     """Embed the kb/finetune/val/test clips and build the knowledge-base index over the kb clips.
@@ -162,7 +162,7 @@ def _embed_subsets(ctx: StageContext, cfg: KBConfig, tables: dict[str, pd.DataFr
 # ------------------------------------------------------------------------------------------------ retrieve stage
 
 
-@stage("retrieve", sections=("retrieve",), description="top-K neighbours (other scenes only) for every finetune / val / test clip")
+@stage("retrieve", sections=("retrieve",), outputs=("*.parquet",), description="top-K neighbours (other scenes only) for every finetune / val / test clip")
 def run_retrieve_stage(ctx: StageContext, kb: ArtifactView, clips: ArtifactView) -> dict[str, Any]:
     """Top-K kb neighbours of every finetune/val/test clip (never from its own scene), plus the benchmark.
 

@@ -14,7 +14,8 @@ from kept_lib.engine.context import ArtifactView, StageContext, StageInputError,
 from kept_lib.video_encoder.config import EncoderTrainConfig
 
 
-@stage("encoder", sections=("encoder",), description="TFSF video encoder, self-supervised with hard negatives")
+@stage("encoder", sections=("encoder",),
+       outputs=("model.safetensors", "encoder_config.json", "curves.parquet", "curves.png"), description="TFSF video encoder, self-supervised with hard negatives")
 def run_encoder_stage(ctx: StageContext, dataset: ArtifactView, clips: ArtifactView) -> dict:
     """Stage ``encoder``: train the TFSF encoder on clips/encoder.parquet; save the best-validation checkpoint.
 

@@ -28,7 +28,7 @@ _CLIP_COLUMNS = ("clip_id", "scene_name", "front_paths", "hist_x", "hist_y", "hi
 # ----------------------------------------------------------------------------------------------- backbone
 
 
-@stage("backbone", sections=("vlm",), description="the Qwen2-VL backbone: tiny or a grafted GGUF LM (built here), or local weights")
+@stage("backbone", sections=("vlm",), outputs=("model_source.json",), description="the Qwen2-VL backbone: tiny or a grafted GGUF LM (built here), or local weights")
 def run_backbone_stage(ctx: StageContext) -> dict[str, Any]:
     """Stage ``backbone``: build (tiny, a graft) or validate (local checkpoint) the VLM.
 
@@ -109,7 +109,7 @@ def _check_image_paths(cfg: PredictConfig, dataroot, rows, exemplars) -> None:
         check_table_paths(dataroot, pd.DataFrame(shown), "the clips artifact's kb.parquet", columns=("front_paths",))
 
 
-@stage("predict", sections=("vlm", "predict"), description="RAG generation on the evaluation subset, parsed to trajectories")
+@stage("predict", sections=("vlm", "predict"), outputs=("predictions.parquet",), description="RAG generation on the evaluation subset, parsed to trajectories")
 def run_predict_stage(ctx: StageContext, model: ArtifactView, dataset: ArtifactView, clips: ArtifactView,
                       retrieve: ArtifactView) -> dict[str, Any]:
     """Stage ``predict``: runs ``model``'s ``model/`` (Stage C in the DAG) on the clips, with ``retrieve``'s
