@@ -186,6 +186,9 @@ def _add_export_score_parsers(sub) -> None:
     sc.add_argument("--strict", action="store_true", help="fail (exit 2) if a sample-set token has no entry in the file")
     sc.add_argument("--label", default=None, metavar="NAME", help="row name in the table (default: the file name)")
     _add_config_args(sc)
+    sv = sub.add_parser("server", help="a persistent local Prefect server that runs use (start | stop | status)")
+    sv.add_argument("action", choices=["start", "stop", "status"])
+    sv.add_argument("--port", type=int, default=None, help="the port of `start` (default 4242)")
 
 
 def _store(args):
@@ -586,7 +589,7 @@ def cmd_artifacts(args) -> int:
 
 
 def cmd_show(args) -> int:
-    from kept_lib.engine.lineage import describe_artifact
+    from kept_lib.engine.lineage import describe_artifact, training_curves
     from kept_lib.engine.run_history import provenance_facts, provenance_lines
 
     t = _resolve_planned(args, args.artifact)
@@ -599,9 +602,10 @@ def cmd_show(args) -> int:
         print(f"WARNING    do not trust these numbers: {problem} (`kept verify {t.stage}/{t.key[:12]}`)")
     made_by = provenance_lines(provenance_facts(t.store, t.stage, t.key))  # made by, date, code, machine
     made_by += _numerics_lines(manifest)
+    made_by += [f"curves     {st}/{k[:12]}: {path}" for st, k, path in training_curves(t.store, t.stage, t.key)]
     if t.stage == "evaluate":
         return _show_evaluate(t, manifest, made_by)
-    print("\n".join(line for line in made_by if line.startswith(("made by", "machine", "numerics", "NOTE"))))  # describe has the rest
+    print("\n".join(line for line in made_by if line.startswith(("made by", "machine", "numerics", "NOTE", "curves"))))  # describe has the rest
     print(describe_artifact(t.store, t.stage, t.key))
     return 0
 
@@ -966,6 +970,27 @@ def cmd_score(args) -> int:
     return 0
 
 
+def cmd_server(args) -> int:
+    """``kept server start | stop | status`` (flows/server.py)."""
+    from flows import server
+
+    if args.action == "start":
+        try:
+            url, what = server.start(args.port or server.DEFAULT_PORT)
+        except RuntimeError as e:
+            raise UsageError(str(e)) from None
+        print(f"kept server {what}: {url} (home {server.server_home()}); runs use it until `kept server stop`")
+    elif args.action == "stop":
+        print("kept server stopped" if server.stop() else "kept server: none was running")
+    else:
+        st = server.status()
+        state = ("running, answering" if st["healthy"] else "running, not answering yet") if st["running"] else "not running"
+        print(f"kept server {state}: {st['url'] or '-'} (pid {st['pid'] or '-'}, home {st['home']})")
+        if os.environ.get("PREFECT_API_URL") and st["running"] and os.environ["PREFECT_API_URL"] != st["url"]:
+            print(f"note: PREFECT_API_URL={os.environ['PREFECT_API_URL']} is set, so runs use that server instead")
+    return 0
+
+
 COMMANDS = {
     "run": cmd_run,
     "ablate": cmd_ablate,
@@ -982,6 +1007,7 @@ COMMANDS = {
     "results": cmd_results,
     "runs": cmd_runs,
     "diff": cmd_diff,
+    "server": cmd_server,
 }
 
 
