@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from kept_lib.engine.store import digest
+from kept_lib.vlm.config import GRAFT_PRESETS
 
 TINY_BANNER = ("Demo model: the tiny randomly initialised Qwen2-VL built by the backbone stage (vlm.model=tiny), "
                "fine-tuned for minutes on CPU. These numbers check that the pipeline works end to end; they are "
@@ -41,6 +42,11 @@ def _backbone(manifest: dict[str, Any] | None) -> dict[str, Any]:
     if model == "tiny":
         return {"kind": "tiny", "model": "tiny", "text": ("tiny Qwen2-VL from random weights (demo backbone, vlm.model=tiny; first trained on a "
                                                                "generated kinematics corpus when the pretrain stage is on, the default)")}
+    if model in GRAFT_PRESETS or str(model).lower().endswith(".gguf"):  # kept_lib.vlm.graft: a pretrained LM
+        source = GRAFT_PRESETS[model][1] if model in GRAFT_PRESETS else str(model)
+        return {"kind": "graft", "model": model,
+                "text": (f"{model}: the pretrained language model of {Path(source).name} grafted onto a Qwen2-VL "
+                         "with a vision tower and projector from a seeded init (vlm.model, kept_lib/vlm/graft.py)")}
     return {"kind": "checkpoint", "model": model, "text": f"{Path(str(model)).name} (local checkpoint {model})"}
 
 

@@ -117,3 +117,12 @@ def test_run_differences_from_the_defaults_are_the_overrides_given():
     facts = _run_facts(["predict.top_k=1", "kb.n_clusters=7", "encoder.epochs=2"])
     assert set(facts["differences_from_defaults"]) - base == {"encoder.epochs=2", "kb.n_clusters=7", "predict.top_k=1"}
     assert set(_run_facts(["predict.top_k=2"])["differences_from_defaults"]) == base  # the default value
+
+
+def test_a_grafted_backbone_is_named_as_a_graft_not_a_local_checkpoint():
+    from kept_lib.evaluation.provenance import _backbone
+
+    graft = _backbone({"config": {"vlm": {"model": "smollm2-135m"}}})
+    assert graft["kind"] == "graft" and "SmolLM2-135M-Instruct" in graft["text"] and "local checkpoint" not in graft["text"]
+    assert _backbone({"config": {"vlm": {"model": "/m/any.gguf"}}})["kind"] == "graft"
+    assert _backbone({"config": {"vlm": {"model": "/models/Qwen2-VL-2B"}}})["kind"] == "checkpoint"
