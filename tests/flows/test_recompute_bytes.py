@@ -20,13 +20,17 @@ def _content_files(store) -> dict[tuple[str, str], dict[str, str]]:
     return out
 
 
-def test_forcing_every_stage_rewrites_the_same_bytes(store_copy, prefect_home):
-    before = _content_files(store_copy)
+def test_forcing_every_stage_rewrites_the_same_bytes(tmp_path, prefect_home):
+    # a store of its own, not a copy of the session's: some files name their store's absolute path (a LoRA
+    # adapter's base model, the LLaMA-Factory args' dataroot), which a copy at another path cannot keep
+    store = tmp_path / "store"
+    kept(store, prefect_home, "run")
+    before = _content_files(store)
     # one process forces all stages: each rebuilds on its parents' rebuilt folders, so a difference anywhere
     # would also reach every descendant's inputs
-    kept(store_copy, prefect_home, "run", *(arg for stage in STAGES for arg in ("--force", stage)))
-    assert {stage: r["status"] for stage, r in last_run(store_copy).items()} == {stage: "forced" for stage in STAGES}
-    after = _content_files(store_copy)
+    kept(store, prefect_home, "run", *(arg for stage in STAGES for arg in ("--force", stage)))
+    assert {stage: r["status"] for stage, r in last_run(store).items()} == {stage: "forced" for stage in STAGES}
+    after = _content_files(store)
     assert after.keys() == before.keys()
     changed = {f"{stage}/{key[:12]}/{path}" for (stage, key), files in after.items()
                for path, sha in files.items() if before[(stage, key)].get(path) != sha}
