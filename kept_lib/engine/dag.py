@@ -233,6 +233,9 @@ def plan(graph: StageGraph, cfg: BaseModel, until: str | Iterable[str] | None = 
         targets = [until] if isinstance(until, str) else list(until)
         wanted = {a for t in targets for a in graph.ancestors(t, cfg)}
     planned: dict[str, PlannedStage] = {}
+    # ``run`` is in no key (where the store is, progress bars), but its numeric mode decides the bytes: a
+    # reproducible run must never reuse a native artifact of the same config (docs/reproducibility.md).
+    numerics = getattr(getattr(cfg, "run", None), "numerics", "native")
     for traced in wiring:
         spec = traced.spec
         if spec.name not in wanted:
@@ -243,6 +246,8 @@ def plan(graph: StageGraph, cfg: BaseModel, until: str | Iterable[str] | None = 
         roles = {param: parent for param, parent in traced.inputs.items() if param != parent}
         if roles:  # which parent plays which role is the DAG's, not the function's: part of what the key names
             version = digest({"code": version, "roles": roles}, len(version))
+        if numerics != "native":  # the reproducible mode computes other floats: another result, another key
+            version = digest({"code": version, "numerics": numerics}, len(version))
         planned[spec.name] = PlannedStage(
             name=spec.name,
             key=artifact_key(spec.name, version, config, parents),

@@ -150,3 +150,17 @@ def test_show_lines_say_when_the_quoted_run_differs():
     assert len(numerics_lines(ours, {**quoted, "numerics": same_kernels})) == 1
     assert "records no numeric environment" in numerics_lines(ours, quoted)[1]
     assert numerics_lines(None, None)[0].startswith("numerics   not recorded")
+
+
+def test_the_numeric_mode_is_part_of_every_key():
+    """A key names one result: the reproducible mode computes other floats, so no stage shares a key with its
+    native twin (a native store is never reused by a reproducible run), and native keys do not name the mode."""
+    from kept_lib.engine.dag import plan
+    from kept_lib.pipeline import KEPT
+
+    default = plan(KEPT.graph, KEPT.load_config())
+    native = plan(KEPT.graph, KEPT.load_config([], ["run.numerics=native"]))
+    reproducible = plan(KEPT.graph, KEPT.load_config([], ["run.numerics=reproducible"]))
+    assert [s.key for s in native.stages] == [s.key for s in default.stages]
+    assert not {s.key for s in reproducible.stages} & {s.key for s in native.stages}
+    assert [s.config for s in reproducible.stages] == [s.config for s in native.stages]  # same sections: the code version moves
