@@ -1,7 +1,7 @@
 """Prefect artifacts of one stage, made inside its task run so the UI hangs them on that task run.
 
-Each stage publishes its summary as a markdown artifact (``kept-<stage>``), its top-level Parquet tables
-(``latency.parquet``, ``table.parquet``) as table artifacts and its HTML report as a link; the run's
+Each stage publishes its summary as a markdown artifact (``kept-<stage>``), its top-level ``table.parquet``
+and retrieve's ``latency_table`` (from its summary) as table artifacts and its HTML report as a link; the run's
 lineage table (``kept-lineage``) is the flow run's (flows/runner.py).
 """
 
@@ -16,7 +16,7 @@ from prefect.artifacts import create_link_artifact, create_markdown_artifact, cr
 from kept_lib.engine.context import ArtifactView
 
 # Top-level Parquet files of an artifact that are published as Prefect table artifacts.
-TABLE_FILES = {"latency.parquet", "table.parquet"}
+TABLE_FILES = {"table.parquet"}
 
 
 def artifact_key_for(text: str) -> str:
@@ -35,6 +35,10 @@ def publish_stage(view: ArtifactView, status: str) -> None:
         if name.endswith(".md") and "/" not in name:
             md += "\n" + (view.path / name).read_text(encoding="utf-8")
     create_markdown_artifact(key=artifact_key_for(f"kept-{stage}"), markdown=md, description=f"{stage} summary")
+    if isinstance(summary.get("latency_table"), list) and summary["latency_table"]:  # retrieve's benchmark (a
+        # timing, so it lives in the manifest's summary, not in a content file)
+        create_table_artifact(key=artifact_key_for(f"kept-{stage}-latency"), table=summary["latency_table"][:200],
+                              description=f"{stage} latency / recall per strategy ({key[:12]})")
     for name in view.manifest.get("files", {}):
         if name in TABLE_FILES:
             import pandas as pd

@@ -66,7 +66,8 @@ def load_kept_predictions(view: ArtifactView, cfg: EvaluateConfig, clips: pd.Dat
         "n_predicted": int(len(pred)),
         "n_parsed": int(pred["parsed"].astype(bool).sum()),
         "n_fallback_used": int(pred["fallback_used"].astype(bool).sum()),
-        "latency_s_mean": float(pred["latency_s"].mean()) if "latency_s" in pred.columns and len(pred) else None,
+        # a timing, from predict's manifest (never from a content file): evaluate's summary carries it on
+        "latency_s_mean": (view.summary or {}).get("latency_s_mean"),
         "input_protocol": kept_input_protocol(view.config),
     }
     p = INPUT_PROTOCOLS.get(info["input_protocol"])

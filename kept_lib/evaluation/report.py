@@ -133,8 +133,6 @@ def render_report(
     protocol_line = input_protocol_line(kept_label, kept_info.get("input_protocol"))
     h.append(f"<p>{html.escape(protocol_line).replace('`', '')}</p>")
     md += [protocol_line, ""]
-    if kept_info.get("latency_s_mean") is not None:
-        h.append(f"<p>{kept_label} mean generation latency: {kept_info['latency_s_mean']:.3f} s per clip.</p>")
 
     h.append("<h2>Metrics (L2 in m, collision in %)</h2>")
     metrics, bookkeeping = report_tables(table)

@@ -252,3 +252,15 @@ def test_the_report_fits_a_laptop_page_in_a_real_browser(tmp_path, parents):
     assert layout["page"] <= layout["view"], layout
     for width, room in layout["tables"]:
         assert width <= room, layout
+
+
+def test_the_generation_latency_comes_from_predicts_manifest_never_a_content_file(tmp_path, parents):
+    """A timing is no content (docs/reproducibility.md): evaluate's summary takes predict's ``latency_s_mean``
+    from its manifest, and neither the report nor the tables name it."""
+    timed = dict(parents)
+    p = parents["predict"]
+    timed["predict"] = ArtifactView(p.stage, p.key, p.path, {**p.manifest, "summary": {"latency_s_mean": 0.731}})
+    summary, out = _run(tmp_path, timed, n_report_clips=0, object_level_ratio=False, exact_collision=False)
+    assert summary["kept_latency_s_mean"] == pytest.approx(0.731)
+    for name in ("report.html", "report.md", "table.md"):
+        assert "0.731" not in (out / name).read_text() and "latency" not in (out / name).read_text().lower()
