@@ -41,7 +41,11 @@ def config_digest(cfg_dump: dict[str, Any]) -> str:
     """12 hex digits naming a whole pipeline config (a ``model_dump(mode="json")``), the ``store`` and ``run``
     sections left out. Run records store it; ``kept show`` / ``lineage`` print it; ``kept config --digest``
     looks it up."""
-    return digest({k: v for k, v in cfg_dump.items() if k not in NON_RESULT_SECTIONS}, 12)
+    kept = {k: v for k, v in cfg_dump.items() if k not in NON_RESULT_SECTIONS}
+    numerics = (cfg_dump.get("run") or {}).get("numerics", "native")
+    if numerics != "native":  # the one `run` field that changes a result (it is in every key too)
+        kept["run.numerics"] = numerics
+    return digest(kept, 12)
 
 
 def artifact_config_digest(manifest: dict[str, Any]) -> str:
@@ -99,8 +103,9 @@ def machine_text(machine: dict[str, Any] | None) -> str:
 
 def result_overrides(overrides: list[str] | tuple[str, ...]) -> list[str]:
     """The overrides that can change a result: ``store.*`` and ``run.*`` ones (where the store is, progress
-    bars) are left out, as they are of the config digest."""
-    return [o for o in overrides if o.partition("=")[0].strip().split(".")[0] not in NON_RESULT_SECTIONS]
+    bars) are left out, as they are of the config digest, but for ``run.numerics``, which changes the numbers."""
+    return [o for o in overrides if o.partition("=")[0].strip() == "run.numerics"
+            or o.partition("=")[0].strip().split(".")[0] not in NON_RESULT_SECTIONS]
 
 
 @dataclass

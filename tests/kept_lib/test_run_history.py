@@ -82,3 +82,15 @@ def test_config_differences_match_a_brute_force_comparison_of_random_configs():
 
 def test_flatten_config_keeps_lists_as_values():
     assert flatten_config({"a": {"b": [1, 2], "c": {"d": None}}}) == {"a.b": [1, 2], "a.c.d": None}
+
+
+def test_the_numeric_mode_tells_runs_apart_where_other_run_settings_do_not():
+    from kept_lib.engine.lineage import config_digest, result_overrides
+    from kept_lib.pipeline import KEPT
+
+    native = KEPT.load_config().model_dump(mode="json")
+    quiet = KEPT.load_config([], ["run.show_progress=false"]).model_dump(mode="json")
+    reproducible = KEPT.load_config([], ["run.numerics=reproducible"]).model_dump(mode="json")
+    assert config_digest(quiet) == config_digest(native) != config_digest(reproducible)
+    assert result_overrides(["run.show_progress=false", "store.root=/x", "run.numerics=reproducible", "kb.seed=1"]) == [
+        "run.numerics=reproducible", "kb.seed=1"]
