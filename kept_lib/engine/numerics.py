@@ -96,9 +96,8 @@ def configure_torch() -> None:
 def numeric_environment() -> dict[str, Any]:
     """What this process's floats depend on, for the manifest: mode, CPU, ISA level, threads, library builds.
 
-    Torch's kernels and threads are read only if torch is loaded: a process that never imported it computed no
-    torch float (a one-stage recompute of a stage without torch would otherwise pay its ~2 s import just to
-    write its manifest). CUDA facts only when a GPU is in use.
+    Loads torch if it is not loaded (a manifest is written by a process that just computed a stage, so it
+    usually is); CUDA facts only when a GPU is in use.
     """
     from importlib import metadata
 
@@ -109,9 +108,9 @@ def numeric_environment() -> dict[str, Any]:
             env[dist] = metadata.version(dist)
         except metadata.PackageNotFoundError:
             env[dist] = None
-    torch = sys.modules.get("torch")
-    if torch is None:
-        env["torch_loaded"] = False
+    try:
+        import torch
+    except ImportError:
         return env
     env["torch_cpu_capability"] = torch.backends.cpu.get_cpu_capability()
     env["torch_threads"] = torch.get_num_threads()

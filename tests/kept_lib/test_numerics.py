@@ -86,13 +86,12 @@ def test_config_switch_is_validated():
 
 
 def test_environment_record_names_cpu_kernels_threads_and_versions():
-    import torch  # a process that computed with torch (the record reads torch's settings only then)
-
     env = numeric_environment()
     json.dumps(env)  # a manifest field
     assert env["mode"] in ("native", "reproducible")
     for field in ("torch", "numpy", "scikit-learn", "transformers", "hnswlib", "mkl", "onednn"):
         assert isinstance(env[field], str) and env[field][0].isdigit(), field
+    import torch
 
     assert env["torch_cpu_capability"] == torch.backends.cpu.get_cpu_capability()
     assert env["torch_threads"] == torch.get_num_threads() and env["torch_interop_threads"] >= 1
@@ -165,15 +164,3 @@ def test_the_numeric_mode_is_part_of_every_key():
     assert [s.key for s in native.stages] == [s.key for s in default.stages]
     assert not {s.key for s in reproducible.stages} & {s.key for s in native.stages}
     assert [s.config for s in reproducible.stages] == [s.config for s in native.stages]  # same sections: the code version moves
-
-
-def test_writing_a_manifest_does_not_load_torch():
-    """A stage that never imported torch computed no torch float: its manifest says so instead of paying the
-    import (seconds) to describe kernels it did not use."""
-    import subprocess
-    import sys
-
-    code = ("import sys; from kept_lib.engine.numerics import numeric_environment; env = numeric_environment(); "
-            "print('torch' in sys.modules, env.get('torch_loaded'), 'torch_cpu_capability' in env)")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
-    assert out == ["False", "False", "False"]
