@@ -73,10 +73,15 @@ def headline(summary: dict[str, Any], limit: int = 4) -> str:
 
     >>> headline({"kept_uniad_noavg_L2_avg": 5.651, "n": 3, "methods": ["KEPT"]})
     'kept_uniad_noavg_L2_avg 5.651'
+    >>> headline({"kept_kept_authors_L2_avg": 2.9, "kept_stp3_temavg_L2_avg": 1.8, "kept_uniad_noavg_L2_avg": 3.0}, 2)
+    'kept_uniad_noavg_L2_avg 3, kept_stp3_temavg_L2_avg 1.8'
     """
     scalars = {k: v for k, v in summary.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
     own = {k: v for k, v in scalars.items() if k.startswith("kept_") and not k.endswith("_latency_s_mean")}
-    chosen = list((own or scalars).items())[:limit]
+    # the published protocols first (the manifest's summary is sorted, which would put kept_authors first)
+    rank = {"uniad_noavg": 0, "stp3_temavg": 1, "vad_temavg": 2}
+    order = sorted(own, key=lambda k: (next((r for p, r in rank.items() if f"kept_{p}_" in k), len(rank)), k))
+    chosen = [(k, own[k]) for k in order][:limit] if own else list(scalars.items())[:limit]
     return ", ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in chosen)
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from kept_lib.clips.geometry import to_frame, to_sensor_frame, wrap_angle, yaw_of, yaw_rotation
+from kept_lib.clips.geometry import atan2, to_frame, to_sensor_frame, wrap_angle, yaw_of, yaw_rotation
 from kept_lib.clips.tables import Annotations, Keyframes, gather_annotations
 
 
@@ -36,11 +36,11 @@ def eval_agent_columns(kf: Keyframes, ann: Annotations, clip_id: np.ndarray, g: 
     box_in_lidar = np.einsum("aij,ajk->aik", to_lidar, ann.rotation[a])
     # The converters take the devkit's ``orientation.yaw_pitch_roll[0]``, i.e. atan2(2(wz − xy), 1 − 2(y² + z²)) =
     # atan2(−R01, R00): with the sensor's tilt that differs from the heading of the box axis by ~1e-6 rad.
-    lidar_yaw = np.arctan2(-box_in_lidar[:, 0, 1], box_in_lidar[:, 0, 0])
+    lidar_yaw = atan2(-box_in_lidar[:, 0, 1], box_in_lidar[:, 0, 0])
     ego_rot = lid["ego_rotation"][t0]
     # ST-P3's t0 frame turns by the devkit's yaw_pitch_roll[0] of the ego pose, atan2(−R01, R00) (it differs from
     # the heading atan2(R10, R00) by ~1e-4 rad when the ego pitches and rolls)
-    level_rot = yaw_rotation(np.arctan2(-ego_rot[:, 0, 1], ego_rot[:, 0, 0]))
+    level_rot = yaw_rotation(atan2(-ego_rot[:, 0, 1], ego_rot[:, 0, 0]))
     level = to_frame(glob, lid["ego_translation"][t0], level_rot)[:, 0]
     level_axis = np.einsum("aji,aj->ai", level_rot, ann.rotation[a][:, :, 0])
     return {
@@ -52,7 +52,7 @@ def eval_agent_columns(kf: Keyframes, ann: Annotations, clip_id: np.ndarray, g: 
         "y": center[:, 1],
         "width": ann.size[a, 0],
         "length": ann.size[a, 1],
-        "yaw": np.arctan2(heading[:, 1], heading[:, 0]),
+        "yaw": atan2(heading[:, 1], heading[:, 0]),
         "z": center[:, 2],
         "height": ann.size[a, 2],
         "lidar_x": lidar[:, 0],
@@ -60,7 +60,7 @@ def eval_agent_columns(kf: Keyframes, ann: Annotations, clip_id: np.ndarray, g: 
         "lidar_yaw": lidar_yaw,
         "level_x": level[:, 0],
         "level_y": level[:, 1],
-        "level_yaw": np.arctan2(level_axis[:, 1], level_axis[:, 0]),
+        "level_yaw": atan2(level_axis[:, 1], level_axis[:, 0]),
         # the KEPT authors' eval_collision.py: global box heading minus the t0 ego heading, both atan2(R10, R00)
         "yaw_diff": wrap_angle(yaw_of(ann.rotation[a]) - yaw_of(ego_rot)),
     }

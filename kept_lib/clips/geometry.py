@@ -7,6 +7,8 @@ Everything here works on whole arrays, one call per table, never one call per po
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -36,9 +38,22 @@ def quaternion_to_matrix(q: np.ndarray) -> np.ndarray:
     return r
 
 
+def atan2(y: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """``arctan2`` through the C library's scalar ``atan2``, element by element, ``(...) , (...) -> (...)``.
+
+    numpy's own ``arctan2`` runs SIMD kernels (AVX-512 SVML) on the body of an array and the scalar libm on its
+    unaligned head and tail, which differ in the last bit; which elements land where depends on the array's
+    memory alignment, so one input gave other bytes from one process to the next (a heading of exactly pi then
+    wrapped to -pi). One code path for every element makes a recompute byte-identical (docs/reproducibility.md).
+    """
+    y, x = np.broadcast_arrays(np.asarray(y, np.float64), np.asarray(x, np.float64))
+    out = np.fromiter(map(math.atan2, y.ravel().tolist(), x.ravel().tolist()), np.float64, count=y.size)
+    return out.reshape(y.shape)
+
+
 def yaw_of(rot: np.ndarray) -> np.ndarray:
     """Heading (rad) of the body x axis projected on the ground plane, ``(..., 3, 3) -> (...)``."""
-    return np.arctan2(rot[..., 1, 0], rot[..., 0, 0])
+    return atan2(rot[..., 1, 0], rot[..., 0, 0])
 
 
 def wrap_angle(a: np.ndarray) -> np.ndarray:

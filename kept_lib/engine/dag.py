@@ -37,7 +37,7 @@ from kept_lib.engine.codeversion import code_version
 from kept_lib.engine.config_loading import load_config
 from kept_lib.engine.context import ArtifactView, StageContext, StageInputError, StageSpec, sequential_map
 from kept_lib.engine.run_history import run_config_facts
-from kept_lib.engine.store import ArtifactStore, artifact_key, missing_outputs, digest
+from kept_lib.engine.store import ArtifactStore, StageContractError, artifact_key, digest  # noqa: F401 (StageContractError: re-exported)
 
 
 @dataclass(frozen=True)
@@ -312,10 +312,6 @@ def load_entry(entry: str) -> Callable[..., dict[str, Any]]:
     return getattr(importlib.import_module(module), func)
 
 
-class StageContractError(RuntimeError):
-    """A stage's code did not write a file its ``@stage(outputs=...)`` declares: a bug, not bad input."""
-
-
 def run_planned_stage(
     store: ArtifactStore,
     stage: PlannedStage,
@@ -370,10 +366,6 @@ def run_planned_stage(
         if not isinstance(summary, dict):
             raise TypeError(f"{stage.entry} returned {type(summary).__name__}, expected a summary dict")
         json.dumps(summary, default=str)  # a summary must be JSON
-        written = [p.relative_to(out_dir).as_posix() for p in out_dir.rglob("*") if p.is_file()]
-        if missing := missing_outputs(stage.outputs, written):
-            raise StageContractError(f"stage {stage.name!r} declares output(s) {', '.join(missing)} but wrote none "
-                                     f"(its entry {stage.entry} or its @stage(outputs=...) is wrong)")
         return summary
 
     manifest_fields = {

@@ -58,6 +58,10 @@ class StoreError(RuntimeError):
     """The store cannot be used (read-only, full disk, a manifest pointing outside its folder...)."""
 
 
+class StageContractError(RuntimeError):
+    """A build did not write a file its stage declares (``@stage(outputs=...)``): a bug, not bad input."""
+
+
 class ArtifactRef(BaseModel):
     """The small reference a Prefect task returns (persisted as JSON, never the data itself)."""
 
@@ -624,6 +628,9 @@ class ArtifactStore:
                 require_free_space(tmp, 0, f"stage {stage!r}")  # a full disk stops it before any work, not after
                 summary = build(tmp, ckpt)
                 files, stamps = self._hash_files(tmp)
+                if missing := missing_outputs(manifest_fields.get("outputs") or (), files):
+                    raise StageContractError(f"stage {stage!r} declares output(s) {', '.join(missing)} but wrote none "
+                                             f"(its entry {manifest_fields.get('entry')} or its @stage(outputs=...) is wrong)")
                 manifest = {
                     "schema": MANIFEST_SCHEMA,
                     "stage": stage,

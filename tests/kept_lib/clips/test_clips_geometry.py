@@ -119,3 +119,23 @@ def test_scenes_do_not_leak_into_each_other_and_duplicates_raise():
     np.testing.assert_allclose(k["speed"], 2.0)
     with pytest.raises(ValueError, match="non-increasing"):
         ego_kinematics(xy, np.zeros(5), np.array([0, 0, 1, 0, 5], dtype=np.int64), start, end)
+
+
+def test_atan2_gives_every_element_the_same_bits_wherever_it_sits_in_memory():
+    """numpy's arctan2 takes SIMD kernels for an array's aligned body and libm for its head and tail, so one
+    heading came out in other bits from one process to the next (a difference of exactly pi wrapping to -pi).
+    ``atan2`` equals ``math.atan2`` bit for bit at every offset of the same values."""
+    import math
+
+    import numpy as np
+
+    from kept_lib.clips.geometry import atan2
+
+    rng = np.random.default_rng(0)
+    y, x = rng.normal(size=4099), rng.normal(size=4099)
+    y[::7], x[::7] = 1e-16, -1.0  # headings a hair from pi, where the wrap decides the sign
+    naive = np.array([math.atan2(a, b) for a, b in zip(y.tolist(), x.tolist())])
+    for offset in range(9):
+        got = atan2(y[offset:], x[offset:])
+        assert got.tobytes() == naive[offset:].tobytes(), offset
+    assert atan2(np.zeros((2, 3)), np.ones((2, 3))).shape == (2, 3)
