@@ -77,6 +77,26 @@ def build_toy_store(store: Path, overrides: tuple[str, ...] = NO_DELAY) -> dict[
     return keys
 
 
+def toy_store_blocked_on_double(store: Path) -> int:
+    """A toy store with ``source`` built and ``double``'s key lock held by this process (as if another process
+    were computing it): a `kept run` of the toy then blocks on that lock. Returns the lock's fd (close it to
+    release the lock)."""
+    import fcntl
+
+    from kept_lib.engine.dag import load_definition, plan, run_planned_stage
+    from kept_lib.engine.store import ArtifactStore
+
+    definition = load_definition(TOY)
+    cfg = definition.load_config([], list(NO_DELAY))
+    the_plan = plan(definition.graph, cfg)
+    run_planned_stage(ArtifactStore(store), the_plan.get("source"), cfg, show_progress=False)
+    locks = store / "double" / ".locks"
+    locks.mkdir(parents=True)
+    held = os.open(locks / f"{the_plan.get('double').key}.lock", os.O_CREAT | os.O_RDWR)
+    fcntl.flock(held, fcntl.LOCK_EX)
+    return held
+
+
 def stage_lines(console: str) -> dict[str, str]:
     """stage -> status of the one-line-per-stage console output (flows/console.py ``stage_line``)."""
     import re

@@ -8,7 +8,6 @@ runs in the main thread, the SIGTERM interrupts the wait, and the process exits 
 
 from __future__ import annotations
 
-import fcntl
 import json
 import os
 import signal
@@ -17,7 +16,7 @@ import sys
 import time
 
 import pytest
-from _inprocess import ASSETS, NO_DELAY, TOY
+from _inprocess import ASSETS, NO_DELAY, TOY, toy_store_blocked_on_double
 from _smoke import REPO, with_prefect_api
 
 from flows.shutdown import EXIT_GRACE_S
@@ -27,18 +26,8 @@ pytestmark = [pytest.mark.slow, pytest.mark.prefect]
 
 def test_sigterm_while_waiting_on_a_store_lock_exits_promptly(tmp_path, monkeypatch):
     monkeypatch.syspath_prepend(str(ASSETS))
-    from kept_lib.engine.dag import load_definition, plan, run_planned_stage
-    from kept_lib.engine.store import ArtifactStore
-
-    definition = load_definition(TOY)
-    cfg = definition.load_config([], list(NO_DELAY))
-    the_plan = plan(definition.graph, cfg)
     store = tmp_path / "store"
-    run_planned_stage(ArtifactStore(store), the_plan.get("source"), cfg, show_progress=False)
-    locks = store / "double" / ".locks"
-    locks.mkdir(parents=True)
-    held = os.open(locks / f"{the_plan.get('double').key}.lock", os.O_CREAT | os.O_RDWR)
-    fcntl.flock(held, fcntl.LOCK_EX)  # "another process" is computing double
+    held = toy_store_blocked_on_double(store)  # "another process" is computing double
 
     env = with_prefect_api({**os.environ, "PYTHONPATH": os.pathsep.join([str(ASSETS), str(REPO)]),
                             "KEPT_ARTIFACTS": str(store), "PREFECT_HOME": str(tmp_path / "prefect-home")})

@@ -3,7 +3,6 @@ other child are ended by flows/reaper.py once the run is gone."""
 
 from __future__ import annotations
 
-import fcntl
 import os
 import signal
 import subprocess
@@ -12,7 +11,7 @@ import time
 from pathlib import Path
 
 import pytest
-from _inprocess import ASSETS, NO_DELAY, TOY
+from _inprocess import ASSETS, NO_DELAY, TOY, toy_store_blocked_on_double
 from _smoke import REPO
 
 from flows.reaper import _processes, descendants
@@ -29,18 +28,8 @@ def _cmdline(pid: int) -> str:
 
 def test_kill_9_leaves_no_process_of_the_run(tmp_path, monkeypatch):
     monkeypatch.syspath_prepend(str(ASSETS))
-    from kept_lib.engine.dag import load_definition, plan, run_planned_stage
-    from kept_lib.engine.store import ArtifactStore
-
-    definition = load_definition(TOY)
-    cfg = definition.load_config([], list(NO_DELAY))
-    the_plan = plan(definition.graph, cfg)
     store = tmp_path / "store"
-    run_planned_stage(ArtifactStore(store), the_plan.get("source"), cfg, show_progress=False)
-    locks = store / "double" / ".locks"
-    locks.mkdir(parents=True)
-    held = os.open(locks / f"{the_plan.get('double').key}.lock", os.O_CREAT | os.O_RDWR)
-    fcntl.flock(held, fcntl.LOCK_EX)  # the run blocks on double with its Prefect server up
+    held = toy_store_blocked_on_double(store)  # the run blocks on double with its Prefect server up
 
     # no PREFECT_API_URL: the run starts its own temporary server, the child a kill -9 used to orphan
     env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}
