@@ -167,7 +167,7 @@ def grafted_qwen2vl_config(lm_config, tokenizer, cfg: VLMConfig):
     tower of ``cfg``'s ``tiny_vision_*`` sizes."""
     from transformers import Qwen2VLConfig
 
-    from kept_lib.vlm.tiny_vlm import _mrope_section
+    from kept_lib.vlm.tiny_vlm import _mrope_section, tiny_vision_config
 
     ids = tokenizer.convert_tokens_to_ids
     c = lm_config
@@ -188,16 +188,7 @@ def grafted_qwen2vl_config(lm_config, tokenizer, cfg: VLMConfig):
             eos_token_id=ids(tokenizer.eos_token),
             pad_token_id=ids(tokenizer.pad_token),
         ),
-        vision_config=dict(
-            depth=cfg.tiny_vision_depth,
-            embed_dim=cfg.tiny_vision_embed_dim,
-            hidden_size=c.hidden_size,  # the merger projects visual tokens to the LM width
-            num_heads=cfg.tiny_vision_num_heads,
-            mlp_ratio=cfg.tiny_vision_mlp_ratio,
-            patch_size=cfg.tiny_patch_size,
-            spatial_merge_size=cfg.tiny_spatial_merge_size,
-            temporal_patch_size=2,
-        ),
+        vision_config=tiny_vision_config(cfg, c.hidden_size),
         image_token_id=ids("<|image_pad|>"),
         video_token_id=ids("<|video_pad|>"),
         vision_start_token_id=ids("<|vision_start|>"),

@@ -21,6 +21,21 @@ from kept_lib.vlm.config import VLMConfig
 _NUMBER_TOKEN = re.compile(r" ?(-?(?:\d+(?:\.\d+)?|\.\d+))")
 
 
+def tiny_vision_config(cfg: VLMConfig, lm_hidden_size: int) -> dict:
+    """The small vision tower's Qwen2-VL ``vision_config`` (the ``tiny_vision_*`` fields); its merger projects
+    visual tokens to the language model's width ``lm_hidden_size``. The tiny VLM and the graft share it."""
+    return dict(
+        depth=cfg.tiny_vision_depth,
+        embed_dim=cfg.tiny_vision_embed_dim,
+        hidden_size=lm_hidden_size,
+        num_heads=cfg.tiny_vision_num_heads,
+        mlp_ratio=cfg.tiny_vision_mlp_ratio,
+        patch_size=cfg.tiny_patch_size,
+        spatial_merge_size=cfg.tiny_spatial_merge_size,
+        temporal_patch_size=2,
+    )
+
+
 def _mrope_section(head_dim: int) -> list[int]:
     """Split head_dim/2 rotary frequencies into (temporal, height, width) like Qwen2-VL's [16, 24, 24] of 64."""
     half = head_dim // 2
@@ -50,16 +65,7 @@ def tiny_qwen2vl_config(cfg: VLMConfig, tokenizer):
             eos_token_id=eos,
             pad_token_id=pad,
         ),
-        vision_config=dict(
-            depth=cfg.tiny_vision_depth,
-            embed_dim=cfg.tiny_vision_embed_dim,
-            hidden_size=cfg.tiny_hidden_size,  # the merger projects visual tokens to the LM width
-            num_heads=cfg.tiny_vision_num_heads,
-            mlp_ratio=cfg.tiny_vision_mlp_ratio,
-            patch_size=cfg.tiny_patch_size,
-            spatial_merge_size=cfg.tiny_spatial_merge_size,
-            temporal_patch_size=2,
-        ),
+        vision_config=tiny_vision_config(cfg, cfg.tiny_hidden_size),
         image_token_id=ids("<|image_pad|>"),
         video_token_id=ids("<|video_pad|>"),
         vision_start_token_id=ids("<|vision_start|>"),
