@@ -55,18 +55,36 @@ def latest(root: Path) -> dict[str, dict]:
     return {s["stage"]: s for s in run["stages"]}
 
 
-def test_second_run_reuses_everything_and_is_much_faster(toy):
-    slow = ["source.delay_s=2", "double.delay_s=2", "total.delay_s=2"]  # a stage that does real work
-    toy("run", *slow)
+def _record_stage_bodies(monkeypatch) -> list[str]:
+    """Every toy stage body starts with ``time.sleep``: route each module's ``time`` to a recorder, so a
+    test sees which bodies ran (stages run in this process's worker threads)."""
+    import types
+
+    import toy_kept.double
+    import toy_kept.source
+    import toy_kept.total
+
+    calls: list[str] = []
+    for module in (toy_kept.source, toy_kept.double, toy_kept.total):
+        name = module.__name__.rsplit(".", 1)[1]
+        monkeypatch.setattr(module, "time", types.SimpleNamespace(sleep=lambda _s, name=name: calls.append(name)))
+    return calls
+
+
+def test_second_run_reuses_everything_and_runs_no_stage_body(toy, monkeypatch):
+    calls = _record_stage_bodies(monkeypatch)
+    toy("run")
     first = latest(toy.root)
     assert {s: r["status"] for s, r in first.items()} == {"source": "computed", "double": "computed", "total": "computed"}
-    toy("run", *slow)
+    assert sorted(calls) == ["double", "source", "total"]  # the recorder sees the bodies that run
+    calls.clear()
+    toy("run")
     second = latest(toy.root)
     assert {s: r["status"] for s, r in second.items()} == {"source": "reused", "double": "reused", "total": "reused"}
+    assert calls == []  # a reuse reads the manifest; it never runs the stage's code
     for stage in first:
         assert second[stage]["key"] == first[stage]["key"]
-        assert second[stage]["seconds"] * 10 <= first[stage]["seconds"], (stage, first[stage], second[stage])
-    out = toy("lineage", "total", *slow)[1]  # the artifact this config plans
+    out = toy("lineage", "total")[1]  # the artifact this config plans
     lines = out.strip().splitlines()
     assert lines[0].startswith("total ") and "reused" in lines[0]
     assert "double" in lines[1] and "source" in lines[2]
