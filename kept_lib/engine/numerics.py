@@ -96,8 +96,9 @@ def configure_torch() -> None:
 def numeric_environment() -> dict[str, Any]:
     """What this process's floats depend on, for the manifest: mode, CPU, ISA level, threads, library builds.
 
-    Loads torch if it is not loaded (a manifest is written by a process that just computed a stage, so it
-    usually is); CUDA facts only when a GPU is in use.
+    Torch's facts only where torch is loaded: a stage that never imported it (dataset, split, a cached
+    rerun's bookkeeping) has no float from torch's kernels, and importing it for the record alone costs ~3 s
+    per process. CUDA facts only when a GPU is in use.
     """
     from importlib import metadata
 
@@ -108,9 +109,9 @@ def numeric_environment() -> dict[str, Any]:
             env[dist] = metadata.version(dist)
         except metadata.PackageNotFoundError:
             env[dist] = None
-    try:
-        import torch
-    except ImportError:
+    env["blas"] = _blas_pools()
+    torch = sys.modules.get("torch")
+    if torch is None:
         return env
     env["torch_cpu_capability"] = torch.backends.cpu.get_cpu_capability()
     env["torch_threads"] = torch.get_num_threads()
@@ -118,7 +119,6 @@ def numeric_environment() -> dict[str, Any]:
     env["torch_deterministic"] = torch.are_deterministic_algorithms_enabled()
     env["float32_matmul_precision"] = torch.get_float32_matmul_precision()
     env["mkl"], env["onednn"] = _torch_math_libraries(torch.__config__.show())
-    env["blas"] = _blas_pools()
     env["cuda"] = _cuda_facts(torch)
     return env
 

@@ -86,12 +86,13 @@ def test_config_switch_is_validated():
 
 
 def test_environment_record_names_cpu_kernels_threads_and_versions():
+    import torch  # a process that computes with torch has it loaded when its manifest is written
+
     env = numeric_environment()
     json.dumps(env)  # a manifest field
     assert env["mode"] in ("native", "reproducible")
     for field in ("torch", "numpy", "scikit-learn", "transformers", "hnswlib", "mkl", "onednn"):
         assert isinstance(env[field], str) and env[field][0].isdigit(), field
-    import torch
 
     assert env["torch_cpu_capability"] == torch.backends.cpu.get_cpu_capability()
     assert env["torch_threads"] == torch.get_num_threads() and env["torch_interop_threads"] >= 1
@@ -164,3 +165,16 @@ def test_the_numeric_mode_is_part_of_every_key():
     assert [s.key for s in native.stages] == [s.key for s in default.stages]
     assert not {s.key for s in reproducible.stages} & {s.key for s in native.stages}
     assert [s.config for s in reproducible.stages] == [s.config for s in native.stages]  # same sections: the code version moves
+
+
+def test_the_record_does_not_load_torch_for_a_process_that_never_used_it():
+    # a stage without torch (dataset, split) has no float from its kernels; importing it to say so cost ~3 s
+    import subprocess
+    import sys
+
+    code = ("import json, sys; from kept_lib.engine.numerics import numeric_environment; env = numeric_environment(); "
+            "print(json.dumps({'torch_loaded': 'torch' in sys.modules, 'has_capability': 'torch_cpu_capability' in env, "
+            "'torch_version': env['torch'], 'mode': env['mode']}))")
+    out = json.loads(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout)
+    assert out["torch_loaded"] is False and out["has_capability"] is False
+    assert out["torch_version"] and out["mode"] == "native"  # the installed build is still named
