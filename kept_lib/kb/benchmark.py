@@ -18,7 +18,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from kept_lib.kb.strategies import ExactSearcher, Searcher
+from kept_lib.kb.exact import ExactSearcher
+from kept_lib.kb.searcher import Searcher
 
 STRATEGY_LABELS = {  # the paper's Table 5 row names
     "exact": "Simple search (exact cosine)",

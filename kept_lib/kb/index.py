@@ -27,7 +27,8 @@ import pandas as pd
 
 from kept_lib.kb.config import KBConfig
 from kept_lib.kb.kmeans import KMeansPartition, normalize_rows
-from kept_lib.kb.strategies import Searcher, build_searcher, load_searcher, strategy_files
+from kept_lib.kb.searcher import Searcher
+from kept_lib.kb.strategies import build_searcher, load_searcher, strategy_files
 from kept_lib.engine.context import StageInputError
 from kept_lib.engine.store import sha256_file  # the store's file hash: one definition for manifests and the index
 

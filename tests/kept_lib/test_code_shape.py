@@ -13,7 +13,6 @@ HEAVY = ("torch", "transformers", "peft", "timm", "pandas", "pyarrow", "PIL", "h
 # its one job is; an entry that is no longer long must be removed (the list cannot rot).
 ONE_JOB_MODULES = {
     "kept_lib/engine/store.py": "the content-addressed artifact store (locks, atomic commit, reuse, repair)",
-    "kept_lib/kb/strategies.py": "the retrieval searchers (brute force, HNSW global / per cluster, ablation strategies)",
     "kept_lib/synthetic/world.py": "generating one synthetic nuScenes-format world",
     "kept_lib/synthetic/roads.py": "road geometry of the synthetic world",
     "kept_lib/synthetic/agents.py": "agent behaviour of the synthetic world",

@@ -7,7 +7,9 @@ import pytest
 from _kb_helpers import clustered, recall
 
 from kept_lib.kb.kmeans import KMeansPartition, fit_kmeans, normalize_rows
-from kept_lib.kb.strategies import ExactSearcher, Searcher, build_searcher, effective_ef
+from kept_lib.kb.exact import ExactSearcher
+from kept_lib.kb.searcher import Searcher, effective_ef
+from kept_lib.kb.strategies import build_searcher
 
 STRATS = ["exact", "kmeans", "hnsw", "kmeans_hnsw"]
 
