@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 from PIL import Image, ImageDraw
 
-from kept_lib.synthetic.roads import GroundRaster, sample_ground
+from kept_lib.synthetic.ground import GroundRaster, sample_ground
 from kept_lib.synthetic.sensors import Camera, yaw_matrix
 
 NEAR_PLANE = 0.2  # m

@@ -13,9 +13,6 @@ HEAVY = ("torch", "transformers", "peft", "timm", "pandas", "pyarrow", "PIL", "h
 # its one job is; an entry that is no longer long must be removed (the list cannot rot).
 ONE_JOB_MODULES = {
     "kept_lib/engine/store.py": "the content-addressed artifact store (locks, atomic commit, reuse, repair)",
-    "kept_lib/synthetic/world.py": "generating one synthetic nuScenes-format world",
-    "kept_lib/synthetic/roads.py": "road geometry of the synthetic world",
-    "kept_lib/synthetic/agents.py": "agent behaviour of the synthetic world",
     "kept_lib/evaluation/collision.py": "the BEV-grid and oriented-box collision metrics",
     "kept_lib/clips/tables.py": "the nuScenes devkit tables as column arrays",
     "kept_lib/finetune/train.py": "the LoRA training loop, in named steps",

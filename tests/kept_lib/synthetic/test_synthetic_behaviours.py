@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from kept_lib.synthetic import SyntheticWorldConfig, world
+from kept_lib.synthetic import SyntheticWorldConfig
 from kept_lib.synthetic.agents import KINDS
+from kept_lib.synthetic.scene import simulate_scene
 
 pytestmark = pytest.mark.slow  # a demo-sized world (40 scenes) simulated once per module
 
@@ -14,7 +15,7 @@ pytestmark = pytest.mark.slow  # a demo-sized world (40 scenes) simulated once p
 @pytest.fixture(scope="module")
 def demo_scenes():
     cfg = SyntheticWorldConfig.demo().model_copy(update={"render_images": False})
-    return [world.simulate_scene(cfg, i)[1:] for i in range(cfg.n_scenes)]
+    return [simulate_scene(cfg, i)[1:] for i in range(cfg.n_scenes)]
 
 
 def _heading_change(yaw: np.ndarray) -> float:

@@ -6,27 +6,28 @@ import numpy as np
 from nuscenes.utils.geometry_utils import BoxVisibility, box_in_image, view_points
 from PIL import Image
 
-from kept_lib.synthetic import world
+from kept_lib.synthetic import writer
 from kept_lib.synthetic.render import BoxSet, CameraRenderer
+from kept_lib.synthetic.scene import build_scene, ground_texture, keyframe_boxes
 from kept_lib.synthetic.sensors import camera_rig
 from kept_lib.synthetic.tables import make_token
 
 
 def _frame(tiny_cfg, scene_index: int, k: int):
     """Re-render keyframe k of a scene exactly as the generator did, with and without its agents."""
-    scene = world.build_scene(tiny_cfg, scene_index)
+    scene = build_scene(tiny_cfg, scene_index)
     cam = next(c for c in camera_rig(tiny_cfg.image_width, tiny_cfg.image_height) if c.channel == "CAM_FRONT")
     renderer = CameraRenderer(cam)
     traj = scene.traj
-    ego_q = world._quat_yaw(traj.yaw[k, 0])
+    ego_q = writer._quat_yaw(traj.yaw[k, 0])
     ego_xy = np.round([traj.x[k, 0], traj.y[k, 0]], 4)
-    boxes = world.keyframe_boxes(scene, k)
+    boxes = keyframe_boxes(scene, k)
     n_agents = len(traj.agents) - 1
     boxes.centre[:n_agents, :2] = np.round(boxes.centre[:n_agents, :2], 4)
-    boxes.yaw[:n_agents] = [world._yaw_of(world._quat_yaw(y)) for y in boxes.yaw[:n_agents]]
-    ground = world.ground_texture(scene, tiny_cfg)
+    boxes.yaw[:n_agents] = [writer._yaw_of(writer._quat_yaw(y)) for y in boxes.yaw[:n_agents]]
+    ground = ground_texture(scene, tiny_cfg)
     grass = np.array(scene.palette["grass"], dtype=np.float32)
-    args = (ego_xy, world._yaw_of(ego_q), ground, grass)
+    args = (ego_xy, writer._yaw_of(ego_q), ground, grass)
     with_agents, drawn = renderer.render(*args, boxes, scene.look, frame_index=k)
     keep = boxes.ids < 0
     scenery_only = BoxSet(*(getattr(boxes, f)[keep] for f in BoxSet.__dataclass_fields__))
