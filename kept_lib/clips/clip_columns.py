@@ -12,8 +12,8 @@ import numpy as np
 
 from kept_lib.clips.config import ClipsConfig
 from kept_lib.clips.geometry import to_frame, to_sensor_frame, wrap_angle, yaw_of
+from kept_lib.clips.keyframes import Keyframes
 from kept_lib.clips.split import SplitLeakError
-from kept_lib.clips.tables import Keyframes
 from kept_lib.dataset.constants import SURROUND_CAMERAS
 
 COMMANDS = ("TURN LEFT", "TURN RIGHT", "KEEP FORWARD")

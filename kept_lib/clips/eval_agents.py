@@ -5,8 +5,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from kept_lib.clips.annotations import Annotations, gather_annotations
 from kept_lib.clips.geometry import atan2, to_frame, to_sensor_frame, wrap_angle, yaw_of, yaw_rotation
-from kept_lib.clips.tables import Annotations, Keyframes, gather_annotations
+from kept_lib.clips.keyframes import Keyframes
 
 
 def eval_agent_columns(kf: Keyframes, ann: Annotations, clip_id: np.ndarray, g: np.ndarray, win: np.ndarray,

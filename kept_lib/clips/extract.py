@@ -2,7 +2,7 @@
 
 A clip is a keyframe t0 with 6 earlier and 6 later keyframes of the same scene (docs/contracts.md).
 Everything is computed with whole-array operations over the keyframe index
-(:mod:`kept_lib.clips.tables`): one gather of ``(M, 13)`` window indices per subset, one einsum
+(:mod:`kept_lib.clips.keyframes`): one gather of ``(M, 13)`` window indices per subset, one einsum
 into the t0 ego frames (:mod:`kept_lib.clips.clip_columns`), one join of the annotations
 (:mod:`kept_lib.clips.eval_agents`, :mod:`kept_lib.clips.vqa_objects`); there is no Python loop per clip
 or per pose. Clips whose images are missing or corrupt are failed on or dropped
@@ -25,14 +25,15 @@ from pathlib import Path
 
 import numpy as np
 
+from kept_lib.clips.annotations import Annotations, index_annotations
 from kept_lib.clips.clip_columns import check_clip_leaks, clip_columns, take_rows
 from kept_lib.clips.config import ALL_SUBSETS, ClipsConfig
 from kept_lib.clips.eval_agents import eval_agent_columns
 from kept_lib.clips.geometry import ego_kinematics
 from kept_lib.clips.image_checks import find_bad_images
+from kept_lib.clips.keyframes import Keyframes, index_keyframes
 from kept_lib.clips.schema import write_table
 from kept_lib.clips.split import SplitLeakError
-from kept_lib.clips.tables import Annotations, Keyframes, index_annotations, index_keyframes
 from kept_lib.clips.vqa_objects import vqa_object_columns
 from kept_lib.engine.context import StageInputError
 

@@ -5,9 +5,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from kept_lib.clips.annotations import Annotations, gather_annotations
 from kept_lib.clips.config import ClipsConfig
 from kept_lib.clips.geometry import to_frame
-from kept_lib.clips.tables import Annotations, Keyframes, gather_annotations
+from kept_lib.clips.keyframes import Keyframes
 
 # Box corner template of nuscenes.utils.data_classes.Box.corners, scaled by (l, w, h) / 2.
 _CORNERS = 0.5 * np.array(

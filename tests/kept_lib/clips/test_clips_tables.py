@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 from nuscenes_fixture import read_tables
 
+from kept_lib.clips.annotations import gather_annotations, index_annotations
 from kept_lib.clips.config import ClipsConfig
 from kept_lib.clips.extract import extract_clips
-from kept_lib.clips.tables import gather_annotations, index_annotations, index_keyframes
+from kept_lib.clips.keyframes import index_keyframes
 from kept_lib.engine.context import StageInputError
 
 

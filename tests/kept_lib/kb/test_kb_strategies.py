@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from _kb_helpers import clustered, recall
 
-from kept_lib.kb.kmeans import KMeansPartition, fit_kmeans, normalize_rows
 from kept_lib.kb.exact import ExactSearcher
+from kept_lib.kb.kmeans import KMeansPartition, fit_kmeans, normalize_rows
 from kept_lib.kb.searcher import Searcher, effective_ef
 from kept_lib.kb.strategies import build_searcher
 
