@@ -31,9 +31,9 @@ def lidar_points(preds: dict[str, np.ndarray], translation: np.ndarray, rotation
             LIDAR_TOP calibration (sensor → ego).
 
     Returns:
-        method -> [N, 6, 2] (x right, y forward), by ``export.ego_to_lidar`` (heading from the chords).
+        method -> [N, 6, 2] (x right, y forward), by ``planner_frames.ego_to_lidar`` (heading from the chords).
     """
-    from kept_lib.evaluation.export import ego_to_lidar
+    from kept_lib.evaluation.planner_frames import ego_to_lidar
 
     return {m: np.stack([ego_to_lidar(p[i], translation[i], rotation[i]) for i in range(len(p))]) if len(p)
             else np.zeros((0, 6, 2)) for m, p in preds.items()}

@@ -18,8 +18,6 @@ ONE_JOB_MODULES = {
     "kept_lib/vlm/constrained.py": "constrained decoding of the output contract (its automaton, the per-vocabulary "
                                    "token tables, the logits processor and its number choice)",
     "flows/cli.py": "the kept command line (argument parsing and one small function per subcommand)",
-    "kept_lib/evaluation/export.py": "the planner-file format {sample_token: [[x, y] x 6]}: its frames, export, "
-                                     "bounded reading of a file from anyone, and scoring it like evaluate",
 }
 
 

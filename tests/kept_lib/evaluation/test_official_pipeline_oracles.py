@@ -34,7 +34,7 @@ from kept_lib.engine.context import ArtifactView
 from kept_lib.evaluation import data as D
 from kept_lib.evaluation.collision import counted_hits
 from kept_lib.evaluation.config import get_protocol
-from kept_lib.evaluation.export import ego_to_lidar, lidar_to_ego
+from kept_lib.evaluation.planner_frames import ego_to_lidar, lidar_to_ego
 from kept_lib.evaluation.metrics import HORIZONS_S
 from kept_lib.evaluation.scoring import score_methods
 

@@ -4,7 +4,7 @@ import numpy as np
 from pyquaternion import Quaternion
 
 from _demo_artifacts import LIDAR_TOP_CALIB
-from kept_lib.evaluation.export import ego_to_lidar, lidar_to_ego
+from kept_lib.evaluation.planner_frames import ego_to_lidar, lidar_to_ego
 
 T = 0.5 * np.arange(1, 7)
 
