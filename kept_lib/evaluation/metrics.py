@@ -162,7 +162,7 @@ def score_protocol(
         hit: [num_samples, horizon] bool, collisions already net of GT collisions
             (``collision.counted_hits``); None skips the collision columns.
         col_per_step: [horizon] fractions that replace the grid hits (an ``object_level`` protocol's
-            cumulative ratio, ``collision.authors_object_level``), reduced by the protocol's horizon mode.
+            cumulative ratio, ``collision_object_level.authors_object_level``), reduced by the protocol's horizon mode.
 
     Returns:
         ``L2_1s, L2_2s, L2_3s, L2_avg`` (m), ``Col_1s … Col_avg`` (%, when ``hit`` is given),

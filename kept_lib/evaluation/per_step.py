@@ -7,7 +7,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from kept_lib.evaluation.collision import counted_hits, cumulative_ratio
+from kept_lib.evaluation.collision import counted_hits
+from kept_lib.evaluation.collision_object_level import cumulative_ratio
 from kept_lib.evaluation.config import EvalProtocol
 from kept_lib.evaluation.metrics import per_step_mean, protocol_step_means, sample_filter_mask
 

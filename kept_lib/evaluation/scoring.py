@@ -7,16 +7,10 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from kept_lib.evaluation.collision import (
-    authors_object_level,
-    counted_hits,
-    cumulative_ratio,
-    grid_collisions,
-    grid_signature,
-    obb_collisions,
-    object_level_ratio,
-    point_frame,
-)
+from kept_lib.evaluation.collision import counted_hits, point_frame
+from kept_lib.evaluation.collision_grid import grid_collisions, grid_signature
+from kept_lib.evaluation.collision_obb import obb_collisions
+from kept_lib.evaluation.collision_object_level import authors_object_level, cumulative_ratio, object_level_ratio
 from kept_lib.evaluation.config import EvalProtocol
 from kept_lib.evaluation.metrics import HORIZONS_S, l2_per_step, score_protocol
 

@@ -3,18 +3,16 @@
 import numpy as np
 import pytest
 
-from kept_lib.evaluation.collision import (
-    ClipAgents,
-    counted_hits,
-    obb_collisions,
+from kept_lib.evaluation.collision import ClipAgents, counted_hits
+from kept_lib.evaluation.collision_grid import (
     footprint_block,
     footprint_cells,
     footprint_collides,
     grid_collisions,
-    object_level_ratio,
     rasterize_boxes,
-    trajectory_headings,
 )
+from kept_lib.evaluation.collision_obb import obb_collisions, trajectory_headings
+from kept_lib.evaluation.collision_object_level import object_level_ratio
 from kept_lib.evaluation.config import get_protocol
 from kept_lib.evaluation.metrics import l2_per_step, score_protocol
 

@@ -23,7 +23,8 @@ from oracles import uniad as uniad_oracle
 from oracles import vad as vad_oracle
 from oracles.skimage_polygon import polygon
 
-from kept_lib.evaluation.collision import ClipAgents, counted_hits, footprint_block, footprint_cells, grid_collisions
+from kept_lib.evaluation.collision import ClipAgents, counted_hits
+from kept_lib.evaluation.collision_grid import footprint_block, footprint_cells, grid_collisions
 from kept_lib.evaluation.config import get_protocol
 from kept_lib.evaluation.metrics import l2_per_step, per_step_mean, sample_filter_mask, score_protocol
 
