@@ -12,8 +12,6 @@ backbone" of the sentence above is then the pretrained one.
 
 from __future__ import annotations
 
-from pathlib import Path
-
 from kept_lib.clips.stage import run_clips_stage, run_split_stage
 from kept_lib.config import PipelineConfig
 from kept_lib.dataset.stage import run_dataset_stage
@@ -43,8 +41,6 @@ def kept_dag(stage):
     stage(run_evaluate_stage, predict, baselines, clips, dataset)
 
 
-DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "default.yaml"
-
-KEPT = PipelineDefinition.from_dag(
-    "kept", kept_dag, PipelineConfig, str(DEFAULT_CONFIG) if DEFAULT_CONFIG.is_file() else None
-)
+# No default config file: with no --config, KEPT runs the embedded demo, PipelineConfig's defaults
+# (kept_lib/config.py says where each value comes from; `kept config` prints them).
+KEPT = PipelineDefinition.from_dag("kept", kept_dag, PipelineConfig)

@@ -89,7 +89,7 @@ class ClipsConfig(BaseModel):
     eval_agents_subsets: list[str] = Field(default_factory=lambda: ["val", "test"])  # subsets with future agents
     vqa_subsets: list[str] = Field(default_factory=lambda: ["finetune", "val"])  # subsets whose t0 objects feed Stage A (finetune: training, val: its validation loss)
     vqa_max_distance_m: float = Field(50.0, gt=0)  # objects farther than this from the ego are not VQA rows (nuScenes det range)
-    vqa_min_visibility: int = 2  # nuScenes visibility level 1..4 (0-40/40-60/60-80/80-100 %); keep >= this
+    vqa_min_visibility: int = Field(2, ge=1, le=4)  # nuScenes visibility level 1..4 (0-40/40-60/60-80/80-100 %); keep >= this
     vqa_min_box_px: float = Field(4.0, ge=0)  # drop objects whose clipped 2D box is thinner than this many pixels
 
     @field_validator("history_frames")
@@ -106,13 +106,6 @@ class ClipsConfig(BaseModel):
     def _check_future(cls, v: int) -> int:
         if v != 6:
             raise ValueError(f"future_frames must be 6 (+0.5 ... +3.0 s per docs/contracts.md), got {v}")
-        return v
-
-    @field_validator("vqa_min_visibility")
-    @classmethod
-    def _check_visibility(cls, v: int) -> int:
-        if v not in (1, 2, 3, 4):
-            raise ValueError(f"vqa_min_visibility must be a nuScenes visibility level 1..4, got {v}")
         return v
 
     @field_validator("eval_agents_subsets", "vqa_subsets")

@@ -1,5 +1,11 @@
 """Loading a typed pipeline config: class defaults ← YAML files ← ``key=value`` overrides.
 
+A file replaces the fields it names, section by section, on top of each section's class defaults; a
+section no file names keeps the pipeline model's own default for it. A tree under the files (``base``)
+is merged first: ``PipelineDefinition.load_config`` gives the model's defaults when no file is named, so
+that ``predict.top_k=1`` changes one field and keeps the rest of the default predict section
+(kept_lib/config.py: the embedded demo's values; docs/configs.md).
+
 Every value is validated by the pydantic model before any stage runs; an error names the dotted field
 and the reason (``ConfigError: encoder.epochs: Input should be greater than 0 (got -1)``). Stricter than
 pydantic's defaults: a key given twice in one YAML mapping, a boolean for a number field (``epochs: true``
@@ -346,13 +352,19 @@ def load_config(
     model: type[M],
     files: Iterable[Path | str] = (),
     overrides: Iterable[str] = (),
+    base: dict[str, Any] | None = None,
 ) -> M:
-    """Build and validate ``model`` from its defaults, then each YAML file, then the overrides.
+    """Build and validate ``model`` from its defaults, then ``base``, each YAML file, then the overrides.
+
+    Args:
+        base: a config tree under the files, e.g. the defaults' own dump (``model().model_dump(mode="json")``),
+            so that the overrides change single fields of the default sections rather than sections rebuilt
+            from their classes. None: nothing.
 
     Raises:
         ConfigError: unknown field, bad value, unreadable file; the message names the field.
     """
-    tree: dict[str, Any] = {}
+    tree: dict[str, Any] = copy.deepcopy(base) if base else {}
     sources = []
     origins: list[tuple[tuple[str, ...], str]] = []  # what set each path, in the order applied (errors blame it)
     for f in files:

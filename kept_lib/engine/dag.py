@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 from functools import cached_property
 from typing import Any
 
-from pydantic import BaseModel
+from pydantic import BaseModel, ValidationError
 
 from kept_lib.engine.codeversion import code_version
 from kept_lib.engine.config_loading import load_config
@@ -270,7 +270,8 @@ class PipelineDefinition:
         name: shown in run records and Prefect.
         graph: the stages.
         config_model: the pydantic model of the whole pipeline config (one section per stage).
-        default_config: the YAML file loaded when the user names none (may be None).
+        default_config: the YAML file loaded when the user names none; None: the config model's own defaults,
+            which the overrides then change field by field (as they would a file holding them).
     """
 
     name: str
@@ -288,8 +289,17 @@ class PipelineDefinition:
         return list(files) or ([self.default_config] if self.default_config else [])
 
     def load_config(self, files: Sequence[str] = (), overrides: Sequence[str] = ()) -> BaseModel:
-        """The validated config from ``config_files(files)`` and ``key=value`` overrides (``ConfigError`` if bad)."""
-        return load_config(self.config_model, self.config_files(files), overrides)
+        """The validated config from ``config_files(files)`` and ``key=value`` overrides (``ConfigError`` if bad);
+        with no file at all, the overrides apply to the config model's defaults."""
+        files = self.config_files(files)
+        return load_config(self.config_model, files, overrides, base=None if files else self._defaults())
+
+    def _defaults(self) -> dict[str, Any] | None:
+        """The config model's defaults as a config tree; None for a model with a field that has no default."""
+        try:
+            return self.config_model().model_dump(mode="json")
+        except ValidationError:
+            return None
 
 
 def import_object(ref: str) -> Any:

@@ -122,7 +122,7 @@ def config_differences(a: dict[str, Any], b: dict[str, Any]) -> list[tuple[str, 
 def run_config_facts(cfg: Any, code_version: str) -> dict[str, Any]:
     """What a stage computing under ``cfg`` can say about its run, from the config alone (so it is the same in
     every process of the run): the whole-config digest (as ``kept plan`` prints it), every field that differs
-    from the config class's defaults (``configs/default.yaml`` equals them) as ``key=value`` overrides would
+    from the config class's defaults (what runs with no config file) as ``key=value`` overrides would
     set it, the stage's code version, and the machine."""
     dump = cfg.model_dump(mode="json")
     try:

@@ -117,7 +117,7 @@ def _run_rows(p: dict[str, Any]) -> list[tuple[str, str]]:
     if not run:
         return [("run", "no run config recorded (evaluated outside a pipeline run, or by an older kept)")]
     differences = run.get("differences_from_defaults") or []
-    shown = " ".join(differences[:SHOWN_DIFFERENCES]) or "none (the defaults, configs/default.yaml)"
+    shown = " ".join(differences[:SHOWN_DIFFERENCES]) or "none (the defaults, as `kept config` prints them)"
     if len(differences) > SHOWN_DIFFERENCES:
         shown += f" ... and {len(differences) - SHOWN_DIFFERENCES} more (provenance.json lists them all)"
     return [("run config digest", f"{run.get('config_digest')} (the whole config, as `kept plan` prints it)"),

@@ -8,9 +8,11 @@ This module imports only pydantic and the standard library.
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from kept_lib.engine.config_types import PositiveInt
 
 Strategy = Literal["exact", "kmeans", "hnsw", "kmeans_hnsw"]
 STRATEGIES: tuple[str, ...] = ("exact", "kmeans", "hnsw", "kmeans_hnsw")  # Table 5's four rows, in order
@@ -33,35 +35,14 @@ class KBConfig(BaseModel):
     max_iter: int = Field(300, ge=1)  # sklearn KMeans Lloyd iterations per restart (sklearn default)
     seed: int = 42  # KMeans random_state and hnswlib random_seed (reference: 42)
     space: Literal["cosine"] = "cosine"  # embeddings are L2-normalised; the paper's distance is 1 - cos
-    M: int = 16  # hnswlib graph out-degree (paper: 16; ALGO_PARAMS.md: reasonable 2-100)
-    ef_construction: int = 200  # hnswlib build-time candidate list (paper: 200); higher = better graph, slower build
-    ef_search: int = 50  # hnswlib query candidate list; must be >= k, so queries use max(ef_search, k) (ALGO_PARAMS.md)
+    M: int = Field(16, ge=2, le=100)  # hnswlib graph out-degree (paper: 16; ALGO_PARAMS.md: reasonable 2-100)
+    ef_construction: PositiveInt = 200  # hnswlib build-time candidate list (paper: 200); higher = better graph, slower build
+    ef_search: PositiveInt = 50  # hnswlib query candidate list; must be >= k, so queries use max(ef_search, k) (ALGO_PARAMS.md)
     n_probe: int = Field(2, ge=1)  # most clusters searched per query (reference: 1); 2 recovers neighbours across cell borders
-    probe_margin: float | None = 0.1  # probe a further cell only if its centroid cosine is within this of the best
+    probe_margin: Annotated[float, Field(ge=0, le=2)] | None = 0.1  # probe a further cell only if its centroid cosine is within this of the best (a cosine difference, 0..2)
     # (border queries search both sides, interior ones one cell); None = always probe n_probe cells
     num_threads: int = -1  # hnswlib threads for batched knn_query; -1 = all cores (builds insert on one thread: same bytes every time)
     embed_batch_size: int = Field(16, ge=1)  # clips per encoder forward pass when embedding
-
-    @field_validator("M")
-    @classmethod
-    def _m_range(cls, v: int) -> int:
-        if not 2 <= v <= 100:
-            raise ValueError(f"M must be in [2, 100] (hnswlib ALGO_PARAMS.md reasonable range), got {v}")
-        return v
-
-    @field_validator("ef_construction", "ef_search")
-    @classmethod
-    def _ef_positive(cls, v: int, info) -> int:
-        if v < 1:
-            raise ValueError(f"{info.field_name} must be >= 1 (it is a candidate-list size), got {v}")
-        return v
-
-    @field_validator("probe_margin")
-    @classmethod
-    def _margin(cls, v: float | None) -> float | None:
-        if v is not None and not 0.0 <= v <= 2.0:
-            raise ValueError(f"probe_margin must be in [0, 2] (a cosine difference) or None, got {v}")
-        return v
 
     @field_validator("num_threads")
     @classmethod

@@ -13,6 +13,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from kept_lib.engine.config_types import NonNegativeInt
+
 SWIN_PRESETS: dict[str, dict] = {
     # swin_tiny_patch4_window7_224 (Swin-T, 28 M params): the paper's spatial backbone.
     "tiny": {"embed_dim": 96, "depths": (2, 2, 6, 2), "num_heads": (3, 6, 12, 24), "window_size": 7},
@@ -120,10 +122,10 @@ class AugmentConfig(BaseModel):
     brightness: float = Field(0.2, ge=0)  # ColorJitter brightness (reference code: 0.4; 0.4 collapses the demo embedding)
     contrast: float = Field(0.2, ge=0)  # ColorJitter contrast (reference code: 0.4)
     saturation: float = Field(0.2, ge=0)  # ColorJitter saturation (reference code: 0.4)
-    hue: float = 0.05  # ColorJitter hue, <= 0.5 (reference code: 0.1)
+    hue: float = Field(0.05, ge=0, le=0.5)  # ColorJitter hue, in [0, 0.5] as torchvision's (reference code: 0.1)
     blur_p: float = Field(0.2, ge=0, le=1)  # probability of a Gaussian blur of the view (reference code: 0.5)
     blur_sigma: tuple[float, float] = (0.1, 1.5)  # Gaussian blur sigma range in output pixels
-    load_scale: float = 1.5  # frames are decoded once at load_scale * image_size, then cropped (speed; 1.0 = exact)
+    load_scale: float = Field(1.5, ge=1)  # frames are decoded once at load_scale * image_size (>= 1: at least the model's resolution), then cropped (speed; 1.0 = exact)
 
     @field_validator("crop_scale", "crop_ratio", "blur_sigma")
     @classmethod
@@ -132,20 +134,6 @@ class AugmentConfig(BaseModel):
             raise ValueError(f"{info.field_name} must be 0 < low <= high, got {v}")
         if info.field_name == "crop_scale" and v[1] > 1.0:
             raise ValueError(f"crop_scale high must be <= 1, got {v}")
-        return v
-
-    @field_validator("hue")
-    @classmethod
-    def _hue(cls, v: float) -> float:
-        if not 0.0 <= v <= 0.5:
-            raise ValueError(f"hue must be in [0, 0.5] (torchvision ColorJitter), got {v}")
-        return v
-
-    @field_validator("load_scale")
-    @classmethod
-    def _load_scale(cls, v: float) -> float:
-        if v < 1.0:
-            raise ValueError(f"load_scale must be >= 1 (decode at least at the model's resolution), got {v}")
         return v
 
 
@@ -157,7 +145,7 @@ class EncoderTrainConfig(BaseModel):
     model: TFSFModelConfig = Field(default_factory=TFSFModelConfig)  # the encoder to train
     augment: AugmentConfig = Field(default_factory=AugmentConfig)  # per-view augmentation
     epochs: int = Field(10, ge=1)  # E, passes over the encoder clips (paper: 50)
-    batch_size: int = 8  # B, clips per mini-batch (paper: 8)
+    batch_size: int = Field(8, ge=2)  # B, clips per mini-batch (paper: 8; >= 2: BatchNorm in the projection head, in-batch negatives)
     lr_encoder: float = Field(1e-4, gt=0)  # AdamW lr of the TFSF backbone theta, random-init Swin (paper: 1e-5, pretrained Swin)
     lr_head: float = Field(3e-4, gt=0)  # AdamW lr of the projection head phi (paper: 1e-4)
     lr_schedule: Literal["constant", "cosine"] = "cosine"  # lr after warm-up: flat or cosine to 0 (paper: none stated)
@@ -168,7 +156,7 @@ class EncoderTrainConfig(BaseModel):
     hard_negatives: int = Field(10, ge=1)  # K, most similar negatives kept per anchor (paper: 10)
     negatives_include_positive: bool = True  # paper's in-batch set {z_j^k: j != i or k = 2} holds z_i^(2) itself
     exclude_same_scene_negatives: bool = True  # deviation: same-scene clips are never negatives (paper: False)
-    negative_window: int | None = None  # ...only those within this many keyframes of the anchor; None = whole scene
+    negative_window: NonNegativeInt | None = None  # ...only those within this many keyframes of the anchor; None = whole scene
     batch_sampler: Literal["random", "scene_diverse"] = "scene_diverse"  # batch order (paper: "random")
     val_source: Literal["val_subset", "holdout"] = "val_subset"  # clips/val.parquet, or scene-wise holdout of encoder
     val_fraction: float = Field(0.1, gt=0, lt=1)  # share of encoder scenes held out when val_source == "holdout" (reference: 0.1)
@@ -180,20 +168,6 @@ class EncoderTrainConfig(BaseModel):
     retrieval_max_clips: int | None = Field(1024, ge=2)  # cap on the database clips val_retrieval searches (seeded); None = all
     seed: int = 0  # seeds init, batch order, augmentation and subsampling
     torch_threads: int | None = Field(None, ge=1)  # torch intra-op threads while training; None = torch's default (all cores)
-
-    @field_validator("batch_size")
-    @classmethod
-    def _batch_two(cls, v: int) -> int:
-        if v < 2:
-            raise ValueError(f"batch_size must be >= 2 (BatchNorm in the projection head, in-batch negatives), got {v}")
-        return v
-
-    @field_validator("negative_window")
-    @classmethod
-    def _window(cls, v: int | None) -> int | None:
-        if v is not None and v < 0:
-            raise ValueError(f"negative_window must be >= 0 keyframes or None (whole scene), got {v}")
-        return v
 
 
 def tfsf_model_config_paper(**overrides) -> TFSFModelConfig:

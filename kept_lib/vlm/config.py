@@ -58,7 +58,7 @@ class VLMConfig(BaseModel):
     tiny_spatial_merge_size: int = Field(2, ge=1)  # patches merged per side into one visual token (Qwen2-VL: 2)
     tiny_number_tokens: Literal["numbers", "number_parts", "sign_apart", "qwen"] = "numbers"  # how the tiny tokenizer cuts numbers (kept_lib/vlm/tokenizer.py): numbers = each number one BPE word (merged as its corpus counts fall), number_parts = sign, integer part and fraction, each always one token, sign_apart = the minus sign a token of its own before the unsigned number, qwen = Qwen2's digit by digit
     tiny_number_embedding: Literal["random", "fourier"] = "random"  # how number tokens' embedding rows (tied to the LM head) start: random like every row, or fourier = their first half holds sin/cos of the token's value at periods 0.25..400 (kept_lib/vlm/tiny_vlm.py:number_value_features), so that close values start close: the number sense a real LM has learnt
-    tiny_vocab_size: int = 2048  # target size of the byte-level BPE vocabulary trained on the prompt corpus (the result may be smaller)
+    tiny_vocab_size: int = Field(2048, ge=300)  # >= 300: 256 byte symbols + special tokens + merges; target size of the byte-level BPE vocabulary trained on the prompt corpus (the result may be smaller)
     tiny_max_position_embeddings: int = Field(8192, ge=1)  # longest sequence the tiny model is configured for
 
     @model_validator(mode="before")
@@ -103,13 +103,6 @@ class VLMConfig(BaseModel):
                 f"image side must be a multiple of {VISUAL_TOKEN_PX} (patch 14 x merge 2) and >= 56 "
                 f"(Qwen2-VL's processor upscales smaller images), got {v}"
             )
-        return v
-
-    @field_validator("tiny_vocab_size")
-    @classmethod
-    def _vocab(cls, v: int) -> int:
-        if v < 300:
-            raise ValueError(f"tiny_vocab_size must be >= 300 (256 byte symbols + special tokens + merges), got {v}")
         return v
 
     @model_validator(mode="after")
@@ -173,9 +166,9 @@ class PredictConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     subset: Literal["test", "val", "finetune"] = "test"  # which clips to predict; `test` is the official val split (held out)
-    top_k: int = 2  # exemplars (retrieved reference scenes) per query, 0..5; 0 = no retrieval in the prompt
+    top_k: int = Field(2, ge=0, le=5)  # exemplars (retrieved reference scenes) per query, 0..5 (paper Table 5 ablates 0-5); 0 = no retrieval in the prompt
     batch_size: int = Field(16, ge=1)  # queries per generate() call (left padding)
-    max_new_tokens: int = 96  # generation budget; with constraints on the decoder finishes the contract within it (error if it cannot)
+    max_new_tokens: int = Field(96, ge=16)  # generation budget (>= 16: the contract needs dozens of tokens); with constraints on the decoder finishes the contract within it (error if it cannot)
     constrained: bool = True  # TrajectoryJSONLogitsProcessor: every generation is a valid contract instance
     do_sample: bool = False  # False = greedy decoding (the default, deterministic)
     temperature: float = Field(1.0, gt=0)  # sampling temperature (only with do_sample)
@@ -204,30 +197,3 @@ class PredictConfig(BaseModel):
                              "constrained=true and do_sample=false (number_choice=token decodes without the "
                              "grammar or by sampling)")
         return self
-
-    @field_validator("top_k")
-    @classmethod
-    def _top_k(cls, v: int) -> int:
-        if not 0 <= v <= 5:
-            raise ValueError(f"top_k must be in 0..5 (paper Table 5 ablates 0-5), got {v}")
-        return v
-
-    @field_validator("max_new_tokens")
-    @classmethod
-    def _max_new(cls, v: int) -> int:
-        if v < 16:
-            raise ValueError(f"max_new_tokens must be >= 16 (the contract needs dozens of tokens), got {v}")
-        return v
-
-
-def demo_predict_config() -> PredictConfig:
-    """The embedded demo's decoding: the paper's constrained greedy answer, with each number chosen as the
-    token nearest the mean of the model's distribution over whole numbers (``number_choice: mean``, ours).
-
-    The tiny backbone's number tokens are coarse guesses one by one; on val, with Stages A-C as LoRA only, the
-    mean beat the most likely token in 3 of 3 seeds (3.26 vs 4.40 m L2 Avg; docs/finetune.md, lever (n)).
-    Every table that quotes it names it (``kept_lib.evaluation.provenance``). Real checkpoints spell numbers
-    digit by digit, so ``configs/nuscenes.yaml`` and ``configs/rehearsal.yaml`` keep the class default
-    ``token``, the paper's decoding.
-    """
-    return PredictConfig(number_choice="mean")

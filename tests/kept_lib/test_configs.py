@@ -1,4 +1,4 @@
-"""The shipped YAML configs validate, and configs/default.yaml is exactly the class defaults."""
+"""The shipped YAML configs validate; the demo's values and the config layers are where kept_lib/config.py says."""
 
 from pathlib import Path
 
@@ -11,9 +11,27 @@ from kept_lib.engine.config_loading import ConfigError, load_config
 REPO = Path(__file__).parents[2]
 
 
-def test_default_yaml_equals_the_class_defaults():
-    shipped = yaml.safe_load((REPO / "configs" / "default.yaml").read_text())
-    assert shipped == PipelineConfig().model_dump(mode="json"), "regenerate with `kept config > configs/default.yaml`"
+def test_the_demo_is_the_defaults_and_a_named_section_starts_from_its_class(tmp_path):
+    """No --config runs the embedded demo: the class defaults, and DEMO_SECTIONS for the five sections whose classes
+    hold the paper's recipe; an override then changes one field of it. A file that names such a section starts
+    it from the class, field by field (docs/configs.md); no file in configs/ is a dump of the defaults to
+    regenerate (`kept config` prints them)."""
+    from kept_lib.config import DEMO_SECTIONS
+    from kept_lib.finetune.config import StageAConfig
+    from kept_lib.pipeline import KEPT
+
+    demo = PipelineConfig()
+    assert KEPT.default_config is None and KEPT.load_config() == demo
+    for section, values in DEMO_SECTIONS.items():
+        assert {k: getattr(getattr(demo, section), k) for k in values} == values
+    assert (demo.stage_a.lr, demo.predict.number_choice, demo.pretrain.enabled) == (3e-3, "mean", True)
+    overridden = KEPT.load_config(overrides=["stage_a.epochs=2", "predict.top_k=1"])
+    assert overridden.stage_a == demo.stage_a.model_copy(update={"epochs": 2.0})
+    assert (overridden.predict.number_choice, overridden.predict.top_k) == ("mean", 1)
+    (tmp_path / "mine.yaml").write_text("stage_a: {epochs: 2}\n")
+    named = KEPT.load_config([str(tmp_path / "mine.yaml")])
+    assert named.stage_a == StageAConfig(epochs=2) and named.stage_b == demo.stage_b
+    assert all(yaml.safe_load(p.read_text()) != demo.model_dump(mode="json") for p in (REPO / "configs").glob("*.yaml"))
 
 
 def test_nuscenes_example_validates():
@@ -32,6 +50,15 @@ def test_smoke_config_validates():
     ("encoder.val_fraction=1.0", r"encoder\.val_fraction: .*less than 1"),
     ("retrieve.top_k=9", r"retrieve\.top_k: .*less than or equal to 5"),
     ("encoder.max_val_clips=1", r"encoder\.max_val_clips: .*greater than or equal to 2"),
+    # shared constrained types (kept_lib/engine/config_types.py); a subclass's own default keeps its bound
+    ("stage_c.epochs=0", r"stage_c\.epochs: .*greater than 0"),
+    ("stage_b.max_samples=-1", r"stage_b\.max_samples: .*greater than or equal to 0"),
+    ("pretrain.max_samples=0", r"pretrain\.max_samples: .*greater than or equal to 1"),
+    ("pretrain.change_probability=1.5", r"pretrain\.change_probability: .*less than or equal to 1"),
+    ("kb.M=1", r"kb\.M: .*greater than or equal to 2"),
+    ("kb.probe_margin=3", r"kb\.probe_margin: .*less than or equal to 2"),
+    ("predict.top_k=6", r"predict\.top_k: .*less than or equal to 5"),
+    ("encoder.negative_window=-1", r"encoder\.negative_window: .*greater than or equal to 0"),
 ])
 def test_field_constraints_name_the_field_in_the_config_error(override, needle):
     """Bounds are pydantic Field constraints (ge / gt / le / lt); the error still names section.field."""

@@ -111,7 +111,7 @@ def test_two_runs_reports_differ_in_their_run_config_digest_overrides_and_code(t
 
 
 def test_run_differences_from_the_defaults_are_the_overrides_given():
-    # configs/default.yaml equals the class defaults (test_configs), so the default run differs in nothing;
+    # the default run is PipelineConfig's defaults (no config file), so it differs in nothing;
     # measured against that run, not assumed, so the property holds on any checkout
     base = set(_run_facts([])["differences_from_defaults"])
     facts = _run_facts(["predict.top_k=1", "kb.n_clusters=7", "encoder.epochs=2"])

@@ -7,7 +7,8 @@ import torch
 from _finetune_helpers import tiny_qwen2vl
 from pydantic import ValidationError
 
-from kept_lib.finetune.config import StageAConfig, StageBConfig, StageCConfig, demo_stage_configs
+from kept_lib.config import PipelineConfig
+from kept_lib.finetune.config import StageAConfig, StageBConfig, StageCConfig
 from kept_lib.finetune.lora import (
     apply_trainable,
     component_of,
@@ -44,7 +45,7 @@ def test_default_policy_trains_exactly_llm_lora(cfg_cls):
 @pytest.mark.parametrize("stage", ["stage_a", "stage_b", "stage_c"])
 def test_demo_configs_keep_the_pretrained_head(stage):
     """After `pretrain` the demo's Stages A-C are LoRA on the LM only, as in the paper (docs/finetune.md lever (n))."""
-    cfg = demo_stage_configs()[stage]
+    cfg = getattr(PipelineConfig(), stage)  # the demo's (kept_lib.config.DEMO_SECTIONS)
     names = set(trainable_parameter_names(apply_trainable(tiny_qwen2vl(), cfg)))
     assert names == _llm_lora_names(2)
 

@@ -168,10 +168,10 @@ def test_adapter_through_plain_peft_is_the_stage_model(store, preset):
     from peft import PeftModel
     from transformers import Qwen2VLForConditionalGeneration
 
-    from kept_lib.finetune.config import demo_stage_configs
+    from kept_lib.config import PipelineConfig
 
     head_full = {"vision_tower": "frozen", "merger": "frozen", "language_model": "lora", "lm_head": "full"}
-    trainable = head_full if preset == "head_full" else demo_stage_configs()["stage_c"].trainable
+    trainable = head_full if preset == "head_full" else PipelineConfig().stage_c.trainable
     cfg = StageCConfig(max_samples=2, top_k=1, **{**FAST, "lr": 5e-2, "warmup_ratio": 0.0, "trainable": trainable})
     run(store, "stage_c", cfg, {**BASE, "backbone": ("backbone", "b0"), "retrieve": ("retrieve", "r0")}, f"c_{preset}")
     out = store / "stage_c" / f"c_{preset}"

@@ -25,7 +25,7 @@ def _cfg(**kw):
 
 @pytest.mark.slow
 def test_training_reduces_train_and_val_loss(tmp_path):
-    # a random tiny model needs its output head trained too (see demo_stage_configs)
+    # a random tiny model needs its output head trained too (see kept_lib.config.DEMO_SECTIONS)
     cfg = _cfg(epochs=4, lr=1e-2, trainable={"language_model": "lora", "lm_head": "full"})
     model = apply_trainable(tiny_qwen2vl(), cfg)
     res = train_lora(model, ToySFT(24, seed=1), ToySFT(8, seed=2), cfg,

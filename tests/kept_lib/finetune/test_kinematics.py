@@ -144,7 +144,8 @@ def test_real_weight_presets_do_not_pretrain(preset):
 
 
 def test_an_empty_corpus_is_refused():
-    with pytest.raises(ValueError, match="corpus size"):
+    # max_samples is the corpus size: a PositiveInt here, where the other stages' 0 means "no cap"
+    with pytest.raises(ValueError, match=r"max_samples\n  Input should be greater than or equal to 1"):
         PretrainConfig(max_samples=0)
 
 
