@@ -1,4 +1,4 @@
-# Prefect deployments for KEPT: the whole pipeline, every stage on its own, and the ablations.
+# Prefect deployments for KEPT: the whole pipeline, any one stage (named by a parameter), and the ablations.
 #
 # Offline, `kept run` calls these flows directly and needs none of this. For a team server:
 #   prefect server start                                   # binds 127.0.0.1 by default
@@ -8,6 +8,7 @@
 #   prefect --no-prompt deploy --all
 #   prefect worker start --pool kept-process               # and `--pool kept-gpu` on a GPU host
 #   prefect deployment run kept-pipeline/pipeline --param 'overrides=["encoder.epochs=50"]'
+#   prefect deployment run kept-stage/stage --param stage=clips --param upstream=reuse
 # The artifact store must be on a filesystem every worker sees (KEPT_ARTIFACTS); see docs/scale-out.md.
 name: kept
 prefect-version: 3.9.4
@@ -23,7 +24,7 @@ definitions:
     gpu: &gpu_pool {name: kept-gpu, work_queue_name: default, job_variables: {}}
   parameters:
     default: &default_params {config_files: [], overrides: []}
-    stage: &stage_params {config_files: [], overrides: [], force: false, upstream: compute}
+    stage: &stage_params {config_files: [], overrides: [], force: false, upstream: compute}  # and stage: NAME, given at run time
 
 deployments:
   - name: pipeline
@@ -31,20 +32,17 @@ deployments:
     entrypoint: flows/pipeline.py:kept_pipeline
     parameters: {config_files: [], overrides: [], force: [], until: null}
     work_pool: *gpu_pool
-  - {name: dataset, entrypoint: flows/single_stage.py:dataset_flow, parameters: *stage_params, work_pool: *cpu_pool}
-  - {name: split, entrypoint: flows/single_stage.py:split_flow, parameters: *stage_params, work_pool: *cpu_pool}
-  - {name: clips, entrypoint: flows/single_stage.py:clips_flow, parameters: *stage_params, work_pool: *cpu_pool}
-  - {name: encoder, entrypoint: flows/single_stage.py:encoder_flow, parameters: *stage_params, work_pool: *gpu_pool}
-  - {name: kb, entrypoint: flows/single_stage.py:kb_flow, parameters: *stage_params, work_pool: *gpu_pool}
-  - {name: retrieve, entrypoint: flows/single_stage.py:retrieve_flow, parameters: *stage_params, work_pool: *cpu_pool}
-  - {name: backbone, entrypoint: flows/single_stage.py:backbone_flow, parameters: *stage_params, work_pool: *cpu_pool}
-  - {name: pretrain, entrypoint: flows/single_stage.py:pretrain_flow, parameters: *stage_params, work_pool: *gpu_pool}
-  - {name: stage-a, entrypoint: flows/single_stage.py:stage_a_flow, parameters: *stage_params, work_pool: *gpu_pool}
-  - {name: stage-b, entrypoint: flows/single_stage.py:stage_b_flow, parameters: *stage_params, work_pool: *gpu_pool}
-  - {name: stage-c, entrypoint: flows/single_stage.py:stage_c_flow, parameters: *stage_params, work_pool: *gpu_pool}
-  - {name: predict, entrypoint: flows/single_stage.py:predict_flow, parameters: *stage_params, work_pool: *gpu_pool}
-  - {name: baselines, entrypoint: flows/single_stage.py:baselines_flow, parameters: *stage_params, work_pool: *cpu_pool}
-  - {name: evaluate, entrypoint: flows/single_stage.py:evaluate_flow, parameters: *stage_params, work_pool: *cpu_pool}
+  # Any one stage, named at run time (--param stage=NAME; `kept plan` lists the DAG's): a new stage needs no line here.
+  - name: stage
+    description: Rerun one stage (--param stage=NAME) on its cached parents on a CPU worker, e.g. dataset, split, clips, retrieve, baselines, evaluate.
+    entrypoint: flows/stage_flow.py:stage_flow
+    parameters: *stage_params
+    work_pool: *cpu_pool
+  - name: stage-gpu
+    description: Rerun one stage (--param stage=NAME) on its cached parents on a GPU worker, e.g. encoder, kb, pretrain, stage_a, stage_b, stage_c, predict.
+    entrypoint: flows/stage_flow.py:stage_flow
+    parameters: *stage_params
+    work_pool: *gpu_pool
   - name: ablation-stages
     description: Table 3 - Stage A / Stage B on or off.
     entrypoint: flows/ablations.py:ablation_flow

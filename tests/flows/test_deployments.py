@@ -1,9 +1,11 @@
-"""prefect.yaml: every deployment's entrypoint imports, is a flow, and its parameters validate."""
+"""prefect.yaml: every deployment's entrypoint imports, is a flow, and its parameters validate; no deployment is per stage."""
 
 from pathlib import Path
 
 import pytest
 import yaml
+
+from kept_lib.pipeline import KEPT
 
 REPO = Path(__file__).parents[2]
 
@@ -12,35 +14,51 @@ def _deployments():
     return yaml.safe_load((REPO / "prefect.yaml").read_text())["deployments"]
 
 
-@pytest.mark.parametrize("dep", _deployments(), ids=lambda d: d["name"])
-def test_entrypoint_imports_and_parameters_validate(dep):
+def _flow_of(dep):
     import importlib.util
-
-    from prefect import Flow
 
     path, _, func = dep["entrypoint"].partition(":")
     spec = importlib.util.spec_from_file_location(f"_dep_{dep['name'].replace('-', '_')}", REPO / path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
-    flow = getattr(module, func)
+    return getattr(module, func)
+
+
+@pytest.mark.parametrize("dep", _deployments(), ids=lambda d: d["name"])
+def test_entrypoint_imports_and_parameters_validate(dep):
+    from prefect import Flow
+
+    flow = _flow_of(dep)
     assert isinstance(flow, Flow)
-    flow.validate_parameters(dep.get("parameters") or {})
+    params = dep.get("parameters") or {}
+    if "stage" in flow.parameters.properties:  # the any-stage deployments take the stage at run time
+        assert "stage" not in params
+        for name in KEPT.graph.names:
+            flow.validate_parameters({**params, "stage": name})
+    else:
+        flow.validate_parameters(params)
     assert dep["work_pool"]["name"]
 
 
-def test_the_stage_deployments_are_exactly_the_dags_stages():
-    """prefect.yaml stays a file a team edits; every stage of the DAG has its single-stage deployment,
-    pointing at the flow derived for it, and no deployment names a stage the DAG lacks."""
-    from kept_lib.pipeline import KEPT
+def test_every_stage_deploys_through_one_flow_and_no_deployment_names_a_stage():
+    """A new stage needs no prefect.yaml edit: the stage deployments run flows/stage_flow.py:stage_flow, which
+    takes the stage's name (checked against the DAG when it runs), and prefect.yaml's deployments name no stage."""
+    from flows.stage_flow import check_stage_name
+    from kept_lib import KEPT_PIPELINE
 
-    stage_deployments = {d["name"]: d["entrypoint"] for d in _deployments() if d["entrypoint"].startswith("flows/single_stage.py:")}
-    assert stage_deployments == {s.replace("_", "-"): f"flows/single_stage.py:{s}_flow" for s in KEPT.graph.names}
-    assert "pipeline" in {d["name"] for d in _deployments()}
+    deployments = _deployments()
+    stage_deployments = [d for d in deployments if d["entrypoint"] == "flows/stage_flow.py:stage_flow"]
+    assert {d["name"] for d in stage_deployments} == {"stage", "stage-gpu"}
+    assert {d["work_pool"]["name"] for d in stage_deployments} == {"kept-process", "kept-gpu"}
+    assert not {d["name"].replace("-", "_") for d in deployments} & set(KEPT.graph.names)
+    assert all(check_stage_name(KEPT_PIPELINE, name) == name for name in KEPT.graph.names)
+    with pytest.raises(ValueError, match=r"unknown stage 'rerank'; stages: dataset, split, clips"):
+        check_stage_name(KEPT_PIPELINE, "rerank")
+    assert "pipeline" in {d["name"] for d in deployments}
 
 
 def test_tasks_and_single_stage_flows_are_derived_from_the_dag():
     from flows.single_stage import STAGE_FLOWS
-    from kept_lib.pipeline import KEPT
     from tasks.stage_tasks import TASKS
 
     assert list(STAGE_FLOWS) == KEPT.graph.names

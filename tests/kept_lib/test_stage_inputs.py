@@ -1,20 +1,17 @@
-"""A stage's inputs are its function's parameters: the DAG binds them by name when it is traced, checks
-them at plan time, and a new stage on the real pipeline is its module plus one DAG line."""
+"""A stage's inputs are its function's parameters: the DAG binds them by name when it is traced and checks
+them at plan time (a new stage on the real pipeline: tests/flows/test_adding_a_stage.py)."""
 
 import inspect
-import json
 import shutil
 import sys
 from pathlib import Path
 
-import pandas as pd
 import pytest
 
 from kept_lib.engine import codeversion
 from kept_lib.engine.config_loading import load_config
 from kept_lib.engine.context import ArtifactView, StageContext, StageInputError, stage
-from kept_lib.engine.dag import DagError, PipelineDefinition, plan, run_planned_stage
-from kept_lib.engine.store import ArtifactStore
+from kept_lib.engine.dag import DagError, PipelineDefinition, plan
 
 ASSETS = Path(__file__).parents[1] / "assets"
 
@@ -155,72 +152,6 @@ def test_a_stage_function_must_have_named_inputs():
         @stage("bad", sections=("x",))
         def run_bad(ctx, *, option):
             return {}
-
-
-COUNT_STAGE = '''from kept_lib.engine.context import ArtifactView, StageContext, stage
-
-
-@stage("neighbour_count", sections=("retrieve",), description="how many neighbours each test clip was given")
-def run_neighbour_count(ctx: StageContext, clips: ArtifactView, retrieve: ArtifactView) -> dict:
-    queries = clips.read_parquet("test.parquet", ("clip_id",))
-    rows = retrieve.read_parquet("test.parquet", ("clip_id", "neighbor_ids"))
-    given = {cid: len(ids) for cid, ids in zip(rows["clip_id"], rows["neighbor_ids"])}
-    ctx.write_json("counts.json", {cid: given.get(cid, 0) for cid in queries["clip_id"]})
-    return {"n_queries": len(queries)}
-'''
-
-
-def _put(store: ArtifactStore, planned, files: dict[str, pd.DataFrame]) -> None:
-    """An artifact at ``planned``'s key with its planned manifest fields and the given Parquet files."""
-
-    def build(out, ckpt):
-        for name, df in files.items():
-            df.to_parquet(out / name, index=False)
-        return {}
-
-    fields = {"parents": planned.parents, "inputs": planned.inputs, "config": planned.config,
-              "code_version": planned.code_version, "code_modules": planned.code_modules, "entry": planned.entry}
-    store.compute(planned.name, planned.key, build, fields)
-
-
-def test_adding_a_stage_to_the_real_pipeline_is_its_module_plus_one_dag_line(importable):
-    """A newcomer's stage on KEPT itself: write its module, add one line to kept_dag. It is planned with the
-    inputs its signature names, runs on those parents, and every existing stage keeps its key."""
-    from kept_lib import pipeline
-
-    (importable / "newcomer").mkdir()
-    (importable / "newcomer" / "__init__.py").write_text("")
-    (importable / "newcomer" / "stage.py").write_text(COUNT_STAGE)
-    source = inspect.getsource(pipeline)
-    anchor = "    baselines = stage(run_baselines_stage, clips, retrieve)\n"
-    assert source.count(anchor) == 1
-    # the stage's import and its one DAG line are the only edits of the pipeline module
-    plus = source.replace(anchor, anchor + "    stage(run_neighbour_count, clips, retrieve)\n").replace(
-        "\nfrom kept_lib.clips.stage import", "\nfrom newcomer.stage import run_neighbour_count\nfrom kept_lib.clips.stage import")
-    (importable / "kept_plus.py").write_text(plus)
-    from kept_plus import KEPT as kept_plus
-
-    cfg = pipeline.KEPT.load_config()
-    before = {s.name: s.key for s in plan(pipeline.KEPT.graph, cfg).stages}
-    after = plan(kept_plus.graph, cfg)
-    assert {s.name: s.key for s in after.stages if s.name != "neighbour_count"} == before
-    new = after.get("neighbour_count")
-    assert new.inputs == {"clips": "clips", "retrieve": "retrieve"}
-    assert new.parents == {"clips": before["clips"], "retrieve": before["retrieve"]}
-
-    store = ArtifactStore(importable / "store")
-    test = pd.DataFrame({"clip_id": ["a", "b", "c"], "scene_name": ["s1", "s1", "s2"]})
-    neighbours = pd.DataFrame({"clip_id": ["a", "c"], "neighbor_ids": [["x", "y"], ["z"]]})
-    for s in after.stages:
-        if s.name in ("dataset", "split", "clips", "encoder", "kb", "retrieve"):  # the new stage's ancestors
-            _put(store, s, {"clips": {"test.parquet": test}, "retrieve": {"test.parquet": neighbours}}.get(s.name, {}))
-    view, status = run_planned_stage(store, new, cfg, show_progress=False)
-    assert status == "computed"
-    counts = json.loads((view.path / "counts.json").read_text())
-    rows = dict(zip(neighbours["clip_id"], neighbours["neighbor_ids"]))
-    assert counts == {cid: len(rows.get(cid, [])) for cid in test["clip_id"]}
-    assert view.manifest["inputs"] == {"clips": "clips", "retrieve": "retrieve"}
-    assert run_planned_stage(store, new, cfg, show_progress=False)[1] == "reused"
 
 
 def test_the_kept_reference_is_written_once_and_names_the_definition():
