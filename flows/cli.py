@@ -298,7 +298,7 @@ def cmd_run(args) -> int:
     _preflight(cfg, the_plan)
     _export_store_root(cfg)
     started = time.perf_counter()
-    from flows.cached_run import api_down_message, configured_prefect_api, prefect_api_answers, run_if_all_cached
+    from flows.prefect_api import api_down_message, configured_prefect_api, prefect_api_answers
 
     api = configured_prefect_api()  # a server of the user's that is down: Prefect would fail in a long traceback
     api_down = api is not None and not prefect_api_answers(api[0])
@@ -306,10 +306,8 @@ def cmd_run(args) -> int:
         raise UsageError(f"--prefect: {api_down_message(*api)}")
     say(f"kept: {len(the_plan.stages)} stages planned ({', '.join(the_plan.names)})")
     result = None
-    if not args.prefect:  # (_plan_run already refused a switched-off --stage / --until)
-        command = f"stage {args.stage}" if args.stage else "kept-pipeline"
-        result = run_if_all_cached(the_plan, cfg, command, force=args.force, record_on_server=api is not None and not api_down,
-                                   config_files=files, overrides=overrides)
+    if not args.prefect and not (api is not None and not api_down):  # a server that answers records every run
+        result = _run_if_stored(args, cfg, the_plan, files, overrides)
     if api_down:
         if result is None:  # something to compute (or --force): that needs Prefect, and so its server
             raise UsageError(api_down_message(*api))
@@ -319,6 +317,22 @@ def cmd_run(args) -> int:
         result = _run_flow(args, cfg, files, overrides)
     _print_outcome(result, time.perf_counter() - started)
     return 0
+
+
+def _run_if_stored(args, cfg, the_plan, files: list[str], overrides: list[str]) -> dict | None:
+    """The run, without Prefect, if nothing is forced and every planned stage is whole in the store (the
+    executor's ``stored_plan``); else None (something to compute: a Prefect flow's job). Starting Prefect
+    would cost a new process 2 s of imports and 4-8 s of temporary server start and stop for nothing to
+    orchestrate; the record and the stage lines are the executor's, as in a flow."""
+    from kept_lib.engine.execute import LocalBackend, execute, new_record, stored_plan
+    from kept_lib.engine.store import ArtifactStore
+
+    store = ArtifactStore.for_config(cfg)
+    if (stored := stored_plan(the_plan, store, args.force)) is None:
+        return None
+    record = new_record(store, cfg, f"stage {args.stage}" if args.stage else "kept-pipeline", files, overrides)
+    # one write of the record: a run that computes nothing cannot be interrupted half-way
+    return execute(the_plan, store, LocalBackend(store, cfg, stored=stored), record=record, save_each_stage=False)
 
 
 def _run_flow(args, cfg, files: list[str], overrides: list[str]) -> dict:
@@ -373,7 +387,7 @@ def cmd_ablate(args) -> int:
         # the stages it runs (each variant's flow plans its keys; hashing the code here would cost ~1 s each)
         _preflight(variant_cfg, [s.name for s in definition.graph.stages if s.enabled(variant_cfg)])
     _export_store_root(cfg)
-    from flows.cached_run import api_down_message, configured_prefect_api, prefect_api_answers
+    from flows.prefect_api import api_down_message, configured_prefect_api, prefect_api_answers
 
     if (api := configured_prefect_api()) is not None and not prefect_api_answers(api[0]):
         raise UsageError(api_down_message(*api))  # an ablation always runs through Prefect

@@ -1,63 +1,21 @@
 """What `kept run` and `kept ablate` print by default: one line per stage, then the headline and the result.
 
-Prefect's own log lines ("Finished in state ...", server start and stop) and third-party warnings are
-hidden unless ``-v`` (``flows.prefect_env.configure_prefect_env``); they still reach the Prefect API, so
-the UI keeps every log. This module imports no Prefect, so a fully cached run that never starts Prefect
-(``flows.cached_run``) prints the same lines.
+The stage lines are the executor's (kept_lib/engine/execute.py: ``stage_line``, ``report_stage``,
+``stage_lines_off``), so every backend prints the same ones; this module adds what the commands print after
+them. Prefect's own log lines ("Finished in state ...", server start and stop) and third-party warnings are
+hidden unless ``-v`` (``flows.prefect_env.configure_prefect_env``); they still reach the Prefect API, so the
+UI keeps every log. This module imports no Prefect, so a fully stored run that never starts Prefect prints
+the same lines.
 """
 
 from __future__ import annotations
 
-import sys
-from collections.abc import Iterator
-from contextlib import contextmanager
-from dataclasses import dataclass
 from typing import Any
 
-# Widest stage name of KEPT's graph ("baselines"); longer names only shift their own line.
-STAGE_WIDTH = 9
+from kept_lib.engine.execute import SETTINGS, report_stage, say, stage_line, stage_lines_off  # noqa: F401 (re-exported)
 
 # Files that stand for an artifact's result, best first: what the last line of a run names.
 RESULT_FILES = ("report.html", "table.md")
-
-
-@dataclass
-class ConsoleSettings:
-    """``stage_lines``: print a line as each stage finishes (an ablation prints one line per variant instead)."""
-
-    stage_lines: bool = True
-
-
-SETTINGS = ConsoleSettings()
-
-
-@contextmanager
-def stage_lines_off() -> Iterator[None]:
-    """Within: stages print no line of their own (the caller reports them together)."""
-    before = SETTINGS.stage_lines
-    SETTINGS.stage_lines = False
-    try:
-        yield
-    finally:
-        SETTINGS.stage_lines = before
-
-
-def say(text: str) -> None:
-    """One line of progress on stderr (stdout stays for results, so `kept run | tail -1` is the result path).
-
-    Written to the stream, not print()ed: a flow's ``log_prints`` would turn a print into a Prefect log line.
-    """
-    sys.stderr.write(text + "\n")
-    sys.stderr.flush()
-
-
-def stage_line(stage: str, key: str, status: str, seconds: float) -> str:
-    return f"  {stage:<{STAGE_WIDTH}}  {key[:12]}  {status:<8}  {seconds:6.2f} s"
-
-
-def report_stage(stage: str, key: str, status: str, seconds: float) -> None:
-    if SETTINGS.stage_lines:
-        say(stage_line(stage, key, status, seconds))
 
 
 def status_counts(stages: dict[str, dict[str, Any]]) -> str:

@@ -26,6 +26,9 @@ deadlock, or at best one GPU training. (``kept run`` therefore refuses to start 
    resume from, every rank loads it), then wait for rank 0 to commit the artifact;
 4. after every stage the ranks meet on a barrier, so the next stage reads a committed artifact.
 
+Every rank walks the plan through the one executor (``kept_lib.engine.execute``, as `kept run` does), with
+``TorchrunBackend`` saying how a stage runs on that rank; rank 0 keeps the run record.
+
 Before any stage runs, the launch checks that the world size divides ``grad_accum`` of each fine-tuning
 stage it would train (those not whole in the store, or forced; rank 0 looks, every rank learns the answer);
 otherwise every rank fails with ``LaunchError`` (exit status 2) naming the field, its value, the world size
@@ -50,12 +53,15 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable, Sequence
+from contextlib import AbstractContextManager, nullcontext
+from dataclasses import dataclass
 from datetime import timedelta
 from pathlib import Path
 from typing import Any
 
 from kept_lib.engine.dag import PlannedStage, load_definition, plan, run_planned_stage
 from kept_lib.engine.context import ArtifactView
+from kept_lib.engine.execute import LocalBackend, Outcome, execute, new_record, stage_lines_off, unknown_force
 from kept_lib.engine.numerics import apply_numerics
 from kept_lib.engine.store import ArtifactStore
 from kept_lib import KEPT_PIPELINE
@@ -183,6 +189,34 @@ def _training_device_is_cpu(cfg: Any) -> bool:
     return not torch.cuda.is_available()
 
 
+@dataclass
+class TorchrunBackend:
+    """A stage on one rank of a launch: a fine-tuning stage by every rank together (``_data_parallel_stage``),
+    any other by rank 0 alone (``LocalBackend``; the other ranks report ``rank0``); then a barrier of all ranks."""
+
+    ranks: _Ranks
+    store: ArtifactStore
+    cfg: Any
+    show_progress: bool
+    log: logging.Logger | None = None
+
+    def session(self, record: Any) -> AbstractContextManager[Any]:
+        return nullcontext()
+
+    def run_stage(self, stage: PlannedStage, force: bool, parents: Sequence[Any]) -> Outcome:
+        if is_data_parallel(stage) and self.ranks.world > 1:
+            status = _data_parallel_stage(self.ranks, self.store, stage, self.cfg, force, self.show_progress)
+        elif self.ranks.rank == 0:
+            status = LocalBackend(self.store, self.cfg, show_progress=self.show_progress).run_stage(stage, force, parents).status
+        else:
+            status = "rank0"
+        self.ranks.barrier()  # rank 0 has committed the stage: the next one may read it
+        return Outcome(status)
+
+    def finished(self, record: Any) -> None:
+        return None
+
+
 def run_stages(
     definition_ref: str,
     target: str,
@@ -215,15 +249,13 @@ def run_stages(
         ConfigError: a config file or override is invalid.
         StageInputError: ``upstream="reuse"`` and an ancestor is not in the store.
     """
-    from kept_lib.engine.lineage import RunRecord, config_digest
     from kept_lib.engine.context import StageInputError
 
     definition = load_definition(definition_ref)
     if target not in definition.graph.names:
         raise LaunchError(f"unknown stage {target!r}; stages: {', '.join(definition.graph.names)}")
-    unknown = sorted(set(force) - set(definition.graph.names))
-    if unknown:
-        raise LaunchError(f"--force names unknown stage(s) {unknown}; stages: {', '.join(definition.graph.names)}")
+    if problem := unknown_force(definition.graph.names, force):
+        raise LaunchError(problem)
     cfg = definition.load_config(config_files, overrides)
     # every rank, before torch loads: the ranks' floats then depend on neither their CPU nor its threads
     apply_numerics(getattr(getattr(cfg, "run", None), "numerics", "native"))
@@ -238,38 +270,17 @@ def run_stages(
         raise StageInputError(f"stage {target} needs {missing}, not in {store.root}; run with --upstream compute")
 
     ranks = _Ranks(_training_device_is_cpu(cfg), timeout_min, wait_timeout_min)
-    rank, world = ranks.rank, ranks.world
     _check_world_size(ranks, the_plan, cfg, store, force)  # before rank 0 builds anything
-    show_progress = rank == 0 and getattr(getattr(cfg, "run", None), "show_progress", True)
+    rank0 = ranks.rank == 0
+    backend = TorchrunBackend(ranks, store, cfg, show_progress=rank0 and getattr(getattr(cfg, "run", None), "show_progress", True),
+                              log=log if rank0 else None)
     record = None
-    if rank == 0:
-        record = RunRecord(store=store, command=f"launch --stage {target} (data parallel, {world} ranks)",
-                           config_digest=config_digest(cfg.model_dump(mode="json")))
-        record.save()
-    done: dict[str, tuple[str, str]] = {}
-    try:
-        for s in the_plan.stages:
-            started = time.perf_counter()
-            forced = s.name in force
-            if is_data_parallel(s) and world > 1:
-                status = _data_parallel_stage(ranks, store, s, cfg, forced, show_progress)
-            elif rank == 0:
-                _, status = run_planned_stage(store, s, cfg, force=forced, show_progress=show_progress,
-                                              log=logging.getLogger(f"kept.{s.name}"))
-            else:
-                status = "rank0"
-            ranks.barrier()  # rank 0 has committed s: the next stage may read it
-            done[s.name] = (s.key, status)
-            if record is not None:
-                record.add(s.name, s.key, status, time.perf_counter() - started)
-                log.info("%-9s %s  %s in %.2f s", s.name, s.key[:12], status, time.perf_counter() - started)
-    except BaseException:
-        if record is not None:
-            record.finish("failed")
-        raise
-    if record is not None:
-        record.finish("completed")
-    return done
+    if rank0:  # one record per launch, rank 0's
+        record = new_record(store, cfg, f"launch --stage {target} (data parallel, {ranks.world} ranks)",
+                            definition.config_files(config_files), overrides)
+    with stage_lines_off():  # main() prints the launch's table once every stage is done
+        result = execute(the_plan, store, backend, record=record, force=set(force))
+    return {name: (ref["key"], ref["status"]) for name, ref in result["stages"].items()}
 
 
 def world_size_problems(the_plan: Any, cfg: Any, world: int) -> dict[str, str]:

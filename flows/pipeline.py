@@ -6,7 +6,8 @@ Run it:
     kept run encoder.epochs=5 --force kb      # override a value, recompute one stage
     kept run --pipeline mypkg.graph:MINE      # the same flow over another PipelineDefinition
 
-Every ``stage(...)`` call of the DAG is one stage: it reuses the artifact whose key (code + config +
+Every ``stage(...)`` call of the DAG is one stage, run in DAG order by the one executor
+(kept_lib/engine/execute.py) as its Prefect task run: it reuses the artifact whose key (code + config +
 parents) already sits in the store, or computes it. Stages the configuration switches off (e.g.
 ``stage_a.enabled=false``) come back falsy, and the next stage reads the last enabled one instead.
 """
@@ -15,7 +16,7 @@ from __future__ import annotations
 
 from prefect import flow
 
-from flows.runner import PipelineRun
+from flows.runner import run_plan
 from kept_lib import KEPT_PIPELINE
 
 
@@ -28,7 +29,5 @@ def kept_pipeline(
     pipeline: str = KEPT_PIPELINE,
 ) -> dict:
     """Run (or reuse) every stage of the pipeline (KEPT unless ``pipeline`` names another), or those needed for ``until``."""
-    run = PipelineRun.start(pipeline, config_files or [], overrides or [], force or [], until, command="kept-pipeline")
-    with run.failing_marks_record():
-        run.run_dag()  # kept_lib/pipeline.py: kept_dag
-    return run.finish()
+    # the stages of kept_lib/pipeline.py's kept_dag, in order, each as its task run (kept_lib/engine/execute.py)
+    return run_plan(pipeline, config_files or [], overrides or [], force or [], until, command="kept-pipeline")

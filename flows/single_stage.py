@@ -15,8 +15,9 @@ from typing import Literal
 from prefect import Flow, flow
 
 from kept_lib import KEPT_PIPELINE
-from flows.runner import PipelineRun
-from kept_lib.engine.dag import load_definition
+from flows.runner import run_plan
+from kept_lib.engine.dag import Plan, load_definition
+from kept_lib.engine.store import ArtifactStore
 
 
 class MissingUpstreamError(RuntimeError):
@@ -31,14 +32,14 @@ def run_single_stage(
     force: bool = False,
     upstream: Literal["reuse", "compute"] = "compute",
 ) -> dict:
-    run = PipelineRun.start(definition, config_files or [], overrides or [], [stage] if force else [], stage, command=f"stage {stage}")
-    with run.failing_marks_record():
-        if stage not in run.plan:
+    def check(the_plan: Plan, store: ArtifactStore) -> None:
+        if stage not in the_plan:
             raise ValueError(f"stage {stage!r} is disabled in this configuration")
-        if upstream == "reuse" and (missing := run.plan.missing_ancestors(run.store, stage)):
-            raise MissingUpstreamError(f"stage {stage} needs {missing}, not in {run.store.root}; run with upstream=compute")
-        run.run_dag()
-    return run.finish()
+        if upstream == "reuse" and (missing := the_plan.missing_ancestors(store, stage)):
+            raise MissingUpstreamError(f"stage {stage} needs {missing}, not in {store.root}; run with upstream=compute")
+
+    return run_plan(definition, config_files or [], overrides or [], [stage] if force else [], stage,
+                    command=f"stage {stage}", check=check)
 
 
 def _stage_flow(stage: str) -> Flow:

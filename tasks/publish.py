@@ -2,7 +2,7 @@
 
 Each stage publishes its summary as a markdown artifact (``kept-<stage>``), its top-level ``table.parquet``
 and retrieve's ``latency_table`` (from its summary) as table artifacts and its HTML report as a link; the run's
-lineage table (``kept-lineage``) is the flow run's (flows/runner.py).
+lineage table (``kept-lineage``) is the flow run's (flows/runner.py, ``PrefectBackend.finished``).
 """
 
 from __future__ import annotations

@@ -23,8 +23,10 @@ from kept_lib.engine.parallel import local_process_count
 from kept_lib.engine.store import ArtifactRef, ArtifactStore
 
 
-def _run_stage(stage: PlannedStage, run: dict[str, Any], parents: list[ArtifactRef] | None = None) -> ArtifactRef:
-    """Reuse or compute ``stage`` in the store named by ``run`` (a ``PipelineRun.task_context()``)."""
+def _run_stage(stage: PlannedStage, run: dict[str, Any], parents: list[ArtifactRef] | None = None,
+               force: bool = False) -> ArtifactRef:
+    """Reuse or compute ``stage`` in the store named by ``run`` (a ``PrefectBackend.task_context()``); ``force``
+    (the executor's decision) rebuilds it even if stored."""
     stage = PlannedStage.model_validate(stage)
     cfg = load_definition(run["definition"]).config_model.model_validate(run["config"])
     store = ArtifactStore(run["store_root"])
@@ -37,7 +39,7 @@ def _run_stage(stage: PlannedStage, run: dict[str, Any], parents: list[ArtifactR
             store,
             stage,
             cfg,
-            force=stage.name in run.get("force", []),
+            force=force,
             show_progress=run.get("show_progress", True),
             log=get_run_logger(),
             parallel_map=parallel_map,

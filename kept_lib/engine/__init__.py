@@ -5,6 +5,7 @@
 - ``store``, ``hashcache``: the content-addressed artifact store and its verified reads
 - ``codeversion``: the code version in every key (a stage function's normalised code and its imports)
 - ``config_loading``: typed config from YAML files and ``key=value`` overrides
+- ``execute``: the one executor of every run (the walk, force, the run record, the stage lines), its local backend
 - ``lineage``: run records and parent trees; ``garbage``: ``kept gc``
 - ``parallel``, ``progress``: sharding a stage's work; progress bars
 """

@@ -161,13 +161,16 @@ class RunRecord:
             reason = f"the store is not writable ({cause.strerror or cause})" if isinstance(cause, OSError) else str(e)
             log.warning("kept: the run record %s is not written: %s", self.path, reason)
 
-    def add(self, stage: str, key: str, status: str, seconds: float) -> None:
+    def add(self, stage: str, key: str, status: str, seconds: float, save: bool = True) -> None:
+        """Append one stage's outcome; ``save``: rewrite the record now (a run that computes nothing saves once,
+        at ``finish``)."""
         entry = {"stage": stage, "key": key, "status": status, "seconds": round(seconds, 3)}
         m = self.store.read_manifest(stage, key)
         if m is not None and isinstance(m.get("files"), dict):  # what the run saw: a later edit breaks it
             entry["files_digest"] = m.get("files_digest") or files_digest(m["files"])
         self.stages.append(entry)
-        self.save()
+        if save:
+            self.save()
 
     def finish(self, status: str = "completed") -> None:
         self.status = status

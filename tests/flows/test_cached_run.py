@@ -10,7 +10,7 @@ import pytest
 from _inprocess import ASSETS, NO_DELAY, TOY, build_toy_store, isolate_env, kept_main, stage_lines
 
 import flows.cli
-from flows.cached_run import prefect_api_configured
+from flows.prefect_api import prefect_api_configured
 
 
 class FlowStarted(Exception):
@@ -64,7 +64,7 @@ def test_anything_to_compute_or_a_configured_server_goes_through_prefect(toy, ca
     elif change == "damaged":
         (store / "double" / keys["double"] / "values.json").write_text("[]")  # wrong size
     elif change == "server":  # a server that answers: the Prefect run must be recorded there
-        monkeypatch.setattr("flows.cached_run.prefect_api_answers", lambda url, timeout=0: True)
+        monkeypatch.setattr("flows.prefect_api.prefect_api_answers", lambda url, timeout=0: True)
         monkeypatch.setenv("PREFECT_API_URL", "http://127.0.0.1:9/api")
     else:
         extra = ["--prefect"]
