@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from kept_lib.clips.annotations import Annotations, gather_annotations
+from kept_lib.clips.annotation_index import Annotations, gather_annotations
 from kept_lib.clips.geometry import atan2, to_frame, to_sensor_frame, wrap_angle, yaw_of, yaw_rotation
 from kept_lib.clips.keyframes import Keyframes
 

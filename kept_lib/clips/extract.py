@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from kept_lib.clips.annotations import Annotations, index_annotations
+from kept_lib.clips.annotation_index import Annotations, index_annotations
 from kept_lib.clips.clip_columns import check_clip_leaks, clip_columns, take_rows
 from kept_lib.clips.config import ALL_SUBSETS, ClipsConfig
 from kept_lib.clips.eval_agents import eval_agent_columns

@@ -4,8 +4,8 @@ The source is either a loaded ``nuscenes.nuscenes.NuScenes`` (its table attribut
 mapping ``{table_name: [records]}`` (the JSON files as loaded), so the code runs the same on the
 synthetic world, v1.0-mini and v1.0-trainval. Token lookups are ``pandas.Index.get_indexer`` calls
 over whole columns; a missing table or field, a dangling token or a non-finite value raises
-``StageInputError`` naming it. ``kept_lib.clips.keyframes`` and ``kept_lib.clips.annotations`` build the
-indexes clip extraction needs from them.
+``StageInputError`` naming it. ``kept_lib.clips.keyframes`` and ``kept_lib.clips.annotation_index`` build
+the indexes clip extraction needs from them.
 """
 
 from __future__ import annotations

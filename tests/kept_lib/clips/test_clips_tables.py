@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from nuscenes_fixture import read_tables
 
-from kept_lib.clips.annotations import gather_annotations, index_annotations
+from kept_lib.clips.annotation_index import gather_annotations, index_annotations
 from kept_lib.clips.config import ClipsConfig
 from kept_lib.clips.extract import extract_clips
 from kept_lib.clips.keyframes import index_keyframes

@@ -21,17 +21,17 @@ def test_every_user_holds_the_same_cameras_and_times():
     """The clips schema, the prompts, the output contract and the baselines read the one tuple."""
     import numpy as np
 
-    from kept_lib.clips import clip_columns, schema, tables
+    from kept_lib.clips import annotation_index, clip_columns, keyframes, schema
     from kept_lib.evaluation import baselines
     from kept_lib.vlm import contract, predict, prompts
 
-    assert clip_columns.SURROUND_CAMERAS is tables.SURROUND_CAMERAS is prompts.SURROUND_CAMERAS is constants.SURROUND_CAMERAS
+    assert clip_columns.SURROUND_CAMERAS is keyframes.SURROUND_CAMERAS is prompts.SURROUND_CAMERAS is constants.SURROUND_CAMERAS
     assert schema.CLIPS_SCHEMA.field("surround_paths").type.list_size == len(constants.SURROUND_CAMERAS)
     assert schema.CLIPS_SCHEMA.field("fut_x").type.list_size == schema.N_FUTURE == len(constants.FUTURE_TIMES_S)
     assert predict.FUTURE_TIMES_S is contract.FUTURE_TIMES_S is constants.FUTURE_TIMES_S
     assert contract.HORIZON_KEYS == tuple(f"{t:.1f} seconds" for t in constants.FUTURE_TIMES_S)
     np.testing.assert_array_equal(baselines.TIMES_S, constants.FUTURE_TIMES_S)
-    assert tables.NUSCENES_CATEGORIES is constants.NUSCENES_CATEGORIES
+    assert annotation_index.NUSCENES_CATEGORIES is constants.NUSCENES_CATEGORIES
 
 
 @pytest.mark.slow
