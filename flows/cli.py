@@ -1072,7 +1072,8 @@ def main(argv: list[str] | None = None) -> int:
     from kept_lib.engine.config_loading import ConfigError
     from kept_lib.engine.context import StageInputError
     from kept_lib.engine.dag import DagError
-    from kept_lib.engine.store import StoreError, interrupt_lock_waits_on_signals
+    from kept_lib.engine.key_locks import interrupt_lock_waits_on_signals
+    from kept_lib.engine.store import StoreError
 
     program = argv is None and args.command in ("run", "ablate")  # a program, not an in-process call
     if program:

@@ -23,7 +23,8 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 from kept_lib.engine.codeversion import code_version
 from kept_lib.engine.config_loading import ConfigError
 from kept_lib.kb.config import MAX_TOP_K, STRATEGIES, Strategy
-from kept_lib.engine.store import ArtifactStore, artifact_key
+from kept_lib.engine.artifact_keys import artifact_key
+from kept_lib.engine.store import ArtifactStore
 from kept_lib.video_encoder.config import TFSFModelConfig
 
 ABLATIONS = ("stages", "top_k", "retrieval", "encoder", "backbones")

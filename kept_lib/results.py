@@ -21,7 +21,8 @@ from typing import Any
 from kept_lib.input_protocol import INPUT_PROTOCOLS, MARKS_LEGEND
 from kept_lib.evaluation.provenance import evaluation_provenance
 from kept_lib.engine.lineage import iter_runs
-from kept_lib.engine.store import ArtifactStore, StoreError, write_json_atomic
+from kept_lib.engine.store import ArtifactStore, StoreError
+from kept_lib.engine.store_files import write_json_atomic
 
 RESULTS_SCHEMA = 1
 BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"

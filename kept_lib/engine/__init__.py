@@ -2,7 +2,10 @@
 
 - ``context``: ``@stage`` (declare a stage function) and ``StageContext`` (what a stage function receives)
 - ``dag``: a pipeline's DAG function, tracing, planning keys, running one planned stage
-- ``store``, ``hashcache``: the content-addressed artifact store and its verified reads
+- ``store``: the content-addressed artifact store (``ArtifactStore``), composed of ``artifact_keys`` (keys and
+  digests), ``manifest`` (its schema, written signed and read checked), ``artifact_checks`` (whole? trusted?),
+  ``artifact_writes`` (atomic commit, quarantine), ``key_locks`` (per-key locks, the signals that end a wait),
+  ``store_files`` (the folders, never through a planted link), ``store_errors``; ``hashcache``: its verified reads
 - ``codeversion``: the code version in every key (a stage function's normalised code and its imports)
 - ``config_loading``: typed config from YAML files and ``key=value`` overrides
 - ``execute``: the one executor of every run (the walk, force, the run record, the stage lines), its local backend

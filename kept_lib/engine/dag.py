@@ -37,7 +37,9 @@ from kept_lib.engine.codeversion import code_version
 from kept_lib.engine.config_loading import load_config
 from kept_lib.engine.context import ArtifactView, StageContext, StageInputError, StageSpec, sequential_map
 from kept_lib.engine.run_history import run_config_facts
-from kept_lib.engine.store import ArtifactStore, StageContractError, artifact_key, digest  # noqa: F401 (StageContractError: re-exported)
+from kept_lib.engine.artifact_keys import artifact_key, digest
+from kept_lib.engine.store import ArtifactStore
+from kept_lib.engine.store_errors import StageContractError  # noqa: F401 (re-exported)
 
 
 @dataclass(frozen=True)

@@ -28,9 +28,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from kept_lib.engine.lineage import all_runs, run_stages
-from kept_lib.engine.store import DAMAGED, ArtifactStore
-
-CHECKPOINTS = "_checkpoints"
+from kept_lib.engine.store import ArtifactStore
+from kept_lib.engine.store_files import CHECKPOINTS, DAMAGED, LOCKS, TMP
 
 
 @dataclass(frozen=True)
@@ -87,7 +86,7 @@ def find_garbage(
             found.append(Garbage(path, "unreferenced artifact", _size(path), st, k))
     if store.root.is_dir():
         for stage_dir in sorted(p for p in store.root.iterdir() if p.is_dir() and not p.name.startswith(("_", "."))):
-            for leftover in sorted((stage_dir / ".tmp").glob("*")) if (stage_dir / ".tmp").is_dir() else []:
+            for leftover in sorted((stage_dir / TMP).glob("*")) if (stage_dir / TMP).is_dir() else []:
                 found.append(Garbage(leftover, "interrupted build", _size(leftover), stage_dir.name,
                                      leftover.name.split("-")[0]))
             for copy in sorted((stage_dir / DAMAGED).glob("*")) if (stage_dir / DAMAGED).is_dir() else []:
@@ -116,7 +115,7 @@ def _remove_now(store: ArtifactStore, item: Garbage) -> None:
 def _unless_locked(store: ArtifactStore, item: Garbage) -> Iterator[bool]:
     """Hold ``item``'s key lock for the block if no other process holds it: yields True (the lock is held,
     or the item has no lock), or False (another process is building that key; nothing is held)."""
-    lock = store.root / item.stage / ".locks" / f"{item.key}.lock"
+    lock = store.root / item.stage / LOCKS / f"{item.key}.lock"
     if not item.key or not lock.is_file():
         yield True
         return

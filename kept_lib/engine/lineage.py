@@ -21,8 +21,11 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-from kept_lib.engine.store import (ArtifactStore, StoreError, digest, files_digest, key_problem, read_store_json, real_dir,
-                                   write_json_atomic)
+from kept_lib.engine.artifact_keys import digest, files_digest
+from kept_lib.engine.manifest import key_problem
+from kept_lib.engine.store import ArtifactStore
+from kept_lib.engine.store_errors import StoreError
+from kept_lib.engine.store_files import read_store_json, real_dir, write_json_atomic
 
 RUNS_DIR = "_runs"
 # Config sections that are in no artifact key and cannot change a result (where the store is, progress bars,

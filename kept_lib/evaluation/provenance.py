@@ -12,7 +12,7 @@ import html
 from pathlib import Path
 from typing import Any
 
-from kept_lib.engine.store import digest
+from kept_lib.engine.artifact_keys import digest
 from kept_lib.vlm.config import GRAFT_PRESETS
 
 TINY_BANNER = ("Demo model: the tiny randomly initialised Qwen2-VL built by the backbone stage (vlm.model=tiny), "

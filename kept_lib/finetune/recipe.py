@@ -68,7 +68,8 @@ def run_lora_stage(
     from accelerate import PartialState
 
     from kept_lib.engine.parallel import torch_threads
-    from kept_lib.engine.store import digest, require_free_space
+    from kept_lib.engine.artifact_keys import digest
+    from kept_lib.engine.store_errors import require_free_space
     from kept_lib.vlm.backbone import cpu_threads_for, load_vlm, resolve_dtype, select_device
 
     if not cfg.enabled:

@@ -9,7 +9,8 @@ import pytest
 from _inprocess import ASSETS, NO_DELAY, TOY, build_toy_store, isolate_env, kept_main
 
 from kept_lib.engine.lineage import RunRecord
-from kept_lib.engine.store import ArtifactStore, artifact_key
+from kept_lib.engine.artifact_keys import artifact_key
+from kept_lib.engine.store import ArtifactStore
 
 
 @pytest.fixture

@@ -181,8 +181,8 @@ def test_gc_leaves_a_build_in_progress_alone(store_root, capsys):
     leftover = store_root / "double" / ".tmp" / f"{current['double']}-0123abcd"
     leftover.mkdir(parents=True)
     holder = subprocess.Popen(
-        [sys.executable, "-c", "import sys, time\nfrom kept_lib.engine.store import ArtifactStore\n"
-         f"with ArtifactStore(sys.argv[1])._lock('double', {current['double']!r}):\n"
+        [sys.executable, "-c", "import sys, time\nfrom kept_lib.engine.key_locks import key_lock\nfrom kept_lib.engine.store import ArtifactStore\n"
+         f"with key_lock(ArtifactStore(sys.argv[1]).root, 'double', {current['double']!r}):\n"
          "    print('holding', flush=True); time.sleep(60)", str(store_root)],
         env={**os.environ, "PYTHONPATH": str(REPO)}, stdout=subprocess.PIPE, text=True)
     try:

@@ -12,7 +12,7 @@ import pandas as pd
 import pytest
 from _smoke import kept, last_run
 
-from kept_lib.engine.store import files_digest
+from kept_lib.engine.artifact_keys import files_digest
 
 pytestmark = [pytest.mark.slow, pytest.mark.prefect]
 

@@ -12,7 +12,6 @@ HEAVY = ("torch", "transformers", "peft", "timm", "pandas", "pyarrow", "PIL", "h
 # Modules over ~400 lines, each with its one job. A new long module must either be split or say here what
 # its one job is; an entry that is no longer long must be removed (the list cannot rot).
 ONE_JOB_MODULES = {
-    "kept_lib/engine/store.py": "the content-addressed artifact store (locks, atomic commit, reuse, repair)",
     "kept_lib/finetune/train.py": "the LoRA training loop, in named steps",
     "kept_lib/vlm/constrained.py": "constrained decoding of the output contract (its automaton, the per-vocabulary "
                                    "token tables, the logits processor and its number choice)",

@@ -1,5 +1,6 @@
 from kept_lib.engine.lineage import RunRecord, lineage_tree, resolve_target
-from kept_lib.engine.store import ArtifactStore, artifact_key
+from kept_lib.engine.artifact_keys import artifact_key
+from kept_lib.engine.store import ArtifactStore
 
 
 def _art(store, stage, parents):

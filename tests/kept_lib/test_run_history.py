@@ -9,7 +9,8 @@ import random
 from kept_lib.engine.lineage import RunRecord
 from kept_lib.engine.run_history import (config_differences, flatten_config, making_run, provenance_facts,
                                          provenance_lines, run_did, runs_newest_first)
-from kept_lib.engine.store import ArtifactStore, artifact_key
+from kept_lib.engine.artifact_keys import artifact_key
+from kept_lib.engine.store import ArtifactStore
 
 
 def _artifact(store: ArtifactStore, stage: str, config: dict, parents: dict[str, str] | None = None) -> str:

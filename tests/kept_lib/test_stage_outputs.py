@@ -9,7 +9,8 @@ from pathlib import Path
 import pytest
 
 from kept_lib.engine.dag import StageContractError, load_definition, plan, run_planned_stage
-from kept_lib.engine.store import ArtifactStore, missing_outputs
+from kept_lib.engine.manifest import missing_outputs
+from kept_lib.engine.store import ArtifactStore
 from kept_lib.pipeline import KEPT
 
 REPO = Path(__file__).parents[2]

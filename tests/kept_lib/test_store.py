@@ -6,7 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from kept_lib.engine.store import ArtifactStore, StoreError, artifact_key
+from kept_lib.engine.artifact_keys import artifact_key
+from kept_lib.engine.store import ArtifactStore, StoreError
 
 
 def _build_ok(out: Path, ckpt: Path) -> dict:

@@ -17,7 +17,6 @@ from pathlib import Path
 
 import pytest
 
-from kept_lib.engine import store as store_mod
 from kept_lib.engine.context import StageInputError
 from kept_lib.engine.store import ArtifactStore, StoreError
 
@@ -87,10 +86,10 @@ def test_a_really_full_disk_under_tokenizers_and_torch_is_one_store_error(tmp_pa
         import sys
         import torch
         from tokenizers import Tokenizer, models
-        from kept_lib.engine import store as store_mod
+        from kept_lib.engine import store_errors
         from kept_lib.engine.store import ArtifactStore, StoreError
 
-        store_mod.FULL_DISK_FREE_BYTES = 64 * 1024  # the margin, scaled to a 512 kB disk
+        store_errors.FULL_DISK_FREE_BYTES = 64 * 1024  # the margin, scaled to a 512 kB disk
 
         def tokenizer(out, ckpt):
             Tokenizer(models.WordLevel({{f"t{{i}}": i for i in range(60000)}}, unk_token="t0")).save(str(out / "t.json"))
@@ -125,7 +124,7 @@ def test_a_build_on_a_nearly_full_disk_stops_before_any_work(tmp_path, monkeypat
 
 
 def test_require_free_space_counts_what_the_stage_will_write(tmp_path, monkeypatch):
-    from kept_lib.engine.store import FULL_DISK_FREE_BYTES, require_free_space
+    from kept_lib.engine.store_errors import FULL_DISK_FREE_BYTES, require_free_space
 
     monkeypatch.setattr(shutil, "disk_usage", lambda p: Usage(10**12, 0, FULL_DISK_FREE_BYTES + 5 * 2**30))
     require_free_space(tmp_path, 5 * 2**30, "a 5 GiB model")  # fits exactly

@@ -12,7 +12,8 @@ import pytest
 
 from kept_lib.engine import signing
 from kept_lib.engine.lineage import RunRecord, lineage_tree
-from kept_lib.engine.store import ArtifactStore, artifact_key, files_digest
+from kept_lib.engine.artifact_keys import artifact_key, files_digest
+from kept_lib.engine.store import ArtifactStore
 
 
 def _build(text: str):

@@ -7,7 +7,9 @@ import json
 import shutil
 from pathlib import Path
 
-from kept_lib.engine.store import ArtifactStore, artifact_key, store_relative
+from kept_lib.engine.artifact_keys import artifact_key
+from kept_lib.engine.manifest import store_relative
+from kept_lib.engine.store import ArtifactStore
 
 
 def _fields(stage: str, parents: dict[str, str]) -> tuple[str, dict]:

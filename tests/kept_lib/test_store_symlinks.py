@@ -11,7 +11,8 @@ from pathlib import Path
 import pytest
 
 from kept_lib.engine.lineage import RUNS_DIR, RunRecord
-from kept_lib.engine.store import ArtifactStore, StoreError, write_json_atomic
+from kept_lib.engine.store import ArtifactStore, StoreError
+from kept_lib.engine.store_files import write_json_atomic
 
 FIELDS = {"parents": {}, "config": {"a": 1}, "code_version": "abc", "code_modules": [], "entry": "m:f"}
 VICTIM_TEXT = "the user's own file\n"
@@ -140,7 +141,7 @@ def test_a_hostile_manifest_or_run_record_never_hangs_or_crashes_the_reader(tmp_
     """A manifest or run record that is a link, a FIFO (opening it for reading would block forever), too large or
     nested past the recursion limit is damage (the manifest) or skipped (the record), never a hang or a traceback."""
     from kept_lib.engine.lineage import read_run
-    from kept_lib.engine.store import MAX_STORE_JSON_BYTES
+    from kept_lib.engine.store_files import MAX_STORE_JSON_BYTES
 
     store = _store(tmp_path)
     view, _ = store.compute("s", "k", _build, FIELDS)

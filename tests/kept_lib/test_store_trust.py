@@ -19,7 +19,8 @@ from kept_lib.engine import hashcache
 from kept_lib.engine.lineage import RunRecord
 from kept_lib.engine.dag import plan, run_planned_stage
 from kept_lib.engine.context import StageInputError
-from kept_lib.engine.store import ArtifactStore, artifact_key
+from kept_lib.engine.artifact_keys import artifact_key
+from kept_lib.engine.store import ArtifactStore
 
 REPO = Path(__file__).parents[2]
 
@@ -240,9 +241,9 @@ def test_run_record_on_a_read_only_store_warns_once_and_does_not_fail(tmp_path, 
 
 _HOLDER = """
 import sys, time
-from kept_lib.engine.store import ArtifactStore
-store = ArtifactStore(sys.argv[1])
-with store._lock("s", "k" * 32):
+from pathlib import Path
+from kept_lib.engine.key_locks import key_lock
+with key_lock(Path(sys.argv[1]).resolve(), "s", "k" * 32):  # as ArtifactStore(sys.argv[1]).compute takes it
     print("holding", flush=True)
     time.sleep(120)
 """
@@ -251,7 +252,8 @@ with store._lock("s", "k" * 32):
 _WAITER = """
 import logging, sys
 from concurrent.futures import ThreadPoolExecutor
-from kept_lib.engine.store import ArtifactStore, interrupt_lock_waits_on_signals
+from kept_lib.engine.key_locks import interrupt_lock_waits_on_signals
+from kept_lib.engine.store import ArtifactStore
 logging.basicConfig(level=logging.INFO, format="%(message)s")
 interrupt_lock_waits_on_signals()  # as the kept CLI does
 store = ArtifactStore(sys.argv[1])
@@ -268,7 +270,8 @@ with ThreadPoolExecutor(1) as pool:
 _WAITER_UNDER_FOREIGN_HANDLER = """
 import logging, signal, sys
 from concurrent.futures import ThreadPoolExecutor
-from kept_lib.engine.store import ArtifactStore, interrupt_lock_waits_on_signals
+from kept_lib.engine.key_locks import interrupt_lock_waits_on_signals
+from kept_lib.engine.store import ArtifactStore
 logging.basicConfig(level=logging.INFO, format="%(message)s")
 interrupt_lock_waits_on_signals()
 class Terminated(Exception):

@@ -195,11 +195,11 @@ def test_a_disk_without_room_for_the_merged_model_stops_the_stage_before_trainin
     a disk with less free than that (plus the margin) stops it before the first step (issue 36.5)."""
     import collections
 
-    from kept_lib.engine import store as store_mod
+    from kept_lib.engine import store_errors
 
     usage = collections.namedtuple("usage", "total used free")
-    monkeypatch.setattr(store_mod.shutil, "disk_usage",
-                        lambda p: usage(10**12, 0, store_mod.FULL_DISK_FREE_BYTES + 2**20))  # 1 MiB to spare
+    monkeypatch.setattr(store_errors.shutil, "disk_usage",
+                        lambda p: usage(10**12, 0, store_errors.FULL_DISK_FREE_BYTES + 2**20))  # 1 MiB to spare
     monkeypatch.setattr(recipe, "train_lora", lambda *a, **kw: pytest.fail("trained on a full disk"))
-    with pytest.raises(store_mod.StoreError, match=r"is full: .* stage 'stage_b''s adapter and merged model needs [1-9]"):
+    with pytest.raises(store_errors.StoreError, match=r"is full: .* stage 'stage_b''s adapter and merged model needs [1-9]"):
         run(store, "stage_b", StageBConfig(max_samples=2, **FAST), {**BASE, "backbone": ("backbone", "b0")}, "full")
