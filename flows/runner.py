@@ -44,7 +44,7 @@ class PrefectBackend:
     show_progress: bool = True
     publish: bool = True
     task_runner: str = "sequential"
-    log: logging.Logger | None = None
+    log: logging.Logger | logging.LoggerAdapter | None = None  # the flow run's logger (``get_run_logger``)
 
     def task_context(self) -> dict[str, Any]:
         """What every stage task receives (JSON-native, so Prefect can hash and log it)."""
@@ -131,7 +131,7 @@ def run_plan(
         show_progress=getattr(run_cfg, "show_progress", True),
         publish=getattr(run_cfg, "publish_prefect_artifacts", True),
         task_runner=getattr(run_cfg, "task_runner", "sequential"),
-        log=get_run_logger(),  # type: ignore[arg-type]
+        log=get_run_logger(),
     )
     if check is not None:
         try:

@@ -107,7 +107,7 @@ class Backend(Protocol):
     """How one stage runs. The engine calls ``session`` once around the whole walk, ``run_stage`` once per
     planned stage in order, and ``finished`` once the record is closed (either way)."""
 
-    log: logging.Logger | None  # where the engine logs each stage's outcome (None: nowhere)
+    log: logging.Logger | logging.LoggerAdapter | None  # where the engine logs each stage's outcome (None: nowhere)
 
     def session(self, record: RunRecord | None) -> AbstractContextManager[Any]:
         """Around the walk (a Prefect flow run's name and tags); ``record`` is already written once."""
