@@ -39,7 +39,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from kept_lib.engine.context import ArtifactView, StageContext
+from kept_lib.engine.stage_api import ArtifactView, StageContext
 
 
 class ClientMap:

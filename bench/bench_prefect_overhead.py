@@ -45,7 +45,7 @@ def main() -> None:
         f'    ctx.write_json("x.json", {{"stage": ctx.stage}})\n    return {{}}\n\n'
         for i in range(args.stages)
     )
-    (pkg / "stage.py").write_text("from kept_lib.engine.context import stage\n\n\n" + stage_fns)
+    (pkg / "stage.py").write_text("from kept_lib.engine.stage_api import stage\n\n\n" + stage_fns)
     chain = "\n".join(f"    s{i} = stage(run_s{i}{', s' + str(i - 1) if i else ''})" for i in range(args.stages))
     header = textwrap.dedent("""
         from pydantic import BaseModel, ConfigDict, Field

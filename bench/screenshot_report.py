@@ -54,7 +54,7 @@ def build_demo_report(workdir: Path) -> Path:
     from _demo_artifacts import build_demo_artifacts
     from kept_lib.evaluation.config import BaselinesConfig, EvaluateConfig
     from kept_lib.evaluation.stage import run_baselines_stage, run_evaluate_stage
-    from kept_lib.engine.context import ArtifactView, StageContext
+    from kept_lib.engine.stage_api import ArtifactView, StageContext
 
     if workdir.exists():
         shutil.rmtree(workdir)

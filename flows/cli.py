@@ -221,7 +221,7 @@ def _export_store_root(cfg) -> None:
 def _preflight(cfg, the_plan) -> None:
     """Checks of inputs outside the store, so a wrong path fails before an hour of upstream stages. Every
     check runs, and one error names every problem (a wrong dataroot and a wrong model folder at once)."""
-    from kept_lib.engine.context import StageInputError
+    from kept_lib.engine.stage_api import StageInputError
 
     checks = []  # each raises StageInputError naming what is wrong
     vlm = getattr(cfg, "vlm", None)
@@ -1070,7 +1070,7 @@ def main(argv: list[str] | None = None) -> int:
         os.environ["KEPT_ARTIFACTS"] = str(Path(args.store).expanduser().resolve())
     configure_prefect_env(verbose=args.verbose)
     from kept_lib.engine.config_loading import ConfigError
-    from kept_lib.engine.context import StageInputError
+    from kept_lib.engine.stage_api import StageInputError
     from kept_lib.engine.dag import DagError
     from kept_lib.engine.key_locks import interrupt_lock_waits_on_signals
     from kept_lib.engine.store import StoreError

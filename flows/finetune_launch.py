@@ -60,7 +60,7 @@ from pathlib import Path
 from typing import Any
 
 from kept_lib.engine.dag import PlannedStage, load_definition, plan, run_planned_stage
-from kept_lib.engine.context import ArtifactView
+from kept_lib.engine.stage_api import ArtifactView
 from kept_lib.engine.execute import LocalBackend, Outcome, execute, new_record, stage_lines_off, unknown_force
 from kept_lib.engine.numerics import apply_numerics
 from kept_lib.engine.store import ArtifactStore
@@ -249,7 +249,7 @@ def run_stages(
         ConfigError: a config file or override is invalid.
         StageInputError: ``upstream="reuse"`` and an ancestor is not in the store.
     """
-    from kept_lib.engine.context import StageInputError
+    from kept_lib.engine.stage_api import StageInputError
 
     definition = load_definition(definition_ref)
     if target not in definition.graph.names:
@@ -367,7 +367,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     from kept_lib.engine.config_loading import ConfigError
-    from kept_lib.engine.context import StageInputError
+    from kept_lib.engine.stage_api import StageInputError
     from kept_lib.engine.store import StoreError
 
     args = _parser().parse_args(argv)

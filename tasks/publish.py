@@ -13,7 +13,7 @@ from typing import Any
 
 from prefect.artifacts import create_link_artifact, create_markdown_artifact, create_table_artifact
 
-from kept_lib.engine.context import ArtifactView
+from kept_lib.engine.stage_api import ArtifactView
 
 # Top-level Parquet files of an artifact that are published as Prefect table artifacts.
 TABLE_FILES = {"table.parquet"}

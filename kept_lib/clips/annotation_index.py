@@ -15,7 +15,7 @@ from kept_lib.clips.keyframes import Keyframes
 from kept_lib.clips.tables import (check_finite, column, float_rows, get_table, lookup_tokens, nonzero_norm, object_array,
                                    token_index)
 from kept_lib.dataset.constants import NUSCENES_CATEGORIES
-from kept_lib.engine.context import StageInputError
+from kept_lib.engine.stage_api import StageInputError
 
 UNKNOWN_CATEGORY = "unknown"
 

@@ -35,7 +35,7 @@ from kept_lib.clips.keyframes import Keyframes, index_keyframes
 from kept_lib.clips.schema import write_table
 from kept_lib.clips.split import SplitLeakError
 from kept_lib.clips.vqa_objects import vqa_object_columns
-from kept_lib.engine.context import StageInputError
+from kept_lib.engine.stage_api import StageInputError
 
 #: Output clip files: (file stem, subset whose scenes it uses, which stride). finetune_sft rows keep
 #: subset "finetune": they are a sub-selection of the same scenes, not a new subset.

@@ -16,7 +16,7 @@ from kept_lib.clips.geometry import quaternion_to_matrix, yaw_of
 from kept_lib.clips.tables import (check_finite, column, float_rows, get_table, lookup_tokens, nonzero_norm,
                                    object_array, token_index, token_positions)
 from kept_lib.dataset.constants import LIDAR_CHANNEL, SURROUND_CAMERAS
-from kept_lib.engine.context import StageInputError
+from kept_lib.engine.stage_api import StageInputError
 
 
 @dataclass

@@ -22,7 +22,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from kept_lib.dataset.constants import FUTURE_TIMES_S, SURROUND_CAMERAS
-from kept_lib.engine.context import StageInputError
+from kept_lib.engine.stage_api import StageInputError
 
 #: Bump on any change of column names, types or meaning.
 SCHEMA_VERSION = "2"

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from kept_lib.clips.config import ALL_SUBSETS, TRAIN_SUBSETS, SplitConfig
-from kept_lib.engine.context import StageInputError
+from kept_lib.engine.stage_api import StageInputError
 
 
 class SplitLeakError(StageInputError):

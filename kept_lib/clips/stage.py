@@ -14,7 +14,7 @@ import time
 # library, the stage API and the package config at module level; the numpy/pandas/devkit modules that do
 # the work are imported inside the adapters.
 from kept_lib.clips.config import ClipsConfig, SplitConfig
-from kept_lib.engine.context import ArtifactView, StageContext, StageInputError, stage
+from kept_lib.engine.stage_api import ArtifactView, StageContext, StageInputError, stage
 
 
 @stage("split", sections=("split",), outputs=("split.json",), description="scene-level encoder / finetune / kb / val / test subsets with a leak check")

@@ -7,7 +7,7 @@ from typing import Any
 
 from kept_lib.dataset.dataroot import check_nuscenes_paths, get_official_splits, load_devkit
 from kept_lib.dataset.paths import RootedPaths
-from kept_lib.engine.context import StageInputError
+from kept_lib.engine.stage_api import StageInputError
 
 
 def check_dataroot(dataroot: Path, version: str, spot_check_files: int) -> Any:

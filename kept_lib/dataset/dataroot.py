@@ -7,7 +7,7 @@ import threading
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from kept_lib.engine.context import ArtifactView, StageInputError
+from kept_lib.engine.stage_api import ArtifactView, StageInputError
 
 if TYPE_CHECKING:
     from nuscenes.nuscenes import NuScenes

@@ -20,7 +20,7 @@ from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
-from kept_lib.engine.context import StageInputError
+from kept_lib.engine.stage_api import StageInputError
 
 #: The clips-table columns that hold image paths relative to the dataroot (docs/contracts.md, clips schema).
 CLIP_PATH_COLUMNS = ("front_paths", "surround_paths")

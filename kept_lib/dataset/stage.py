@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from kept_lib.dataset.config import DatasetConfig
-from kept_lib.engine.context import StageContext, stage
+from kept_lib.engine.stage_api import StageContext, stage
 
 SYNTHETIC_SUBDIR = "nuscenes"
 

@@ -1,6 +1,6 @@
 """The pipeline engine: how stages are declared, planned, cached, run and traced; it knows no stage of KEPT.
 
-- ``context``: ``@stage`` (declare a stage function) and ``StageContext`` (what a stage function receives)
+- ``stage_api``: ``@stage`` (declare a stage function) and ``StageContext`` (what a stage function receives)
 - ``dag``: a pipeline's DAG function, tracing, planning keys, running one planned stage
 - ``store``: the content-addressed artifact store (``ArtifactStore``), composed of ``artifact_keys`` (keys and
   digests), ``manifest`` (its schema, written signed and read checked), ``artifact_checks`` (whole? trusted?),

@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from kept_lib.engine.artifact_checks import check_artifact
-from kept_lib.engine.context import StageInputError
+from kept_lib.engine.stage_api import StageInputError
 from kept_lib.engine.hashcache import sha256_file, shared_cache, stamp_of
 from kept_lib.engine.manifest import (MANIFEST, load_manifest, missing_outputs, new_manifest, parent_file_digests,
                                       store_relative)

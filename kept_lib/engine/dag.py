@@ -35,7 +35,7 @@ from pydantic import BaseModel, ValidationError
 
 from kept_lib.engine.codeversion import code_version
 from kept_lib.engine.config_loading import load_config
-from kept_lib.engine.context import ArtifactView, StageContext, StageInputError, StageSpec, sequential_map
+from kept_lib.engine.stage_api import ArtifactView, StageContext, StageInputError, StageSpec, sequential_map
 from kept_lib.engine.run_history import run_config_facts
 from kept_lib.engine.artifact_keys import artifact_key, digest
 from kept_lib.engine.store import ArtifactStore

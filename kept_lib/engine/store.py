@@ -26,7 +26,7 @@ from pydantic import BaseModel
 
 from kept_lib.engine.artifact_checks import Damage, check_artifact, verify_artifact
 from kept_lib.engine.artifact_writes import build_artifact, delete_artifact, quarantine, remove_stale_tmp
-from kept_lib.engine.context import ArtifactView
+from kept_lib.engine.stage_api import ArtifactView
 from kept_lib.engine.key_locks import key_lock
 from kept_lib.engine.manifest import MANIFEST, load_manifest, manifest_problem
 from kept_lib.engine.signing import signature_problem

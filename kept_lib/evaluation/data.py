@@ -13,7 +13,7 @@ import numpy as np
 import pandas as pd
 
 from kept_lib.evaluation.collision import ClipAgents
-from kept_lib.engine.context import ArtifactView, StageInputError
+from kept_lib.engine.stage_api import ArtifactView, StageInputError
 
 N_STEPS = 6
 CLIP_COLUMNS = ("clip_id", "hist_x", "hist_y", "hist_speed", "fut_x", "fut_y", "fut_valid",

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from kept_lib.engine.context import ArtifactView, StageInputError
+from kept_lib.engine.stage_api import ArtifactView, StageInputError
 from kept_lib.evaluation.planner_frames import FRAMES, ego_to_lidar, lidar_calibrations, lidar_to_ego
 
 N_STEPS = 6

@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from kept_lib.engine.context import StageInputError
+from kept_lib.engine.stage_api import StageInputError
 
 #: The six future times of a trajectory, seconds.
 STEP_TIMES_S = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0)

@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from kept_lib.dataset.constants import LIDAR_CHANNEL
-from kept_lib.engine.context import StageInputError
+from kept_lib.engine.stage_api import StageInputError
 
 FRAMES = ("ego", "lidar")
 #: Chords shorter than this (m per 0.5 s, i.e. below 2 m/s) keep the previous heading: at the contract's

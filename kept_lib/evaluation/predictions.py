@@ -14,7 +14,7 @@ from kept_lib.evaluation import data as D
 from kept_lib.evaluation.baselines import BASELINE_INPUTS
 from kept_lib.evaluation.config import BASELINE_METHODS, EvaluateConfig
 from kept_lib.input_protocol import INPUT_PROTOCOLS
-from kept_lib.engine.context import ArtifactView, StageInputError
+from kept_lib.engine.stage_api import ArtifactView, StageInputError
 
 KEPT_PREDICTION_COLUMNS = (*D.PREDICTION_COLUMNS, "parsed", "failure_reason", "fallback_used")
 

@@ -18,7 +18,7 @@ import pandas as pd  # noqa: E402
 from matplotlib.patches import Polygon  # noqa: E402
 
 from kept_lib.evaluation.collision import ClipAgents, box_corners  # noqa: E402
-from kept_lib.engine.context import StageInputError  # noqa: E402
+from kept_lib.engine.stage_api import StageInputError  # noqa: E402
 
 GT_COLOR, PRED_COLOR = "#1a9641", "#d7191c"
 OVERLAY_COLORS = ["#2c7bb6", "#fdae61", "#984ea3", "#636363"]

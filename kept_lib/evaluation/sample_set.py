@@ -13,7 +13,7 @@ import pandas as pd
 from kept_lib.evaluation import data as D
 from kept_lib.evaluation.config import EvalProtocol, EvaluateConfig
 from kept_lib.evaluation.failures import apply_failure_policy, failure_counts
-from kept_lib.engine.context import StageInputError
+from kept_lib.engine.stage_api import StageInputError
 
 
 @dataclass

@@ -29,7 +29,7 @@ from __future__ import annotations
 from typing import Any
 
 from kept_lib.evaluation.config import BaselinesConfig, EvaluateConfig, get_protocol
-from kept_lib.engine.context import ArtifactView, StageContext, StageInputError, stage
+from kept_lib.engine.stage_api import ArtifactView, StageContext, StageInputError, stage
 
 # ---------------------------------------------------------------------------------------------- baselines
 

@@ -20,7 +20,7 @@ import torch
 
 from kept_lib.finetune.batches import IGNORE_INDEX
 from kept_lib.dataset.paths import RootedPaths
-from kept_lib.engine.context import StageInputError
+from kept_lib.engine.stage_api import StageInputError
 
 
 class SFTEncoder:

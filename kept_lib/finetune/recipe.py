@@ -39,7 +39,7 @@ from kept_lib.finetune.loss import NumberTargets
 from kept_lib.finetune.sft_files import export_llamafactory, sample_images, write_jsonl
 from kept_lib.finetune.start_model import LINEAGE_FILE, resolve_start, vlm_config
 from kept_lib.finetune.train import train_lora
-from kept_lib.engine.context import ArtifactView, StageContext, StageInputError
+from kept_lib.engine.stage_api import ArtifactView, StageContext, StageInputError
 
 
 def run_lora_stage(

@@ -29,7 +29,7 @@ import numpy as np
 import pandas as pd
 
 from kept_lib.dataset.paths import RootedPaths
-from kept_lib.engine.context import StageInputError
+from kept_lib.engine.stage_api import StageInputError
 
 # ------------------------------------------------------------------------------------------ Stage A: VQA
 

@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from kept_lib.finetune.config import LoRAStageConfig, PretrainConfig, StageAConfig, StageBConfig, StageCConfig
-from kept_lib.engine.context import ArtifactView, StageContext, StageInputError, stage
+from kept_lib.engine.stage_api import ArtifactView, StageContext, StageInputError, stage
 
 if TYPE_CHECKING:
     import pandas as pd

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from kept_lib.finetune.config import LoRAStageConfig
-from kept_lib.engine.context import ArtifactView, StageContext, StageInputError
+from kept_lib.engine.stage_api import ArtifactView, StageContext, StageInputError
 
 if TYPE_CHECKING:
     from kept_lib.vlm.config import VLMConfig

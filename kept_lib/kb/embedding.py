@@ -13,7 +13,7 @@ import pandas as pd
 
 from kept_lib.kb.kmeans import normalize_rows
 from kept_lib.engine.parallel import shard_count, shard_slices, torch_threads
-from kept_lib.engine.context import StageInputError
+from kept_lib.engine.stage_api import StageInputError
 
 EmbedFn = Callable[[pd.DataFrame], np.ndarray]  # clips table -> (N, D) float32 unit rows
 EMBED_COLUMNS = ("clip_id", "scene_name", "front_paths")  # what embed_clips reads

@@ -29,7 +29,7 @@ from kept_lib.kb.config import KBConfig
 from kept_lib.kb.kmeans import KMeansPartition, normalize_rows
 from kept_lib.kb.searcher import Searcher
 from kept_lib.kb.strategies import build_searcher, load_searcher, strategy_files
-from kept_lib.engine.context import StageInputError
+from kept_lib.engine.stage_api import StageInputError
 from kept_lib.engine.hashcache import sha256_file  # the store's file hash: one definition for manifests and the index
 
 FORMAT = "kept-kb-index"

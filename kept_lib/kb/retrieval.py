@@ -17,7 +17,7 @@ from kept_lib.kb.build import index_folder_name
 from kept_lib.kb.config import STRATEGIES, RetrieveConfig
 from kept_lib.kb.index import KnowledgeBase, load_index
 from kept_lib.kb.searcher import Searcher
-from kept_lib.engine.context import ArtifactView, StageInputError
+from kept_lib.engine.stage_api import ArtifactView, StageInputError
 
 # ---------------------------------------------------------------------------------------- which index
 

@@ -24,7 +24,7 @@ import time
 from typing import TYPE_CHECKING, Any
 
 from kept_lib.kb.config import SUBSETS, KBConfig, RetrieveConfig
-from kept_lib.engine.context import ArtifactView, StageContext, StageInputError, stage
+from kept_lib.engine.stage_api import ArtifactView, StageContext, StageInputError, stage
 
 if TYPE_CHECKING:
     import numpy as np

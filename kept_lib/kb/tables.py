@@ -11,7 +11,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from kept_lib.kb.index import KnowledgeBase
-from kept_lib.engine.context import ArtifactView, StageInputError
+from kept_lib.engine.stage_api import ArtifactView, StageInputError
 
 
 def write_embeddings(path: Path, clip_ids: list[str], emb: np.ndarray) -> None:

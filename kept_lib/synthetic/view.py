@@ -113,7 +113,7 @@ def render_scene_preview(dataroot: Path, version: str, scene_name: str, out_path
             with Image.open(cam_path) as im:
                 cam = im.convert("RGB")
         except (OSError, SyntaxError, ValueError) as e:  # missing, truncated, not an image
-            from kept_lib.engine.context import StageInputError
+            from kept_lib.engine.stage_api import StageInputError
 
             raise StageInputError(f"CAM_FRONT image {cam_path} cannot be read: {e}") from None
         cam = cam.resize((int(round(cam.width * PANEL_HEIGHT / cam.height)), PANEL_HEIGHT), Image.BILINEAR)

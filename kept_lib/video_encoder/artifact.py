@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from kept_lib.engine.context import StageInputError
+from kept_lib.engine.stage_api import StageInputError
 from kept_lib.video_encoder.config import TFSFModelConfig
 from kept_lib.video_encoder.model import TFSFEncoder, _create_tfsf
 

@@ -22,7 +22,7 @@ import torchvision.transforms.v2.functional as TF
 from PIL import Image
 
 from kept_lib.dataset.paths import RootedPaths
-from kept_lib.engine.context import StageInputError
+from kept_lib.engine.stage_api import StageInputError
 from kept_lib.video_encoder.config import AugmentConfig
 from kept_lib.video_encoder.model import IMAGENET_MEAN, IMAGENET_STD
 

@@ -10,7 +10,7 @@ from ``ctx.checkpoint_dir`` is ``checkpoint``'s (docs/encoder.md, "Resume").
 
 from __future__ import annotations
 
-from kept_lib.engine.context import ArtifactView, StageContext, StageInputError, stage
+from kept_lib.engine.stage_api import ArtifactView, StageContext, StageInputError, stage
 from kept_lib.video_encoder.config import EncoderTrainConfig
 
 

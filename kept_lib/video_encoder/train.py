@@ -28,7 +28,7 @@ import numpy as np
 import pandas as pd
 import torch
 
-from kept_lib.engine.context import StageInputError
+from kept_lib.engine.stage_api import StageInputError
 from kept_lib.video_encoder.checkpoint import (RunState, apply_checkpoint, empty_partial, find_checkpoint,
                                                save_run_checkpoint, train_digest, weights_copy)
 from kept_lib.video_encoder.config import EncoderTrainConfig

@@ -23,7 +23,7 @@ import pandas as pd
 import torch
 
 from kept_lib.dataset.paths import RootedPaths
-from kept_lib.engine.context import StageInputError
+from kept_lib.engine.stage_api import StageInputError
 from kept_lib.video_encoder.config import EncoderTrainConfig
 from kept_lib.video_encoder.data import ClipViews, load_frame, normalize
 from kept_lib.video_encoder.embed import clips_from_frame_features, frame_index

@@ -15,7 +15,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-from kept_lib.engine.context import ArtifactView, StageInputError
+from kept_lib.engine.stage_api import ArtifactView, StageInputError
 from kept_lib.vlm.config import VLMConfig, names_a_graft
 from kept_lib.vlm.graft import check_gguf_lm, graft_gguf_path
 

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from kept_lib.engine.context import StageInputError
+from kept_lib.engine.stage_api import StageInputError
 
 #: Columns of a kb row the rule reads.
 EXEMPLAR_COLUMNS = ("clip_id", "scene_name", "fut_x", "fut_y", "fut_speed")

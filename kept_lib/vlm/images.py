@@ -11,7 +11,7 @@ from pathlib import Path
 
 from PIL import Image
 
-from kept_lib.engine.context import StageInputError
+from kept_lib.engine.stage_api import StageInputError
 
 #: PIL ``Image.info`` key under which loaded images carry a stable cache key (path @ size).
 IMAGE_KEY = "kept_key"

@@ -71,7 +71,7 @@ class Predictor:
     """
 
     def __init__(self, model, processor, vlm: VLMConfig, cfg: PredictConfig, dataroot: Path) -> None:
-        from kept_lib.engine.context import StageInputError
+        from kept_lib.engine.stage_api import StageInputError
         from kept_lib.vlm.constrained import TrajectoryJSONLogitsProcessor, end_token_id_of
 
         self.model, self.processor, self.vlm, self.cfg = model, processor, vlm, cfg

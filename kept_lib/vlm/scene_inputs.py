@@ -18,7 +18,7 @@ from PIL import Image
 
 from kept_lib.dataset.constants import SURROUND_CAMERAS
 from kept_lib.dataset.paths import RootedPaths
-from kept_lib.engine.context import StageInputError
+from kept_lib.engine.stage_api import StageInputError
 from kept_lib.vlm.caches import ImageCache
 from kept_lib.vlm.images import load_image
 

@@ -8,7 +8,7 @@ predict artifact:
     predictions.parquet  one row per query clip (``kept_lib.vlm.prediction_table.predictions_schema``)
 
 ``kept plan`` imports this module to read the stage declarations, so at module level it imports only the
-standard library, ``kept_lib.engine.context`` and the package's config; the modules that pull in torch,
+standard library, ``kept_lib.engine.stage_api`` and the package's config; the modules that pull in torch,
 transformers, pandas, pyarrow or PIL are imported inside the stage functions.
 """
 
@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from kept_lib.engine.context import ArtifactView, StageContext, StageInputError, stage
+from kept_lib.engine.stage_api import ArtifactView, StageContext, StageInputError, stage
 from kept_lib.vlm.config import PredictConfig, VLMConfig
 
 #: Columns of the clips tables the predict stage reads (kb rows add fut_x / fut_y / fut_speed).

@@ -38,7 +38,7 @@ class NeighbourCountConfig(BaseModel):
 
     at_least: NonNegativeInt = 1  # a clip given fewer neighbours than this is listed in short.json
 '''
-STAGE = '''from kept_lib.engine.context import ArtifactView, StageContext, stage
+STAGE = '''from kept_lib.engine.stage_api import ArtifactView, StageContext, stage
 
 
 @stage("neighbour_count", sections=("retrieve", "neighbour_count"), description="neighbours per test clip")

@@ -147,7 +147,7 @@ def test_a_hostile_yaml_value_in_the_store_root_config_is_not_echoed_whole(env, 
 def test_any_error_message_is_bounded_whatever_it_quotes(env, capfd, monkeypatch):
     """The CLI's last line of defence: a StageInputError quoting a megabyte of data prints 2,000 characters."""
     from flows import cli
-    from kept_lib.engine.context import StageInputError
+    from kept_lib.engine.stage_api import StageInputError
 
     def quoting(args):
         raise StageInputError("clip " + "x" * 1_000_000 + " is bad\n" * 50)  # 50 lines, the first 1 MB long

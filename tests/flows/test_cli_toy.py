@@ -135,7 +135,7 @@ def test_bad_config_fails_before_any_work(toy):
     assert rc != 0 and "unknown stage 'nope'" in err
 
 
-SQUARE = '''from kept_lib.engine.context import stage
+SQUARE = '''from kept_lib.engine.stage_api import stage
 
 
 @stage("square", sections=("double",), description="every doubled number squared")

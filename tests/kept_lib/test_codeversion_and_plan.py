@@ -43,7 +43,7 @@ def test_editing_a_helper_changes_only_its_users(toy_pkg):
 
 
 TWO_STAGES = """
-from kept_lib.engine.context import stage
+from kept_lib.engine.stage_api import stage
 from toy_kept.helpers import scale
 
 LIMIT = 3
@@ -153,8 +153,8 @@ def test_string_constants_that_are_not_docstrings_are_code():
     assert norm("x = 1\n") != norm("x = 2\n") and norm("f(a=1)\n") != norm("f(b=1)\n")
 
 
-def test_docstring_edit_in_the_engine_context_keeps_every_kept_stage_key(tmp_path, monkeypatch):
-    """A typo fix in engine/context.py (imported by every stage) must not recompute all stages; a code edit in
+def test_docstring_edit_in_the_stage_api_keeps_every_kept_stage_key(tmp_path, monkeypatch):
+    """A typo fix in engine/stage_api.py (imported by every stage) must not recompute all stages; a code edit in
     kb/index.py changes the stages that import it and their descendants, no other."""
     from kept_lib.pipeline import KEPT
 
@@ -168,7 +168,7 @@ def test_docstring_edit_in_the_engine_context_keeps_every_kept_stage_key(tmp_pat
         return {s.name: s.key for s in plan(KEPT.graph, cfg).stages}
 
     before = keys()
-    api = copy / "engine" / "context.py"
+    api = copy / "engine" / "stage_api.py"
     src = api.read_text()
     api.write_text(src.replace('"""', '"""Typo fixed. ', 1) + "\n# a new comment\n")
     assert api.read_text() != src and keys() == before

@@ -17,7 +17,7 @@ import pandas as pd
 import pytest
 
 from kept_lib.dataset.paths import RootedPaths, check_table_paths, path_inside
-from kept_lib.engine.context import ArtifactView, StageContext, StageInputError
+from kept_lib.engine.stage_api import ArtifactView, StageContext, StageInputError
 
 sys.path.insert(0, str(Path(__file__).parent / "video_encoder"))
 from _encoder_helpers import tiny_train_config, write_world  # noqa: E402

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from kept_lib.engine.context import ArtifactView, StageInputError
+from kept_lib.engine.stage_api import ArtifactView, StageInputError
 
 REPO = Path(__file__).parents[2]
 SCANNED = ("kept_lib", "tasks", "flows")

@@ -16,7 +16,7 @@ import pandas as pd
 import pytest
 
 from kept_lib.engine.parallel import shard_count, shard_slices, torch_threads
-from kept_lib.engine.context import ArtifactView, StageContext
+from kept_lib.engine.stage_api import ArtifactView, StageContext
 
 pytestmark = pytest.mark.slow  # a 6-scene synthetic world; every sharded stage runs twice (sequential, sharded)
 

@@ -10,7 +10,7 @@ import pytest
 
 from kept_lib.engine import codeversion
 from kept_lib.engine.config_loading import load_config
-from kept_lib.engine.context import ArtifactView, StageContext, StageInputError, stage
+from kept_lib.engine.stage_api import ArtifactView, StageContext, StageInputError, stage
 from kept_lib.engine.dag import DagError, PipelineDefinition, plan
 
 ASSETS = Path(__file__).parents[1] / "assets"
@@ -92,7 +92,7 @@ def test_the_start_role_follows_the_ablation_switches():
     assert inputs == {"model": "stage_c", "dataset": "dataset", "clips": "clips", "retrieve": "retrieve"}
 
 
-PAIR = '''from kept_lib.engine.context import stage
+PAIR = '''from kept_lib.engine.stage_api import stage
 
 
 @stage("difference", sections=("total",), description="left minus right, number by number")

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from kept_lib.engine.context import StageInputError
+from kept_lib.engine.stage_api import StageInputError
 from kept_lib.engine.store import ArtifactStore, StoreError
 
 FIELDS = {"parents": {}, "config": {}, "code_version": "v"}

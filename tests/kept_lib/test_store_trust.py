@@ -18,7 +18,7 @@ import pytest
 from kept_lib.engine import hashcache
 from kept_lib.engine.lineage import RunRecord
 from kept_lib.engine.dag import plan, run_planned_stage
-from kept_lib.engine.context import StageInputError
+from kept_lib.engine.stage_api import StageInputError
 from kept_lib.engine.artifact_keys import artifact_key
 from kept_lib.engine.store import ArtifactStore
 

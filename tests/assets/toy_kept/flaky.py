@@ -1,4 +1,4 @@
-from kept_lib.engine.context import stage
+from kept_lib.engine.stage_api import stage
 
 
 @stage("flaky", sections=("flaky",), enabled=lambda cfg: cfg.flaky.enabled, description="writes one file, may fail")

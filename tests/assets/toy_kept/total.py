@@ -1,6 +1,6 @@
 import time
 
-from kept_lib.engine.context import stage
+from kept_lib.engine.stage_api import stage
 
 
 @stage("total", sections=("total",), description="the sum")

@@ -15,7 +15,7 @@ from kept_lib.clips.config import ClipsConfig, SplitConfig
 from kept_lib.clips.extract import extract_clips, write_clips
 from kept_lib.clips.schema import EmptySubsetError, read_clips, require_clips
 from kept_lib.clips.split import make_split
-from kept_lib.engine.context import ArtifactView, StageInputError
+from kept_lib.engine.stage_api import ArtifactView, StageInputError
 
 CFG = ClipsConfig(eval_agents_subsets=["encoder"], vqa_subsets=["finetune"])
 
@@ -141,7 +141,7 @@ def test_a_scene_list_filtered_to_nothing_names_the_split():
 
 def test_split_stage_names_a_truncated_scene_table(tmp_path):
     from kept_lib.clips.stage import run_split_stage
-    from kept_lib.engine.context import StageContext
+    from kept_lib.engine.stage_api import StageContext
 
     art = tmp_path / "dataset"
     root = build_fixture(art / "nuscenes", write_images=False)

@@ -10,7 +10,7 @@ from kept_lib.clips.config import ClipsConfig
 from kept_lib.clips.extract import extract_clips, write_clips
 from kept_lib.clips.schema import read_clips, read_eval_agents, read_vqa_objects, stack_column
 from kept_lib.clips.split import SplitLeakError
-from kept_lib.engine.context import StageInputError
+from kept_lib.engine.stage_api import StageInputError
 
 N = 20  # keyframes per analytic scene
 T0_POS = np.arange(6, N - 6)  # t0 positions of the stride-1 clips

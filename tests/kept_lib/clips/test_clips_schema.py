@@ -17,7 +17,7 @@ from kept_lib.clips.schema import (
     stack_column,
     write_table,
 )
-from kept_lib.engine.context import StageInputError
+from kept_lib.engine.stage_api import StageInputError
 
 
 def _clip_columns(n, rng):

@@ -73,7 +73,7 @@ def test_make_split_uses_official_train_and_val(tmp_path):
 
 
 def test_make_split_rejects_scenes_missing_from_the_dataroot():
-    from kept_lib.engine.context import StageInputError
+    from kept_lib.engine.stage_api import StageInputError
 
     with pytest.raises(StageInputError, match="not in the dataroot"):
         make_split({"a": 40}, {"train": ["a", "b"], "val": []}, SplitConfig())

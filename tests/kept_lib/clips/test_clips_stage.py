@@ -13,7 +13,7 @@ from kept_lib.clips.config import ClipsConfig, SplitConfig
 from kept_lib.clips.schema import read_clips, read_eval_agents, read_vqa_objects, stack_column
 from kept_lib.clips.split import SplitLeakError
 from kept_lib.clips.stage import run_clips_stage, run_split_stage
-from kept_lib.engine.context import ArtifactView, StageContext
+from kept_lib.engine.stage_api import ArtifactView, StageContext
 
 FILES = ["encoder", "finetune", "finetune_sft", "kb", "val", "test"]
 

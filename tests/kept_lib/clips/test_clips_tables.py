@@ -12,7 +12,7 @@ from kept_lib.clips.annotation_index import gather_annotations, index_annotation
 from kept_lib.clips.config import ClipsConfig
 from kept_lib.clips.extract import extract_clips
 from kept_lib.clips.keyframes import index_keyframes
-from kept_lib.engine.context import StageInputError
+from kept_lib.engine.stage_api import StageInputError
 
 
 @pytest.fixture(scope="module")

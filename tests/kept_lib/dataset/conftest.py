@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from kept_lib.dataset.config import DatasetConfig
-from kept_lib.engine.context import ArtifactView, StageContext
+from kept_lib.engine.stage_api import ArtifactView, StageContext
 from kept_lib.synthetic import SyntheticWorldConfig, generate_world
 
 

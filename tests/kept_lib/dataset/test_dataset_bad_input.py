@@ -11,7 +11,7 @@ import pytest
 
 from kept_lib.dataset import get_dataroot
 from kept_lib.dataset.check import check_dataroot
-from kept_lib.engine.context import ArtifactView, StageInputError
+from kept_lib.engine.stage_api import ArtifactView, StageInputError
 
 sys.path.insert(0, str(Path(__file__).parents[1] / "clips"))
 from nuscenes_fixture import VERSION, build_fixture  # noqa: E402

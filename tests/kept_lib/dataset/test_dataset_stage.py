@@ -12,7 +12,7 @@ import pytest
 from kept_lib.dataset import get_dataroot, get_official_splits, load_nuscenes
 from kept_lib.dataset.config import DatasetConfig
 from kept_lib.dataset.stage import run_dataset_stage
-from kept_lib.engine.context import StageInputError
+from kept_lib.engine.stage_api import StageInputError
 
 
 def test_synthetic_stage_generates_a_world_the_devkit_loads(tmp_path, tiny_world_cfg, make_ctx, finished_view):

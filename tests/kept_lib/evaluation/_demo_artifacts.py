@@ -15,7 +15,7 @@ import numpy as np
 import pandas as pd
 
 from kept_lib.evaluation.baselines import constant_velocity_yaw_rate
-from kept_lib.engine.context import ArtifactView
+from kept_lib.engine.stage_api import ArtifactView
 
 # nuScenes CAM_FRONT calibration (scene-0061), intrinsics halved for an 800 x 450 image.
 CAM_FRONT_CALIB = {

@@ -14,7 +14,7 @@ from kept_lib.evaluation.baselines import (
 from kept_lib.evaluation.config import BASELINE_METHODS, BaselinesConfig, EgoMLPConfig, EvaluateConfig
 from kept_lib.evaluation.mlp_baseline import load_mlp, mlp_features, predict_mlp
 from kept_lib.evaluation.stage import run_baselines_stage
-from kept_lib.engine.context import StageContext, StageInputError
+from kept_lib.engine.stage_api import StageContext, StageInputError
 
 
 def test_constant_velocity_and_ctrv():

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from kept_lib.evaluation.report_figures import render_camera
-from kept_lib.engine.context import StageInputError
+from kept_lib.engine.stage_api import StageInputError
 
 CALIB = {"translation": [1.5, 0.0, 1.5], "rotation": [0.5, -0.5, 0.5, -0.5],
          "camera_intrinsic": [[50.0, 0.0, 32.0], [0.0, 50.0, 18.0], [0.0, 0.0, 1.0]]}

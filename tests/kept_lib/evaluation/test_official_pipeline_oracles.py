@@ -30,7 +30,7 @@ from oracles import uniad as uniad_oracle
 from oracles import vad as vad_oracle
 from pyquaternion import Quaternion
 
-from kept_lib.engine.context import ArtifactView
+from kept_lib.engine.stage_api import ArtifactView
 from kept_lib.evaluation import data as D
 from kept_lib.evaluation.collision import counted_hits
 from kept_lib.evaluation.config import get_protocol

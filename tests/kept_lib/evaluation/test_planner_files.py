@@ -14,7 +14,7 @@ import pandas as pd
 import pytest
 from _demo_artifacts import build_demo_artifacts
 
-from kept_lib.engine.context import ArtifactView, StageContext, StageInputError
+from kept_lib.engine.stage_api import ArtifactView, StageContext, StageInputError
 from kept_lib.evaluation.config import BaselinesConfig, EgoMLPConfig, EvaluateConfig
 from kept_lib.evaluation.export import check_entry, export_predictions, read_planner_predictions, write_prediction_file
 from kept_lib.evaluation.planner_files import fsdrive_pairs, guess_frame, kept_answer_trajectory, restricted_load

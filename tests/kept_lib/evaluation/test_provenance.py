@@ -9,7 +9,7 @@ from kept_lib.evaluation.config import BaselinesConfig, EgoMLPConfig, EvaluateCo
 from kept_lib.evaluation.provenance import TINY_BANNER, evaluation_provenance, provenance_html
 from kept_lib.evaluation.stage import run_baselines_stage, run_evaluate_stage
 from kept_lib.engine.lineage import artifact_config_digest
-from kept_lib.engine.context import ArtifactView, StageContext
+from kept_lib.engine.stage_api import ArtifactView, StageContext
 
 WORLD = {"dataset": {"source": "synthetic", "synthetic": {"version": "v1.0-synth", "n_scenes": 8, "seed": 3}}}
 

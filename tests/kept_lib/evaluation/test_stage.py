@@ -14,7 +14,7 @@ import pytest
 from _demo_artifacts import build_demo_artifacts
 from kept_lib.evaluation.config import BaselinesConfig, EgoMLPConfig, EvaluateConfig
 from kept_lib.evaluation.stage import run_baselines_stage, run_evaluate_stage
-from kept_lib.engine.context import ArtifactView, StageContext, StageInputError
+from kept_lib.engine.stage_api import ArtifactView, StageContext, StageInputError
 
 
 @pytest.fixture(scope="module")

@@ -8,7 +8,7 @@ from _demo_artifacts import build_demo_artifacts
 from kept_lib.evaluation.config import BaselinesConfig, EgoMLPConfig, EvaluateConfig, get_protocol
 from kept_lib.evaluation.metrics import reduce_horizons
 from kept_lib.evaluation.stage import run_baselines_stage, run_evaluate_stage
-from kept_lib.engine.context import ArtifactView, StageContext
+from kept_lib.engine.stage_api import ArtifactView, StageContext
 
 
 def test_per_step_vectors_reduce_to_the_table_on_a_partial_clip(tmp_path):

@@ -10,7 +10,7 @@ import pytest
 from kept_lib.clips.schema import EmptySubsetError
 from kept_lib.finetune.config import StageAConfig, StageBConfig
 from kept_lib.finetune.stage import run_stage_a, run_stage_b
-from kept_lib.engine.context import ArtifactView, StageContext
+from kept_lib.engine.stage_api import ArtifactView, StageContext
 from kept_lib.vlm.config import VLMConfig
 
 

@@ -88,7 +88,7 @@ def test_every_answer_supervises_each_assistant_turn_as_it_stands_in_the_prompt(
 
 
 def test_every_answer_refuses_a_prompt_whose_turns_it_cannot_find(world, processor):
-    from kept_lib.engine.context import StageInputError
+    from kept_lib.engine.stage_api import StageInputError
 
     root, t = world
     s = build_stage_c_samples(t["finetune_sft"], t["retrieve_finetune"], t["kb"], top_k=1, include_ego_status=True)[0]

@@ -14,7 +14,7 @@ from kept_lib.finetune.samples import (
     build_stage_c_samples,
 )
 from kept_lib.finetune.sft_files import sample_images
-from kept_lib.engine.context import StageInputError
+from kept_lib.engine.stage_api import StageInputError
 from kept_lib.vlm.contract import format_trajectory, parse_trajectory
 
 

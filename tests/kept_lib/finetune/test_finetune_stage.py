@@ -14,7 +14,7 @@ import kept_lib.finetune.recipe as recipe
 import kept_lib.finetune.stage as stage_mod
 from kept_lib.finetune.config import StageAConfig, StageBConfig, StageCConfig
 from kept_lib.finetune import train as train_mod
-from kept_lib.engine.context import ArtifactView, StageContext, StageInputError
+from kept_lib.engine.stage_api import ArtifactView, StageContext, StageInputError
 from kept_lib.vlm.config import VLMConfig
 
 FAST = dict(epochs=1, lr=2e-3, per_device_batch_size=2, grad_accum=2, checkpoint_every_steps=1, val_limit=2,

@@ -18,7 +18,7 @@ import kept_lib.finetune.stage as stage_mod
 import kept_lib.vlm.predict as predict
 import kept_lib.vlm.stage as vlm_stage
 from kept_lib.finetune.config import StageCConfig
-from kept_lib.engine.context import ArtifactView, StageContext
+from kept_lib.engine.stage_api import ArtifactView, StageContext
 from kept_lib.vlm.config import PredictConfig, VLMConfig
 from kept_lib.vlm.prediction_table import PREDICTIONS_FILE
 

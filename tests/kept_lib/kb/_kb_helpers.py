@@ -10,7 +10,7 @@ import pandas as pd
 
 from kept_lib.kb.config import KBConfig
 from kept_lib.kb.synthetic import clustered_unit_vectors
-from kept_lib.engine.context import ArtifactView, StageContext
+from kept_lib.engine.stage_api import ArtifactView, StageContext
 
 
 def clustered(n: int = 2000, n_queries: int = 200, dim: int = 128, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:

@@ -10,7 +10,7 @@ import pandas as pd
 import pytest
 from _kb_helpers import clustered, items_for, small_config
 
-from kept_lib.engine.context import StageInputError
+from kept_lib.engine.stage_api import StageInputError
 from kept_lib.kb.exact import ExactSearcher
 from kept_lib.kb.index import IndexIntegrityError, KnowledgeBase, build_knowledge_base, load_index, save_index, sha256_file
 

@@ -14,7 +14,7 @@ from kept_lib.kb.config import RetrieveConfig
 from kept_lib.kb.index import load_index
 from kept_lib.kb.stage import run_kb_stage, run_retrieve_stage
 from kept_lib.kb.tables import read_embeddings
-from kept_lib.engine.context import ArtifactView, StageInputError
+from kept_lib.engine.stage_api import ArtifactView, StageInputError
 
 
 def _tables(leak_val_scene: bool = False) -> dict[str, pd.DataFrame]:

@@ -14,7 +14,7 @@ from kept_lib.kb.config import STRATEGIES, RetrieveConfig
 from kept_lib.kb.retrieval import select_index_folder
 from kept_lib.kb.stage import run_kb_stage, run_retrieve_stage
 from kept_lib.kb.tables import read_embeddings
-from kept_lib.engine.context import ArtifactView, StageInputError
+from kept_lib.engine.stage_api import ArtifactView, StageInputError
 
 TABLES = {
     "kb": clips_table("kb", n_scenes=12, per_scene=8, scene_offset=0),

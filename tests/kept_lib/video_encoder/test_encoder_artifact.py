@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 from _encoder_helpers import single_torch_thread, tiny_train_config
 
-from kept_lib.engine.context import StageInputError
+from kept_lib.engine.stage_api import StageInputError
 from kept_lib.video_encoder.artifact import load_encoder, save_encoder
 from kept_lib.video_encoder.model import _create_tfsf
 

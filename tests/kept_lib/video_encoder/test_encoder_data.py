@@ -8,7 +8,7 @@ import pytest
 import torch
 from _encoder_helpers import single_torch_thread, write_world
 
-from kept_lib.engine.context import StageInputError
+from kept_lib.engine.stage_api import StageInputError
 from kept_lib.video_encoder.config import AugmentConfig
 from kept_lib.video_encoder.data import (
     ClipViews,
@@ -122,7 +122,7 @@ def test_scene_codes_times_and_scene_diverse_order():
 
 
 def test_corrupt_frame_is_named(tmp_path):
-    from kept_lib.engine.context import StageInputError
+    from kept_lib.engine.stage_api import StageInputError
     from kept_lib.video_encoder.data import load_frame
 
     bad = tmp_path / "broken.jpg"

@@ -6,7 +6,7 @@ import pandas as pd
 import pytest
 from _encoder_helpers import single_torch_thread, tiny_train_config
 
-from kept_lib.engine.context import StageInputError
+from kept_lib.engine.stage_api import StageInputError
 from kept_lib.video_encoder.splits import split_train_val
 
 __all__ = ["single_torch_thread"]  # autouse fixture: one torch thread per test

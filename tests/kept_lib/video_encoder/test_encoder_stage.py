@@ -11,7 +11,7 @@ import torch
 from _encoder_helpers import CURVE_COLUMNS, single_torch_thread, tiny_train_config, write_world
 from _simulated_kill import SimulatedKill, kill_after_checkpoint
 
-from kept_lib.engine.context import ArtifactView, StageContext, StageInputError
+from kept_lib.engine.stage_api import ArtifactView, StageContext, StageInputError
 from kept_lib.training import list_checkpoints
 from kept_lib.video_encoder import checkpoint as checkpoint_mod
 from kept_lib.video_encoder import train as train_mod

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from _encoder_helpers import single_torch_thread, tiny_train_config, write_world
 
-from kept_lib.engine.context import StageInputError
+from kept_lib.engine.stage_api import StageInputError
 from kept_lib.video_encoder.embed import embed_clips_with
 from kept_lib.video_encoder.model import _create_tfsf
 from kept_lib.video_encoder.quality import effective_rank, futures, knn_future_ade

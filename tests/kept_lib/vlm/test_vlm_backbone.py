@@ -4,7 +4,7 @@ import logging
 import pytest
 import torch
 
-from kept_lib.engine.context import ArtifactView, StageContext, StageInputError
+from kept_lib.engine.stage_api import ArtifactView, StageContext, StageInputError
 from kept_lib.vlm import backbone
 from kept_lib.vlm.config import VLMConfig
 from kept_lib.vlm.stage import run_backbone_stage

@@ -9,7 +9,7 @@ import pytest
 from _vlm_helpers import make_clip_rows
 from PIL import Image
 
-from kept_lib.engine.context import StageContext, StageInputError
+from kept_lib.engine.stage_api import StageContext, StageInputError
 from kept_lib.vlm.backbone import read_model_type
 from kept_lib.vlm.config import VLMConfig
 from kept_lib.vlm.images import load_image

@@ -323,7 +323,7 @@ def test_predictor_refuses_a_number_choice_its_tokenizer_cannot_serve_before_any
     load (``kept`` exits 2), not a crash in the first batch."""
     from types import SimpleNamespace
 
-    from kept_lib.engine.context import StageInputError
+    from kept_lib.engine.stage_api import StageInputError
     from kept_lib.vlm.config import PredictConfig, VLMConfig
     from kept_lib.vlm.predict import Predictor
 

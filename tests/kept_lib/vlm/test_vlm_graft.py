@@ -12,7 +12,7 @@ import pytest
 import torch
 from _gguf_writer import write_llama_gguf
 
-from kept_lib.engine.context import ArtifactView, StageContext, StageInputError
+from kept_lib.engine.stage_api import ArtifactView, StageContext, StageInputError
 from kept_lib.vlm import backbone, graft
 from kept_lib.vlm.config import VLMConfig, names_a_graft
 from kept_lib.vlm.stage import run_backbone_stage

@@ -8,7 +8,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from _vlm_helpers import make_clip_rows, make_dataset_view, make_retrieve, view
-from kept_lib.engine.context import StageContext, StageInputError
+from kept_lib.engine.stage_api import StageContext, StageInputError
 from kept_lib.vlm.config import PredictConfig, VLMConfig
 from kept_lib.dataset.constants import FUTURE_TIMES_S
 from kept_lib.evaluation.baselines import constant_velocity_last_displacement

@@ -11,7 +11,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from _vlm_helpers import make_clip_rows, make_dataset_view, make_retrieve, view
-from kept_lib.engine.context import StageContext
+from kept_lib.engine.stage_api import StageContext
 from kept_lib.vlm.config import PredictConfig, VLMConfig
 from kept_lib.vlm.stage import run_predict_stage
 

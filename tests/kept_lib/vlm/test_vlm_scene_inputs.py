@@ -3,7 +3,7 @@
 import pytest
 
 from _vlm_helpers import scenes_of
-from kept_lib.engine.context import StageInputError
+from kept_lib.engine.stage_api import StageInputError
 from kept_lib.vlm.images import IMAGE_KEY
 from kept_lib.vlm.scene_inputs import scene_from_clip_row
 
