@@ -1,7 +1,7 @@
 """A killed training run, simulated: the checkpoint save raises once the checkpoint is on disk.
 
 Production code has no stop hooks; a test that needs an interrupted run replaces the ``save_checkpoint``
-name a training module uses (kept_lib.training's) by one that writes the checkpoint and then raises.
+name a training module uses (kept_lib.training.checkpoints') by one that writes the checkpoint and then raises.
 """
 
 from __future__ import annotations

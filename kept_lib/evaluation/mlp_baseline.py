@@ -16,7 +16,7 @@ from torch import nn
 from kept_lib.evaluation import data as D
 from kept_lib.evaluation.config import EgoMLPConfig
 from kept_lib.engine.stage_api import StageInputError
-from kept_lib.training import save_safetensors
+from kept_lib.training.checkpoints import save_safetensors
 
 MLP_METHODS = ("ego_mlp", "traj_mlp")  # the baselines this module trains; ego_mlp reads the ego status
 

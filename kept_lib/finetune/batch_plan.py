@@ -11,7 +11,7 @@ import math
 import torch
 
 from kept_lib.finetune.config import LoRAStageConfig
-from kept_lib.training import lr_scheduler
+from kept_lib.training.lr_schedule import lr_scheduler
 
 
 def epoch_order(n: int, seed: int, epoch: int) -> list[int]:

@@ -13,7 +13,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from kept_lib.training import checkpoint_path
+from kept_lib.training.checkpoints import checkpoint_path
 
 
 def sum_over_ranks(accelerator: Any, value: float | int) -> float | int:

@@ -4,11 +4,11 @@ A plain PyTorch loop (no ``transformers.Trainer``) made data-parallel by ``accel
 
 - loss: token-level cross-entropy on the assistant answer only (``labels == -100`` elsewhere), normalised by
   the number of answer tokens in the whole accumulation window (so micro-batch size does not reweight);
-- AdamW on the trainable parameters, linear warm-up then cosine (``kept_lib.training.lr_scheduler``,
+- AdamW on the trainable parameters, linear warm-up then cosine (``kept_lib.training.lr_schedule.lr_scheduler``,
   transformers' schedules, as the encoder), gradient accumulation, gradient clipping;
 - the sample order is a pure function of ``(seed, epoch)`` and the batch settings, so a run can be resumed
   exactly: every ``checkpoint_every_steps`` optimizer steps it writes, under ``checkpoint_dir``, a checkpoint in
-  the format of ``kept_lib.training``: the trainable weights and the AdamW moments (safetensors), the
+  the format of ``kept_lib.training.checkpoints``: the trainable weights and the AdamW moments (safetensors), the
   scheduler / step counter / loss curves / RNG (JSON + safetensors). A rerun with the same
   ``checkpoint_dir`` continues from the newest complete checkpoint and reaches the same weights as an
   uninterrupted run (tested). No pickle anywhere.
@@ -74,7 +74,7 @@ from kept_lib.finetune.ranks import (
     ranks_agree,
     sum_over_ranks,
 )
-from kept_lib.training import newest_checkpoint, read_checkpoint, save_checkpoint
+from kept_lib.training.checkpoints import newest_checkpoint, read_checkpoint, save_checkpoint
 
 ProgressFn = Callable[..., Iterator[Any]]
 

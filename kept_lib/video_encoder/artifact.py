@@ -23,7 +23,7 @@ CONFIG_FORMAT = 1
 
 def save_encoder(model: TFSFEncoder, out_dir: Path) -> None:
     """Write ``model.safetensors`` and ``encoder_config.json`` (everything :func:`load_encoder` needs)."""
-    from kept_lib.training import save_safetensors
+    from kept_lib.training.checkpoints import save_safetensors
 
     out_dir.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}

@@ -1,4 +1,4 @@
-"""The encoder's resumable checkpoint (docs/encoder.md, "Resume"), in the format of ``kept_lib.training``.
+"""The encoder's resumable checkpoint (docs/encoder.md, "Resume"), in the format of ``kept_lib.training.checkpoints``.
 
 With a ``checkpoint_dir`` (the stage's ``ctx.checkpoint_dir``) the training loop writes, every epoch end --
 and every ``checkpoint_every_steps`` optimizer steps when that keyword is > 0 -- one atomic checkpoint:
@@ -24,14 +24,14 @@ from pathlib import Path
 import pandas as pd
 import torch
 
-from kept_lib.training import CHECKPOINT_FORMAT, Checkpoint, newest_checkpoint, save_checkpoint
+from kept_lib.training.checkpoints import CHECKPOINT_FORMAT, Checkpoint, newest_checkpoint, save_checkpoint
 from kept_lib.video_encoder.config import EncoderTrainConfig
 from kept_lib.video_encoder.losses import HardNegativeInfoNCE
 from kept_lib.video_encoder.model import TFSFEncoder
 
 log = logging.getLogger(__name__)
 
-# what an encoder checkpoint's state.json holds besides the shared entries (kept_lib.training)
+# what an encoder checkpoint's state.json holds besides the shared entries (kept_lib.training.checkpoints)
 STATE_KEYS = ("epoch", "batch", "curves", "best_val_loss", "best_score", "best_epoch", "partial", "seconds")
 
 
@@ -83,7 +83,7 @@ def train_digest(cfg: EncoderTrainConfig, train_clips: pd.DataFrame, val_clips: 
 def save_run_checkpoint(checkpoint_dir: Path, state: RunState, fingerprint: str, seconds: float, *,
                         model: TFSFEncoder, loss_fn: HardNegativeInfoNCE, optimizer: torch.optim.Optimizer,
                         scheduler: torch.optim.lr_scheduler.LambdaLR) -> Path:
-    """Write the checkpoint of ``state.step`` (kept_lib.training's ``save_checkpoint``, the newest one kept).
+    """Write the checkpoint of ``state.step`` (kept_lib.training.checkpoints' ``save_checkpoint``, the newest one kept).
 
     Args:
         checkpoint_dir: the run's checkpoint folder.

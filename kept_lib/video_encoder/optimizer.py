@@ -1,7 +1,7 @@
 """The encoder's optimizer and learning-rate schedule (paper eq. 21; docs/encoder.md, "Learning-rate schedule").
 
 AdamW with two parameter groups, the encoder theta at ``lr_encoder`` and the projection head phi at
-``lr_head``. The schedule is the one both training loops share (``kept_lib.training.lr_scheduler``,
+``lr_head``. The schedule is the one both training loops share (``kept_lib.training.lr_schedule.lr_scheduler``,
 transformers' ``get_scheduler``), counted in optimizer steps: ``epochs`` epochs of ``steps_per_epoch``
 steps, a linear warm-up over ``warmup_epochs`` of them (rounded to whole steps).
 """
@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import torch
 
-from kept_lib.training import lr_scheduler
+from kept_lib.training.lr_schedule import lr_scheduler
 from kept_lib.video_encoder.config import EncoderTrainConfig
 from kept_lib.video_encoder.model import TFSFEncoder
 

@@ -14,7 +14,7 @@ from kept_lib.finetune.config import StageCConfig
 from kept_lib.finetune.lora import apply_trainable
 from kept_lib.finetune.curves import save_curves
 from kept_lib.finetune.train import train_lora
-from kept_lib.training import list_checkpoints
+from kept_lib.training.checkpoints import list_checkpoints
 
 
 def _cfg(**kw):

@@ -12,7 +12,7 @@ from _encoder_helpers import single_torch_thread, tiny_model_config, tiny_train_
 from _simulated_kill import SimulatedKill, kill_after_checkpoint
 from safetensors.torch import load_file
 
-from kept_lib.training import list_checkpoints
+from kept_lib.training.checkpoints import list_checkpoints
 from kept_lib.video_encoder import checkpoint as checkpoint_mod
 from kept_lib.video_encoder.checkpoint import train_digest
 from kept_lib.video_encoder.train import train_encoder

@@ -12,7 +12,7 @@ from _encoder_helpers import CURVE_COLUMNS, single_torch_thread, tiny_train_conf
 from _simulated_kill import SimulatedKill, kill_after_checkpoint
 
 from kept_lib.engine.stage_api import ArtifactView, StageContext, StageInputError
-from kept_lib.training import list_checkpoints
+from kept_lib.training.checkpoints import list_checkpoints
 from kept_lib.video_encoder import checkpoint as checkpoint_mod
 from kept_lib.video_encoder import train as train_mod
 from kept_lib.video_encoder.artifact import load_encoder

@@ -1,4 +1,4 @@
-"""The training utilities both loops share: transformers' LR schedule and the one checkpoint format."""
+"""The one checkpoint format both training loops share (kept_lib.training.checkpoints)."""
 
 from __future__ import annotations
 
@@ -8,40 +8,15 @@ import math
 import pytest
 import torch
 
-from kept_lib.training import (
+from kept_lib.training.checkpoints import (
     STATE_FILE,
     checkpoint_path,
     list_checkpoints,
-    lr_scheduler,
     newest_checkpoint,
     read_checkpoint,
     save_checkpoint,
 )
-
-
-def _lrs(schedule, warmup, total, base=1.0):
-    p = torch.nn.Parameter(torch.zeros(1))
-    opt = torch.optim.AdamW([p], lr=base)
-    sched = lr_scheduler(opt, schedule, warmup, total)
-    out = []
-    for _ in range(total):
-        out.append(opt.param_groups[0]["lr"])  # the rate optimizer step s trains at
-        opt.step()
-        sched.step()
-    return out
-
-
-def test_schedule_warms_up_linearly_then_decays():
-    assert _lrs("constant", 2, 6) == [0.0, 0.5, 1.0, 1.0, 1.0, 1.0]
-    cos = _lrs("cosine", 2, 10)
-    assert cos[:3] == [0.0, 0.5, 1.0]  # the peak right after the warm-up
-    assert all(a > b for a, b in zip(cos[2:], cos[3:]))  # then strictly falling, a half cosine
-    assert cos[6] == pytest.approx(0.5)  # half way through the 8 decay steps
-    assert cos[-1] == pytest.approx(0.5 * (1 + math.cos(math.pi * 7 / 8)))
-    assert _lrs("cosine", 0, 4) == pytest.approx([0.5 * (1 + math.cos(math.pi * s / 4)) for s in range(4)])
-    assert _lrs("linear", 0, 4) == pytest.approx([1.0, 0.75, 0.5, 0.25])
-    with pytest.raises(ValueError, match="schedule"):
-        _lrs("step", 0, 4)
+from kept_lib.training.lr_schedule import lr_scheduler
 
 
 def _run(seed=0):
@@ -106,7 +81,7 @@ def test_save_safetensors_bytes_depend_only_on_content(tmp_path):
     # saves of 4 entries); ours must write one file whatever the insertion order, and read back as saved
     from safetensors import safe_open
 
-    from kept_lib.training import save_safetensors
+    from kept_lib.training.checkpoints import save_safetensors
 
     gen = torch.Generator().manual_seed(0)
     tensors = {"w": torch.randn(3, 5, generator=gen), "b": torch.randn(5, generator=gen),

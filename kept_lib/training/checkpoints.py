@@ -1,4 +1,4 @@
-"""What the two training loops share: the resumable checkpoint format and the learning-rate schedule.
+"""The resumable checkpoint format both training loops share, and deterministic safetensors files.
 
 The TFSF encoder (kept_lib.video_encoder.train) and the LoRA fine-tuning loop (kept_lib.finetune.train)
 write the same checkpoint: a folder ``step_<8 digits>/`` under the run's checkpoint directory with
@@ -11,9 +11,6 @@ write the same checkpoint: a folder ``step_<8 digits>/`` under the run's checkpo
 
 No pickle: safetensors and JSON only. A folder is written under a temporary name and renamed, so a crash
 leaves either a complete checkpoint or none; a folder without ``state.json`` is not a checkpoint.
-
-Both loops take their schedule from transformers (``get_scheduler``): a linear warm-up from 0 over
-``warmup_steps`` optimizer steps, then a cosine or linear decay to 0 at ``total_steps``, or a constant.
 """
 
 from __future__ import annotations
@@ -25,7 +22,7 @@ import shutil
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import torch
 
@@ -33,27 +30,6 @@ CHECKPOINT_FORMAT = 1
 STATE_FILE = "state.json"  # written last: a checkpoint folder without it is incomplete
 _PREFIX = "step_"
 _TMP_PREFIX = ".tmp_"
-
-Schedule = Literal["cosine", "linear", "constant"]
-
-
-def lr_scheduler(optimizer: torch.optim.Optimizer, schedule: Schedule, warmup_steps: int, total_steps: int):
-    """transformers' LR schedule for ``total_steps`` optimizer steps, stepped once after each of them.
-
-    The learning rate of optimizer step ``s`` (0-based) is the base rate of each param group times
-    ``s / warmup_steps`` during the warm-up, then 1 (``constant``) or a decay that reaches 0 at
-    ``total_steps`` (``cosine``: half a cosine; ``linear``). Returns a ``torch.optim.lr_scheduler.LambdaLR``.
-    """
-    from transformers import get_scheduler
-
-    if schedule not in ("cosine", "linear", "constant"):
-        raise ValueError(f"schedule must be 'cosine', 'linear' or 'constant', got {schedule!r}")
-    name = "constant_with_warmup" if schedule == "constant" else schedule
-    return get_scheduler(name, optimizer, num_warmup_steps=warmup_steps, num_training_steps=max(total_steps, 1))
-
-
-# ------------------------------------------------------------------------------------------ checkpoints
-
 
 def save_safetensors(tensors: Mapping[str, torch.Tensor], path: Path | str,
                      metadata: Mapping[str, str] | None = None) -> None:
