@@ -49,7 +49,7 @@ def main() -> None:
     chain = "\n".join(f"    s{i} = stage(run_s{i}{', s' + str(i - 1) if i else ''})" for i in range(args.stages))
     header = textwrap.dedent("""
         from pydantic import BaseModel, ConfigDict, Field
-        from kept_lib.engine.config_loading import RunConfig, StoreConfig
+        from kept_lib.engine.run_config import RunConfig, StoreConfig
         from kept_lib.engine.dag import PipelineDefinition
         from chain_kept.stage import *  # noqa: F403
 

@@ -23,7 +23,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from kept_lib.ablations import AblationsConfig
 from kept_lib.clips.config import ClipsConfig, SplitConfig
-from kept_lib.engine.config_loading import RunConfig, StoreConfig
+from kept_lib.engine.run_config import RunConfig, StoreConfig
 from kept_lib.dataset.config import DatasetConfig
 from kept_lib.evaluation.config import BaselinesConfig, EvaluateConfig
 from kept_lib.finetune.config import PretrainConfig, StageAConfig, StageBConfig, StageCConfig

@@ -7,7 +7,8 @@
   ``artifact_writes`` (atomic commit, quarantine), ``key_locks`` (per-key locks, the signals that end a wait),
   ``store_files`` (the folders, never through a planted link), ``store_errors``; ``hashcache``: its verified reads
 - ``codeversion``: the code version in every key (a stage function's normalised code and its imports)
-- ``config_loading``: typed config from YAML files and ``key=value`` overrides
+- ``config_loading``: typed config from YAML files and ``key=value`` overrides; ``run_config``: the ``store`` and
+  ``run`` sections every pipeline has (``StoreConfig``, ``RunConfig``); ``config_types``: bounded field types
 - ``execute``: the one executor of every run (the walk, force, the run record, the stage lines), its local backend
 - ``lineage``: run records and parent trees; ``garbage``: ``kept gc``
 - ``parallel``, ``progress``: sharding a stage's work; progress bars

@@ -1,6 +1,6 @@
 from pydantic import BaseModel, ConfigDict, Field
 
-from kept_lib.engine.config_loading import RunConfig, StoreConfig
+from kept_lib.engine.run_config import RunConfig, StoreConfig
 
 
 class SourceConfig(BaseModel):
