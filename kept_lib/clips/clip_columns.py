@@ -14,7 +14,7 @@ from kept_lib.clips.config import ClipsConfig
 from kept_lib.clips.geometry import to_frame, to_sensor_frame, wrap_angle, yaw_of
 from kept_lib.clips.keyframes import Keyframes
 from kept_lib.clips.split import SplitLeakError
-from kept_lib.dataset.constants import SURROUND_CAMERAS
+from kept_lib.dataset.constants import FRONT_CAMERA, SURROUND_CAMERAS
 
 COMMANDS = ("TURN LEFT", "TURN RIGHT", "KEEP FORWARD")
 #: UniAD's GT point (``trajectory_api.get_sdc_planning_label``): the bottom centre of its pseudo ego box, 1.56 m
@@ -84,7 +84,7 @@ def clip_columns(kf: Keyframes, kin: dict[str, np.ndarray], g: np.ndarray, subse
         "scene_token": kf.scene_token[g],
         "sample_token": sample_token,
         "t0_timestamp": kf.timestamp[g],
-        "front_paths": kf.filename["CAM_FRONT"][win[:, : h + 1]],
+        "front_paths": kf.filename[FRONT_CAMERA][win[:, : h + 1]],
         "surround_paths": np.stack([kf.filename[ch][g] for ch in SURROUND_CAMERAS], axis=1)
         if m
         else np.zeros((0, len(SURROUND_CAMERAS)), dtype=object),

@@ -15,7 +15,7 @@ import pandas as pd
 from kept_lib.clips.geometry import quaternion_to_matrix, yaw_of
 from kept_lib.clips.tables import (check_finite, column, float_rows, get_table, lookup_tokens, nonzero_norm,
                                    object_array, token_index, token_positions)
-from kept_lib.dataset.constants import LIDAR_CHANNEL, SURROUND_CAMERAS
+from kept_lib.dataset.constants import FRONT_CAMERA, LIDAR_CHANNEL, SURROUND_CAMERAS
 from kept_lib.engine.stage_api import StageInputError
 
 
@@ -92,7 +92,7 @@ def _sample_data_keyframes(source: Any, channels: set[str]) -> dict[str, np.ndar
     }
 
 
-def index_keyframes(source: Any, pose_channel: str = "LIDAR_TOP") -> Keyframes:
+def index_keyframes(source: Any, pose_channel: str = LIDAR_CHANNEL) -> Keyframes:
     """Sort the keyframes by scene and time and attach poses and image paths.
 
     Args:
@@ -154,7 +154,7 @@ def index_keyframes(source: Any, pose_channel: str = "LIDAR_TOP") -> Keyframes:
             raise StageInputError(f"sample {bad!r} has no keyframe sample_data for channel {ch}")
         rows[ch] = sel[pos]
         filename[ch] = sd["filename"][rows[ch]]
-    pose_rows, cam_rows = rows[pose_channel], rows["CAM_FRONT"]
+    pose_rows, cam_rows = rows[pose_channel], rows[FRONT_CAMERA]
 
     ego = get_table(source, "ego_pose")
     ego_index = token_index(column(ego, "token", "ego_pose"))
@@ -190,7 +190,7 @@ def index_keyframes(source: Any, pose_channel: str = "LIDAR_TOP") -> Keyframes:
     ep = lookup_tokens(ego_index, sd["ego_pose_token"][cam_rows], "ego_pose_token", "ego_pose")
     cam_t, cam_q = float_rows(ego, ep, "translation", 3, "ego_pose"), float_rows(ego, ep, "rotation", 4, "ego_pose")
     check_finite(np.concatenate([cam_t, nonzero_norm(cam_q)], axis=1), sd["ego_pose_token"][cam_rows],
-                  "ego_pose", _pose_where(keyframe_rows, "CAM_FRONT"))
+                  "ego_pose", _pose_where(keyframe_rows, FRONT_CAMERA))
     cam_front = {
         "ego_translation": cam_t,
         "ego_rotation": quaternion_to_matrix(cam_q),

@@ -21,12 +21,12 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from kept_lib.dataset.constants import FUTURE_TIMES_S, SURROUND_CAMERAS
+from kept_lib.dataset.constants import FUTURE_TIMES_S, HISTORY_TIMES_S, SURROUND_CAMERAS
 from kept_lib.engine.stage_api import StageInputError
 
 #: Bump on any change of column names, types or meaning.
 SCHEMA_VERSION = "2"
-N_FRONT = 7  # CAM_FRONT frames per clip, t0-3.0 ... t0
+N_FRONT = len(HISTORY_TIMES_S)  # CAM_FRONT frames (and history poses) per clip, t0-3.0 ... t0
 N_FUTURE = len(FUTURE_TIMES_S)  # future waypoints, +0.5 ... +3.0 s
 
 _F64 = pa.float64()

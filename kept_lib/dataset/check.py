@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from kept_lib.dataset.constants import FRONT_CAMERA
 from kept_lib.dataset.dataroot import check_nuscenes_paths, get_official_splits, load_devkit
 from kept_lib.dataset.paths import RootedPaths
 from kept_lib.engine.stage_api import StageInputError
@@ -46,7 +47,7 @@ def check_dataroot(dataroot: Path, version: str, spot_check_files: int) -> Any:
 
 def describe_dataset(nusc, dataroot: Path, version: str) -> dict[str, Any]:
     """The dataset summary: version, table counts, CAM_FRONT image size, official split sizes."""
-    cams = [r for r in nusc.sample_data if r["channel"] == "CAM_FRONT"]
+    cams = [r for r in nusc.sample_data if r["channel"] == FRONT_CAMERA]
     splits = get_official_splits(dataroot, version)
     return {
         "version": version,

@@ -13,9 +13,12 @@ TABLE_NAMES: tuple[str, ...] = (
     "sample_annotation", "sample_data", "scene", "sensor", "visibility",
 )
 
+#: The camera of a clip's 7 history frames (t0-3.0 ... t0), the first of ``SURROUND_CAMERAS``.
+FRONT_CAMERA = "CAM_FRONT"
+
 #: The six surround cameras at t0, in the order of the clips' ``surround_paths`` and of Stage B's prompt.
 SURROUND_CAMERAS: tuple[str, ...] = (
-    "CAM_FRONT",
+    FRONT_CAMERA,
     "CAM_FRONT_RIGHT",
     "CAM_FRONT_LEFT",
     "CAM_BACK",
@@ -25,6 +28,10 @@ SURROUND_CAMERAS: tuple[str, ...] = (
 
 #: The sensor whose frame the nuScenes planning protocols score in (UniAD, VAD, ST-P3).
 LIDAR_CHANNEL = "LIDAR_TOP"
+
+#: Seconds relative to t0 of a clip's 7 front frames and history poses, oldest first (the 2 Hz keyframes of
+#: the last 3 s and t0 itself).
+HISTORY_TIMES_S: tuple[float, ...] = (-3.0, -2.5, -2.0, -1.5, -1.0, -0.5, 0.0)
 
 #: Seconds after t0 of the six future waypoints: the 2 Hz keyframes of the next 3 s. A clip stores its
 #: future at these times, the model answers one waypoint per time (``vlm.contract``), the metrics score them.
@@ -64,4 +71,4 @@ NUSCENES_CATEGORIES: frozenset[str] = frozenset(CATEGORIES) | {
     "static.other", "static.vegetation", "vehicle.ego",
 }
 
-__all__ = ["CATEGORIES", "FUTURE_TIMES_S", "LIDAR_CHANNEL", "NUSCENES_CATEGORIES", "SURROUND_CAMERAS", "TABLE_NAMES"]
+__all__ = ["CATEGORIES", "FRONT_CAMERA", "FUTURE_TIMES_S", "HISTORY_TIMES_S", "LIDAR_CHANNEL", "NUSCENES_CATEGORIES", "SURROUND_CAMERAS", "TABLE_NAMES"]

@@ -30,10 +30,8 @@ from typing import Any
 
 import numpy as np
 
+from kept_lib.dataset.constants import FUTURE_TIMES_S
 from kept_lib.engine.stage_api import StageInputError
-
-#: The six future times of a trajectory, seconds.
-STEP_TIMES_S = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0)
 
 #: What a pickle may build (module -> names). numpy's array and scalar reconstruction (numpy 1 and 2
 #: module paths), dtypes, and builtin containers and numbers; ``_codecs.encode`` rebuilds the bytes of
@@ -109,7 +107,7 @@ def _step_of(key: str) -> int | None:
     if found is None:
         return None
     t = float(found.group())
-    return min(range(len(STEP_TIMES_S)), key=lambda i: abs(STEP_TIMES_S[i] - t))
+    return min(range(len(FUTURE_TIMES_S)), key=lambda i: abs(FUTURE_TIMES_S[i] - t))
 
 
 def kept_answer_trajectory(answer: Any) -> Any:
@@ -124,7 +122,7 @@ def kept_answer_trajectory(answer: Any) -> Any:
         return kept_answer_trajectory(answer[0])  # the authors' inference writes a one-element list
     if not isinstance(answer, dict):
         return answer
-    steps: list[Any] = [None] * len(STEP_TIMES_S)
+    steps: list[Any] = [None] * len(FUTURE_TIMES_S)
     for key, point in answer.items():
         i = _step_of(str(key))
         if i is None:

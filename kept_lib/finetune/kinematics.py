@@ -25,8 +25,8 @@ from typing import Any
 import numpy as np
 
 from kept_lib.clips.clip_columns import COMMANDS
-from kept_lib.dataset.constants import FUTURE_TIMES_S
-from kept_lib.vlm.scene_inputs import FRAME_OFFSETS_S, SceneInputs
+from kept_lib.dataset.constants import FUTURE_TIMES_S, HISTORY_TIMES_S
+from kept_lib.vlm.scene_inputs import SceneInputs
 
 #: Integration step of the motion model (s): 10 ms keeps the sampled poses exact to ~1 mm.
 _DT = 0.01
@@ -130,7 +130,7 @@ def motion_scene(m: Motion, clip_id: str = "", command_threshold_m: float = 2.0,
     The command comes from the future end point's lateral offset, as the clips stage derives it
     (``clips.command_threshold_m``): >= threshold TURN LEFT, <= -threshold TURN RIGHT, else KEEP FORWARD.
     """
-    past_t = np.asarray(FRAME_OFFSETS_S, dtype=np.float64)  # (7,) -3.0 ... 0.0
+    past_t = np.asarray(HISTORY_TIMES_S, dtype=np.float64)  # (7,) -3.0 ... 0.0
     hx, hy, hv = _integrate(m.speed, m.accel_past, m.yaw_rate_past, past_t)
     fut_t = np.asarray(FUTURE_TIMES_S, dtype=np.float64)  # (6,)
     fx, fy, fv = _integrate(m.speed, m.accel_future, m.yaw_rate_future, fut_t)
@@ -178,7 +178,7 @@ def kinematics_samples(
 
     rng = np.random.default_rng(seed)
     out = []
-    n_frames = len(FRAME_OFFSETS_S)
+    n_frames = len(HISTORY_TIMES_S)
 
     def frames():
         return [frame_paths[j] for j in rng.integers(0, len(frame_paths), n_frames)] if frame_paths else None

@@ -12,11 +12,12 @@ from dataclasses import dataclass
 import numpy as np
 from pyquaternion import Quaternion
 
-from kept_lib.dataset.constants import LIDAR_CHANNEL
+from kept_lib.dataset.constants import SURROUND_CAMERAS
 
 NUSCENES_WIDTH, NUSCENES_HEIGHT = 1600, 900
 
-# channel -> (focal length px @1600x900, principal point (cx, cy) px, translation in ego frame m, yaw deg)
+# channel -> (focal length px @1600x900, principal point (cx, cy) px, translation in ego frame m, yaw deg),
+# one entry per channel of SURROUND_CAMERAS
 _CAMERAS: dict[str, tuple[float, tuple[float, float], tuple[float, float, float], float]] = {
     "CAM_FRONT": (1266.4, (816.3, 491.5), (1.70, 0.016, 1.51), 0.0),
     "CAM_FRONT_RIGHT": (1260.5, (807.9, 495.3), (1.55, -0.493, 1.50), -55.0),
@@ -25,7 +26,6 @@ _CAMERAS: dict[str, tuple[float, tuple[float, float], tuple[float, float, float]
     "CAM_BACK_LEFT": (1256.7, (792.1, 492.8), (1.04, 0.811, 1.56), 110.0),
     "CAM_BACK_RIGHT": (1259.5, (807.3, 501.2), (1.05, -0.487, 1.57), -110.0),
 }
-CAMERA_CHANNELS = tuple(_CAMERAS)
 LIDAR_TRANSLATION = (0.943, 0.0, 1.841)  # m, ego frame
 LIDAR_YAW_DEG = -90.0  # the nuScenes LIDAR_TOP x axis points to the ego's right
 LIDAR_ELEVATION_DEG = (-20.0, 3.0)  # lowest and highest ring
@@ -63,10 +63,11 @@ class Camera:
 
 
 def camera_rig(width: int, height: int) -> list[Camera]:
-    """The six cameras with intrinsics scaled from 1600x900 to ``width`` x ``height``."""
+    """The six cameras (``SURROUND_CAMERAS`` order) with intrinsics scaled from 1600x900 to ``width`` x ``height``."""
     sx, sy = width / NUSCENES_WIDTH, height / NUSCENES_HEIGHT
     cams = []
-    for channel, (focal, (cx, cy), t, yaw) in _CAMERAS.items():
+    for channel in SURROUND_CAMERAS:
+        focal, (cx, cy), t, yaw = _CAMERAS[channel]
         # one focal scale keeps square pixels when the aspect ratio differs from 16:9
         f = focal * sx
         k = np.array([[round(f, 4), 0.0, round(cx * sx, 4)], [0.0, round(f, 4), round(cy * sy, 4)], [0.0, 0.0, 1.0]])

@@ -13,6 +13,7 @@ import numpy as np
 from PIL import Image, ImageDraw
 from pyquaternion import Quaternion
 
+from kept_lib.dataset.constants import FRONT_CAMERA
 from kept_lib.dataset.paths import path_inside
 
 PANEL_HEIGHT = 216  # px of each panel in the sheet
@@ -29,7 +30,7 @@ def _ego_matrix(pose: dict) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _bev_panel(nusc, sample: dict, ego_poses: list[dict], k: int, size: int) -> Image.Image:
-    cam_token = sample["data"]["CAM_FRONT"]
+    cam_token = sample["data"][FRONT_CAMERA]
     sd = nusc.get("sample_data", cam_token)
     pose = nusc.get("ego_pose", sd["ego_pose_token"])
     rot, trans = _ego_matrix(pose)
@@ -101,12 +102,12 @@ def render_scene_preview(dataroot: Path, version: str, scene_name: str, out_path
     while token:
         samples.append(nusc.get("sample", token))
         token = samples[-1]["next"]
-    ego_poses = [nusc.get("ego_pose", nusc.get("sample_data", s["data"]["CAM_FRONT"])["ego_pose_token"])
+    ego_poses = [nusc.get("ego_pose", nusc.get("sample_data", s["data"][FRONT_CAMERA])["ego_pose_token"])
                  for s in samples]
     frames = []
     for k in range(0, len(samples), every):
         sample = samples[k]
-        cam_record = nusc.get("sample_data", sample["data"]["CAM_FRONT"])
+        cam_record = nusc.get("sample_data", sample["data"][FRONT_CAMERA])
         cam_path = path_inside(dataroot, cam_record["filename"],
                                f"{version}/sample_data.json, token {cam_record['token']!r}, field filename")
         try:

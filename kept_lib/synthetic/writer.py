@@ -18,15 +18,14 @@ from pathlib import Path
 
 import numpy as np
 
+from kept_lib.dataset.constants import LIDAR_CHANNEL, SURROUND_CAMERAS
 from kept_lib.synthetic import roads
 from kept_lib.synthetic.agents import HUMAN_KINDS, Agent
 from kept_lib.synthetic.config import SyntheticWorldConfig
 from kept_lib.synthetic.ground import GroundRaster
 from kept_lib.synthetic.render import CameraRenderer
 from kept_lib.synthetic.scene import KEYFRAME_US, SceneWorld, ground_texture, keyframe_boxes
-from kept_lib.synthetic.sensors import (
-    CAMERA_CHANNELS, LIDAR_CHANNEL, LIDAR_TRANSLATION, box_visibility, camera_rig, cast_lidar, lidar_quaternion,
-)
+from kept_lib.synthetic.sensors import LIDAR_TRANSLATION, box_visibility, camera_rig, cast_lidar, lidar_quaternion
 from kept_lib.synthetic.tables import make_token, static_tables, visibility_token
 
 BASE_TIMESTAMP_US = 1_533_000_000_000_000  # 2018-07-31, the nuScenes collection period
@@ -65,7 +64,7 @@ class WorldWriter:
         self.cfg = cfg
         self.out_dir = out_dir
         seed = cfg.seed
-        channels = [(c, "camera") for c in CAMERA_CHANNELS] + [(LIDAR_CHANNEL, "lidar")]
+        channels = [(c, "camera") for c in SURROUND_CAMERAS] + [(LIDAR_CHANNEL, "lidar")]
         self.tables = static_tables(seed, channels)
         for name in SCENE_TABLES:
             self.tables[name] = []
@@ -75,7 +74,7 @@ class WorldWriter:
         self.cameras = camera_rig(cfg.image_width, cfg.image_height)
         self.renderers = [CameraRenderer(c) for c in self.cameras] if cfg.render_images else []
         if cfg.render_images:
-            for ch in (*CAMERA_CHANNELS, LIDAR_CHANNEL):
+            for ch in (*SURROUND_CAMERAS, LIDAR_CHANNEL):
                 (out_dir / "samples" / ch).mkdir(parents=True, exist_ok=True)
         (out_dir / "maps").mkdir(parents=True, exist_ok=True)
         self.n_files = 0
@@ -113,7 +112,7 @@ class WorldWriter:
         traj = scene.traj
         n_k = cfg.scene_keyframes
         sample_tokens = [self.tok("sample", i, k) for k in range(n_k)]
-        channels = [*CAMERA_CHANNELS, LIDAR_CHANNEL]
+        channels = [*SURROUND_CAMERAS, LIDAR_CHANNEL]
         sd_tokens = {ch: [self.tok("sample_data", i, ch, k) for k in range(n_k)] for ch in channels}
         ann_by_agent: dict[int, list[dict]] = {}
         for k in range(n_k):

@@ -31,9 +31,9 @@ from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
-from kept_lib.dataset.constants import SURROUND_CAMERAS
+from kept_lib.dataset.constants import HISTORY_TIMES_S, SURROUND_CAMERAS
 from kept_lib.vlm.contract import KMH_PER_MPS, format_trajectory
-from kept_lib.vlm.scene_inputs import FRAME_OFFSETS_S, SceneInputs
+from kept_lib.vlm.scene_inputs import SceneInputs
 
 if TYPE_CHECKING:
     from PIL import Image
@@ -106,7 +106,7 @@ def _state_text(s: SceneInputs, include_ego_status: bool, include_command: bool 
     line (GT-derived command, optional waypoint) only with ``include_command``."""
     past = "; ".join(
         f"{-t:.1f} s ago ({_f1(x)}, {_f1(y)}, {_f1(v * KMH_PER_MPS)})"
-        for t, x, y, v in zip(FRAME_OFFSETS_S[:-1], s.hist_x[:-1], s.hist_y[:-1], s.hist_speed_mps[:-1])
+        for t, x, y, v in zip(HISTORY_TIMES_S[:-1], s.hist_x[:-1], s.hist_y[:-1], s.hist_speed_mps[:-1])
     )
     lines = [f"Past states (x m, y m, speed km/h): {past}."]
     if include_ego_status:
@@ -129,7 +129,7 @@ def _scene_content(s: SceneInputs, task: str, header: str) -> list[dict[str, Any
     content: list[dict[str, Any]] = [{"type": "text", "text": header}]
     if task == "front":
         images = s.front_images
-        labels = [f"\nFrame at {t:.1f} s: " for t in FRAME_OFFSETS_S]
+        labels = [f"\nFrame at {t:.1f} s: " for t in HISTORY_TIMES_S]
         if images is not None and len(images) != len(labels):
             raise ValueError(f"scene {s.clip_id!r}: front_images must hold 7 frames, got {len(images)}")
     else:

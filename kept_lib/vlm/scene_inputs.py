@@ -16,15 +16,11 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
-from kept_lib.dataset.constants import SURROUND_CAMERAS
+from kept_lib.dataset.constants import HISTORY_TIMES_S, SURROUND_CAMERAS
 from kept_lib.dataset.paths import RootedPaths
 from kept_lib.engine.stage_api import StageInputError
 from kept_lib.vlm.caches import ImageCache
 from kept_lib.vlm.images import load_image
-
-#: Time offsets of the 7 front frames / history poses, oldest first.
-FRAME_OFFSETS_S: tuple[float, ...] = (-3.0, -2.5, -2.0, -1.5, -1.0, -0.5, 0.0)
-
 
 @dataclass
 class SceneInputs:
@@ -127,7 +123,7 @@ def scene_from_clip_row(
             raise StageInputError(f"clip row field '{field}' must have {expected} paths, got {len(paths)}")
         return [_load(p, field) for p in paths]
 
-    front = _images("front_paths", len(FRAME_OFFSETS_S)) if load_front else None
+    front = _images("front_paths", len(HISTORY_TIMES_S)) if load_front else None
     surround = _images("surround_paths", len(SURROUND_CAMERAS)) if load_surround else None
     future = None
     if with_future and "fut_x" in row:

@@ -22,16 +22,28 @@ def test_every_user_holds_the_same_cameras_and_times():
     import numpy as np
 
     from kept_lib.clips import annotation_index, clip_columns, keyframes, schema
-    from kept_lib.evaluation import baselines
+    from kept_lib.dataset import check
+    from kept_lib.evaluation import baselines, planner_files
     from kept_lib.vlm import contract, predict, prompts
 
     assert clip_columns.SURROUND_CAMERAS is keyframes.SURROUND_CAMERAS is prompts.SURROUND_CAMERAS is constants.SURROUND_CAMERAS
+    assert clip_columns.FRONT_CAMERA is keyframes.FRONT_CAMERA is check.FRONT_CAMERA is constants.SURROUND_CAMERAS[0]
     assert schema.CLIPS_SCHEMA.field("surround_paths").type.list_size == len(constants.SURROUND_CAMERAS)
+    assert schema.CLIPS_SCHEMA.field("hist_x").type.list_size == schema.N_FRONT == len(constants.HISTORY_TIMES_S)
+    assert prompts.HISTORY_TIMES_S is constants.HISTORY_TIMES_S
     assert schema.CLIPS_SCHEMA.field("fut_x").type.list_size == schema.N_FUTURE == len(constants.FUTURE_TIMES_S)
-    assert predict.FUTURE_TIMES_S is contract.FUTURE_TIMES_S is constants.FUTURE_TIMES_S
+    assert predict.FUTURE_TIMES_S is contract.FUTURE_TIMES_S is planner_files.FUTURE_TIMES_S is constants.FUTURE_TIMES_S
     assert contract.HORIZON_KEYS == tuple(f"{t:.1f} seconds" for t in constants.FUTURE_TIMES_S)
     np.testing.assert_array_equal(baselines.TIMES_S, constants.FUTURE_TIMES_S)
     assert annotation_index.NUSCENES_CATEGORIES is constants.NUSCENES_CATEGORIES
+
+
+def test_the_synthetic_rig_is_the_constants_cameras():
+    """The demo world's six cameras are the constants' (its rig holds their calibrations, no list of its own)."""
+    from kept_lib.synthetic import sensors, writer
+
+    assert [cam.channel for cam in sensors.camera_rig(160, 90)] == list(constants.SURROUND_CAMERAS)
+    assert writer.SURROUND_CAMERAS is constants.SURROUND_CAMERAS and writer.LIDAR_CHANNEL is constants.LIDAR_CHANNEL
 
 
 @pytest.mark.slow

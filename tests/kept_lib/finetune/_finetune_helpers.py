@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import torch
 
+from kept_lib.dataset.constants import SURROUND_CAMERAS
+
 VOCAB = 96
 IMAGE_TOKEN, VIDEO_TOKEN, VISION_START, VISION_END = 90, 91, 92, 93
 PAD = 0
@@ -61,9 +63,6 @@ class ToySFT:
 
 # ------------------------------------------------------------------------------ a miniature world on disk
 
-CAMS = ["CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT"]
-
-
 def make_world(root, n_scenes: int = 4, clips_per_scene: int = 3, seed: int = 0, finetune_speeds=None):
     """Write small PNG frames under ``root`` and return clip tables in the docs/contracts.md schema.
 
@@ -95,7 +94,7 @@ def make_world(root, n_scenes: int = 4, clips_per_scene: int = 3, seed: int = 0,
                 for f in range(7):
                     rel = f"samples/CAM_FRONT/{tok}_{f}.png"
                     paths.append(rel)
-                surround = [f"samples/{cam}/{tok}.png" for cam in CAMS]
+                surround = [f"samples/{cam}/{tok}.png" for cam in SURROUND_CAMERAS]
                 for rel in paths + surround[1:]:
                     p = root / rel
                     p.parent.mkdir(parents=True, exist_ok=True)

@@ -8,7 +8,7 @@ import pytest
 from kept_lib.config import PipelineConfig
 from kept_lib.engine.dag import plan
 from kept_lib.finetune.config import PretrainConfig
-from kept_lib.dataset.constants import FUTURE_TIMES_S
+from kept_lib.dataset.constants import FUTURE_TIMES_S, HISTORY_TIMES_S
 from kept_lib.finetune.kinematics import (
     Motion,
     draw_motion,
@@ -18,13 +18,12 @@ from kept_lib.finetune.kinematics import (
 )
 from kept_lib.pipeline import KEPT
 from kept_lib.vlm.contract import parse_trajectory
-from kept_lib.vlm.scene_inputs import FRAME_OFFSETS_S
 
 
 def test_straight_constant_acceleration_matches_the_closed_form():
     m = Motion(speed=8.0, accel_past=0.5, accel_future=0.5, yaw_rate_past=0.0, yaw_rate_future=0.0)
     s = motion_scene(m)
-    t_past = np.asarray(FRAME_OFFSETS_S)  # (7,)
+    t_past = np.asarray(HISTORY_TIMES_S)  # (7,)
     t_fut = np.asarray(FUTURE_TIMES_S)  # (6,)
     np.testing.assert_allclose(s.hist_x, 8.0 * t_past + 0.25 * t_past**2, atol=1e-9)
     np.testing.assert_allclose(s.future[0], 8.0 * t_fut + 0.25 * t_fut**2, atol=1e-9)

@@ -12,9 +12,8 @@ from nuscenes.utils.data_classes import LidarPointCloud
 from nuscenes.utils.geometry_utils import BoxVisibility, points_in_box, transform_matrix
 from pyquaternion import Quaternion
 
-from kept_lib.dataset.constants import TABLE_NAMES
+from kept_lib.dataset.constants import SURROUND_CAMERAS, TABLE_NAMES
 from kept_lib.synthetic import SyntheticWorldConfig, generate_world
-from kept_lib.synthetic.sensors import CAMERA_CHANNELS
 
 
 def _digest(root: Path) -> dict[str, str]:
@@ -26,7 +25,7 @@ def test_all_tables_and_files_exist(tiny_world, tiny_cfg):
     for name in TABLE_NAMES:
         assert (tiny_world / tiny_cfg.version / f"{name}.json").is_file()
     n_k = tiny_cfg.n_scenes * tiny_cfg.scene_keyframes
-    for ch in (*CAMERA_CHANNELS, "LIDAR_TOP"):
+    for ch in (*SURROUND_CAMERAS, "LIDAR_TOP"):
         assert len(list((tiny_world / "samples" / ch).iterdir())) == n_k
 
 
@@ -45,7 +44,7 @@ def test_walk_scene_samples_sample_data_ego_pose(tiny_nusc, tiny_cfg):
         assert np.all(np.diff(stamps) == 500_000)  # 2 Hz keyframes, microseconds
         for t in tokens:
             sample = nusc.get("sample", t)
-            assert set(sample["data"]) == {*CAMERA_CHANNELS, "LIDAR_TOP"}
+            assert set(sample["data"]) == {*SURROUND_CAMERAS, "LIDAR_TOP"}
             for ch, sd_token in sample["data"].items():
                 sd = nusc.get("sample_data", sd_token)
                 pose = nusc.get("ego_pose", sd["ego_pose_token"])

@@ -9,9 +9,8 @@ import numpy as np
 import pandas as pd
 from PIL import Image
 
+from kept_lib.dataset.constants import SURROUND_CAMERAS
 from kept_lib.engine.stage_api import ArtifactView
-
-SURROUND = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
 
 
 def make_clip_rows(dataroot: Path, n: int, subset: str, seed: int, image_px: int = 64) -> pd.DataFrame:
@@ -24,7 +23,7 @@ def make_clip_rows(dataroot: Path, n: int, subset: str, seed: int, image_px: int
         for f in range(7):
             rel = f"samples/CAM_FRONT/{scene}_{f}.png"
             front.append(rel)
-        for cam in SURROUND:
+        for cam in SURROUND_CAMERAS:
             surround.append(f"samples/{cam}/{scene}.png")
         for rel in front + surround:
             p = dataroot / rel
