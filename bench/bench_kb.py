@@ -12,7 +12,7 @@ For each dataset and strategy, at top-k 1..5: mean / p50 / p99 single-query late
 batched queries/s. ``--sweep`` adds the latency/recall curve of the graph strategies over ef_search and
 the probe rule. Results: markdown on stdout, plus ``<out>/bench_kb.{parquet,md}``.
 
-Synthetic data: ``kept_lib.kb.synthetic.clustered_unit_vectors`` (a mixture of 32 Gaussians in a 12-d
+Synthetic data: ``tests.support.kb_vectors.clustered_unit_vectors`` (a mixture of 32 Gaussians in a 12-d
 subspace, randomly rotated into 128-d, plus 0.02 isotropic noise, normalised); queries are held-out
 draws from the same mixture.
 """
@@ -37,7 +37,7 @@ from kept_lib.kb.benchmark import benchmark_searchers, render_latency_markdown  
 from kept_lib.kb.config import STRATEGIES, KBConfig  # noqa: E402
 from kept_lib.kb.kmeans import fit_kmeans, normalize_rows  # noqa: E402
 from kept_lib.kb.strategies import build_searcher  # noqa: E402
-from kept_lib.kb.synthetic import clustered_unit_vectors  # noqa: E402
+from tests.support.kb_vectors import clustered_unit_vectors  # noqa: E402
 
 SWEEP_EF = (4, 8, 12, 14, 16, 20, 24, 32, 50, 100)
 SWEEP_PROBE = ((1, None), (2, 0.05), (2, 0.1), (2, 0.15), (2, None), (3, 0.1))  # (n_probe, probe_margin)

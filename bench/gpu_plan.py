@@ -44,7 +44,7 @@ def model_configs() -> dict[str, dict]:
     projecting to 3584; the 2B / 3B ones are the stand-in's)."""
     import copy
 
-    from kept_lib.vlm.standin import PUBLISHED_CONFIGS
+    from tests.support.vlm_standin import PUBLISHED_CONFIGS
 
     two, three = PUBLISHED_CONFIGS["qwen2-vl-2b-instruct"], PUBLISHED_CONFIGS["qwen2.5-vl-3b-instruct"]
     seven = copy.deepcopy(two)
@@ -93,7 +93,7 @@ def token_counts() -> dict[str, dict]:
     from transformers import Qwen2VLImageProcessor, Qwen2VLProcessor, Qwen2VLVideoProcessor
 
     from kept_lib.finetune.samples import STAGE_A_SYSTEM, STAGE_A_TEMPLATES
-    from kept_lib.vlm.standin import PUBLISHED_PREPROCESSOR, build_qwen2_tokenizer
+    from tests.support.vlm_standin import PUBLISHED_PREPROCESSOR, build_qwen2_tokenizer
 
     tok = build_qwen2_tokenizer()
     pp = dict(PUBLISHED_PREPROCESSOR)

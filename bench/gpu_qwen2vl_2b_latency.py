@@ -6,7 +6,7 @@ One prepared script, under 5 minutes on one H100 / A100 (nothing is downloaded):
     .venv/bin/python bench/gpu_qwen2vl_2b_latency.py --preset qwen2.5-vl-3b-instruct
     .venv/bin/python bench/gpu_qwen2vl_2b_latency.py --tiny --device cpu    # CPU dry run: 2 layers, 56x56, few samples
 
-What runs is KEPT's own code on a checkpoint folder with the published layout (kept_lib.vlm.standin: real
+What runs is KEPT's own code on a checkpoint folder with the published layout (tests.support.vlm_standin: real
 config, 151k-token tokenizer with the real special ids, sharded bf16 safetensors, random weights):
 
 1. ``load_vlm`` (Auto classes, ``local_files_only``) of the written folder;
@@ -104,7 +104,7 @@ def main() -> int:
     from kept_lib.vlm.backbone import load_vlm
     from kept_lib.vlm.config import PredictConfig, VLMConfig
     from kept_lib.vlm.predict import Predictor
-    from kept_lib.vlm.standin import write_standin_checkpoint
+    from tests.support.vlm_standin import write_standin_checkpoint
 
     if args.device == "cuda" and not torch.cuda.is_available():
         print("kept: --device cuda but torch.cuda.is_available() is False (use --tiny --device cpu for a dry run)",

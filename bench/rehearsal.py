@@ -4,7 +4,7 @@
     OMP_NUM_THREADS=2 .venv/bin/python bench/rehearsal.py          # the full published depth (2B: ~2.2 B parameters)
     .venv/bin/python bench/rehearsal.py --preset qwen2.5-vl-3b-instruct --layers 2
 
-1. writes the stand-in checkpoint (kept_lib.vlm.standin) unless it is there;
+1. writes the stand-in checkpoint (tests.support.vlm_standin) unless it is there;
 2. checks what trains: ``apply_trainable`` with the paper's policy on the stand-in gives exactly LoRA A/B on
    the 7 linear layers of every decoder layer (``expected_trainable_names``, computed independently), and
    the stages' own ``trainable.json`` say the same;
@@ -159,7 +159,7 @@ def main() -> int:
     ap.add_argument("overrides", nargs="*", help="extra key=value for kept run")
     args = ap.parse_args()
 
-    from kept_lib.vlm.standin import write_standin_checkpoint
+    from tests.support.vlm_standin import write_standin_checkpoint
 
     tag = f"{args.preset}-{args.layers or 'full'}"
     model_dir = args.standin_root / tag

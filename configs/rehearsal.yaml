@@ -1,7 +1,7 @@
 # Real-size rehearsal (issue 19): the whole `kept run` path on a stand-in of a real checkpoint, sized to a
 # 2-core CPU: a tiny synthetic world, 56x56 frames, 2 optimizer steps per stage, 2 predicted clips.
 #
-#   python -m kept_lib.vlm.standin /tmp/standin-2b --layers 2        # or no --layers: the full 2B
+#   python -m tests.support.vlm_standin /tmp/standin-2b --layers 2        # or no --layers: the full 2B
 #   kept run --config configs/rehearsal.yaml vlm.model=/tmp/standin-2b
 #   python bench/rehearsal.py --layers 2                               # both, plus the measured report
 #

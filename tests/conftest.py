@@ -1,10 +1,11 @@
-"""Shared test setup: offline, quiet, deterministic; the toy pipeline package importable."""
+"""Shared test setup: offline, quiet, deterministic; the toy pipeline package and tests.support importable."""
 
 import os
 import sys
 import tempfile
 from pathlib import Path
 
+REPO = Path(__file__).parents[1]
 ASSETS = Path(__file__).parent / "assets"
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
@@ -18,3 +19,6 @@ os.environ.setdefault("KEPT_SERVER_HOME", tempfile.mkdtemp(prefix="kept-test-ser
 os.environ.setdefault("KEPT_SIGNING_KEY", os.path.join(tempfile.mkdtemp(prefix="kept-test-key-"), "signing.key"))
 if str(ASSETS) not in sys.path:
     sys.path.insert(0, str(ASSETS))
+# tests.support (what tests and benches share, not shipped) is imported from the repo root, as the benches do
+if str(REPO) not in sys.path:
+    sys.path.append(str(REPO))

@@ -7,6 +7,6 @@ tokenizer, chat template), ``images`` (load_image), ``caches`` (image / pixel / 
 ``scene_inputs`` (SceneInputs from a clip row), ``prompts`` (build_messages, the prompt text),
 ``chat_encoding`` (encode_batch), ``contract`` (format / parse the JSON trajectory), ``constrained`` (the
 logits processor), ``exemplars`` (choose_exemplars), ``predict`` (Predictor, batched generation),
-``prediction_table`` (predictions.parquet), ``standin`` (stand-in checkpoints). Heavy imports (torch,
-transformers) happen inside the modules that need them.
+``prediction_table`` (predictions.parquet). Heavy imports (torch, transformers) happen inside the modules
+that need them. The stand-in checkpoints of the published models are test support (tests/support/vlm_standin.py).
 """

@@ -88,3 +88,16 @@ def test_long_modules_have_one_job():
             if len(p.read_text(encoding="utf-8").splitlines()) > 400}
     assert long <= set(ONE_JOB_MODULES), f"long modules that mix jobs or need a line in ONE_JOB_MODULES: {sorted(long - set(ONE_JOB_MODULES))}"
     assert set(ONE_JOB_MODULES) <= long, f"no longer long, remove from ONE_JOB_MODULES: {sorted(set(ONE_JOB_MODULES) - long)}"
+
+
+def test_shipped_packages_never_import_test_support():
+    """What only tests and benches use (tests/support: the stand-in checkpoints, the KB's synthetic vectors)
+    stays out of the wheel: no module of kept_lib, flows or tasks imports it, at module level or inside a function."""
+    found = []
+    for root in ("kept_lib", "flows", "tasks"):
+        for name, path in _modules(REPO / root):
+            for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+                mods = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                        else [node.module or ""] if isinstance(node, ast.ImportFrom) and not node.level else [])
+                found += [f"{name}: {m}" for m in mods if m == "tests" or m.startswith("tests.")]
+    assert not found, found

@@ -9,7 +9,7 @@ import numpy as np
 import pandas as pd
 
 from kept_lib.kb.config import KBConfig
-from kept_lib.kb.synthetic import clustered_unit_vectors
+from tests.support.kb_vectors import clustered_unit_vectors
 from kept_lib.engine.stage_api import ArtifactView, StageContext
 
 

@@ -1,4 +1,4 @@
-"""Stand-in checkpoints (kept_lib.vlm.standin): the published layout of Qwen2-VL-2B / Qwen2.5-VL-3B loads and
+"""Stand-in checkpoints (tests.support.vlm_standin): the published layout of Qwen2-VL-2B / Qwen2.5-VL-3B loads and
 trains through KEPT's loaders (issue 19)."""
 
 from __future__ import annotations
@@ -7,7 +7,7 @@ import json
 
 import pytest
 
-from kept_lib.vlm.standin import (
+from tests.support.vlm_standin import (
     PUBLISHED_CONFIGS,
     QWEN2_EMBEDDING_ROWS,
     QWEN2_REGULAR_TOKENS,
@@ -55,7 +55,7 @@ def test_standin_checkpoint_loads_and_trains_like_a_release(tmp_path):
     from kept_lib.finetune.config import StageCConfig
     from kept_lib.finetune.lora import apply_trainable, expected_trainable_names, trainable_parameter_names
     from kept_lib.vlm.backbone import count_parameters_safetensors, load_vlm
-    from kept_lib.vlm.standin import write_standin_checkpoint
+    from tests.support.vlm_standin import write_standin_checkpoint
 
     out = tmp_path / "Qwen2-VL-2B-Instruct"
     summary = write_standin_checkpoint(out, layers=1, max_shard_size="200MB")

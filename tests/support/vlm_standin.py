@@ -25,7 +25,7 @@ published *values* (dimensions, ids, pixel bounds) are written from the release'
 ``layers=N`` keeps every width and the vocabulary but builds N decoder layers and N vision blocks (a small
 model of the real layout, for tests and development); ``layers=None`` is the full published depth.
 
-CLI: ``python -m kept_lib.vlm.standin OUT_DIR [--preset qwen2-vl-2b-instruct|qwen2.5-vl-3b-instruct]
+CLI: ``python -m tests.support.vlm_standin OUT_DIR [--preset qwen2-vl-2b-instruct|qwen2.5-vl-3b-instruct]
 [--layers N] [--seed S]``.
 """
 
@@ -358,7 +358,7 @@ def _publish_tokenizer_config(folder: Path, tokenizer) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m kept_lib.vlm.standin",
+    ap = argparse.ArgumentParser(prog="python -m tests.support.vlm_standin",
                                  description="Write a random-weight stand-in of a Qwen2-VL / Qwen2.5-VL checkpoint.")
     ap.add_argument("out_dir", type=Path, help="folder to create (must not exist)")
     ap.add_argument("--preset", choices=PRESETS, default="qwen2-vl-2b-instruct")
