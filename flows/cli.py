@@ -480,7 +480,7 @@ def cmd_config(args) -> int:
         return _lookup_digest(args)
     _, _, _, cfg = _load(args)
     text = dump_yaml(cfg)
-    # The YAML stays a valid config (`kept config > configs/default.yaml`): the effective root is a comment.
+    # The YAML stays a valid config (`kept config > my.yaml; kept run -c my.yaml`): the effective root is a comment.
     text = re.sub(r"^(store:\n  root: .*)$", lambda m: f"{m.group(1)}  # {_effective_store_note(cfg)}", text,
                   count=1, flags=re.M)
     print(f"# config digest {config_digest(cfg.model_dump(mode='json'))}{_overrides_note(args)}")
