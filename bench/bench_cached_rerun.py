@@ -7,7 +7,7 @@
 Both commands run as fresh processes with the same environment, so the ratio cancels the machine's speed
 and load (Python start-up and imports are in both). If the store lacks a planned stage, one `kept run`
 (not timed) builds it first; every timed run must then reuse all stages, which the bench checks in the
-run record. A cached run with no Prefect server configured starts no Prefect (flows/cli.py `_run_if_stored`, kept_lib/engine/execute.py `stored_plan`);
+run record. A cached run with no Prefect server configured starts no Prefect (flows/commands/run.py `_run_if_stored`, kept_lib/engine/execute.py `stored_plan`);
 ``--with-server`` times the Prefect path too, against a server started once for all its runs (as
 `prefect server start` would be). The machine's load (`uptime`) is printed before and after: on a
 shared 2-core machine the absolute figures move a lot, the ratio much less.

@@ -66,7 +66,7 @@ def main() -> None:
     (pkg / "graph.py").write_text(header + f"\n\ndef chain(stage):\n{chain}\n\n\nCHAIN = PipelineDefinition.from_dag('chain', chain, ChainConfig)\n")
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp), str(REPO)]), "KEPT_ARTIFACTS": str(tmp / "store"),
            "PREFECT_HOME": str(tmp / "prefect")}
-    # --prefect: a cached rerun would otherwise skip Prefect altogether (flows/cli.py `_run_if_stored`, kept_lib/engine/execute.py `stored_plan`)
+    # --prefect: a cached rerun would otherwise skip Prefect altogether (flows/commands/run.py `_run_if_stored`, kept_lib/engine/execute.py `stored_plan`)
     cmd = [sys.executable, "-m", "flows.cli", "run", "--prefect", "--pipeline", "chain_kept.graph:CHAIN"]
     if args.recompute:
         return recompute_overhead(tmp, env, cmd, args.repeats)

@@ -19,7 +19,7 @@ ASSETS = Path(__file__).parents[1] / "assets"
 TOY = "toy_kept.graph:TOY"
 NO_DELAY = ("source.delay_s=0", "double.delay_s=0", "total.delay_s=0")  # toy stages that take no time
 
-# Every variable flows/cli.py and flows/prefect_env.py may set.
+# Every variable flows/cli.py, flows/commands/ and flows/prefect_env.py may set.
 CLI_ENV = ("KEPT_ARTIFACTS", "PREFECT_HOME", "PREFECT_API_URL", "DO_NOT_TRACK", "PREFECT_SERVER_ANALYTICS_ENABLED",
            "PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "PREFECT_LOGGING_LEVEL", "PREFECT_SERVER_API_HOST",
            "HF_HUB_OFFLINE", "TRANSFORMERS_OFFLINE", "PREFECT_SERVER_EPHEMERAL_ENABLED",

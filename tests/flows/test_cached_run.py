@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 from _inprocess import ASSETS, NO_DELAY, TOY, build_toy_store, isolate_env, kept_main, stage_lines
 
-import flows.cli
+import flows.commands.run
 from flows.prefect_api import prefect_api_configured
 
 
@@ -27,7 +27,7 @@ def toy(tmp_path, monkeypatch):
     def no_flow(*args, **kwargs):
         raise FlowStarted
 
-    monkeypatch.setattr(flows.cli, "_run_flow", no_flow)
+    monkeypatch.setattr(flows.commands.run, "_run_flow", no_flow)
     return store, keys
 
 

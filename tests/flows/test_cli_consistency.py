@@ -9,7 +9,8 @@ from pathlib import Path
 import pytest
 from _inprocess import ASSETS, NO_DELAY, TOY, build_toy_store, isolate_env, kept_main
 
-from flows.cli import _screenshot_hint, parse_cli
+from flows.cli import parse_cli
+from flows.commands.results import _screenshot_hint
 
 REPO = Path(__file__).parents[2]
 

@@ -15,7 +15,6 @@ ONE_JOB_MODULES = {
     "kept_lib/finetune/train.py": "the LoRA training loop, in named steps",
     "kept_lib/vlm/constrained.py": "constrained decoding of the output contract (its automaton, the per-vocabulary "
                                    "token tables, the logits processor and its number choice)",
-    "flows/cli.py": "the kept command line (argument parsing and one small function per subcommand)",
 }
 
 

@@ -146,10 +146,10 @@ def score_cli(scored, monkeypatch, capfd, tmp_path):
     monkeypatch.syspath_prepend(str(Path(__file__).parents[2] / "flows"))  # the CLI helpers of tests/flows
     from _inprocess import isolate_env, kept_main
 
-    import flows.cli
+    import flows.commands.results
 
     isolate_env(monkeypatch, tmp_path / "store", tmp_path / "prefect-home")
-    monkeypatch.setattr(flows.cli, "_evaluate_artifact", lambda args, target: scored)
+    monkeypatch.setattr(flows.commands.results, "_evaluate_artifact", lambda args, target: scored)
 
     def run(*args):
         return kept_main(capfd, "score", *args)
