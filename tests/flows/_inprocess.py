@@ -97,6 +97,18 @@ def toy_store_blocked_on_double(store: Path) -> int:
     return held
 
 
+def recorded_stages(record: Path) -> list[str]:
+    """The stages a run record (``_runs/latest.json``) lists as finished; [] while it is absent or being replaced.
+    The record is written when the run starts too, and its command line names stages (``source.delay_s=0``):
+    a test waiting for a stage to finish reads the list, not the text."""
+    import json
+
+    try:
+        return [s["stage"] for s in json.loads(record.read_text())["stages"]]
+    except (OSError, ValueError, KeyError, TypeError):
+        return []
+
+
 def stage_lines(console: str) -> dict[str, str]:
     """stage -> status of the one-line-per-stage console output (flows/console.py ``stage_line``)."""
     import re

@@ -12,7 +12,7 @@ import sys
 import time
 
 import pytest
-from _inprocess import ASSETS, NO_DELAY, TOY
+from _inprocess import ASSETS, NO_DELAY, TOY, recorded_stages
 from _smoke import REPO, with_prefect_api
 
 from flows.prefect_env import set_console_level
@@ -69,7 +69,7 @@ def test_sigterm_during_a_stage_prints_no_crash_lines_before_the_kept_line(tmp_p
     latest = store / "_runs" / "latest.json"
     deadline = time.monotonic() + 300
     try:
-        while not (latest.is_file() and "source" in latest.read_text()):  # source done: double is running
+        while "source" not in recorded_stages(latest):  # source done: double is running
             assert proc.poll() is None, proc.communicate()
             assert time.monotonic() < deadline, "kept run never reached double"
             time.sleep(0.1)

@@ -16,7 +16,7 @@ import sys
 import time
 
 import pytest
-from _inprocess import ASSETS, NO_DELAY, TOY, toy_store_blocked_on_double
+from _inprocess import ASSETS, NO_DELAY, TOY, recorded_stages, toy_store_blocked_on_double
 from _smoke import REPO, with_prefect_api
 
 from flows.shutdown import EXIT_GRACE_S
@@ -36,7 +36,7 @@ def test_sigterm_while_waiting_on_a_store_lock_exits_promptly(tmp_path, monkeypa
     latest = store / "_runs" / "latest.json"
     deadline = time.monotonic() + 300
     try:
-        while not (latest.is_file() and "source" in latest.read_text()):  # source done: now waiting on double
+        while "source" not in recorded_stages(latest):  # source done: now waiting on double
             assert proc.poll() is None, proc.communicate()
             assert time.monotonic() < deadline, "kept run never reached the lock"
             time.sleep(0.1)
