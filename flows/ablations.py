@@ -19,11 +19,12 @@ import time
 from prefect import flow, get_run_logger
 from prefect.artifacts import create_markdown_artifact
 
-from flows.console import say, stage_lines_off, status_counts
+from flows.console import status_counts
 from flows.pipeline import kept_pipeline
 from kept_lib import KEPT_PIPELINE
 from kept_lib.ablations import ablation_variants, write_ablation
 from kept_lib.engine.dag import load_definition
+from kept_lib.engine.execute import say, stage_lines_off
 from kept_lib.engine.store import ArtifactStore
 
 

@@ -1,8 +1,8 @@
 """What `kept run` and `kept ablate` print by default: one line per stage, then the headline and the result.
 
-The stage lines are the executor's (kept_lib/engine/execute.py: ``stage_line``, ``report_stage``,
-``stage_lines_off``), so every backend prints the same ones; this module adds what the commands print after
-them. Prefect's own log lines ("Finished in state ...", server start and stop) and third-party warnings are
+The stage lines, and ``say`` for any other progress line, are the executor's (kept_lib/engine/execute.py:
+``stage_line``, ``report_stage``, ``stage_lines_off``, ``say``), so every backend prints the same ones; this
+module adds what the commands print after them. Prefect's own log lines ("Finished in state ...", server start and stop) and third-party warnings are
 hidden unless ``-v`` (``flows.prefect_env.configure_prefect_env``); they still reach the Prefect API, so the
 UI keeps every log. This module imports no Prefect, so a fully stored run that never starts Prefect prints
 the same lines.
@@ -11,8 +11,6 @@ the same lines.
 from __future__ import annotations
 
 from typing import Any
-
-from kept_lib.engine.execute import SETTINGS, report_stage, say, stage_line, stage_lines_off  # noqa: F401 (re-exported)
 
 # Files that stand for an artifact's result, best first: what the last line of a run names.
 RESULT_FILES = ("report.html", "table.md")

@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 from flows.commands.common import UsageError, load_definition_and_config, resolve_planned
-from flows.console import say
+from kept_lib.engine.execute import say
 
 
 def cmd_results(args) -> int:

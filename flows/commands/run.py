@@ -11,9 +11,9 @@ from pathlib import Path
 
 from flows.commands.common import (UsageError, effective_store_note, load_definition_and_config, overrides_note,
                                    print_json, render_table)
-from flows.console import say
 from flows.prefect_env import set_console_level
 from kept_lib import KEPT_PIPELINE
+from kept_lib.engine.execute import say
 
 
 def _export_store_root(cfg) -> None:

@@ -110,7 +110,7 @@ def recorded_stages(record: Path) -> list[str]:
 
 
 def stage_lines(console: str) -> dict[str, str]:
-    """stage -> status of the one-line-per-stage console output (flows/console.py ``stage_line``)."""
+    """stage -> status of the one-line-per-stage console output (kept_lib/engine/execute.py ``stage_line``)."""
     import re
 
     return {m[1]: m[3] for m in re.finditer(r"^  (\S+)\s+([0-9a-f]{12})  (\S+)\s+[\d.]+ s$", console, re.M)}

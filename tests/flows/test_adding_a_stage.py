@@ -8,17 +8,16 @@ it by name; no config file has to be regenerated."""
 import difflib
 import inspect
 import json
-import sys
 from pathlib import Path
 
 import pandas as pd
 import pytest
 import yaml
 
-from kept_lib.engine import codeversion
 from kept_lib.engine.config_loading import dump_yaml
 from kept_lib.engine.dag import plan, run_planned_stage
 from kept_lib.engine.store import ArtifactStore
+from tests.support.imports import importable_from
 
 REPO = Path(__file__).parents[2]
 SHIPPED = [None, *sorted((REPO / "configs").glob("*.yaml")), REPO / "tests" / "assets" / "smoke.yaml"]
@@ -92,15 +91,10 @@ def kept_plus(tmp_path, monkeypatch):
     assert pipeline_plus.count(old_import) == 1
     (tmp_path / "kept_config_plus.py").write_text(config_plus)
     (tmp_path / "kept_plus.py").write_text(pipeline_plus.replace(old_import, "from kept_config_plus import PipelineConfig\n"))
-    monkeypatch.syspath_prepend(str(tmp_path))
-    codeversion._package_dir.cache_clear()
-    from kept_plus import KEPT
+    with importable_from(tmp_path, monkeypatch):
+        from kept_plus import KEPT
 
-    yield KEPT
-    for name, module in list(sys.modules.items()):
-        if str(getattr(module, "__file__", None) or "").startswith(str(tmp_path)):
-            del sys.modules[name]
-    codeversion._package_dir.cache_clear()
+        yield KEPT
 
 
 @pytest.mark.parametrize("config_file", SHIPPED, ids=lambda p: "defaults" if p is None else p.name)

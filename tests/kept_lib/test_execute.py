@@ -17,7 +17,7 @@ from kept_lib.engine.store import ArtifactStore
 
 TOY = "toy_kept.graph:TOY"
 NO_DELAY = ["source.delay_s=0", "double.delay_s=0", "total.delay_s=0"]
-LINE = re.compile(r"^  (\S+)\s+([0-9a-f]{12})  (\S+)\s+[\d.]+ s$", re.M)  # flows/console.py's stage line
+LINE = re.compile(r"^  (\S+)\s+([0-9a-f]{12})  (\S+)\s+[\d.]+ s$", re.M)  # the executor's stage_line
 
 
 def _toy(tmp_path, *overrides: str):

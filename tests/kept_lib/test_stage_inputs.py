@@ -8,10 +8,10 @@ from pathlib import Path
 
 import pytest
 
-from kept_lib.engine import codeversion
 from kept_lib.engine.config_loading import load_config
 from kept_lib.engine.stage_api import ArtifactView, StageContext, StageInputError, stage
 from kept_lib.engine.dag import DagError, PipelineDefinition, plan
+from tests.support.imports import importable_from
 
 ASSETS = Path(__file__).parents[1] / "assets"
 
@@ -21,15 +21,10 @@ def importable(tmp_path, monkeypatch):
     """``tmp_path`` on sys.path with a private copy of the toy pipeline; the modules imported from it are
     forgotten after (only those: a library module imported meanwhile stays, as re-importing it may not be safe)."""
     shutil.copytree(ASSETS / "toy_kept", tmp_path / "toy_kept")
-    monkeypatch.syspath_prepend(str(tmp_path))
     for name in [m for m in sys.modules if m.startswith("toy_kept")]:
         monkeypatch.delitem(sys.modules, name)
-    codeversion._package_dir.cache_clear()
-    yield tmp_path
-    for name, module in list(sys.modules.items()):
-        if str(getattr(module, "__file__", None) or "").startswith(str(tmp_path)):
-            del sys.modules[name]
-    codeversion._package_dir.cache_clear()
+    with importable_from(tmp_path, monkeypatch):
+        yield tmp_path
 
 
 def _toy_graph(tmp_path: Path, old: str, new: str) -> PipelineDefinition:
