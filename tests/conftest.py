@@ -13,6 +13,8 @@ os.environ.setdefault("DO_NOT_TRACK", "1")
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 # The store's verified-hash cache (kept_lib.engine.hashcache) of this test session, not the user's ~/.cache/kept.
 os.environ.setdefault("KEPT_HASH_CACHE", os.path.join(tempfile.mkdtemp(prefix="kept-test-hashes-"), "verified.sqlite"))
+# the code-version digests (kept_lib.engine.code_digest_cache) of this test session, not the user's
+os.environ.setdefault("KEPT_CODE_CACHE", os.path.join(tempfile.mkdtemp(prefix="kept-test-code-"), "code-digests.json"))
 # a `kept server` the developer started is not the suite's: its processes never find one
 os.environ.setdefault("KEPT_SERVER_HOME", tempfile.mkdtemp(prefix="kept-test-server-"))
 # the suite signs its manifests with a key of its own (inherited by every kept subprocess), not the user's

@@ -6,7 +6,8 @@
   digests), ``manifest`` (its schema, written signed and read checked), ``artifact_checks`` (whole? trusted?),
   ``artifact_writes`` (atomic commit, quarantine), ``key_locks`` (per-key locks, the signals that end a wait),
   ``store_files`` (the folders, never through a planted link), ``store_errors``; ``hashcache``: its verified reads
-- ``codeversion``: the code version in every key (a stage function's normalised code and its imports)
+- ``codeversion``: the code version in every key (a stage function's normalised code and its imports);
+  ``code_digest_cache``: what it reads from each source file, cached per user by the file's sha256
 - ``config_loading``: typed config from YAML files and ``key=value`` overrides; ``run_config``: the ``store`` and
   ``run`` sections every pipeline has (``StoreConfig``, ``RunConfig``); ``config_types``: bounded field types
 - ``execute``: the one executor of every run (the walk, force, the run record, the stage lines), its local backend

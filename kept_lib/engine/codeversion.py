@@ -22,6 +22,8 @@ import importlib.util
 from functools import lru_cache
 from pathlib import Path
 
+from kept_lib.engine.code_digest_cache import shared_cache
+
 # Modules that cannot change what a stage computes (progress bars, logging). Editing them must not
 # invalidate every artifact in the store.
 RESULT_NEUTRAL_MODULES = frozenset({"kept_lib.engine.progress"})
@@ -122,9 +124,32 @@ def _normalised_digest(source: str, filename: str) -> str:
     return hashlib.sha256(normalised_code(source, filename).encode()).hexdigest()
 
 
+def _read_source(path: Path) -> tuple[str, str]:
+    """(text, sha256 of the bytes) of a source file: the sha256 keys the per-user digest cache."""
+    data = path.read_bytes()
+    return data.decode("utf-8"), hashlib.sha256(data).hexdigest()
+
+
+def _module_digest(path: Path) -> str:
+    """:func:`_normalised_digest` of a source file, remembered across processes by its bytes' sha256."""
+    source, sha = _read_source(path)
+    cache = shared_cache()
+    if (known := cache.digest(sha)) is None:
+        known = _normalised_digest(source, str(path))
+        cache.remember_digest(sha, known)
+    return known
+
+
 def _imports(name: str, path: Path) -> frozenset[str]:
-    """Module names imported anywhere in ``path`` (absolute, and relative resolved against ``name``)."""
-    return _imports_in_source(name, path.name == "__init__.py", path.read_text(encoding="utf-8"), str(path))
+    """Module names imported anywhere in ``path`` (absolute, and relative resolved against ``name``),
+    remembered across processes by the source bytes' sha256."""
+    source, sha = _read_source(path)
+    cache = shared_cache()
+    if (known := cache.imports(sha, name)) is not None:
+        return frozenset(known)
+    found = _imports_in_source(name, path.name == "__init__.py", source, str(path))
+    cache.remember_imports(sha, name, list(found))
+    return found
 
 
 @lru_cache(maxsize=1024)
@@ -228,16 +253,33 @@ def code_version(entry: str) -> tuple[str, list[str]]:
     top = module.split(".")[0]
     if not function:
         return _version_of(module_closure(module), entry)
-    nodes, own_text = function_slice(module, function)
-    path = module_file(module)
-    imported = _imports_in_nodes(module, path.name == "__init__.py", nodes)  # type: ignore[union-attr]
+    own_digest, imported = _function_slice_facts(module, function)
     parts = module.split(".")
     roots = [m for m in imported if m.split(".")[0] == top] + [".".join(parts[:i]) for i in range(1, len(parts))]
     modules = [m for m in _closure(top, roots) if m != module]
     h = hashlib.sha256(b"ast-fn-v1\0")  # the scheme: a stage function's slice + its modules' normalised code
-    h.update(f"{entry}\0{hashlib.sha256(own_text.encode()).hexdigest()}\0".encode())
+    h.update(f"{entry}\0{own_digest}\0".encode())
     _update_with_modules(h, modules)
+    shared_cache().save()
     return h.hexdigest()[:16], sorted([module, *modules])
+
+
+def _function_slice_facts(module: str, function: str) -> tuple[str, frozenset[str]]:
+    """(sha256 of :func:`function_slice`'s text, the modules the slice imports), remembered across
+    processes by the module source's sha256."""
+    path = module_file(module)
+    if path is None:
+        raise ModuleNotFoundError(f"stage entry module {module!r} not found")
+    _, sha = _read_source(path)
+    cache = shared_cache()
+    entry = f"{module}:{function}"
+    if (known := cache.function_slice(sha, entry)) is not None:
+        return known[0], frozenset(known[1])
+    nodes, own_text = function_slice(module, function)
+    imported = _imports_in_nodes(module, path.name == "__init__.py", nodes)
+    own_digest = hashlib.sha256(own_text.encode()).hexdigest()
+    cache.remember_function_slice(sha, entry, own_digest, list(imported))
+    return own_digest, imported
 
 
 def _version_of(modules: list[str], entry: str) -> tuple[str, list[str]]:
@@ -245,6 +287,7 @@ def _version_of(modules: list[str], entry: str) -> tuple[str, list[str]]:
         raise ModuleNotFoundError(f"stage entry module {entry!r} not found")
     h = hashlib.sha256(b"ast-v1\0")  # the scheme: "ast-v1" hashes normalised_code, not file bytes
     _update_with_modules(h, modules)
+    shared_cache().save()
     return h.hexdigest()[:16], modules
 
 
@@ -253,5 +296,5 @@ def _update_with_modules(h, modules: list[str]) -> None:
         path = module_file(name)
         h.update(name.encode())
         h.update(b"\0")
-        h.update(_normalised_digest(path.read_text(encoding="utf-8"), str(path)).encode())  # type: ignore[union-attr]
+        h.update(_module_digest(path).encode())  # type: ignore[arg-type]
         h.update(b"\0")
