@@ -259,6 +259,7 @@ def main(argv: list[str] | None = None) -> int:
     from kept_lib.engine.dag import DagError
     from kept_lib.engine.key_locks import interrupt_lock_waits_on_signals
     from kept_lib.engine.store import StoreError
+    from flows.temporary_server import ServerStartError
 
     program = argv is None and args.command in ("run", "ablate")  # a program, not an in-process call
     if program:
@@ -280,6 +281,10 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, DagError, StoreError, StageInputError, UsageError) as e:
         print(f"kept: {bounded_message(e)}", file=sys.stderr)
         rc = 2
+        return rc
+    except ServerStartError as e:  # not the user's input (exit 1), but no traceback: what failed, in one line
+        print(f"kept: {bounded_message(e)}", file=sys.stderr)
+        rc = 1
         return rc
     except BaseException as e:
         if (signum := _interrupting_signal(e)) is None:

@@ -139,9 +139,14 @@ def _run_if_stored(args, cfg, the_plan, files: list[str], overrides: list[str]) 
 
 def _run_flow(args, cfg, files: list[str], overrides: list[str]) -> dict:
     """Run the pipeline (or one stage) as a Prefect flow; the flows' result dict."""
+    from flows.temporary_server import start_unless_configured
+
+    server = start_unless_configured()  # before Prefect's import, which it overlaps (flows/temporary_server.py)
     from flows.runner import with_task_runner
 
     set_console_level(args.verbose)
+    if server is not None:
+        server.wait_until_up()
     if args.stage and args.pipeline == KEPT_PIPELINE:
         from flows.single_stage import STAGE_FLOWS
 
@@ -193,9 +198,14 @@ def cmd_ablate(args) -> int:
 
     if (api := configured_prefect_api()) is not None and not prefect_api_answers(api[0]):
         raise UsageError(api_down_message(*api))  # an ablation always runs through Prefect
+    from flows.temporary_server import start_unless_configured
+
+    server = start_unless_configured()  # before Prefect's import, which it overlaps (flows/temporary_server.py)
     from flows.ablations import ablation_flow
 
     set_console_level(args.verbose)
+    if server is not None:
+        server.wait_until_up()
     say(f"kept: ablation {args.ablation}, one line per variant")
     result = ablation_flow(args.ablation, args.config, overrides)
     table = Path(result["artifact"]) / "table.md"
