@@ -133,6 +133,8 @@ def _parser() -> argparse.ArgumentParser:
                      help="do not read the store: render the block from this results file")
     re_.add_argument("--readme", type=Path, metavar="FILE",
                      help="rewrite the <!-- results:begin/end --> block of this Markdown file from the results")
+    re_.add_argument("--block", metavar="NAME", default=None,
+                     help="with --readme: the block <!-- results:NAME:begin/end --> instead (a second table, e.g. a preset's)")
     _add_config_args(re_)
 
     rn = sub.add_parser("runs", help="the run history of the store, newest first (id, date, config digest, overrides, what it did)")

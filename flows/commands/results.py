@@ -46,11 +46,12 @@ def cmd_results(args) -> int:
         print(f"report of the quoted run: {report} ({_screenshot_hint(args.out, report)})")
     source = str(args.from_file or args.out)  # the block names the file it comes from, as the user named it
     if args.readme:
-        block = render_block(results, source=source)
-        args.readme.write_text(replace_block(args.readme.read_text(encoding="utf-8"), block, str(args.readme)), encoding="utf-8")
-        print(f"{args.readme}: results block rewritten from {source}")
+        block = render_block(results, source=source, name=args.block)
+        text = replace_block(args.readme.read_text(encoding="utf-8"), block, str(args.readme), name=args.block)
+        args.readme.write_text(text, encoding="utf-8")
+        print(f"{args.readme}: results block{f' {args.block!r}' if args.block else ''} rewritten from {source}")
     elif args.from_file:
-        print(render_block(results, source=source))
+        print(render_block(results, source=source, name=args.block))
     return 0
 
 
