@@ -9,14 +9,19 @@
 #   prefect worker start --pool kept-process               # and `--pool kept-gpu` on a GPU host
 #   prefect deployment run kept-pipeline/pipeline --param 'overrides=["encoder.epochs=50"]'
 #   prefect deployment run kept-stage/stage --param stage=clips --param upstream=reuse
-# The artifact store must be on a filesystem every worker sees (KEPT_ARTIFACTS); see docs/scale-out.md.
+# The artifact store must be on a filesystem every worker sees (KEPT_ARTIFACTS on each worker); a deployment run
+# that names no store refuses to start; see docs/scale-out.md (and its "dead runs" section for heartbeats).
 name: kept
 prefect-version: 3.9.4
 build: null
 push: null
+# Resolved on the worker when a flow run starts (not frozen at deploy time): $KEPT_REPO there, else the checkout
+# of the kept package the worker runs (flows/deploy_steps.py); Prefect's own step then enters that folder.
 pull:
+  - flows.deploy_steps.kept_checkout:
+      id: checkout
   - prefect.deployments.steps.set_working_directory:
-      directory: "{{ $KEPT_REPO }}"
+      directory: "{{ checkout.directory }}"
 
 definitions:
   work_pools:
@@ -27,10 +32,17 @@ definitions:
     stage: &stage_params {config_files: [], overrides: [], force: false, upstream: compute}  # and stage: NAME, given at run time
 
 deployments:
+  # The trigger walks the DAG and sends each stage that is not stored to `stage` or `stage-gpu` (run.stage_deployments),
+  # waiting on each; it computes nothing itself, so it sits on the CPU pool.
   - name: pipeline
-    description: The whole KEPT DAG (reuses every cached stage).
+    description: The whole KEPT DAG, each stage on the pool that fits it (CPU or GPU), the shared store as the hand-over.
     entrypoint: flows/pipeline.py:kept_pipeline
-    parameters: {config_files: [], overrides: [], force: [], until: null}
+    parameters: {config_files: [], overrides: [], force: [], until: null, dispatch: deployments}
+    work_pool: *cpu_pool
+  - name: pipeline-one-process
+    description: The whole KEPT DAG in one flow run on one GPU worker (no dispatch).
+    entrypoint: flows/pipeline.py:kept_pipeline
+    parameters: {config_files: [], overrides: [], force: [], until: null, dispatch: local}
     work_pool: *gpu_pool
   # Any one stage, named at run time (--param stage=NAME; `kept plan` lists the DAG's): a new stage needs no line here.
   - name: stage

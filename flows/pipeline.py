@@ -10,12 +10,17 @@ Every ``stage(...)`` call of the DAG is one stage, run in DAG order by the one e
 (kept_lib/engine/execute.py) as its Prefect task run: it reuses the artifact whose key (code + config +
 parents) already sits in the store, or computes it. Stages the configuration switches off (e.g.
 ``stage_a.enabled=false``) come back falsy, and the next stage reads the last enabled one instead.
+With ``run.dispatch=deployments`` (the ``pipeline`` deployment's default) each stage runs instead as a flow
+run of the stage deployment on the work pool that fits it, CPU or GPU (flows/dispatch.py).
 """
 
 from __future__ import annotations
 
+from typing import Literal
+
 from prefect import flow
 
+from flows.dispatch import store_for_this_run, store_override
 from flows.runner import run_plan
 from kept_lib import KEPT_PIPELINE
 
@@ -27,7 +32,16 @@ def kept_pipeline(
     force: list[str] | None = None,
     until: str | None = None,
     pipeline: str = KEPT_PIPELINE,
+    dispatch: Literal["local", "deployments"] | None = None,
+    store: str | None = None,
 ) -> dict:
-    """Run (or reuse) every stage of the pipeline (KEPT unless ``pipeline`` names another), or those needed for ``until``."""
+    """Run (or reuse) every stage of the pipeline (KEPT unless ``pipeline`` names another), or those needed for ``until``.
+
+    ``dispatch`` sets ``run.dispatch`` (None: the config's): ``deployments`` sends each stage to the work pool
+    that fits it (flows/dispatch.py). ``store`` names the artifact store (a deployment run must name one, here
+    or by ``$KEPT_ARTIFACTS`` / ``store.root``)."""
+    overrides = [*(overrides or []), *([f"run.dispatch={dispatch}"] if dispatch else [])]
+    if root := store_for_this_run(pipeline, config_files or [], overrides, store, None):
+        overrides.append(store_override(root))
     # the stages of kept_lib/pipeline.py's kept_dag, in order, each as its task run (kept_lib/engine/execute.py)
-    return run_plan(pipeline, config_files or [], overrides or [], force or [], until, command="kept-pipeline")
+    return run_plan(pipeline, config_files or [], overrides, force or [], until, command="kept-pipeline")

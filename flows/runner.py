@@ -2,8 +2,9 @@
 
 ``run_plan`` is what every flow calls (flows/pipeline.py, flows/single_stage.py): it plans once, and hands the
 plan to the one executor, ``kept_lib.engine.execute.execute``, which walks the stages, passes each its force
-flag, writes the run record and prints one console line per stage. ``PrefectBackend`` says only how a stage
-runs here:
+flag, writes the run record and prints one console line per stage. With ``run.dispatch=deployments`` the
+backend is flows/dispatch.py's ``DeploymentBackend`` (each stage on its deployment's work pool); otherwise
+``PrefectBackend`` says how a stage runs here:
 
 - as its stage task (tasks/stage_tasks.py), which reuses or computes it and publishes the stage's Prefect
   artifacts on its own task run; in the main thread (sequential), or submitted to the flow's Dask task runner;
@@ -26,7 +27,7 @@ from prefect.context import get_run_context
 
 from tasks.stage_tasks import task_for
 from kept_lib.engine.dag import Plan, PlannedStage, load_definition, plan
-from kept_lib.engine.execute import Outcome, execute, new_record, unknown_force
+from kept_lib.engine.execute import Backend, Outcome, execute, new_record, unknown_force
 from kept_lib.engine.lineage import RunRecord
 from kept_lib.engine.store import ArtifactRef, ArtifactStore
 
@@ -82,12 +83,18 @@ class PrefectBackend:
 
     def finished(self, record: RunRecord | None) -> None:
         """The run's lineage table, on the flow run (completed or failed)."""
-        if self.publish and record is not None and record.stages:
-            create_table_artifact(
-                key="kept-lineage",
-                table=[{**s, "key": s["key"][:16]} for s in record.stages],
-                description=f"run {record.run_id}: what each stage computed or reused",
-            )
+        if self.publish:
+            publish_lineage(record)
+
+
+def publish_lineage(record: RunRecord | None) -> None:
+    """The run's lineage table (``kept-lineage``) on the current flow run, once its record is closed."""
+    if record is not None and record.stages:
+        create_table_artifact(
+            key="kept-lineage",
+            table=[{**s, "key": s["key"][:16]} for s in record.stages],
+            description=f"run {record.run_id}: what each stage computed or reused",
+        )
 
 
 def run_plan(
@@ -123,16 +130,31 @@ def run_plan(
     except Exception:
         pass
     run_cfg = getattr(cfg, "run", None)
-    backend = PrefectBackend(
-        definition_ref=definition_ref,
-        config=cfg,
-        store=store,
-        stages=the_plan.names,
-        show_progress=getattr(run_cfg, "show_progress", True),
-        publish=getattr(run_cfg, "publish_prefect_artifacts", True),
-        task_runner=getattr(run_cfg, "task_runner", "sequential"),
-        log=get_run_logger(),
-    )
+    backend: Backend
+    if getattr(run_cfg, "dispatch", "local") == "deployments":  # each stage on its deployment's pool
+        from flows.dispatch import DeploymentBackend, stage_deployments
+
+        backend = DeploymentBackend(
+            definition_ref=definition_ref,
+            config_files=list(config_files),
+            overrides=list(overrides),
+            store=store,
+            deployments=stage_deployments(definition.graph.names, run_cfg),
+            stages=the_plan.names,
+            publish=run_cfg.publish_prefect_artifacts,
+            log=get_run_logger(),
+        )
+    else:
+        backend = PrefectBackend(
+            definition_ref=definition_ref,
+            config=cfg,
+            store=store,
+            stages=the_plan.names,
+            show_progress=getattr(run_cfg, "show_progress", True),
+            publish=getattr(run_cfg, "publish_prefect_artifacts", True),
+            task_runner=getattr(run_cfg, "task_runner", "sequential"),
+            log=get_run_logger(),
+        )
     if check is not None:
         try:
             check(the_plan, store)

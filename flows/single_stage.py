@@ -24,6 +24,10 @@ class MissingUpstreamError(RuntimeError):
     """A single-stage run was asked to reuse ancestors that are not in the store."""
 
 
+class StageKeyMismatchError(RuntimeError):
+    """A dispatched stage plans another key on its worker than the run that sent it."""
+
+
 def run_single_stage(
     definition: str,
     stage: str,
@@ -31,10 +35,21 @@ def run_single_stage(
     overrides: list[str] | None = None,
     force: bool = False,
     upstream: Literal["reuse", "compute"] = "compute",
+    expected_key: str | None = None,
 ) -> dict:
+    """Run ``stage`` (and, unless ``upstream="reuse"``, its missing ancestors) of ``definition``.
+
+    Args:
+        expected_key: the key the trigger planned for ``stage`` (a dispatched stage, flows/dispatch.py): a plan
+            here that gives another key (other code or config on this worker) stops before anything runs.
+    """
     def check(the_plan: Plan, store: ArtifactStore) -> None:
         if stage not in the_plan:
             raise ValueError(f"stage {stage!r} is disabled in this configuration")
+        if expected_key and (planned := the_plan.get(stage).key) != expected_key:
+            raise StageKeyMismatchError(
+                f"kept: stage {stage} plans key {planned[:12]} here, the run that sent it planned {expected_key[:12]}: "
+                "this worker's code or config files differ (the same commit and config files on every worker)")
         if upstream == "reuse" and (missing := the_plan.missing_ancestors(store, stage)):
             raise MissingUpstreamError(f"stage {stage} needs {missing}, not in {store.root}; run with upstream=compute")
 

@@ -11,6 +11,11 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+# The stages of KEPT that want a GPU (training, embedding, generation); the others are data and CPU work.
+GPU_STAGE_DEPLOYMENT = "kept-stage/stage-gpu"  # prefect.yaml: flows/stage_flow.py on the kept-gpu pool
+CPU_STAGE_DEPLOYMENT = "kept-stage/stage"  # prefect.yaml: flows/stage_flow.py on the kept-process pool
+KEPT_GPU_STAGES = ("encoder", "kb", "pretrain", "stage_a", "stage_b", "stage_c", "predict")
+
 
 class StoreConfig(BaseModel):
     """Where artifacts live. Not part of any artifact key (moving the store changes nothing)."""
@@ -35,3 +40,9 @@ class RunConfig(BaseModel):
     # kernels on 1 thread, deterministic algorithms, set before torch / numpy load (the same numbers on any x86-64)
     numerics: Literal["native", "reproducible"] = "native"
     local_processes: int | None = Field(None, ge=1)  # processes a sequential-runner stage may start for independent work (the synthetic world's scenes); None = this machine's cores, at most 4
+    # local: every stage in this flow run's process; deployments: each stage that is not stored yet as a flow run
+    # of the Prefect deployment that stage_deployments names (its work pool's workers run it; flows/dispatch.py)
+    dispatch: Literal["local", "deployments"] = "local"
+    # stage -> "flow/deployment" that runs it under dispatch=deployments; a stage not named goes to default_deployment
+    stage_deployments: dict[str, str] = Field(default_factory=lambda: {s: GPU_STAGE_DEPLOYMENT for s in KEPT_GPU_STAGES})
+    default_deployment: str = CPU_STAGE_DEPLOYMENT  # where the other stages go (the CPU pool)
