@@ -12,8 +12,10 @@ Backends (each a few lines; none is a subclass of another):
 - ``PrefectBackend`` (flows/runner.py): the stage as its Prefect task run (tasks/stage_tasks.py), in a flow run
   named ``kept-<run id>`` with the config's tags; its artifacts hang on the task run.
 - ``TorchrunBackend`` (flows/finetune_launch.py): the stage on every rank of a torchrun launch.
+- ``DeploymentBackend`` (flows/dispatch.py): the stage as a flow run of a Prefect deployment, on the work pool
+  that fits it (``run.dispatch=deployments``), the shared store as the hand-over.
 
-What the engine owns, for all three:
+What the engine owns, for all four:
 
 - the walk: ``the_plan.stages`` in DAG order; a stage the plan leaves out (switched off, beyond ``until``) is
   skipped because it is not there;
