@@ -178,10 +178,12 @@ def _recorded_status(store: ArtifactStore, flow_run: Any, stage: str) -> str | N
 
 
 def in_deployment_run() -> bool:
-    """Whether this flow run was started from a deployment (by a worker), not called in-process."""
-    from prefect.runtime import deployment
+    """Whether this flow run was started from a deployment (by a worker), not called in-process (read from the
+    run's context: ``prefect.runtime.deployment.id`` would ask the API when the run has no deployment)."""
+    from prefect.context import FlowRunContext
 
-    return deployment.id is not None
+    context = FlowRunContext.get()
+    return bool(context and context.flow_run and context.flow_run.deployment_id)
 
 
 def store_for_this_run(pipeline: str, config_files: Sequence[str], overrides: Sequence[str], store: str | None,

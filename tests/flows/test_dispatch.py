@@ -190,7 +190,7 @@ def test_a_pipeline_run_sends_each_stage_to_its_pool_and_ends_with_a_local_runs_
     assert _files(cluster.store) == _files(local)
 
 
-def test_a_worker_refuses_a_store_that_is_not_the_triggers_and_a_plan_with_another_key(cluster, api):
+def test_a_worker_refuses_a_store_that_is_not_the_triggers_a_plan_with_another_key_and_no_store(cluster, api):
     from prefect.deployments import run_deployment
 
     from kept_lib.engine.store_identity import read_store_id
@@ -209,6 +209,10 @@ def test_a_worker_refuses_a_store_that_is_not_the_triggers_and_a_plan_with_anoth
     assert "the run that sent it planned ffffffffffff" in other_key.state.message
     recorded = [json.loads(p.read_text()).get("flow_run_id") for p in (cluster.store / "_runs").glob("*.json")]
     assert str(foreign.id) not in recorded  # refused before it wrote a run record into the store
+    unnamed = run_deployment("kept-stage/stage-gpu", parameters={"stage": "source", "pipeline": TOY},
+                             timeout=RUN_TIMEOUT_S, as_subflow=False)  # the GPU worker has no KEPT_ARTIFACTS
+    assert unnamed.state.is_failed(), unnamed.state
+    assert "names no artifact store and KEPT_ARTIFACTS is not set on worker" in unnamed.state.message
 
 
 def test_a_run_whose_workers_and_processes_die_is_marked_crashed_running_or_cancelling(cluster, api):
