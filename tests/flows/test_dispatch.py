@@ -215,6 +215,21 @@ def test_a_worker_refuses_a_store_that_is_not_the_triggers_a_plan_with_another_k
     assert "names no artifact store and KEPT_ARTIFACTS is not set on worker" in unnamed.state.message
 
 
+def test_kept_run_with_dispatch_on_sends_its_stages_to_the_pools_too(cluster, api):
+    """`kept run run.dispatch=deployments` on a machine that sees the store and the server: the same trigger."""
+    from _inprocess import stage_lines
+
+    overrides = [*TO_POOLS, "source.n=7", "run.dispatch=deployments"]  # new keys: every stage to compute
+    done = subprocess.run([sys.executable, "-m", "flows.cli", "run", "--pipeline", TOY, *overrides],
+                          env=cluster.env(KEPT_ARTIFACTS=str(cluster.store)), cwd=REPO, capture_output=True,
+                          text=True, timeout=RUN_TIMEOUT_S)
+    assert done.returncode == 0, f"{done.stdout[-2000:]}\n{done.stderr[-4000:]}\n{cluster.worker_logs()}"
+    assert stage_lines(done.stderr) == {"source": "computed", "double": "computed", "total": "computed"}
+    record = json.loads((cluster.store / "_runs" / "latest.json").read_text())
+    runs = {run.parameters["stage"]: run.work_pool_name for run in _children(UUID(record["flow_run_id"]))}
+    assert runs == {"source": POOLS["cpu"], "double": POOLS["gpu"], "total": POOLS["cpu"]}
+
+
 def test_a_run_whose_workers_and_processes_die_is_marked_crashed_running_or_cancelling(cluster, api):
     from prefect.deployments import run_deployment
     from prefect.states import Cancelling
