@@ -94,8 +94,8 @@ def deployment_pools(names: set[str]) -> dict[str, str]:
             except ObjectNotFound:
                 raise DispatchError(
                     f"deployment {name} (run.stage_deployments / run.default_deployment) is not on the Prefect server "
-                    f"at {PREFECT_API_URL.value() or 'this run uses'}: deploy it there (`prefect --no-prompt deploy "
-                    "--all` from a checkout) and start a worker for its pool") from None
+                    f"at {PREFECT_API_URL.value() or '(a temporary one: workers cannot reach it)'}: deploy it there "
+                    "(`prefect --no-prompt deploy --all` from a checkout) and start a worker for its pool") from None
     return pools
 
 

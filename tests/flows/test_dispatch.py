@@ -189,12 +189,30 @@ def test_a_pipeline_run_sends_each_stage_to_its_pool_and_ends_with_a_local_runs_
     assert _children(again.id) == []  # every stage stored: nothing is sent, no worker starts a process
     assert _files(cluster.store) == _files(local)
 
+    double = next((cluster.store / "double").glob("[0-9a-f]*"))
+    (double / "values.json").unlink()  # damaged: only double is sent again, and its worker repairs it
+    repair = run_deployment("kept-pipeline/pipeline", parameters={"pipeline": TOY, "overrides": TO_POOLS},
+                            timeout=RUN_TIMEOUT_S, as_subflow=False)
+    assert repair.state.is_completed(), repair.state.message
+    assert [(run.parameters["stage"], run.work_pool_name) for run in _children(repair.id)] == [("double", POOLS["gpu"])]
+    record = json.loads((cluster.store / "_runs" / "latest.json").read_text())
+    assert [(s["stage"], s["status"]) for s in record["stages"]] == [  # "repaired": read from the worker's record
+        ("source", "reused"), ("double", "repaired"), ("total", "reused")]
+    assert _files(cluster.store) == _files(local)
+
 
 def test_a_worker_refuses_a_store_that_is_not_the_triggers_a_plan_with_another_key_and_no_store(cluster, api):
     from prefect.deployments import run_deployment
 
     from kept_lib.engine.store_identity import read_store_id
 
+    from flows.dispatch import DispatchError, deployment_pools
+
+    assert deployment_pools({"kept-stage/stage", "kept-stage/stage-gpu"}) == {
+        "kept-stage/stage": POOLS["cpu"], "kept-stage/stage-gpu": POOLS["gpu"]}
+    with pytest.raises(DispatchError, match=rf"^deployment kept-stage/nope \(run.stage_deployments / "
+                                            rf"run.default_deployment\) is not on the Prefect server at {cluster.url}"):
+        deployment_pools({"kept-stage/stage", "kept-stage/nope"})
     store_id = read_store_id(cluster.store)
     assert store_id, "the first test's trigger wrote the store's id"
     sent = {"stage": "total", "pipeline": TOY, "overrides": list(NO_DELAY), "upstream": "reuse",

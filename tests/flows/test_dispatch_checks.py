@@ -168,3 +168,16 @@ def test_the_store_override_keeps_a_path_one_string():
     odd = "/mnt/a: b #c/'d\""
     assert parse_override(dispatch.store_override(odd)) == (["store", "root"], odd)
     assert json.loads(dispatch.store_override(odd).partition("=")[2]) == odd
+
+
+@pytest.mark.parametrize("argv, problem", [
+    (["watch", "--within", "30"], "--within must exceed the heartbeat interval"),
+    (["clear", "not-a-run"], "flow_run_id: 'not-a-run' is not a flow run id"),
+])
+def test_the_dead_runs_tool_refuses_bad_arguments_before_calling_the_server(argv, problem, capsys):
+    from flows.dead_runs import main
+
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    assert e.value.code == 2 and problem in capsys.readouterr().err
+
