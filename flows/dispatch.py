@@ -42,7 +42,7 @@ from kept_lib.engine.store import STORE_ENV, ArtifactRef, ArtifactStore, configu
 from kept_lib.engine.store_identity import ensure_store_id, store_mismatch
 
 POLL_S = 2  # how often the trigger asks the API whether a stage's flow run has finished (run_deployment's poll)
-_RUN_NAME = re.compile(r"kept-(\d{8}T\d{6}-[0-9a-f]{6})")  # flows.runner._name_flow_run: kept-<run id>
+_RUN_NAME = re.compile(r"kept-(\d{8}T\d{6}-[0-9a-f]{6})")  # flows.runner.name_flow_run: kept-<run id>
 
 
 class DispatchError(RuntimeError):
@@ -118,12 +118,12 @@ class DeploymentBackend:
     def session(self, record: RunRecord | None) -> Iterator[None]:
         """Before any stage: the store's id, every deployment's pool (a missing one stops the run here), the
         flow run's name and tags (as ``PrefectBackend``)."""
-        from flows.runner import _name_flow_run
+        from flows.runner import name_flow_run
 
         self.store_id = ensure_store_id(self.store.root)
         self.pools = deployment_pools({self.deployments[s] for s in self.stages})
         if record is not None and record.flow_run_id:
-            _name_flow_run(record, self.stages)
+            name_flow_run(record, self.stages)
         with tags(f"kept-config:{record.config_digest[:12] if record is not None else ''}"):
             yield
 

@@ -63,7 +63,7 @@ class PrefectBackend:
         """Name and tag the flow run; tag every task run with the config digest (its task adds its stage)."""
         digest = record.config_digest[:12] if record is not None else ""
         if record is not None and record.flow_run_id:
-            _name_flow_run(record, self.stages)
+            name_flow_run(record, self.stages)
         with tags(f"kept-config:{digest}"):
             yield
 
@@ -164,7 +164,7 @@ def run_plan(
     return execute(the_plan, store, backend, record=record, force=set(force))
 
 
-def _name_flow_run(record: RunRecord, stages: Sequence[str]) -> None:
+def name_flow_run(record: RunRecord, stages: Sequence[str]) -> None:
     """Name the Prefect flow run by the kept run id (``kept-<run id>``, what `kept runs` lists) instead of a
     random ``denim-otter``, and tag it with the config digest and the planned stages, so the UI tells runs apart."""
     from uuid import UUID
