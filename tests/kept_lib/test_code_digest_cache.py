@@ -4,6 +4,7 @@ empty; a link at its name is replaced, never written through."""
 
 import json
 import os
+import sys
 from pathlib import Path
 
 import pytest
@@ -66,7 +67,10 @@ def test_a_changed_module_misses_the_warm_cache(cache_file, monkeypatch, tmp_pat
     shutil.copytree(Path(__file__).parents[1] / "assets" / "toy_kept", copy)
     from tests.support.imports import importable_from
 
+    for name in [m for m in sys.modules if m == "toy_kept" or m.startswith("toy_kept.")]:
+        monkeypatch.delitem(sys.modules, name)  # an imported toy_kept would be found first (find_spec), not the copy
     with importable_from(tmp_path, monkeypatch):
+        assert codeversion.module_file("toy_kept.helpers") == copy / "helpers.py"
         before = codeversion.code_version("toy_kept.double")
         helpers = copy / "helpers.py"
         helpers.write_text(helpers.read_text() + "\nEXTRA_CONSTANT = 2\n")
