@@ -11,8 +11,9 @@
 # trains in full, the vision tower stays frozen (see docs/finetune.md for what was decided on val and what
 # not). SmolLM2's tokenizer spells numbers digit by digit, like Qwen2's, so a contract answer is ~190 tokens
 # and each number is decoded by the paper's rule (number_choice: token; the demo's `mean` needs one token per
-# number). Sized for ~90 minutes on a 2-core CPU (estimated per stage in docs/finetune.md, ~74 min; not yet
-# run end to end); a benchmark-sized run, not part of the test suite or of the 15-minute default.
+# number). Sized for ~90 minutes on a 2-core CPU (estimated ~74 min); run end to end it took ~114 min (6,636 s
+# inside `kept run` with the demo's shared stages reused; docs/finetune.md has each stage): over that budget.
+# A benchmark-sized run, not part of the test suite or of the 15-minute default.
 vlm:
   model: smollm2-135m
   image_width: 56                     # 4 visual tokens per frame: 21 frames of a K=2 prompt are 84 of its ~1,900 tokens
