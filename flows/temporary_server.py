@@ -27,9 +27,9 @@ import socket
 import subprocess
 import sys
 import time
-import urllib.error
-import urllib.request
 from pathlib import Path
+
+from flows.server import healthy
 
 HOST = "127.0.0.1"
 PORT_RANGE = range(8000, 9000)  # Prefect's SubprocessASGIServer._port_range
@@ -88,20 +88,13 @@ class TemporaryPrefectServer:
         env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}  # as in Prefect's: not its own client
         return subprocess.Popen(server_command(self.port), env={**env, **SERVER_ENV}, stdin=subprocess.DEVNULL)
 
-    def _answers(self) -> bool:
-        try:
-            with urllib.request.urlopen(f"{self.api_url}/health", timeout=2.0) as response:  # noqa: S310 (loopback)
-                return response.status == 200
-        except (OSError, ValueError):
-            return False
-
     def wait_until_up(self, timeout_s: float | None = None) -> None:
         """Block until the server answers ``/health``; a port another process took meanwhile is replaced by
         another (Prefect does the same; ``PREFECT_API_URL`` is updated)."""
         if timeout_s is None:
             timeout_s = float(os.environ.get("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS") or DEFAULT_START_TIMEOUT_S)
         deadline = time.monotonic() + timeout_s
-        while not self._answers():
+        while not healthy(self.api_url):
             assert self.process is not None, "wait_until_up after stop"
             code = self.process.poll()
             if code == PORT_TAKEN_EXIT_CODE:

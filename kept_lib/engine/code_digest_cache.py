@@ -23,6 +23,7 @@ import os
 import re
 import tempfile
 import threading
+from functools import lru_cache
 from pathlib import Path
 
 log = logging.getLogger("kept.plan")
@@ -138,14 +139,11 @@ class CodeDigestCache:
                 log.debug("code digest cache %s not written (%s)", self.path, e)
 
 
-_shared: dict[Path, CodeDigestCache] = {}
-_shared_lock = threading.Lock()
-
-
 def shared_cache() -> CodeDigestCache:
     """The process's cache for the current ``default_cache_path()``."""
-    path = default_cache_path()
-    with _shared_lock:
-        if path not in _shared:
-            _shared[path] = CodeDigestCache(path)
-        return _shared[path]
+    return _cache_at(default_cache_path())
+
+
+@lru_cache(maxsize=None)
+def _cache_at(path: Path) -> CodeDigestCache:
+    return CodeDigestCache(path)

@@ -14,7 +14,7 @@ from kept_lib.engine import code_digest_cache, codeversion
 
 def _forget_in_process_caches(monkeypatch) -> None:
     """A new process: no loaded cache object, no in-process parse caches."""
-    monkeypatch.setattr(code_digest_cache, "_shared", {})
+    code_digest_cache._cache_at.cache_clear()
     for obj in vars(codeversion).values():
         if callable(getattr(obj, "cache_clear", None)) and obj is not codeversion._package_dir:
             obj.cache_clear()
