@@ -37,6 +37,7 @@ from kept_lib.engine.codeversion import code_version
 from kept_lib.engine.config_loading import load_config
 from kept_lib.engine.stage_api import ArtifactView, StageContext, StageInputError, StageSpec, sequential_map
 from kept_lib.engine.run_history import run_config_facts
+from kept_lib.engine.run_config import CacheBudget
 from kept_lib.engine.artifact_keys import artifact_key, digest
 from kept_lib.engine.store import ArtifactStore
 from kept_lib.engine.store_errors import StageContractError  # noqa: F401 (re-exported)
@@ -355,6 +356,7 @@ def run_planned_stage(
 
     sections = {s: getattr(cfg, s) for s in stage.config}
     own = list(stage.config)[-1]
+    run_cfg = getattr(cfg, "run", None)  # a pipeline's RunConfig (how it runs: workers, cache bounds); None in none
 
     def build(out_dir, checkpoint_dir):
         fn = load_entry(stage.entry)
@@ -370,6 +372,8 @@ def run_planned_stage(
             map=parallel_map or sequential_map,
             key=stage.key,
             processes=processes,
+            loader_workers=run_cfg.loader_workers.get(stage.name, 0) if run_cfg is not None else 0,
+            cache_mib=run_cfg.cache_mib if run_cfg is not None else CacheBudget(),
             run=run_config_facts(cfg, stage.code_version),
         )
         summary = fn(ctx, **{param: parents[parent] for param, parent in stage.inputs.items()})

@@ -26,6 +26,8 @@ from typing import Any, TypeVar
 
 from pydantic import BaseModel
 
+from kept_lib.engine.run_config import CacheBudget
+
 T = TypeVar("T")
 R = TypeVar("R")
 
@@ -131,6 +133,9 @@ class StageContext:
         run: the run computing it (``kept_lib.engine.lineage.run_config_facts``), for the same files.
         processes: worker processes the stage may start for independent CPU work on this machine
             (``run.local_processes``; 1 under Dask and outside a run). The artifact must not depend on it.
+        loader_workers: worker processes that prepare the stage's training batches ahead of its steps
+            (``run.loader_workers[stage]``; 0: in this process). The artifact must not depend on it.
+        cache_mib: byte bounds of the stage's memo caches (``run.cache_mib``); speed and memory only.
     """
 
     stage: str
@@ -147,6 +152,8 @@ class StageContext:
     # version, machine), for files that say what made them (the evaluation report); {} outside a run.
     run: dict[str, Any] = field(default_factory=dict)
     processes: int = 1
+    loader_workers: int = 0
+    cache_mib: CacheBudget = field(default_factory=CacheBudget)
 
     def progress(self, iterable: Iterable[T], total: int | None = None, desc: str | None = None,
                  status: Callable[[], str] | None = None) -> Iterator[T]:

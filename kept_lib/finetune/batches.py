@@ -60,6 +60,11 @@ def collate(items: Sequence[dict[str, torch.Tensor]], pad_token_id: int) -> dict
     return out
 
 
+def collate_items(dataset: SFTDataset, pad_token_id: int, indices: Sequence[int]) -> dict[str, torch.Tensor]:
+    """The micro-batch of ``dataset``'s items at ``indices``, collated (module level: a loader worker runs it)."""
+    return collate([dataset[i] for i in indices], pad_token_id)
+
+
 def to_device(batch: dict[str, torch.Tensor], device: torch.device, dtype: torch.dtype) -> dict[str, torch.Tensor]:
     out = {}
     for k, v in batch.items():
@@ -74,4 +79,4 @@ def model_inputs(batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     return {k: v for k, v in batch.items() if k != "labels"}
 
 
-__all__ = ["IGNORE_INDEX", "SFTDataset", "collate", "model_inputs", "to_device"]
+__all__ = ["IGNORE_INDEX", "SFTDataset", "collate", "collate_items", "model_inputs", "to_device"]

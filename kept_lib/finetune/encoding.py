@@ -18,6 +18,8 @@ from typing import Any
 
 import torch
 
+from kept_lib.caching import MIB
+from kept_lib.engine.run_config import CacheBudget
 from kept_lib.finetune.batches import IGNORE_INDEX
 from kept_lib.dataset.paths import RootedPaths
 from kept_lib.engine.stage_api import StageInputError
@@ -32,18 +34,21 @@ class SFTEncoder:
             generated kinematics corpus; an image item then raises).
         image_size: (width, height) every image is resized to (``VLMConfig.image_size``).
         supervise: "last_answer" or "every_answer" (see the module docstring).
+        image_cache_bytes, pixel_cache_bytes: byte bounds of its decoded-image and pixel caches (memoisation
+            only; ``run.cache_mib``, split between a stage's processes by the recipe).
     """
 
     def __init__(self, processor, dataroot: Path | None, image_size: tuple[int, int],
-                 supervise: str = "last_answer") -> None:
+                 supervise: str = "last_answer", *, image_cache_bytes: int = CacheBudget().images * MIB,
+                 pixel_cache_bytes: int = CacheBudget().pixels * MIB) -> None:
         from kept_lib.vlm.caches import ImageCache, PixelCache
 
         self.processor = processor
         self.dataroot = Path(dataroot) if dataroot is not None else None
         self.rooted = RootedPaths(dataroot) if dataroot is not None else None
         self.image_size = tuple(image_size)
-        self.images = ImageCache(max_items=2048)
-        self.pixels = PixelCache(max_items=2048)
+        self.images = ImageCache(image_cache_bytes)
+        self.pixels = PixelCache(pixel_cache_bytes)
         tok = processor.tokenizer
         self.eos_id = tok.convert_tokens_to_ids("<|im_end|>")
         if self.eos_id is None or self.eos_id == tok.unk_token_id:

@@ -29,6 +29,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+from kept_lib.caching import MIB
 from kept_lib.dataset import get_dataroot
 from kept_lib.dataset.paths import RootedPaths
 from kept_lib.finetune.config import LoRAStageConfig
@@ -118,7 +119,11 @@ def run_lora_stage(
         ctx.write_json("trainable.json", {"trainable": cfg.trainable, "target_modules": cfg.target_modules,
                                            "parameters": trainable, "counts": counts})
 
-    encoder = SFTEncoder(processor, dataroot, vlm_cfg.image_size, supervise=cfg.supervise)
+    # the caches' budget (run.cache_mib) is the stage's: this process and each loader worker get an equal share
+    share = ctx.loader_workers + 1
+    encoder = SFTEncoder(processor, dataroot, vlm_cfg.image_size, supervise=cfg.supervise,
+                         image_cache_bytes=ctx.cache_mib.images * MIB // share,
+                         pixel_cache_bytes=ctx.cache_mib.pixels * MIB // share)
     train_set = EncodedSFTDataset(train_samples, encoder)
     val_set = EncodedSFTDataset(val_samples, encoder)
     stats = token_stats(train_set)
@@ -136,6 +141,7 @@ def run_lora_stage(
             model, train_set, val_set, cfg,
             pad_token_id=encoder.pad_id, checkpoint_dir=ckpt_dir, device=device, dtype=dtype,
             progress=ctx.progress, log=ctx.log, data_digest=data_digest, number_targets=number_targets,
+            loader_workers=ctx.loader_workers,
         )
     t_train = time.monotonic() - t0 - t_data
 

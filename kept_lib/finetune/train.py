@@ -51,6 +51,7 @@ schedule (``batch_plan``), the rank collectives (``ranks``) and the curves file 
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import time
@@ -63,7 +64,7 @@ import torch
 from torch import nn
 
 from kept_lib.finetune.batch_plan import build_scheduler, grad_accum_per_rank, micro_batch_plan, total_optimizer_steps
-from kept_lib.finetune.batches import IGNORE_INDEX, SFTDataset, collate, model_inputs, to_device
+from kept_lib.finetune.batches import IGNORE_INDEX, SFTDataset, collate_items, model_inputs, to_device
 from kept_lib.finetune.config import LoRAStageConfig
 from kept_lib.finetune.lora import component_of
 from kept_lib.finetune.loss import NumberTargets, answer_token_loss, evaluate_loss
@@ -75,6 +76,7 @@ from kept_lib.finetune.ranks import (
     sum_over_ranks,
 )
 from kept_lib.training.checkpoints import newest_checkpoint, read_checkpoint, save_checkpoint
+from kept_lib.training.loader import prepared
 
 ProgressFn = Callable[..., Iterator[Any]]
 
@@ -197,6 +199,7 @@ def train_lora(
     accelerator: Any = None,
     data_digest: str | None = None,
     number_targets: NumberTargets | None = None,
+    loader_workers: int = 0,
 ) -> TrainResult:
     """Train ``model``'s trainable parameters (already chosen by ``apply_trainable``) in place.
 
@@ -219,6 +222,9 @@ def train_lora(
         number_targets: the whole-number tokens and the width of their value-smoothed training targets
             (``cfg.number_label_sigma``; ``answer_token_loss``); None: one-hot targets. The validation loss is
             the one-hot cross-entropy either way.
+        loader_workers: processes that encode and collate the micro-batches ahead of the step
+            (``kept_lib.training.loader.prepared``; 0: in this process); the same batches in the same order
+            with any count (``run.loader_workers``).
 
     Returns:
         The ``TrainResult`` with the loss curves of the whole run (restored ones included on resume).
@@ -248,8 +254,11 @@ def train_lora(
     if progress is not None:
         steps_iter = progress(steps_iter, total=run.total_steps - step, desc="lora steps",
                               status=lambda: f"loss {curves[-1]['train_loss']:.4f}" if len(curves) > 1 else "")
+    # this rank's micro-batches from the resumed step on, in plan order; an empty one (rank padding) is sample 0
+    micro = [idx or [0] for _, idx in run.plan[step * run.accum:]]
+    batches = prepared(functools.partial(collate_items, train_set, pad_token_id), micro, loader_workers)
     for s in steps_iter:
-        row = _train_step(run, ddp_model, s, counts)
+        row = _train_step(run, ddp_model, s, counts, batches)
         done = s + 1
         if _validates_after(run, done):
             row["val_loss"] = _val_loss(run, model)
@@ -356,8 +365,10 @@ def _resume(run: _Run, checkpoint_dir: Path, log: logging.Logger) -> tuple[int, 
     return step, list(ck.state["curves"]), step
 
 
-def _train_step(run: _Run, ddp_model: nn.Module, s: int, counts: _Counts) -> dict[str, float]:
-    """Optimizer step ``s``: this rank's micro-batches of the step, forward / backward, clip, step.
+def _train_step(run: _Run, ddp_model: nn.Module, s: int, counts: _Counts,
+                batches_ahead: Iterator[dict[str, torch.Tensor]]) -> dict[str, float]:
+    """Optimizer step ``s``: this rank's micro-batches of the step (the next ones of ``batches_ahead``, collated
+    in plan order), forward / backward, clip, step.
 
     Returns:
         The step's curve row (``val_loss`` NaN: validation is the caller's).
@@ -365,7 +376,7 @@ def _train_step(run: _Run, ddp_model: nn.Module, s: int, counts: _Counts) -> dic
     cfg, accelerator, world, device = run.cfg, run.accelerator, run.world, run.device
     window = run.plan[s * run.accum : (s + 1) * run.accum]
     # an empty micro-batch (rank padding) runs sample 0 with weight 0: the rank still joins the collectives
-    batches = [collate([run.train_set[i] for i in (idx or [0])], run.pad_token_id) for _, idx in window]
+    batches = [next(batches_ahead) for _ in window]
     weights = [1.0 if idx else 0.0 for _, idx in window]
     window_tokens = sum(int((b["labels"][:, 1:] != IGNORE_INDEX).sum()) for b, w in zip(batches, weights) if w)
     all_tokens = sum_over_ranks(accelerator, window_tokens) if world > 1 else window_tokens

@@ -2,5 +2,6 @@
 
 - ``checkpoints``: the one resumable checkpoint format (``save_checkpoint``, ``newest_checkpoint``, ...) and
   ``save_safetensors`` (a file's bytes depend only on its tensors)
+- ``loader``: ``prepared``, training batches computed ahead of the step by worker processes, in order
 - ``lr_schedule``: the one learning-rate schedule (``lr_scheduler``: warm-up, then cosine, linear or constant)
 """

@@ -21,7 +21,9 @@ import torch
 import torchvision.transforms.v2.functional as TF
 from PIL import Image
 
+from kept_lib.caching import MIB, LRUCache
 from kept_lib.dataset.paths import RootedPaths
+from kept_lib.engine.run_config import CacheBudget
 from kept_lib.engine.stage_api import StageInputError
 from kept_lib.video_encoder.config import AugmentConfig
 from kept_lib.video_encoder.model import IMAGENET_MEAN, IMAGENET_STD
@@ -71,20 +73,23 @@ def preprocess_frame(path: Path, size: tuple[int, int]) -> torch.Tensor:
 
 
 class FrameCache:
-    """Decoded frames by path (clips overlap, so each frame is decoded once per run)."""
+    """Decoded frames by path, least-recently-used within ``max_bytes`` (clips overlap: a stride-1 clip shares 6
+    of its 7 frames with the next, so a frame is decoded once while it stays in the budget).
 
-    def __init__(self, dataroot: Path, size: tuple[int, int]):
+    Each frame holds ``3 * H * W`` bytes (336x336, the paper's 224 x ``load_scale`` 1.5: 0.32 MiB), so the
+    default ``run.cache_mib.frames`` (1024 MiB) keeps ~3,100 of them; docs/data-path.md sizes it for nuScenes.
+    """
+
+    def __init__(self, dataroot: Path, size: tuple[int, int], max_bytes: int = CacheBudget().frames * MIB):
         self.dataroot = Path(dataroot)
         self.rooted = RootedPaths(dataroot)
         self.size = size
-        self._frames: dict[str, torch.Tensor] = {}
+        self.frames: LRUCache[str, torch.Tensor] = LRUCache(max_bytes=max_bytes)
 
     def get(self, rel: str) -> torch.Tensor:
         """uint8 (3, H, W) of the frame ``rel`` (relative to the dataroot)."""
-        frame = self._frames.get(rel)
-        if frame is None:
-            frame = self._frames[rel] = load_frame(self.rooted.join(rel, "clip field front_paths"), self.size)
-        return frame
+        return self.frames.get_or_compute(
+            rel, lambda: load_frame(self.rooted.join(rel, "clip field front_paths"), self.size))
 
     def clip(self, paths: Sequence[str]) -> torch.Tensor:
         """uint8 (T, 3, H, W) of a clip's frames, oldest first."""
@@ -204,10 +209,11 @@ class ClipViews:
         image_size: (H, W) of the encoder.
         augment: augmentation config; frames are decoded once at ``augment.load_scale`` x ``image_size``.
         seed: base seed.
+        cache_bytes: the byte bound of the decoded frames (``FrameCache``; ``run.cache_mib.frames``).
     """
 
     def __init__(self, clips: pd.DataFrame, dataroot: Path, image_size: tuple[int, int], augment: AugmentConfig,
-                 seed: int = 0):
+                 seed: int = 0, cache_bytes: int = CacheBudget().frames * MIB):
         self.paths = [list(p) for p in clips["front_paths"]]
         self.clip_ids = list(clips["clip_id"])
         codes, times = scene_codes_and_times(clips)
@@ -217,7 +223,7 @@ class ClipViews:
         self.augment = augment
         self.seed = seed
         src = (int(round(image_size[0] * augment.load_scale)), int(round(image_size[1] * augment.load_scale)))
-        self.cache = FrameCache(dataroot, src)
+        self.cache = FrameCache(dataroot, src, cache_bytes)
 
     def __len__(self) -> int:
         return len(self.paths)

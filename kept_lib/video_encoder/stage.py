@@ -28,6 +28,7 @@ def run_encoder_stage(ctx: StageContext, dataset: ArtifactView, clips: ArtifactV
         train_clips, val_clips, parameters, seconds, resumed_from_epoch (0 = a fresh run; resumes from the
         newest compatible checkpoint in ``ctx.checkpoint_dir``).
     """
+    from kept_lib.caching import MIB
     from kept_lib.dataset import get_dataroot
     from kept_lib.dataset.paths import check_table_paths
     from kept_lib.engine.parallel import torch_threads
@@ -50,7 +51,8 @@ def run_encoder_stage(ctx: StageContext, dataset: ArtifactView, clips: ArtifactV
             check_table_paths(dataroot, table, f"clips/{clips_view.key}/{name}", columns=("front_paths",))
     with torch_threads(cfg.torch_threads):
         result = train.train_encoder(cfg, train_clips, val, dataroot, progress=ctx.progress,
-                                     checkpoint_dir=ctx.checkpoint_dir, retrieval_db=retrieval_db)
+                                     checkpoint_dir=ctx.checkpoint_dir, retrieval_db=retrieval_db,
+                                     frame_cache_bytes=ctx.cache_mib.frames * MIB)
 
     save_encoder(result.model, ctx.out_dir)
     result.curves.to_parquet(ctx.out_dir / "curves.parquet", index=False)

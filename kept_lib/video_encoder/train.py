@@ -28,6 +28,8 @@ import numpy as np
 import pandas as pd
 import torch
 
+from kept_lib.caching import MIB
+from kept_lib.engine.run_config import CacheBudget
 from kept_lib.engine.stage_api import StageInputError
 from kept_lib.video_encoder.checkpoint import (RunState, apply_checkpoint, empty_partial, find_checkpoint,
                                                save_run_checkpoint, train_digest, weights_copy)
@@ -90,7 +92,8 @@ def build_parts(cfg: EncoderTrainConfig, steps_per_epoch: int) -> TrainParts:
 def train_encoder(cfg: EncoderTrainConfig, train_clips: pd.DataFrame, val_clips: pd.DataFrame, dataroot: Path, *,
                   progress: Progress | None = None, checkpoint_dir: Path | None = None,
                   checkpoint_every_steps: int = 0, retrieval_db: pd.DataFrame | None = None,
-                  on_epoch_end: Callable[[int, TFSFEncoder], None] | None = None) -> TrainResult:
+                  on_epoch_end: Callable[[int, TFSFEncoder], None] | None = None,
+                  frame_cache_bytes: int = CacheBudget().frames * MIB) -> TrainResult:
     """Train a TFSF encoder from scratch (or from local Swin weights) on ``train_clips``.
 
     Args:
@@ -109,6 +112,8 @@ def train_encoder(cfg: EncoderTrainConfig, train_clips: pd.DataFrame, val_clips:
         on_epoch_end: ``on_epoch_end(epoch, model)`` after each epoch's validation (epoch 0 = untrained), for
             benchmarks that score the model on other data; it must not change the model or draw from torch's
             RNG (e.g. it runs eval-mode inference). Not called for epochs restored from a checkpoint.
+        frame_cache_bytes: the decoded frames' byte bound (``run.cache_mib.frames``), shared by the train and
+            val clips in proportion to their counts; speed only, never a result.
 
     Returns:
         The best-validation model and the curves.
@@ -117,8 +122,11 @@ def train_encoder(cfg: EncoderTrainConfig, train_clips: pd.DataFrame, val_clips:
     progress = progress or (lambda it, total=None, desc=None, status=None: it)
     start = time.monotonic()
 
-    train_data = ClipViews(train_clips, dataroot, cfg.model.image_size, cfg.augment, seed=cfg.seed)
-    val_data = ClipViews(val_clips, dataroot, cfg.model.image_size, cfg.augment, seed=cfg.seed + 1)
+    train_share = frame_cache_bytes * len(train_clips) // max(len(train_clips) + len(val_clips), 1)
+    train_data = ClipViews(train_clips, dataroot, cfg.model.image_size, cfg.augment, seed=cfg.seed,
+                           cache_bytes=train_share)
+    val_data = ClipViews(val_clips, dataroot, cfg.model.image_size, cfg.augment, seed=cfg.seed + 1,
+                         cache_bytes=frame_cache_bytes - train_share)
     n_batches = train_data.num_batches(cfg.batch_size, drop_last=True)
     parts = build_parts(cfg, n_batches)
     database = train_clips if retrieval_db is None else retrieval_db

@@ -18,7 +18,7 @@ IMAGE_KEY = "kept_key"
 
 
 def load_image(path: Path, size: tuple[int, int]) -> Image.Image:
-    """Open an image as RGB and resize it to ``size`` = (width, height) (bilinear).
+    """Open an image as RGB and resize it to ``size`` = (width, height) (bilinear; JPEG draft decoding first).
 
     The result carries ``info[IMAGE_KEY] = "<path>@<w>x<h>"``, the key of the processed-pixel cache.
 
@@ -28,6 +28,10 @@ def load_image(path: Path, size: tuple[int, int]) -> Image.Image:
     path = Path(path)
     try:
         with Image.open(path) as im:
+            # JPEG: decode at 1/2, 1/4 or 1/8 scale when the file is at least 2x ``size`` in both dimensions (a
+            # 1600x900 CAM frame to 504x280 decodes at 800x450: docs/data-path.md); a smaller file (the synthetic
+            # world's 192x108 to 56x56 or 96x96) decodes in full, as without it
+            im.draft("RGB", tuple(size))
             img = im.convert("RGB")
     except FileNotFoundError:
         raise StageInputError(f"image file {path} does not exist") from None

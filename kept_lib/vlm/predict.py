@@ -23,6 +23,8 @@ from typing import Any
 
 import numpy as np
 
+from kept_lib.caching import MIB
+from kept_lib.engine.run_config import CacheBudget
 from kept_lib.vlm.caches import ImageCache, PixelCache, VisionFeatureCache
 from kept_lib.vlm.chat_encoding import encode_batch
 from kept_lib.vlm.config import PredictConfig, VLMConfig
@@ -68,17 +70,21 @@ class Predictor:
         vlm: the vlm section (image size, ego-status switch, seed).
         cfg: the predict section (K, batch size, decoding, fallback, caching switch).
         dataroot: the folder the rows' image paths are relative to.
+        cache_mib: byte bounds of the three caches (``run.cache_mib``; None: ``CacheBudget``'s defaults).
     """
 
-    def __init__(self, model, processor, vlm: VLMConfig, cfg: PredictConfig, dataroot: Path) -> None:
+    def __init__(self, model, processor, vlm: VLMConfig, cfg: PredictConfig, dataroot: Path,
+                 cache_mib: CacheBudget | None = None) -> None:
         from kept_lib.engine.stage_api import StageInputError
         from kept_lib.vlm.constrained import TrajectoryJSONLogitsProcessor, end_token_id_of
 
         self.model, self.processor, self.vlm, self.cfg = model, processor, vlm, cfg
         self.dataroot = Path(dataroot)
-        self.image_cache = ImageCache() if cfg.cache_exemplar_pixels else None
-        self.pixel_cache = PixelCache() if cfg.cache_exemplar_pixels else None
-        self.feature_cache = VisionFeatureCache() if cfg.cache_exemplar_pixels else None
+        mib = cache_mib or CacheBudget()
+        on = cfg.cache_exemplar_pixels
+        self.image_cache = ImageCache(mib.images * MIB) if on else None
+        self.pixel_cache = PixelCache(mib.pixels * MIB) if on else None
+        self.feature_cache = VisionFeatureCache(mib.features * MIB) if on else None
         tok = processor.tokenizer
         tok.padding_side = "left"
         self.end_id = end_token_id_of(tok)
@@ -254,6 +260,7 @@ def predict_rows(
     rows: Sequence[Mapping[str, Any]],
     exemplars: Sequence[Sequence[Mapping[str, Any]]],
     progress: Callable[[Iterable, int], Iterable] | None = None,
+    cache_mib: CacheBudget | None = None,
 ) -> tuple[list[PredictionRow], float, float, CacheStats]:
     """Load the model once and generate for ``rows`` (``exemplars[i]``: the kb rows of ``rows[i]``).
 
@@ -267,7 +274,7 @@ def predict_rows(
     device, dtype, threads = inference_device(vlm)
     with torch_threads(threads):
         model, processor = load_vlm(Path(model_dir), device=device, dtype=dtype)
-        predictor = Predictor(model, processor, vlm, cfg, Path(dataroot))
+        predictor = Predictor(model, processor, vlm, cfg, Path(dataroot), cache_mib)
         t0 = time.perf_counter()
         preds = predictor.predict(rows, exemplars, progress=progress)
         wall = time.perf_counter() - t0
@@ -278,12 +285,12 @@ def predict_shard(args: tuple) -> tuple[list[PredictionRow], float, CacheStats]:
     """One ``ctx.map`` item of the predict stage: load the model once, generate for a chunk of queries.
 
     Args:
-        args: ``(model folder, dataroot, VLMConfig, PredictConfig, query rows, their exemplar rows)``; the
-            chunk starts on a multiple of ``batch_size``, so its batches are the sequential loop's batches.
+        args: ``(model folder, dataroot, VLMConfig, PredictConfig, query rows, their exemplar rows, CacheBudget)``;
+            the chunk starts on a multiple of ``batch_size``, so its batches are the sequential loop's batches.
 
     Returns:
         (prediction rows in chunk order, generate() seconds, cache hit/miss counts).
     """
-    model_dir, dataroot, vlm, cfg, rows, exemplars = args
-    preds, _wall, gen_time_s, caches = predict_rows(model_dir, dataroot, vlm, cfg, rows, exemplars)
+    model_dir, dataroot, vlm, cfg, rows, exemplars, cache_mib = args
+    preds, _wall, gen_time_s, caches = predict_rows(model_dir, dataroot, vlm, cfg, rows, exemplars, cache_mib=cache_mib)
     return preds, gen_time_s, caches

@@ -141,7 +141,7 @@ def run_predict_stage(ctx: StageContext, model: ArtifactView, dataset: ArtifactV
     n_shards = 1 if cfg.do_sample else shard_count(n_batches, map_parallelism(ctx.map))
     if n_shards > 1:  # chunks of whole batches, one model load per chunk
         slices = shard_slices(len(rows), n_shards, unit=cfg.batch_size)
-        items = [(str(model_dir), str(dataroot), vlm, cfg, rows[sl], exemplars[sl]) for sl in slices]
+        items = [(str(model_dir), str(dataroot), vlm, cfg, rows[sl], exemplars[sl], ctx.cache_mib) for sl in slices]
         t0 = time.perf_counter()
         parts = ctx.map(predict_shard, items)
         wall = time.perf_counter() - t0
@@ -153,7 +153,8 @@ def run_predict_stage(ctx: StageContext, model: ArtifactView, dataset: ArtifactV
         def progress(it, n):
             return ctx.progress(it, total=n, desc="predict")
 
-        preds, wall, gen_time_s, caches = predict_rows(model_dir, dataroot, vlm, cfg, rows, exemplars, progress)
+        preds, wall, gen_time_s, caches = predict_rows(model_dir, dataroot, vlm, cfg, rows, exemplars, progress,
+                                                       cache_mib=ctx.cache_mib)
     write_predictions(preds, ctx.out_dir / PREDICTIONS_FILE)
     summary = summarize_predictions(preds, wall, gen_time_s)
     summary.update(

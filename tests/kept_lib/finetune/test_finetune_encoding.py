@@ -98,3 +98,24 @@ def test_every_answer_refuses_a_prompt_whose_turns_it_cannot_find(world, process
         enc.encode(s)
     with pytest.raises(ValueError, match="supervise"):
         SFTEncoder(processor, root, (56, 56), supervise="all")
+
+
+def test_loader_workers_encode_the_same_sft_batches(world, processor):
+    """Stage C micro-batches (images, pixels, labels) collated in 2 spawned workers equal those made here."""
+    import functools
+
+    from kept_lib.finetune.batches import collate_items
+    from kept_lib.training.loader import prepared
+
+    root, t = world
+    samples = build_stage_c_samples(t["finetune_sft"], t["retrieve_finetune"], t["kb"], top_k=2,
+                                    include_ego_status=True)
+    ds = EncodedSFTDataset(samples[:3], SFTEncoder(processor, root, (56, 56)))
+    assert len(ds) == 3
+    micro = [[0, 1], [2], [1, 0]]
+    fn = functools.partial(collate_items, ds, ds.encoder.pad_id)
+    ref, got = list(prepared(fn, micro, workers=0)), list(prepared(fn, micro, workers=2))
+    assert len(ref) == len(got) == 3
+    for a, b in zip(ref, got):
+        assert a.keys() == b.keys() and "pixel_values" in a
+        assert all(torch.equal(a[k], b[k]) for k in a)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import pytest
@@ -156,3 +157,16 @@ def test_number_label_sigma_and_number_targets_go_together(tmp_path):
     res = train_lora(apply_trainable(tiny_qwen2vl(), smoothed), ToySFT(4), ToySFT(2, seed=2), smoothed,
                      pad_token_id=PAD, checkpoint_dir=tmp_path / "c", number_targets=targets)
     assert res.steps_done == 1 and all(math.isfinite(x) for x in res.train_losses + res.val_losses)
+
+
+def test_loader_workers_train_the_same_run(tmp_path):
+    """Micro-batches encoded by 2 loader workers (run.loader_workers) train the same weights and curves as 0."""
+    cfg = _cfg(epochs=1)
+    train, val = ToySFT(8, seed=1), ToySFT(2, seed=2)
+    a = apply_trainable(tiny_qwen2vl(), cfg)
+    ra = train_lora(a, train, val, cfg, pad_token_id=PAD, checkpoint_dir=tmp_path / "a")
+    b = apply_trainable(tiny_qwen2vl(), cfg)
+    rb = train_lora(b, train, val, cfg, pad_token_id=PAD, checkpoint_dir=tmp_path / "b", loader_workers=2)
+    assert json.dumps(ra.curves) == json.dumps(rb.curves) and ra.micro_batches == rb.micro_batches  # NaN-safe
+    wa, wb = _weights(a), _weights(b)
+    assert all(torch.equal(wa[n], wb[n]) for n in wa)

@@ -129,3 +129,39 @@ def test_corrupt_frame_is_named(tmp_path):
     bad.write_bytes(b"\xff\xd8\xff\xe0 this is not a jpeg body")
     with pytest.raises(StageInputError, match="broken.jpg.*not a readable image"):
         load_frame(bad, (16, 16))
+
+
+def _textured_jpeg(path, width, height, seed=0):
+    from PIL import Image
+
+    rng = np.random.RandomState(seed)
+    x = np.linspace(0, 200, width)[None, :, None] + rng.normal(0, 20, (height, width, 3))
+    Image.fromarray(np.clip(x, 0, 255).astype(np.uint8)).save(path, quality=90)
+    return path
+
+
+@pytest.mark.parametrize("size", [(56, 56), (84, 84), (96, 96)])  # (H, W): the demo's sizes and 1.5x load sizes
+def test_load_frame_draft_changes_nothing_on_demo_frames(tmp_path, size):
+    from PIL import Image
+
+    from kept_lib.video_encoder.data import load_frame
+
+    path = _textured_jpeg(tmp_path / "f.jpg", 192, 108)  # the synthetic world's frame size
+    with Image.open(path) as im:  # the decode without draft, then the same resize
+        full = np.asarray(im.convert("RGB").resize((size[1], size[0]), Image.BILINEAR))
+    assert np.array_equal(load_frame(path, size).permute(1, 2, 0).numpy(), full)
+
+
+def test_frame_cache_stays_within_its_byte_bound_and_hits_equal_a_decode(tmp_path):
+    from kept_lib.video_encoder.data import FrameCache, load_frame
+
+    for i in range(5):
+        _textured_jpeg(tmp_path / f"{i}.jpg", 192, 108, seed=i)
+    frame = 3 * 24 * 32
+    cache = FrameCache(tmp_path, (24, 32), max_bytes=3 * frame)
+    rng = np.random.RandomState(0)
+    for i in rng.randint(0, 5, 40):
+        got = cache.get(f"{i}.jpg")
+        assert torch.equal(got, load_frame(tmp_path / f"{i}.jpg", (24, 32)))
+        assert cache.frames.nbytes <= 3 * frame and len(cache.frames) <= 3
+    assert cache.frames.hits > 0 and cache.frames.misses > 5  # it evicted and decoded again
