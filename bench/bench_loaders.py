@@ -6,12 +6,12 @@
 What it does (docs/data-path.md has the table and the workers-per-H100 arithmetic made from it):
 
 1. Writes ``--frames`` CAM JPEGs at nuScenes' 1600x900 into a temporary folder: the synthetic world's renderer
-   (``kept_lib.synthetic``, one scene, six cameras) at 1600x900, then sensor-like noise (per-pixel Gaussian
-   noise and a fixed-pattern grain, as a real camera's sensor adds; the renderer's flat shading alone compresses
-   to a few tens of KB), saved at JPEG quality 90, so the files have a real camera frame's size (nuScenes CAM
-   keyframes: ~100-250 KB); their sizes are reported.
-2. On ONE thread (``torch.set_num_threads(1)``, one process: "per core") times, over every file, ``--repeats``
-   passes after a warm-up pass: the encoder's ``load_frame`` to 224x224 and to the augmentation's load size
+   (``kept_lib.synthetic``, one dry daytime scene, six cameras) at 1600x900, then sensor-like noise (per-pixel
+   Gaussian noise and a fixed-pattern grain, as a real camera's sensor adds: the renderer's flat shading alone
+   compresses to ~65-85 KB), saved at JPEG quality 90 (lower only if a file would pass ``MAX_KB``), so the files
+   have a real camera frame's size (nuScenes CAM keyframes: ~100-250 KB); their sizes are reported.
+2. On ONE thread (``torch.set_num_threads(1)``, one process: "per core") times in CPU seconds, over every file,
+   ``--repeats`` passes after a warm-up pass: the encoder's ``load_frame`` to 224x224 and to the augmentation's load size
    336x336 (224 x ``load_scale`` 1.5), with JPEG draft decoding (what the library does) and without (full decode
    then resize); the VLM's ``load_image`` to 504x280 with and without draft; the Qwen2-VL image processor
    (the published preprocessor config, the class ``load_vlm``'s processor uses) on one 504x280 image; one
@@ -39,7 +39,8 @@ sys.path.insert(0, str(REPO))
 
 MIB = 2**20
 ENC_SIZES = {"224x224": (224, 224), "336x336": (336, 336)}  # (H, W): the encoder's size and its load size
-NOISE_SIGMA, GRAIN_SIGMA = 2.0, 1.5  # grey levels: per-pixel noise, fixed pattern (sets the file size)
+NOISE_SIGMA, GRAIN_SIGMA = 2.0, 1.5  # grey levels: per-pixel noise, fixed pattern (a sensor's)
+MAX_KB = 240  # each file is saved at the highest JPEG quality (90, 85, ...) that keeps it under this size
 VLM_SIZE = (504, 280)  # (W, H): the paper's VLM frame (180 visual tokens)
 #: nuScenes v1.0-trainval: keyframes (CAM_FRONT samples) and scenes; the paper's split sizes (clips).
 TRAINVAL_KEYFRAMES, TRAINVAL_SCENES, SPLIT_CLIPS, PREDICT_CLIPS, VAL_SCENES = 34_149, 850, 10_000, 6_019, 150
@@ -49,7 +50,7 @@ TRAINVAL_KEYFRAMES, TRAINVAL_SCENES, SPLIT_CLIPS, PREDICT_CLIPS, VAL_SCENES = 34
 
 
 def write_frames(out: Path, n: int, quality: int = 90, seed: int = 0, noise: float = NOISE_SIGMA,
-                 grain: float = GRAIN_SIGMA) -> tuple[list[Path], list[int]]:
+                 grain: float = GRAIN_SIGMA) -> tuple[list[Path], list[int], list[int]]:
     """``n`` 1600x900 camera JPEGs: the synthetic renderer's frames plus sensor-like noise (see the docstring)."""
     import numpy as np
     from PIL import Image
@@ -61,20 +62,26 @@ def write_frames(out: Path, n: int, quality: int = 90, seed: int = 0, noise: flo
     keyframes = max(2, -(-n // cams))
     world = out / "world"
     generate_world(SyntheticWorldConfig(n_scenes=1, n_val_scenes=0, scene_keyframes=keyframes, image_width=1600,
-                                        image_height=900, jpeg_quality=quality, lidar_rings=1, lidar_azimuth_steps=8),
+                                        image_height=900, jpeg_quality=quality, rain_fraction=0.0, night_fraction=0.0,
+                                        dusk_glare_fraction=0.0, lidar_rings=1, lidar_azimuth_steps=8),
                    world)
     rendered = sorted((world / "samples").glob("CAM_*/*.jpg"))[:n]
     rng = np.random.default_rng(seed)
     pattern = rng.normal(0.0, grain, (900, 1600, 1)).astype(np.float32)  # fixed-pattern noise of the "sensor"
-    paths = []
+    paths, qualities = [], []
     for i, src in enumerate(rendered):
         with Image.open(src) as im:
             x = np.asarray(im.convert("RGB"), dtype=np.float32)
         x = x + pattern + rng.normal(0.0, noise, x.shape).astype(np.float32)  # shot / read noise per pixel
         p = out / f"frame_{i:03d}.jpg"
-        Image.fromarray(np.clip(x, 0, 255).astype(np.uint8)).save(p, quality=quality)
+        img = Image.fromarray(np.clip(x, 0, 255).astype(np.uint8))
+        for q in range(quality, 40, -5):  # the highest quality whose file is no larger than a real CAM frame's
+            img.save(p, quality=q)
+            if p.stat().st_size <= MAX_KB * 1000:
+                break
         paths.append(p)
-    return paths, [p.stat().st_size for p in rendered]
+        qualities.append(q)
+    return paths, [p.stat().st_size for p in rendered], qualities
 
 
 # -------------------------------------------------------------------------------------- the loaders
@@ -101,15 +108,18 @@ def load_image_no_draft(path: Path, size: tuple[int, int]):
 
 
 def per_s(fn, items, repeats: int) -> float:
-    """Calls per second of ``fn`` over ``items``: the median of ``repeats`` timed passes after one warm-up."""
+    """Calls per CPU second of ``fn`` over ``items``: the median of ``repeats`` timed passes after one warm-up.
+
+    CPU time, not wall time: on a machine shared with other jobs the wall clock counts their turns too, while a
+    single-threaded process's CPU seconds are the core-seconds a loader worker needs."""
     for it in items:
         fn(it)
     rates = []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = time.process_time()  # this process's CPU seconds (one thread): a core's work, even on a shared machine
         for it in items:
             fn(it)
-        rates.append(len(items) / (time.perf_counter() - t0))
+        rates.append(len(items) / (time.process_time() - t0))
     return round(statistics.median(rates), 1)
 
 
@@ -183,6 +193,37 @@ def cache_memory(pixel_entry: int, nuscenes_mib: dict[str, int]) -> dict:
     return out
 
 
+#: One H100, Qwen2-VL-2B (docs/gpu-plan.md section 4, computed by bench/gpu_plan.py): hours per stage at the paper's
+#: samples x epochs, and predict's s/sample at batch 16. The encoder's is computed here the same way: ~5 GMAC per
+#: 224x224 frame (Swin-T 4.5 + the fusion's ~0.4; docs/encoder.md), x 2 FLOPs, x 3 for forward + backward,
+#: 2 views x 7 frames per clip, at gpu_plan's TRAIN_MFU (30 %) of 989 TFLOP/s.
+H100_2B = {"stage_a": (2.2, 100_000 * 5, 1), "stage_b": (2.3, 10_000 * 10, 6), "stage_c": (7.7, 10_000 * 10, 21)}
+H100_PREDICT_S = 0.33
+ENCODER_FLOP_PER_CLIP = 5e9 * 2 * 3 * 2 * 7
+HEADROOM = 1.25
+
+
+def workers_per_h100(rates: dict[str, float]) -> dict:
+    """Cores of loader work one H100 keeps busy per stage, from the measured per-core rates (computed)."""
+    import math
+
+    frame_s = 1 / rates["vlm_load_image_504x280_draft"] + 1 / rates["qwen2vl_image_processor_504x280"]
+    out: dict[str, dict] = {"vlm_frame_cpu_ms": round(1e3 * frame_s, 2)}
+    for stage, (hours, samples, frames) in H100_2B.items():
+        per_s = samples / (hours * 3600)
+        cores = per_s * frames * frame_s
+        out[stage] = {"gpu_samples_per_s": round(per_s, 2), "cores": round(cores, 2),
+                      "workers": math.ceil(cores * HEADROOM)}
+    cores = frame_s * 21 / H100_PREDICT_S  # every frame a miss: the upper bound
+    out["predict"] = {"gpu_samples_per_s": round(1 / H100_PREDICT_S, 2), "cores_no_cache_hits": round(cores, 2),
+                      "workers": math.ceil(cores * HEADROOM), "built": False}
+    clip_s = 2 / rates["encoder_apply_view_7x336_to_224_views"] + 7 / rates["encoder_load_frame_336x336_draft"]
+    gpu = 989e12 * 0.30 / ENCODER_FLOP_PER_CLIP
+    out["encoder"] = {"clip_cpu_ms": round(1e3 * clip_s, 1), "gpu_clips_per_s": round(gpu), "cores": round(gpu * clip_s, 1),
+                      "clips_per_s_with_14_workers": round(14 / clip_s, 1)}
+    return out
+
+
 def nuscenes_cache_mib() -> dict[str, int]:
     import yaml
 
@@ -206,7 +247,7 @@ def main() -> int:
     started = datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     load_before = load_average()
     with tempfile.TemporaryDirectory() as d:
-        paths, rendered_sizes = write_frames(Path(d), args.frames)
+        paths, rendered_sizes, qualities = write_frames(Path(d), args.frames)
         sizes = sorted(p.stat().st_size for p in paths)
         load_start = load_average()
         measured = measure(paths, args.repeats)
@@ -216,12 +257,14 @@ def main() -> int:
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, {platform.platform()}",
         "threads": torch.get_num_threads(),
         "load_average_1_5_15": {"before": load_before, "measuring_start": load_start, "after": load_after},
-        "files": {"n": len(paths), "size": "1600x900", "jpeg_quality": 90, "kb_min": round(sizes[0] / 1e3, 1),
+        "files": {"n": len(paths), "size": "1600x900", "jpeg_quality": f"<= 90, the highest under {MAX_KB} KB", "kb_min": round(sizes[0] / 1e3, 1),
                   "kb_median": round(statistics.median(sizes) / 1e3, 1), "kb_max": round(sizes[-1] / 1e3, 1),
+                  "jpeg_quality_min_median_max": [min(qualities), statistics.median(qualities), max(qualities)],
                   "noise_sigma": NOISE_SIGMA, "grain_sigma": GRAIN_SIGMA,
                   "rendered_kb_median_no_noise": round(statistics.median(rendered_sizes) / 1e3, 1)},
         **measured,
         "cache_memory": cache_memory(measured["pixel_entry_bytes"], nuscenes_cache_mib()),
+        "workers_per_h100": workers_per_h100(measured["rates_per_s"]),
     }
     print(json.dumps(result))
     print(f"load average before {load_before}, after {load_after}", file=sys.stderr)

@@ -4,6 +4,22 @@
 #
 # Values not listed keep the defaults of `kept config`. Nothing is downloaded: the dataroot and the model
 # directory must exist locally (a missing path is an error naming it).
+run:                                   # how it runs, in no artifact key; the arithmetic: docs/data-path.md
+  # Loader workers per stage (spawned, order-preserving: the same batches as 0), for a 16-core H100 host.
+  # Per core (bench/bench_loaders.py, CPU time on 1600x900 JPEGs): a 504x280 frame is 6.3 ms to decode with
+  # draft + 1.1 ms to Qwen2-VL pixels = 7.4 ms. One H100 (docs/gpu-plan.md, Qwen2-VL-2B, computed) takes
+  # 0.016 / 0.083 / 0.277 s per Stage A / B / C sample of 1 / 6 / 21 frames, so the image work is 0.47 / 0.54 /
+  # 0.56 of a core: 1 worker each; 2 leave room for tokenising and collating (not measured) and a slower core.
+  # Encoder: 2 augmented views (apply_view, 30 ms each) + 7 frame decodes (336x336, 6.8 ms) = 108 ms per clip;
+  # the H100 could take ~700 clips/s (computed, 30 % MFU) = 76 cores, so it gets all but the main core and one
+  # spare (14: ~130 clips/s, 50 epochs of 10k clips in ~64 min; on a smaller host use its cores - 2).
+  loader_workers: {encoder: 14, stage_a: 2, stage_b: 2, stage_c: 2}
+  cache_mib:                           # byte bounds, MiB per stage (shared by its main process and workers)
+    frames: 5120                       # the encoder split's ~14.3k CAM_FRONT frames at 336x336 are 4.5 GiB: all fit in one process
+    images: 2048                       # 504x280 RGB, 0.40 MiB each: ~5.1k frames (predict's query windows, recurring exemplars)
+    pixels: 2048                       # 3.23 MiB each: ~630 frames (a miss re-costs 1.1 ms of processing)
+    features: 12288                    # predict, on the GPU: 2B 0.53 MiB each (all ~21k frames), 7B 1.23 MiB (~10k)
+
 dataset:
   source: nuscenes
   dataroot: /data/sets/nuscenes        # holds samples/, maps/ and v1.0-trainval/

@@ -73,6 +73,10 @@ DEMO_SECTIONS: dict[str, dict[str, Any]] = {
 }
 
 
+#: The stages whose training batches ``run.loader_workers`` prepares in worker processes (docs/data-path.md).
+LOADER_WORKER_STAGES = ("encoder", "pretrain", "stage_a", "stage_b", "stage_c")
+
+
 def _demo(section: str, model: type[BaseModel]) -> Any:
     """The field default of a section with demo values: ``model`` built from ``DEMO_SECTIONS[section]``."""
     return Field(default_factory=lambda: model(**DEMO_SECTIONS[section]))
@@ -113,6 +117,15 @@ class PipelineConfig(BaseModel):
                 "clips.navigation is 'none'; set clips.navigation: command, or an input_protocol without "
                 "the command (ego_no_command, no_command)"
             )
+        return self
+
+    @model_validator(mode="after")
+    def _loader_workers_name_stages_that_read_them(self) -> PipelineConfig:
+        # run.loader_workers is read by the training loops only; another name would be silently ignored
+        unread = sorted(set(self.run.loader_workers) - set(LOADER_WORKER_STAGES))
+        if unread:
+            raise ValueError(f"run.loader_workers names {unread}; only {list(LOADER_WORKER_STAGES)} have loader "
+                             "workers (predict encodes in its own process: docs/data-path.md)")
         return self
 
     @model_validator(mode="after")

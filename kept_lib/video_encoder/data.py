@@ -10,6 +10,7 @@ survive augmentation (the reference code draws them per frame). Embedding uses t
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
@@ -25,6 +26,7 @@ from kept_lib.caching import MIB, LRUCache
 from kept_lib.dataset.paths import RootedPaths
 from kept_lib.engine.run_config import CacheBudget
 from kept_lib.engine.stage_api import StageInputError
+from kept_lib.training.loader import prepared
 from kept_lib.video_encoder.config import AugmentConfig
 from kept_lib.video_encoder.model import IMAGENET_MEAN, IMAGENET_STD
 
@@ -251,17 +253,25 @@ class ClipViews:
             raise ValueError(f"sampler must be 'random' or 'scene_diverse', got {sampler!r}")
         return rng.permutation(len(self))
 
+    def batch(self, idx: Sequence[int], epoch: int, with_index: bool = False) -> tuple[torch.Tensor, ...]:
+        """(v1 (B, T, 3, H, W), v2 (B, T, 3, H, W)) of the clips ``idx``, plus ``idx`` (B,) when ``with_index``."""
+        pairs = [self.views(int(i), epoch) for i in idx]
+        out = (torch.stack([p[0] for p in pairs]), torch.stack([p[1] for p in pairs]))
+        return (*out, torch.as_tensor(np.asarray(idx), dtype=torch.long)) if with_index else out
+
     def batches(self, batch_size: int, epoch: int, shuffle: bool, drop_last: bool, sampler: str = "random",
-                with_index: bool = False) -> Iterator[tuple[torch.Tensor, ...]]:
+                with_index: bool = False, skip: int = 0, workers: int = 0) -> Iterator[tuple[torch.Tensor, ...]]:
         """Yield (v1 (B, T, 3, H, W), v2 (B, T, 3, H, W)) mini-batches, plus the clip indices (B,) when
-        ``with_index`` (for the scene ids / times of the false-negative mask)."""
+        ``with_index`` (for the scene ids / times of the false-negative mask), from batch ``skip`` on.
+
+        ``workers`` > 0 decodes and augments them in that many loader processes (``run.loader_workers``;
+        ``kept_lib.training.loader.prepared``): the same batches in the same order (tested), each worker with its
+        own copy of this object's frame cache for the epoch.
+        """
         order = self.order(epoch, shuffle, sampler)
         stop = len(order) - (len(order) % batch_size if drop_last else 0)
-        for start in range(0, stop, batch_size):
-            idx = order[start:start + batch_size]
-            pairs = [self.views(int(i), epoch) for i in idx]
-            out = (torch.stack([p[0] for p in pairs]), torch.stack([p[1] for p in pairs]))
-            yield (*out, torch.as_tensor(idx, dtype=torch.long)) if with_index else out
+        chunks = [order[start:start + batch_size] for start in range(0, stop, batch_size)][skip:]
+        yield from prepared(functools.partial(self.batch, epoch=epoch, with_index=with_index), chunks, workers)
 
     def num_batches(self, batch_size: int, drop_last: bool) -> int:
         return len(self) // batch_size if drop_last else -(-len(self) // batch_size)

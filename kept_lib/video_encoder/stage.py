@@ -52,7 +52,8 @@ def run_encoder_stage(ctx: StageContext, dataset: ArtifactView, clips: ArtifactV
     with torch_threads(cfg.torch_threads):
         result = train.train_encoder(cfg, train_clips, val, dataroot, progress=ctx.progress,
                                      checkpoint_dir=ctx.checkpoint_dir, retrieval_db=retrieval_db,
-                                     frame_cache_bytes=ctx.cache_mib.frames * MIB)
+                                     frame_cache_bytes=ctx.cache_mib.frames * MIB,
+                                     loader_workers=ctx.loader_workers)
 
     save_encoder(result.model, ctx.out_dir)
     result.curves.to_parquet(ctx.out_dir / "curves.parquet", index=False)

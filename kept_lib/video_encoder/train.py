@@ -16,7 +16,6 @@ The ``encoder`` stage (``kept_lib.video_encoder.stage``) picks the clips (``spli
 
 from __future__ import annotations
 
-import itertools
 import logging
 import math
 import time
@@ -93,7 +92,7 @@ def train_encoder(cfg: EncoderTrainConfig, train_clips: pd.DataFrame, val_clips:
                   progress: Progress | None = None, checkpoint_dir: Path | None = None,
                   checkpoint_every_steps: int = 0, retrieval_db: pd.DataFrame | None = None,
                   on_epoch_end: Callable[[int, TFSFEncoder], None] | None = None,
-                  frame_cache_bytes: int = CacheBudget().frames * MIB) -> TrainResult:
+                  frame_cache_bytes: int = CacheBudget().frames * MIB, loader_workers: int = 0) -> TrainResult:
     """Train a TFSF encoder from scratch (or from local Swin weights) on ``train_clips``.
 
     Args:
@@ -113,7 +112,10 @@ def train_encoder(cfg: EncoderTrainConfig, train_clips: pd.DataFrame, val_clips:
             benchmarks that score the model on other data; it must not change the model or draw from torch's
             RNG (e.g. it runs eval-mode inference). Not called for epochs restored from a checkpoint.
         frame_cache_bytes: the decoded frames' byte bound (``run.cache_mib.frames``), shared by the train and
-            val clips in proportion to their counts; speed only, never a result.
+            val clips in proportion to their counts (the train share split between the loader workers when
+            there are any); speed only, never a result.
+        loader_workers: processes that decode and augment the training batches ahead of the step
+            (``run.loader_workers["encoder"]``; 0: in this process); the same batches with any count.
 
     Returns:
         The best-validation model and the curves.
@@ -124,7 +126,7 @@ def train_encoder(cfg: EncoderTrainConfig, train_clips: pd.DataFrame, val_clips:
 
     train_share = frame_cache_bytes * len(train_clips) // max(len(train_clips) + len(val_clips), 1)
     train_data = ClipViews(train_clips, dataroot, cfg.model.image_size, cfg.augment, seed=cfg.seed,
-                           cache_bytes=train_share)
+                           cache_bytes=train_share // max(loader_workers, 1))  # each worker holds its own copy
     val_data = ClipViews(val_clips, dataroot, cfg.model.image_size, cfg.augment, seed=cfg.seed + 1,
                          cache_bytes=frame_cache_bytes - train_share)
     n_batches = train_data.num_batches(cfg.batch_size, drop_last=True)
@@ -152,7 +154,7 @@ def train_encoder(cfg: EncoderTrainConfig, train_clips: pd.DataFrame, val_clips:
 
     for epoch in range(state.epoch + 1, cfg.epochs + 1):
         lr_encoder = _train_epoch(parts, train_data, cfg, state, epoch, n_batches, progress,
-                                  checkpoint_every_steps, save)
+                                  checkpoint_every_steps, save, loader_workers)
         v = validate_parts()
         _close_epoch(state, epoch, v, lr_encoder, parts.model)
         if on_epoch_end is not None:
@@ -213,7 +215,8 @@ def _start(parts: TrainParts, v0: dict[str, float], train_clips: int, val_clips:
 
 
 def _train_epoch(parts: TrainParts, data: ClipViews, cfg: EncoderTrainConfig, state: RunState, epoch: int,
-                 n_batches: int, progress: Progress, checkpoint_every_steps: int, save: Callable[[], None]) -> float:
+                 n_batches: int, progress: Progress, checkpoint_every_steps: int, save: Callable[[], None],
+                 loader_workers: int = 0) -> float:
     """The optimizer steps of ``epoch``, from batch ``state.batch + 1`` (a run resumed mid-epoch skips the
     batches done: the order is a function of the epoch); each step's loss and similarities go to
     ``state.partial``. Checkpoints every ``checkpoint_every_steps`` steps before the epoch's last batch.
@@ -228,8 +231,7 @@ def _train_epoch(parts: TrainParts, data: ClipViews, cfg: EncoderTrainConfig, st
     state.partial = {k: list(v) for k, v in state.partial.items()} if skip else empty_partial()
     losses, pos_sims, neg_sims = state.partial["losses"], state.partial["pos_sims"], state.partial["neg_sims"]
     batches = data.batches(cfg.batch_size, epoch, shuffle=True, drop_last=True, sampler=cfg.batch_sampler,
-                           with_index=True)
-    batches = itertools.islice(batches, skip, None)
+                           with_index=True, skip=skip, workers=loader_workers)
     lr_encoder = math.nan
     shown = progress(batches, total=n_batches - skip, desc=f"encoder epoch {epoch}/{cfg.epochs}",
                      status=lambda: f"loss {losses[-1]:.4f}" if losses else "")

@@ -88,3 +88,14 @@ def test_stage_c_cannot_be_switched_off_but_stages_a_and_b_can():
         load_config(PipelineConfig, overrides=["stage_c.enabled=false"])
     cfg = load_config(PipelineConfig, overrides=["stage_a.enabled=false", "stage_b.enabled=false"])
     assert not cfg.stage_a.enabled and not cfg.stage_b.enabled and cfg.stage_c.enabled
+
+
+def test_loader_workers_and_cache_bounds_are_run_settings_of_stages_that_read_them():
+    cfg = load_config(PipelineConfig, [REPO / "configs" / "nuscenes.yaml"])
+    assert cfg.run.loader_workers == {"encoder": 14, "stage_a": 2, "stage_b": 2, "stage_c": 2}  # docs/data-path.md
+    assert (cfg.run.cache_mib.frames, cfg.run.cache_mib.features) == (5120, 12288)
+    assert PipelineConfig().run.loader_workers == {}  # the demo: every batch made in the stage's own process
+    with pytest.raises(ValueError, match="only .*encoder"):
+        PipelineConfig(run={"loader_workers": {"predict": 1}})  # predict has no loader workers: refused, not ignored
+    with pytest.raises(ValueError, match=">= 0"):
+        PipelineConfig(run={"loader_workers": {"stage_c": -1}})

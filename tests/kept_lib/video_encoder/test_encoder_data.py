@@ -165,3 +165,22 @@ def test_frame_cache_stays_within_its_byte_bound_and_hits_equal_a_decode(tmp_pat
         assert torch.equal(got, load_frame(tmp_path / f"{i}.jpg", (24, 32)))
         assert cache.frames.nbytes <= 3 * frame and len(cache.frames) <= 3
     assert cache.frames.hits > 0 and cache.frames.misses > 5  # it evicted and decoded again
+
+
+def test_loader_workers_give_the_same_encoder_batches(tmp_path):
+    """run.loader_workers["encoder"]: 2 spawned workers (1 torch thread each) yield this process's batches, from a
+    resumed batch on too; the reference is made on 2 threads, so thread count does not change them either."""
+    root, clips = write_world(tmp_path)
+    data = ClipViews(clips, root, (32, 32), AugmentConfig(hflip_p=0.5, jitter_p=0.8, blur_p=0.5), seed=4)
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        ref = list(data.batches(4, 1, shuffle=True, drop_last=True, with_index=True))
+    finally:
+        torch.set_num_threads(before)
+    got = list(data.batches(4, 1, shuffle=True, drop_last=True, with_index=True, workers=2))
+    later = list(data.batches(4, 1, shuffle=True, drop_last=True, with_index=True, skip=1, workers=2))
+    assert len(ref) == len(got) == len(later) + 1 >= 2
+    for a, b in zip(ref, got):
+        assert all(torch.equal(x, y) for x, y in zip(a, b))
+    assert all(torch.equal(x, y) for x, y in zip(ref[1], later[0]))
