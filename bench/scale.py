@@ -181,7 +181,7 @@ def store_operations(config_args: list[str], store: Path, log) -> dict[str, obje
     ops["cached_rerun"] = {**cached[0], "wall_s": statistics.median(c["wall_s"] for c in cached),
                            "all_wall_s": [c["wall_s"] for c in cached]}
     ops["verify"] = kept(["verify"], store, log)
-    ops["lineage"] = kept(["lineage", *config_args, "evaluate"], store, log)
+    ops["lineage"] = kept(["lineage", "-c", str(CONFIG), "evaluate", *config_args[2:]], store, log)
     ops["gc"] = kept(["gc"], store, log)
     for name, op in ops.items():
         print(f"[store] {name}: {op['wall_s']} s, peak RSS {op['peak_rss_mib']:.0f} MiB, rc {op['rc']}", flush=True)
