@@ -17,9 +17,10 @@ start-up included) beside them. A progress line per stage. Then the store operat
 process: ``kept plan``, a fully cached ``kept run`` (median of 3), ``kept verify``, ``kept lineage
 evaluate``, ``kept gc`` (listing only); the store's size and file count; swap use before and after.
 
-``dask``: the CPU-side stages (clips, kb, retrieve, baselines, evaluate) recomputed (``--force``) with
-``run.task_runner=dask`` (a LocalCluster of 2 workers), their files digests compared with the sequential
-run's.
+``dask``: the CPU-side stages (clips, kb, retrieve, baselines, evaluate; ``--only``) recomputed
+(``--force``) with ``run.task_runner=dask`` (a LocalCluster of 2 workers), their files digests compared with
+the sequential run's. ``restage --stages kb``: those stages measured again at this checkout's code (after a
+change moved their keys), replacing their rows.
 
 Writes ``bench/out/scale_<N>.json`` (and ``scale_<N>_dask.json``); ``curve`` reads every one of them.
 """
@@ -188,7 +189,31 @@ def store_operations(config_args: list[str], store: Path, log) -> dict[str, obje
     return ops
 
 
-def dask_pass(n_scenes: int, root: Path, store: Path | None) -> Path:
+def restage(n_scenes: int, root: Path, store: Path | None, names: list[str]) -> Path:
+    """Measure ``names`` again at this checkout's code (their keys moved, so they compute) and replace their
+    rows in ``scale_<N>.json``, the replaced ones kept under ``replaced_rows`` with the commit they ran at."""
+    world = root / f"world-{n_scenes}"
+    store = store or root / f"store-{n_scenes}"
+    path = OUT / f"scale_{n_scenes}.json"
+    result = json.loads(path.read_text())
+    config_args = ["-c", str(CONFIG), f"dataset.dataroot={world}"]
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout.strip()
+    with open(OUT / f"scale_{n_scenes}.log", "a") as log:
+        for name in names:
+            proc = kept(["run", *config_args, "--stage", name], store, log)
+            own = next(s for s in last_record(store)["stages"] if s["stage"] == name)
+            row = {"stage": name, "status": own["status"], "stage_s": own["seconds"], **proc,
+                   "load_1m": round(os.getloadavg()[0], 2), "commit": commit}
+            i = next(i for i, r in enumerate(result["stages"]) if r["stage"] == name)
+            result.setdefault("replaced_rows", []).append({**result["stages"][i], "commit": result.get("commit")})
+            result["stages"][i] = row
+            print(f"[restage {n_scenes}] {name}: {own['status']} in {own['seconds']} s at {commit} "
+                  f"(peak RSS {proc['peak_rss_mib'] / 1024:.2f} GiB, rc {proc['rc']})", flush=True)
+    path.write_text(json.dumps(result, indent=1))
+    return path
+
+
+def dask_pass(n_scenes: int, root: Path, store: Path | None, names: list[str]) -> Path:
     """The CPU-side stages recomputed on a 2-worker LocalCluster; the artifacts compared with the sequential run."""
     world = root / f"world-{n_scenes}"
     store = store or root / f"store-{n_scenes}"
@@ -196,7 +221,7 @@ def dask_pass(n_scenes: int, root: Path, store: Path | None) -> Path:
     config_args = ["-c", str(CONFIG), f"dataset.dataroot={world}", "run.task_runner=dask", "run.dask_workers=2"]
     rows = []
     with open(OUT / f"scale_{n_scenes}_dask.log", "a") as log:
-        for name in CPU_SIDE:
+        for name in names:
             before = {s["stage"]: s for s in planned_stages(config_args, store)}[name]
             proc = kept(["run", *config_args, "--stage", name, "--force", name], store, log)
             record = last_record(store)
@@ -207,12 +232,17 @@ def dask_pass(n_scenes: int, root: Path, store: Path | None) -> Path:
                    "files_digest": own.get("files_digest"),
                    "sequential_files_digest": next((s.get("files_digest") for r in sorted((store / "_runs").glob("*.json"))
                                                     for s in json.loads(r.read_text())["stages"]
-                                                    if s["stage"] == name and s["status"] == "computed"), None)}
+                                                    if s["stage"] == name and s["status"] == "computed"
+                                                    and s["key"] == own["key"]), None),
+                   "commit": subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True,
+                                            text=True).stdout.strip()}
             row["same_files"] = row["files_digest"] == row["sequential_files_digest"]
             rows.append(row)
             print(f"[dask] {name}: {own['seconds']} s (sequential {seq['stage_s']} s), same files: {row['same_files']}, "
                   f"rc {proc['rc']}", flush=True)
     path = OUT / f"scale_{n_scenes}_dask.json"
+    earlier = json.loads(path.read_text())["stages"] if path.exists() else []  # a pass over fewer stages keeps the rest
+    rows = [r for r in earlier if r["stage"] not in names] + rows
     path.write_text(json.dumps({"scenes": n_scenes, "stages": rows, "machine": machine(),
                                 "finished": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())}, indent=1))
     return path
@@ -220,10 +250,12 @@ def dask_pass(n_scenes: int, root: Path, store: Path | None) -> Path:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("step", nargs="?", default="run", choices=["run", "world", "dask", "curve"])
+    parser.add_argument("step", nargs="?", default="run", choices=["run", "world", "dask", "restage", "curve"])
     parser.add_argument("--scenes", type=int, default=TRAINVAL_SCENES)
     parser.add_argument("--root", type=Path, default=Path("/tmp/kept-scale"), help="worlds and stores go here")
     parser.add_argument("--store", type=Path, default=None, help="the store (default: ROOT/store-N)")
+    parser.add_argument("--stages", default="", help="restage: comma-separated stages to measure again")
+    parser.add_argument("--only", default=",".join(CPU_SIDE), help="dask: comma-separated stages to recompute")
     args = parser.parse_args()
     args.root.mkdir(parents=True, exist_ok=True)
     if args.step == "world":
@@ -231,7 +263,9 @@ def main() -> None:
     elif args.step == "run":
         rehearse(args.scenes, args.root, args.store)
     elif args.step == "dask":
-        dask_pass(args.scenes, args.root, args.store)
+        dask_pass(args.scenes, args.root, args.store, args.only.split(","))
+    elif args.step == "restage":
+        restage(args.scenes, args.root, args.store, [s for s in args.stages.split(",") if s])
     else:
         from bench.scale_curve import main as curve
 

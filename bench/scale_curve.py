@@ -23,6 +23,7 @@ REPO = Path(__file__).resolve().parents[1]
 OUT = REPO / "bench" / "out"
 PLOT = REPO / "docs" / "images" / "scale_curve.png"
 CAPPED = {"encoder", "pretrain", "stage_a", "stage_b", "stage_c"}  # training steps capped in configs/scale.yaml
+# "stage_a samples" ...: the stage's data_s (building, checking and writing its samples at the paper's counts)
 FIXED_SIZE = {"backbone", "pretrain"}  # built from the config alone: no dataset input
 
 
@@ -47,9 +48,17 @@ def load_points() -> list[dict]:
         store = Path(run["store"])
         clips = run.get("clips") or world_clips(store)
         seconds = {r["stage"]: r["stage_s"] for r in run["stages"] if r.get("stage_s") is not None}
+        for stage in ("stage_a", "stage_b", "stage_c"):  # sample building at the paper's counts, apart from the capped steps
+            summaries = [json.loads(m.read_text()).get("summary", {}) for m in sorted((store / stage).glob("*/manifest.json"))]
+            if len(summaries) == 1 and "data_s" in summaries[0]:
+                seconds[f"{stage} samples"] = summaries[0]["data_s"]
         seconds.update({f"kept {op}": o["wall_s"] for op, o in run.get("store_ops", {}).items()})
         rss = {r["stage"]: r["peak_rss_mib"] for r in run["stages"]}
-        points.append({"scenes": run["scenes"], "clips": clips, "seconds": seconds, "rss_mib": rss})
+        rss.update({f"kept {op}": o["peak_rss_mib"] for op, o in run.get("store_ops", {}).items()})
+        points.append({"scenes": run["scenes"], "clips": clips, "seconds": seconds, "rss_mib": rss,
+                       "wall_s": run.get("rehearsal_wall_s"), "store": run.get("store_size"),
+                       "world": run.get("world", {}), "started": run.get("started"), "commit": run.get("commit"),
+                       "load": [r.get("load_1m") for r in run["stages"]]})
     return sorted(points, key=lambda p: p["clips"])
 
 
@@ -63,6 +72,23 @@ def fit(points: list[dict]) -> dict[str, dict]:
         out[name] = {"clips": xs, "seconds": ys, "exponent": None if slope is None else round(slope, 3),
                      "capped": name in CAPPED, "fixed_size": name in FIXED_SIZE}
     return out
+
+
+def markdown(points: list[dict], curves: dict[str, dict]) -> str:
+    """The table docs/scale.md quotes: per stage, seconds and peak RSS at every size, and the exponent."""
+    head = " | ".join(f"{p['scenes']} scenes ({p['clips']:,} clips): s / peak GiB" for p in points)
+    lines = [f"| stage | {head} | exponent |", "| --- |" + " --- |" * (len(points) + 1)]
+    for name, c in curves.items():
+        cells = []
+        for p in points:
+            sec, rss = p["seconds"].get(name), p["rss_mib"].get(name)
+            cells.append("-" if sec is None else f"{sec:.2f} / {rss / 1024:.2f}" if rss is not None else f"{sec:.2f}")
+        note = " (steps capped)" if c["capped"] else " (no dataset input)" if c["fixed_size"] else ""
+        lines.append(f"| {name}{note} | " + " | ".join(cells) + f" | {c['exponent']} |")
+    total = " | ".join(f"{sum(v for k, v in p['seconds'].items() if not k.startswith('kept ')):.0f} s stages, "
+                       f"{p['wall_s']:.0f} s wall" for p in points)
+    lines.append(f"| **all stages** | {total} | |")
+    return "\n".join(lines)
 
 
 def plot(curves: dict[str, dict]) -> None:
@@ -101,10 +127,11 @@ def main() -> None:
     (OUT / "scale_curve.json").write_text(json.dumps({"points": [{k: p[k] for k in ("scenes", "clips")} for p in points],
                                                       "curves": curves}, indent=1))
     plot(curves)
+    (OUT / "scale_table.md").write_text(markdown(points, curves) + "\n")
     for name, c in curves.items():
         print(f"{name:22s} exponent {c['exponent']}{'  (capped)' if c['capped'] else ''}  "
               + "  ".join(f"{x}:{y:.1f}s" for x, y in zip(c["clips"], c["seconds"])))
-    print(f"-> {OUT / 'scale_curve.json'}, {PLOT}")
+    print(f"-> {OUT / 'scale_curve.json'}, {OUT / 'scale_table.md'}, {PLOT}")
 
 
 if __name__ == "__main__":

@@ -43,6 +43,7 @@ class KBConfig(BaseModel):
     # (border queries search both sides, interior ones one cell); None = always probe n_probe cells
     num_threads: int = -1  # hnswlib threads for batched knn_query; -1 = all cores (builds insert on one thread: same bytes every time)
     embed_batch_size: int = Field(16, ge=1)  # clips per encoder forward pass when embedding
+    embed_chunk_clips: int = Field(512, ge=1)  # clips per embedding chunk (rounded to a multiple of embed_batch_size): the unit a worker embeds, fixed by the data so any runner writes the same bytes
 
     @field_validator("num_threads")
     @classmethod

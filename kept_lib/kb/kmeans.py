@@ -64,12 +64,17 @@ def fit_kmeans(
         ValueError: on an empty or non-2-D input.
     """
     from sklearn.cluster import KMeans  # heavy import, only needed at build time
+    from threadpoolctl import threadpool_limits
 
     if x.ndim != 2 or len(x) == 0:
         raise ValueError(f"fit_kmeans needs a non-empty (N, D) array, got shape {x.shape}")
     n_clusters = min(int(n_clusters), len(x))
     km = KMeans(n_clusters=n_clusters, n_init=n_init, max_iter=max_iter, random_state=seed)
-    km.fit(x)
+    # One OpenMP / BLAS thread: Lloyd's per-thread partial sums are reduced in an order that depends on the
+    # thread count, so the centroids and the inertia would differ in their last bits between a run on all
+    # cores and one in a Dask worker (one thread): one thread everywhere writes the same bytes.
+    with threadpool_limits(limits=1):
+        km.fit(x)
     centroids = normalize_rows(km.cluster_centers_.astype(np.float32))
     labels = assign_clusters(x, centroids)
     used = np.unique(labels)

@@ -48,8 +48,8 @@ def run_kb_stage(ctx: StageContext, dataset: ArtifactView, clips: ArtifactView, 
 
     Returns:
         Summary: clip counts, dimension, strategy, cluster sizes, k-means inertia, embed and build seconds,
-        ``embed_shards`` (chunks embedded through ``ctx.map``; 1 on the sequential map, where every
-        subset is one ``embed_clips`` call) and, when sharded, ``embed_wall_seconds``.
+        ``embed_shards`` (the chunks embedded through ``ctx.map``: ``kb.embed_chunk_clips`` clips each, for
+        any runner) and ``embed_wall_seconds``.
 
     Raises:
         StageInputError: a missing subset file or column, duplicate clip ids, an empty kb, bad embeddings.
@@ -111,7 +111,7 @@ def _check_frame_paths(dataroot, tables: dict[str, pd.DataFrame]) -> None:
 def _embed_subsets(ctx: StageContext, cfg: KBConfig, tables: dict[str, pd.DataFrame], embed_fn: EmbedFn | None,
                    summary: dict[str, Any], *, dataset: ArtifactView, clips: ArtifactView, encoder: ArtifactView
                    ) -> tuple[dict[str, np.ndarray], int | None]:
-    """Embed every subset (sharded over ``ctx.map`` when it has workers and no ``embed_fn`` is given) and
+    """Embed every subset (in chunks over ``ctx.map`` unless an ``embed_fn`` is given) and
     write ``embeddings/<subset>.parquet``; fills the summary's counts, seconds and shard count.
 
     Returns:
@@ -120,36 +120,28 @@ def _embed_subsets(ctx: StageContext, cfg: KBConfig, tables: dict[str, pd.DataFr
     import numpy as np
 
     from kept_lib.dataset import get_dataroot
-    from kept_lib.kb.embedding import checked_embeddings, embed_sharded, encoder_embedder
+    from kept_lib.kb.embedding import checked_embeddings, embed_chunked
     from kept_lib.kb.tables import write_embeddings
-    from kept_lib.engine.parallel import map_parallelism
 
-    parallelism = map_parallelism(ctx.map)
-    sharded: dict[str, np.ndarray | None] = {}
-    if embed_fn is None and parallelism > 1:  # chunks of every subset fan out over ctx.map
+    chunked: dict[str, np.ndarray | None] = {}
+    if embed_fn is None:  # chunks of every subset, through ctx.map (in process, or over a cluster)
         t0 = time.perf_counter()
-        encoder_dir = str(encoder.path)
         dataroot = str(get_dataroot(dataset)[0])
         _check_frame_paths(dataroot, tables)
-        sharded, shard_seconds, summary["embed_shards"] = embed_sharded(ctx.map, encoder_dir, dataroot, tables,
-                                                                        cfg.embed_batch_size, parallelism)
+        chunked, chunk_seconds, summary["embed_shards"] = embed_chunked(ctx.map, str(encoder.path), dataroot, tables,
+                                                                        cfg.embed_batch_size, cfg.embed_chunk_clips)
         summary["embed_wall_seconds"] = round(time.perf_counter() - t0, 3)
-    elif embed_fn is None:  # in process, with the parent encoder artifact
-        encoder_dir = encoder.path
-        dataroot, _version = get_dataroot(dataset)
-        _check_frame_paths(dataroot, tables)
-        embed_fn = encoder_embedder(encoder_dir, dataroot, cfg.embed_batch_size, ctx.progress)
     embeddings: dict[str, np.ndarray] = {}
     dim: int | None = None
     for subset in SUBSETS:
         clips = tables[subset]
         t0 = time.perf_counter()
         if len(clips):
-            raw = sharded[subset] if sharded else embed_fn(clips)
+            raw = chunked[subset] if chunked else embed_fn(clips)
             emb = checked_embeddings(raw, len(clips), dim, subset)
         else:
             emb = np.zeros((0, dim or 0), dtype=np.float32)
-        seconds = shard_seconds[subset] if sharded else time.perf_counter() - t0
+        seconds = chunk_seconds[subset] if chunked else time.perf_counter() - t0
         summary["embed_seconds"][subset] = round(seconds, 3)
         dim = dim or int(emb.shape[1])
         embeddings[subset] = emb

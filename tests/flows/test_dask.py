@@ -2,7 +2,7 @@
 
 ``kept run --until kb`` on the smoke world on a local 2-worker Dask cluster (DaskTaskRunner), against the
 session's sequential smoke run (tests/flows/conftest.py), in separate stores. The task runner is not in any key, so every key must agree; the
-clip tables must be equal and the embeddings allclose, and the Dask run must really have sharded. The
+clip tables and the kb's files must be equal (its embeddings bit for bit), and the Dask run must really have sharded. The
 encoder (not a sharded stage, and most of the time) is the session run's, copied into the Dask store: its
 key is the same, so the Dask run reuses it and the kb embeds with the same weights.
 (predict's sharded path is checked without Dask in tests/kept_lib/vlm/test_vlm_predict_sharded.py: the
@@ -53,7 +53,9 @@ def test_dask_runner_gives_the_sequential_artifacts(tmp_path, full_store):
         ids_a, emb_a = read_embeddings(f)
         ids_b, emb_b = read_embeddings(dsk / "kb" / kb_key / "embeddings" / f.name)
         assert ids_a == ids_b
-        np.testing.assert_allclose(emb_a, emb_b, rtol=0, atol=1e-5)
+        # the same chunks in the same batches on one thread each (kept_lib.kb.embedding): the same floats
+        np.testing.assert_array_equal(emb_a, emb_b, err_msg=f.name)
+    assert _manifest(dsk, "kb", kb_key)["files_digest"] == _manifest(seq, "kb", kb_key)["files_digest"]
 
 
 @pytest.fixture

@@ -136,3 +136,15 @@ def test_empty_query_subset_is_fine(tmp_path):
     out = run_retrieve_stage(ctx)
     assert out["subsets"]["test"]["clips"] == 0 and len(pd.read_parquet(tmp_path / "ret" / "test.parquet")) == 0
     assert list(out["latency"]) == ["kmeans_hnsw"]
+
+
+def test_embedding_chunks_are_fixed_by_the_data_and_aligned_to_batches():
+    from kept_lib.kb.embedding import chunk_slices
+
+    for n in (0, 1, 15, 16, 17, 511, 512, 513, 5000):
+        for chunk, batch in ((512, 16), (100, 16), (8, 16), (1, 1)):
+            slices = chunk_slices(n, chunk, batch)
+            covered = [i for sl in slices for i in range(sl.start, sl.stop)]
+            assert covered == list(range(n))  # contiguous, in order, every clip once
+            assert all(sl.start % batch == 0 for sl in slices)  # a chunk starts on a batch boundary
+            assert all(sl.stop - sl.start == slices[0].stop - slices[0].start for sl in slices[:-1])
