@@ -4,7 +4,8 @@
                                            # and docs/images/scale_curve.png (log-log, one line per stage)
 
 The growth exponent of a stage is the slope of log(seconds) on log(clips) by least squares over the sizes
-(numpy.polyfit, degree 1), where clips = every clip of the world (the sum of the clips stage's subsets):
+(numpy.polyfit, degree 1), and, beside it, the slope between the two largest sizes (fixed costs matter least
+there: what the next size up will cost), where clips = every clip of the world (the sum of the clips stage's subsets):
 1 is linear, below 1 sublinear (fixed costs dominate), above 1 superlinear. Stages whose work the scale config
 caps (encoder training, pretrain, Stage A / B / C optimizer steps) are marked: their exponent measures only
 the uncapped part (sample building, embedding, validation). Store operations (plan, cached rerun, verify,
@@ -69,7 +70,10 @@ def fit(points: list[dict]) -> dict[str, dict]:
         xs = [p["clips"] for p in points if name in p["seconds"] and p["seconds"][name] > 0]
         ys = [p["seconds"][name] for p in points if name in p["seconds"] and p["seconds"][name] > 0]
         slope = float(np.polyfit(np.log(xs), np.log(ys), 1)[0]) if len(xs) >= 2 else None
+        # the slope between the two largest sizes: what the next size up will cost, fixed costs mostly gone
+        top = (float(np.log(ys[-1] / ys[-2]) / np.log(xs[-1] / xs[-2]))) if len(xs) >= 2 else None
         out[name] = {"clips": xs, "seconds": ys, "exponent": None if slope is None else round(slope, 3),
+                     "top_exponent": None if top is None else round(top, 3),
                      "capped": name in CAPPED, "fixed_size": name in FIXED_SIZE}
     return out
 
@@ -77,17 +81,18 @@ def fit(points: list[dict]) -> dict[str, dict]:
 def markdown(points: list[dict], curves: dict[str, dict]) -> str:
     """The table docs/scale.md quotes: per stage, seconds and peak RSS at every size, and the exponent."""
     head = " | ".join(f"{p['scenes']} scenes ({p['clips']:,} clips): s / peak GiB" for p in points)
-    lines = [f"| stage | {head} | exponent |", "| --- |" + " --- |" * (len(points) + 1)]
+    lines = [f"| stage | {head} | exponent (all sizes) | exponent (two largest) |",
+             "| --- |" + " --- |" * (len(points) + 2)]
     for name, c in curves.items():
         cells = []
         for p in points:
             sec, rss = p["seconds"].get(name), p["rss_mib"].get(name)
             cells.append("-" if sec is None else f"{sec:.2f} / {rss / 1024:.2f}" if rss is not None else f"{sec:.2f}")
         note = " (steps capped)" if c["capped"] else " (no dataset input)" if c["fixed_size"] else ""
-        lines.append(f"| {name}{note} | " + " | ".join(cells) + f" | {c['exponent']} |")
-    total = " | ".join(f"{sum(v for k, v in p['seconds'].items() if not k.startswith('kept ')):.0f} s stages, "
+        lines.append(f"| {name}{note} | " + " | ".join(cells) + f" | {c['exponent']} | {c['top_exponent']} |")
+    total = " | ".join(f"{sum(v for k, v in p['seconds'].items() if not k.startswith('kept ') and not k.endswith(' samples')):.0f} s stages, "
                        f"{p['wall_s']:.0f} s wall" for p in points)
-    lines.append(f"| **all stages** | {total} | |")
+    lines.append(f"| **all stages** | {total} | | |")
     return "\n".join(lines)
 
 
@@ -97,13 +102,14 @@ def plot(curves: dict[str, dict]) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(13, 5.5))
+    fig, axes = plt.subplots(1, 2, figsize=(15, 6), gridspec_kw={"width_ratios": [3, 2]})
     for ax, store_ops in zip(axes, (False, True)):
-        for name, c in curves.items():
-            if name.startswith("kept ") != store_ops or len(c["clips"]) < 2:
-                continue
+        names = [n for n, c in curves.items() if n.startswith("kept ") == store_ops and len(c["clips"]) >= 2]
+        for i, name in enumerate(names):
+            c = curves[name]
             label = f"{name} ({c['exponent']:.2f}{', capped' if c['capped'] else ''})"
-            ax.plot(c["clips"], c["seconds"], marker="o", label=label)
+            ax.plot(c["clips"], c["seconds"], marker="o", label=label, color=plt.cm.tab20(i % 20),
+                    linestyle="--" if c["capped"] else "-")
         xs = sorted({x for c in curves.values() for x in c["clips"]})
         if xs:  # a linear guide through the first point's median
             ax.plot(xs, [xs[0] and x / xs[0] for x in xs], color="0.6", linestyle="--", label="slope 1 (linear)")
@@ -113,7 +119,7 @@ def plot(curves: dict[str, dict]) -> None:
         ax.set_ylabel("seconds" + (" (process wall)" if store_ops else " (stage's own)"))
         ax.set_title("store operations" if store_ops else "stages (exponent in brackets)")
         ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=7, loc="upper left")
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
     fig.tight_layout()
     PLOT.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(PLOT, dpi=110)
@@ -129,7 +135,7 @@ def main() -> None:
     plot(curves)
     (OUT / "scale_table.md").write_text(markdown(points, curves) + "\n")
     for name, c in curves.items():
-        print(f"{name:22s} exponent {c['exponent']}{'  (capped)' if c['capped'] else ''}  "
+        print(f"{name:22s} exponent {c['exponent']} (two largest {c['top_exponent']}){'  (capped)' if c['capped'] else ''}  "
               + "  ".join(f"{x}:{y:.1f}s" for x, y in zip(c["clips"], c["seconds"])))
     print(f"-> {OUT / 'scale_curve.json'}, {OUT / 'scale_table.md'}, {PLOT}")
 
