@@ -99,3 +99,26 @@ def test_loader_workers_and_cache_bounds_are_run_settings_of_stages_that_read_th
         PipelineConfig(run={"loader_workers": {"predict": 1}})  # predict has no loader workers: refused, not ignored
     with pytest.raises(ValueError, match=">= 0"):
         PipelineConfig(run={"loader_workers": {"stage_c": -1}})
+
+
+def test_scale_config_builds_every_data_step_at_full_size_and_caps_only_training():
+    """configs/scale.yaml (issue 35, bench/scale.py): the paper's split weights and sample counts, every subset
+    retrieved, predicted and evaluated in full, all three collision protocols; only training is capped."""
+    from kept_lib.clips.config import SplitConfig
+    from kept_lib.evaluation.config import EvaluateConfig
+    from kept_lib.finetune.config import StageAConfig, StageBConfig, StageCConfig
+
+    cfg = load_config(PipelineConfig, [REPO / "configs" / "scale.yaml"])
+    assert (cfg.dataset.source, cfg.dataset.version) == ("nuscenes", "v1.0-synth")
+    assert cfg.split.proportions == SplitConfig().proportions == {"encoder": 10000.0, "finetune": 10000.0,
+                                                                   "kb": 10000.0, "val": 4000.0}
+    assert cfg.clips.stride == 1 and cfg.retrieve.subsets == ["finetune", "val", "test"]
+    assert cfg.kb.ablation_strategies == ["exact", "kmeans", "hnsw", "kmeans_hnsw"]
+    assert (cfg.stage_a.max_samples, cfg.stage_b.max_samples, cfg.stage_c.max_samples) == (100_000, 10_000, 10_000)
+    assert StageAConfig().max_samples == 100_000 and StageCConfig().max_samples == 10_000
+    assert StageBConfig().max_samples >= cfg.stage_b.max_samples
+    assert cfg.predict.subset == "test" and cfg.predict.limit is None
+    assert cfg.evaluate.protocols == EvaluateConfig().protocols and len(cfg.evaluate.protocols) == 3
+    for stage in (cfg.pretrain, cfg.stage_a, cfg.stage_b, cfg.stage_c):
+        assert stage.enabled and 0 < stage.max_steps <= 40  # the one thing capped: optimizer steps
+    assert cfg.encoder.epochs == 1 and cfg.encoder.max_train_clips == 512
