@@ -130,14 +130,16 @@ def test_kb_sharded_equals_sequential(world):
     save_encoder(_create_tfsf(model_cfg, seed=0), enc_dir)
     encoder = ArtifactView("encoder", "k0", enc_dir, {"stage": "encoder"})
     parents = {"clips": clips, "encoder": encoder, "dataset": dataset}
-    cfg = KBConfig.model_validate({"n_clusters": 2, "n_init": 1, "ablation_strategies": [], "embed_batch_size": 1})
+    cfg = KBConfig.model_validate({"n_clusters": 2, "n_init": 1, "ablation_strategies": [], "embed_batch_size": 1,
+                                   "embed_chunk_clips": 2})  # chunks of 2 clips: several per subset
     seq, s_seq = _run("kb", run_kb_stage, cfg, parents, tmp / "kb_seq")
     fake = ReversingMap()
     shd, s_shd = _run("kb", run_kb_stage, cfg, parents, tmp / "kb_shd", fake)
-    assert s_seq["embed_shards"] == 1 and s_shd["embed_shards"] == fake.calls[0] > 4  # > one chunk per subset
+    # the chunks are fixed by the data, not by the map's parallelism: the same ones, whoever maps them
+    assert s_seq["embed_shards"] == s_shd["embed_shards"] == fake.calls[0] > 4
     assert s_seq["counts"] == s_shd["counts"]
     for subset in ("kb", "finetune", "val", "test"):
         ids_a, emb_a = read_embeddings(seq.path / "embeddings" / f"{subset}.parquet")
         ids_b, emb_b = read_embeddings(shd.path / "embeddings" / f"{subset}.parquet")
         assert ids_a == ids_b
-        np.testing.assert_allclose(emb_a, emb_b, rtol=0, atol=1e-5)
+        np.testing.assert_array_equal(emb_a, emb_b)  # same chunks, same batches, one thread each: the same bits
