@@ -86,7 +86,7 @@ def ensure_world(n_scenes: int, root: Path) -> Path:
         return world
     cfg = world_config(n_scenes)
     print(f"[world] writing {n_scenes} scenes to {world} ...", flush=True)
-    wall, cpu = time.perf_counter(), time.process_time()
+    wall = time.perf_counter()
     generate_world(cfg, world, processes=2)
     wall = time.perf_counter() - wall
     tables = json.loads((world / cfg.version / "sample_annotation.json").read_text())
@@ -102,34 +102,46 @@ def ensure_world(n_scenes: int, root: Path) -> Path:
     return world
 
 
+def _env(store: Path) -> dict[str, str]:
+    return {**os.environ, "PYTHONPATH": str(REPO), "KEPT_ARTIFACTS": str(store), "PYTHONUNBUFFERED": "1"}
+
+
+def git_commit() -> str:
+    return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout.strip()
+
+
 def kept(args: list[str], store: Path, log) -> dict[str, object]:
     """Run ``python -m flows.cli ARGS`` in a new process: wall seconds, its peak RSS (os.wait4), exit code."""
-    env = {**os.environ, "PYTHONPATH": str(REPO), "KEPT_ARTIFACTS": str(store), "PYTHONUNBUFFERED": "1"}
     start = time.perf_counter()
-    proc = subprocess.Popen([sys.executable, "-m", "flows.cli", *args], cwd=REPO, env=env,
+    proc = subprocess.Popen([sys.executable, "-m", "flows.cli", *args], cwd=REPO, env=_env(store),
                             stdout=log, stderr=subprocess.STDOUT)
     _pid, status, usage = os.wait4(proc.pid, 0)
     wall = time.perf_counter() - start
-    proc.returncode = os.waitstatus_to_exitcode(status)
-    return {"wall_s": round(wall, 2), "peak_rss_mib": round(usage.ru_maxrss / 1024, 1), "rc": proc.returncode,
-            "user_s": round(usage.ru_utime, 1), "sys_s": round(usage.ru_stime, 1)}
+    return {"wall_s": round(wall, 2), "peak_rss_mib": round(usage.ru_maxrss / 1024, 1),
+            "rc": os.waitstatus_to_exitcode(status), "user_s": round(usage.ru_utime, 1), "sys_s": round(usage.ru_stime, 1)}
 
 
 def planned_stages(config_args: list[str], store: Path) -> list[dict[str, object]]:
-    env = {**os.environ, "PYTHONPATH": str(REPO), "KEPT_ARTIFACTS": str(store)}
-    out = subprocess.run([sys.executable, "-m", "flows.cli", "plan", "--json", *config_args], cwd=REPO, env=env,
-                         capture_output=True, text=True, check=True).stdout
+    out = subprocess.run([sys.executable, "-m", "flows.cli", "plan", "--json", *config_args], cwd=REPO,
+                         env=_env(store), capture_output=True, text=True, check=True).stdout
     return json.loads(out)["stages"]
 
 
-def last_record(store: Path) -> dict[str, object]:
-    records = sorted((store / "_runs").glob("*.json"))
-    return json.loads(records[-1].read_text())
+def run_records(store: Path) -> list[dict[str, object]]:
+    """The store's run records, oldest first."""
+    return [json.loads(r.read_text()) for r in sorted((store / "_runs").glob("*.json"))]
 
 
-def rehearse(n_scenes: int, root: Path, store: Path | None) -> Path:
-    world = ensure_world(n_scenes, root)
-    store = store or root / f"store-{n_scenes}"
+def measure_stage(name: str, config_args: list[str], store: Path, log, *extra: str) -> dict[str, object]:
+    """``kept run ... --stage NAME [EXTRA]`` in its own process: the stage's own seconds, status, key and files
+    digest from the run record it wrote, beside the process's wall time and peak RSS."""
+    proc = kept(["run", *config_args, "--stage", name, *extra], store, log)
+    own = next((s for s in run_records(store)[-1]["stages"] if s["stage"] == name), {})
+    return {"stage": name, "status": own.get("status"), "stage_s": own.get("seconds"), "key": own.get("key"),
+            "files_digest": own.get("files_digest"), **proc, "load_1m": round(os.getloadavg()[0], 2)}
+
+
+def rehearse(n_scenes: int, world: Path, store: Path) -> Path:
     store.mkdir(parents=True, exist_ok=True)
     config_args = ["-c", str(CONFIG), f"dataset.dataroot={world}"]
     OUT.mkdir(parents=True, exist_ok=True)
@@ -137,25 +149,19 @@ def rehearse(n_scenes: int, root: Path, store: Path | None) -> Path:
     result: dict[str, object] = {"scenes": n_scenes, "world": json.loads((world / "world.json").read_text()),
                                  "store": str(store), "machine_before": machine(), "swap_kib_before": swap_used_kib(),
                                  "started": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
-                                 "commit": subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO,
-                                                          capture_output=True, text=True).stdout.strip()}
+                                 "commit": git_commit()}
     stages = planned_stages(config_args, store)
     rows = []
     with open(log_path, "a") as log:
         t_all = time.perf_counter()
         for i, planned in enumerate(stages, 1):
-            name = planned["stage"]
-            proc = kept(["run", *config_args, "--stage", name], store, log)
-            record = last_record(store)
-            own = next((s for s in record["stages"] if s["stage"] == name), {})
-            row = {"stage": name, "status": own.get("status"), "stage_s": own.get("seconds"), **proc,
-                   "load_1m": round(os.getloadavg()[0], 2)}
+            row = measure_stage(planned["stage"], config_args, store, log)
             rows.append(row)
-            print(f"[{i}/{len(stages)}] {name}: {own.get('status')} in {own.get('seconds')} s "
-                  f"(process {proc['wall_s']} s, peak RSS {proc['peak_rss_mib'] / 1024:.2f} GiB, rc {proc['rc']})",
+            print(f"[{i}/{len(stages)}] {row['stage']}: {row['status']} in {row['stage_s']} s "
+                  f"(process {row['wall_s']} s, peak RSS {row['peak_rss_mib'] / 1024:.2f} GiB, rc {row['rc']})",
                   flush=True)
-            if proc["rc"] != 0:
-                result["failed"] = name
+            if row["rc"] != 0:
+                result["failed"] = row["stage"]
                 break
         result["rehearsal_wall_s"] = round(time.perf_counter() - t_all, 1)
         result["stages"] = rows
@@ -189,57 +195,44 @@ def store_operations(config_args: list[str], store: Path, log) -> dict[str, obje
     return ops
 
 
-def restage(n_scenes: int, root: Path, store: Path | None, names: list[str]) -> Path:
+def restage(n_scenes: int, world: Path, store: Path, names: list[str]) -> Path:
     """Measure ``names`` again at this checkout's code (their keys moved, so they compute) and replace their
     rows in ``scale_<N>.json``, the replaced ones kept under ``replaced_rows`` with the commit they ran at."""
-    world = root / f"world-{n_scenes}"
-    store = store or root / f"store-{n_scenes}"
     path = OUT / f"scale_{n_scenes}.json"
     result = json.loads(path.read_text())
     config_args = ["-c", str(CONFIG), f"dataset.dataroot={world}"]
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout.strip()
+    commit = git_commit()
     with open(OUT / f"scale_{n_scenes}.log", "a") as log:
         for name in names:
-            proc = kept(["run", *config_args, "--stage", name], store, log)
-            own = next(s for s in last_record(store)["stages"] if s["stage"] == name)
-            row = {"stage": name, "status": own["status"], "stage_s": own["seconds"], **proc,
-                   "load_1m": round(os.getloadavg()[0], 2), "commit": commit}
+            row = {**measure_stage(name, config_args, store, log), "commit": commit}
             i = next(i for i, r in enumerate(result["stages"]) if r["stage"] == name)
             result.setdefault("replaced_rows", []).append({**result["stages"][i], "commit": result.get("commit")})
             result["stages"][i] = row
-            print(f"[restage {n_scenes}] {name}: {own['status']} in {own['seconds']} s at {commit} "
-                  f"(peak RSS {proc['peak_rss_mib'] / 1024:.2f} GiB, rc {proc['rc']})", flush=True)
+            print(f"[restage {n_scenes}] {name}: {row['status']} in {row['stage_s']} s at {commit} "
+                  f"(peak RSS {row['peak_rss_mib'] / 1024:.2f} GiB, rc {row['rc']})", flush=True)
     path.write_text(json.dumps(result, indent=1))
     return path
 
 
-def dask_pass(n_scenes: int, root: Path, store: Path | None, names: list[str]) -> Path:
+def dask_pass(n_scenes: int, world: Path, store: Path, names: list[str]) -> Path:
     """The CPU-side stages recomputed on a 2-worker LocalCluster; the artifacts compared with the sequential run."""
-    world = root / f"world-{n_scenes}"
-    store = store or root / f"store-{n_scenes}"
-    sequential = json.loads((OUT / f"scale_{n_scenes}.json").read_text())
+    sequential = {r["stage"]: r for r in json.loads((OUT / f"scale_{n_scenes}.json").read_text())["stages"]}
     config_args = ["-c", str(CONFIG), f"dataset.dataroot={world}", "run.task_runner=dask", "run.dask_workers=2"]
+    commit = git_commit()
     rows = []
     with open(OUT / f"scale_{n_scenes}_dask.log", "a") as log:
         for name in names:
-            before = {s["stage"]: s for s in planned_stages(config_args, store)}[name]
-            proc = kept(["run", *config_args, "--stage", name, "--force", name], store, log)
-            record = last_record(store)
-            own = next(s for s in record["stages"] if s["stage"] == name)
-            seq = next(r for r in sequential["stages"] if r["stage"] == name)
-            row = {"stage": name, "stage_s": own["seconds"], "sequential_stage_s": seq["stage_s"], **proc,
-                   "key": own["key"], "same_key": own["key"] == before["key"],
-                   "files_digest": own.get("files_digest"),
-                   "sequential_files_digest": next((s.get("files_digest") for r in sorted((store / "_runs").glob("*.json"))
-                                                    for s in json.loads(r.read_text())["stages"]
-                                                    if s["stage"] == name and s["status"] == "computed"
-                                                    and s["key"] == own["key"]), None),
-                   "commit": subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True,
-                                            text=True).stdout.strip()}
+            planned_key = {s["stage"]: s["key"] for s in planned_stages(config_args, store)}[name]
+            row = measure_stage(name, config_args, store, log, "--force", name)
+            # what the sequential run wrote under the same key: the first record that computed it
+            first = next(s for r in run_records(store) for s in r["stages"]
+                         if (s["stage"], s["status"], s["key"]) == (name, "computed", row["key"]))
+            row.update(sequential_stage_s=sequential[name]["stage_s"], same_key=row["key"] == planned_key,
+                       sequential_files_digest=first.get("files_digest"), commit=commit)
             row["same_files"] = row["files_digest"] == row["sequential_files_digest"]
             rows.append(row)
-            print(f"[dask] {name}: {own['seconds']} s (sequential {seq['stage_s']} s), same files: {row['same_files']}, "
-                  f"rc {proc['rc']}", flush=True)
+            print(f"[dask] {name}: {row['stage_s']} s (sequential {row['sequential_stage_s']} s), same files: "
+                  f"{row['same_files']}, rc {row['rc']}", flush=True)
     path = OUT / f"scale_{n_scenes}_dask.json"
     earlier = json.loads(path.read_text())["stages"] if path.exists() else []  # a pass over fewer stages keeps the rest
     rows = [r for r in earlier if r["stage"] not in names] + rows
@@ -258,19 +251,19 @@ def main() -> None:
     parser.add_argument("--only", default=",".join(CPU_SIDE), help="dask: comma-separated stages to recompute")
     args = parser.parse_args()
     args.root.mkdir(parents=True, exist_ok=True)
+    world, store = args.root / f"world-{args.scenes}", args.store or args.root / f"store-{args.scenes}"
     if args.step == "world":
         ensure_world(args.scenes, args.root)
     elif args.step == "run":
-        rehearse(args.scenes, args.root, args.store)
+        rehearse(args.scenes, ensure_world(args.scenes, args.root), store)
     elif args.step == "dask":
-        dask_pass(args.scenes, args.root, args.store, args.only.split(","))
+        dask_pass(args.scenes, world, store, args.only.split(","))
     elif args.step == "restage":
-        restage(args.scenes, args.root, args.store, [s for s in args.stages.split(",") if s])
+        restage(args.scenes, world, store, [s for s in args.stages.split(",") if s])
     else:
         from bench.scale_curve import main as curve
 
         curve()
-
 
 if __name__ == "__main__":
     main()
