@@ -10,7 +10,9 @@ its Prefect task), and reports the per-stage wall time of each, next to a direct
 
 The overhead of a one-stage recompute (`kept run --stage s1 --force s1`, what a researcher does after editing
 one stage): the process's wall time minus the stage's own seconds, with no server (every process starts
-Prefect's temporary server) and with a persistent `kept server start` (targets: <= 10 s and <= 2 s).
+Prefect's temporary server) and with a persistent `kept server start` (targets: <= 10 s and <= 2 s): its
+first run, which imports Prefect and starts the warm process, and the runs after it, which the warm process
+forks (flows/warm_process.py).
 """
 
 from __future__ import annotations
@@ -107,9 +109,9 @@ def recompute_overhead(tmp: Path, env: dict[str, str], cmd: list[str], repeats: 
     subprocess.run(cmd[:4] + cmd[5:], env=env, check=True, capture_output=True)  # build s0, s1 once (no Prefect)
     recompute = cmd[:4] + cmd[5:] + ["--stage", "s1", "--force", "s1"]
 
-    def overheads() -> list[float]:
+    def overheads(n: int = repeats) -> list[float]:
         out = []
-        for _ in range(repeats):
+        for _ in range(n):
             t0 = time.perf_counter()
             subprocess.run(recompute, env=env, check=True, capture_output=True)
             wall = time.perf_counter() - t0
@@ -130,7 +132,16 @@ def recompute_overhead(tmp: Path, env: dict[str, str], cmd: list[str], repeats: 
     subprocess.run([*server, "start", "--port", str(port)], env=env, check=True, capture_output=True)
     started = time.perf_counter() - t0
     try:
+        first = overheads(1)  # imports Prefect itself, and starts the warm process (flows/warm_process.py)
+        log = tmp / "server-home" / "kept-warm.log"
+        deadline = time.monotonic() + 120
+        while not (log.exists() and "serving on" in log.read_text()):
+            if time.monotonic() > deadline:
+                raise SystemExit(f"the warm process did not start: {log}")
+            time.sleep(0.5)
+        time.sleep(2.0)  # its imports are over; the runs below do not share the CPU with them
         with_server = overheads()
+        served = log.read_text().count(" running ")
     finally:
         subprocess.run([*server, "stop"], env=env, check=True, capture_output=True)
     load = os.getloadavg()[0]
@@ -140,9 +151,10 @@ def recompute_overhead(tmp: Path, env: dict[str, str], cmd: list[str], repeats: 
     print("| --- | --- | --- | --- |")
     print(f"| no server (a temporary Prefect server per process) | {statistics.median(without):.2f} | "
           f"{min(without):.2f}-{max(without):.2f} | <= 10 s |")
-    print(f"| `kept server start` running | {statistics.median(with_server):.2f} | "
+    print(f"| `kept server start` running: the first run (imports Prefect, starts the warm process) | {first[0]:.2f} | - | - |")
+    print(f"| `kept server start` running: later runs (forked by the warm process) | {statistics.median(with_server):.2f} | "
           f"{min(with_server):.2f}-{max(with_server):.2f} | <= 2 s |")
-    print(f"(`kept server start` itself took {started:.1f} s, once)")
+    print(f"(`kept server start` itself took {started:.1f} s, once; the warm process ran {served} of the {repeats + 1} runs with it)")
 
 
 if __name__ == "__main__":

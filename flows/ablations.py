@@ -16,10 +16,11 @@ from __future__ import annotations
 
 import time
 
-from prefect import flow, get_run_logger
+from prefect import get_run_logger
 from prefect.artifacts import create_markdown_artifact
 
 from flows.console import status_counts
+from flows.kept_flow import kept_flow
 from flows.pipeline import kept_pipeline
 from kept_lib import KEPT_PIPELINE
 from kept_lib.ablations import ablation_variants, write_ablation
@@ -28,7 +29,7 @@ from kept_lib.engine.execute import say, stage_lines_off
 from kept_lib.engine.store import ArtifactStore
 
 
-@flow(name="kept-ablation", log_prints=True, persist_result=False)
+@kept_flow(name="kept-ablation", log_prints=True, persist_result=False)
 def ablation_flow(ablation: str, config_files: list[str] | None = None, overrides: list[str] | None = None) -> dict:
     """Run every variant of ``ablation`` (lists from the config's ``ablations`` section) and store the table."""
     base = load_definition(KEPT_PIPELINE).load_config(config_files or [], overrides or [])

@@ -25,6 +25,7 @@
 from __future__ import annotations
 
 import argparse
+import gc
 import logging
 import os
 import re
@@ -256,6 +257,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.store:
         os.environ["KEPT_ARTIFACTS"] = str(Path(args.store).expanduser().resolve())
     configure_prefect_env(verbose=args.verbose)
+    program = argv is None and args.command in ("run", "ablate")  # a program, not an in-process call
+    if program and (rc := _run_in_warm_process()) is not None:
+        return rc
     from kept_lib.engine.config_loading import ConfigError
     from kept_lib.engine.stage_api import StageInputError
     from kept_lib.engine.dag import DagError
@@ -263,7 +267,6 @@ def main(argv: list[str] | None = None) -> int:
     from kept_lib.engine.store import StoreError
     from flows.temporary_server import ServerStartError
 
-    program = argv is None and args.command in ("run", "ablate")  # a program, not an in-process call
     if program:
         from flows.reaper import start_reaper
         from flows.shutdown import exit_on_sigterm
@@ -300,6 +303,23 @@ def main(argv: list[str] | None = None) -> int:
             from flows.shutdown import EXIT_GRACE_S, exit_within
 
             exit_within(EXIT_GRACE_S, rc)
+            # The interpreter's last collections at exit walk every object the imports made (Prefect's
+            # pydantic schemas above all): 0.4-0.7 s of a one-stage recompute on 2 cores. Frozen objects are
+            # left to the process's end; every exit handler (Prefect's drains, the temporary server's stop)
+            # still runs.
+            gc.freeze()
+
+
+def _run_in_warm_process() -> int | None:
+    """The command's exit status from `kept server`'s warm process (flows/warm_process.py: Prefect imported
+    once, not by every run), or None where this run does not go to it: no `kept server` is the run's Prefect
+    API, the warm process is not up yet or has other settings, or this is the warm process's own child."""
+    from flows.server import running_server_url, server_home
+    from flows.warm_client import CHILD_ENV, run_in_warm_process
+
+    if os.environ.get(CHILD_ENV) or (url := running_server_url()) is None or os.environ.get("PREFECT_API_URL") != url:
+        return None
+    return run_in_warm_process(server_home())
 
 
 def _discard_closed_pipe_output() -> None:

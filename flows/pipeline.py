@@ -18,14 +18,14 @@ from __future__ import annotations
 
 from typing import Literal
 
-from prefect import flow
 
 from flows.dispatch import store_for_this_run, store_override
+from flows.kept_flow import kept_flow
 from flows.runner import run_plan
 from kept_lib import KEPT_PIPELINE
 
 
-@flow(name="kept-pipeline", log_prints=True, persist_result=False)
+@kept_flow(name="kept-pipeline", log_prints=True, persist_result=False)
 def kept_pipeline(
     config_files: list[str] | None = None,
     overrides: list[str] | None = None,

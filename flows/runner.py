@@ -9,7 +9,10 @@ backend is flows/dispatch.py's ``DeploymentBackend`` (each stage on its deployme
 - as its stage task (tasks/stage_tasks.py), which reuses or computes it and publishes the stage's Prefect
   artifacts on its own task run; in the main thread (sequential), or submitted to the flow's Dask task runner;
 - in a flow run named ``kept-<run id>`` (what `kept runs` lists), tagged ``kept``, ``kept-config:<digest>``
-  and ``kept-stage:<stage>`` per planned stage; every task run carries the config tag too;
+  and ``kept-stage:<stage>`` per planned stage; a task run is named by its stage, and carries the tags
+  ``kept-stage:<stage>`` and ``kept-config:<digest>`` only where the server holds a tag concurrency limit
+  (a global limit ``tag:<tag>``) for one of them: Prefect asks the server for a slot of every tag a task run
+  carries, one round trip with a lease each (0.05-0.9 s on 2 cores), which a limit needs and nothing else does;
 - with the run's lineage table (``kept-lineage``) published on the flow run once the record is closed.
 """
 
@@ -46,6 +49,8 @@ class PrefectBackend:
     publish: bool = True
     task_runner: str = "sequential"
     log: logging.Logger | logging.LoggerAdapter | None = None  # the flow run's logger (``get_run_logger``)
+    digest: str = ""  # the run's config digest (12 hex), for the tags
+    limited_tags: frozenset[str] | None = frozenset()  # tags with a concurrency limit; None: not known
 
     def task_context(self) -> dict[str, Any]:
         """What every stage task receives (JSON-native, so Prefect can hash and log it)."""
@@ -60,12 +65,19 @@ class PrefectBackend:
 
     @contextmanager
     def session(self, record: RunRecord | None) -> Iterator[None]:
-        """Name and tag the flow run; tag every task run with the config digest (its task adds its stage)."""
-        digest = record.config_digest[:12] if record is not None else ""
+        """Name and tag the flow run; learn which task-run tags a concurrency limit needs."""
+        self.digest = record.config_digest[:12] if record is not None else ""
         if record is not None and record.flow_run_id:
             name_flow_run(record, self.stages)
-        with tags(f"kept-config:{digest}"):
-            yield
+        self.limited_tags = tag_concurrency_limits()
+        yield
+
+    def task_tags(self, stage: str) -> tuple[str, ...]:
+        """The stage task's tags where a concurrency limit needs them (all of them when the limits are not known)."""
+        wanted = (f"kept-stage:{stage}", f"kept-config:{self.digest}")
+        if self.limited_tags is None or self.limited_tags.intersection(wanted):
+            return wanted
+        return ()
 
     def run_stage(self, stage: PlannedStage, force: bool, parents: Sequence[ArtifactRef]) -> Outcome:
         """The stage's task run. Sequential runs call it in this (the main) thread, so a SIGTERM or Ctrl-C
@@ -73,12 +85,13 @@ class PrefectBackend:
         thread would keep the process alive after the flow crashed. Dask runs submit it."""
         task = task_for(stage.name)
         args = (stage, self.task_context(), list(parents), force)
-        if self.task_runner == "dask":
-            future = task.submit(*args)
-            future.wait()
-            state = future.state
-        else:
-            state = task(*args, return_state=True)
+        with tags(*self.task_tags(stage.name)):
+            if self.task_runner == "dask":
+                future = task.submit(*args)
+                future.wait()
+                state = future.state
+            else:
+                state = task(*args, return_state=True)
         return Outcome(ArtifactRef.model_validate(state.result()).status)
 
     def finished(self, record: RunRecord | None) -> None:
@@ -178,6 +191,28 @@ def name_flow_run(record: RunRecord, stages: Sequence[str]) -> None:
             client.update_flow_run(UUID(record.flow_run_id), name=f"kept-{record.run_id}", tags=sorted(wanted))
     except Exception as e:  # a name is a convenience: never fail a run for it
         log.warning("kept: could not name the Prefect flow run %s: %s", record.flow_run_id, e)
+
+
+#: Global concurrency limits read per request while looking for tag limits.
+LIMITS_PAGE = 200
+
+
+def tag_concurrency_limits() -> frozenset[str] | None:
+    """The tags the Prefect server holds a concurrency limit for (Prefect 3 keeps a tag limit as the global
+    limit ``tag:<tag>``); None if the server could not say, so that no limit is bypassed by leaving tags off."""
+    from prefect.client.orchestration import get_client
+
+    found: set[str] = set()
+    try:
+        with get_client(sync_client=True) as client:
+            for offset in range(0, 100 * LIMITS_PAGE, LIMITS_PAGE):
+                page = client.read_global_concurrency_limits(limit=LIMITS_PAGE, offset=offset)
+                found.update(limit.name.removeprefix("tag:") for limit in page if limit.name.startswith("tag:"))
+                if len(page) < LIMITS_PAGE:
+                    return frozenset(found)
+    except Exception as e:  # tags on every task run then, as Prefect would have them
+        log.warning("kept: could not read the Prefect server's concurrency limits: %s", e)
+    return None
 
 
 def with_task_runner(flow_obj, cfg: Any):

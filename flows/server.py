@@ -7,8 +7,10 @@ start-up dominates. `kept server start` starts Prefect's own background server (
 (``$KEPT_SERVER_HOME``, default ``$XDG_STATE_HOME/kept/prefect-server``, i.e. ``~/.local/state/kept/...``):
 never the repo's ``.prefect/``, which the test suite and the temporary servers use. While it runs, every
 `kept` command that sets up Prefect (``configure_prefect_env``) points ``PREFECT_API_URL`` at it, unless the
-user has set ``PREFECT_API_URL`` already; its UI shows every run. `kept server stop` stops it
-(`prefect server stop`); a server that died leaves nothing in force: runs go back to temporary servers.
+user has set ``PREFECT_API_URL`` already; its UI shows every run. The first such run also starts the warm
+process beside it (flows/warm_process.py), in which later runs start without importing Prefect again.
+`kept server stop` stops both (`prefect server stop`); a server that died leaves nothing in force: runs go
+back to temporary servers.
 """
 
 from __future__ import annotations
@@ -100,7 +102,10 @@ def start(port: int = DEFAULT_PORT) -> tuple[str, str]:
 
 def stop() -> bool:
     """Stop the server (Prefect's `server stop`); False if none was running."""
+    from flows.warm_client import stop_warm_process
+
     home = server_home()
+    stop_warm_process(home)  # it takes no new command, and ends once the running ones have
     was_running = _pid(home) is not None
     if was_running:
         subprocess.run([sys.executable, "-m", "prefect", "server", "stop"], env=_server_env(home),
@@ -110,8 +115,10 @@ def stop() -> bool:
 
 
 def status() -> dict:
+    from flows.warm_client import warm_process_pid
+
     home = server_home()
     info, pid = _info(home), _pid(home)
     url = info["url"] if info else None
     return {"home": str(home), "pid": pid, "url": url, "running": pid is not None and url is not None,
-            "healthy": bool(pid and url and healthy(url))}
+            "healthy": bool(pid and url and healthy(url)), "warm_pid": warm_process_pid(home)}

@@ -1,6 +1,6 @@
 """One flow per stage: run a single stage on its cached parents (reused if stored; force=True recomputes it).
 
-    kept run --stage clips                 # = clips_flow(): ancestors and clips reused if stored, else computed
+    kept run --stage clips                 # = single_stage_flow("clips")(): ancestors and clips reused if stored, else computed
     kept run --stage clips --force clips   # recompute clips even if its artifact exists
     prefect deployment run kept-clips/clips --param upstream=reuse
 
@@ -10,12 +10,14 @@ store is an error naming it); ``"compute"`` (the default) computes missing ances
 
 from __future__ import annotations
 
+from functools import cache
 from typing import Literal
 
-from prefect import Flow, flow
+from prefect import Flow
 
-from kept_lib import KEPT_PIPELINE
+from flows.kept_flow import kept_flow
 from flows.runner import run_plan
+from kept_lib import KEPT_PIPELINE
 from kept_lib.engine.dag import Plan, load_definition
 from kept_lib.engine.store import ArtifactStore
 
@@ -57,7 +59,13 @@ def run_single_stage(
                     command=f"stage {stage}", check=check)
 
 
-def _stage_flow(stage: str) -> Flow:
+@cache
+def single_stage_flow(stage: str) -> Flow:
+    """The flow that reruns one stage of KEPT, named ``kept-<stage>`` (``_`` written ``-``): made when first
+    asked for, since a flow's parameter schema costs ~15 ms on 2 cores and `kept run --stage S` needs one."""
+    if stage not in load_definition(KEPT_PIPELINE).graph.names:
+        raise ValueError(f"unknown stage {stage!r}")
+
     def rerun_stage(
         config_files: list[str] | None = None,
         overrides: list[str] | None = None,
@@ -69,10 +77,4 @@ def _stage_flow(stage: str) -> Flow:
     rerun_stage.__doc__ = f"Rerun the {stage} stage on its cached parents (computing missing ones unless upstream='reuse')."
     rerun_stage.__name__ = f"{stage}_flow"
     rerun_stage.__qualname__ = f"{stage}_flow"
-    return flow(rerun_stage, name=f"kept-{stage.replace('_', '-')}", log_prints=True, persist_result=False)
-
-
-# One flow per stage, derived from the DAG; prefect.yaml names them flows/single_stage.py:<stage>_flow
-# (tests/flows/test_deployments.py checks the two agree).
-STAGE_FLOWS: dict[str, Flow] = {name: _stage_flow(name) for name in load_definition(KEPT_PIPELINE).graph.names}
-globals().update({f"{name}_flow": f for name, f in STAGE_FLOWS.items()})
+    return kept_flow(rerun_stage, name=f"kept-{stage.replace('_', '-')}", log_prints=True, persist_result=False)

@@ -14,9 +14,9 @@ from __future__ import annotations
 
 from typing import Literal
 
-from prefect import flow
 
 from flows.dispatch import store_for_this_run, store_override
+from flows.kept_flow import kept_flow
 from flows.single_stage import run_single_stage
 from kept_lib import KEPT_PIPELINE
 from kept_lib.engine.dag import load_definition
@@ -34,7 +34,7 @@ def check_stage_name(pipeline: str, stage: str) -> str:
     return stage
 
 
-@flow(name="kept-stage", flow_run_name="{stage}", log_prints=True, persist_result=False)
+@kept_flow(name="kept-stage", flow_run_name="{stage}", log_prints=True, persist_result=False)
 def stage_flow(
     stage: str,
     config_files: list[str] | None = None,

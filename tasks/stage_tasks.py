@@ -163,13 +163,13 @@ def stage_task(name: str) -> Task:
     """The Prefect task for one stage (same body for every stage; the plan says what it computes).
 
     No cache policy and no persisted result: Prefect reads nothing from disk for it (the returned
-    ``ArtifactRef`` stays in memory, where the flow reads it).
+    ``ArtifactRef`` stays in memory, where the flow reads it). No tags of its own: the run adds them where a
+    concurrency limit needs them (flows/runner.py, ``PrefectBackend.task_tags``).
     """
     return task(
         _run_stage,
         name=name,
         task_run_name=f"{name}",
-        tags={f"kept-stage:{name}"},
         cache_policy=NO_CACHE,
         persist_result=False,
         cache_result_in_memory=True,

@@ -148,14 +148,14 @@ def _run_flow(args, cfg, files: list[str], overrides: list[str]) -> dict:
     if server is not None:
         server.wait_until_up()
     if args.stage and args.pipeline == KEPT_PIPELINE:
-        from flows.single_stage import STAGE_FLOWS
+        from flows.single_stage import single_stage_flow
 
-        return with_task_runner(STAGE_FLOWS[args.stage], cfg)(files, overrides, force=args.stage in args.force, upstream=args.upstream)
+        return with_task_runner(single_stage_flow(args.stage), cfg)(files, overrides, force=args.stage in args.force, upstream=args.upstream)
     if args.stage:
         from flows.single_stage import run_single_stage
-        from prefect import flow
+        from flows.kept_flow import kept_flow
 
-        single = with_task_runner(flow(run_single_stage, name=f"kept-{args.stage.replace('_', '-')}", log_prints=True,
+        single = with_task_runner(kept_flow(run_single_stage, name=f"kept-{args.stage.replace('_', '-')}", log_prints=True,
                                        persist_result=False), cfg)
         return single(args.pipeline, args.stage, files, overrides, force=args.stage in args.force, upstream=args.upstream)
     from flows.pipeline import kept_pipeline
@@ -274,6 +274,9 @@ def cmd_server(args) -> int:
         st = server.status()
         state = ("running, answering" if st["healthy"] else "running, not answering yet") if st["running"] else "not running"
         print(f"kept server {state}: {st['url'] or '-'} (pid {st['pid'] or '-'}, home {st['home']})")
+        if st["running"]:
+            warm = f"running (pid {st['warm_pid']})" if st["warm_pid"] else "not running (the next run starts it)"
+            print(f"warm process: {warm}")
         if os.environ.get("PREFECT_API_URL") and st["running"] and os.environ["PREFECT_API_URL"] != st["url"]:
             print(f"note: PREFECT_API_URL={os.environ['PREFECT_API_URL']} is set, so runs use that server instead")
     return 0

@@ -193,9 +193,33 @@ def test_the_prefect_run_is_named_tagged_and_stage_artifacts_hang_on_their_task_
     assert {"kept", digest_tag, "kept-stage:source", "kept-stage:double", "kept-stage:total"} <= set(flow_run.tags)
     by_name = {t.name: t for t in task_runs}
     assert set(by_name) == {"source", "double", "total"}
-    for name, task_run in by_name.items():
-        assert {f"kept-stage:{name}", digest_tag} <= set(task_run.tags)
+    for name, task_run in by_name.items():  # no concurrency limit: no tags, and no slot to ask for
+        assert not {f"kept-stage:{name}", digest_tag} & set(task_run.tags)
     stage_artifacts = {a.key: a for a in artifacts if a.key in ("kept-source", "kept-double", "kept-total")}
     assert set(stage_artifacts) == {"kept-source", "kept-double", "kept-total"}
     for key, artifact in stage_artifacts.items():
         assert artifact.task_run_id == by_name[key.removeprefix("kept-")].id  # on its task run, not null
+
+
+def test_a_stage_with_a_tag_concurrency_limit_runs_under_it(toy):
+    """Task runs carry their kept tags where the server holds a tag limit for one (flows/runner.py), so the
+    limit applies to that stage; the other stages ask for no slot."""
+    from uuid import UUID
+
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.filters import FlowRunFilter, FlowRunFilterId
+    from prefect.settings import PREFECT_API_URL, temporary_settings
+
+    with temporary_settings({PREFECT_API_URL: SHARED_SERVER.url()}), get_client(sync_client=True) as client:
+        client.create_concurrency_limit(tag="kept-stage:double", concurrency_limit=1)
+    try:
+        toy("run", "source.delay_s=0", "double.delay_s=0", "total.delay_s=0", "--force", "double")
+    finally:
+        with temporary_settings({PREFECT_API_URL: SHARED_SERVER.url()}), get_client(sync_client=True) as client:
+            client.delete_concurrency_limit_by_tag("kept-stage:double")
+    record = json.loads((toy.root / "store" / "_runs" / "latest.json").read_text())
+    with temporary_settings({PREFECT_API_URL: SHARED_SERVER.url()}), get_client(sync_client=True) as client:
+        task_runs = client.read_task_runs(flow_run_filter=FlowRunFilter(id=FlowRunFilterId(any_=[UUID(record["flow_run_id"])])))
+    tags = {t.name: set(t.tags) for t in task_runs}
+    assert {"kept-stage:double", f"kept-config:{record['config_digest'][:12]}"} <= tags["double"]
+    assert not any(tag.startswith("kept-") for tag in tags["source"] | tags["total"])

@@ -58,10 +58,12 @@ def test_every_stage_deploys_through_one_flow_and_no_deployment_names_a_stage():
 
 
 def test_tasks_and_single_stage_flows_are_derived_from_the_dag():
-    from flows.single_stage import STAGE_FLOWS
+    from flows.single_stage import single_stage_flow
     from tasks.stage_tasks import TASKS
 
-    assert list(STAGE_FLOWS) == KEPT.graph.names
+    assert [single_stage_flow(name).name for name in KEPT.graph.names] == [f"kept-{n.replace('_', '-')}" for n in KEPT.graph.names]
+    with pytest.raises(ValueError, match="unknown stage 'rerank'"):
+        single_stage_flow("rerank")
     assert all(name in TASKS and TASKS[name].name == name for name in KEPT.graph.names)
 
 
