@@ -141,27 +141,36 @@ def start_warm_process(home: Path, wait_for_exit_of: int | None = None) -> None:
         return
     if not home.is_dir():
         return
-    with open(home / LOG_NAME, "ab") as log:
-        subprocess.Popen([sys.executable, "-m", "flows.warm_process", str(home), str(wait_for_exit_of or 0)],
+    try:  # never through a link someone left at the log's name
+        log = os.open(home / LOG_NAME, os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_NOFOLLOW, 0o600)
+    except OSError:
+        return
+    try:
+        subprocess.Popen([sys.executable, "-m", "flows.warm_process", str(home.resolve()), str(wait_for_exit_of or 0)],
                          stdin=subprocess.DEVNULL, stdout=log, stderr=log, close_fds=True,
                          start_new_session=True, env={**os.environ, CHILD_ENV: ""})
+    finally:
+        os.close(log)
 
 
 def stop_warm_process(home: Path) -> bool:
     """Ask the warm process of ``home`` to stop (it finishes the commands it runs first); False if none ran."""
+    if (pid := warm_process_pid(home)) is None:
+        return False
     try:
-        pid = int(json.loads((home / INFO_NAME).read_text(encoding="utf-8"))["pid"])
         os.kill(pid, signal.SIGTERM)
-    except (OSError, ValueError, KeyError, TypeError):
+    except OSError:
         return False
     return True
 
 
 def warm_process_pid(home: Path) -> int | None:
-    """The pid of the warm process of ``home`` if it runs."""
+    """The pid of the warm process of ``home`` if it runs: the pid its info file names, if that process is
+    this interpreter running flows.warm_process for this home (a pid file can outlive its process)."""
     try:
-        pid = int(json.loads((home / INFO_NAME).read_text(encoding="utf-8"))["pid"])
-        os.kill(pid, 0)
+        with open(home / INFO_NAME, "rb") as f:
+            pid = int(json.loads(f.read(4096))["pid"])
+        cmdline = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
     except (OSError, ValueError, KeyError, TypeError):
         return None
-    return pid
+    return pid if cmdline[1:4] == [b"-m", b"flows.warm_process", os.fsencode(home.resolve())] else None

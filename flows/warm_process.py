@@ -296,7 +296,10 @@ def serve(home: Path) -> Command | None:
 
     signal.signal(signal.SIGTERM, stop)
     tmp = home / f".{INFO_NAME}.{os.getpid()}"
-    tmp.write_text(json.dumps({"pid": os.getpid(), "started": time.time()}), encoding="utf-8")
+    tmp.unlink(missing_ok=True)
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o600)
+    with os.fdopen(fd, "w", encoding="utf-8") as f:
+        json.dump({"pid": os.getpid(), "started": time.time()}, f)
     os.replace(tmp, home / INFO_NAME)
     warm.log(f"serving on {sock_path} (Prefect {prefect.__version__}, {len(files)} files watched)")
     try:
