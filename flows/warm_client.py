@@ -137,7 +137,7 @@ def _usable_fd(fd: int) -> int:
 def start_warm_process(home: Path, wait_for_exit_of: int | None = None) -> None:
     """Start the warm process of ``home`` in the background, with this process's environment (its Prefect
     settings are the ones it will serve); one that is already running keeps its lock and the new one exits."""
-    if len(str(home / SOCKET_NAME)) >= 100:  # AF_UNIX paths are at most 107 bytes
+    if len(str(home / SOCKET_NAME)) >= 100 or not hasattr(os, "pidfd_open"):  # AF_UNIX paths: 107 bytes; Linux 5.3+
         return
     if not home.is_dir():
         return

@@ -86,6 +86,8 @@ class Running:
 
 @dataclass
 class WarmProcess:
+    """The warm process's state: its socket, what it must match to serve, and the commands it runs."""
+
     home: Path
     listener: socket.socket
     selector: selectors.BaseSelector
@@ -110,6 +112,7 @@ class WarmProcess:
         return None
 
     def server_gone(self) -> bool:
+        """The Prefect server of this home has stopped (its pid file, flows/server.py's ``PID_FILE``)."""
         try:
             os.kill(int((self.home / "server.pid").read_text().strip()), 0)
         except (OSError, ValueError):
