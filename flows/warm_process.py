@@ -15,7 +15,8 @@ as edited, under the key its code gives.
 
 The command's own process forwards the signals it gets (Ctrl-C, SIGTERM, SIGHUP, SIGQUIT) to the child and
 exits with the child's status (128 + N for signal N, as a shell reports it). If that process dies (kill -9),
-the child is sent SIGTERM, then SIGKILL ``TERM_GRACE_S`` later.
+the child is sent SIGTERM, then SIGKILL ``TERM_GRACE_S`` later. Job control is not forwarded: Ctrl-Z stops
+the command's own process, and the command runs on until that process is continued.
 
 A run does not use it, and imports Prefect itself as it would without it, when anything read at import could
 differ: an environment variable ``PREFECT_*``, ``PYTHON*``, ``DO_NOT_TRACK`` or of the locale, the interpreter
