@@ -43,7 +43,7 @@ def _server_env(home: Path) -> dict[str, str]:
     return env
 
 
-def _pid(home: Path) -> int | None:
+def server_pid(home: Path) -> int | None:
     """The background server's pid if that process is alive, else None."""
     try:
         pid = int((home / PID_FILE).read_text().strip())
@@ -65,7 +65,7 @@ def running_server_url() -> str | None:
     """The API URL of this user's `kept server` if it is running (its process alive), else None."""
     home = server_home()
     info = _info(home)
-    return info["url"] if info and _pid(home) is not None else None
+    return info["url"] if info and server_pid(home) is not None else None
 
 
 def healthy(url: str, timeout: float = 2.0) -> bool:
@@ -92,7 +92,7 @@ def start(port: int = DEFAULT_PORT) -> tuple[str, str]:
     (home / INFO_FILE).write_text(json.dumps({"url": url, "port": port}), encoding="utf-8")
     deadline = time.monotonic() + START_TIMEOUT_S
     while not healthy(url):
-        if _pid(home) is None:
+        if server_pid(home) is None:
             raise RuntimeError(f"the Prefect server started in {home} exited before it answered on {url}")
         if time.monotonic() > deadline:
             raise RuntimeError(f"the Prefect server in {home} did not answer on {url} within {START_TIMEOUT_S:.0f} s")
@@ -106,7 +106,7 @@ def stop() -> bool:
 
     home = server_home()
     stop_warm_process(home)  # it takes no new command, and ends once the running ones have
-    was_running = _pid(home) is not None
+    was_running = server_pid(home) is not None
     if was_running:
         subprocess.run([sys.executable, "-m", "prefect", "server", "stop"], env=_server_env(home),
                        capture_output=True, text=True)
@@ -118,7 +118,7 @@ def status() -> dict:
     from flows.warm_client import warm_process_pid
 
     home = server_home()
-    info, pid = _info(home), _pid(home)
+    info, pid = _info(home), server_pid(home)
     url = info["url"] if info else None
     return {"home": str(home), "pid": pid, "url": url, "running": pid is not None and url is not None,
             "healthy": bool(pid and url and healthy(url)), "warm_pid": warm_process_pid(home)}

@@ -24,7 +24,7 @@ CHILD_ENV = "KEPT_IN_WARM_PROCESS"
 #: What Prefect and the interpreter read at import: a run whose values differ is not served.
 IDENTITY_PREFIXES = ("PREFECT_", "PYTHON", "LC_")
 IDENTITY_NAMES = ("DO_NOT_TRACK", "LANG", "LANGUAGE", "TZ")
-REQUEST_TIMEOUT_S = 10.0  # for the warm process's reply to a command
+REPLY_TIMEOUT_S = 10.0  # for the warm process's reply to a command
 CONNECT_TIMEOUT_S = 2.0
 TERM_GRACE_S = 3.0
 FORWARDED_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT)
@@ -65,7 +65,7 @@ def run_in_warm_process(home: Path) -> int | None:
         fds = [_usable_fd(fd) for fd in (0, 1, 2)]
         try:
             socket.send_fds(conn, [json.dumps(request).encode() + b"\n"], fds)
-            conn.settimeout(REQUEST_TIMEOUT_S)
+            conn.settimeout(REPLY_TIMEOUT_S)
             reader = conn.makefile("rb")
             reply = json.loads(reader.readline() or b"{}")
         except (OSError, ValueError):

@@ -9,8 +9,8 @@ serves only its own user). A later run or ablation whose Prefect settings are th
 line, working directory, environment, umask, ``sys.path`` and its standard streams (the descriptors
 themselves); the warm process forks, and the child runs the command as its own process would have: it is
 the command's process from there on, with its reaper, its exit handlers (Prefect's included) and its exit
-status. Of this project's packages the warm process imports only this module and flows/warm_client.py (the
-command's side), and a child drops both: it imports every module of them from disk, so an edited stage runs
+status. Of this project's packages the warm process imports only this module, flows/warm_client.py (the
+command's side) and flows/server.py (whether its server still runs), and a child drops them: it imports every module of them from disk, so an edited stage runs
 as edited, under the key its code gives.
 
 The command's own process forwards the signals it gets (Ctrl-C, SIGTERM, SIGHUP, SIGQUIT) to the child and
@@ -42,6 +42,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from flows.server import server_pid
 from flows.warm_client import (CHILD_ENV, FORWARDED_SIGNALS, INFO_NAME, LOCK_NAME, SOCKET_NAME, TERM_GRACE_S, identity,
                                send_message)
 
@@ -113,12 +114,8 @@ class WarmProcess:
         return None
 
     def server_gone(self) -> bool:
-        """The Prefect server of this home has stopped (its pid file, flows/server.py's ``PID_FILE``)."""
-        try:
-            os.kill(int((self.home / "server.pid").read_text().strip()), 0)
-        except (OSError, ValueError):
-            return True
-        return False
+        """The Prefect server of this home has stopped."""
+        return server_pid(self.home) is None
 
     def next_command(self) -> tuple[socket.socket, Command] | None:
         """Wait for something to do; a command to fork for, or None (a child ended, a signal came, ...)."""
@@ -245,8 +242,12 @@ class WarmProcess:
         return self.stopping and not self.running
 
     def in_child(self, conn: socket.socket) -> None:
-        """In the forked child: drop every descriptor of the warm process's."""
-        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        """In the forked child: the signal dispositions a fresh interpreter starts with (before a SIGTERM could
+        reach the warm process's own handler), and none of the warm process's descriptors."""
+        for s in (signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT, signal.SIGCHLD):
+            signal.signal(s, signal.SIG_DFL)
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        signal.signal(signal.SIGPIPE, signal.SIG_IGN)
         for child in self.running.values():
             child.conn.close()
             os.close(child.pidfd)
@@ -358,9 +359,6 @@ def run_command(command: Command) -> int:
                 stream.reconfigure(encoding=options["encoding"], errors=options.get("errors"))
             except (OSError, LookupError, ValueError):
                 pass  # a descriptor unlike the warm process's own (it asks where it stands): its encoding stays
-    signal.signal(signal.SIGINT, signal.default_int_handler)
-    for s in (signal.SIGHUP, signal.SIGQUIT, signal.SIGCHLD, signal.SIGPIPE):
-        signal.signal(s, signal.SIG_DFL if s != signal.SIGPIPE else signal.SIG_IGN)
     from flows.cli import main
 
     return main()

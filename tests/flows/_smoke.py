@@ -15,6 +15,13 @@ from pathlib import Path
 
 from kept_lib.pipeline import KEPT
 
+
+def free_port() -> int:
+    """A local port nothing listens on now (bound, then closed)."""
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
 REPO = Path(__file__).parents[2]
 SMOKE = REPO / "tests" / "assets" / "smoke.yaml"
 # commands that plan with a config: the smoke one (show and lineage default to the artifact it plans)
@@ -46,10 +53,7 @@ class SharedPrefectServer:
         self.home = Path(tempfile.mkdtemp(prefix="kept-test-prefect-server-"))
         # An explicit port: the class keeps one instance per port, and prefect_test_harness (in-process
         # tests) uses the port-less one, which must not be this server.
-        with socket.socket() as sock:
-            sock.bind(("127.0.0.1", 0))
-            port = sock.getsockname()[1]
-        server = SubprocessASGIServer(port=port)
+        server = SubprocessASGIServer(port=free_port())
         try:
             with temporary_settings({PREFECT_HOME: str(self.home)}):  # its database lives in that home
                 server.start(timeout=120)  # a fresh database migrates first (15-22 s on 2 cores)

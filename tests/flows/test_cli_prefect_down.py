@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
 import threading
@@ -14,6 +13,7 @@ from pathlib import Path
 
 import pytest
 from _inprocess import ASSETS, NO_DELAY, TOY, build_toy_store, isolate_env, kept_main, stage_lines
+from _smoke import free_port
 
 import flows.commands.run
 
@@ -26,10 +26,7 @@ class FlowStarted(Exception):
 
 def _dead_url() -> str:
     """An API URL on a local port nothing listens on (bound, then closed: refused at once)."""
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        port = sock.getsockname()[1]
-    return f"http://127.0.0.1:{port}/api"
+    return f"http://127.0.0.1:{free_port()}/api"
 
 
 @pytest.fixture

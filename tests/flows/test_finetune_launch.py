@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -20,6 +19,7 @@ from types import SimpleNamespace
 
 import pytest
 import torch
+from _smoke import free_port
 
 from kept_lib import KEPT_PIPELINE
 from kept_lib.finetune.config import StageBConfig
@@ -164,18 +164,13 @@ OVERRIDES = [  # config X: the same for the two ranks and the one process
 ]
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
 
 def _torchrun(args: list[str], store: Path, extra: tuple[str, ...] = ()) -> subprocess.CompletedProcess:
     """Two CPU ranks (gloo); a deadlock fails on the collectives' timeout or, at worst, subprocess's."""
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MASTER_ADDR": "127.0.0.1", "HF_HUB_OFFLINE": "1",
            "TRANSFORMERS_OFFLINE": "1", "TOKENIZERS_PARALLELISM": "false", "CUDA_VISIBLE_DEVICES": ""}
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_addr", "127.0.0.1",
-           "--master_port", str(_free_port()), *args, "--stage", "stage_b", "--store", str(store),
+           "--master_port", str(free_port()), *args, "--stage", "stage_b", "--store", str(store),
            "--timeout-min", "2", "--wait-timeout-min", "4", "-c", str(SMOKE), *OVERRIDES, *extra]
     return subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=400)
 

@@ -3,20 +3,14 @@
 from __future__ import annotations
 
 import os
-import socket
 import subprocess
 import sys
 
 import pytest
-from _smoke import REPO
+from _smoke import REPO, free_port
 
 pytestmark = [pytest.mark.slow, pytest.mark.prefect]
 
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _kept(env, *args):
@@ -34,7 +28,7 @@ def _resolved_api_url(env) -> str:
 def test_a_started_server_is_used_by_runs_until_stopped(tmp_path):
     env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}
     env["KEPT_SERVER_HOME"] = str(tmp_path / "server-home")
-    port = _free_port()
+    port = free_port()
     url = f"http://127.0.0.1:{port}/api"
     assert _resolved_api_url(env) == ""  # no server: the temporary one, as before
     try:

@@ -8,7 +8,6 @@ import json
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -16,17 +15,12 @@ from pathlib import Path
 
 import pytest
 from _inprocess import ASSETS, NO_DELAY, TOY
-from _smoke import REPO
+from _smoke import REPO, free_port
 
 from flows.warm_client import LOG_NAME, TERM_GRACE_S
 
 pytestmark = [pytest.mark.slow, pytest.mark.prefect]
 
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class Warm:
@@ -69,7 +63,7 @@ class Warm:
 @pytest.fixture(scope="module")
 def warm(tmp_path_factory):
     w = Warm(tmp_path_factory.mktemp("warm"))
-    started = w.kept("server", "start", "--port", str(_free_port()))
+    started = w.kept("server", "start", "--port", str(free_port()))
     assert started.returncode == 0, started.stderr[-2000:]
     try:
         first = w.kept("run", "--pipeline", TOY, *NO_DELAY)  # through the server, in its own process: starts the warm one
@@ -175,7 +169,7 @@ def test_a_signal_reaches_the_command_and_a_killed_caller_takes_its_command_alon
 
 def test_server_stop_stops_the_warm_process(tmp_path):
     w = Warm(tmp_path)
-    assert w.kept("server", "start", "--port", str(_free_port())).returncode == 0
+    assert w.kept("server", "start", "--port", str(free_port())).returncode == 0
     try:
         assert w.kept("run", "--pipeline", TOY, *NO_DELAY).returncode == 0
         pid = w.wait_until_warm()
