@@ -22,6 +22,16 @@ def free_port() -> int:
         sock.bind(("127.0.0.1", 0))
         return sock.getsockname()[1]
 
+
+def read_only_bind_mount_available() -> bool:
+    """Whether this process may make a read-only bind mount in a private mount namespace (``unshare -m``): how
+    the read-only-store tests make a store unwritable for root, whom permission bits do not stop."""
+    if shutil.which("unshare") is None:
+        return False
+    probe = subprocess.run(["unshare", "-m", "sh", "-c", "mount --bind /tmp /tmp && mount -o remount,bind,ro /tmp"],
+                           capture_output=True)
+    return probe.returncode == 0
+
 REPO = Path(__file__).parents[2]
 SMOKE = REPO / "tests" / "assets" / "smoke.yaml"
 # commands that plan with a config: the smoke one (show and lineage default to the artifact it plans)

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import logging
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -13,7 +12,7 @@ import time
 
 import pytest
 from _inprocess import ASSETS, NO_DELAY, TOY, recorded_stages
-from _smoke import REPO, with_prefect_api
+from _smoke import REPO, read_only_bind_mount_available, with_prefect_api
 
 from flows.prefect_env import set_console_level
 
@@ -90,18 +89,10 @@ def test_sigterm_during_a_stage_prints_no_crash_lines_before_the_kept_line(tmp_p
     assert lines[-1].startswith("kept: run interrupted by SIGTERM"), err
 
 
-def _read_only_mount_available() -> bool:
-    if shutil.which("unshare") is None:
-        return False
-    probe = subprocess.run(["unshare", "-m", "sh", "-c", "mount --bind /tmp /tmp && mount -o remount,bind,ro /tmp"],
-                           capture_output=True)
-    return probe.returncode == 0
-
-
 @pytest.mark.slow
 @pytest.mark.prefect
 def test_a_read_only_store_that_must_compute_prints_the_kept_line_and_no_traceback(tmp_path):
-    if not _read_only_mount_available():
+    if not read_only_bind_mount_available():
         pytest.skip("needs unshare -m and mount (root in a mount namespace) for a read-only bind mount")
     store = tmp_path / "store"
     env = _env(tmp_path, store)

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 
+from _smoke import read_only_bind_mount_available
 from flows.cli import main
 from kept_lib.engine import hashcache
 from kept_lib.engine.lineage import RunRecord
@@ -200,20 +201,12 @@ def test_gc_leaves_a_build_in_progress_alone(store_root, capsys):
 # ------------------------------------------------------------------ point 4: a read-only store
 
 
-def _read_only_mount_available() -> bool:
-    if shutil.which("unshare") is None:
-        return False
-    probe = subprocess.run(["unshare", "-m", "sh", "-c", "mount --bind /tmp /tmp && mount -o remount,bind,ro /tmp"],
-                           capture_output=True)
-    return probe.returncode == 0
-
-
 @pytest.mark.slow
 @pytest.mark.prefect
 def test_read_only_store_serves_a_cached_run_and_refuses_to_compute(tmp_path):
     """Root ignores permission bits, so the store is made read-only by a read-only bind mount of itself in a
     private mount namespace (``unshare -m``) around the ``kept`` process only."""
-    if not _read_only_mount_available():
+    if not read_only_bind_mount_available():
         pytest.skip("needs unshare -m and mount (root in a mount namespace) for a read-only bind mount")
     from _smoke import with_prefect_api
 

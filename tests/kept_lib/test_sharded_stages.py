@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import logging
-import pickle
 
 import numpy as np
 import pandas as pd
@@ -17,24 +16,9 @@ import pytest
 
 from kept_lib.engine.parallel import shard_count, shard_slices, torch_threads
 from kept_lib.engine.stage_api import ArtifactView, StageContext
+from tests.support.reversing_map import ReversingMap
 
 pytestmark = pytest.mark.slow  # a 6-scene synthetic world; every sharded stage runs twice (sequential, sharded)
-
-
-class ReversingMap:
-    """A ``ctx.map`` with 3 workers' worth of parallelism that runs items last to first."""
-
-    parallelism = 3
-
-    def __init__(self) -> None:
-        self.calls: list[int] = []
-
-    def __call__(self, fn, items):
-        items = [pickle.loads(pickle.dumps(x)) for x in items]
-        self.calls.append(len(items))
-        fn = pickle.loads(pickle.dumps(fn))  # module-level functions only
-        out = [pickle.loads(pickle.dumps(fn(x))) for x in reversed(items)]
-        return out[::-1]
 
 
 def _run(stage, fn, cfg, parents, out, map_fn=None):

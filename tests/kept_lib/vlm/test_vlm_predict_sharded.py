@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import logging
-import pickle
 import shutil
 
 import pandas as pd
@@ -14,21 +13,7 @@ from _vlm_helpers import make_clip_rows, make_dataset_view, make_retrieve, view
 from kept_lib.engine.stage_api import StageContext
 from kept_lib.vlm.config import PredictConfig, VLMConfig
 from kept_lib.vlm.stage import run_predict_stage
-
-
-class ReversingMap:
-    """A ``ctx.map`` with parallelism 3 that runs items last to first through pickle, results in item order."""
-
-    parallelism = 3
-
-    def __init__(self) -> None:
-        self.calls: list[int] = []
-
-    def __call__(self, fn, items):
-        items = [pickle.loads(pickle.dumps(x)) for x in items]
-        self.calls.append(len(items))
-        out = [pickle.loads(pickle.dumps(fn(x))) for x in reversed(items)]
-        return out[::-1]
+from tests.support.reversing_map import ReversingMap
 
 
 @pytest.mark.slow

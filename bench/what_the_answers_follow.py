@@ -1,0 +1,138 @@
+"""What a planner's answers follow: the truth, the t0 speed in its prompt, or the futures of its references?
+
+    .venv/bin/python bench/what_the_answers_follow.py STORE/predict/KEY [STORE/predict/KEY ...] [--probe N]
+
+For each predict artifact, on its parsed answers: the L2 to the truth per step, and the forward position at
+3 s (x, the coordinate that carries the speed) set against three things the answer could be following:
+
+- the truth (``fut_x`` at 3 s);
+- the t0-speed extrapolation ``speed_mps * 3`` (what a planner that reads "Current speed" and nothing else
+  would write);
+- the mean x at 3 s of the clip's retrieved references (``exemplar_ids``, their futures from the clips
+  artifact's ``kb.parquet``; these futures are in the prompt, as the references' answers).
+
+For each: the Pearson correlation, the least-squares slope of the answer on it (1 = follows it one for one,
+0 = ignores it) and the mean absolute difference. A planner that reads its inputs correlates with the truth and
+the speed; one that copies its references has a slope near 1 on their mean and none on the speed. The clips
+artifact is the predict artifact's parent named in its manifest (same store). Nothing is written.
+
+``--probe N`` also asks the model itself (the predict artifact's Stage C model, its vlm and predict config,
+its references): for each of the first N clips it scales the clip's whole past motion (past positions, past
+speeds and the t0 speed) by 0.5, 1 and 1.5 and generates again. A planner that reads its prompt's numbers
+writes a longer x at 3 s for a faster past; the exemplars and images stay the clip's own. This loads the model
+and generates 3N answers (minutes on a CPU).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+STEPS_S = np.arange(1, 7) * 0.5  # the contract's 6 future steps, 0.5 ... 3.0 s
+
+
+def _stack(column: pd.Series) -> np.ndarray:
+    return np.stack(column.to_numpy()).astype(float)  # (N, 6)
+
+
+def _against(answer: np.ndarray, other: np.ndarray) -> str:
+    ok = np.isfinite(other)
+    if ok.sum() < 3:
+        return "n/a (fewer than 3 clips)"
+    corr = np.corrcoef(answer[ok], other[ok])[0, 1]
+    slope = np.polyfit(other[ok], answer[ok], 1)[0]
+    return f"corr {corr:+.2f}, slope {slope:+.2f}, mean |diff| {np.abs(answer[ok] - other[ok]).mean():.2f} m"
+
+
+def follow(predict_dir: Path) -> None:
+    manifest = json.loads((predict_dir / "manifest.json").read_text(encoding="utf-8"))
+    clips_dir = predict_dir.parents[1] / "clips" / manifest["parents"]["clips"]
+    subset = manifest["summary"]["subset"]
+    truth = pd.read_parquet(clips_dir / f"{subset}.parquet").set_index("clip_id")
+    kb = pd.read_parquet(clips_dir / "kb.parquet", columns=["clip_id", "fut_x"]).set_index("clip_id")
+    pred = pd.read_parquet(predict_dir / "predictions.parquet")
+    parsed = pred[pred.parsed & ~pred.fallback_used]
+    rows = truth.loc[parsed.clip_id]
+    x, y = _stack(parsed.pred_x), _stack(parsed.pred_y)  # (N, 6) each
+    true_x, true_y = _stack(rows.fut_x), _stack(rows.fut_y)
+    l2 = np.hypot(x - true_x, y - true_y).mean(axis=0)  # (6,)
+    speed_x = rows.speed_mps.to_numpy() * STEPS_S[-1]  # (N,)
+    refs_x = np.array([np.mean([kb.fut_x.loc[e][-1] for e in ids]) if ids is not None and len(ids) else np.nan
+                       for ids in parsed.exemplar_ids])  # (N,)
+    cfg = manifest["config"]["predict"]
+    print(f"predict/{manifest['key'][:12]} ({subset}, top_k {cfg['top_k']}, model {manifest['parents']['stage_c'][:12]}): "
+          f"{len(parsed)} of {len(pred)} answers parsed without a fallback")
+    print("  L2 to the truth per step (m): " + " ".join(f"{v:.2f}" for v in l2))
+    print(f"  x at 3 s: answers' mean {x[:, -1].mean():.1f} m, truth's {true_x[:, -1].mean():.1f} m")
+    print(f"    against the truth:              {_against(x[:, -1], true_x[:, -1])}")
+    print(f"    against speed_mps x 3 s:        {_against(x[:, -1], speed_x)}")
+    print(f"    against the references' mean:   {_against(x[:, -1], refs_x)}")
+    print(f"  distinct x at 3 s: {len(np.unique(x[:, -1]))} of {len(x)}")
+
+
+PROBE_SCALES = (0.5, 1.0, 1.5)
+SCALED_COLUMNS = ("hist_x", "hist_y", "hist_speed", "speed_mps", "speed_kmh")  # the past motion and the t0 speed
+
+
+def _view(store: Path, stage: str, key: str):
+    from kept_lib.engine.stage_api import ArtifactView
+
+    path = store / stage / key
+    return ArtifactView(stage, key, path, json.loads((path / "manifest.json").read_text(encoding="utf-8")))
+
+
+def probe(predict_dir: Path, n_clips: int) -> None:
+    """Regenerate the first ``n_clips`` answers with the past motion scaled by each of ``PROBE_SCALES``."""
+    from kept_lib.dataset import get_dataroot
+    from kept_lib.vlm.config import PredictConfig, VLMConfig
+    from kept_lib.vlm.predict import predict_rows
+
+    store = predict_dir.parents[1]
+    manifest = json.loads((predict_dir / "manifest.json").read_text(encoding="utf-8"))
+    parents, config = manifest["parents"], manifest["config"]
+    clips_dir = store / "clips" / parents["clips"]
+    cfg = PredictConfig(**config["predict"])
+    vlm = VLMConfig(**config["vlm"])
+    truth = pd.read_parquet(clips_dir / f"{cfg.subset}.parquet").set_index("clip_id", drop=False)
+    kb = pd.read_parquet(clips_dir / "kb.parquet").set_index("clip_id", drop=False)
+    answered = pd.read_parquet(predict_dir / "predictions.parquet").head(n_clips)
+    rows, exemplars = [], []
+    for clip_id, ids in zip(answered.clip_id, answered.exemplar_ids):
+        for scale in PROBE_SCALES:
+            row = truth.loc[clip_id].to_dict()
+            row.update({c: np.asarray(row[c], dtype=float) * scale if np.ndim(row[c]) else float(row[c]) * scale
+                        for c in SCALED_COLUMNS})
+            rows.append(row)
+            exemplars.append([kb.loc[e].to_dict() for e in (ids if ids is not None else [])])
+    dataroot, _ = get_dataroot(_view(store, "dataset", parents["dataset"]))
+    model_dir = store / "stage_c" / parents["stage_c"] / "model"
+    answers, *_ = predict_rows(model_dir, dataroot, vlm, cfg, rows, exemplars)
+    print(f"  probe: x at 3 s (m) with the past motion scaled by {' / '.join(map(str, PROBE_SCALES))} "
+          f"(the t0 speed x 3 s in brackets)")
+    for i in range(0, len(rows), len(PROBE_SCALES)):
+        cells = [f"{a.pred_x[-1]:.1f} [{r['speed_mps'] * STEPS_S[-1]:.1f}]" if a.pred_x else "failed"
+                 for r, a in zip(rows[i:i + len(PROBE_SCALES)], answers[i:i + len(PROBE_SCALES)])]
+        stored = answered.pred_x.iloc[i // len(PROBE_SCALES)]
+        stored_text = f"{stored[-1]:.1f}" if stored is not None else "failed"
+        print(f"    {rows[i]['clip_id']}: " + " / ".join(cells) + f"; truth {rows[i]['fut_x'][-1]:.1f}; "
+              f"the stored answer {stored_text} (scale 1 regenerates it, up to batch composition)")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("predict", type=Path, nargs="+", help="predict artifact folders (STORE/predict/KEY)")
+    ap.add_argument("--probe", type=int, default=0, metavar="N",
+                    help="also regenerate the first N clips with their past motion scaled (loads the model)")
+    args = ap.parse_args()
+    for predict_dir in args.predict:
+        follow(predict_dir)
+        if args.probe:
+            probe(predict_dir, args.probe)
+
+
+if __name__ == "__main__":
+    main()
