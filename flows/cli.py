@@ -132,6 +132,9 @@ def _parser() -> argparse.ArgumentParser:
                           "baselines.mlp) set to each of these (their evaluate artifacts must be stored)")
     re_.add_argument("--from", dest="from_file", type=Path, metavar="FILE",
                      help="do not read the store: render the block from this results file")
+    re_.add_argument("--compare", nargs="+", type=Path, metavar="FILE",
+                     help="do not read the store: render one block comparing KEPT in these results files (per-step "
+                          "L2 and collision under both protocols, a row per file; needs --block with --readme)")
     re_.add_argument("--readme", type=Path, metavar="FILE",
                      help="rewrite the <!-- results:begin/end --> block of this Markdown file from the results")
     re_.add_argument("--block", metavar="NAME", default=None,

@@ -19,6 +19,8 @@ def cmd_results(args) -> int:
     from kept_lib.results import build_results, read_results, render_block, replace_block, seed_overrides, write_results
     from kept_lib.engine.store import StoreError
 
+    if args.compare:
+        return _compare_results(args)
     if args.from_file:
         results = read_results(args.from_file)
     else:
@@ -52,6 +54,26 @@ def cmd_results(args) -> int:
         print(f"{args.readme}: results block{f' {args.block!r}' if args.block else ''} rewritten from {source}")
     elif args.from_file:
         print(render_block(results, source=source, name=args.block))
+    return 0
+
+
+def _compare_results(args) -> int:
+    """``kept results --compare A.json B.json ...``: one block with KEPT of each results file, printed or written
+    into ``--readme`` as block ``--block`` (a comparison is never the README's main block)."""
+    from kept_lib.results import read_results, render_comparison, replace_block
+
+    if args.out or args.from_file:
+        raise UsageError("results: --compare renders from results files; it takes neither --out nor --from")
+    if args.readme and not args.block:
+        raise UsageError("results: --compare with --readme needs --block NAME (the main block is one run's)")
+    runs = [(str(path), read_results(path)) for path in args.compare]
+    block = render_comparison(runs, name=args.block or "comparison")
+    if not args.readme:
+        print(block)
+        return 0
+    text = replace_block(args.readme.read_text(encoding="utf-8"), block, str(args.readme), name=args.block)
+    args.readme.write_text(text, encoding="utf-8")
+    print(f"{args.readme}: results block {args.block!r} rewritten from {len(runs)} results files")
     return 0
 
 

@@ -260,6 +260,28 @@ def test_results_quote_the_planned_run_and_its_spread(layout, kept_cli, tmp_path
     assert rc == 2 and err.startswith("kept: --seeds takes comma-separated integers")
 
 
+def test_results_compare_writes_one_named_block_from_results_files_and_refuses_bad_uses(layout, kept_cli, tmp_path):
+    main_file, variant_file = tmp_path / "main.json", tmp_path / "variant.json"
+    for out, extra in ((main_file, []), (variant_file, VARIANT.split())):
+        rc, _, err = kept_cli("results", "-c", str(SMOKE), "--store", str(layout["root"]), *extra, "--out", str(out))
+        assert rc == 0, err
+    readme = tmp_path / "README.md"
+    readme.write_text(f"{BEGIN}\nmain\n{END}\n<!-- results:cmp:begin -->\nold\n<!-- results:cmp:end -->\n")
+    rc, _, err = kept_cli("results", "--compare", str(main_file), str(variant_file), "--readme", str(readme),
+                          "--block", "cmp")
+    assert rc == 0, err
+    block = read_block(readme.read_text(), "cmp")
+    assert "old" not in block and read_block(readme.read_text()) == f"{BEGIN}\nmain\n{END}"
+    assert f"`{main_file}`, `{variant_file}`" in block and f"({VARIANT})" in block
+    assert "| 1 | 2.50 | 5.00 | 7.50 | 5.00 |" in block and "| 2 |" in block  # KEPT of the main run, both runs' rows
+    for args, says in ((["--compare", str(main_file), "--readme", str(readme)], "needs --block NAME"),
+                       (["--compare", str(main_file), "--out", str(tmp_path / "x.json")], "neither --out nor --from"),
+                       (["--compare", str(main_file), str(tmp_path / "absent.json")], "does not exist"),
+                       (["--compare", str(main_file)], "at least two")):
+        rc, out, err = kept_cli("results", *args)
+        assert rc == 2 and err.startswith("kept: ") and says in err and len(err.strip().splitlines()) == 1, (args, err)
+
+
 @pytest.mark.slow
 @pytest.mark.prefect
 def test_results_of_a_real_smoke_run_equal_its_evaluate_table(full_store, kept_cli, tmp_path):
