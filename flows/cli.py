@@ -13,6 +13,7 @@
     kept gc [--yes] [--config FILE] [key=value ...]   list (remove) leftovers, damaged copies, unreferenced artifacts
     kept config [--config FILE] [key=value ...]       print the resolved config (--digest D: find runs/artifacts)
     kept results [--config FILE] --out FILE           write the demo figures file from the planned evaluate artifact
+    kept results --compare A.json B.json ...          KEPT of several results files side by side (both protocols)
     kept render-scene SCENE [--out FILE]              front-camera frames beside a bird's-eye view
     kept export-predictions [EVALUATE] --out FILE [--frame ego|lidar] [--method NAME]
                                                       one method's predictions as {sample_token: [[x, y] x 6]} JSON
