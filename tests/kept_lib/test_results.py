@@ -155,6 +155,7 @@ def test_a_comparison_puts_each_runs_kept_figures_in_its_row_under_both_protocol
     assert (cells[("stp3_temavg", "1")][col_1s], cells[("stp3_temavg", "2")][col_1s]) == ("1.00", "2.00")
     assert all(len(row) == len(COMPARISON_COLUMNS) for row in cells.values()) and len(cells) == 4
     assert "(predict.top_k=0)" in block and "| 0 | 1.000 |" in block  # each run's overrides, failures, parse rate
+    assert "| `paper_ego` *† |" in block and "`†` = uses the UniAD/VAD navigation command" in block  # reads the future
 
 
 def test_a_comparison_refuses_runs_that_do_not_share_their_clips_or_their_failure_scoring():
