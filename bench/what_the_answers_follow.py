@@ -12,7 +12,9 @@ For each predict artifact, on its parsed answers: the L2 to the truth per step, 
   artifact's ``kb.parquet``; these futures are in the prompt, as the references' answers).
 
 For each: the Pearson correlation, the least-squares slope of the answer on it (1 = follows it one for one,
-0 = ignores it) and the mean absolute difference. A planner that reads its inputs correlates with the truth and
+0 = ignores it), both again within scenes (each scene's mean taken out of both: on a test set of a few scenes
+most of the speed's spread is between scenes, so a correlation over clips can be a few scenes' levels), and the
+mean absolute difference. A planner that reads its inputs correlates with the truth and
 the speed; one that copies its references has a slope near 1 on their mean and none on the speed. The clips
 artifact is the predict artifact's parent named in its manifest (same store). Nothing is written.
 
@@ -39,13 +41,26 @@ def _stack(column: pd.Series) -> np.ndarray:
     return np.stack(column.to_numpy()).astype(float)  # (N, 6)
 
 
-def _against(answer: np.ndarray, other: np.ndarray) -> str:
+def _within_scenes(values: np.ndarray, scenes: np.ndarray) -> np.ndarray:
+    """``values`` minus the mean of their scene: what is left once each scene's level is taken out."""
+    out = values.astype(float).copy()
+    for scene in np.unique(scenes):
+        out[scenes == scene] -= values[scenes == scene].mean()
+    return out
+
+
+def _against(answer: np.ndarray, other: np.ndarray, scenes: np.ndarray) -> str:
+    """Correlation and slope of ``answer`` on ``other`` over the clips, then within scenes: most of the speed's
+    spread lies between scenes (a test set of a few scenes), so the first alone can be a few scenes' levels."""
     ok = np.isfinite(other)
     if ok.sum() < 3:
         return "n/a (fewer than 3 clips)"
-    corr = np.corrcoef(answer[ok], other[ok])[0, 1]
-    slope = np.polyfit(other[ok], answer[ok], 1)[0]
-    return f"corr {corr:+.2f}, slope {slope:+.2f}, mean |diff| {np.abs(answer[ok] - other[ok]).mean():.2f} m"
+    a, o, sc = answer[ok], other[ok], scenes[ok]
+    corr, slope = np.corrcoef(a, o)[0, 1], np.polyfit(o, a, 1)[0]
+    wa, wo = _within_scenes(a, sc), _within_scenes(o, sc)
+    within = (f"within scenes corr {np.corrcoef(wa, wo)[0, 1]:+.2f}, slope {np.polyfit(wo, wa, 1)[0]:+.2f}"
+              if wo.std() > 0 else "within scenes n/a")
+    return f"corr {corr:+.2f}, slope {slope:+.2f}; {within}; mean |diff| {np.abs(a - o).mean():.2f} m"
 
 
 def follow(predict_dir: Path) -> None:
@@ -68,9 +83,11 @@ def follow(predict_dir: Path) -> None:
           f"{len(parsed)} of {len(pred)} answers parsed without a fallback")
     print("  L2 to the truth per step (m): " + " ".join(f"{v:.2f}" for v in l2))
     print(f"  x at 3 s: answers' mean {x[:, -1].mean():.1f} m, truth's {true_x[:, -1].mean():.1f} m")
-    print(f"    against the truth:              {_against(x[:, -1], true_x[:, -1])}")
-    print(f"    against speed_mps x 3 s:        {_against(x[:, -1], speed_x)}")
-    print(f"    against the references' mean:   {_against(x[:, -1], refs_x)}")
+    scenes = rows.scene_name.to_numpy()
+    print(f"  x at 3 s against ({len(np.unique(scenes))} scenes):")
+    print(f"    the truth:              {_against(x[:, -1], true_x[:, -1], scenes)}")
+    print(f"    speed_mps x 3 s:        {_against(x[:, -1], speed_x, scenes)}")
+    print(f"    the references' mean:   {_against(x[:, -1], refs_x, scenes)}")
     print(f"  distinct x at 3 s: {len(np.unique(x[:, -1]))} of {len(x)}")
 
 
