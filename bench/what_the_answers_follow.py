@@ -74,7 +74,9 @@ def follow(predict_dir: Path) -> None:
     rows = truth.loc[parsed.clip_id]
     x, y = _stack(parsed.pred_x), _stack(parsed.pred_y)  # (N, 6) each
     true_x, true_y = _stack(rows.fut_x), _stack(rows.fut_y)
-    l2 = np.hypot(x - true_x, y - true_y).mean(axis=0)  # (6,)
+    valid = _stack(rows.fut_valid) > 0  # (N, 6): a step past the scene's end has no truth
+    l2 = np.where(valid, np.hypot(x - true_x, y - true_y), np.nan)
+    l2 = np.nanmean(l2, axis=0)  # (6,) over the clips whose step is valid
     speed_x = rows.speed_mps.to_numpy() * STEPS_S[-1]  # (N,)
     refs_x = np.array([np.mean([kb.fut_x.loc[e][-1] for e in ids]) if ids is not None and len(ids) else np.nan
                        for ids in parsed.exemplar_ids])  # (N,)
@@ -82,12 +84,14 @@ def follow(predict_dir: Path) -> None:
     print(f"predict/{manifest['key'][:12]} ({subset}, top_k {cfg['top_k']}, model {manifest['parents']['stage_c'][:12]}): "
           f"{len(parsed)} of {len(pred)} answers parsed without a fallback")
     print("  L2 to the truth per step (m): " + " ".join(f"{v:.2f}" for v in l2))
-    print(f"  x at 3 s: answers' mean {x[:, -1].mean():.1f} m, truth's {true_x[:, -1].mean():.1f} m")
-    scenes = rows.scene_name.to_numpy()
-    print(f"  x at 3 s against ({len(np.unique(scenes))} scenes):")
-    print(f"    the truth:              {_against(x[:, -1], true_x[:, -1], scenes)}")
-    print(f"    speed_mps x 3 s:        {_against(x[:, -1], speed_x, scenes)}")
-    print(f"    the references' mean:   {_against(x[:, -1], refs_x, scenes)}")
+    at_3s = valid[:, -1]  # the clips whose 3 s step has a truth
+    scenes = rows.scene_name.to_numpy()[at_3s]
+    answer_3s = x[at_3s, -1]
+    print(f"  x at 3 s: answers' mean {answer_3s.mean():.1f} m, truth's {true_x[at_3s, -1].mean():.1f} m")
+    print(f"  x at 3 s against ({at_3s.sum()} clips, {len(np.unique(scenes))} scenes):")
+    print(f"    the truth:              {_against(answer_3s, true_x[at_3s, -1], scenes)}")
+    print(f"    speed_mps x 3 s:        {_against(answer_3s, speed_x[at_3s], scenes)}")
+    print(f"    the references' mean:   {_against(answer_3s, refs_x[at_3s], scenes)}")
     print(f"  distinct x at 3 s: {len(np.unique(x[:, -1]))} of {len(x)}")
 
 
