@@ -49,21 +49,26 @@ def _within_scenes(values: np.ndarray, scenes: np.ndarray) -> np.ndarray:
     return out
 
 
-def _against(answer: np.ndarray, other: np.ndarray, scenes: np.ndarray) -> str:
-    """Correlation and slope of ``answer`` on ``other`` over the clips, then within scenes: most of the speed's
-    spread lies between scenes (a test set of a few scenes), so the first alone can be a few scenes' levels."""
+def fit(answer: np.ndarray, other: np.ndarray, scenes: np.ndarray) -> dict[str, float] | None:
+    """How ``answer`` (N,) follows ``other`` (N,): Pearson correlation and least-squares slope over the clips,
+    both again within scenes (``scenes`` (N,): most of the speed's spread lies between the few scenes of a test
+    set, so the first pair alone can be a few scenes' levels), and the mean absolute difference. None when
+    fewer than 3 clips have a finite ``other`` (a planner without references has no references' mean)."""
     ok = np.isfinite(other)
     if ok.sum() < 3:
-        return "n/a (fewer than 3 clips)"
+        return None
     a, o, sc = answer[ok], other[ok], scenes[ok]
-    corr, slope = np.corrcoef(a, o)[0, 1], np.polyfit(o, a, 1)[0]
     wa, wo = _within_scenes(a, sc), _within_scenes(o, sc)
-    within = (f"within scenes corr {np.corrcoef(wa, wo)[0, 1]:+.2f}, slope {np.polyfit(wo, wa, 1)[0]:+.2f}"
-              if wo.std() > 0 else "within scenes n/a")
-    return f"corr {corr:+.2f}, slope {slope:+.2f}; {within}; mean |diff| {np.abs(a - o).mean():.2f} m"
+    spread = wo.std() > 0 and wa.std() > 0
+    return {"corr": float(np.corrcoef(a, o)[0, 1]), "slope": float(np.polyfit(o, a, 1)[0]),
+            "corr_within": float(np.corrcoef(wa, wo)[0, 1]) if spread else float("nan"),
+            "slope_within": float(np.polyfit(wo, wa, 1)[0]) if wo.std() > 0 else float("nan"),
+            "mean_abs_diff": float(np.abs(a - o).mean())}
 
 
-def follow(predict_dir: Path) -> None:
+def follow(predict_dir: Path) -> dict:
+    """The figures of one predict artifact (the module docstring): its L2 per step and, for the x at 3 s, a
+    ``fit`` against each of ``truth``, ``speed`` and ``references``."""
     manifest = json.loads((predict_dir / "manifest.json").read_text(encoding="utf-8"))
     clips_dir = predict_dir.parents[1] / "clips" / manifest["parents"]["clips"]
     subset = manifest["summary"]["subset"]
@@ -75,24 +80,39 @@ def follow(predict_dir: Path) -> None:
     x, y = _stack(parsed.pred_x), _stack(parsed.pred_y)  # (N, 6) each
     true_x, true_y = _stack(rows.fut_x), _stack(rows.fut_y)
     valid = _stack(rows.fut_valid) > 0  # (N, 6): a step past the scene's end has no truth
-    l2 = np.where(valid, np.hypot(x - true_x, y - true_y), np.nan)
-    l2 = np.nanmean(l2, axis=0)  # (6,) over the clips whose step is valid
+    l2 = np.nanmean(np.where(valid, np.hypot(x - true_x, y - true_y), np.nan), axis=0)  # (6,) over valid steps
     speed_x = rows.speed_mps.to_numpy() * STEPS_S[-1]  # (N,)
     refs_x = np.array([np.mean([kb.fut_x.loc[e][-1] for e in ids]) if ids is not None and len(ids) else np.nan
                        for ids in parsed.exemplar_ids])  # (N,)
-    cfg = manifest["config"]["predict"]
-    print(f"predict/{manifest['key'][:12]} ({subset}, top_k {cfg['top_k']}, model {manifest['parents']['stage_c'][:12]}): "
-          f"{len(parsed)} of {len(pred)} answers parsed without a fallback")
-    print("  L2 to the truth per step (m): " + " ".join(f"{v:.2f}" for v in l2))
     at_3s = valid[:, -1]  # the clips whose 3 s step has a truth
     scenes = rows.scene_name.to_numpy()[at_3s]
     answer_3s = x[at_3s, -1]
-    print(f"  x at 3 s: answers' mean {answer_3s.mean():.1f} m, truth's {true_x[at_3s, -1].mean():.1f} m")
-    print(f"  x at 3 s against ({at_3s.sum()} clips, {len(np.unique(scenes))} scenes):")
-    print(f"    the truth:              {_against(answer_3s, true_x[at_3s, -1], scenes)}")
-    print(f"    speed_mps x 3 s:        {_against(answer_3s, speed_x[at_3s], scenes)}")
-    print(f"    the references' mean:   {_against(answer_3s, refs_x[at_3s], scenes)}")
-    print(f"  distinct x at 3 s: {len(np.unique(x[:, -1]))} of {len(x)}")
+    return {"key": manifest["key"], "subset": subset, "top_k": manifest["config"]["predict"]["top_k"],
+            "model": manifest["parents"].get("stage_c", "?"), "n_parsed": len(parsed), "n": len(pred),
+            "l2": l2, "n_at_3s": int(at_3s.sum()), "n_scenes": len(np.unique(scenes)),
+            "answer_mean_3s": float(answer_3s.mean()), "truth_mean_3s": float(true_x[at_3s, -1].mean()),
+            "distinct_3s": len(np.unique(answer_3s)),
+            "truth": fit(answer_3s, true_x[at_3s, -1], scenes), "speed": fit(answer_3s, speed_x[at_3s], scenes),
+            "references": fit(answer_3s, refs_x[at_3s], scenes)}
+
+
+def _fit_text(f: dict[str, float] | None) -> str:
+    if f is None:
+        return "n/a (fewer than 3 clips)"
+    return (f"corr {f['corr']:+.2f}, slope {f['slope']:+.2f}; within scenes corr {f['corr_within']:+.2f}, "
+            f"slope {f['slope_within']:+.2f}; mean |diff| {f['mean_abs_diff']:.2f} m")
+
+
+def print_follow(f: dict) -> None:
+    print(f"predict/{f['key'][:12]} ({f['subset']}, top_k {f['top_k']}, model {f['model'][:12]}): "
+          f"{f['n_parsed']} of {f['n']} answers parsed without a fallback")
+    print("  L2 to the truth per step (m): " + " ".join(f"{v:.2f}" for v in f["l2"]))
+    print(f"  x at 3 s: answers' mean {f['answer_mean_3s']:.1f} m, truth's {f['truth_mean_3s']:.1f} m; "
+          f"{f['distinct_3s']} distinct answers")
+    print(f"  x at 3 s against ({f['n_at_3s']} clips, {f['n_scenes']} scenes):")
+    print(f"    the truth:              {_fit_text(f['truth'])}")
+    print(f"    speed_mps x 3 s:        {_fit_text(f['speed'])}")
+    print(f"    the references' mean:   {_fit_text(f['references'])}")
 
 
 PROBE_SCALES = (0.5, 1.0, 1.5)
@@ -143,14 +163,14 @@ def probe(predict_dir: Path, n_clips: int) -> None:
               f"the stored answer {stored_text} (scale 1 regenerates it, up to batch composition)")
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("predict", type=Path, nargs="+", help="predict artifact folders (STORE/predict/KEY)")
     ap.add_argument("--probe", type=int, default=0, metavar="N",
                     help="also regenerate the first N clips with their past motion scaled (loads the model)")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     for predict_dir in args.predict:
-        follow(predict_dir)
+        print_follow(follow(predict_dir))
         if args.probe:
             probe(predict_dir, args.probe)
 
