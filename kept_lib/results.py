@@ -230,6 +230,22 @@ _COMPARABLE = (("dataset", lambda r: r["provenance"]["dataset"]), ("subset", lam
                ("failure policy", lambda r: r["sample_set"].get("failure_policy")))
 
 
+#: The fields a compared results file must hold, (section, field, type): a file that lacks one is refused by name.
+_COMPARED_FIELDS = (("run", "evaluate", str), ("run", "config_files", list), ("run", "overrides", list),
+                    ("sample_set", "subset", str), ("sample_set", "n_evaluated", int),
+                    ("provenance", "dataset", str), ("provenance", "backbone", str))
+
+
+def _check_comparable_fields(source: str, results: dict[str, Any]) -> None:
+    for section, field_name, kind in _COMPARED_FIELDS:
+        value = results.get(section, {}).get(field_name) if isinstance(results.get(section), dict) else None
+        if not isinstance(value, kind):
+            raise StoreError(f"results --compare: {source} has no {section}.{field_name} ({kind.__name__}); "
+                             f"rewrite it with `kept results --out`")
+    if not isinstance(results["metrics"].get(COMPARISON_PROTOCOLS[0], {}).get(COMPARED_METHOD), dict):
+        raise StoreError(f"results --compare: {source} has no {COMPARED_METHOD} row under {COMPARISON_PROTOCOLS[0]}")
+
+
 def render_comparison(runs: list[tuple[str, dict[str, Any]]], name: str) -> str:
     """The Markdown of block ``name`` comparing KEPT across several results files (one row per file, in the
     given order): the per-step L2 and collision under UniAD NoAvg and ST-P3 TemAvg, and for each run its
@@ -240,21 +256,21 @@ def render_comparison(runs: list[tuple[str, dict[str, Any]]], name: str) -> str:
         name: the block's name (a comparison is always a named block).
 
     Raises:
-        StoreError: fewer than two runs, a run without KEPT's metrics, or runs that do not share a world,
-            a sample set and a failure policy (then their rows are not comparable).
+        StoreError: fewer than two runs, a run without KEPT's metrics or a field the block shows
+            (``_COMPARED_FIELDS``), or runs that do not share a world, a sample set and a failure policy (then
+            their rows are not comparable).
     """
     if len(runs) < 2:
         raise StoreError("results --compare: give at least two results files")
     begin, end = block_markers(name)
+    for source, results in runs:
+        _check_comparable_fields(source, results)
     first_source, first = runs[0]
     for what, value in _COMPARABLE:
         for source, results in runs[1:]:
             if value(results) != value(first):
                 raise StoreError(f"results --compare: {source} and {first_source} differ in {what} "
                                  f"({str(value(results))[:80]!r} vs {str(value(first))[:80]!r}): not comparable")
-    for source, results in runs:
-        if COMPARED_METHOD not in results["metrics"].get(COMPARISON_PROTOCOLS[0], {}):
-            raise StoreError(f"results --compare: {source} has no {COMPARED_METHOD} row")
     sources = ", ".join(f"`{source}`" for source, _ in runs)
     sample = first["sample_set"]
     lines = [begin,

@@ -169,3 +169,10 @@ def test_a_comparison_refuses_runs_that_do_not_share_their_clips_or_their_failur
             render_comparison([("a.json", base), ("b.json", other)], name="cmp")
     with pytest.raises(StoreError, match="at least two"):
         render_comparison([("a.json", base)], name="cmp")
+    no_provenance = copy.deepcopy(base)
+    del no_provenance["provenance"]["backbone"]
+    no_kept = copy.deepcopy(base)
+    del no_kept["metrics"]["uniad_noavg"]["KEPT"]
+    for broken, says in ((no_provenance, "b.json has no provenance.backbone"), (no_kept, "b.json has no KEPT row")):
+        with pytest.raises(StoreError, match=re.escape(says)):  # a one-line refusal naming the file and field
+            render_comparison([("a.json", base), ("b.json", broken)], name="cmp")
