@@ -224,7 +224,8 @@ COMPARISON_PROTOCOLS = ("uniad_noavg", "stp3_temavg")
 COMPARISON_COLUMNS = ("L2_1s", "L2_2s", "L2_3s", "L2_avg", "Col_1s", "Col_2s", "Col_3s", "Col_avg")
 COMPARED_METHOD = "KEPT"
 #: What every compared run must share to be compared row by row: the same world, the same clips, the same scoring
-#: of failures (the sample set's subset and size stand for its clips: one clips artifact makes both).
+#: of failures. A results file records no clip list, so the sample set's subset and size stand for its clips (one
+#: clips artifact makes both); two worlds whose dataset text, subset and clip count all agree would pass.
 _COMPARABLE = (("dataset", lambda r: r["provenance"]["dataset"]), ("subset", lambda r: r["sample_set"].get("subset")),
                ("clips scored", lambda r: r["sample_set"].get("n_evaluated")),
                ("failure policy", lambda r: r["sample_set"].get("failure_policy")))
