@@ -28,7 +28,6 @@ and generates 3N answers (minutes on a CPU).
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import numpy as np
@@ -66,11 +65,21 @@ def fit(answer: np.ndarray, other: np.ndarray, scenes: np.ndarray) -> dict[str, 
             "mean_abs_diff": float(np.abs(a - o).mean())}
 
 
+def _predict_and_clips(predict_dir: Path):
+    """The predict artifact at ``predict_dir`` (STORE/predict/KEY) and the clips artifact it read, as the store's
+    views (a missing manifest is refused by name)."""
+    from kept_lib.engine.store import ArtifactStore
+
+    store = ArtifactStore(predict_dir.parents[1])
+    predict = store.view("predict", predict_dir.name)
+    return store, predict, store.view("clips", predict.manifest["parents"]["clips"])
+
+
 def follow(predict_dir: Path) -> dict:
     """The figures of one predict artifact (the module docstring): its L2 per step and, for the x at 3 s, a
     ``fit`` against each of ``truth``, ``speed`` and ``references``."""
-    manifest = json.loads((predict_dir / "manifest.json").read_text(encoding="utf-8"))
-    clips_dir = predict_dir.parents[1] / "clips" / manifest["parents"]["clips"]
+    _, predict, clips = _predict_and_clips(predict_dir)
+    manifest, clips_dir = predict.manifest, clips.path
     subset = manifest["summary"]["subset"]
     truth = pd.read_parquet(clips_dir / f"{subset}.parquet").set_index("clip_id")
     kb = pd.read_parquet(clips_dir / "kb.parquet", columns=["clip_id", "fut_x"]).set_index("clip_id")
@@ -119,23 +128,14 @@ PROBE_SCALES = (0.5, 1.0, 1.5)
 SCALED_COLUMNS = ("hist_x", "hist_y", "hist_speed", "speed_mps", "speed_kmh")  # the past motion and the t0 speed
 
 
-def _view(store: Path, stage: str, key: str):
-    from kept_lib.engine.stage_api import ArtifactView
-
-    path = store / stage / key
-    return ArtifactView(stage, key, path, json.loads((path / "manifest.json").read_text(encoding="utf-8")))
-
-
 def probe(predict_dir: Path, n_clips: int) -> None:
     """Regenerate the first ``n_clips`` answers with the past motion scaled by each of ``PROBE_SCALES``."""
     from kept_lib.dataset import get_dataroot
     from kept_lib.vlm.config import PredictConfig, VLMConfig
     from kept_lib.vlm.predict import predict_rows
 
-    store = predict_dir.parents[1]
-    manifest = json.loads((predict_dir / "manifest.json").read_text(encoding="utf-8"))
-    parents, config = manifest["parents"], manifest["config"]
-    clips_dir = store / "clips" / parents["clips"]
+    store, predict, clips = _predict_and_clips(predict_dir)
+    parents, config, clips_dir = predict.manifest["parents"], predict.manifest["config"], clips.path
     cfg = PredictConfig(**config["predict"])
     vlm = VLMConfig(**config["vlm"])
     truth = pd.read_parquet(clips_dir / f"{cfg.subset}.parquet").set_index("clip_id", drop=False)
@@ -149,8 +149,8 @@ def probe(predict_dir: Path, n_clips: int) -> None:
                         for c in SCALED_COLUMNS})
             rows.append(row)
             exemplars.append([kb.loc[e].to_dict() for e in (ids if ids is not None else [])])
-    dataroot, _ = get_dataroot(_view(store, "dataset", parents["dataset"]))
-    model_dir = store / "stage_c" / parents["stage_c"] / "model"
+    dataroot, _ = get_dataroot(store.view("dataset", parents["dataset"]))
+    model_dir = store.view("stage_c", parents["stage_c"]).file("model")
     answers, *_ = predict_rows(model_dir, dataroot, vlm, cfg, rows, exemplars)
     print(f"  probe: x at 3 s (m) with the past motion scaled by {' / '.join(map(str, PROBE_SCALES))} "
           f"(the t0 speed x 3 s in brackets)")

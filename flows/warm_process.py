@@ -10,8 +10,8 @@ line, working directory, environment, umask, ``sys.path`` and its standard strea
 themselves); the warm process forks, and the child runs the command as its own process would have: it is
 the command's process from there on, with its reaper, its exit handlers (Prefect's included) and its exit
 status. Of this project's packages the warm process imports only this module, flows/warm_client.py (the
-command's side) and flows/server.py (whether its server still runs), and a child drops them: it imports every module of them from disk, so an edited stage runs
-as edited, under the key its code gives.
+command's side) and flows/server.py (whether its server still runs), and a child drops them: it imports every
+module of them from disk, so an edited stage runs as edited, under the key its code gives.
 
 The command's own process forwards the signals it gets (Ctrl-C, SIGTERM, SIGHUP, SIGQUIT) to the child and
 exits with the child's status (128 + N for signal N, as a shell reports it). If that process dies (kill -9),

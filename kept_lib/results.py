@@ -287,7 +287,7 @@ def render_comparison(runs: list[tuple[str, dict[str, Any]]], name: str) -> str:
         parse = "–" if sample.get("parse_rate") is None else f"{sample['parse_rate']:.3f}"
         backbone = re.split(r":| \(", results["provenance"]["backbone"], maxsplit=1)[0]  # its name, not its story
         protocol = (results.get("input_protocols") or {}).get(COMPARED_METHOD)
-        marks = _marked(COMPARED_METHOD, results)[len(COMPARED_METHOD):] if protocol else ""
+        marks = _marks(COMPARED_METHOD, results) if protocol else ""
         lines.append(f"| {i} | `{run['evaluate'][:21]}` | {config} | {mode} | {backbone} | "
                      f"`{protocol or '?'}` {marks or ''}".rstrip() + f" | {sample.get('n_failed')} | {parse} |")
     lines += ["", f"{MARKS_LEGEND}; `?` = not stated.", ""]
@@ -303,13 +303,18 @@ def render_comparison(runs: list[tuple[str, dict[str, Any]]], name: str) -> str:
     return "\n".join(lines)
 
 
-def _marked(method: str, results: dict[str, Any]) -> str:
-    """``method`` with the paper's marks for its input protocol (``*`` ego status, ``†`` GT command)."""
+def _marks(method: str, results: dict[str, Any]) -> str:
+    """The paper's marks of ``method``'s input protocol (``*`` ego status, ``†`` GT command; ``?`` unknown)."""
     protocols = results.get("input_protocols")
     if not protocols:  # a results file from before the protocols were recorded
-        return method
+        return ""
     p = INPUT_PROTOCOLS.get(protocols.get(method))
-    return f"{method}{p.marks if p else '?'}"
+    return p.marks if p else "?"
+
+
+def _marked(method: str, results: dict[str, Any]) -> str:
+    """``method`` with its marks (``_marks``)."""
+    return f"{method}{_marks(method, results)}"
 
 
 def _parse_text(sample_set: dict[str, Any]) -> str:

@@ -32,6 +32,7 @@ def read_only_bind_mount_available() -> bool:
                            capture_output=True)
     return probe.returncode == 0
 
+
 REPO = Path(__file__).parents[2]
 SMOKE = REPO / "tests" / "assets" / "smoke.yaml"
 # commands that plan with a config: the smoke one (show and lineage default to the artifact it plans)

@@ -164,7 +164,6 @@ OVERRIDES = [  # config X: the same for the two ranks and the one process
 ]
 
 
-
 def _torchrun(args: list[str], store: Path, extra: tuple[str, ...] = ()) -> subprocess.CompletedProcess:
     """Two CPU ranks (gloo); a deadlock fails on the collectives' timeout or, at worst, subprocess's."""
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MASTER_ADDR": "127.0.0.1", "HF_HUB_OFFLINE": "1",

@@ -12,7 +12,6 @@ from _smoke import REPO, free_port
 pytestmark = [pytest.mark.slow, pytest.mark.prefect]
 
 
-
 def _kept(env, *args):
     return subprocess.run([sys.executable, "-m", "flows.cli", *args], env=env, cwd=REPO, capture_output=True,
                           text=True, timeout=300)

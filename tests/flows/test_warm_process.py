@@ -22,7 +22,6 @@ from flows.warm_client import LOG_NAME, TERM_GRACE_S
 pytestmark = [pytest.mark.slow, pytest.mark.prefect]
 
 
-
 class Warm:
     """A `kept server` with its own home, the toy pipeline copied where a test may edit it, and a store."""
 

@@ -39,6 +39,7 @@ def _store(tmp_path: Path, answer) -> Path:
     clips.mkdir(parents=True)
     test.to_parquet(clips / "test.parquet")
     kb.to_parquet(clips / "kb.parquet")
+    (clips / "manifest.json").write_text(json.dumps({"stage": "clips", "key": "c"}))
     refs = [[f"kb/{i % 5}", f"kb/{(i * 3 + 1) % 5}"] for i in range(12)]
     rows = []
     for (_, row), ids in zip(test.iterrows(), refs):
